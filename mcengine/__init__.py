@@ -2,3 +2,9 @@
 relative-motion control of thread insertion into pulsating tissue."""
 
 __version__ = "0.1.0"
+
+import jax as _jax
+
+# The engine computes in float64 (unit tests and the CPU reference rely on it);
+# the batched path can still be run in float32 through its dtype option.
+_jax.config.update("jax_enable_x64", True)

@@ -1,0 +1,198 @@
+"""Per-tick controllers: lab-frame PD, delayed-feedback impedance, preview MPC (SPEC §3).
+
+One tick is split around the QP solve so that the CPU path (OSQP) and the batched
+path (JAX ADMM / closed form) share every equation and differ only in the solver::
+
+    state, qp, u_direct = control_pre(structure, consts, state, obs)
+    solution            = <solver>(qp)            # MPC family only
+    state, u_cmd        = control_post(structure, consts, state, solution_x, ok)
+
+``Structure`` is static (the controller family and switches, the constant QP
+matrices); ``CtrlConsts`` holds the per-episode numbers that may vary across a
+batch (latency assumed, observer/KF tuning, bounds, ...). Everything is a pure
+function of jax.numpy pytrees. Axis order is (z[, x, y]); ``u`` excludes the
+gravity feed-forward, which ``control_post`` adds on z.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcengine.control import exosystem as exo
+from mcengine.control import mpc
+from mcengine.control.registry import ControllerSpec
+from mcengine.params import GRAVITY, Params
+from mcengine.scenario.task import Task, reference
+
+UM = 1e-6
+
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """Static part of a controller: what is traced into the compiled step."""
+
+    spec: ControllerSpec
+    dof: int
+    N: int
+    Ts: float
+    m_nom: float
+    mats: mpc.MPCMatrices | None
+    task: Task
+
+    @property
+    def n_ax(self) -> int:
+        return self.dof
+
+    @property
+    def uses_qp(self) -> bool:
+        return self.spec.uses_qp
+
+
+class CtrlConsts(NamedTuple):
+    """Per-episode controller numbers (batchable leaves)."""
+
+    lat_assumed_s: jnp.ndarray
+    omegas: jnp.ndarray  # (3,) assumed (w_c, 2 w_c, w_r)
+    kf_q_var: jnp.ndarray  # (n_ax,)
+    kf_r_var: jnp.ndarray
+    kf_p0: jnp.ndarray
+    L: jnp.ndarray  # (3,)
+    k_m: jnp.ndarray
+    b_m: jnp.ndarray
+    vel_alpha: jnp.ndarray
+    sample_dt: jnp.ndarray  # seconds between fresh sensor samples
+    u_max: jnp.ndarray
+    v_max: jnp.ndarray
+    d_nom0: jnp.ndarray  # nominal surface height the lab-frame PD holds
+
+
+class CtrlState(NamedTuple):
+    kf: exo.KFState  # leaves with a leading (n_ax,) axis
+    zeta: jnp.ndarray  # (n_ax, 3) observer [p, v, a_hat]
+    u_prev: jnp.ndarray  # (n_ax,)
+    y_prev: jnp.ndarray  # (n_ax,) previous fresh sample (velocity filter)
+    v_filt: jnp.ndarray  # (n_ax,)
+
+
+class Obs(NamedTuple):
+    """What the controller sees at tick k."""
+
+    k: jnp.ndarray
+    p: jnp.ndarray  # (n_ax,) tip position (encoder)
+    v: jnp.ndarray  # (n_ax,) tip velocity (encoder)
+    y: jnp.ndarray  # (n_ax,) delayed, noisy, held surface sample
+    new: jnp.ndarray  # bool: y is a fresh sample
+
+
+def make_structure(params: Params, spec: ControllerSpec) -> Structure:
+    c = params.controller
+    Ts = params.plant.timestep_s
+    m_nom = params.plant.tip_mass_kg
+    mats = mpc.build(c.horizon, Ts, m_nom, c.q_p, c.q_v, c.r) if spec.uses_qp else None
+    from mcengine.scenario.task import make_task
+
+    return Structure(spec, params.plant.dof, c.horizon, Ts, m_nom, mats, make_task(params.task))
+
+
+def make_consts(params: Params, dtype=jnp.float64) -> CtrlConsts:
+    c, s, sen = params.controller, params.surface, params.sensor
+    n_ax = params.plant.dof
+    m_nom = params.plant.tip_mass_kg
+    kf_r = (c.kf_r_um if c.kf_r_um is not None else max(sen.noise_um, 0.1)) * UM
+    q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
+    sample_dt = 1.0 / sen.rate_hz
+    f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+    return CtrlConsts(
+        lat_assumed_s=f(c.latency_ms * 1e-3),
+        omegas=f(exo.omegas_from(s.f_c_hz, s.f_r_hz)),
+        kf_q_var=f(np.square(q_ax)),
+        kf_r_var=f(kf_r**2),
+        kf_p0=f(c.kf_p0_um * UM),
+        L=f(c.observer_gain),
+        k_m=f(c.k_m),
+        b_m=f(math.sqrt(2.0 * m_nom * c.k_m)),
+        vel_alpha=f(1.0 - math.exp(-2.0 * math.pi * c.vel_filter_hz * sample_dt)),
+        sample_dt=f(sample_dt),
+        u_max=f(c.u_max_N),
+        v_max=f(c.v_max_mm_s * 1e-3),
+        d_nom0=f(s.a0_um * UM),
+    )
+
+
+def control_init(st: Structure, cc: CtrlConsts, p0, v0, y0) -> CtrlState:
+    n = st.n_ax
+    kf = jax.vmap(exo.kf_init, in_axes=(0, None))(y0, cc.kf_p0)
+    zeta = jnp.stack([p0, v0, jnp.zeros_like(p0)], axis=1)
+    z = jnp.zeros(n, dtype=p0.dtype)
+    return CtrlState(kf, zeta, z, y0 + 0.0, z)
+
+
+def _observer(st: Structure, cc: CtrlConsts, zeta, u_prev, p_meas):
+    """Luenberger offset-free observer (§V): predict with u, correct with y = p."""
+    Ts = st.Ts
+    A = jnp.array([[1.0, Ts, 0.0], [0.0, 1.0, Ts], [0.0, 0.0, 1.0]])
+    B = jnp.array([0.0, Ts / st.m_nom, 0.0])
+    pred = zeta @ A.T + u_prev[:, None] * B[None, :]
+    return pred + (p_meas - pred[:, 0])[:, None] * cc.L[None, :]
+
+
+def control_pre(st: Structure, cc: CtrlConsts, cs: CtrlState, ob: Obs):
+    """Observers, references and either a direct command or the QP vectors."""
+    spec = st.spec
+    t = ob.k * st.Ts
+    r_ref, rdot_ref = reference(st.task, t)
+    # Exosystem KF on the delayed sample (every family keeps it; cheap, and it
+    # makes every controller's state the same pytree).
+    Phi = exo.transition(cc.omegas, st.Ts)
+    kf = jax.vmap(exo.kf_step, in_axes=(0, None, 0, None, 0, None))(
+        cs.kf, Phi, ob.y, ob.new, cc.kf_q_var, cc.kf_r_var)
+    zeta = _observer(st, cc, cs.zeta, cs.u_prev, ob.p)
+    # Filtered velocity of the delayed measurement (impedance baseline).
+    raw_v = (ob.y - cs.y_prev) / cc.sample_dt
+    v_filt = jnp.where(ob.new, cs.v_filt + cc.vel_alpha * (raw_v - cs.v_filt), cs.v_filt)
+    y_prev = jnp.where(ob.new, ob.y, cs.y_prev)
+    cs = CtrlState(kf, zeta, cs.u_prev, y_prev, v_filt)
+    ref_ax = jnp.zeros(st.n_ax).at[0].set(r_ref)
+    rdot_ax = jnp.zeros(st.n_ax).at[0].set(rdot_ref)
+
+    if spec.family == "lab_pd":
+        u = cc.k_m * (cc.d_nom0 + ref_ax - ob.p) + cc.b_m * (rdot_ax - ob.v)
+        return cs, None, u
+    if spec.family == "impedance":
+        u = cc.k_m * (ob.y + ref_ax - ob.p) + cc.b_m * (v_filt + rdot_ax - ob.v)
+        return cs, None, u
+
+    # Preview MPC (1-DOF, axis 0).
+    N = st.N
+    times = cc.lat_assumed_s + st.Ts * jnp.arange(N + 1)
+    rows_p, rows_v = exo.preview_rows(cc.omegas, times)
+    w = kf.w[0]
+    if spec.preview:
+        d_hat = rows_p[1:] @ w
+        d_dot = rows_v[1:] @ w
+    else:  # zero-order hold of the current (delay-compensated) estimate
+        d_hat = jnp.full((N,), rows_p[0] @ w)
+        d_dot = jnp.zeros(N)
+    r_fut, _ = reference(st.task, t + st.Ts * jnp.arange(1, N + 1))
+    p_des = cc.d_nom0 + d_hat + r_fut
+    a_hat = zeta[0, 2] if spec.offset_free else jnp.zeros((), zeta.dtype)
+    x0 = jnp.stack([ob.p[0], ob.v[0]])
+    qp = mpc.qp_vectors(st.mats, x0, a_hat, p_des, d_dot, cc.u_max, cc.v_max)
+    return cs, qp, None
+
+
+def control_post(st: Structure, cs: CtrlState, u_direct, sol_x):
+    """Turn the solver output (or the direct command) into the actuator command."""
+    if st.spec.uses_qp:
+        u = jnp.zeros(st.n_ax, dtype=sol_x.dtype).at[0].set(sol_x[0])
+    else:
+        u = u_direct
+    cs = cs._replace(u_prev=u)
+    u_cmd = u.at[0].add(st.m_nom * GRAVITY)
+    return cs, u_cmd

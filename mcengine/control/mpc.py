@@ -1,0 +1,95 @@
+"""Condensed MPC QP for the double integrator with an acceleration bias (§VI-A/B).
+
+Prediction (nominal mass ``m``, period ``Ts``), for i = 1..N::
+
+    x_i = A_d^i x_0 + sum_{j<i} A_d^{i-1-j} Bbar (u_j / m + a_hat),   Bbar = [Ts^2/2, Ts]
+
+Cost ``sum_i q_p (p_i - pdes_i)^2 + q_v (v_i - vdes_i)^2 + sum_j r u_j^2`` gives the
+OSQP-form QP ``min 1/2 U'HU + f'U`` with ``H = 2 (Su'QSu + R)`` constant (A_d is
+constant), and constraints ``l <= A U <= u`` with ``A = [I_N; Su_v]``: the input
+box and the relative-velocity rows on predicted steps 1..N.
+
+The matrices are built once in NumPy float64 (:func:`build`); the per-step data
+(:func:`qp_vectors`) is a pure jax.numpy function shared by every solver and
+both execution paths.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class MPCMatrices(NamedTuple):
+    """Constant prediction and QP matrices of one controller structure."""
+
+    Sx_p: np.ndarray  # (N, 2)
+    Sx_v: np.ndarray  # (N, 2)
+    Su_p: np.ndarray  # (N, N)
+    Su_v: np.ndarray  # (N, N)
+    Sa_p: np.ndarray  # (N,)
+    Sa_v: np.ndarray  # (N,)
+    H: np.ndarray  # (N, N)  OSQP P
+    A: np.ndarray  # (2N, N) OSQP A = [I; Su_v]
+    H_inv: np.ndarray  # (N, N)
+    q_p: float
+    q_v: float
+
+
+def prediction(N: int, Ts: float, m: float):
+    """Stacked prediction matrices of positions and velocities for steps 1..N."""
+    Sx_p = np.zeros((N, 2))
+    Sx_v = np.zeros((N, 2))
+    Su_p = np.zeros((N, N))
+    Su_v = np.zeros((N, N))
+    Sa_p = np.zeros(N)
+    Sa_v = np.zeros(N)
+    for i in range(1, N + 1):
+        Sx_p[i - 1] = (1.0, i * Ts)
+        Sx_v[i - 1] = (0.0, 1.0)
+        for j in range(i):
+            k = i - 1 - j  # A_d^k Bbar = [Ts^2 (k + 1/2), Ts]
+            Su_p[i - 1, j] = Ts**2 * (k + 0.5) / m
+            Su_v[i - 1, j] = Ts / m
+        Sa_p[i - 1] = Ts**2 * i**2 / 2.0
+        Sa_v[i - 1] = Ts * i
+    return Sx_p, Sx_v, Su_p, Su_v, Sa_p, Sa_v
+
+
+def build(N: int, Ts: float, m: float, q_p: float, q_v: float, r: float) -> MPCMatrices:
+    Sx_p, Sx_v, Su_p, Su_v, Sa_p, Sa_v = prediction(N, Ts, m)
+    H = 2.0 * (q_p * Su_p.T @ Su_p + q_v * Su_v.T @ Su_v + r * np.eye(N))
+    H = 0.5 * (H + H.T)
+    A = np.vstack([np.eye(N), Su_v])
+    return MPCMatrices(Sx_p, Sx_v, Su_p, Su_v, Sa_p, Sa_v, H, A, np.linalg.inv(H),
+                       float(q_p), float(q_v))
+
+
+def first_move_gain(mats: MPCMatrices) -> np.ndarray:
+    """``K_N``: u_0 = -K_N [p_0 - p*, v_0 - v*] for a constant reference, constraints inactive."""
+    G = 2.0 * (mats.q_p * mats.Su_p.T @ mats.Sx_p + mats.q_v * mats.Su_v.T @ mats.Sx_v)
+    return np.linalg.solve(mats.H, G)[0]
+
+
+class QPVectors(NamedTuple):
+    q: jnp.ndarray  # (N,)
+    l: jnp.ndarray  # (2N,)
+    u: jnp.ndarray  # (2N,)
+
+
+def qp_vectors(mats: MPCMatrices, x0, a_hat, p_des, v_des, u_max, v_max) -> QPVectors:
+    """Per-step QP data. ``p_des``, ``v_des``: (N,) references on steps 1..N.
+
+    The bounds are arguments (not matrix constants) so that they can vary across
+    a batch without changing the factorised structure.
+    """
+    free_p = mats.Sx_p @ x0 + mats.Sa_p * a_hat
+    free_v = mats.Sx_v @ x0 + mats.Sa_v * a_hat
+    q = 2.0 * (mats.q_p * (mats.Su_p.T @ (free_p - p_des)) + mats.q_v * (mats.Su_v.T @ (free_v - v_des)))
+    N = mats.H.shape[0]
+    u_box = jnp.full((N,), 1.0, dtype=q.dtype) * u_max
+    v_lo = v_des - v_max - free_v
+    v_hi = v_des + v_max - free_v
+    return QPVectors(q, jnp.concatenate([-u_box, v_lo]), jnp.concatenate([u_box, v_hi]))

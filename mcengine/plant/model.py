@@ -1,0 +1,95 @@
+"""Compiled plant: the MuJoCo model, its index map, and calibration probes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import mujoco
+import numpy as np
+
+from mcengine.params import PlantParams
+from mcengine.plant.mjcf import build_mjcf
+
+
+@dataclass(frozen=True)
+class Indices:
+    """qpos/qvel/ctrl addresses, looked up once after the model is built.
+
+    Axis order is (z,) for 1-DOF and (z, x, y) for 3-DOF so that index 0 is
+    always the insertion axis.
+    """
+
+    tip_q: tuple[int, ...]
+    tip_v: tuple[int, ...]
+    tissue_q: tuple[int, ...]
+    tissue_v: tuple[int, ...]
+    tip_ctrl: tuple[int, ...]
+    servo_ctrl: tuple[int, ...]
+
+
+def axes(dof: int) -> tuple[str, ...]:
+    return ("z",) if dof == 1 else ("z", "x", "y")
+
+
+def indices(model: mujoco.MjModel, dof: int) -> Indices:
+    def jq(name):
+        return int(model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+    def jv(name):
+        return int(model.jnt_dofadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)])
+
+    def act(name):
+        return int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name))
+
+    ax = axes(dof)
+    return Indices(
+        tip_q=tuple(jq(f"tip_{a}") for a in ax),
+        tip_v=tuple(jv(f"tip_{a}") for a in ax),
+        tissue_q=tuple(jq(f"tissue_{a}") for a in ax),
+        tissue_v=tuple(jv(f"tissue_{a}") for a in ax),
+        tip_ctrl=tuple(act(f"tip_{a}") for a in ax),
+        servo_ctrl=tuple(act(f"servo_{a}") for a in ax),
+    )
+
+
+@lru_cache(maxsize=64)
+def compile_model(plant: PlantParams) -> tuple[mujoco.MjModel, Indices]:
+    """MuJoCo C model of the plant (``mj_setConst`` runs at compile)."""
+    model = mujoco.MjModel.from_xml_string(build_mjcf(plant))
+    return model, indices(model, plant.dof)
+
+
+def measure_static_stiffness(plant: PlantParams, force_N: float, settle_s: float = 3.0) -> float:
+    """Penetration (m) under a constant downward force on the tip, tissue held at 0.
+
+    Used to record the force–penetration curve: the tip's own weight is
+    compensated so that ``force_N`` is the only load.
+    """
+    model, idx = compile_model(plant)
+    data = mujoco.MjData(model)
+    m_tip = plant.tip_mass_kg * plant.mass_ratio
+    z = idx.tip_q[0]
+    data.qpos[z] = 0.0
+    for _ in range(int(settle_s / model.opt.timestep)):
+        data.ctrl[idx.tip_ctrl[0]] = m_tip * 9.81 - force_N
+        data.ctrl[idx.servo_ctrl[0]] = 0.0
+        mujoco.mj_step(model, data)
+    gap = data.qpos[z] - data.qpos[idx.tissue_q[0]]
+    return float(-gap)
+
+
+def body_invweight_sum(plant: PlantParams) -> float:
+    model, _ = compile_model(plant)
+    tip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tip")
+    tissue = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tissue")
+    return float(model.body_invweight0[tip, 0] + model.body_invweight0[tissue, 0])
+
+
+def contact_force_z(data: mujoco.MjData, idx: Indices) -> float:
+    """Normal contact force on the tip (N, positive pushing the tip up)."""
+    return float(data.qfrc_constraint[idx.tip_v[0]])
+
+
+__all__ = ["Indices", "axes", "compile_model", "measure_static_stiffness", "body_invweight_sum",
+           "contact_force_z", "np"]

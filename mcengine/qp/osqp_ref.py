@@ -1,0 +1,50 @@
+"""OSQP reference solver (CPU path): set up once per controller, update q/l/u per step."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from mcengine.qp.types import QPStatus
+
+_INFEASIBLE = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE}
+_OK = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+       osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
+
+
+class OSQPSolver:
+    """Warm-started OSQP on a fixed (P, A) structure.
+
+    ``eps`` is applied to both ``eps_abs`` and ``eps_rel``; with the QP in SI
+    units (forces ~1e-2 N, velocities ~1e-3 m/s) 1e-7 keeps the closed loop
+    solver-independent (SPEC §4). Solution polishing is on.
+    """
+
+    def __init__(self, P: np.ndarray, A: np.ndarray, eps: float = 1e-7, max_iter: int = 20000):
+        n, m = P.shape[0], A.shape[0]
+        self._solver = osqp.OSQP()
+        self._solver.setup(
+            sp.triu(sp.csc_matrix(P), format="csc"), np.zeros(n), sp.csc_matrix(A),
+            -np.ones(m), np.ones(m), verbose=False, eps_abs=eps, eps_rel=eps,
+            eps_prim_inf=1e-9, eps_dual_inf=1e-9, polishing=False, warm_starting=True,
+            max_iter=max_iter,
+        )
+
+    def solve(self, q, l, u):
+        """Return (x, status, solve time in seconds: OSQP's own plus update)."""
+        t0 = time.perf_counter()
+        self._solver.update(q=np.asarray(q, dtype=float), l=np.asarray(l, dtype=float),
+                            u=np.asarray(u, dtype=float))
+        res = self._solver.solve()
+        elapsed = time.perf_counter() - t0
+        sv = res.info.status_val
+        if sv in _INFEASIBLE:
+            status = QPStatus.PRIMAL_INFEASIBLE
+        elif sv in _OK and res.x is not None and np.all(np.isfinite(res.x)):
+            status = QPStatus.SOLVED if sv != osqp.SolverStatus.OSQP_MAX_ITER_REACHED else QPStatus.MAX_ITER
+        else:
+            status = QPStatus.NON_FINITE
+        return res.x, status, res.info.solve_time, elapsed

@@ -1,0 +1,95 @@
+"""What both execution paths build identically for one episode.
+
+Random streams: the episode key is ``fold_in(PRNGKey(ROOT), seed)`` and each
+stream is ``fold_in(episode_key, STREAM)``; per-tick draws fold in the tick
+index. So an episode's randomness depends on its seed only (paired across
+controllers and grid points, independent of batching and chunking), and the
+CPU path can reproduce the batched path's streams exactly.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mcengine.control import controller as ctl
+from mcengine.control.registry import ControllerSpec
+from mcengine.params import Params
+from mcengine.scenario import sensor as sens
+from mcengine.scenario import surface as surf
+
+ROOT = 20260514
+STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC, STREAM_FORCE = range(5)
+DIVERGED_GAP_M = 0.05  # |r| beyond 5 cm (100x the task's scale) counts as diverged
+
+STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = 0, 1, 2
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_INFEASIBLE: "qp_infeasible", STATUS_DIVERGED: "diverged"}
+
+
+def episode_key(seed: int) -> jax.Array:
+    return jax.random.fold_in(jax.random.PRNGKey(ROOT), seed)
+
+
+def stream(key: jax.Array, which: int) -> jax.Array:
+    return jax.random.fold_in(key, which)
+
+
+class EpisodeConsts(NamedTuple):
+    """Per-episode numbers for the world side (batchable leaves)."""
+
+    surface: surf.SurfaceTrue
+    sensor: sens.SensorConsts
+    tip_noise_std: jnp.ndarray
+    key: jax.Array
+    n_steps: jnp.ndarray
+
+
+def n_steps(params: Params) -> int:
+    return int(round(params.duration_s / params.plant.timestep_s))
+
+
+def episode_consts(params: Params, seed: int) -> EpisodeConsts:
+    key = episode_key(seed)
+    s = surf.draw_surface(params.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC),
+                          params.task.contact_window_s)
+    Ts_ms = params.plant.timestep_s * 1e3
+    sc = sens.SensorConsts(
+        latency_steps=jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
+        period_steps=jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
+        noise_std=jnp.asarray(params.sensor.noise_um * 1e-6),
+    )
+    return EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
+                         jnp.asarray(n_steps(params)))
+
+
+def initial_positions(params: Params, ec: EpisodeConsts, dof: int):
+    """(tip position, tissue position) at t = 0, each (n_ax,): tip at the start gap."""
+    s0 = surf.surface(ec.surface, jnp.asarray(0.0), dof)
+    tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
+    return tip0, s0
+
+
+def tick_pre(structure: ctl.Structure, cc: ctl.CtrlConsts, ec: EpisodeConsts,
+             cs: ctl.CtrlState, ss: sens.SensorState, k, p, v, s_true):
+    """Sensor + controller up to the QP, for tick k, given the plant state."""
+    n_ax = structure.n_ax
+    z_s = sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax)
+    z_p = sens.noise(stream(ec.key, STREAM_TIP), k, n_ax)
+    ss, y, new = sens.sensor_step(ec.sensor, ss, s_true, k, z_s)
+    ob = ctl.Obs(k, p + ec.tip_noise_std * z_p, v, y, new)
+    cs, qp, u_direct = ctl.control_pre(structure, cc, cs, ob)
+    return cs, ss, qp, u_direct
+
+
+def start(params: Params, spec: ControllerSpec, seed: int):
+    """Everything an episode needs before its first tick (both paths)."""
+    structure = ctl.make_structure(params, spec)
+    cc = ctl.make_consts(params)
+    ec = episode_consts(params, seed)
+    tip0, s0 = initial_positions(params, ec, structure.dof)
+    ss = sens.sensor_init(s0)
+    cs = ctl.control_init(structure, cc, tip0, jnp.zeros_like(tip0), s0)
+    return structure, cc, ec, cs, ss, np.asarray(tip0), np.asarray(s0)

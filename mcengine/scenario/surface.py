@@ -1,0 +1,101 @@
+"""Prescribed surface motion d(t) (SPEC §2): pure functions of (params, time, key).
+
+``d_a(t) = a0 + A_c sin(phi_c(t) + psi1) + A_2c sin(2 phi_c(t) + psi2)
+           + A_r sin(2 pi f_r t + psi3) [+ broadband + ectopic]``
+with ``phi_c(t) = 2 pi * integral of f_c`` so that a frequency ramp stays phase
+continuous. Lateral axes (3-DOF) carry the cardiac line only, in phase with each
+other (``slip_phase``). Everything is SI (m, s) here.
+
+The per-episode random parts (broadband sinusoid phases/frequencies, ectopic
+beat time) are drawn once from the episode key by :func:`draw_surface`; the
+resulting :class:`SurfaceTrue` pytree plus ``t`` fully determine d(t), so the
+CPU path can evaluate the same waveform on a whole time grid and the batched
+path one step at a time.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcengine.params import SurfaceParams
+
+N_BROADBAND = 24  # sinusoids in the band-limited component
+UM = 1e-6
+
+
+class SurfaceTrue(NamedTuple):
+    """The true surface of one episode (all scalars, or (n_bb,) arrays)."""
+
+    a0: jnp.ndarray
+    f_c0: jnp.ndarray  # true cardiac frequency before/without drift
+    f_c1: jnp.ndarray  # true cardiac frequency after the drift ramp
+    t_drift0: jnp.ndarray
+    t_drift1: jnp.ndarray
+    a_c: jnp.ndarray
+    a_2c: jnp.ndarray
+    f_r: jnp.ndarray
+    a_r: jnp.ndarray
+    psi_c: jnp.ndarray
+    psi_2c: jnp.ndarray
+    psi_r: jnp.ndarray
+    slip_x: jnp.ndarray
+    slip_y: jnp.ndarray
+    slip_phase: jnp.ndarray
+    bb_amp: jnp.ndarray  # (N_BROADBAND,)
+    bb_freq: jnp.ndarray  # (N_BROADBAND,)
+    bb_phase: jnp.ndarray  # (N_BROADBAND,)
+    ect_amp: jnp.ndarray
+    ect_t: jnp.ndarray
+    ect_width: jnp.ndarray
+
+
+def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
+                 contact_window: tuple[float, float]) -> SurfaceTrue:
+    f0 = p.f_c_hz * (1.0 + p.detune)
+    f1 = p.drift_to_hz if p.drift else f0
+    kf, kp = jax.random.split(key_bb)
+    lo, hi = p.broadband_band_hz
+    bb_freq = jax.random.uniform(kf, (N_BROADBAND,), minval=lo, maxval=hi)
+    bb_phase = jax.random.uniform(kp, (N_BROADBAND,), maxval=2 * jnp.pi)
+    # Each sinusoid has RMS amp/sqrt(2): equal amplitudes give the requested total RMS.
+    bb_amp = jnp.full((N_BROADBAND,), p.broadband_um * UM * jnp.sqrt(2.0 / N_BROADBAND))
+    c0, c1 = contact_window
+    ect_t = jax.random.uniform(key_ect, (), minval=c0 + 0.5, maxval=max(c0 + 0.5, c1 - 0.5))
+    f = jnp.asarray
+    return SurfaceTrue(
+        a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
+        t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
+        a_c=f(p.a_c_um * UM), a_2c=f(p.a_2c_um * UM), f_r=f(p.f_r_hz), a_r=f(p.a_r_um * UM),
+        psi_c=f(p.phase_c), psi_2c=f(p.phase_2c), psi_r=f(p.phase_r),
+        slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
+        bb_amp=bb_amp, bb_freq=bb_freq, bb_phase=bb_phase,
+        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0), ect_t=ect_t,
+        ect_width=f(p.ectopic_width_s),
+    )
+
+
+def cardiac_phase(s: SurfaceTrue, t):
+    """phi_c(t) = 2 pi * integral_0^t f_c, f_c ramping linearly f_c0 -> f_c1 on [t0, t1]."""
+    t0, t1 = s.t_drift0, s.t_drift1
+    tc = jnp.clip(t, t0, t1)
+    slope = (s.f_c1 - s.f_c0) / (t1 - t0)
+    cycles = s.f_c0 * t + 0.5 * slope * (tc - t0) ** 2 + (s.f_c1 - s.f_c0) * jnp.maximum(t - t1, 0.0)
+    return 2.0 * jnp.pi * cycles
+
+
+def surface(s: SurfaceTrue, t, dof: int):
+    """True prescribed surface position, shape (dof,) in axis order (z[, x, y])."""
+    phi = cardiac_phase(s, t)
+    z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
+         + s.a_r * jnp.sin(2.0 * jnp.pi * s.f_r * t + s.psi_r))
+    z = z + jnp.sum(s.bb_amp * jnp.sin(2.0 * jnp.pi * s.bb_freq * t + s.bb_phase))
+    # Ectopic beat: one extra raised-cosine pulse of the given width.
+    x = (t - s.ect_t) / s.ect_width
+    z = z + s.ect_amp * jnp.where(jnp.abs(x) < 0.5, 0.5 * (1.0 + jnp.cos(2.0 * jnp.pi * x)), 0.0)
+    if dof == 1:
+        return z[None]
+    slip = jnp.sin(phi + s.slip_phase)
+    return jnp.stack([z, s.slip_x * slip, s.slip_y * slip])
