@@ -30,7 +30,6 @@ solver's claim is never taken on trust. Pure functions, no I/O except in :func:`
 
 from __future__ import annotations
 
-import inspect
 import json as _json
 import math
 from typing import Any
@@ -51,12 +50,7 @@ def nominal_gain(params: Params | None = None) -> np.ndarray:
 
     p = params if params is not None else Params()
     c, pl = p.controller, p.plant
-    kw = dict(N=c.horizon, Ts=pl.timestep_s, m=pl.tip_mass_kg, q_p=c.q_p, q_v=c.q_v, r=c.r)
-    # The bounds do not enter K_N (constraints inactive); pass them only if build() takes them.
-    accepted = inspect.signature(build).parameters
-    kw.update({k: v for k, v in (("u_max", c.u_max_N), ("v_max", c.v_max_mm_s * 1e-3))
-               if k in accepted})
-    mats = build(**kw)
+    mats = build(N=c.horizon, Ts=pl.timestep_s, m=pl.tip_mass_kg, q_p=c.q_p, q_v=c.q_v, r=c.r)
     return np.asarray(first_move_gain(mats), dtype=np.float64)
 
 

@@ -20,7 +20,9 @@ class OSQPSolver:
 
     ``eps`` is applied to both ``eps_abs`` and ``eps_rel``; with the QP in SI
     units (forces ~1e-2 N, velocities ~1e-3 m/s) 1e-7 keeps the closed loop
-    solver-independent (SPEC §4). Solution polishing is on.
+    solver-independent (SPEC §4). Polishing is off: OSQP 1.x prints an
+    unsilenceable line whenever polish finds no active set, and eps=1e-7 is
+    already far below what the closed loop can feel.
     """
 
     def __init__(self, P: np.ndarray, A: np.ndarray, eps: float = 1e-7, max_iter: int = 20000):
@@ -38,7 +40,7 @@ class OSQPSolver:
         t0 = time.perf_counter()
         self._solver.update(q=np.asarray(q, dtype=float), l=np.asarray(l, dtype=float),
                             u=np.asarray(u, dtype=float))
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)
         elapsed = time.perf_counter() - t0
         sv = res.info.status_val
         if sv in _INFEASIBLE:

@@ -1,0 +1,111 @@
+"""The deterministic, ordered episode list of a study, and its chunks.
+
+Order (outermost first): controllers (as listed) x grid points x seeds. Grid points
+are the cartesian product of the ``grid`` axes in file order (first axis slowest),
+with the ``zip`` lists as one more, innermost, axis. ``episode_id`` is the index in
+this list. Each episode's :class:`Params` is built by
+``Params.model_validate(defaults <- file sections <- grid point)``, so a
+combination that no single value betrays (e.g. two sensor keys that only clash
+together) is still rejected here, before anything runs.
+
+Everything random derives from ``seed`` alone (the numerics guarantee it): results
+are paired across controllers and grid points and do not depend on chunking.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from types import MappingProxyType
+from typing import Any
+
+from pydantic import ValidationError
+
+from mcengine.config.schema import LEAVES, ConfigError, Issue, StudyConfig, fmt_value, issues_from_validation_error
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+
+__all__ = ["Plan", "make_plan", "grid_points"]
+
+
+def grid_points(config: StudyConfig) -> list[dict[str, Any]]:
+    """Every grid point as {dotted path: value}, in plan order."""
+    axes: list[list[dict[str, Any]]] = [[{path: v} for v in values] for path, values in config.grid.items()]
+    if config.zip:
+        paths = list(config.zip)
+        axes.append([dict(zip(paths, row)) for row in zip(*config.zip.values())])
+    return [{k: v for part in combo for k, v in part.items()} for combo in itertools.product(*axes)]
+
+
+def _params_at(base: dict[str, Any], point: Mapping[str, Any]) -> Params:
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
+    for path, value in point.items():
+        leaf = LEAVES[path]
+        if leaf.section is None:
+            data[leaf.name] = value
+        else:
+            data[leaf.section][leaf.name] = value
+    return Params.model_validate(data)
+
+
+@dataclass(frozen=True)
+class Plan:
+    config: StudyConfig
+    points: tuple[Mapping[str, Any], ...]
+    params: tuple[Params, ...]  # one per point
+    episodes: tuple[EpisodeSpec, ...]
+    chunk_size: int
+
+    @property
+    def axes(self) -> tuple[str, ...]:
+        return self.config.axes
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def n_chunks(self) -> int:
+        return -(-len(self.episodes) // self.chunk_size)
+
+    def chunk_range(self, index: int) -> range:
+        if not 0 <= index < self.n_chunks:
+            raise IndexError(f"chunk {index} out of range 0..{self.n_chunks - 1}")
+        return range(index * self.chunk_size, min((index + 1) * self.chunk_size, len(self.episodes)))
+
+    def chunk(self, index: int) -> tuple[EpisodeSpec, ...]:
+        r = self.chunk_range(index)
+        return self.episodes[r.start : r.stop]
+
+    def chunks(self) -> Iterator[tuple[int, tuple[EpisodeSpec, ...]]]:
+        for i in range(self.n_chunks):
+            yield i, self.chunk(i)
+
+    def rechunk(self, chunk_size: int) -> "Plan":
+        """The same episodes cut into chunks of another size."""
+        return Plan(self.config, self.points, self.params, self.episodes, chunk_size)
+
+
+def make_plan(config: StudyConfig) -> Plan:
+    """Expand a validated config into its episodes; raise ConfigError on a bad grid point."""
+    base = config.base_params().model_dump()
+    points = grid_points(config)
+    params: list[Params] = []
+    issues: list[Issue] = []
+    for i, point in enumerate(points):
+        try:
+            params.append(_params_at(base, point))
+        except ValidationError as err:
+            label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items())
+            why = "; ".join(str(x) for x in issues_from_validation_error(err))
+            issues.append(Issue("grid", f"grid point {i} ({label}) is invalid as a combination: {why}"))
+    if issues:
+        raise ConfigError(issues[:10] + ([Issue("grid", f"... and {len(issues) - 10} more")] if len(issues) > 10 else []))
+    frozen_points = tuple(MappingProxyType(dict(p)) for p in points)
+    episodes: list[EpisodeSpec] = []
+    for controller in config.controllers:
+        for point, p in zip(frozen_points, params):
+            for seed in config.seeds.values:
+                episodes.append(EpisodeSpec(len(episodes), controller, seed, p, point))
+    return Plan(config, frozen_points, tuple(params), tuple(episodes), config.chunk_size)

@@ -1,0 +1,116 @@
+"""What produced a result: config identity (hash) and the software/hardware around it.
+
+The **config hash** identifies the *results* a config produces: sha256 of the
+canonical JSON of the fully resolved config (every default filled in) without the
+pure execution keys :data:`EXECUTION_KEYS` (``chunk_size``, ``out``), which do not
+change any row. ``backend`` *is* included: rows carry it and the JAX and CPU paths
+agree only to a tolerance (SPEC §8). Canonical JSON = sorted keys, no whitespace,
+floats by ``repr`` (exact), ``inf`` as ``Infinity``; ``grid``/``zip`` are written as
+ordered ``[path, values]`` pairs because their order fixes the episode order.
+Code changes do not change the hash (the git commit is recorded beside it).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import importlib.metadata
+import json
+import os
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+from mcengine.config.schema import StudyConfig
+
+EXECUTION_KEYS = ("chunk_size", "out")
+"""Config keys that change how a sweep runs but not what it computes."""
+
+PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "osqp", "numpy", "pyarrow", "pandas", "pydantic")
+
+
+def config_json(config: StudyConfig) -> str:
+    """The resolved config (all keys, defaults included) as JSON; ``json.loads`` reads it back."""
+    return json.dumps(config.model_dump(mode="python"), allow_nan=True)
+
+
+def canonical_config(config: StudyConfig) -> dict[str, Any]:
+    data = config.model_dump(mode="python", exclude=set(EXECUTION_KEYS))
+    for key in ("grid", "zip"):
+        data[key] = [[path, list(values)] for path, values in data[key].items()]
+    return data
+
+
+def config_hash(config: StudyConfig) -> str:
+    text = json.dumps(canonical_config(config), sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _version(dist: str) -> str | None:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _git(*args: str) -> str | None:
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", *args], cwd=here, capture_output=True, text=True, timeout=5, check=True
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip()
+
+
+def git_commit() -> str | None:
+    """HEAD of the repository mcengine is imported from, or None outside git."""
+    return _git("rev-parse", "HEAD") or None
+
+
+def git_dirty() -> bool | None:
+    status = _git("status", "--porcelain", "--untracked-files=no")
+    return None if status is None else bool(status)
+
+
+def _jax_state(backend: str) -> dict[str, Any]:
+    """Device and x64 flag. Imports jax only for backend=jax or when it is already loaded."""
+    jax = sys.modules.get("jax")
+    if jax is None and backend == "jax":
+        import jax  # noqa: PLC0415 - lazy on purpose: importing jax costs seconds
+    if jax is None:
+        flag = os.environ.get("JAX_ENABLE_X64", "").lower() in ("1", "true", "yes", "on")
+        return {"device": "cpu", "jax_backend": None, "jax_enable_x64": flag}
+    x64 = bool(jax.config.read("jax_enable_x64"))
+    if backend != "jax":
+        return {"device": "cpu", "jax_backend": None, "jax_enable_x64": x64}
+    devices = jax.devices()
+    return {
+        "device": f"{jax.default_backend()}:{devices[0].device_kind}",
+        "jax_backend": jax.default_backend(),
+        "jax_device_count": len(devices),
+        "jax_enable_x64": x64,
+    }
+
+
+def collect(backend: str) -> dict[str, Any]:
+    """Software, code and device facts for a sweep (call after the first chunk ran)."""
+    import mcengine
+
+    return {
+        "mcengine_version": getattr(mcengine, "__version__", None),
+        "git_commit": git_commit(),
+        "git_dirty": git_dirty(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "versions": {name: _version(name) for name in PACKAGES},
+        "backend": backend,
+        **_jax_state(backend),
+    }
+
+
+def now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds")
