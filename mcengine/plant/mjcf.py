@@ -77,7 +77,11 @@ def build_mjcf(plant: PlantParams) -> str:
     else:
         bx, by, bz = PROBE_BOX_HALF
         tip_geom = f'<geom name="tip" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" mass="{m_tip}"'
+    # 1-DOF: frictionless normal contact (condim 1; MJX implements condim 1 only
+    # with the pyramidal cone, which for condim 1 is the same model). 3-DOF:
+    # condim 3 with the elliptic cone, which keeps the normal calibration exact.
     condim = 1 if dof == 1 else 3
+    cone = "pyramidal" if dof == 1 else "elliptic"
     friction = f"{plant.friction} 0.005 0.0001"
     tx, ty, tz = TISSUE_HALF
     actuators = []
@@ -94,7 +98,7 @@ def build_mjcf(plant: PlantParams) -> str:
     return f"""<mujoco model="pulsating_cortex_{dof}dof">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{plant.timestep_s}" gravity="0 0 -9.81" integrator="Euler"
-          cone="elliptic" solver="Newton" iterations="50" ls_iterations="20">
+          cone="{cone}" solver="Newton" iterations="50" ls_iterations="20">
     <flag warmstart="enable"/>
   </option>
   <worldbody>

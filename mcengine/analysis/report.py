@@ -1,0 +1,143 @@
+"""Grouped tables of a results dataset: ``mcengine report RESULTS_DIR`` and the sweep summary.
+
+One row per controller x grid point: ``n`` episodes, how many ended ``ok`` and how
+many with each other status, then for each metric the mean and the sample standard
+deviation over seeds. Metric statistics are taken over the ``ok`` episodes only (a
+diverged or infeasible episode is counted, not averaged); a group with no ``ok``
+episode shows ``n/a``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from mcengine.results.store import fixed_columns, read_results
+
+__all__ = ["PAPER_NUMBERS", "MAIN_METRICS", "metric_columns", "summarize", "render", "report_text"]
+
+PAPER_NUMBERS: dict[str, dict[str, Any]] = {}
+"""Hook for paper-vs-ours tables: study -> {(controller, metric): paper value}. Filled by the owner."""
+
+MAIN_METRICS = (
+    # 1-DOF
+    "rms_e_free_um",
+    "rms_e_contact_um",
+    "peak_edot_contact_mm_s",
+    "peak_force_contact_mN",
+    # 3-DOF
+    "rms_lat_contact_um",
+    "rms_ax_contact_um",
+    "peak_shear_contact_mm_s",
+    "shear_violation_contact_ms",
+    # drift
+    "rms_e_pre_um",
+    "rms_e_drift_um",
+    # solver
+    "fallback_rate",
+)
+"""Metrics the sweep summary shows when present (the report shows every metric)."""
+
+FORMATS = ("table", "markdown", "csv")
+
+
+def axes_of(df: pd.DataFrame, meta: dict[str, Any] | None = None) -> list[str]:
+    """Grid/zip axis columns: from the stored config, else the dotted column names."""
+    cfg = (meta or {}).get("config")
+    if cfg:
+        return [a for a in [*cfg.get("grid", {}), *cfg.get("zip", {})] if a in df.columns]
+    return [c for c in df.columns if "." in c]
+
+
+def metric_columns(df: pd.DataFrame, axes: Sequence[str]) -> list[str]:
+    fixed = set(fixed_columns(axes))
+    return [c for c in df.columns if c not in fixed and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
+
+
+def _hashable(v: Any) -> Any:
+    if hasattr(v, "tolist") and not isinstance(v, (str, bytes)):
+        v = v.tolist()
+    return tuple(v) if isinstance(v, list) else v
+
+
+def summarize(df: pd.DataFrame, axes: Sequence[str], metrics: Sequence[str]) -> pd.DataFrame:
+    """controller, axes..., n, ok, <other statuses>..., <metric>_mean, <metric>_std."""
+    keys = ["controller", *axes]
+    data = df.sort_values("episode_id", kind="stable").assign(**{a: df[a].map(_hashable) for a in axes})
+    others = [s for s in pd.unique(data["status"]) if s != "ok"]
+    records = []
+    for key, grp in data.groupby(keys, sort=False, dropna=False):
+        rec: dict[str, Any] = dict(zip(keys, key))
+        ok = grp[grp["status"] == "ok"]
+        rec["n"], rec["ok"] = len(grp), len(ok)
+        for s in others:
+            rec[s] = int((grp["status"] == s).sum())
+        for m in metrics:
+            vals = ok[m].astype(float)
+            rec[f"{m}_mean"] = vals.mean() if len(vals) else math.nan
+            rec[f"{m}_std"] = vals.std(ddof=1) if len(vals) > 1 else math.nan
+        records.append(rec)
+    return pd.DataFrame.from_records(records)
+
+
+def _num(x: Any) -> str:
+    if x is None or (isinstance(x, float) and math.isnan(x)):
+        return "n/a"
+    if isinstance(x, float):
+        return f"{x:.0f}" if abs(x) >= 1e4 else f"{x:.4g}"
+    return str(x)
+
+
+def _display(summary: pd.DataFrame, metrics: Sequence[str], std: bool) -> pd.DataFrame:
+    cols = [c for c in summary.columns if not c.endswith(("_mean", "_std"))]
+    out = summary[cols].copy()
+    for c in cols:
+        out[c] = out[c].map(_num)
+    for m in metrics:
+        mean, sd = summary[f"{m}_mean"], summary[f"{m}_std"]
+        if std:
+            out[m] = [_num(a) if (isinstance(b, float) and math.isnan(b)) else f"{_num(a)} ± {_num(b)}" for a, b in zip(mean, sd)]
+        else:
+            out[m] = mean.map(_num)
+    return out
+
+
+def _markdown(df: pd.DataFrame) -> str:
+    head = "| " + " | ".join(df.columns) + " |"
+    rule = "|" + "|".join("---" for _ in df.columns) + "|"
+    body = ["| " + " | ".join(str(v) for v in row) + " |" for row in df.itertuples(index=False)]
+    return "\n".join([head, rule, *body])
+
+
+def render(summary: pd.DataFrame, metrics: Sequence[str], fmt: str = "table", std: bool = True) -> str:
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {', '.join(FORMATS)}, not {fmt!r}")
+    if fmt == "csv":
+        return summary.to_csv(index=False)
+    shown = _display(summary, metrics, std)
+    return _markdown(shown) if fmt == "markdown" else shown.to_string(index=False)
+
+
+def header(df: pd.DataFrame, std: bool) -> str:
+    study = ", ".join(map(str, pd.unique(df["study"])))
+    backend = ", ".join(map(str, pd.unique(df["backend"])))
+    stat = "mean ± std over seeds" if std else "means"
+    return f"study {study}: {len(df)} episodes, backend {backend}; {stat} of status=ok episodes"
+
+
+def report_text(results_dir: str | Path, fmt: str = "table", metrics: Sequence[str] | None = None) -> str:
+    """The report text for a results directory (the CLI prints it)."""
+    df, meta = read_results(results_dir)
+    axes = axes_of(df, meta)
+    available = metric_columns(df, axes)
+    if metrics:
+        unknown = [m for m in metrics if m not in available]
+        if unknown:
+            raise ValueError(f"unknown metric(s) {', '.join(unknown)}; available: {', '.join(available)}")
+        available = list(metrics)
+    text = render(summarize(df, axes, available), available, fmt)
+    return text if fmt == "csv" else f"{header(df, std=True)}\n\n{text}\n"

@@ -1,0 +1,192 @@
+"""The ``mcengine`` command line (SPEC §7). Thin: parsing, messages, exit codes; no numerics.
+
+Exit codes: 0 success; 2 bad usage or bad config (nothing written); 1 runtime
+failure; 130 interrupted (completed chunks are kept; rerun to resume).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+import traceback
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+
+app = typer.Typer(
+    name="mcengine",
+    help="JAX-batched Monte Carlo engine for the pulsating-tissue thread-insertion benchmark.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="markdown",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+class NotAvailable(RuntimeError):
+    """A command whose implementation module does not exist yet."""
+
+
+def _err(msg: str) -> None:
+    typer.echo(f"mcengine: error: {msg}", err=True)
+
+
+def _guarded(fn: Callable[[], Any]) -> Any:
+    """Run a command body, mapping exceptions to exit codes and one-paragraph messages."""
+    from mcengine.config.schema import ConfigError
+    from mcengine.results.store import ResultsDirError
+
+    try:
+        return fn()
+    except (ConfigError, ResultsDirError) as e:
+        _err(str(e))
+        raise typer.Exit(EXIT_USAGE) from None
+    except NotAvailable as e:
+        _err(str(e))
+        raise typer.Exit(EXIT_RUNTIME) from None
+    except KeyboardInterrupt:
+        _err("interrupted; completed chunks are kept, rerun the same command to resume")
+        raise typer.Exit(EXIT_INTERRUPTED) from None
+    except typer.Exit:
+        raise
+    except Exception as e:  # noqa: BLE001 - a runtime failure: say what, show where
+        traceback.print_exc(file=sys.stderr)
+        _err(f"{type(e).__name__}: {e}")
+        raise typer.Exit(EXIT_RUNTIME) from None
+
+
+def _entry(module: str, command: str, attr: str = "main") -> Callable[..., Any]:
+    """``module.attr``, imported only now, or NotAvailable if the module does not exist yet."""
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        if e.name and (module == e.name or module.startswith(e.name + ".")):
+            raise NotAvailable(f"`mcengine {command}` is not available yet ({module} does not exist)") from None
+        raise
+    fn = getattr(mod, attr, None)
+    if fn is None:
+        raise NotAvailable(f"`mcengine {command}` is not available yet ({module}.{attr} does not exist)")
+    return fn
+
+
+def _exit_with(rc: Any) -> None:
+    if isinstance(rc, int) and not isinstance(rc, bool) and rc != 0:
+        raise typer.Exit(rc)
+
+
+OVERRIDE_HELP = (
+    "Overrides KEY=VALUE: KEY is a dotted config path, VALUE is read as YAML. "
+    "E.g. seeds.count=30 backend=cpu chunk_size=64 plant.mass_ratio=1.5 "
+    "controllers=[preview_mpc] 'grid.sensor.noise_um=[5,10]' (quote lists in zsh or when they contain spaces)."
+)
+
+
+@app.command(epilog=OVERRIDE_HELP)
+def sweep(
+    config: Path = typer.Argument(..., help="study config YAML, e.g. configs/table1.yaml", metavar="CONFIG", show_default=False),
+    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, see below", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False),
+    force: bool = typer.Option(False, "--force", help="delete results of a different config (or a partial sweep with another chunk_size) in the output directory"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or notes on stderr (the summary table still goes to stdout)"),
+) -> None:
+    """Run a Monte Carlo sweep: controllers x grid points x seeds -> a Parquet dataset.
+
+    Everything is validated before any compute; a bad config exits 2 and writes nothing.
+    The dataset (one part-NNNNN.parquet per chunk, read by pandas.read_parquet(DIR)) is
+    written chunk by chunk, atomically; rerunning the same command resumes an interrupted
+    sweep by skipping completed chunks. Prints grouped means per controller and grid point.
+
+    Example: mcengine sweep configs/table1.yaml backend=cpu seeds.count=3 --out results/t1
+    """
+
+    def body() -> None:
+        from mcengine.config.load import load_config
+        from mcengine.sweep import run_sweep
+
+        cfg = load_config(config, overrides or [])
+        run_sweep(cfg, out, force=force, quiet=quiet)
+
+    _guarded(body)
+
+
+@app.command()
+def report(
+    results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
+    fmt: str = typer.Option("table", "--format", "-f", help="table | markdown | csv"),
+    metrics: Optional[str] = typer.Option(None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False),
+) -> None:
+    """Mean ± std over seeds per controller and grid point, with n and non-ok status counts."""
+
+    def body() -> None:
+        from mcengine.analysis.report import FORMATS, report_text
+        from mcengine.config.schema import ConfigError
+
+        if fmt not in FORMATS:
+            raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, given {fmt!r}")
+        chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
+        try:
+            text = report_text(results_dir, fmt, chosen)
+        except ValueError as e:
+            raise ConfigError(f"--metrics: {e}") from None
+        typer.echo(text, nl=not text.endswith("\n"))
+
+    _guarded(body)
+
+
+@app.command()
+def run(
+    config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
+    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory", show_default=False),
+) -> None:
+    """One episode per controller (first grid point, first seed) with per-step traces and figures."""
+
+    def body() -> None:
+        from mcengine.config.load import load_config
+
+        cfg = load_config(config, overrides or [])
+        _exit_with(_entry("mcengine.rollout.traces", "run")(config=cfg, out_dir=out))
+
+    _guarded(body)
+
+
+@app.command()
+def reproduce(
+    only: Optional[str] = typer.Option(None, "--only", help="comma-separated studies [default: all]", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory", show_default=False),
+) -> None:
+    """Every study -> tables, figures and a markdown report with our numbers beside the paper's."""
+
+    def body() -> None:
+        studies = [s.strip() for s in only.split(",") if s.strip()] if only else None
+        _exit_with(_entry("mcengine.reproduce", "reproduce")(only=studies, out_dir=out))
+
+    _guarded(body)
+
+
+@app.command()
+def certificate(
+    as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+) -> None:
+    """The two-vertex LMI robustness certificate (K_N, common P, spectral radii, ...)."""
+    _guarded(lambda: _exit_with(_entry("mcengine.analysis.certificate", "certificate")(json=as_json)))
+
+
+@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
+def bench(ctx: typer.Context) -> None:
+    """Episodes/s and control-steps/s, JAX-batched vs the CPU reference (arguments pass through)."""
+    _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(list(ctx.args))))
+
+
+def main() -> None:
+    """Console-script entry point (``[project.scripts] mcengine = "mcengine.cli:main"``)."""
+    app(prog_name="mcengine")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,261 @@
+"""Batched path: MJX plant + the shared controllers + JAX QP solvers in one jit(scan(vmap)).
+
+Episodes are grouped by *structure* (controller and the constant QP matrices).
+Within a group every episode may have its own plant (a MuJoCo model compiled per
+distinct plant point, so that mass-derived constants such as ``body_invweight0``
+and the calibrated contact are right; only the fields that differ are batched),
+its own seed and its own non-structural parameters (noise, latency, detune, …).
+Time is the step index times ``Ts``; nothing accumulates a float time.
+
+One compiled function per (structure, batch size): a ``lax.scan`` over ticks of a
+``vmap`` over episodes. Failures (QP infeasible, divergence) set a per-episode
+status and freeze that episode's metrics without stopping the batch.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from mcengine import metrics
+from mcengine.control import controller as ctl
+from mcengine.control import registry
+from mcengine.params import GRAVITY, Params
+from mcengine.plant.mjcf import build_mjcf
+from mcengine.plant.model import indices
+from mcengine.qp import admm
+from mcengine.qp.types import QPStatus
+from mcengine.rollout import common
+from mcengine.scenario import sensor as sens
+from mcengine.scenario import surface as surf
+from mcengine.scenario.task import reference
+
+MJX_ITERATIONS = 1
+MJX_LS_ITERATIONS = 4
+
+
+@lru_cache(maxsize=64)
+def mjx_model(plant) -> tuple[Any, Any]:
+    """(mjx.Model, Indices) of a plant point; same MJCF as the CPU path."""
+    m = mujoco.MjModel.from_xml_string(build_mjcf(plant))
+    # Under vmap the constraint-solver loops run to the batch maximum; one Newton
+    # iteration is exact for this single-contact quadratic problem (tested).
+    m.opt.iterations = MJX_ITERATIONS
+    m.opt.ls_iterations = MJX_LS_ITERATIONS
+    return mjx.put_model(m), indices(m, plant.dof)
+
+
+def stack_models(models):
+    """Stack mjx models leaf by leaf; returns (model, in_axes) batching only what differs."""
+    leaves0, treedef = jax.tree.flatten(models[0])
+    all_leaves = [jax.tree.flatten(m)[0] for m in models]
+    out, axes = [], []
+    for i, leaf in enumerate(leaves0):
+        vals = [lv[i] for lv in all_leaves]
+        same = all(np.array_equal(np.asarray(v), np.asarray(leaf)) for v in vals[1:])
+        if same:
+            out.append(leaf)
+            axes.append(None)
+        else:
+            out.append(jnp.stack([jnp.asarray(v) for v in vals]))
+            axes.append(0)
+    return jax.tree.unflatten(treedef, out), jax.tree.unflatten(treedef, axes)
+
+
+class Carry(NamedTuple):
+    data: Any
+    cs: ctl.CtrlState
+    ss: sens.SensorState
+    acc: metrics.Acc
+    qp: admm.ADMMState | None
+    status: jnp.ndarray
+    t_fail: jnp.ndarray
+    fallbacks: jnp.ndarray
+
+
+def _solver_kind(params: Params, spec) -> str:
+    if not spec.uses_qp:
+        return "none"
+    return params.controller.solver or "admm"
+
+
+def structure_key(params: Params, controller: str):
+    """Episodes with equal keys share one compiled rollout."""
+    c = params.controller
+    return (controller, params.plant.dof, c.horizon, c.q_p, c.q_v, c.r, params.plant.tip_mass_kg,
+            params.plant.timestep_s, params.task, params.duration_s,
+            _solver_kind(params, registry.get(controller)), c.admm_iters, c.admm_rho)
+
+
+def _tick(structure, solver, iters, factors, P_inv, idx, win, Ts, model, ec, cc, d_target_fn, c: Carry, k):
+    data = c.data
+    tq, tv, sq, sv = (jnp.array(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v))
+    p, v = data.qpos[tq], data.qvel[tv]
+    s, sdot = data.qpos[sq], data.qvel[sv]
+    gap = p[0] - s[0]
+    finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(v))
+    alive = c.status == common.STATUS_OK
+    diverged = alive & (~finite | (jnp.abs(gap) > common.DIVERGED_GAP_M))
+    status = jnp.where(diverged, common.STATUS_DIVERGED, c.status)
+    t = k * Ts
+    t_fail = jnp.where(diverged, t, c.t_fail)
+    p = jnp.where(finite, p, 0.0)
+    v = jnp.where(finite, v, 0.0)
+    cs, ss, qp, u_direct = common.tick_pre(structure, cc, ec, c.cs, c.ss, k, p, v, s)
+    qstate = c.qp
+    x = None
+    if solver == "admm":
+        sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, iters)
+        bad = (sol.status == QPStatus.PRIMAL_INFEASIBLE) | (sol.status == QPStatus.NON_FINITE)
+        x = sol.x
+    elif solver == "unconstrained":
+        x = -(P_inv @ qp.q)
+        bad = ~jnp.all(jnp.isfinite(x))
+    else:
+        bad = jnp.asarray(False)
+    alive2 = status == common.STATUS_OK
+    infeasible = alive2 & bad
+    status = jnp.where(infeasible, common.STATUS_QP_INFEASIBLE, status)
+    t_fail = jnp.where(infeasible, t, t_fail)
+    cs, u_cmd = ctl.control_post(structure, cs, u_direct, x)
+    ok = status == common.STATUS_OK
+    # A failed episode is parked: gravity compensation only, metrics frozen.
+    hold = jnp.zeros_like(u_cmd).at[0].set(structure.m_nom * GRAVITY)
+    u_cmd = jnp.where(ok, u_cmd, hold)
+    ctrl = data.ctrl.at[jnp.array(idx.tip_ctrl)].set(u_cmd)
+    ctrl = ctrl.at[jnp.array(idx.servo_ctrl)].set(d_target_fn(t))
+    data = mjx.step(model, data.replace(ctrl=ctrl))
+    r_ref, rdot_ref = reference(structure.task, t)
+    e = r_ref - gap
+    edot = rdot_ref - (v[0] - sdot[0])
+    force = data.qfrc_constraint[idx.tip_v[0]]
+    acc = metrics.update(c.acc, win, t, e, edot, force, ok)
+    return Carry(data, cs, ss, acc, qstate, status, t_fail, c.fallbacks), None
+
+
+@lru_cache(maxsize=32)
+def _compiled(key, structure_holder, idx, model_axes_holder):
+    """The jit(scan(vmap)) of one structure; cached by structure key and batch layout."""
+    structure = structure_holder.value
+    model_axes = model_axes_holder.value
+    solver = key[10]
+    iters = key[11]
+
+    def episode_rollout(model, ec, cc, init: Carry, factors, P_inv, win, n_steps: int):
+        dof = structure.dof
+
+        def d_target(t):
+            return surf.surface(ec.surface, t, dof)
+
+        def body(c, k):
+            return _tick(structure, solver, iters, factors, P_inv, idx, win, structure.Ts, model, ec, cc,
+                         d_target, c, k)
+
+        final, _ = jax.lax.scan(body, init, jnp.arange(n_steps))
+        return final
+
+    def batch(model, ec, cc, init, factors, P_inv, win, n_steps):
+        f = jax.vmap(episode_rollout, in_axes=(model_axes, 0, 0, 0, None, None, None, None))
+        return f(model, ec, cc, init, factors, P_inv, win, n_steps)
+
+    return jax.jit(batch, static_argnums=(7,))
+
+
+class _Hold:
+    """Hashable-by-identity holder for unhashable static objects passed to the cache."""
+
+    def __init__(self, value, key):
+        self.value, self._key = value, key
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, o):
+        return isinstance(o, _Hold) and self._key == o._key
+
+
+def _init_episode(params: Params, spec, seed: int, model, idx, structure, solver):
+    _, cc, ec, cs, ss, tip0, s0 = common.start(params, spec, seed)
+    data = mjx.make_data(model)
+    data = data.replace(qpos=data.qpos.at[jnp.array(idx.tip_q)].set(tip0)
+                        .at[jnp.array(idx.tissue_q)].set(s0))
+    win = metrics.windows(params.task)
+    acc = metrics.init(win.shape[0])
+    qstate = admm.admm_init_state(structure.N, 2 * structure.N) if solver == "admm" else None
+    carry = Carry(data, cs, ss, acc, qstate, jnp.asarray(common.STATUS_OK), jnp.asarray(jnp.nan),
+                  jnp.asarray(0))
+    return ec, cc, carry
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def run_group(specs: Sequence, structure_params: Params) -> list[dict]:
+    """Run episodes that share one structure as one batched call."""
+    spec0 = registry.get(specs[0].controller)
+    structure = ctl.make_structure(structure_params, spec0)
+    solver = _solver_kind(structure_params, spec0)
+    key = structure_key(structure_params, specs[0].controller)
+    models, idxs = zip(*(mjx_model(s.params.plant) for s in specs))
+    idx = idxs[0]
+    model, model_axes = stack_models(list(models)) if len(set(s.params.plant for s in specs)) > 1 \
+        else (models[0], None)
+    inits = [_init_episode(s.params, spec0, s.seed, models[i], idx, structure, solver)
+             for i, s in enumerate(specs)]
+    ec, cc, carry = (_stack(x) for x in zip(*inits))
+    factors = P_inv = None
+    if solver == "admm":
+        c = structure_params.controller
+        factors = admm.admm_setup(structure.mats.H, structure.mats.A, admm.ADMMSettings(rho=c.admm_rho,
+                                                                                       iters=c.admm_iters))
+    elif solver == "unconstrained":
+        P_inv = jnp.asarray(structure.mats.H_inv)
+    win = jnp.asarray(metrics.windows(structure_params.task))
+    fn = _compiled(key, _Hold(structure, key), idx, _Hold(model_axes, (key, _axes_sig(model_axes))))
+    final = fn(model, ec, cc, carry, factors, P_inv, win, common.n_steps(structure_params))
+    return _rows(final, specs)
+
+
+def _axes_sig(model_axes):
+    if model_axes is None:
+        return None
+    return tuple(jax.tree.leaves(model_axes, is_leaf=lambda x: x is None))
+
+
+def _rows(final: Carry, specs) -> list[dict]:
+    status = np.asarray(final.status)
+    t_fail = np.asarray(final.t_fail)
+    rows = []
+    for i in range(len(specs)):
+        acc_i = jax.tree.map(lambda a: a[i], final.acc)
+        row = {"status": common.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
+        m = metrics.finalize(acc_i)
+        if status[i] != common.STATUS_OK:
+            m = {k: float("nan") for k in m}
+        row.update(m)
+        row.update({"fallback_rate": 0.0, "solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
+                    "solve_max_us": float("nan"), "steps": common.n_steps(specs[i].params)})
+        rows.append(row)
+    return rows
+
+
+def run_batch(specs: Sequence) -> list[dict]:
+    """Backend ``jax``: group by structure, one batched call per group, rows in input order."""
+    groups: dict[Any, list[int]] = defaultdict(list)
+    for i, s in enumerate(specs):
+        groups[structure_key(s.params, s.controller)].append(i)
+    rows: list[dict | None] = [None] * len(specs)
+    for _, members in groups.items():
+        group_specs = [specs[i] for i in members]
+        for i, r in zip(members, run_group(group_specs, group_specs[0].params)):
+            rows[i] = r
+    return rows  # type: ignore[return-value]

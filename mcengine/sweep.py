@@ -1,0 +1,134 @@
+"""Run a study: plan, check everything, then compute and write chunk by chunk (SPEC §7).
+
+:func:`run_sweep` validates the whole plan (every grid point's Params) and the output
+directory *before* any compute or any write; then for each pending chunk it calls
+``mcengine.episode.run_episodes(specs, backend)`` (or an injected ``runner`` with
+the same signature) and writes the rows as one atomic Parquet part. Progress goes
+to stderr (tqdm; hidden with ``quiet`` or when stderr is not a terminal), the
+summary table to stdout.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from mcengine.config.plan import make_plan
+from mcengine.config.schema import StudyConfig
+from mcengine.episode import EpisodeSpec
+from mcengine.results import provenance
+from mcengine.results.store import SweepStore
+
+__all__ = ["SweepError", "default_out_dir", "run_sweep", "summary_text"]
+
+Runner = Callable[[Sequence[EpisodeSpec], str], Sequence[Mapping[str, Any]]]
+
+
+class SweepError(RuntimeError):
+    """A runtime failure of a sweep (CLI exit 1); completed chunks stay on disk."""
+
+
+def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
+    """``out`` argument > ``out:`` config key > ``results/<study>/`` (relative to the CWD)."""
+    if out is not None:
+        return Path(out)
+    if config.out is not None:
+        return Path(config.out)
+    return Path("results") / config.study
+
+
+def _default_runner(specs: Sequence[EpisodeSpec], backend: str) -> Sequence[Mapping[str, Any]]:
+    from mcengine import episode  # looked up per call, so tests can monkeypatch it
+
+    return episode.run_episodes(specs, backend)
+
+
+def _check_backend(config: StudyConfig, runner: Runner | None) -> None:
+    if config.backend == "ray" and runner is None:
+        # Owner: remove once mcengine.episode.run_episodes handles backend="ray".
+        raise SweepError("backend 'ray' is not implemented yet; use backend=jax or backend=cpu")
+
+
+def _note(msg: str, quiet: bool) -> None:
+    if not quiet:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def summary_text(df: pd.DataFrame, axes: Sequence[str]) -> str:
+    """Grouped means per controller x grid point of the main metrics, with status counts."""
+    from mcengine.analysis.report import MAIN_METRICS, header, metric_columns, render, summarize
+
+    available = metric_columns(df, axes)
+    main = [m for m in MAIN_METRICS if m in available] or available
+    return f"{header(df, std=False)}\n{render(summarize(df, axes, main), main, 'table', std=False)}"
+
+
+def run_sweep(
+    config: StudyConfig,
+    out_dir: str | Path | None = None,
+    force: bool = False,
+    quiet: bool = False,
+    runner: Runner | None = None,
+    print_summary: bool = True,
+) -> pd.DataFrame:
+    """Run (or resume) a sweep into ``out_dir`` and return every row, read back from disk.
+
+    Raises ConfigError (bad grid point) or ResultsDirError (directory conflict) before
+    anything is written; SweepError for runtime failures.
+    """
+    plan = make_plan(config)
+    out = default_out_dir(config, out_dir)
+    _check_backend(config, runner)
+    with SweepStore(out, plan, force=force) as store:
+        plan = store.plan  # a complete sweep is read back with its stored chunk size
+        stored_commit = (store.manifest or {}).get("git_commit")
+        if store.resuming and stored_commit and stored_commit != provenance.git_commit():
+            _note(f"warning: {out} was started at commit {stored_commit[:10]}; the code has changed since", quiet)
+        store.start()
+        pending = store.pending
+        if store.done:
+            _note(f"{out}: {len(store.done)}/{plan.n_chunks} chunks already done, {len(pending)} to run", quiet)
+        if pending:
+            _run_chunks(store, pending, runner or _default_runner, quiet)
+        df = store.read()
+    if print_summary:
+        print(summary_text(df, plan.axes), flush=True)
+        _note(f"wrote {len(df)} rows to {out}/", quiet)
+    return df
+
+
+def _run_chunks(store: SweepStore, pending: Sequence[int], runner: Runner, quiet: bool) -> None:
+    from tqdm import tqdm
+
+    plan = store.plan
+    backend = plan.config.backend
+    prov: dict[str, Any] | None = None
+    bar = tqdm(
+        total=plan.n_episodes,
+        initial=store.done_episodes,
+        unit="ep",
+        desc=plan.config.study,
+        file=sys.stderr,
+        disable=True if quiet else None,  # None: shown on a terminal only
+        dynamic_ncols=True,
+    )
+    with bar:
+        for index in pending:
+            specs = plan.chunk(index)
+            try:
+                rows = runner(list(specs), backend)
+            except (KeyboardInterrupt, SweepError):
+                raise
+            except Exception as err:
+                r = plan.chunk_range(index)
+                raise SweepError(
+                    f"chunk {index} (episodes {r.start}..{r.stop - 1}) failed: {type(err).__name__}: {err}"
+                ) from err
+            if prov is None:  # after the runner ran, so jax's device and x64 flag are final
+                prov = {**provenance.collect(backend), "sweep_started_at": provenance.now()}
+            store.write_chunk(index, rows, prov)
+            bar.update(len(specs))
