@@ -177,10 +177,18 @@ def certificate(
     _guarded(lambda: _exit_with(_entry("mcengine.analysis.certificate", "certificate")(json=as_json)))
 
 
-@app.command(context_settings={"allow_extra_args": True, "ignore_unknown_options": True})
-def bench(ctx: typer.Context) -> None:
-    """Episodes/s and control-steps/s, JAX-batched vs the CPU reference (arguments pass through)."""
-    _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(list(ctx.args))))
+@app.command()
+def bench(
+    sizes: Optional[str] = typer.Option(None, "--sizes", help="comma-separated batch sizes, e.g. 120,480", show_default=False),
+    cpu_episodes: Optional[int] = typer.Option(None, "--cpu-episodes", help="episodes timed on the CPU reference path", show_default=False),
+    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
+    admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
+    json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
+) -> None:
+    """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
+    given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters, "json_out": json_out}
+    kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
+    _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 
 
 def main() -> None:

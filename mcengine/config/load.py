@@ -54,20 +54,18 @@ def _construct_mapping(loader: _StrictLoader, node: yaml.MappingNode) -> dict:
 _StrictLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_mapping)
 
 
-def _yaml_error(err: yaml.YAMLError, where: str) -> ConfigError:
-    mark = getattr(err, "problem_mark", None) or getattr(err, "context_mark", None)
+def _yaml_error_text(err: yaml.YAMLError) -> str:
+    mark = getattr(err, "problem_mark", None)
     problem = getattr(err, "problem", None) or str(err)
-    context = getattr(err, "context", None)
     at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-    text = f"YAML syntax error{at}: {problem}" + (f" ({context})" if context else "")
-    return ConfigError([Issue("", text)], source=where)
+    context, cmark = getattr(err, "context", None), getattr(err, "context_mark", None)
+    if context and cmark is not None and (mark is None or cmark.line != mark.line or cmark.column != mark.column):
+        context += f" started at line {cmark.line + 1}, column {cmark.column + 1}"
+    return f"YAML syntax error{at}: {problem}" + (f" ({context})" if context else "")
 
 
-def _parse_yaml(text: str, where: str) -> Any:
-    try:
-        return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - SafeLoader subclass
-    except yaml.YAMLError as err:
-        raise _yaml_error(err, where) from None
+def _parse_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_StrictLoader)  # noqa: S506 - a SafeLoader subclass
 
 
 def load_yaml(path: str | Path) -> dict[str, Any]:
@@ -79,7 +77,10 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(f"config file not found: {p}") from None
     except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
         raise ConfigError(f"cannot read config file {p}: {err}") from None
-    raw = _parse_yaml(text, str(p))
+    try:
+        raw = _parse_yaml(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(_yaml_error_text(err), source=str(p)) from None
     if raw is None:
         raise ConfigError("the file is empty; a config needs at least `study:` and `controllers:`", source=str(p))
     if not isinstance(raw, dict):
@@ -108,7 +109,10 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict
     origin: dict[str, str] = {}
     for text in overrides:
         key, value_text = _split_override(text)
-        value = _parse_yaml(value_text, f"override {text!r}")
+        try:
+            value = _parse_yaml(value_text)
+        except yaml.YAMLError as err:
+            raise ConfigError([Issue(key, f"override {text!r}: {_yaml_error_text(err)}")]) from None
         parts = key.split(".")
         if parts[0] in _AXIS_KEYS and len(parts) > 1:
             parent_path, parts = parts[0], [parts[0], ".".join(parts[1:])]

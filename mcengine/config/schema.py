@@ -156,23 +156,31 @@ def describe_type(ann: Any) -> str:
     return getattr(ann, "__name__", str(ann))
 
 
-_BOUND_TEXT = {annotated_types.Gt: ">", annotated_types.Ge: ">=", annotated_types.Lt: "<", annotated_types.Le: "<="}
+_BOUNDS = ((annotated_types.Gt, "gt", ">"), (annotated_types.Ge, "ge", ">="), (annotated_types.Lt, "lt", "<"), (annotated_types.Le, "le", "<="))
 
 
 def describe_field(info: FieldInfo, path: str | None = None) -> str:
     """'number >= 0 (surface sensor noise σ per axis; default 5.0)'."""
-    text = describe_type(info.annotation)
+    ann = info.annotation
+    args = typing.get_args(ann)
+    nullable = typing.get_origin(ann) in (typing.Union, types.UnionType) and type(None) in args
+    if nullable:
+        rest = [a for a in args if a is not type(None)]
+        ann = rest[0] if len(rest) == 1 else typing.Union[tuple(rest)]
+    text = describe_type(ann)
     bounds = []
     for m in info.metadata:
-        for cls, op in _BOUND_TEXT.items():
+        for cls, attr, op in _BOUNDS:
             if isinstance(m, cls):
-                bounds.append(f"{op} {fmt_value(next(iter(vars(m).values())))}")
+                bounds.append(f"{op} {fmt_value(getattr(m, attr))}")
         if isinstance(m, annotated_types.MinLen):
-            bounds.append(f"at least {m.min_length} item(s)")
+            bounds.append(f"with at least {m.min_length}")
     if bounds:
         text += " " + " and ".join(bounds)
     if path is not None and text.startswith("number"):
         text += ", finite" if path != "controller.f_max_mN" else ", inf allowed"
+    if nullable:
+        text += ", or null"
     extra = []
     if info.description:
         extra.append(info.description)
@@ -351,17 +359,17 @@ def _strip_value_error(msg: str) -> str:
 
 def _unknown_axis_message(path: str) -> str:
     close = difflib.get_close_matches(path, LEAVES, n=3, cutoff=0.6)
-    hint = f" did you mean {', '.join(close)}?" if close else ""
+    hint = f"; did you mean {', '.join(close)}?" if close else "."
     head, _, _ = path.partition(".")
     model = Params.model_fields.get(head)
     if model is not None and _is_model(model.annotation):
         if path == head:
             return f"`{path}` is a section, not a value; use one of its keys, e.g. {head}.{next(iter(model.annotation.model_fields))}"
         valid = ", ".join(f"{head}.{k}" for k in model.annotation.model_fields)
-        return f"unknown grid axis `{path}`.{hint} Valid axes in `{head}`: {valid}"
+        return f"unknown grid axis `{path}`{hint} Valid axes in `{head}`: {valid}"
     sections = ", ".join(k for k, f in Params.model_fields.items() if _is_model(f.annotation))
     tops = ", ".join(k for k, f in Params.model_fields.items() if not _is_model(f.annotation))
-    return f"unknown grid axis `{path}`.{hint} An axis is `<section>.<key>` with section one of {sections}, or one of: {tops}"
+    return f"unknown grid axis `{path}`{hint} An axis is `<section>.<key>` with section one of {sections}, or one of: {tops}"
 
 
 # --------------------------------------------------------------------------- pydantic -> Issue

@@ -59,6 +59,9 @@ class CtrlConsts(NamedTuple):
 
     lat_assumed_s: jnp.ndarray
     omegas: jnp.ndarray  # (3,) assumed (w_c, 2 w_c, w_r)
+    phi: jnp.ndarray  # (7, 7) e^{S Ts} at the assumed frequencies
+    rows_p: jnp.ndarray  # (N+1, 7) h' e^{S (tau + i Ts)}: delay-compensated preview rows
+    rows_v: jnp.ndarray  # (N+1, 7) h' S e^{S (tau + i Ts)}
     kf_q_var: jnp.ndarray  # (n_ax,)
     kf_r_var: jnp.ndarray
     kf_p0: jnp.ndarray
@@ -70,6 +73,8 @@ class CtrlConsts(NamedTuple):
     u_max: jnp.ndarray
     v_max: jnp.ndarray
     d_nom0: jnp.ndarray  # nominal surface height the lab-frame PD holds
+    preview: jnp.ndarray  # 1.0: horizon-propagated reference; 0.0: zero-order hold
+    offset_free: jnp.ndarray  # 1.0: Luenberger a_hat; 0.0: a_hat = 0
 
 
 class CtrlState(NamedTuple):
@@ -100,7 +105,9 @@ def make_structure(params: Params, spec: ControllerSpec) -> Structure:
     return Structure(spec, params.plant.dof, c.horizon, Ts, m_nom, mats, make_task(params.task))
 
 
-def make_consts(params: Params, dtype=jnp.float64) -> CtrlConsts:
+def make_consts(params: Params, spec: ControllerSpec, dtype=jnp.float64) -> CtrlConsts:
+    """Per-episode numbers. The 2x2 ablation switches are data, not structure, so the
+    four variants share one compiled rollout (and one batched call)."""
     c, s, sen = params.controller, params.surface, params.sensor
     n_ax = params.plant.dof
     m_nom = params.plant.tip_mass_kg
@@ -108,9 +115,16 @@ def make_consts(params: Params, dtype=jnp.float64) -> CtrlConsts:
     q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
     sample_dt = 1.0 / sen.rate_hz
     f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+    Ts = params.plant.timestep_s
+    omegas = f(exo.omegas_from(s.f_c_hz, s.f_r_hz))
+    tau = c.latency_ms * 1e-3
+    rows_p, rows_v = exo.preview_rows(omegas, tau + Ts * jnp.arange(c.horizon + 1))
     return CtrlConsts(
-        lat_assumed_s=f(c.latency_ms * 1e-3),
-        omegas=f(exo.omegas_from(s.f_c_hz, s.f_r_hz)),
+        lat_assumed_s=f(tau),
+        omegas=omegas,
+        phi=f(exo.transition(omegas, Ts)),
+        rows_p=f(rows_p),
+        rows_v=f(rows_v),
         kf_q_var=f(np.square(q_ax)),
         kf_r_var=f(kf_r**2),
         kf_p0=f(c.kf_p0_um * UM),
@@ -122,6 +136,8 @@ def make_consts(params: Params, dtype=jnp.float64) -> CtrlConsts:
         u_max=f(c.u_max_N),
         v_max=f(c.v_max_mm_s * 1e-3),
         d_nom0=f(s.a0_um * UM),
+        preview=f(1.0 if spec.preview else 0.0),
+        offset_free=f(1.0 if spec.offset_free else 0.0),
     )
 
 
@@ -149,9 +165,8 @@ def control_pre(st: Structure, cc: CtrlConsts, cs: CtrlState, ob: Obs):
     r_ref, rdot_ref = reference(st.task, t)
     # Exosystem KF on the delayed sample (every family keeps it; cheap, and it
     # makes every controller's state the same pytree).
-    Phi = exo.transition(cc.omegas, st.Ts)
     kf = jax.vmap(exo.kf_step, in_axes=(0, None, 0, None, 0, None))(
-        cs.kf, Phi, ob.y, ob.new, cc.kf_q_var, cc.kf_r_var)
+        cs.kf, cc.phi, ob.y, ob.new, cc.kf_q_var, cc.kf_r_var)
     zeta = _observer(st, cc, cs.zeta, cs.u_prev, ob.p)
     # Filtered velocity of the delayed measurement (impedance baseline).
     raw_v = (ob.y - cs.y_prev) / cc.sample_dt
@@ -170,18 +185,15 @@ def control_pre(st: Structure, cc: CtrlConsts, cs: CtrlState, ob: Obs):
 
     # Preview MPC (1-DOF, axis 0).
     N = st.N
-    times = cc.lat_assumed_s + st.Ts * jnp.arange(N + 1)
-    rows_p, rows_v = exo.preview_rows(cc.omegas, times)
+    rows_p, rows_v = cc.rows_p, cc.rows_v
     w = kf.w[0]
-    if spec.preview:
-        d_hat = rows_p[1:] @ w
-        d_dot = rows_v[1:] @ w
-    else:  # zero-order hold of the current (delay-compensated) estimate
-        d_hat = jnp.full((N,), rows_p[0] @ w)
-        d_dot = jnp.zeros(N)
+    # Preview: h' e^{S(tau + i Ts)} w over the horizon; otherwise a zero-order hold
+    # of the current (delay-compensated) estimate with zero ride velocity.
+    d_hat = jnp.where(cc.preview > 0, rows_p[1:] @ w, rows_p[0] @ w)
+    d_dot = jnp.where(cc.preview > 0, rows_v[1:] @ w, 0.0)
     r_fut, _ = reference(st.task, t + st.Ts * jnp.arange(1, N + 1))
     p_des = cc.d_nom0 + d_hat + r_fut
-    a_hat = zeta[0, 2] if spec.offset_free else jnp.zeros((), zeta.dtype)
+    a_hat = jnp.where(cc.offset_free > 0, zeta[0, 2], 0.0)
     x0 = jnp.stack([ob.p[0], ob.v[0]])
     qp = mpc.qp_vectors(st.mats, x0, a_hat, p_des, d_dot, cc.u_max, cc.v_max)
     return cs, qp, None

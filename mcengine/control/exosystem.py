@@ -63,13 +63,12 @@ def kf_predict(kf: KFState, Phi, q_var) -> KFState:
 
 
 def kf_update(kf: KFState, y, r_var) -> KFState:
-    """Scalar measurement ``y = h' w + v``, Joseph form for symmetry."""
+    """Scalar measurement ``y = h' w + v``: rank-one covariance update, symmetrised."""
     Ph = kf.P @ H_VEC
     s = H_VEC @ Ph + r_var
     K = Ph / s
     w = kf.w + K * (y - H_VEC @ kf.w)
-    I_KH = jnp.eye(NW) - jnp.outer(K, H_VEC)
-    P = I_KH @ kf.P @ I_KH.T + r_var * jnp.outer(K, K)
+    P = kf.P - jnp.outer(K, Ph)
     return KFState(w, 0.5 * (P + P.T))
 
 

@@ -26,6 +26,14 @@ class ControllerSpec:
     shear_rows: Literal["none", "hard", "soft"] = "none"
     implemented: bool = True
 
+    @property
+    def structure(self) -> tuple:
+        """What must be equal for two controllers to share one compiled rollout.
+
+        The ablation switches (``preview``, ``offset_free``) are per-episode data.
+        """
+        return (self.dof, self.family, self.uses_qp, self.lateral, self.shear_rows)
+
 
 _SPECS = [
     ControllerSpec("lab_pd", 1, "lab_pd"),

@@ -42,7 +42,6 @@ rho (``set_rho_vec`` in ``src/auxil.c``), unscaled termination residuals
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -291,15 +290,15 @@ class _Iter(NamedTuple):  # scaled iterate + the last dual step (for infeasibili
     dy: jax.Array
 
 
-def _admm_step(f: ADMMFactors, Kq, l_s, u_s, it: _Iter) -> _Iter:
+def _admm_step(f: ADMMFactors, Kq, l_s, u_s, it: _Iter, precision) -> _Iter:
     """One OSQP iteration on the scaled problem (Stellato et al. 2020, Algorithm 1)."""
     x, z, y = it.x, it.z, it.y
     alpha = f.alpha
     # line 3: solve the KKT system; reduced form (P̂ + σI + ÂᵀRÂ) x̃ = σx − q̂ + Âᵀ(Rz − y),
     # with the precomputed inverse: x̃ = [σK⁻¹ | K⁻¹Âᵀ] [x; Rz − y] − K⁻¹q̂
-    x_t = f.G @ jnp.concatenate([x, f.rho * z - y]) - Kq
+    x_t = jnp.matmul(f.G, jnp.concatenate([x, f.rho * z - y]), precision=precision) - Kq
     # line 4: z̃ = z + R⁻¹(ν − y), which for the reduced system equals Âx̃
-    z_t = f.A_s @ x_t
+    z_t = jnp.matmul(f.A_s, x_t, precision=precision)
     # line 5: x ← αx̃ + (1 − α)x
     x_new = alpha * x_t + (1.0 - alpha) * x
     # line 6: z ← Π[l,u](αz̃ + (1 − α)z + R⁻¹y)
@@ -310,13 +309,13 @@ def _admm_step(f: ADMMFactors, Kq, l_s, u_s, it: _Iter) -> _Iter:
     return _Iter(x_new, z_new, y + dy, dy)
 
 
-def _scale_problem(f: ADMMFactors, q, l, u, warm: ADMMState):
+def _scale_problem(f: ADMMFactors, q, l, u, warm: ADMMState, precision):
     dtype = f.G.dtype
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     q_s = f.c * f.D * q
     l_s = f.E * l
     u_s = f.E * u
-    Kq = f.K_inv @ q_s
+    Kq = jnp.matmul(f.K_inv, q_s, precision=precision)
     zero = jnp.zeros_like(l_s)
     it = _Iter(
         x=jnp.asarray(warm.x, dtype) / f.D,
@@ -331,15 +330,18 @@ def _unscale(f: ADMMFactors, it: _Iter):
     return f.D * it.x, it.z / f.E, f.E * it.y / f.c, f.E * it.dy / f.c
 
 
+_HI = lax.Precision.HIGHEST  # residuals/certificate: once per solve, always full precision
+
+
 def _inf_norm(v):
     return jnp.max(jnp.abs(v), initial=0.0)
 
 
 def _residuals(f: ADMMFactors, q, x, z, y):
     """OSQP's unscaled ∞-norm residuals and their tolerances (eps_abs + eps_rel·norms)."""
-    Ax = f.A @ x
-    Px = f.P @ x
-    Aty = f.A.T @ y
+    Ax = jnp.matmul(f.A, x, precision=_HI)
+    Px = jnp.matmul(f.P, x, precision=_HI)
+    Aty = jnp.matmul(f.A.T, y, precision=_HI)
     prim_res = _inf_norm(Ax - z)
     dual_res = _inf_norm(Px + q + Aty)
     eps_prim = f.eps_abs + f.eps_rel * jnp.maximum(_inf_norm(Ax), _inf_norm(z))
@@ -368,7 +370,7 @@ def _primal_infeasible(f: ADMMFactors, l, u, dy):
     u_term = jnp.where(dy > 0, jnp.where(u_inf, 0.0, u) * dy, 0.0)
     l_term = jnp.where(dy < 0, jnp.where(l_inf, 0.0, l) * dy, 0.0)
     ineq_lhs = jnp.sum(u_term) + jnp.sum(l_term)
-    At_dy = _inf_norm(f.A.T @ dy)
+    At_dy = _inf_norm(jnp.matmul(f.A.T, dy, precision=_HI))
     return (
         (norm_dy > OSQP_DIVISION_TOL)
         & (ineq_lhs < -f.eps_pinf * norm_dy)
@@ -419,6 +421,8 @@ def admm_solve(
     u,
     warm: ADMMState,
     iters: int = ADMMSettings.iters,
+    *,
+    precision=lax.Precision.HIGHEST,
 ) -> tuple[QPSolution, ADMMState]:
     """Solve one QP with a fixed number of ADMM iterations (no early exit).
 
@@ -427,6 +431,9 @@ def admm_solve(
         q: (n,) linear cost; l, u: (m,) bounds (±inf allowed, l ≤ u).
         warm: :class:`ADMMState` in unscaled variables (``admm_init_state`` = cold).
         iters: iteration count, a Python int (static under ``jit``).
+        precision: matmul precision of the iteration. ``HIGHEST`` (default) keeps
+            float32 matmuls in full float32 on GPUs/TPUs, whose default may be
+            TF32/bf16 passes; it changes nothing on CPU or in float64.
 
     Returns:
         ``(QPSolution, ADMMState)``: the unscaled answer with residuals and status, and
@@ -434,8 +441,8 @@ def admm_solve(
         Never raises on bad data: NaN shows up as ``status == QPStatus.NON_FINITE``.
     """
     iters = int(iters)
-    q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm)
-    it = lax.fori_loop(0, iters, lambda _, s: _admm_step(factors, Kq, l_s, u_s, s), it)
+    q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm, precision)
+    it = lax.fori_loop(0, iters, lambda _, s: _admm_step(factors, Kq, l_s, u_s, s, precision), it)
     return _finish(factors, q, l, u, it, iters)
 
 
@@ -447,6 +454,8 @@ def admm_solve_tol(
     warm: ADMMState,
     max_iters: int = 1000,
     check_every: int = 10,
+    *,
+    precision=lax.Precision.HIGHEST,
 ) -> tuple[QPSolution, ADMMState]:
     """Tolerance-with-cap variant: iterate in blocks of ``check_every`` until SOLVED,
     PRIMAL_INFEASIBLE or non-finite, or ``max_iters`` (rounded up to a whole block).
@@ -457,10 +466,11 @@ def admm_solve_tol(
     """
     check_every = max(int(check_every), 1)
     n_blocks = max(-(-int(max_iters) // check_every), 1)
-    q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm)
+    q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm, precision)
 
     def block(s):
-        return lax.fori_loop(0, check_every, lambda _, t: _admm_step(factors, Kq, l_s, u_s, t), s)
+        step = lambda _, t: _admm_step(factors, Kq, l_s, u_s, t, precision)  # noqa: E731
+        return lax.fori_loop(0, check_every, step, s)
 
     def done(s):
         sol, _ = _finish(factors, q, l, u, s, 0)

@@ -219,6 +219,7 @@ class SweepStore:
         self._bad_parts: list[Path] = []
         self._clear = False
         self._dir_fd: int | None = None
+        self._ref_schema: pa.Schema | None = None
         try:
             self._check()
         except BaseException:
@@ -337,9 +338,11 @@ class SweepStore:
         fd = os.open(self.dir, os.O_RDONLY)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except BlockingIOError:
             os.close(fd)
             raise ResultsDirError(f"{self.dir}: another mcengine sweep is writing to it right now") from None
+        except OSError:  # filesystem without flock support: go on unlocked
+            pass
         self._dir_fd = fd
 
     def close(self) -> None:
@@ -412,7 +415,7 @@ class SweepStore:
 
     def write_chunk(self, index: int, rows: Sequence[Mapping[str, Any]], prov: Mapping[str, Any]) -> None:
         """Write chunk ``index`` (its runner rows) as one part file, then record it in the manifest."""
-        table = chunk_table(self.plan, index, rows, self.axis_types)
+        table = self._conform(chunk_table(self.plan, index, rows, self.axis_types))
         r = self.plan.chunk_range(index)
         meta = {
             META_CONFIG: provenance.config_json(self.plan.config).encode(),
@@ -431,6 +434,34 @@ class SweepStore:
         self._atomic_write(part_name(index), lambda f: pq.write_table(table, f))
         self.done.add(index)
         self._write_manifest({"columns": table.schema.names})
+
+    def _conform(self, table: pa.Table) -> pa.Table:
+        """Match the columns (order, and types where castable) of the parts already written.
+
+        A runner that leaves out a metric in one chunk gets a null column, so every part
+        has the first part's schema and ``pandas.read_parquet(DIR)`` (which takes the
+        schema of one file) sees every column. New columns are appended; :func:`read_results`
+        unifies schemas across parts.
+        """
+        if not self.done:
+            return table
+        if self._ref_schema is None:
+            self._ref_schema = pq.read_schema(self.dir / part_name(min(self.done))).remove_metadata()
+        columns, fields = [], []
+        for f in self._ref_schema:
+            col = table.column(f.name) if f.name in table.column_names else pa.nulls(len(table), f.type)
+            if col.type != f.type:
+                try:
+                    col = col.cast(f.type)
+                except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                    f = f.with_type(col.type)
+            columns.append(col)
+            fields.append(f)
+        for name in table.column_names:
+            if name not in self._ref_schema.names:
+                columns.append(table.column(name))
+                fields.append(table.schema.field(name))
+        return pa.Table.from_arrays(columns, schema=pa.schema(fields))
 
     def read(self) -> pd.DataFrame:
         """Every row of this sweep, sorted by episode_id."""

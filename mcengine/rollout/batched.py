@@ -90,7 +90,7 @@ def _solver_kind(params: Params, spec) -> str:
 def structure_key(params: Params, controller: str):
     """Episodes with equal keys share one compiled rollout."""
     c = params.controller
-    return (controller, params.plant.dof, c.horizon, c.q_p, c.q_v, c.r, params.plant.tip_mass_kg,
+    return (registry.get(controller).structure, params.plant.dof, c.horizon, c.q_p, c.q_v, c.r, params.plant.tip_mass_kg,
             params.plant.timestep_s, params.task, params.duration_s,
             _solver_kind(params, registry.get(controller)), c.admm_iters, c.admm_rho)
 
@@ -199,30 +199,58 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def run_group(specs: Sequence, structure_params: Params) -> list[dict]:
-    """Run episodes that share one structure as one batched call."""
+class Prepared(NamedTuple):
+    """A group ready to run: the jitted batch function and its arguments."""
+
+    fn: Any
+    args: tuple
+    specs: Sequence
+
+
+def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
+    """Build models, initial carries and solver factors for episodes sharing one structure."""
     spec0 = registry.get(specs[0].controller)
     structure = ctl.make_structure(structure_params, spec0)
     solver = _solver_kind(structure_params, spec0)
     key = structure_key(structure_params, specs[0].controller)
     models, idxs = zip(*(mjx_model(s.params.plant) for s in specs))
     idx = idxs[0]
-    model, model_axes = stack_models(list(models)) if len(set(s.params.plant for s in specs)) > 1 \
-        else (models[0], None)
+    if len({s.params.plant for s in specs}) > 1:
+        model, model_axes = stack_models(list(models))
+    else:
+        model, model_axes = models[0], None
     inits = [_init_episode(s.params, spec0, s.seed, models[i], idx, structure, solver)
              for i, s in enumerate(specs)]
     ec, cc, carry = (_stack(x) for x in zip(*inits))
     factors = P_inv = None
+    c = structure_params.controller
     if solver == "admm":
-        c = structure_params.controller
-        factors = admm.admm_setup(structure.mats.H, structure.mats.A, admm.ADMMSettings(rho=c.admm_rho,
-                                                                                       iters=c.admm_iters))
+        factors = admm.admm_setup(structure.mats.H, structure.mats.A,
+                                  admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
     elif solver == "unconstrained":
         P_inv = jnp.asarray(structure.mats.H_inv)
     win = jnp.asarray(metrics.windows(structure_params.task))
     fn = _compiled(key, _Hold(structure, key), idx, _Hold(model_axes, (key, _axes_sig(model_axes))))
-    final = fn(model, ec, cc, carry, factors, P_inv, win, common.n_steps(structure_params))
-    return _rows(final, specs)
+    args = (model, ec, cc, carry, factors, P_inv, win, common.n_steps(structure_params))
+    return Prepared(fn, args, specs)
+
+
+def execute(prep: Prepared) -> list[dict]:
+    final = prep.fn(*prep.args)
+    return _rows(final, prep.specs)
+
+
+def run_group(specs: Sequence, structure_params: Params) -> list[dict]:
+    """Run episodes that share one structure as one batched call."""
+    return execute(prepare_group(specs, structure_params))
+
+
+def groups(specs: Sequence) -> dict[Any, list[int]]:
+    """Indices of ``specs`` grouped by compiled structure, in first-seen order."""
+    out: dict[Any, list[int]] = defaultdict(list)
+    for i, s in enumerate(specs):
+        out[structure_key(s.params, s.controller)].append(i)
+    return out
 
 
 def _axes_sig(model_axes):
@@ -250,11 +278,8 @@ def _rows(final: Carry, specs) -> list[dict]:
 
 def run_batch(specs: Sequence) -> list[dict]:
     """Backend ``jax``: group by structure, one batched call per group, rows in input order."""
-    groups: dict[Any, list[int]] = defaultdict(list)
-    for i, s in enumerate(specs):
-        groups[structure_key(s.params, s.controller)].append(i)
     rows: list[dict | None] = [None] * len(specs)
-    for _, members in groups.items():
+    for members in groups(specs).values():
         group_specs = [specs[i] for i in members]
         for i, r in zip(members, run_group(group_specs, group_specs[0].params)):
             rows[i] = r

@@ -87,7 +87,7 @@ def tick_pre(structure: ctl.Structure, cc: ctl.CtrlConsts, ec: EpisodeConsts,
 def start(params: Params, spec: ControllerSpec, seed: int):
     """Everything an episode needs before its first tick (both paths)."""
     structure = ctl.make_structure(params, spec)
-    cc = ctl.make_consts(params)
+    cc = ctl.make_consts(params, spec)
     ec = episode_consts(params, seed)
     tip0, s0 = initial_positions(params, ec, structure.dof)
     ss = sens.sensor_init(s0)

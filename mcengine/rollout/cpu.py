@@ -126,7 +126,7 @@ class _Key:
     def __init__(self, structure):
         self.structure = structure
         m = structure.mats
-        self._h = (structure.spec, structure.dof, structure.N, structure.Ts, structure.m_nom,
+        self._h = (structure.spec.structure, structure.dof, structure.N, structure.Ts, structure.m_nom,
                    structure.task, None if m is None else (m.q_p, m.q_v, float(m.H[0, 0])))
 
     def __hash__(self):

@@ -1,0 +1,125 @@
+"""``mcengine bench``: throughput of the batched JAX path vs the CPU reference path.
+
+The workload is the paper's 2x2 ablation (4 variants x seeds, the full 8 s
+episode unless ``--duration`` says otherwise). Both paths run in the same
+process on the same machine; compile time is measured separately (explicit
+``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
+the same way. Throughput = episodes / wall time of the run itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+
+VARIANTS = ("neither", "preview_only", "offset_free_only", "full")
+
+
+def _specs(n_episodes: int, params: Params) -> list[EpisodeSpec]:
+    per = max(1, n_episodes // len(VARIANTS))
+    return [EpisodeSpec(i * per + s, v, s, params) for i, v in enumerate(VARIANTS) for s in range(per)]
+
+
+def bench_jax(n_episodes: int, params: Params) -> dict:
+    from mcengine.rollout import batched
+
+    specs = _specs(n_episodes, params)
+    compile_s = run_s = 0.0
+    rows = []
+    for members in batched.groups(specs).values():
+        group = [specs[i] for i in members]
+        prep = batched.prepare_group(group, group[0].params)
+        t0 = time.perf_counter()
+        compiled = prep.fn.lower(*prep.args).compile()
+        compile_s += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        final = jax.block_until_ready(compiled(*prep.args[:-1]))
+        run_s += time.perf_counter() - t0
+        rows += batched._rows(final, group)
+    steps = len(specs) * _n_steps(params)
+    ok = sum(r["status"] == "ok" for r in rows)
+    return {"backend": "jax", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
+            "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s, "ok": ok}
+
+
+def bench_cpu(n_episodes: int, params: Params) -> dict:
+    from mcengine.rollout.cpu import run_episode
+
+    specs = _specs(n_episodes, params)
+    warm = params.model_copy(update={"duration_s": 0.05})
+    t0 = time.perf_counter()
+    for v in VARIANTS:  # compile each structure's tick functions once
+        run_episode(warm, v, 0)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
+    run_s = time.perf_counter() - t0
+    steps = len(specs) * _n_steps(params)
+    solve = np.array([r["solve_mean_us"] for r in rows])
+    return {"backend": "cpu", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
+            "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
+            "ok": sum(r["status"] == "ok" for r in rows), "osqp_solve_mean_us": float(np.nanmean(solve))}
+
+
+def _n_steps(params: Params) -> int:
+    return int(round(params.duration_s / params.plant.timestep_s))
+
+
+def device_info() -> dict:
+    dev = jax.devices()[0]
+    return {"jax_backend": jax.default_backend(), "device_kind": dev.device_kind,
+            "n_devices": jax.device_count(), "jax": jax.__version__, "cpu_count": os.cpu_count(),
+            "machine": platform.machine(), "x64": bool(jax.config.jax_enable_x64)}
+
+
+def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None) -> dict:
+    ctrl = {} if admm_iters is None else {"admm_iters": admm_iters}
+    params = Params.model_validate({"duration_s": duration_s, "controller": ctrl})
+    if jax.default_backend() == "gpu":
+        jax.config.update("jax_default_matmul_precision", "highest")
+    out = {"workload": "ablation (4 variants x seeds)", "duration_s": duration_s,
+           "admm_iters": params.controller.admm_iters, "device": device_info(), "results": []}
+    if cpu_episodes > 0:
+        out["results"].append(bench_cpu(cpu_episodes, params))
+    for n in sizes:
+        out["results"].append(bench_jax(n, params))
+    cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
+    for r in out["results"]:
+        r["speedup_vs_cpu"] = r["episodes_per_s"] / cpu["episodes_per_s"] if cpu else None
+    return out
+
+
+def format_table(out: dict) -> str:
+    d = out["device"]
+    lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
+             f"ADMM {out['admm_iters']} it, device {d['jax_backend']}:{d['device_kind']} "
+             f"(x64={d['x64']}, jax {d['jax']})",
+             f"{'backend':8s} {'episodes':>9s} {'compile s':>10s} {'run s':>9s} {'episodes/s':>11s} "
+             f"{'steps/s':>12s} {'x cpu':>7s} {'ok':>7s}"]
+    for r in out["results"]:
+        sp = f"{r['speedup_vs_cpu']:.1f}" if r["speedup_vs_cpu"] else "-"
+        lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['compile_s']:10.1f} {r['run_s']:9.2f} "
+                     f"{r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
+                     f"{r['ok']:>3d}/{r['episodes']}")
+    return "\n".join(lines)
+
+
+def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
+         admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json") -> int:
+    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters)
+    print(format_table(out))
+    if json_out:
+        path = Path(json_out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(out, indent=2))
+        print(f"wrote {path}")
+    return 0
