@@ -42,7 +42,7 @@ NV, NC = N, 2 * N  # variables, constraints
 # problem set, seeds below; see the prints):
 X0_TOL_50 = 1e-7  # cold, 50 iterations: measured max |Δu0| ≈ 7e-9 N
 X0_TOL_25 = 1e-5  # cold, 25 iterations: measured max ≈ 1.6e-6 N
-F32_TOL = 1e-6  # float32 vs float64, 50 iterations: measured max ≈ 2e-8 N
+F32_TOL = 2e-7  # float32 vs float64, 50 iterations: measured max ≈ 1.1e-8 N
 
 
 # ---------------------------------------------------------------------------------
@@ -335,22 +335,35 @@ def _infeasible_qps(rng):
 
 def test_primal_infeasibility_detected(factors):
     qps = _infeasible_qps(np.random.default_rng(3))
-    for d in qps:
+    # barely infeasible: the first-step velocity error exceeds what |u_0| <= 0.05 N
+    # can remove by ~0.1-2 mm/s (the boundary is at ev ≈ 0.0520 m/s for this QP)
+    marginal = [random_qp(np.random.default_rng(5), ep=100e-6, ev=ev) for ev in (0.0521, 0.0525, 0.054)]
+    for d in qps + marginal:
         assert osqp_reference(MPC["H"], MPC["A"], *d).status == QPStatus.PRIMAL_INFEASIBLE
-    q, l, u = (jnp.asarray(np.stack(v)) for v in zip(*qps))
+    q, l, u = (jnp.asarray(np.stack(v)) for v in zip(*(qps + marginal)))
     b = q.shape[0]
     found = {}
-    for iters in (25, 50):
+    for iters in (25, 50, 200):
         sol, _ = solve_batch(factors, q, l, u, cold_batch(b), iters)
-        found[iters] = int(np.sum(np.asarray(sol.status) == QPStatus.PRIMAL_INFEASIBLE))
-    print(f"\nPRIMAL_INFEASIBLE flagged: {found[25]}/{b} at 25 iterations, {found[50]}/{b} at 50")
-    assert found[50] == b
+        found[iters] = np.asarray(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+    print(
+        f"\nPRIMAL_INFEASIBLE flagged: {found[25].sum()}/{b} at 25 iterations, {found[50].sum()}/{b} at 50, "
+        f"{found[200].sum()}/{b} at 200"
+    )
+    assert found[50][: len(qps)].all()  # clear cases: by 50 iterations
+    assert found[200].all()  # barely infeasible too, once the certificate has converged
+    # the paper's form of the test (margin eps_pinf in the bounds' units) misses the
+    # QP that is infeasible by only 0.1 mm/s once the iterate has converged
+    strict = admm_setup(MPC["H"], MPC["A"], ADMMSettings(rho=RHO, pinf_strict=True))
+    sol, _ = solve_batch(strict, q, l, u, cold_batch(b), 200)
+    st = np.asarray(sol.status)
+    assert np.all(st[: len(qps)] == QPStatus.PRIMAL_INFEASIBLE)
+    assert st[len(qps)] == QPStatus.MAX_ITER
 
 
 def test_feasible_never_flagged(factors, qp_set):
     """No false certificate at any iteration count 1..200, also on barely feasible QPs."""
-    rng = np.random.default_rng(5)
-    extra = [random_qp(rng, ep=100e-6, ev=ev) for ev in (0.04, 0.05, 0.0515)]
+    extra = [random_qp(np.random.default_rng(5), ep=100e-6, ev=ev) for ev in (0.04, 0.05, 0.0515, 0.0519, 0.052)]
     for d in extra:
         assert osqp_reference(MPC["H"], MPC["A"], *d).status == QPStatus.SOLVED
     q = jnp.concatenate([qp_set["q"], jnp.asarray(np.stack([d[0] for d in extra]))])

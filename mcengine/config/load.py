@@ -14,6 +14,7 @@ as a string; the models convert numeric strings, so that still works.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -103,8 +104,6 @@ def _split_override(text: str) -> tuple[str, str]:
 
 def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict[str, Any], dict[str, str]]:
     """Apply ``KEY=VALUE`` strings to a copy of ``raw``; also return {key path: override text}."""
-    import copy
-
     data = copy.deepcopy(raw)
     origin: dict[str, str] = {}
     for text in overrides:
@@ -114,10 +113,8 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict
         except yaml.YAMLError as err:
             raise ConfigError([Issue(key, f"override {text!r}: {_yaml_error_text(err)}")]) from None
         parts = key.split(".")
-        if parts[0] in _AXIS_KEYS and len(parts) > 1:
-            parent_path, parts = parts[0], [parts[0], ".".join(parts[1:])]
-            if data.get(parent_path) is None:
-                data[parent_path] = {}
+        if parts[0] in _AXIS_KEYS and len(parts) > 1:  # the axis name is itself a dotted path
+            parts = [parts[0], ".".join(parts[1:])]
         node: Any = data
         for depth, part in enumerate(parts[:-1]):
             nxt = node.get(part)

@@ -84,6 +84,13 @@ class ADMMSettings:
         eps_abs, eps_rel: tolerance used only to *report* SOLVED vs MAX_ITER (and to
             stop :func:`admm_solve_tol`). OSQP's defaults are 1e-3; 1e-5 here.
         eps_pinf: primal infeasibility tolerance (OSQP ``EPS_PRIM_INF = 1e-4``).
+        pinf_strict: form of the certificate's support-function test.
+            False (default, OSQP 1.x ``is_primal_infeasible``):
+            ``uᵀmax(δy, 0) + lᵀmin(δy, 0) < 0``. True (the paper's form, as in
+            some OSQP 0.x releases): ``< −eps_pinf·‖δy‖∞``. The paper's margin is in the units of the
+            bounds (δy is ∞-normalised), so with bounds in m/s or m a QP that is
+            infeasible by less than eps_pinf (1e-4 m/s here) is never flagged; the
+            ``‖Aᵀδy‖∞ ≤ eps_pinf·‖δy‖∞`` test is the same in both.
         iters: default fixed iteration count of :func:`admm_solve`.
     """
 
@@ -97,6 +104,7 @@ class ADMMSettings:
     eps_abs: float = 1e-5
     eps_rel: float = 1e-5
     eps_pinf: float = OSQP_EPS_PRIM_INF
+    pinf_strict: bool = False
     iters: int = 50
 
     def __post_init__(self):
@@ -131,6 +139,7 @@ class ADMMFactors(NamedTuple):
     eps_abs: jax.Array  # ()
     eps_rel: jax.Array  # ()
     eps_pinf: jax.Array  # ()
+    pinf_margin: jax.Array  # () eps_pinf if settings.pinf_strict else 0
 
 
 class ADMMState(NamedTuple):
@@ -275,6 +284,7 @@ def admm_setup(
         eps_abs=cast(settings.eps_abs),
         eps_rel=cast(settings.eps_rel),
         eps_pinf=cast(settings.eps_pinf),
+        pinf_margin=cast(settings.eps_pinf if settings.pinf_strict else 0.0),
     )
 
 
@@ -352,12 +362,13 @@ def _residuals(f: ADMMFactors, q, x, z, y):
 
 
 def _primal_infeasible(f: ADMMFactors, l, u, dy):
-    """OSQP `is_primal_infeasible` on the unscaled last dual step δy (paper §3.4, eq. (25)).
+    """OSQP `is_primal_infeasible` on the unscaled last dual step δy.
 
     δy is first projected onto the polar of the recession cone of [l, u] (δy_i ≤ 0
     where u_i = +inf, ≥ 0 where l_i = −inf, 0 where both are infinite), so products
     with infinite bounds never occur (0·inf treated as 0). Then
-    ‖Aᵀδy‖∞ ≤ eps·‖δy‖∞ and uᵀmax(δy, 0) + lᵀmin(δy, 0) < −eps·‖δy‖∞.
+    ‖Aᵀδy‖∞ ≤ eps·‖δy‖∞ and uᵀmax(δy, 0) + lᵀmin(δy, 0) < −margin·‖δy‖∞ with
+    margin = 0 (OSQP 1.x) or eps (the paper, ``pinf_strict``).
     The test is homogeneous in δy, so testing the unscaled δy = E δŷ / c equals
     OSQP's unscaled-termination test (which uses E δŷ and D⁻¹Âᵀδŷ).
     """
@@ -373,7 +384,7 @@ def _primal_infeasible(f: ADMMFactors, l, u, dy):
     At_dy = _inf_norm(jnp.matmul(f.A.T, dy, precision=_HI))
     return (
         (norm_dy > OSQP_DIVISION_TOL)
-        & (ineq_lhs < -f.eps_pinf * norm_dy)
+        & (ineq_lhs < -f.pinf_margin * norm_dy)
         & (At_dy <= f.eps_pinf * norm_dy)
     )
 

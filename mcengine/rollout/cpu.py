@@ -36,8 +36,13 @@ def _compiled_tick(key):
     return pre, post
 
 
-def run_episode(params: Params, controller: str, seed: int, record: bool = False) -> dict:
-    """One closed-loop episode; returns the result row (and traces if ``record``)."""
+def run_episode(params: Params, controller: str, seed: int, record: bool = False,
+                on_qp=None) -> dict:
+    """One closed-loop episode; returns the result row (and traces if ``record``).
+
+    ``on_qp(k, qp_vectors, x)``, if given, sees every QP and its OSQP answer
+    (used to record real QPs for the solver-equivalence tests).
+    """
     spec = registry.get(controller)
     structure, cc, ec, cs, ss, tip0, s0 = common.start(params, spec, seed)
     model, idx = compile_model(params.plant)
@@ -76,6 +81,8 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         if solver is not None:
             x, qst, t_solve, _ = solver.solve(qp.q, qp.l, qp.u)
             solve_times.append(t_solve)
+            if on_qp is not None:
+                on_qp(k, qp, x)
             if qst in (QPStatus.PRIMAL_INFEASIBLE, QPStatus.NON_FINITE):
                 status, t_fail = common.STATUS_QP_INFEASIBLE, k * Ts
                 break
