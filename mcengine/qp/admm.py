@@ -36,7 +36,10 @@ rho (``set_rho_vec`` in ``src/auxil.c``), unscaled termination residuals
   projection ``clip`` handles them exactly and the infeasibility test treats
   ``0·inf`` as 0 by projecting δy onto the polar of the recession cone of [l, u]
   first, exactly as OSQP's ``project_polar_reccone``. Bounds with
-  ``|b| ≥ OSQP_INFTY·MIN_SCALING = 1e26`` count as infinite there, as in OSQP.
+  ``|b| ≥ OSQP_INFTY·MIN_SCALING = 1e26`` count as infinite there, as in OSQP;
+* the support-function half of the infeasibility test is OSQP 1.x's
+  (``uᵀδy⁺ + lᵀδy⁻ < 0``) by default; the paper's ``< −eps_pinf‖δy‖∞`` is
+  ``ADMMSettings(pinf_strict=True)`` (see there for why it is not the default).
 """
 
 from __future__ import annotations
@@ -261,7 +264,9 @@ def admm_setup(
     rho = jnp.where(is_free, settings.rho_min, jnp.where(is_eq, settings.eq_rho_factor * rho0, rho0))
     rho = jnp.clip(rho, settings.rho_min, settings.rho_max).astype(wdt)
 
-    # Reduced KKT matrix (paper eq. (17) eliminated): K = P̂ + σI + Âᵀ R Â.
+    # Reduced KKT matrix (Algorithm 1 line 3 with ν eliminated): K = P̂ + σI + Âᵀ R Â.
+    # A P that is not PD makes the Cholesky factor NaN: every solve then reports
+    # NON_FINITE (nothing raises, so this also works under tracing).
     K = Pw + settings.sigma * jnp.eye(n, dtype=wdt) + Aw.T @ (rho[:, None] * Aw)
     L = jnp.linalg.cholesky(K)
     K_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(n, dtype=wdt))
@@ -385,7 +390,7 @@ def _primal_infeasible(f: ADMMFactors, l, u, dy):
     return (
         (norm_dy > OSQP_DIVISION_TOL)
         & (ineq_lhs < -f.pinf_margin * norm_dy)
-        & (At_dy <= f.eps_pinf * norm_dy)
+        & (At_dy < f.eps_pinf * norm_dy)
     )
 
 
