@@ -42,7 +42,7 @@ def bench_jax(n_episodes: int, params: Params) -> dict:
         compiled = prep.fn.lower(*prep.args).compile()
         compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
-        final = jax.block_until_ready(compiled(*prep.args[:-1]))
+        final = jax.block_until_ready(compiled(*prep.args))
         run_s += time.perf_counter() - t0
         rows += batched._rows(final, group)
     steps = len(specs) * _n_steps(params)

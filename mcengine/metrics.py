@@ -1,10 +1,15 @@
 """Per-episode metrics (SPEC §5) as an online accumulator shared by both paths.
 
 The batched path updates the accumulator inside its ``lax.scan`` (no trajectory is
-stored); the CPU path records its trajectory and folds the *same* update over it
-(:func:`from_traces`). ``e = r_ref - r`` with ``r = p_tip - s`` where ``s`` is
-MuJoCo's actual tissue-body state, ``edot`` from MuJoCo velocities, ``force`` the
-normal contact force on the tip.
+stored); the CPU path records its per-tick signals and folds the *same* update
+over them (:func:`from_traces`).
+
+Per tick (all SI): ``e`` = axial placement error ``r_ref - r`` with ``r = p_tip -
+s`` from MuJoCo's actual tissue-body state; ``edot`` from MuJoCo velocities;
+``e_lat`` = norm of the lateral relative position (target 0); ``shear`` = norm of
+the lateral relative velocity; ``force`` = normal contact force on the tip;
+``friction`` = norm of the lateral constraint force on the tip; ``slack`` = the
+soft QP's max shear slack; ``fallback`` = the command came from the fallback.
 """
 
 from __future__ import annotations
@@ -17,15 +22,35 @@ import numpy as np
 
 from mcengine.params import TaskParams
 
-WINDOWS_1DOF = ("free", "contact")
+WINDOWS = ("free", "contact")
+
+
+class Signals(NamedTuple):
+    t: jnp.ndarray
+    e: jnp.ndarray
+    edot: jnp.ndarray
+    e_lat: jnp.ndarray
+    shear: jnp.ndarray
+    force: jnp.ndarray
+    friction: jnp.ndarray
+    slack: jnp.ndarray
+    fallback: jnp.ndarray
 
 
 class Acc(NamedTuple):
+    n: jnp.ndarray  # (W,) ticks in window
     sse: jnp.ndarray  # (W,) sum of e^2
-    n: jnp.ndarray  # (W,) sample count
-    peak_edot: jnp.ndarray  # (W,)
-    fmax: jnp.ndarray  # (W,)
-    fmin: jnp.ndarray  # (W,)
+    sse_lat: jnp.ndarray  # (W,)
+    peak_edot: jnp.ndarray
+    peak_shear: jnp.ndarray
+    fmax: jnp.ndarray
+    fmin: jnp.ndarray
+    peak_friction: jnp.ndarray
+    n_violation: jnp.ndarray  # (W,) ticks with shear above the budget
+    max_slack: jnp.ndarray
+    n_fallback: jnp.ndarray  # (W,)
+    n_total: jnp.ndarray  # () valid ticks in the whole episode
+    n_fallback_total: jnp.ndarray  # ()
 
 
 def windows(task: TaskParams) -> np.ndarray:
@@ -34,44 +59,84 @@ def windows(task: TaskParams) -> np.ndarray:
 
 def init(n_windows: int, dtype=jnp.float64) -> Acc:
     z = jnp.zeros(n_windows, dtype)
-    return Acc(z, z, z, jnp.full(n_windows, -jnp.inf, dtype), jnp.full(n_windows, jnp.inf, dtype))
+    ninf = jnp.full(n_windows, -jnp.inf, dtype)
+    return Acc(z, z, z, ninf, ninf, ninf, jnp.full(n_windows, jnp.inf, dtype), ninf, z, ninf, z,
+               jnp.zeros((), dtype), jnp.zeros((), dtype))
 
 
-def update(acc: Acc, win: jnp.ndarray, t, e, edot, force, valid=True) -> Acc:
+def update(acc: Acc, win, v_budget, s: Signals, valid=True) -> Acc:
     """Fold one tick in. ``win``: (W, 2) [start, end) times; ``valid`` masks failed ticks."""
-    inside = (t >= win[:, 0]) & (t < win[:, 1]) & valid
+    inside = (s.t >= win[:, 0]) & (s.t < win[:, 1]) & valid
+
+    def peak(old, x):
+        return jnp.where(inside, jnp.maximum(old, x), old)
+
     return Acc(
-        sse=acc.sse + jnp.where(inside, e * e, 0.0),
         n=acc.n + inside,
-        peak_edot=jnp.where(inside, jnp.maximum(acc.peak_edot, jnp.abs(edot)), acc.peak_edot),
-        fmax=jnp.where(inside, jnp.maximum(acc.fmax, force), acc.fmax),
-        fmin=jnp.where(inside, jnp.minimum(acc.fmin, force), acc.fmin),
+        sse=acc.sse + jnp.where(inside, s.e * s.e, 0.0),
+        sse_lat=acc.sse_lat + jnp.where(inside, s.e_lat * s.e_lat, 0.0),
+        peak_edot=peak(acc.peak_edot, jnp.abs(s.edot)),
+        peak_shear=peak(acc.peak_shear, s.shear),
+        fmax=peak(acc.fmax, s.force),
+        fmin=jnp.where(inside, jnp.minimum(acc.fmin, s.force), acc.fmin),
+        peak_friction=peak(acc.peak_friction, s.friction),
+        n_violation=acc.n_violation + (inside & (s.shear > v_budget)),
+        max_slack=peak(acc.max_slack, s.slack),
+        n_fallback=acc.n_fallback + (inside & s.fallback),
+        n_total=acc.n_total + jnp.asarray(valid, acc.n_total.dtype),
+        n_fallback_total=acc.n_fallback_total + (jnp.asarray(valid) & s.fallback),
     )
 
 
 @jax.jit
-def from_traces(win, t, e, edot, force) -> Acc:
+def from_traces(win, v_budget, signals: Signals) -> Acc:
     """The same accumulator folded over a recorded trajectory (CPU path)."""
 
-    def body(acc, xs):
-        return update(acc, win, *xs), None
+    def body(acc, s):
+        return update(acc, win, v_budget, s), None
 
-    acc, _ = jax.lax.scan(body, init(win.shape[0], e.dtype), (t, e, edot, force))
+    acc, _ = jax.lax.scan(body, init(win.shape[0], signals.e.dtype), signals)
     return acc
 
 
-def finalize(acc: Acc) -> dict[str, float]:
-    """Row values in table units (µm, mm/s, mN); NaN where a window saw no tick."""
+def finalize(acc: Acc, dof: int, Ts: float) -> dict[str, float]:
+    """Row values in table units (µm, mm/s, mN, ms); NaN where a window saw no tick."""
     a = jax.tree.map(np.asarray, acc)
-    n = np.where(a.n > 0, a.n, np.nan)
+    seen = a.n > 0
+    n = np.where(seen, a.n, np.nan)
+
+    def w(x, scale):
+        return np.where(seen, x, np.nan) * scale
+
     rms = np.sqrt(a.sse / n) * 1e6
-    edot = np.where(a.n > 0, a.peak_edot, np.nan) * 1e3
-    fmax = np.where(a.n > 0, a.fmax, np.nan) * 1e3
-    fmin = np.where(a.n > 0, a.fmin, np.nan) * 1e3
-    row = {}
-    for i, w in enumerate(WINDOWS_1DOF):
-        row[f"rms_e_{w}_um"] = float(rms[i])
-        row[f"peak_edot_{w}_mm_s"] = float(edot[i])
-    row["peak_force_contact_mN"] = float(fmax[1])
-    row["force_ripple_contact_mN"] = float(fmax[1] - fmin[1])
+    fmax, fmin = w(a.fmax, 1e3), w(a.fmin, 1e3)
+    F, C = WINDOWS.index("free"), WINDOWS.index("contact")
+    row: dict[str, float] = {}
+    if dof == 1:
+        edot = w(a.peak_edot, 1e3)
+        for i, name in enumerate(WINDOWS):
+            row[f"rms_e_{name}_um"] = float(rms[i])
+            row[f"peak_edot_{name}_mm_s"] = float(edot[i])
+        row["peak_force_contact_mN"] = float(fmax[C])
+        row["force_ripple_contact_mN"] = float(fmax[C] - fmin[C])
+    else:
+        shear = w(a.peak_shear, 1e3)
+        row["rms_lat_contact_um"] = float(np.sqrt(a.sse_lat / n)[C] * 1e6)
+        row["rms_ax_contact_um"] = float(rms[C])
+        row["rms_lat_free_um"] = float(np.sqrt(a.sse_lat / n)[F] * 1e6)
+        row["rms_ax_free_um"] = float(rms[F])
+        row["peak_shear_free_mm_s"] = float(shear[F])
+        row["peak_shear_contact_mm_s"] = float(shear[C])
+        row["peak_force_contact_mN"] = float(fmax[C])
+        row["peak_friction_contact_mN"] = float(w(a.peak_friction, 1e3)[C])
+        row["shear_violation_contact_ms"] = float(w(a.n_violation, Ts * 1e3)[C])
+        row["max_slack_contact_mm_s"] = float(max(w(a.max_slack, 1e3)[C], 0.0))
+        row["fallback_contact_count"] = float(w(a.n_fallback, 1.0)[C])
+    row["fallback_count"] = float(a.n_fallback_total)
+    row["fallback_rate"] = float(a.n_fallback_total / a.n_total) if a.n_total > 0 else float("nan")
     return row
+
+
+def metric_columns(dof: int) -> list[str]:
+    """The metric column names of a row (excluding solver timing)."""
+    return list(finalize(init(len(WINDOWS)), dof, 1e-3))

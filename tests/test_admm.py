@@ -309,7 +309,8 @@ def test_warm_start_converges_faster(factors):
         return 1 if bad.size == 0 else int(bad[-1]) + 2
 
     for tol in (1e-7, 1e-9):
-        print(f"\niterations to |du0| <= {tol:g}: cold {iters_to(e_cold, tol)}, warm {iters_to(e_warm, tol)}")
+        k_cold, k_warm = iters_to(e_cold, tol), iters_to(e_warm, tol)
+        print(f"\niterations to |du0| <= {tol:g}: cold {k_cold}, warm {k_warm}")
     print(f"at 10 iterations: cold {e_cold[9]:.1e}, warm {e_warm[9]:.1e}")
     assert iters_to(e_warm, 1e-9) < iters_to(e_cold, 1e-9) <= k
     assert iters_to(e_warm, 1e-7) < iters_to(e_cold, 1e-7)
@@ -347,8 +348,8 @@ def test_primal_infeasibility_detected(factors):
         sol, _ = solve_batch(factors, q, l, u, cold_batch(b), iters)
         found[iters] = np.asarray(sol.status) == QPStatus.PRIMAL_INFEASIBLE
     print(
-        f"\nPRIMAL_INFEASIBLE flagged: {found[25].sum()}/{b} at 25 iterations, {found[50].sum()}/{b} at 50, "
-        f"{found[200].sum()}/{b} at 200"
+        f"\nPRIMAL_INFEASIBLE flagged: {found[25].sum()}/{b} at 25 iterations, "
+        f"{found[50].sum()}/{b} at 50, {found[200].sum()}/{b} at 200"
     )
     assert found[50][: len(qps)].all()  # clear cases: by 50 iterations
     assert found[200].all()  # barely infeasible too, once the certificate has converged
@@ -363,7 +364,8 @@ def test_primal_infeasibility_detected(factors):
 
 def test_feasible_never_flagged(factors, qp_set):
     """No false certificate at any iteration count 1..200, also on barely feasible QPs."""
-    extra = [random_qp(np.random.default_rng(5), ep=100e-6, ev=ev) for ev in (0.04, 0.05, 0.0515, 0.0519, 0.052)]
+    evs = (0.04, 0.05, 0.0515, 0.0519, 0.052)  # the boundary is at ev ≈ 0.0520 m/s
+    extra = [random_qp(np.random.default_rng(5), ep=100e-6, ev=ev) for ev in evs]
     for d in extra:
         assert osqp_reference(MPC["H"], MPC["A"], *d).status == QPStatus.SOLVED
     q = jnp.concatenate([qp_set["q"], jnp.asarray(np.stack([d[0] for d in extra]))])
@@ -455,7 +457,8 @@ def test_infinite_bounds(factors):
         sol, _ = solve_one(F, q, l, u, admm_init_state(NV, NC), 200)
         err = abs(float(sol.x[0]) - ref.x[0])
         print(f"\ninf bounds ({name}, {n_act} active lower rows), 200 iters: |du0| = {err:.1e}")
-        assert np.all(np.isfinite(np.asarray(sol.x))) and int(sol.status) in (QPStatus.SOLVED, QPStatus.MAX_ITER)
+        assert np.all(np.isfinite(np.asarray(sol.x)))
+        assert int(sol.status) in (QPStatus.SOLVED, QPStatus.MAX_ITER)
         assert err <= 1e-8
         assert abs(float(sol.x[10]) - 0.01) <= 1e-8
     # every row free: the unconstrained minimiser
@@ -514,13 +517,12 @@ def test_inside_scan_with_warm_start(factors):
 def test_tolerance_variant(qp_set):
     b = qp_set["q"].shape[0]
     F = admm_setup(MPC["H"], MPC["A"], ADMMSettings(rho=RHO, eps_abs=1e-9, eps_rel=1e-9))
-    f = jax.jit(
-        jax.vmap(lambda F, q, l, u, w: admm_solve_tol(F, q, l, u, w, 400, 10), in_axes=(None, 0, 0, 0, 0))
-    )
+    solve = functools.partial(admm_solve_tol, max_iters=400, check_every=10)
+    f = jax.jit(jax.vmap(solve, in_axes=(None, 0, 0, 0, 0)))
     sol, _ = f(F, qp_set["q"], qp_set["l"], qp_set["u"], cold_batch(b))
     iters = np.asarray(sol.iters)
     err = np.abs(np.asarray(sol.x[:, 0]) - qp_set["X"][:, 0]).max()
-    print(f"\nadmm_solve_tol (eps 1e-9): iterations to SOLVED {iters.min()}..{iters.max()}, max|du0| {err:.1e}")
+    print(f"\nadmm_solve_tol (eps 1e-9): {iters.min()}..{iters.max()} iterations, max|du0| {err:.1e}")
     assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
     assert np.all(iters <= 400) and np.all(iters % 10 == 0) and iters.min() < iters.max()
     assert err <= X0_TOL_50
@@ -530,7 +532,8 @@ def test_unconstrained_solve(qp_set):
     H = MPC["H"]
     H_inv = jnp.asarray(np.linalg.inv(H))
     sol = jax.vmap(lambda q: unconstrained_solve(H_inv, q, P=H))(qp_set["q"])
-    np.testing.assert_allclose(sol.x, -np.linalg.solve(H, np.asarray(qp_set["q"]).T).T, rtol=1e-9, atol=1e-14)
+    x_ref = -np.linalg.solve(H, np.asarray(qp_set["q"]).T).T
+    np.testing.assert_allclose(sol.x, x_ref, rtol=1e-9, atol=1e-14)
     assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
     assert np.all(np.asarray(sol.dual_res) <= 1e-9 * np.abs(np.asarray(qp_set["q"])).max())
     bad = unconstrained_solve(H_inv, jnp.full(NV, jnp.nan))

@@ -56,8 +56,8 @@ def test_mjx_matches_mujoco_c_on_recorded_controls(recorded):
     model, idx = compile_model(params.plant)
     mx, _ = mjx_model(params.plant)
     d = mujoco.MjData(model)
-    d.qpos[idx.tip_q[0]] = tr["p"][0]
-    d.qpos[idx.tissue_q[0]] = tr["s"][0]
+    d.qpos[idx.tip_q[0]] = tr["p"][0, 0]
+    d.qpos[idx.tissue_q[0]] = tr["s"][0, 0]
     dx = mjx.make_data(mx)
     dx = dx.replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel))
     from mcengine.rollout.common import episode_consts
@@ -66,7 +66,7 @@ def test_mjx_matches_mujoco_c_on_recorded_controls(recorded):
     ec = episode_consts(params, 0)
     T = 3500  # through first contact (t ~ 2.1 s) and into the hold
     targets = np.asarray(jax.vmap(lambda t: surf.surface(ec.surface, t, 1))(jnp.arange(T) * 1e-3))
-    ctrl = np.stack([tr["u"][:T], targets[:, 0]], axis=1)
+    ctrl = np.stack([tr["u"][:T, 0], targets[:, 0]], axis=1)
 
     def body(dx, c):
         dx = mjx.step(mx, dx.replace(ctrl=c))

@@ -93,3 +93,89 @@ def qp_vectors(mats: MPCMatrices, x0, a_hat, p_des, v_des, u_max, v_max) -> QPVe
     v_lo = v_des - v_max - free_v
     v_hi = v_des + v_max - free_v
     return QPVectors(q, jnp.concatenate([-u_box, v_lo]), jnp.concatenate([u_box, v_hi]))
+
+
+# --------------------------------------------------------------------------- 3-DOF
+N_FACETS = 8
+
+
+def facet_normals(n: int = N_FACETS) -> np.ndarray:
+    """Outward normals ``c_j = [cos phi_j, sin phi_j]`` of the octagon, phi_j = 2 pi j / n."""
+    phi = 2.0 * np.pi * np.arange(n) / n
+    return np.stack([np.cos(phi), np.sin(phi)], axis=1)
+
+
+def facet_bound(v_shear: float, backoff: float, n: int = N_FACETS) -> float:
+    """``v_facet = backoff * v_shear * cos(pi / n)``: the apothem of the octagon inscribed
+    in the disc of radius ``backoff * v_shear`` (so the octagon lies inside the disc)."""
+    return backoff * v_shear * np.cos(np.pi / n)
+
+
+class Coupled3(NamedTuple):
+    """Constant matrices of the 3-axis QP over ``[U_z, U_x, U_y (, s)]``.
+
+    Rows: input box on all 3N inputs; axial relative-velocity rows (N); for
+    ``rows in {'hard', 'soft'}`` the 8N facet rows ``c_j' rdot_lat,i (- s_i) <= v_facet``
+    on predicted steps i = 1..N; for ``'soft'`` also ``s >= 0`` (N). The slack is
+    shared by the 8 facets of a step, unbounded above, weighted ``rho_s / 2 ||s||^2``.
+    """
+
+    axis: MPCMatrices
+    rows: str
+    H: np.ndarray
+    A: np.ndarray
+    C: np.ndarray  # (8, 2) facet normals
+    n: int
+    m: int
+
+
+def build_coupled(axis: MPCMatrices, rows: str, rho_s: float) -> Coupled3:
+    N = axis.H.shape[0]
+    soft = rows == "soft"
+    n = 3 * N + (N if soft else 0)
+    H = np.zeros((n, n))
+    for a in range(3):
+        H[a * N:(a + 1) * N, a * N:(a + 1) * N] = axis.H
+    if soft:
+        H[3 * N:, 3 * N:] = rho_s * np.eye(N)
+    blocks = [np.hstack([np.eye(3 * N), np.zeros((3 * N, n - 3 * N))])]
+    vz = np.zeros((N, n))
+    vz[:, :N] = axis.Su_v
+    blocks.append(vz)
+    C = facet_normals()
+    if rows in ("hard", "soft"):
+        F = np.zeros((N_FACETS * N, n))
+        for i in range(N):
+            for j in range(N_FACETS):
+                r = i * N_FACETS + j
+                F[r, N:2 * N] = C[j, 0] * axis.Su_v[i]
+                F[r, 2 * N:3 * N] = C[j, 1] * axis.Su_v[i]
+                if soft:
+                    F[r, 3 * N + i] = -1.0
+        blocks.append(F)
+    if soft:
+        blocks.append(np.hstack([np.zeros((N, 3 * N)), np.eye(N)]))
+    A = np.vstack(blocks)
+    return Coupled3(axis, rows, H, A, C, n, A.shape[0])
+
+
+def coupled_vectors(cm: Coupled3, x0, a_hat, p_des, v_des, u_max, v_max, v_facet) -> QPVectors:
+    """Per-step data of the 3-axis QP. ``x0``: (3, 2); ``a_hat``: (3,); refs: (3, N)."""
+    ax = cm.axis
+    N = ax.H.shape[0]
+    free_p = x0 @ ax.Sx_p.T + a_hat[:, None] * ax.Sa_p[None, :]  # (3, N)
+    free_v = x0 @ ax.Sx_v.T + a_hat[:, None] * ax.Sa_v[None, :]
+    q_ax = 2.0 * (ax.q_p * (free_p - p_des) @ ax.Su_p + ax.q_v * (free_v - v_des) @ ax.Su_v)
+    q = q_ax.reshape(-1)
+    lo = [-jnp.ones(3 * N) * u_max, v_des[0] - v_max - free_v[0]]
+    hi = [jnp.ones(3 * N) * u_max, v_des[0] + v_max - free_v[0]]
+    if cm.rows in ("hard", "soft"):
+        rel_free = (free_v[1:] - v_des[1:]).T  # (N, 2) predicted lateral rel. velocity at U = 0
+        b = v_facet - rel_free @ cm.C.T  # (N, 8)
+        lo.append(jnp.full(N_FACETS * N, -jnp.inf))
+        hi.append(b.reshape(-1))
+    if cm.rows == "soft":
+        q = jnp.concatenate([q, jnp.zeros(N)])
+        lo.append(jnp.zeros(N))
+        hi.append(jnp.full(N, jnp.inf))
+    return QPVectors(q, jnp.concatenate(lo), jnp.concatenate(hi))

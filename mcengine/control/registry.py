@@ -43,12 +43,12 @@ _SPECS = [
     ControllerSpec("preview_only", 1, "mpc", preview=True, offset_free=False, uses_qp=True),
     ControllerSpec("offset_free_only", 1, "mpc", preview=False, offset_free=True, uses_qp=True),
     ControllerSpec("full", 1, "mpc", uses_qp=True),
-    # 3-DOF (issue: 3-DOF benchmark) -- names reserved, not yet implemented.
-    ControllerSpec("lab_pd_3axis", 3, "lab_pd", lateral="lab_pd", implemented=False),
-    ControllerSpec("axial_only", 3, "mpc", uses_qp=True, lateral="lab_pd", implemented=False),
-    ControllerSpec("coupled_hard", 3, "mpc", uses_qp=True, lateral="mpc", shear_rows="hard", implemented=False),
-    ControllerSpec("coupled_soft", 3, "mpc", uses_qp=True, lateral="mpc", shear_rows="soft", implemented=False),
-    ControllerSpec("no_row", 3, "mpc", uses_qp=True, lateral="mpc", implemented=False),
+    # 3-DOF (SPEC §3.4).
+    ControllerSpec("lab_pd_3axis", 3, "lab_pd", lateral="lab_pd"),
+    ControllerSpec("axial_only", 3, "mpc", uses_qp=True, lateral="lab_pd"),
+    ControllerSpec("coupled_hard", 3, "mpc", uses_qp=True, lateral="mpc", shear_rows="hard"),
+    ControllerSpec("coupled_soft", 3, "mpc", uses_qp=True, lateral="mpc", shear_rows="soft"),
+    ControllerSpec("no_row", 3, "mpc", uses_qp=True, lateral="mpc"),
 ]
 
 CONTROLLERS: dict[str, ControllerSpec] = {s.name: s for s in _SPECS}

@@ -90,10 +90,10 @@ class ADMMSettings:
         pinf_strict: form of the certificate's support-function test.
             False (default, OSQP 1.x ``is_primal_infeasible``):
             ``uᵀmax(δy, 0) + lᵀmin(δy, 0) < 0``. True (the paper's form, as in
-            some OSQP 0.x releases): ``< −eps_pinf·‖δy‖∞``. The paper's margin is in the units of the
-            bounds (δy is ∞-normalised), so with bounds in m/s or m a QP that is
-            infeasible by less than eps_pinf (1e-4 m/s here) is never flagged; the
-            ``‖Aᵀδy‖∞ ≤ eps_pinf·‖δy‖∞`` test is the same in both.
+            some OSQP 0.x releases): ``< −eps_pinf·‖δy‖∞``. That margin is in the
+            units of the bounds (δy is ∞-normalised), so with bounds in m/s or m a
+            QP infeasible by less than eps_pinf (1e-4 m/s here) is never flagged.
+            The ``‖Aᵀδy‖∞ < eps_pinf·‖δy‖∞`` half is the same in both.
         iters: default fixed iteration count of :func:`admm_solve`.
     """
 
@@ -309,7 +309,8 @@ def _admm_step(f: ADMMFactors, Kq, l_s, u_s, it: _Iter, precision) -> _Iter:
     """One OSQP iteration on the scaled problem (Stellato et al. 2020, Algorithm 1)."""
     x, z, y = it.x, it.z, it.y
     alpha = f.alpha
-    # line 3: solve the KKT system; reduced form (P̂ + σI + ÂᵀRÂ) x̃ = σx − q̂ + Âᵀ(Rz − y),
+    # line 3: solve the KKT system; in reduced form
+    #   (P̂ + σI + ÂᵀRÂ) x̃ = σx − q̂ + Âᵀ(Rz − y),
     # with the precomputed inverse: x̃ = [σK⁻¹ | K⁻¹Âᵀ] [x; Rz − y] − K⁻¹q̂
     x_t = jnp.matmul(f.G, jnp.concatenate([x, f.rho * z - y]), precision=precision) - Kq
     # line 4: z̃ = z + R⁻¹(ν − y), which for the reduced system equals Âx̃
@@ -372,8 +373,8 @@ def _primal_infeasible(f: ADMMFactors, l, u, dy):
     δy is first projected onto the polar of the recession cone of [l, u] (δy_i ≤ 0
     where u_i = +inf, ≥ 0 where l_i = −inf, 0 where both are infinite), so products
     with infinite bounds never occur (0·inf treated as 0). Then
-    ‖Aᵀδy‖∞ ≤ eps·‖δy‖∞ and uᵀmax(δy, 0) + lᵀmin(δy, 0) < −margin·‖δy‖∞ with
-    margin = 0 (OSQP 1.x) or eps (the paper, ``pinf_strict``).
+    ‖Aᵀδy‖∞ < eps·‖δy‖∞ and uᵀmax(δy, 0) + lᵀmin(δy, 0) < −margin·‖δy‖∞,
+    with margin = 0 (OSQP 1.x) or eps (the paper, ``pinf_strict``).
     The test is homogeneous in δy, so testing the unscaled δy = E δŷ / c equals
     OSQP's unscaled-termination test (which uses E δŷ and D⁻¹Âᵀδŷ).
     """
@@ -410,11 +411,9 @@ def _finish(f: ADMMFactors, q, l, u, it: _Iter, iters):
     solved = (prim_res <= eps_prim) & (dual_res <= eps_dual)
     pinf = _primal_infeasible(f, l, u, dy)
     # OSQP's precedence: solved is checked before infeasibility.
-    status = jnp.where(
-        ~finite,
-        QPStatus.NON_FINITE,
-        jnp.where(solved, QPStatus.SOLVED, jnp.where(pinf, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER)),
-    ).astype(jnp.int32)
+    status = jnp.where(pinf, QPStatus.PRIMAL_INFEASIBLE, QPStatus.MAX_ITER)
+    status = jnp.where(solved, QPStatus.SOLVED, status)
+    status = jnp.where(finite, status, QPStatus.NON_FINITE).astype(jnp.int32)
     sol = QPSolution(
         x=x,
         y=y,

@@ -27,6 +27,7 @@ class OSQPSolver:
 
     def __init__(self, P: np.ndarray, A: np.ndarray, eps: float = 1e-7, max_iter: int = 20000):
         n, m = P.shape[0], A.shape[0]
+        self.n, self.m = n, m
         self._solver = osqp.OSQP()
         self._solver.setup(
             sp.triu(sp.csc_matrix(P), format="csc"), np.zeros(n), sp.csc_matrix(A),

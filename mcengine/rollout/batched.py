@@ -78,7 +78,6 @@ class Carry(NamedTuple):
     qp: admm.ADMMState | None
     status: jnp.ndarray
     t_fail: jnp.ndarray
-    fallbacks: jnp.ndarray
 
 
 def _solver_kind(params: Params, spec) -> str:
@@ -89,13 +88,24 @@ def _solver_kind(params: Params, spec) -> str:
 
 def structure_key(params: Params, controller: str):
     """Episodes with equal keys share one compiled rollout."""
+    spec = registry.get(controller)
     c = params.controller
-    return (registry.get(controller).structure, params.plant.dof, c.horizon, c.q_p, c.q_v, c.r, params.plant.tip_mass_kg,
-            params.plant.timestep_s, params.task, params.duration_s,
-            _solver_kind(params, registry.get(controller)), c.admm_iters, c.admm_rho)
+    return (ctl.structure_key(params, spec), params.duration_s, _solver_kind(params, spec),
+            c.admm_iters, c.admm_rho)
 
 
-def _tick(structure, solver, iters, factors, P_inv, idx, win, Ts, model, ec, cc, d_target_fn, c: Carry, k):
+class Static(NamedTuple):
+    """What one compiled rollout closes over (hashable: the jit cache key)."""
+
+    structure: ctl.Structure
+    solver: str
+    iters: int
+    idx: Any
+    n_steps: int
+
+
+def _tick(S: Static, model, ec, cc, factors, P_inv, win, v_budget, c: Carry, k):
+    st, idx = S.structure, S.idx
     data = c.data
     tq, tv, sq, sv = (jnp.array(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v))
     p, v = data.qpos[tq], data.qvel[tv]
@@ -105,72 +115,63 @@ def _tick(structure, solver, iters, factors, P_inv, idx, win, Ts, model, ec, cc,
     alive = c.status == common.STATUS_OK
     diverged = alive & (~finite | (jnp.abs(gap) > common.DIVERGED_GAP_M))
     status = jnp.where(diverged, common.STATUS_DIVERGED, c.status)
-    t = k * Ts
+    t = k * st.Ts
     t_fail = jnp.where(diverged, t, c.t_fail)
     p = jnp.where(finite, p, 0.0)
     v = jnp.where(finite, v, 0.0)
-    cs, ss, qp, u_direct = common.tick_pre(structure, cc, ec, c.cs, c.ss, k, p, v, s)
-    qstate = c.qp
-    x = None
-    if solver == "admm":
-        sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, iters)
-        bad = (sol.status == QPStatus.PRIMAL_INFEASIBLE) | (sol.status == QPStatus.NON_FINITE)
-        x = sol.x
-    elif solver == "unconstrained":
+    cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, c.cs, c.ss, k, p, v, s)
+    qstate, x, ok = c.qp, None, jnp.asarray(True)
+    if S.solver == "admm":
+        sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, S.iters)
+        ok = (sol.status == QPStatus.SOLVED) | (sol.status == QPStatus.MAX_ITER)
+        x = jnp.where(ok, sol.x, 0.0)
+    elif S.solver == "unconstrained":
         x = -(P_inv @ qp.q)
-        bad = ~jnp.all(jnp.isfinite(x))
-    else:
-        bad = jnp.asarray(False)
-    alive2 = status == common.STATUS_OK
-    infeasible = alive2 & bad
-    status = jnp.where(infeasible, common.STATUS_QP_INFEASIBLE, status)
-    t_fail = jnp.where(infeasible, t, t_fail)
-    cs, u_cmd = ctl.control_post(structure, cs, u_direct, x)
-    ok = status == common.STATUS_OK
+        ok = jnp.all(jnp.isfinite(x))
+    if st.spec.uses_qp and not st.fallback:  # 1-DOF MPC: an infeasible QP ends the episode
+        infeasible = (status == common.STATUS_OK) & ~ok
+        status = jnp.where(infeasible, common.STATUS_QP_INFEASIBLE, status)
+        t_fail = jnp.where(infeasible, t, t_fail)
+    cs, u_cmd, aux = ctl.control_post(st, cc, cs, u_direct, x, ok)
+    live = status == common.STATUS_OK
     # A failed episode is parked: gravity compensation only, metrics frozen.
-    hold = jnp.zeros_like(u_cmd).at[0].set(structure.m_nom * GRAVITY)
-    u_cmd = jnp.where(ok, u_cmd, hold)
+    hold = jnp.zeros_like(u_cmd).at[0].set(st.m_nom * GRAVITY)
+    u_cmd = jnp.where(live, u_cmd, hold)
     ctrl = data.ctrl.at[jnp.array(idx.tip_ctrl)].set(u_cmd)
-    ctrl = ctrl.at[jnp.array(idx.servo_ctrl)].set(d_target_fn(t))
+    ctrl = ctrl.at[jnp.array(idx.servo_ctrl)].set(surf.surface(ec.surface, t, st.dof))
     data = mjx.step(model, data.replace(ctrl=ctrl))
-    r_ref, rdot_ref = reference(structure.task, t)
-    e = r_ref - gap
-    edot = rdot_ref - (v[0] - sdot[0])
-    force = data.qfrc_constraint[idx.tip_v[0]]
-    acc = metrics.update(c.acc, win, t, e, edot, force, ok)
-    return Carry(data, cs, ss, acc, qstate, status, t_fail, c.fallbacks), None
+    r_ref, rdot_ref = reference(st.task, t)
+    rel_v = v - sdot
+    fc = data.qfrc_constraint
+    sig = metrics.Signals(
+        t=t, e=r_ref - gap, edot=rdot_ref - rel_v[0],
+        e_lat=jnp.linalg.norm(p[1:] - s[1:]), shear=jnp.linalg.norm(rel_v[1:]),
+        force=fc[idx.tip_v[0]],
+        friction=jnp.linalg.norm(fc[jnp.array(idx.tip_v[1:], dtype=int)]),
+        slack=aux.slack, fallback=aux.fallback,
+    )
+    acc = metrics.update(c.acc, win, v_budget, sig, live)
+    return Carry(data, cs, ss, acc, qstate, status, t_fail), None
 
 
 @lru_cache(maxsize=32)
-def _compiled(key, structure_holder, idx, model_axes_holder):
-    """The jit(scan(vmap)) of one structure; cached by structure key and batch layout."""
-    structure = structure_holder.value
+def _compiled(S: Static, model_axes_holder):
+    """The jit(scan(vmap)) of one structure; cached by structure and batch layout."""
     model_axes = model_axes_holder.value
-    solver = key[10]
-    iters = key[11]
 
-    def episode_rollout(model, ec, cc, init: Carry, factors, P_inv, win, n_steps: int):
-        dof = structure.dof
-
-        def d_target(t):
-            return surf.surface(ec.surface, t, dof)
-
+    def episode_rollout(model, ec, cc, init: Carry, factors, P_inv, win, v_budget):
         def body(c, k):
-            return _tick(structure, solver, iters, factors, P_inv, idx, win, structure.Ts, model, ec, cc,
-                         d_target, c, k)
+            return _tick(S, model, ec, cc, factors, P_inv, win, v_budget, c, k)
 
-        final, _ = jax.lax.scan(body, init, jnp.arange(n_steps))
+        final, _ = jax.lax.scan(body, init, jnp.arange(S.n_steps))
         return final
 
-    def batch(model, ec, cc, init, factors, P_inv, win, n_steps):
-        f = jax.vmap(episode_rollout, in_axes=(model_axes, 0, 0, 0, None, None, None, None))
-        return f(model, ec, cc, init, factors, P_inv, win, n_steps)
-
-    return jax.jit(batch, static_argnums=(7,))
+    f = jax.vmap(episode_rollout, in_axes=(model_axes, 0, 0, 0, None, None, None, None))
+    return jax.jit(f)
 
 
 class _Hold:
-    """Hashable-by-identity holder for unhashable static objects passed to the cache."""
+    """Hashable-by-key holder for an unhashable static object passed to the cache."""
 
     def __init__(self, value, key):
         self.value, self._key = value, key
@@ -189,9 +190,11 @@ def _init_episode(params: Params, spec, seed: int, model, idx, structure, solver
                         .at[jnp.array(idx.tissue_q)].set(s0))
     win = metrics.windows(params.task)
     acc = metrics.init(win.shape[0])
-    qstate = admm.admm_init_state(structure.N, 2 * structure.N) if solver == "admm" else None
-    carry = Carry(data, cs, ss, acc, qstate, jnp.asarray(common.STATUS_OK), jnp.asarray(jnp.nan),
-                  jnp.asarray(0))
+    qstate = None
+    if solver == "admm":
+        P, A = structure.qp_matrices
+        qstate = admm.admm_init_state(P.shape[0], A.shape[0])
+    carry = Carry(data, cs, ss, acc, qstate, jnp.asarray(common.STATUS_OK), jnp.asarray(jnp.nan))
     return ec, cc, carry
 
 
@@ -224,14 +227,17 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
     ec, cc, carry = (_stack(x) for x in zip(*inits))
     factors = P_inv = None
     c = structure_params.controller
+    P, A = structure.qp_matrices if spec0.uses_qp else (None, None)
     if solver == "admm":
-        factors = admm.admm_setup(structure.mats.H, structure.mats.A,
-                                  admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
+        factors = admm.admm_setup(P, A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
     elif solver == "unconstrained":
-        P_inv = jnp.asarray(structure.mats.H_inv)
+        if structure.coupled is not None:
+            raise ValueError("solver='unconstrained' ignores the shear rows; use admm for 3-DOF")
+        P_inv = jnp.asarray(np.linalg.inv(P))
     win = jnp.asarray(metrics.windows(structure_params.task))
-    fn = _compiled(key, _Hold(structure, key), idx, _Hold(model_axes, (key, _axes_sig(model_axes))))
-    args = (model, ec, cc, carry, factors, P_inv, win, common.n_steps(structure_params))
+    static = Static(structure, solver, c.admm_iters, idx, common.n_steps(structure_params))
+    fn = _compiled(static, _Hold(model_axes, (key, _axes_sig(model_axes))))
+    args = (model, ec, cc, carry, factors, P_inv, win, jnp.asarray(c.v_shear_mm_s * 1e-3))
     return Prepared(fn, args, specs)
 
 
@@ -263,15 +269,16 @@ def _rows(final: Carry, specs) -> list[dict]:
     status = np.asarray(final.status)
     t_fail = np.asarray(final.t_fail)
     rows = []
-    for i in range(len(specs)):
+    for i, spec in enumerate(specs):
         acc_i = jax.tree.map(lambda a: a[i], final.acc)
+        dof = spec.params.plant.dof
         row = {"status": common.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
-        m = metrics.finalize(acc_i)
-        if status[i] != common.STATUS_OK:
-            m = {k: float("nan") for k in m}
-        row.update(m)
-        row.update({"fallback_rate": 0.0, "solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
-                    "solve_max_us": float("nan"), "steps": common.n_steps(specs[i].params)})
+        if status[i] == common.STATUS_OK:
+            row.update(metrics.finalize(acc_i, dof, spec.params.plant.timestep_s))
+        else:
+            row.update({k: float("nan") for k in metrics.metric_columns(dof)})
+        row.update({"solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
+                    "solve_max_us": float("nan"), "steps": common.n_steps(spec.params)})
         rows.append(row)
     return rows
 
