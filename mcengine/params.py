@@ -141,6 +141,9 @@ class ControllerParams(_Frozen):
     )
     admm_iters: int = Field(50, ge=1, le=10000)
     admm_rho: float = Field(0.03, gt=0)
+    admm_fail_res: float = Field(
+        1e-4, gt=0, description="ADMM primal residual above which a fixed-iteration solve counts "
+        "as infeasible (feasible warm-started solves stay below 1e-5)")
     osqp_eps: float = Field(1e-7, gt=0)
 
     # `f_max_mN` may legitimately be +inf (SPEC §3): allow inf on this field only.

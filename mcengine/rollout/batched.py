@@ -91,7 +91,7 @@ def structure_key(params: Params, controller: str):
     spec = registry.get(controller)
     c = params.controller
     return (ctl.structure_key(params, spec), params.duration_s, _solver_kind(params, spec),
-            c.admm_iters, c.admm_rho)
+            c.admm_iters, c.admm_rho, c.admm_fail_res)
 
 
 class Static(NamedTuple):
@@ -100,6 +100,7 @@ class Static(NamedTuple):
     structure: ctl.Structure
     solver: str
     iters: int
+    fail_res: float
     idx: Any
     n_steps: int
 
@@ -123,8 +124,12 @@ def _tick(S: Static, model, ec, cc, factors, P_inv, win, v_budget, c: Carry, k):
     qstate, x, ok = c.qp, None, jnp.asarray(True)
     if S.solver == "admm":
         sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, S.iters)
-        ok = (sol.status == QPStatus.SOLVED) | (sol.status == QPStatus.MAX_ITER)
+        # Infeasible: OSQP's certificate, or (fixed iterations may stop before the
+        # certificate forms) a primal residual far above what feasible solves reach.
+        ok = ((sol.status == QPStatus.SOLVED) | (sol.status == QPStatus.MAX_ITER)) \
+            & (sol.prim_res <= S.fail_res)
         x = jnp.where(ok, sol.x, 0.0)
+        qstate = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), qstate)  # restart cold after a failure
     elif S.solver == "unconstrained":
         x = -(P_inv @ qp.q)
         ok = jnp.all(jnp.isfinite(x))
@@ -235,7 +240,7 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
             raise ValueError("solver='unconstrained' ignores the shear rows; use admm for 3-DOF")
         P_inv = jnp.asarray(np.linalg.inv(P))
     win = jnp.asarray(metrics.windows(structure_params.task))
-    static = Static(structure, solver, c.admm_iters, idx, common.n_steps(structure_params))
+    static = Static(structure, solver, c.admm_iters, c.admm_fail_res, idx, common.n_steps(structure_params))
     fn = _compiled(static, _Hold(model_axes, (key, _axes_sig(model_axes))))
     args = (model, ec, cc, carry, factors, P_inv, win, jnp.asarray(c.v_shear_mm_s * 1e-3))
     return Prepared(fn, args, specs)

@@ -1,0 +1,140 @@
+"""3-DOF: facet geometry, shear slack, ADMM vs OSQP on 3-DOF QPs, JAX vs CPU Table III."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcengine.control import mpc
+from mcengine.episode import EpisodeSpec
+from mcengine.params import ControllerParams, Params, PlantParams
+from mcengine.qp import admm
+from mcengine.qp.osqp_ref import OSQPSolver
+from mcengine.qp.types import QPStatus
+from mcengine.rollout.batched import run_batch
+from mcengine.rollout.cpu import run_episode
+
+V_SHEAR = 0.8e-3
+
+
+@pytest.fixture(scope="module")
+def axis():
+    c, p = ControllerParams(), PlantParams()
+    return mpc.build(c.horizon, p.timestep_s, p.tip_mass_kg, c.q_p, c.q_v, c.r)
+
+
+def test_facets_are_the_inner_octagon_of_the_budget_disc():
+    C = mpc.facet_normals()
+    vf = mpc.facet_bound(V_SHEAR, 0.70)
+    np.testing.assert_allclose(np.linalg.norm(C, axis=1), 1.0)
+    assert vf == pytest.approx(0.70 * V_SHEAR * np.cos(np.pi / 8))
+    # Vertices: intersections of neighbouring facets lie on the circle of radius 0.7 v_shear.
+    for j in range(8):
+        M = np.stack([C[j], C[(j + 1) % 8]])
+        vertex = np.linalg.solve(M, [vf, vf])
+        assert np.linalg.norm(vertex) == pytest.approx(0.70 * V_SHEAR, rel=1e-12)
+    # Every point of the octagon is inside the disc; the inscribed circle is inside the octagon.
+    rng = np.random.default_rng(0)
+    pts = rng.uniform(-V_SHEAR, V_SHEAR, (20000, 2))
+    inside = np.all(pts @ C.T <= vf, axis=1)
+    assert np.all(np.linalg.norm(pts[inside], axis=1) <= 0.70 * V_SHEAR + 1e-15)
+    assert np.all(inside[np.linalg.norm(pts, axis=1) <= vf])
+
+
+def _lateral_qp(axis, rows, v_lat_mm_s, rho_s=1e8):
+    cm = mpc.build_coupled(axis, rows, rho_s)
+    N = axis.H.shape[0]
+    x0 = jnp.array([[0.0, 0.0], [0.0, v_lat_mm_s[0] * 1e-3], [0.0, v_lat_mm_s[1] * 1e-3]])
+    z = jnp.zeros((3, N))
+    vf = mpc.facet_bound(V_SHEAR, 0.70)
+    return cm, mpc.coupled_vectors(cm, x0, jnp.zeros(3), z, z, 0.05, 2e-3, vf)
+
+
+def test_soft_slack_zero_when_hard_is_feasible(axis):
+    cm_h, qp_h = _lateral_qp(axis, "hard", (0.3, 0.2))
+    cm_s, qp_s = _lateral_qp(axis, "soft", (0.3, 0.2))
+    xh, sh, _, _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
+    xs, ss, _, _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
+    assert sh == ss == QPStatus.SOLVED
+    N = axis.H.shape[0]
+    assert np.max(xs[3 * N:]) < 1e-9
+    np.testing.assert_allclose(xs[:3 * N], xh, atol=1e-7)
+
+
+def test_soft_slack_positive_and_feasible_when_hard_is_not(axis):
+    # Lateral velocity 60 mm/s: no input within |u| <= 0.05 N brings it inside the
+    # octagon on the first predicted step, so the hard form is infeasible.
+    cm_h, qp_h = _lateral_qp(axis, "hard", (60.0, 0.0))
+    cm_s, qp_s = _lateral_qp(axis, "soft", (60.0, 0.0))
+    _, sh, _, _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
+    xs, ss, _, _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
+    assert sh == QPStatus.PRIMAL_INFEASIBLE
+    assert ss == QPStatus.SOLVED
+    N = axis.H.shape[0]
+    assert np.max(xs[3 * N:]) > 1e-3  # > 1 mm/s of slack on the first steps
+    assert np.min(xs[3 * N:]) >= -1e-9
+
+
+@pytest.fixture(scope="module")
+def recorded3():
+    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.5, "sensor": {"noise_um": 10.0},
+                                    "task": {"contact_window_s": (3.0, 3.5)}})
+    out = {}
+    for ctrl in ("coupled_hard", "coupled_soft"):
+        qps = []
+        run_episode(params, ctrl, 2, on_qp=lambda k, qp, x: qps.append(([np.asarray(v) for v in qp], x))
+                    if k % 157 == 0 else None)
+        out[ctrl] = qps
+    return out
+
+
+@pytest.mark.parametrize("rows, ctrl", [("hard", "coupled_hard"), ("soft", "coupled_soft")])
+def test_admm_matches_osqp_on_recorded_3dof_qps(axis, recorded3, rows, ctrl):
+    cm = mpc.build_coupled(axis, rows, ControllerParams().rho_s)
+    factors = admm.admm_setup(cm.H, cm.A, admm.ADMMSettings(rho=0.03))
+    ref = OSQPSolver(cm.H, cm.A, 1e-9)
+    solve = jax.jit(lambda q, l, u: admm.admm_solve(factors, q, l, u, admm.admm_init_state(cm.n, cm.m), 1000))
+    N = axis.H.shape[0]
+    worst = 0.0
+    for (q, l, u), _ in recorded3[ctrl]:
+        x_ref, st, _, _ = ref.solve(q, l, u)
+        assert st == QPStatus.SOLVED
+        sol, _ = solve(q, l, u)
+        assert int(sol.status) in (QPStatus.SOLVED, QPStatus.MAX_ITER)
+        first = np.asarray(sol.x)[[0, N, 2 * N]]
+        worst = max(worst, np.abs(first - x_ref[[0, N, 2 * N]]).max())
+    assert len(recorded3[ctrl]) >= 20
+    assert worst <= 1e-6
+
+
+def test_admm_flags_infeasible_hard_3dof_qp(axis):
+    """At the rollout's 50 iterations the certificate may not have formed yet; the
+    residual test the batched path applies (prim_res > admm_fail_res) must flag it,
+    and the certificate must form with more iterations."""
+    cm, qp = _lateral_qp(axis, "hard", (60.0, 0.0))
+    factors = admm.admm_setup(cm.H, cm.A, admm.ADMMSettings(rho=0.03))
+    sol, _ = admm.admm_solve(factors, *qp, admm.admm_init_state(cm.n, cm.m), 50)
+    fail_res = ControllerParams().admm_fail_res
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE or float(sol.prim_res) > fail_res
+    assert float(sol.prim_res) > 10 * fail_res
+    sol, _ = admm.admm_solve(factors, *qp, admm.admm_init_state(cm.n, cm.m), 1000)
+    assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
+
+
+def test_table3_jax_equals_cpu_within_5_percent():
+    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.5,
+                                    "task": {"contact_window_s": (3.0, 3.5)}})
+    ctrls = ["lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"]
+    jx = run_batch([EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)])
+    for c, a in zip(ctrls, jx):
+        b = run_episode(params, c, 0)
+        assert a["status"] == b["status"] == "ok"
+        for m in ["rms_lat_contact_um", "rms_ax_contact_um", "peak_shear_free_mm_s",
+                  "peak_shear_contact_mm_s", "peak_force_contact_mN", "peak_friction_contact_mN"]:
+            assert a[m] == pytest.approx(b[m], rel=0.05, abs=0.02), (c, m, a[m], b[m])
+        assert a["fallback_count"] == b["fallback_count"]
+    lab, ax, hard, soft = jx
+    # The paper's ordering: only the coupled forms regulate the lateral axes.
+    assert hard["rms_lat_contact_um"] < 10 < ax["rms_lat_contact_um"]
+    assert ax["rms_ax_contact_um"] < 10 < lab["rms_ax_contact_um"]
+    assert soft["peak_shear_contact_mm_s"] < 0.8 < ax["peak_shear_contact_mm_s"]
