@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
+from mcengine.plant.mjx_import import mjx
 
 from mcengine.control import mpc
 from mcengine.episode import EpisodeSpec
@@ -141,3 +141,18 @@ def test_vmap_equals_loop_of_single_rollouts():
         for m in METRICS:
             assert a[m] == pytest.approx(b[m], rel=1e-12, abs=1e-12), m
     assert len({round(r["rms_e_free_um"], 9) for r in batched}) == 3, "seeds must differ"
+
+
+def test_ablation_variants_in_one_batch_match_their_single_runs():
+    """The 2x2 variants share one compiled rollout; each must keep its own switches."""
+    params = Params.model_validate(SHORT)
+    variants = ["neither", "preview_only", "offset_free_only", "full"]
+    together = run_batch([EpisodeSpec(i, v, 1, params) for i, v in enumerate(variants)])
+    for v, a in zip(variants, together):
+        b = run_episode(params, v, 1)
+        for m in ("rms_e_free_um", "rms_e_contact_um"):
+            assert _close(m, a[m], b[m]), (v, m, a[m], b[m])
+    free = [r["rms_e_free_um"] for r in together]
+    contact = [r["rms_e_contact_um"] for r in together]
+    assert free[1] < free[0] and free[3] < free[2]  # preview helps in free space
+    assert contact[2] < contact[0] and contact[3] < contact[1]  # offset-free helps in contact

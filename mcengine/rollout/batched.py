@@ -23,7 +23,6 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
 
 from mcengine import metrics
 from mcengine.control import controller as ctl
@@ -31,6 +30,7 @@ from mcengine.control import registry
 from mcengine.params import GRAVITY, Params
 from mcengine.plant.mjcf import build_mjcf
 from mcengine.plant.model import indices
+from mcengine.plant.mjx_import import mjx
 from mcengine.qp import admm
 from mcengine.qp.types import QPStatus
 from mcengine.rollout import common
@@ -227,7 +227,9 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
         model, model_axes = stack_models(list(models))
     else:
         model, model_axes = models[0], None
-    inits = [_init_episode(s.params, spec0, s.seed, models[i], idx, structure, solver)
+    # Each episode's own controller (the ablation variants share a structure but
+    # differ in their switches) and its own plant model.
+    inits = [_init_episode(s.params, registry.get(s.controller), s.seed, models[i], idx, structure, solver)
              for i, s in enumerate(specs)]
     ec, cc, carry = (_stack(x) for x in zip(*inits))
     factors = P_inv = None
