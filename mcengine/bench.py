@@ -1,7 +1,8 @@
 """``mcengine bench``: throughput of the batched JAX path vs the CPU reference path.
 
-The workload is the paper's 2x2 ablation (4 variants x seeds, the full 8 s
-episode unless ``--duration`` says otherwise). Both paths run in the same
+Workloads: ``ablation`` (the paper's 2x2, 4 variants x seeds, 1-DOF) and ``noise``
+(3-DOF no_row / coupled_hard / coupled_soft x 5 noise levels x seeds); the full
+8 s episode unless ``--duration`` says otherwise. Both paths run in the same
 process on the same machine; compile time is measured separately (explicit
 ``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
 the same way. Throughput = episodes / wall time of the run itself.
@@ -21,18 +22,38 @@ import numpy as np
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 
-VARIANTS = ("neither", "preview_only", "offset_free_only", "full")
+WORKLOADS = {
+    "ablation": {"controllers": ("neither", "preview_only", "offset_free_only", "full"),
+                 "dof": 1, "noise_um": (5.0,)},
+    "noise": {"controllers": ("no_row", "coupled_hard", "coupled_soft"),
+              "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
+}
 
 
-def _specs(n_episodes: int, params: Params) -> list[EpisodeSpec]:
-    per = max(1, n_episodes // len(VARIANTS))
-    return [EpisodeSpec(i * per + s, v, s, params) for i, v in enumerate(VARIANTS) for s in range(per)]
+def workload_params(workload: str, duration_s: float, admm_iters: int | None) -> list[Params]:
+    w = WORKLOADS[workload]
+    ctrl = {} if admm_iters is None else {"admm_iters": admm_iters}
+    return [Params.model_validate({"duration_s": duration_s, "controller": ctrl,
+                                   "plant": {"dof": w["dof"]}, "sensor": {"noise_um": s}})
+            for s in w["noise_um"]]
 
 
-def bench_jax(n_episodes: int, params: Params) -> dict:
+def _specs(workload: str, n_episodes: int, points: list[Params]) -> list[EpisodeSpec]:
+    """controllers x points x seeds, about ``n_episodes`` in all (at least one seed)."""
+    ctrls = WORKLOADS[workload]["controllers"]
+    per = max(1, n_episodes // (len(ctrls) * len(points)))
+    specs = []
+    for c in ctrls:
+        for p in points:
+            for s in range(per):
+                specs.append(EpisodeSpec(len(specs), c, s, p))
+    return specs
+
+
+def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     from mcengine.rollout import batched
 
-    specs = _specs(n_episodes, params)
+    specs = _specs(workload, n_episodes, points)
     compile_s = run_s = 0.0
     rows = []
     for members in batched.groups(specs).values():
@@ -45,29 +66,44 @@ def bench_jax(n_episodes: int, params: Params) -> dict:
         final = jax.block_until_ready(compiled(*prep.args))
         run_s += time.perf_counter() - t0
         rows += batched._rows(final, group)
-    steps = len(specs) * _n_steps(params)
+    steps = len(specs) * _n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
     return {"backend": "jax", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
             "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s, "ok": ok}
 
 
-def bench_cpu(n_episodes: int, params: Params) -> dict:
+def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
+    """CPU reference on a sample of the workload (every controller and point, few seeds).
+
+    Also reports the time per tick spent in OSQP (its own solve time) and in
+    ``mj_step``, so that the shared controller code's share (jit dispatch of the
+    jax.numpy tick on the host) is visible.
+    """
+    import mujoco
+
+    from mcengine.plant.model import compile_model
     from mcengine.rollout.cpu import run_episode
 
-    specs = _specs(n_episodes, params)
-    warm = params.model_copy(update={"duration_s": 0.05})
+    specs = _specs(workload, n_episodes, points)
     t0 = time.perf_counter()
-    for v in VARIANTS:  # compile each structure's tick functions once
-        run_episode(warm, v, 0)
+    for c in WORKLOADS[workload]["controllers"]:  # compile each structure's tick once
+        run_episode(points[0].model_copy(update={"duration_s": 0.05}), c, 0)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
     run_s = time.perf_counter() - t0
-    steps = len(specs) * _n_steps(params)
-    solve = np.array([r["solve_mean_us"] for r in rows])
+    steps = len(specs) * _n_steps(points[0])
+    model, _ = compile_model(points[0].plant)
+    data = mujoco.MjData(model)
+    t1 = time.perf_counter()
+    for _ in range(5000):
+        mujoco.mj_step(model, data)
+    mj_us = (time.perf_counter() - t1) / 5000 * 1e6
+    solve = float(np.nanmean([r["solve_mean_us"] for r in rows]))
     return {"backend": "cpu", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
             "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
-            "ok": sum(r["status"] == "ok" for r in rows), "osqp_solve_mean_us": float(np.nanmean(solve))}
+            "ok": sum(r["status"] == "ok" for r in rows), "osqp_solve_mean_us": solve,
+            "mj_step_us": mj_us, "tick_us": run_s / steps * 1e6}
 
 
 def _n_steps(params: Params) -> int:
@@ -81,17 +117,19 @@ def device_info() -> dict:
             "machine": platform.machine(), "x64": bool(jax.config.jax_enable_x64)}
 
 
-def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None) -> dict:
-    ctrl = {} if admm_iters is None else {"admm_iters": admm_iters}
-    params = Params.model_validate({"duration_s": duration_s, "controller": ctrl})
+def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
+        workload: str = "ablation") -> dict:
+    points = workload_params(workload, duration_s, admm_iters)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
-    out = {"workload": "ablation (4 variants x seeds)", "duration_s": duration_s,
-           "admm_iters": params.controller.admm_iters, "device": device_info(), "results": []}
+    w = WORKLOADS[workload]
+    out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
+           "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters,
+           "device": device_info(), "results": []}
     if cpu_episodes > 0:
-        out["results"].append(bench_cpu(cpu_episodes, params))
+        out["results"].append(bench_cpu(workload, cpu_episodes, points))
     for n in sizes:
-        out["results"].append(bench_jax(n, params))
+        out["results"].append(bench_jax(workload, n, points))
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
     for r in out["results"]:
         r["speedup_vs_cpu"] = r["episodes_per_s"] / cpu["episodes_per_s"] if cpu else None
@@ -110,12 +148,19 @@ def format_table(out: dict) -> str:
         lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['compile_s']:10.1f} {r['run_s']:9.2f} "
                      f"{r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
                      f"{r['ok']:>3d}/{r['episodes']}")
+    cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
+    if cpu:
+        lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"
+                     f" + mj_step {cpu['mj_step_us']:.1f} us + shared jax.numpy tick (host dispatch) and Python")
     return "\n".join(lines)
 
 
 def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
-         admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json") -> int:
-    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters)
+         admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json",
+         workload: str = "ablation") -> int:
+    if workload not in WORKLOADS:
+        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
+    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload)
     print(format_table(out))
     if json_out:
         path = Path(json_out)

@@ -120,7 +120,8 @@ def _tick(S: Static, model, ec, cc, factors, P_inv, win, v_budget, c: Carry, k):
     t_fail = jnp.where(diverged, t, c.t_fail)
     p = jnp.where(finite, p, 0.0)
     v = jnp.where(finite, v, 0.0)
-    cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, c.cs, c.ss, k, p, v, s)
+    z_s, z_p = common.draws(ec, k, st.dof)
+    cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, c.cs, c.ss, k, p, v, s, z_s, z_p)
     qstate, x, ok = c.qp, None, jnp.asarray(True)
     if S.solver == "admm":
         sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, S.iters)

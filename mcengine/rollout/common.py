@@ -72,12 +72,19 @@ def initial_positions(params: Params, ec: EpisodeConsts, dof: int):
     return tip0, s0
 
 
+def draws(ec: EpisodeConsts, k, n_ax: int):
+    """Standard-normal draws of tick k: (surface sensor, tip encoder), each (n_ax,).
+
+    The batched path calls this inside its scan; the CPU path vmaps it over all
+    ticks once per episode (same values, no per-tick RNG dispatch on the host).
+    """
+    return (sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax),
+            sens.noise(stream(ec.key, STREAM_TIP), k, n_ax))
+
+
 def tick_pre(structure: ctl.Structure, cc: ctl.CtrlConsts, ec: EpisodeConsts,
-             cs: ctl.CtrlState, ss: sens.SensorState, k, p, v, s_true):
-    """Sensor + controller up to the QP, for tick k, given the plant state."""
-    n_ax = structure.n_ax
-    z_s = sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax)
-    z_p = sens.noise(stream(ec.key, STREAM_TIP), k, n_ax)
+             cs: ctl.CtrlState, ss: sens.SensorState, k, p, v, s_true, z_s, z_p):
+    """Sensor + controller up to the QP, for tick k, given the plant state and draws."""
     ss, y, new = sens.sensor_step(ec.sensor, ss, s_true, k, z_s)
     ob = ctl.Obs(k, p + ec.tip_noise_std * z_p, v, y, new)
     cs, qp, u_direct = ctl.control_pre(structure, cc, cs, ob)

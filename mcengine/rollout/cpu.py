@@ -14,6 +14,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from jax.flatten_util import ravel_pytree
+
 from mcengine import metrics
 from mcengine.control import controller as ctl
 from mcengine.control import registry
@@ -26,12 +28,55 @@ from mcengine.scenario import surface as surf
 from mcengine.scenario.task import reference
 
 
+class _Tick:
+    """The two jit-compiled halves of a tick for one controller structure.
+
+    Host-side jit dispatch costs about a microsecond per pytree leaf, and the
+    controller/sensor state has ~60 leaves, so the constants and the state cross
+    the jit boundary as two flat vectors (``ravel_pytree``) and are unflattened
+    inside the compiled function: same equations, a fraction of the dispatch.
+    """
+
+    def __init__(self, st: ctl.Structure, consts, state):
+        self.consts_flat, unravel_c = ravel_pytree(consts)
+        _, unravel_s = ravel_pytree(state)
+
+        def pre(cflat, sflat, k, p, v, s, zs, zp):
+            cc, ec = unravel_c(cflat)
+            cs, ss = unravel_s(sflat)
+            cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, cs, ss, k, p, v, s, zs, zp)
+            return ravel_pytree((cs, ss))[0], qp, u_direct
+
+        def post(cflat, sflat, u_direct, x, ok):
+            cc, _ = unravel_c(cflat)
+            cs, ss = unravel_s(sflat)
+            cs, u_cmd, aux = ctl.control_post(st, cc, cs, u_direct, x, ok)
+            return ravel_pytree((cs, ss))[0], u_cmd, aux
+
+        self.pre, self.post = jax.jit(pre), jax.jit(post)
+        self.unravel_state = unravel_s
+
+
 @lru_cache(maxsize=32)
-def _compiled_tick(st: ctl.Structure):
-    """jit-compiled pre/post halves of a tick, one per controller structure."""
-    pre = jax.jit(lambda cc, ec, cs, ss, k, p, v, s: common.tick_pre(st, cc, ec, cs, ss, k, p, v, s))
-    post = jax.jit(lambda cc, cs, u_direct, x, ok: ctl.control_post(st, cc, cs, u_direct, x, ok))
-    return pre, post
+def _compiled_tick(st: ctl.Structure, layout) -> "_Tick":
+    return _Tick(st, *layout.value)
+
+
+class _Layout:
+    """Hashable stand-in for an episode's (consts, state) pytrees: equal when their
+    structure, shapes and dtypes are equal, so one compiled tick serves them all."""
+
+    def __init__(self, consts, state):
+        self.value = (consts, state)
+        self._key = tuple((str(jax.tree.structure(t)),
+                           tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(t)))
+                          for t in (consts, state))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Layout) and self._key == other._key
 
 
 def run_episode(params: Params, controller: str, seed: int, record: bool = False,
@@ -54,11 +99,14 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     times = np.arange(T) * Ts
     # Prescribed servo targets for the whole episode, from the shared waveform.
     d_target = np.asarray(jax.vmap(lambda t: surf.surface(ec.surface, t, dof))(jnp.asarray(times)))
+    z_s, z_p = (np.asarray(z) for z in jax.vmap(lambda k: common.draws(ec, k, dof))(jnp.arange(T)))
     solver = None
     if spec.uses_qp:
         P, A = structure.qp_matrices
         solver = OSQPSolver(P, A, params.controller.osqp_eps)
-    pre, post = _compiled_tick(structure)
+    tick = _compiled_tick(structure, _Layout((cc, ec), (cs, ss)))
+    cflat = ravel_pytree((cc, ec))[0]
+    sflat = ravel_pytree((cs, ss))[0]
     r_ref, rdot_ref = (np.asarray(a) for a in reference(structure.task, jnp.asarray(times)))
 
     sig = {name: np.full(T, np.nan) for name in metrics.Signals._fields}
@@ -78,7 +126,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))) or abs(gap) > common.DIVERGED_GAP_M:
             status, t_fail = common.STATUS_DIVERGED, k * Ts
             break
-        cs, ss, qp, u_direct = pre(cc, ec, cs, ss, k, p, v, s)
+        sflat, qp, u_direct = tick.pre(cflat, sflat, k, p, v, s, z_s[k], z_p[k])
         x, ok = None, True
         if solver is not None:
             x, qst, t_solve, _ = solver.solve(qp.q, qp.l, qp.u)
@@ -90,7 +138,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
                 status, t_fail = common.STATUS_QP_INFEASIBLE, k * Ts
                 break
             x = np.zeros(solver.n) if x is None or not ok else x
-        cs, u_cmd, aux = post(cc, cs, u_direct, x, ok)
+        sflat, u_cmd, aux = tick.post(cflat, sflat, u_direct, x, ok)
         data.ctrl[list(idx.tip_ctrl)] = np.asarray(u_cmd)
         data.ctrl[list(idx.servo_ctrl)] = d_target[k]
         mujoco.mj_step(model, data)
@@ -106,7 +154,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         sig["fallback"][k] = bool(aux.fallback)
         if record:
             trace["p"][k], trace["s"][k], trace["u"][k] = p, s, np.asarray(u_cmd)
-            trace["y"][k] = np.asarray(ss.y_hold)
+            trace["y"][k] = np.asarray(tick.unravel_state(sflat)[1].y_hold)
         steps_done = k + 1
 
     row = {"status": common.STATUS_NAMES[status], "t_fail_s": t_fail}
