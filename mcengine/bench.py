@@ -86,9 +86,9 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
 
     specs = _specs(workload, n_episodes, points)
     t0 = time.perf_counter()
-    for c in WORKLOADS[workload]["controllers"]:  # compile each structure's tick once
-        run_episode(points[0].model_copy(update={"duration_s": 0.05}), c, 0)
-    compile_s = time.perf_counter() - t0
+    for c in WORKLOADS[workload]["controllers"]:  # warm-up: compile each structure's tick once
+        run_episode(points[0], c, 10_000)
+    compile_s = time.perf_counter() - t0  # includes one episode per controller
     t0 = time.perf_counter()
     rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
     run_s = time.perf_counter() - t0

@@ -7,7 +7,7 @@ the QP solver (OSQP) are specific to this path.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +62,15 @@ def _compiled_tick(st: ctl.Structure, layout) -> "_Tick":
     return _Tick(st, *layout.value)
 
 
+@partial(jax.jit, static_argnums=(1, 2, 3))
+def _episode_streams(ec: common.EpisodeConsts, dof: int, T: int, Ts: float):
+    """Servo targets and noise draws of every tick, from the shared per-tick functions."""
+    ks = jnp.arange(T)
+    d_target = jax.vmap(lambda k: surf.surface(ec.surface, k * Ts, dof))(ks)
+    z_s, z_p = jax.vmap(lambda k: common.draws(ec, k, dof))(ks)
+    return d_target, z_s, z_p
+
+
 class _Layout:
     """Hashable stand-in for an episode's (consts, state) pytrees: equal when their
     structure, shapes and dtypes are equal, so one compiled tick serves them all."""
@@ -98,8 +107,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     Ts = params.plant.timestep_s
     times = np.arange(T) * Ts
     # Prescribed servo targets for the whole episode, from the shared waveform.
-    d_target = np.asarray(jax.vmap(lambda t: surf.surface(ec.surface, t, dof))(jnp.asarray(times)))
-    z_s, z_p = (np.asarray(z) for z in jax.vmap(lambda k: common.draws(ec, k, dof))(jnp.arange(T)))
+    d_target, z_s, z_p = (np.asarray(a) for a in _episode_streams(ec, dof, T, Ts))
     solver = None
     if spec.uses_qp:
         P, A = structure.qp_matrices
