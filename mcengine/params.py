@@ -125,7 +125,9 @@ class ControllerParams(_Frozen):
     kf_q_um: float = Field(0.1, ge=0, description="exosystem KF process noise σ per step (axial)")
     kf_q_lat_um: float = Field(1.0, ge=0, description="exosystem KF process noise σ per step (lateral)")
     kf_r_um: float | None = Field(
-        None, gt=0, description="KF measurement σ; None = the sensor's true noise_um"
+        5.0, gt=0, description="KF measurement σ the controller is designed for (nominal sensor); "
+        "None = the sensor's true noise_um. Fixed by default, so a noise sweep degrades the "
+        "sensor under an unchanged controller, as in the mismatch studies",
     )
     kf_p0_um: float = Field(300.0, gt=0, description="initial KF state σ")
     k_m: float = Field(10.0, gt=0, description="impedance stiffness K_m, N/m (baselines)")
