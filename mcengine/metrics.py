@@ -99,42 +99,50 @@ def from_traces(win, v_budget, signals: Signals) -> Acc:
     return acc
 
 
-def finalize(acc: Acc, dof: int, Ts: float) -> dict[str, float]:
-    """Row values in table units (µm, mm/s, mN, ms); NaN where a window saw no tick."""
+def finalize_batch(acc: Acc, dof: int, Ts: float) -> dict[str, np.ndarray]:
+    """Metric arrays in table units (µm, mm/s, mN, ms) for an accumulator whose leaves
+    may carry leading batch axes; NaN where a window saw no tick."""
     a = jax.tree.map(np.asarray, acc)
     seen = a.n > 0
     n = np.where(seen, a.n, np.nan)
+    F, C = WINDOWS.index("free"), WINDOWS.index("contact")
 
-    def w(x, scale):
+    def w(x, scale=1.0):
         return np.where(seen, x, np.nan) * scale
 
     rms = np.sqrt(a.sse / n) * 1e6
+    rms_lat = np.sqrt(a.sse_lat / n) * 1e6
     fmax, fmin = w(a.fmax, 1e3), w(a.fmin, 1e3)
-    F, C = WINDOWS.index("free"), WINDOWS.index("contact")
-    row: dict[str, float] = {}
+    row: dict[str, np.ndarray] = {}
     if dof == 1:
         edot = w(a.peak_edot, 1e3)
         for i, name in enumerate(WINDOWS):
-            row[f"rms_e_{name}_um"] = float(rms[i])
-            row[f"peak_edot_{name}_mm_s"] = float(edot[i])
-        row["peak_force_contact_mN"] = float(fmax[C])
-        row["force_ripple_contact_mN"] = float(fmax[C] - fmin[C])
+            row[f"rms_e_{name}_um"] = rms[..., i]
+            row[f"peak_edot_{name}_mm_s"] = edot[..., i]
+        row["peak_force_contact_mN"] = fmax[..., C]
+        row["force_ripple_contact_mN"] = fmax[..., C] - fmin[..., C]
     else:
         shear = w(a.peak_shear, 1e3)
-        row["rms_lat_contact_um"] = float(np.sqrt(a.sse_lat / n)[C] * 1e6)
-        row["rms_ax_contact_um"] = float(rms[C])
-        row["rms_lat_free_um"] = float(np.sqrt(a.sse_lat / n)[F] * 1e6)
-        row["rms_ax_free_um"] = float(rms[F])
-        row["peak_shear_free_mm_s"] = float(shear[F])
-        row["peak_shear_contact_mm_s"] = float(shear[C])
-        row["peak_force_contact_mN"] = float(fmax[C])
-        row["peak_friction_contact_mN"] = float(w(a.peak_friction, 1e3)[C])
-        row["shear_violation_contact_ms"] = float(w(a.n_violation, Ts * 1e3)[C])
-        row["max_slack_contact_mm_s"] = float(max(w(a.max_slack, 1e3)[C], 0.0))
-        row["fallback_contact_count"] = float(w(a.n_fallback, 1.0)[C])
-    row["fallback_count"] = float(a.n_fallback_total)
-    row["fallback_rate"] = float(a.n_fallback_total / a.n_total) if a.n_total > 0 else float("nan")
+        row["rms_lat_contact_um"] = rms_lat[..., C]
+        row["rms_ax_contact_um"] = rms[..., C]
+        row["rms_lat_free_um"] = rms_lat[..., F]
+        row["rms_ax_free_um"] = rms[..., F]
+        row["peak_shear_free_mm_s"] = shear[..., F]
+        row["peak_shear_contact_mm_s"] = shear[..., C]
+        row["peak_force_contact_mN"] = fmax[..., C]
+        row["peak_friction_contact_mN"] = w(a.peak_friction, 1e3)[..., C]
+        row["shear_violation_contact_ms"] = w(a.n_violation, Ts * 1e3)[..., C]
+        row["max_slack_contact_mm_s"] = np.maximum(w(a.max_slack, 1e3)[..., C], 0.0)
+        row["fallback_contact_count"] = w(a.n_fallback)[..., C]
+    row["fallback_count"] = a.n_fallback_total * 1.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        row["fallback_rate"] = np.where(a.n_total > 0, a.n_fallback_total / a.n_total, np.nan)
     return row
+
+
+def finalize(acc: Acc, dof: int, Ts: float) -> dict[str, float]:
+    """One episode's row values (see :func:`finalize_batch`)."""
+    return {k: float(v) for k, v in finalize_batch(acc, dof, Ts).items()}
 
 
 def metric_columns(dof: int) -> list[str]:

@@ -276,17 +276,16 @@ def _axes_sig(model_axes):
 def _rows(final: Carry, specs) -> list[dict]:
     status = np.asarray(final.status)
     t_fail = np.asarray(final.t_fail)
+    spec0 = specs[0].params
+    cols = metrics.finalize_batch(final.acc, spec0.plant.dof, spec0.plant.timestep_s)
+    n_steps = common.n_steps(spec0)
     rows = []
-    for i, spec in enumerate(specs):
-        acc_i = jax.tree.map(lambda a: a[i], final.acc)
-        dof = spec.params.plant.dof
+    for i in range(len(specs)):
+        ok = status[i] == common.STATUS_OK
         row = {"status": common.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
-        if status[i] == common.STATUS_OK:
-            row.update(metrics.finalize(acc_i, dof, spec.params.plant.timestep_s))
-        else:
-            row.update({k: float("nan") for k in metrics.metric_columns(dof)})
+        row.update({k: float(v[i]) if ok else float("nan") for k, v in cols.items()})
         row.update({"solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
-                    "solve_max_us": float("nan"), "steps": common.n_steps(spec.params)})
+                    "solve_max_us": float("nan"), "steps": n_steps})
         rows.append(row)
     return rows
 
