@@ -5,6 +5,5 @@ __version__ = "0.1.0"
 
 import jax as _jax
 
-# The engine computes in float64 (unit tests and the CPU reference rely on it);
-# the batched path can still be run in float32 through its dtype option.
+# The engine computes in float64 (unit tests and the CPU reference rely on it).
 _jax.config.update("jax_enable_x64", True)

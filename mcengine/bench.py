@@ -21,6 +21,7 @@ import numpy as np
 
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
+from mcengine.rollout import common
 
 WORKLOADS = {
     "ablation": {"controllers": ("neither", "preview_only", "offset_free_only", "full"),
@@ -54,22 +55,28 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     from mcengine.rollout import batched
 
     specs = _specs(workload, n_episodes, points)
-    compile_s = run_s = 0.0
+    setup_s = compile_s = run_s = 0.0
     rows = []
     for members in batched.groups(specs).values():
         group = [specs[i] for i in members]
+        t0 = time.perf_counter()
         prep = batched.prepare_group(group, group[0].params)
+        jax.block_until_ready(prep.args)
+        setup_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         compiled = prep.fn.lower(*prep.args).compile()
         compile_s += time.perf_counter() - t0
         t0 = time.perf_counter()
         final = jax.block_until_ready(compiled(*prep.args))
         run_s += time.perf_counter() - t0
-        rows += batched._rows(final, group)
-    steps = len(specs) * _n_steps(points[0])
+        t0 = time.perf_counter()
+        rows += batched._rows(final, prep.specs)
+        setup_s += time.perf_counter() - t0
+    steps = len(specs) * common.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
-    return {"backend": "jax", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
-            "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s, "ok": ok}
+    return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
+            "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
+            "end_to_end_episodes_per_s": len(specs) / (setup_s + compile_s + run_s), "ok": ok}
 
 
 def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
@@ -92,7 +99,7 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
     t0 = time.perf_counter()
     rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
     run_s = time.perf_counter() - t0
-    steps = len(specs) * _n_steps(points[0])
+    steps = len(specs) * common.n_steps(points[0])
     model, _ = compile_model(points[0].plant)
     data = mujoco.MjData(model)
     t1 = time.perf_counter()
@@ -103,11 +110,8 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
     return {"backend": "cpu", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
             "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
             "ok": sum(r["status"] == "ok" for r in rows), "osqp_solve_mean_us": solve,
-            "mj_step_us": mj_us, "tick_us": run_s / steps * 1e6}
-
-
-def _n_steps(params: Params) -> int:
-    return int(round(params.duration_s / params.plant.timestep_s))
+            "mj_step_us": mj_us, "tick_us": run_s / steps * 1e6, "setup_s": 0.0,
+            "end_to_end_episodes_per_s": len(specs) / (compile_s + run_s)}
 
 
 def device_info() -> dict:
@@ -141,13 +145,13 @@ def format_table(out: dict) -> str:
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
              f"ADMM {out['admm_iters']} it, device {d['jax_backend']}:{d['device_kind']} "
              f"(x64={d['x64']}, jax {d['jax']})",
-             f"{'backend':8s} {'episodes':>9s} {'compile s':>10s} {'run s':>9s} {'episodes/s':>11s} "
-             f"{'steps/s':>12s} {'x cpu':>7s} {'ok':>7s}"]
+             f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
+             f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
     for r in out["results"]:
         sp = f"{r['speedup_vs_cpu']:.1f}" if r["speedup_vs_cpu"] else "-"
-        lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['compile_s']:10.1f} {r['run_s']:9.2f} "
-                     f"{r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
-                     f"{r['ok']:>3d}/{r['episodes']}")
+        lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['setup_s']:8.1f} {r['compile_s']:10.1f} "
+                     f"{r['run_s']:9.2f} {r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
+                     f"{r['end_to_end_episodes_per_s']:16.2f} {r['ok']:>4d}/{r['episodes']}")
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
     if cpu:
         lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"

@@ -99,16 +99,16 @@ class SensorParams(_Frozen):
     latency_ms: float = Field(15.0, ge=0, le=100, description="true sensing latency")
     rate_hz: float = Field(1000.0, gt=0, le=1000, description="surface sample-and-hold rate")
     tip_noise_um: float = Field(0.0, ge=0, description="tip encoder noise σ")
-    force_noise_mN: float = Field(0.02, ge=0)
+    force_noise_mN: float = Field(
+        0.02, ge=0, description="force-sensor noise (realism study; not implemented yet)")
 
-    @model_validator(mode="after")
-    def _rate_divides(self) -> "SensorParams":
-        period = 1000.0 / self.rate_hz
-        if abs(period - round(period)) > 1e-9:
-            raise ValueError(f"rate_hz={self.rate_hz}: 1000/rate_hz must be a whole number of steps")
-        if abs(self.latency_ms - round(self.latency_ms)) > 1e-9:
-            raise ValueError(f"latency_ms={self.latency_ms}: must be a whole number of 1 ms steps")
-        return self
+    @field_validator("force_noise_mN")
+    @classmethod
+    def _force_sensor_unused(cls, v: float) -> float:
+        if v != 0.02:
+            raise ValueError("the force sensor (realism study) is not implemented yet; "
+                             "leave force_noise_mN at its default 0.02")
+        return v
 
 
 class ControllerParams(_Frozen):
@@ -136,7 +136,7 @@ class ControllerParams(_Frozen):
     v_shear_mm_s: float = Field(0.8, gt=0)
     facet_backoff: float = Field(0.70, gt=0, le=1)
     rho_s: float = Field(1e8, gt=0, description="soft shear slack weight (SI)")
-    rho_f: float = Field(5e7, gt=0, description="soft force slack weight")
+    rho_f: float = Field(5e7, gt=0, description="soft force slack weight (force study; not implemented yet)")
     fallback_decay: float = Field(0.98, ge=0, lt=1, description="per-step decay of a held command")
     solver: Literal["osqp", "admm", "unconstrained"] | None = Field(
         None, description="None = osqp on backend=cpu, admm on backend=jax"
@@ -158,11 +158,22 @@ class ControllerParams(_Frozen):
             raise ValueError("must be a finite number")
         return v
 
+    @field_validator("rho_f")
+    @classmethod
+    def _rho_f_unused(cls, v: float) -> float:
+        if v != 5e7:
+            raise ValueError("the force-constrained controllers are not implemented yet; "
+                             "leave rho_f at its default 5e7")
+        return v
+
     @field_validator("f_max_mN", mode="after")
     @classmethod
     def _not_nan(cls, v: float) -> float:
         if math.isnan(v):
             raise ValueError("must be a number (inf allowed), not NaN")
+        if math.isfinite(v):
+            raise ValueError("the force-constrained controllers (force_hard, force_soft) are not "
+                             "implemented yet; only inf (no force cap) is accepted")
         return v
 
 
@@ -188,3 +199,20 @@ class Params(_Frozen):
     controller: ControllerParams = ControllerParams()
     task: TaskParams = TaskParams()
     duration_s: float = Field(8.0, gt=0, le=600)
+
+    @model_validator(mode="after")
+    def _ticks(self) -> "Params":
+        """Latencies and the sample period must be whole ticks that the sensor's ring
+        buffer can hold (``sensor.latency_ms``, ``controller.latency_ms``, ``sensor.rate_hz``)."""
+        from mcengine.scenario.sensor import BUFFER
+
+        Ts_ms = self.plant.timestep_s * 1e3
+        for name, ms in (("sensor.latency_ms", self.sensor.latency_ms),
+                         ("controller.latency_ms", self.controller.latency_ms),
+                         ("sensor.rate_hz", 1000.0 / self.sensor.rate_hz)):
+            ticks = ms / Ts_ms
+            if abs(ticks - round(ticks)) > 1e-9:
+                raise ValueError(f"{name}: {ms:g} ms is not a whole number of {Ts_ms:g} ms ticks")
+        if round(self.sensor.latency_ms / Ts_ms) >= BUFFER:
+            raise ValueError(f"sensor.latency_ms: at most {BUFFER - 1} ticks of latency are supported")
+        return self

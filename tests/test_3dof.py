@@ -138,3 +138,48 @@ def test_table3_jax_equals_cpu_within_5_percent():
     assert hard["rms_lat_contact_um"] < 10 < ax["rms_lat_contact_um"]
     assert ax["rms_ax_contact_um"] < 10 < lab["rms_ax_contact_um"]
     assert soft["peak_shear_contact_mm_s"] < 0.8 < ax["peak_shear_contact_mm_s"]
+
+
+def test_mjx_matches_mujoco_c_3dof_with_friction():
+    """MJX (3 Newton iterations, 6 line-search steps, elliptic cone) vs MuJoCo C (50/20)
+    on the commands of a real 3-DOF episode through contact, lateral friction active.
+    Tolerance 2e-7 m / 2e-5 N (measured 6.2e-8 m and 8.6e-6 N, the force at a few
+    stick-slip ticks; with 1/4 iterations the position error was 1.4e-5 m)."""
+    import mujoco
+
+    from mcengine.plant.mjx_import import mjx
+    from mcengine.plant.model import compile_model
+    from mcengine.rollout.batched import mjx_model
+    from mcengine.rollout.common import episode_consts
+    from mcengine.scenario import surface as surf
+
+    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.0,
+                                    "task": {"contact_window_s": (2.5, 3.0)}})
+    tr = run_episode(params, "coupled_soft", 0, record=True)["trace"]
+    model, idx = compile_model(params.plant)
+    mx, _ = mjx_model(params.plant)
+    d = mujoco.MjData(model)
+    d.qpos[list(idx.tip_q)] = tr["p"][0]
+    d.qpos[list(idx.tissue_q)] = tr["s"][0]
+    T = 3000
+    ec = episode_consts(params, 0)
+    targets = np.asarray(jax.vmap(lambda t: surf.surface(ec.surface, t, 3))(jnp.arange(T) * 1e-3))
+    ctrl = np.zeros((T, model.nu))
+    ctrl[:, list(idx.tip_ctrl)] = tr["u"][:T]
+    ctrl[:, list(idx.servo_ctrl)] = targets
+    dx = mjx.make_data(mx).replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel))
+
+    def body(dx, c):
+        dx = mjx.step(mx, dx.replace(ctrl=c))
+        return dx, (dx.qpos, dx.qfrc_constraint)
+
+    _, (q, f) = jax.jit(lambda dx, cs: jax.lax.scan(body, dx, cs))(dx, jnp.asarray(ctrl))
+    qc, fc = np.zeros((T, model.nq)), np.zeros((T, model.nv))
+    for k in range(T):
+        d.ctrl[:] = ctrl[k]
+        mujoco.mj_step(model, d)
+        qc[k], fc[k] = d.qpos, d.qfrc_constraint
+    lat = list(idx.tip_v[1:])
+    assert np.abs(fc[:, lat]).max() > 1e-5, "friction must be active"
+    np.testing.assert_allclose(np.asarray(q), qc, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(np.asarray(f), fc, rtol=0, atol=2e-5)

@@ -78,8 +78,6 @@ class Structure:
 class CtrlConsts(NamedTuple):
     """Per-episode controller numbers (batchable leaves)."""
 
-    lat_assumed_s: jnp.ndarray
-    omegas: jnp.ndarray  # (3,) assumed (w_c, 2 w_c, w_r)
     phi: jnp.ndarray  # (7, 7) e^{S Ts} at the assumed frequencies
     rows_p: jnp.ndarray  # (N+1, 7) h' e^{S (tau + i Ts)}: delay-compensated preview rows
     rows_v: jnp.ndarray  # (N+1, 7) h' S e^{S (tau + i Ts)}
@@ -165,8 +163,6 @@ def make_consts(params: Params, spec: ControllerSpec, dtype=jnp.float64) -> Ctrl
     tau = c.latency_ms * 1e-3
     rows_p, rows_v = exo.preview_rows(omegas, tau + Ts * jnp.arange(c.horizon + 1))
     return CtrlConsts(
-        lat_assumed_s=f(tau),
-        omegas=omegas,
         phi=f(exo.transition(omegas, Ts)),
         rows_p=f(rows_p),
         rows_v=f(rows_v),
@@ -239,8 +235,9 @@ def control_pre(st: Structure, cc: CtrlConsts, cs: CtrlState, ob: Obs):
     d_hat = jnp.where(cc.preview > 0, w @ rows_p[1:].T, (w @ rows_p[0])[:, None] + jnp.zeros(N))
     d_dot = jnp.where(cc.preview > 0, w @ rows_v[1:].T, 0.0)
     r_fut, _ = reference(st.task, t + st.Ts * jnp.arange(1, N + 1))
-    p_des = cc.d_nom0[:, None] + d_hat  # (n_ax, N): ride the surface...
-    p_des = p_des.at[0].add(r_fut)  # ...at the task's gap on the insertion axis
+    # Ride the estimated surface (the KF's bias state already carries the surface
+    # offset a0) at the task's gap on the insertion axis.
+    p_des = d_hat.at[0].add(r_fut)  # (n_ax, N)
     a_hat = jnp.where(cc.offset_free > 0, zeta[:, 2], 0.0)
     x0 = jnp.stack([ob.p, ob.v], axis=1)  # (n_ax, 2)
     if st.coupled is not None:
@@ -261,6 +258,7 @@ def control_post(st: Structure, cc: CtrlConsts, cs: CtrlState, u_direct, sol_x, 
     command and decays it geometrically while infeasibility persists.
     """
     zero = jnp.zeros(())
+    qp_ok = jnp.asarray(qp_ok, bool)
     if not st.spec.uses_qp:
         u = u_direct
         aux = Aux(zero, jnp.asarray(False))
@@ -276,13 +274,16 @@ def control_post(st: Structure, cc: CtrlConsts, cs: CtrlState, u_direct, sol_x, 
             u = sol_x[:1]
             slack = zero
         if st.fallback:
+            # Hold-and-decay applies to the axes the QP commands (axial-only: z; its
+            # lateral lab-frame PD keeps running).
+            from_qp = jnp.ones(st.n_ax, bool) if st.coupled is not None else jnp.arange(st.n_ax) == 0
             n_inf = jnp.where(qp_ok, 0, cs.n_infeasible + 1)
             held = cs.u_hold * cc.decay ** n_inf
-            u = jnp.where(qp_ok, u, held)
+            u = jnp.where(qp_ok | ~from_qp, u, held)
             cs = cs._replace(u_hold=jnp.where(qp_ok, u, cs.u_hold), n_infeasible=n_inf,
                              n_fallback=cs.n_fallback + (~qp_ok))
             slack = jnp.where(qp_ok, slack, 0.0)
-        aux = Aux(slack, ~jnp.asarray(qp_ok))
+        aux = Aux(slack, ~qp_ok)
     cs = cs._replace(u_prev=u)
     u_cmd = u.at[0].add(st.m_nom * GRAVITY)
     return cs, u_cmd, aux

@@ -39,15 +39,6 @@ def transition(omegas, t):
     return Phi
 
 
-def generator(omegas):
-    """``S`` itself (for surface velocity ``h' S w``)."""
-    S = jnp.zeros((NW, NW))
-    for j in range(3):
-        i = 1 + 2 * j
-        S = S.at[i, i + 1].set(omegas[j]).at[i + 1, i].set(-omegas[j])
-    return S
-
-
 def omegas_from(f_c, f_r):
     two_pi = 2.0 * jnp.pi
     return jnp.stack([two_pi * f_c, 2.0 * two_pi * f_c, two_pi * f_r])

@@ -31,13 +31,13 @@ PROBE_BOX_HALF = (2.5e-3, 87.5e-6, 15e-6)  # 5 mm x 175 um x 30 um probe (realis
 def contact_constants(plant: PlantParams) -> tuple[float, float, float]:
     """Physical contact stiffness K (N/m), damping B (N s/m) and impedance d.
 
-    Damping is ``contact_damping_ratio`` times critical for the in-contact tip,
-    whose apparent mass in MuJoCo's soft contact is ``m / (1 - d)``.
+    Damping is ``contact_damping_ratio`` times critical for the nominal in-contact
+    tip, whose apparent mass in MuJoCo's soft contact is ``m / (1 - d)``. It is a
+    property of the tissue: a tip-mass mismatch does not change it.
     """
     k_env = plant.k_env_nominal * plant.k_env_ratio
     d = plant.contact_d
-    m_true = plant.tip_mass_kg * plant.mass_ratio
-    b_env = plant.contact_damping_ratio * 2.0 * math.sqrt(k_env * m_true / (1.0 - d))
+    b_env = plant.contact_damping_ratio * 2.0 * math.sqrt(k_env * plant.tip_mass_kg / (1.0 - d))
     return k_env, b_env, d
 
 

@@ -6,7 +6,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import mujoco
-import numpy as np
 
 from mcengine.params import PlantParams
 from mcengine.plant.mjcf import build_mjcf
@@ -84,12 +83,3 @@ def body_invweight_sum(plant: PlantParams) -> float:
     tip = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tip")
     tissue = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "tissue")
     return float(model.body_invweight0[tip, 0] + model.body_invweight0[tissue, 0])
-
-
-def contact_force_z(data: mujoco.MjData, idx: Indices) -> float:
-    """Normal contact force on the tip (N, positive pushing the tip up)."""
-    return float(data.qfrc_constraint[idx.tip_v[0]])
-
-
-__all__ = ["Indices", "axes", "compile_model", "measure_static_stiffness", "body_invweight_sum",
-           "contact_force_z", "np"]

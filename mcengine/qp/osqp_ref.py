@@ -37,7 +37,7 @@ class OSQPSolver:
         )
 
     def solve(self, q, l, u):
-        """Return (x, status, solve time in seconds: OSQP's own plus update)."""
+        """Return (x, status, OSQP's own solve time, wall time of update + solve), seconds."""
         t0 = time.perf_counter()
         self._solver.update(q=np.asarray(q, dtype=float), l=np.asarray(l, dtype=float),
                             u=np.asarray(u, dtype=float))

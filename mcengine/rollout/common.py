@@ -15,11 +15,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mcengine import metrics
 from mcengine.control import controller as ctl
 from mcengine.control.registry import ControllerSpec
 from mcengine.params import Params
 from mcengine.scenario import sensor as sens
 from mcengine.scenario import surface as surf
+from mcengine.scenario.task import reference
 
 ROOT = 20260514
 STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC, STREAM_FORCE = range(5)
@@ -27,6 +29,27 @@ DIVERGED_GAP_M = 0.05  # |r| beyond 5 cm (100x the task's scale) counts as diver
 
 STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = 0, 1, 2
 STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_INFEASIBLE: "qp_infeasible", STATUS_DIVERGED: "diverged"}
+
+
+def bad_state(xp, p, v, s, sdot):
+    """True when the plant state is non-finite or the gap has run away (-> ``diverged``).
+
+    ``xp`` is ``numpy`` (CPU loop, per tick on the host) or ``jax.numpy`` (batched).
+    """
+    finite = xp.all(xp.isfinite(p)) & xp.all(xp.isfinite(v)) & xp.all(xp.isfinite(s)) \
+        & xp.all(xp.isfinite(sdot))
+    return ~finite | (xp.abs(p[0] - s[0]) > DIVERGED_GAP_M)
+
+
+def signals(task, t, p, v, s, sdot, qfrc_tip, slack, fallback) -> metrics.Signals:
+    """The metric signals of one tick from the plant state at t and the tip's
+    constraint force of the step taken from it (both paths; vmap it over a trace)."""
+    r_ref, rdot_ref = reference(task, t)
+    rel_v = v - sdot
+    return metrics.Signals(
+        t=t, e=r_ref - (p[0] - s[0]), edot=rdot_ref - rel_v[0],
+        e_lat=jnp.linalg.norm(p[1:] - s[1:]), shear=jnp.linalg.norm(rel_v[1:]),
+        force=qfrc_tip[0], friction=jnp.linalg.norm(qfrc_tip[1:]), slack=slack, fallback=fallback)
 
 
 def episode_key(seed: int) -> jax.Array:
@@ -44,14 +67,16 @@ class EpisodeConsts(NamedTuple):
     sensor: sens.SensorConsts
     tip_noise_std: jnp.ndarray
     key: jax.Array
-    n_steps: jnp.ndarray
+    win: jnp.ndarray  # (W, 2) metric windows, s
+    v_budget: jnp.ndarray  # shear budget for the violation metric, m/s
 
 
 def n_steps(params: Params) -> int:
     return int(round(params.duration_s / params.plant.timestep_s))
 
 
-def episode_consts(params: Params, seed: int) -> EpisodeConsts:
+def episode_consts(params: Params, seed) -> EpisodeConsts:
+    """World-side constants of one episode; ``seed`` may be traced (vmapped over seeds)."""
     key = episode_key(seed)
     s = surf.draw_surface(params.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC),
                           params.task.contact_window_s)
@@ -62,7 +87,8 @@ def episode_consts(params: Params, seed: int) -> EpisodeConsts:
         noise_std=jnp.asarray(params.sensor.noise_um * 1e-6),
     )
     return EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
-                         jnp.asarray(n_steps(params)))
+                         jnp.asarray(metrics.windows(params.task)),
+                         jnp.asarray(params.controller.v_shear_mm_s * 1e-3))
 
 
 def initial_positions(params: Params, ec: EpisodeConsts, dof: int):
@@ -92,11 +118,17 @@ def tick_pre(structure: ctl.Structure, cc: ctl.CtrlConsts, ec: EpisodeConsts,
 
 
 def start(params: Params, spec: ControllerSpec, seed: int):
-    """Everything an episode needs before its first tick (both paths)."""
+    """Everything an episode needs before its first tick (CPU path)."""
     structure = ctl.make_structure(params, spec)
     cc = ctl.make_consts(params, spec)
+    ec, cs, ss, tip0, s0 = initial(structure, params, cc, seed)
+    return structure, cc, ec, cs, ss, np.asarray(tip0), np.asarray(s0)
+
+
+def initial(structure: ctl.Structure, params: Params, cc: ctl.CtrlConsts, seed):
+    """World constants and initial sensor/controller state; vmappable over ``seed``."""
     ec = episode_consts(params, seed)
     tip0, s0 = initial_positions(params, ec, structure.dof)
     ss = sens.sensor_init(s0)
     cs = ctl.control_init(structure, cc, tip0, jnp.zeros_like(tip0), s0)
-    return structure, cc, ec, cs, ss, np.asarray(tip0), np.asarray(s0)
+    return ec, cs, ss, tip0, s0

@@ -22,10 +22,9 @@ from mcengine.control import registry
 from mcengine.params import Params
 from mcengine.plant.model import compile_model
 from mcengine.qp.osqp_ref import OSQPSolver
-from mcengine.qp.types import QPStatus
+from mcengine.qp.types import is_usable
 from mcengine.rollout import common
 from mcengine.scenario import surface as surf
-from mcengine.scenario.task import reference
 
 
 class _Tick:
@@ -38,7 +37,7 @@ class _Tick:
     """
 
     def __init__(self, st: ctl.Structure, consts, state):
-        self.consts_flat, unravel_c = ravel_pytree(consts)
+        _, unravel_c = ravel_pytree(consts)
         _, unravel_s = ravel_pytree(state)
 
         def pre(cflat, sflat, k, p, v, s, zs, zp):
@@ -115,23 +114,25 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     tick = _compiled_tick(structure, _Layout((cc, ec), (cs, ss)))
     cflat = ravel_pytree((cc, ec))[0]
     sflat = ravel_pytree((cs, ss))[0]
-    r_ref, rdot_ref = (np.asarray(a) for a in reference(structure.task, jnp.asarray(times)))
-
-    sig = {name: np.full(T, np.nan) for name in metrics.Signals._fields}
-    sig["t"] = times
-    sig["fallback"] = np.zeros(T, dtype=bool)
-    trace = {k: np.full((T, dof), np.nan) for k in ("p", "s", "u", "y")} if record else None
+    # Raw per-tick record: plant state at t_k, the tip's constraint force of the step
+    # taken from it, and the controller's diagnostics; signals and metrics come from
+    # the shared functions after the loop.
+    raw = {k: np.full((T, dof), np.nan) for k in ("p", "v", "s", "sdot", "qfrc", "u")}
+    slack = np.zeros(T)
+    fallback = np.zeros(T, dtype=bool)
+    y_trace = np.full((T, dof), np.nan) if record else None
     solve_times = []
     status, t_fail = common.STATUS_OK, float("nan")
     steps_done = 0
-    tip_dof, lat = idx.tip_v[0], list(idx.tip_v[1:])
+    badqacc = mujoco.mjtWarning.mjWARN_BADQACC
     for k in range(T):
         p = data.qpos[tq].copy()
         v = data.qvel[tv].copy()
         s = data.qpos[sq].copy()
         sdot = data.qvel[sv].copy()
-        gap = p[0] - s[0]
-        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v))) or abs(gap) > common.DIVERGED_GAP_M:
+        # MuJoCo C resets a state whose acceleration blew up (MJX would go non-finite):
+        # either way the episode has diverged.
+        if common.bad_state(np, p, v, s, sdot) or data.warning[badqacc].number > 0:
             status, t_fail = common.STATUS_DIVERGED, k * Ts
             break
         sflat, qp, u_direct = tick.pre(cflat, sflat, k, p, v, s, z_s[k], z_p[k])
@@ -141,35 +142,29 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
             solve_times.append(t_solve)
             if on_qp is not None:
                 on_qp(k, qp, x)
-            ok = qst in (QPStatus.SOLVED, QPStatus.MAX_ITER)
+            ok = bool(is_usable(qst))
             if not ok and not structure.fallback:
                 status, t_fail = common.STATUS_QP_INFEASIBLE, k * Ts
                 break
             x = np.zeros(solver.n) if x is None or not ok else x
         sflat, u_cmd, aux = tick.post(cflat, sflat, u_direct, x, ok)
-        data.ctrl[list(idx.tip_ctrl)] = np.asarray(u_cmd)
+        u_cmd = np.asarray(u_cmd)
+        data.ctrl[list(idx.tip_ctrl)] = u_cmd
         data.ctrl[list(idx.servo_ctrl)] = d_target[k]
         mujoco.mj_step(model, data)
-        # Signals of tick k: state at t_k, constraint forces computed from that state.
-        rel_v = v - sdot
-        sig["e"][k] = r_ref[k] - gap
-        sig["edot"][k] = rdot_ref[k] - rel_v[0]
-        sig["e_lat"][k] = np.linalg.norm(p[1:] - s[1:])
-        sig["shear"][k] = np.linalg.norm(rel_v[1:])
-        sig["force"][k] = data.qfrc_constraint[tip_dof]
-        sig["friction"][k] = np.linalg.norm(data.qfrc_constraint[lat]) if lat else 0.0
-        sig["slack"][k] = float(aux.slack)
-        sig["fallback"][k] = bool(aux.fallback)
+        raw["p"][k], raw["v"][k], raw["s"][k], raw["sdot"][k] = p, v, s, sdot
+        raw["qfrc"][k] = data.qfrc_constraint[tv]
+        raw["u"][k] = u_cmd
+        slack[k], fallback[k] = float(aux.slack), bool(aux.fallback)
         if record:
-            trace["p"][k], trace["s"][k], trace["u"][k] = p, s, np.asarray(u_cmd)
-            trace["y"][k] = np.asarray(tick.unravel_state(sflat)[1].y_hold)
+            y_trace[k] = np.asarray(tick.unravel_state(sflat)[1].y_hold)
         steps_done = k + 1
 
     row = {"status": common.STATUS_NAMES[status], "t_fail_s": t_fail}
     if status == common.STATUS_OK:
-        acc = metrics.from_traces(jnp.asarray(metrics.windows(params.task)),
-                                  params.controller.v_shear_mm_s * 1e-3,
-                                  metrics.Signals(**{k: jnp.asarray(v) for k, v in sig.items()}))
+        sig = _signals(structure.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
+                       ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
+        acc = metrics.from_traces(ec.win, ec.v_budget, sig)
         row.update(metrics.finalize(acc, dof, Ts))
     else:
         row.update({k: float("nan") for k in metrics.metric_columns(dof)})
@@ -181,6 +176,13 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         "steps": steps_done,
     })
     if record:
-        row["trace"] = {"t": times, "r_ref": r_ref, **{k: sig[k] for k in ("e", "edot", "force", "shear")},
-                        **trace}
+        sig = _signals(structure.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
+                       ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
+        row["trace"] = {"t": times, **{k: np.asarray(getattr(sig, k)) for k in ("e", "edot", "force", "shear")},
+                        "p": raw["p"], "s": raw["s"], "u": raw["u"], "y": y_trace}
     return row
+
+
+@partial(jax.jit, static_argnums=0)
+def _signals(task, t, p, v, s, sdot, qfrc, slack, fallback):
+    return jax.vmap(lambda *a: common.signals(task, *a))(t, p, v, s, sdot, qfrc, slack, fallback)
