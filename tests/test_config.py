@@ -92,6 +92,9 @@ BAD = [
     ("override-syntax", GOOD, ["seeds.count"], ["'seeds.count'", "KEY=VALUE"]),
     ("override-into-value", GOOD, ["backend.x=1"], ["`backend.x`", "`backend` is a value"]),
     ("override-yaml-syntax", GOOD, ["grid.sensor.noise_um=[5,"], ["YAML syntax error", "override"]),
+    ("solver-not-of-backend", GOOD, ["controller.solver=osqp", "backend=jax"], ["`controller.solver`", "admm, unconstrained"]),
+    ("latency-not-whole-ticks", GOOD + "sensor: {latency_ms: 15.5}\n", [], ["latency_ms", "whole number"]),
+    ("force-cap-not-implemented", GOOD + "controller: {f_max_mN: 3.0}\n", [], ["`controller.f_max_mN`", "not implemented"]),
 ]
 
 
@@ -135,10 +138,11 @@ def test_several_problems_reported_together(tmp_path):
 
 
 def test_inf_force_cap_is_allowed_and_defaults_apply(tmp_path):
-    cfg = _write(tmp_path, GOOD + "controller: {f_max_mN: .inf}\ngrid: {controller.f_max_mN: [3, .inf]}\n")
+    # (finite caps are rejected until the force-constrained controllers exist)
+    cfg = _write(tmp_path, GOOD + "controller: {f_max_mN: .inf}\ngrid: {controller.f_max_mN: [.inf]}\n")
     c = load_config(cfg)
     assert c.controller.f_max_mN == math.inf
-    assert c.grid["controller.f_max_mN"] == [3.0, math.inf]
+    assert c.grid["controller.f_max_mN"] == [math.inf]
     assert c.sensor == Params().sensor  # everything not given is the defaults module's
     assert c.plant.mass_ratio == Params().plant.mass_ratio
 
@@ -240,6 +244,15 @@ def test_schema_is_usable_without_yaml():
         StudyConfig.model_validate({"study": "x", "controllers": ["coupled_soft"]})
     with pytest.raises(Exception):
         c.chunk_size = 3  # frozen
+
+
+@pytest.mark.parametrize("name", ["robustness", "table3", "slip", "noise", "montecarlo3"])
+def test_other_shipped_configs_validate(name):
+    from pathlib import Path
+
+    c = load_config(Path(__file__).resolve().parents[1] / "configs" / f"{name}.yaml")
+    n = {"robustness": 9, "table3": 4, "slip": 10, "noise": 150, "montecarlo3": 30}[name]
+    assert c.study == name and make_plan(c).n_episodes == n
 
 
 @pytest.mark.parametrize("name", ["table1", "ablation"])

@@ -329,7 +329,24 @@ class StudyConfig(Params):
                         f"{bad[0]}-DOF controllers: {', '.join(same)} (or set plant.dof: {spec.dof})",
                     )
                 )
+        issues += self._check_solver()
         return issues
+
+    def _check_solver(self) -> list[Issue]:
+        """Each backend has its own QP solvers: OSQP on cpu (the reference), ADMM or the
+        closed form on jax/ray; the closed form cannot express the 3-DOF shear rows."""
+        solver = self.controller.solver
+        if solver is None:
+            return []
+        allowed = ("osqp",) if self.backend == "cpu" else ("admm", "unconstrained")
+        if solver not in allowed:
+            return [Issue("controller.solver", f"{solver!r} is not a solver of backend={self.backend}; "
+                          f"allowed: {', '.join(allowed)} (or leave it unset)")]
+        if solver == "unconstrained" and any(CONTROLLERS[c].lateral == "mpc" for c in self.controllers
+                                             if c in CONTROLLERS):
+            return [Issue("controller.solver", "'unconstrained' ignores the 3-DOF shear rows; "
+                          "use admm for the coupled controllers")]
+        return []
 
     # -- public helpers
 
