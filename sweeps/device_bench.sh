@@ -10,6 +10,5 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
-stage 170 --sizes 120 --cpu-episodes 8 --json-out "$OUT/gpu_120.json"
-stage 170 --sizes 1000,10000 --cpu-episodes 0 --json-out "$OUT/gpu_1k_10k.json"
-stage 220 --sizes 100000 --cpu-episodes 0 --json-out "$OUT/gpu_100k.json"
+stage 200 --sizes 120,1000,10000 --cpu-episodes 4 --json-out "$OUT/gpu_120_10k.json"
+stage 230 --sizes 100000 --cpu-episodes 0 --json-out "$OUT/gpu_100k.json"
