@@ -11,4 +11,5 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
 stage 200 --sizes 120,1000,10000 --cpu-episodes 4 --json-out "$OUT/gpu_120_10k.json"
-stage 230 --sizes 100000 --cpu-episodes 0 --json-out "$OUT/gpu_100k.json"
+# The largest batch with 2 s episodes (the same per-step work; fits the call limit).
+stage 150 --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
