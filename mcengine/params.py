@@ -17,6 +17,14 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 GRAVITY = 9.81  # m/s^2, MuJoCo's default |g| is 9.81
 
 
+def _only_default(model, value, info, feature: str):
+    """Accept a key of a not-yet-implemented feature only at its default value."""
+    default = model.model_fields[info.field_name].default
+    if value != default:
+        raise ValueError(f"{feature}: not implemented yet; leave {info.field_name} at its default {default:g}")
+    return value
+
+
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -104,11 +112,8 @@ class SensorParams(_Frozen):
 
     @field_validator("force_noise_mN")
     @classmethod
-    def _force_sensor_unused(cls, v: float) -> float:
-        if v != 0.02:
-            raise ValueError("the force sensor (realism study) is not implemented yet; "
-                             "leave force_noise_mN at its default 0.02")
-        return v
+    def _force_sensor_unused(cls, v: float, info) -> float:
+        return _only_default(cls, v, info, "the force sensor (realism study)")
 
 
 class ControllerParams(_Frozen):
@@ -160,11 +165,8 @@ class ControllerParams(_Frozen):
 
     @field_validator("rho_f")
     @classmethod
-    def _rho_f_unused(cls, v: float) -> float:
-        if v != 5e7:
-            raise ValueError("the force-constrained controllers are not implemented yet; "
-                             "leave rho_f at its default 5e7")
-        return v
+    def _rho_f_unused(cls, v: float, info) -> float:
+        return _only_default(cls, v, info, "the force-constrained controllers")
 
     @field_validator("f_max_mN", mode="after")
     @classmethod
