@@ -161,7 +161,7 @@ def _tick(S: Static, model, ec, cc, factors, P_inv, c: Carry, k):
 
 
 @lru_cache(maxsize=32)
-def _compiled(S: Static, model_axes: "_Hold"):
+def _compiled(S: Static, model_axes: common.Keyed):
     """The jit(vmap(scan)) of one structure; cached by structure and batch layout."""
 
     def episode_rollout(model, ec, cc, init: Carry, factors, P_inv):
@@ -172,19 +172,6 @@ def _compiled(S: Static, model_axes: "_Hold"):
         return final
 
     return jax.jit(jax.vmap(episode_rollout, in_axes=(model_axes.value, 0, 0, 0, None, None)))
-
-
-class _Hold:
-    """Hashable-by-key holder for an unhashable static object passed to the cache."""
-
-    def __init__(self, value, key):
-        self.value, self._key = value, key
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, o):
-        return isinstance(o, _Hold) and self._key == o._key
 
 
 def _broadcast(tree, n: int):
@@ -264,7 +251,7 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
             raise ValueError("controller.solver=unconstrained would ignore the shear rows; use admm for 3-DOF")
         P_inv = jnp.asarray(structure.mats.H_inv)
     static = Static(structure, solver, c.admm_iters, c.admm_fail_res, idx, common.n_steps(structure_params))
-    fn = _compiled(static, _Hold(model_axes, (key, _axes_sig(model_axes))))
+    fn = _compiled(static, common.Keyed(model_axes, (key, _axes_sig(model_axes))))
     return Prepared(fn, (model, ec, cc, carry, factors, P_inv), [specs[i] for i in order], order)
 
 

@@ -52,6 +52,26 @@ def signals(task, t, p, v, s, sdot, qfrc_tip, slack, fallback) -> metrics.Signal
         force=qfrc_tip[0], friction=jnp.linalg.norm(qfrc_tip[1:]), slack=slack, fallback=fallback)
 
 
+class Keyed:
+    """An unhashable static object (pytrees, in_axes) carried into an ``lru_cache``d
+    compile, compared and hashed by ``key`` alone."""
+
+    def __init__(self, value, key):
+        self.value, self.key = value, key
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, Keyed) and self.key == other.key
+
+
+def layout_key(*trees) -> tuple:
+    """Tree structure, shapes and dtypes: what a compiled function depends on."""
+    return tuple((str(jax.tree.structure(t)), tuple((jnp.shape(x), str(jnp.result_type(x)))
+                                                    for x in jax.tree.leaves(t))) for t in trees)
+
+
 def episode_key(seed: int) -> jax.Array:
     return jax.random.fold_in(jax.random.PRNGKey(ROOT), seed)
 

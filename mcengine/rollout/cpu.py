@@ -57,7 +57,7 @@ class _Tick:
 
 
 @lru_cache(maxsize=32)
-def _compiled_tick(st: ctl.Structure, layout) -> "_Tick":
+def _compiled_tick(st: ctl.Structure, layout: common.Keyed) -> "_Tick":
     return _Tick(st, *layout.value)
 
 
@@ -68,23 +68,6 @@ def _episode_streams(ec: common.EpisodeConsts, dof: int, T: int, Ts: float):
     d_target = jax.vmap(lambda k: surf.surface(ec.surface, k * Ts, dof))(ks)
     z_s, z_p = jax.vmap(lambda k: common.draws(ec, k, dof))(ks)
     return d_target, z_s, z_p
-
-
-class _Layout:
-    """Hashable stand-in for an episode's (consts, state) pytrees: equal when their
-    structure, shapes and dtypes are equal, so one compiled tick serves them all."""
-
-    def __init__(self, consts, state):
-        self.value = (consts, state)
-        self._key = tuple((str(jax.tree.structure(t)),
-                           tuple((x.shape, str(x.dtype)) for x in jax.tree.leaves(t)))
-                          for t in (consts, state))
-
-    def __hash__(self):
-        return hash(self._key)
-
-    def __eq__(self, other):
-        return isinstance(other, _Layout) and self._key == other._key
 
 
 def run_episode(params: Params, controller: str, seed: int, record: bool = False,
@@ -111,7 +94,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     if spec.uses_qp:
         P, A = structure.qp_matrices
         solver = OSQPSolver(P, A, params.controller.osqp_eps)
-    tick = _compiled_tick(structure, _Layout((cc, ec), (cs, ss)))
+    tick = _compiled_tick(structure, common.Keyed(((cc, ec), (cs, ss)), common.layout_key((cc, ec), (cs, ss))))
     cflat = ravel_pytree((cc, ec))[0]
     sflat = ravel_pytree((cs, ss))[0]
     # Raw per-tick record: plant state at t_k, the tip's constraint force of the step
