@@ -1,7 +1,8 @@
 """``mcengine bench``: throughput of the batched JAX path vs the CPU reference path.
 
-Workloads: ``ablation`` (the paper's 2x2, 4 variants x seeds, 1-DOF) and ``noise``
-(3-DOF no_row / coupled_hard / coupled_soft x 5 noise levels x seeds); the full
+Workloads: ``ablation`` (the paper's 2x2, 4 variants x seeds, 1-DOF), ``noise``
+(3-DOF no_row / coupled_hard / coupled_soft x 5 noise levels x seeds) and
+``lab_pd`` (1-DOF lab-frame PD, no QP: the profiling baseline); the full
 8 s episode unless ``--duration`` says otherwise. Both paths run in the same
 process on the same machine; compile time is measured separately (explicit
 ``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
@@ -28,6 +29,8 @@ WORKLOADS = {
                  "dof": 1, "noise_um": (5.0,)},
     "noise": {"controllers": ("no_row", "coupled_hard", "coupled_soft"),
               "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
+    # Profiling baseline: the same plant, sensor, observers and metrics with no QP.
+    "lab_pd": {"controllers": ("lab_pd",), "dof": 1, "noise_um": (5.0,)},
 }
 
 

@@ -184,7 +184,7 @@ def bench(
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
     admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
     json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
-    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default) or noise (3-DOF)", show_default=False),
+    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF) or lab_pd (no QP)", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
