@@ -34,10 +34,11 @@ WORKLOADS = {
 }
 
 
-def workload_params(workload: str, duration_s: float, admm_iters: int | None) -> list[Params]:
+def workload_params(workload: str, duration_s: float, admm_iters: int | None,
+                    dtype: str = "float64") -> list[Params]:
     w = WORKLOADS[workload]
     ctrl = {} if admm_iters is None else {"admm_iters": admm_iters}
-    return [Params.model_validate({"duration_s": duration_s, "controller": ctrl,
+    return [Params.model_validate({"duration_s": duration_s, "controller": ctrl, "dtype": dtype,
                                    "plant": {"dof": w["dof"]}, "sensor": {"noise_um": s}})
             for s in w["noise_um"]]
 
@@ -125,16 +126,18 @@ def device_info() -> dict:
 
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
-        workload: str = "ablation") -> dict:
-    points = workload_params(workload, duration_s, admm_iters)
+        workload: str = "ablation", dtype: str = "float64") -> dict:
+    """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic."""
+    points = workload_params(workload, duration_s, admm_iters, dtype)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     w = WORKLOADS[workload]
     out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
-           "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters,
+           "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
-        out["results"].append(bench_cpu(workload, cpu_episodes, points))
+        cpu_points = [p.model_copy(update={"dtype": "float64"}) for p in points]
+        out["results"].append(bench_cpu(workload, cpu_episodes, cpu_points))
     for n in sizes:
         out["results"].append(bench_jax(workload, n, points))
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
@@ -146,7 +149,7 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
 def format_table(out: dict) -> str:
     d = out["device"]
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
-             f"ADMM {out['admm_iters']} it, device {d['jax_backend']}:{d['device_kind']} "
+             f"ADMM {out['admm_iters']} it, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
              f"(x64={d['x64']}, jax {d['jax']})",
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
@@ -164,10 +167,12 @@ def format_table(out: dict) -> str:
 
 def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
          admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json",
-         workload: str = "ablation") -> int:
+         workload: str = "ablation", dtype: str = "float64") -> int:
     if workload not in WORKLOADS:
         raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
-    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload)
+    if dtype not in ("float64", "float32"):
+        raise SystemExit(f"unknown dtype {dtype!r}; choose float64 or float32")
+    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype)
     print(format_table(out))
     if json_out:
         path = Path(json_out)

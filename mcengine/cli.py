@@ -185,10 +185,11 @@ def bench(
     admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
     json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
     workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF) or lab_pd (no QP)", show_default=False),
+    dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
-             "json_out": json_out, "workload": workload}
+             "json_out": json_out, "workload": workload, "dtype": dtype}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
     _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 

@@ -201,6 +201,9 @@ class Params(_Frozen):
     controller: ControllerParams = ControllerParams()
     task: TaskParams = TaskParams()
     duration_s: float = Field(8.0, gt=0, le=600)
+    dtype: Literal["float64", "float32"] = Field(
+        "float64", description="arithmetic of the batched (jax) path; the cpu reference is float64 only"
+    )
 
     @model_validator(mode="after")
     def _ticks(self) -> "Params":

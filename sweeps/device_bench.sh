@@ -16,6 +16,8 @@ stage 100 --sizes 1000 --cpu-episodes 0 --json-out "$OUT/gpu_1k.json"
 stage 130 --sizes 10000 --cpu-episodes 0 --json-out "$OUT/gpu_10k.json"
 # The largest batch with 2 s episodes (the same per-step work; fits the call limit).
 stage 150 --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
+# float32 arithmetic on the JAX path (Params.dtype), the largest batch.
+stage 120 --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
 # Profile, if time is left: the same batch with no QP, and with half the ADMM iterations.
 stage 90 --workload lab_pd --sizes 10000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_2s_labpd.json"
 stage 90 --sizes 10000 --cpu-episodes 0 --duration-s 2 --admm-iters 25 --json-out "$OUT/gpu_10k_2s_admm25.json"

@@ -93,6 +93,9 @@ BAD = [
     ("override-into-value", GOOD, ["backend.x=1"], ["`backend.x`", "`backend` is a value"]),
     ("override-yaml-syntax", GOOD, ["grid.sensor.noise_um=[5,"], ["YAML syntax error", "override"]),
     ("solver-not-of-backend", GOOD, ["controller.solver=osqp", "backend=jax"], ["`controller.solver`", "admm, unconstrained"]),
+    ("float32-on-cpu", GOOD + "dtype: float32\n", [], ["`dtype`", "backend=jax", "float64 only"]),
+    ("float32-grid-on-cpu", GOOD + "grid: {dtype: [float64, float32]}\n", [], ["`grid.dtype`", "float64 only"]),
+    ("bad-dtype", GOOD + "dtype: float16\n", [], ["`dtype`", "float64", "float32"]),
     ("latency-not-whole-ticks", GOOD + "sensor: {latency_ms: 15.5}\n", [], ["latency_ms", "whole number"]),
     ("force-cap-not-implemented", GOOD + "controller: {f_max_mN: 3.0}\n", [], ["`controller.f_max_mN`", "not implemented"]),
 ]

@@ -8,6 +8,10 @@ Stated tolerances (measured values in comments, this machine, float64):
   from real episodes: first move within 1e-6 N (measured ~1e-8).
 * Table I metrics, batched JAX vs CPU: within 2 % or 0.2 um / 0.05 mm/s / 0.05 mN,
   identical statuses (measured: 1e-4 relative or better).
+* ``dtype=float32`` vs float64 on the batched path, zero sensor noise (float32 draws
+  its own noise realization): the same Table I tolerance (measured: free RMS 7e-5
+  relative, contact RMS 3e-3, 1-DOF and 3-DOF; with the covariance-form KF it was
+  5 % and failed).
 """
 
 import math
@@ -26,7 +30,8 @@ from mcengine.plant.model import compile_model
 from mcengine.qp import admm
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.qp.types import QPStatus
-from mcengine.rollout.batched import mjx_model, run_batch
+from mcengine.rollout.batched import mjx_model, prepare_group, run_batch
+from mcengine.rollout import common
 from mcengine.rollout.cpu import run_episode
 
 SHORT = {"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)}}
@@ -156,3 +161,29 @@ def test_ablation_variants_in_one_batch_match_their_single_runs():
     contact = [r["rms_e_contact_um"] for r in together]
     assert free[1] < free[0] and free[3] < free[2]  # preview helps in free space
     assert contact[2] < contact[0] and contact[3] < contact[1]  # offset-free helps in contact
+
+
+@pytest.mark.parametrize("dof,ctrls", [(1, ["lab_pd", "impedance", "preview_mpc"]), (3, ["coupled_hard"])])
+def test_float32_matches_float64_without_sensor_noise(dof, ctrls):
+    p64 = Params.model_validate({**SHORT, "plant": {"dof": dof}, "sensor": {"noise_um": 0.0}})
+    p32 = p64.model_copy(update={"dtype": "float32"})
+    a = run_batch([EpisodeSpec(i, c, 0, p64) for i, c in enumerate(ctrls)])
+    b = run_batch([EpisodeSpec(i, c, 0, p32) for i, c in enumerate(ctrls)])
+    metrics = METRICS if dof == 1 else ["rms_ax_free_um", "rms_ax_contact_um", "rms_lat_contact_um",
+                                        "peak_shear_contact_mm_s", "peak_force_contact_mN"]
+    for c, r64, r32 in zip(ctrls, a, b):
+        assert r64["status"] == r32["status"] == "ok", c
+        for m in metrics:
+            assert _close(m, r32[m], r64[m]), (c, m, r32[m], r64[m])
+
+
+def test_float32_runs_in_float32():
+    p = Params.model_validate({"duration_s": 0.05, "dtype": "float32"})
+    prep = prepare_group([EpisodeSpec(0, "preview_mpc", 0, p)], p)
+    floats = {x.dtype for x in jax.tree.leaves(prep.args) if jnp.issubdtype(x.dtype, jnp.floating)}
+    assert floats == {jnp.dtype("float32")}
+    final = prep.fn(*prep.args)
+    assert final.data.qpos.dtype == jnp.float32 and final.cs.kf.S.dtype == jnp.float32
+    assert int(final.status[0]) == common.STATUS_OK
+    with pytest.raises(ValueError, match="float64 only"):
+        run_episode(p, "preview_mpc", 0)

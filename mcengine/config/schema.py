@@ -330,7 +330,19 @@ class StudyConfig(Params):
                     )
                 )
         issues += self._check_solver()
+        issues += self._check_dtype()
         return issues
+
+    def _check_dtype(self) -> list[Issue]:
+        """float32 is an option of the batched path; the CPU reference is float64 only."""
+        if self.backend != "cpu":
+            return []
+        for where, values in (("dtype", [self.dtype]), ("grid.dtype", self.grid.get("dtype", [])),
+                              ("zip.dtype", self.zip.get("dtype", []))):
+            if "float32" in values:
+                return [Issue(where, "float32 is an option of backend=jax; the cpu reference path "
+                              "(MuJoCo C + OSQP) is float64 only")]
+        return []
 
     def _check_solver(self) -> list[Issue]:
         """Each backend has its own QP solvers: OSQP on cpu (the reference), ADMM or the

@@ -15,14 +15,21 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 NW = 7
-H_VEC = jnp.array([1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+H_VEC = np.array([1.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0])  # numpy; cast to the state's dtype where used
 
 
 class KFState(NamedTuple):
+    """Estimate ``w`` and a square root ``S`` of its covariance (``P = S S'``)."""
+
     w: jnp.ndarray  # (7,)
-    P: jnp.ndarray  # (7, 7)
+    S: jnp.ndarray  # (7, 7), lower triangular after each prediction
+
+    @property
+    def P(self) -> jnp.ndarray:
+        return self.S @ self.S.T
 
 
 def _rot(theta):
@@ -46,28 +53,56 @@ def omegas_from(f_c, f_r):
 
 def kf_init(y0, p0_std) -> KFState:
     w = jnp.zeros(NW).at[0].set(y0)
-    return KFState(w, jnp.eye(NW) * p0_std**2)
+    return KFState(w, jnp.eye(NW) * p0_std)
+
+
+def _tria(M):
+    """Lower-triangular ``L`` with ``L L' = M M'`` (``M``: (7, k)), by unrolled Householder.
+
+    The R factor of ``QR(M')`` without forming Q: plain array ops, so it vectorises
+    under ``vmap`` on any backend (no batched LAPACK/cuSOLVER call per tick).
+    """
+    A = M.T  # (k, 7); A' A = M M'
+    for j in range(NW):
+        x = A[j:, j]
+        nx = jnp.sqrt(jnp.sum(x * x))
+        sgn = jnp.where(x[0] >= 0, 1.0, -1.0)
+        v = x.at[0].add(sgn * nx)
+        vv = jnp.sum(v * v)
+        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        A = A.at[j:, j:].add(-beta * jnp.outer(v, v @ A[j:, j:]))
+    return A[:NW].T
 
 
 def kf_predict(kf: KFState, Phi, q_var) -> KFState:
-    return KFState(Phi @ kf.w, Phi @ kf.P @ Phi.T + q_var * jnp.eye(NW))
+    """``P <- Phi P Phi' + q I`` on the square root: ``S <- tria([Phi S, sqrt(q) I])``."""
+    M = jnp.concatenate([Phi @ kf.S, jnp.sqrt(q_var) * jnp.eye(NW, dtype=kf.S.dtype)], axis=1)
+    return KFState(Phi @ kf.w, _tria(M))
 
 
 def kf_update(kf: KFState, y, r_var) -> KFState:
-    """Scalar measurement ``y = h' w + v``: rank-one covariance update, symmetrised."""
-    Ph = kf.P @ H_VEC
-    s = H_VEC @ Ph + r_var
-    K = Ph / s
-    w = kf.w + K * (y - H_VEC @ kf.w)
-    P = kf.P - jnp.outer(K, Ph)
-    return KFState(w, 0.5 * (P + P.T))
+    """Scalar measurement ``y = h' w + v``: Potter's square-root update.
+
+    A square-root filter rather than ``P - K h' P``: the prior is ~1e4 times the
+    posterior along the measured direction in the first ticks, and the covariance
+    form's cancellation loses the small directions in float32 (``Params.dtype``); on
+    the square root the dynamic range is halved. In float64 the two forms agree to
+    rounding.
+    """
+    h = jnp.asarray(H_VEC, kf.S.dtype)
+    phi = kf.S.T @ h
+    alpha = 1.0 / (phi @ phi + r_var)
+    gamma = 1.0 / (1.0 + jnp.sqrt(alpha * r_var))
+    K = alpha * (kf.S @ phi)
+    w = kf.w + K * (y - h @ kf.w)
+    return KFState(w, kf.S - gamma * jnp.outer(K, phi))
 
 
 def kf_step(kf: KFState, Phi, y, new_sample, q_var, r_var) -> KFState:
     """Predict one step; correct only when a fresh (not held) sample arrived."""
     pred = kf_predict(kf, Phi, q_var)
     upd = kf_update(pred, y, r_var)
-    return KFState(jnp.where(new_sample, upd.w, pred.w), jnp.where(new_sample, upd.P, pred.P))
+    return KFState(jnp.where(new_sample, upd.w, pred.w), jnp.where(new_sample, upd.S, pred.S))
 
 
 def preview_rows(omegas, times):

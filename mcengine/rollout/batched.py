@@ -104,7 +104,7 @@ def structure_key(params: Params, controller: str):
     spec = registry.get(controller)
     c = params.controller
     return (ctl.structure_key(params, spec), params.plant.tip, params.duration_s,
-            _solver_kind(params, spec), c.admm_iters, c.admm_rho, c.admm_fail_res)
+            _solver_kind(params, spec), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype)
 
 
 class Static(NamedTuple):
@@ -201,6 +201,44 @@ def _init_point(structure, params: Params, spec, seeds, model, idx, solver):
     return ec, _broadcast(cc, n), carry
 
 
+class Precision(NamedTuple):
+    """A jitted function traced and run at one precision (``Params.dtype``).
+
+    float32 traces with ``jax_enable_x64`` off, so every constant the rollout closes
+    over (structure matrices, gains, indices) becomes float32/int32 too; the
+    arguments are cast by :func:`cast_args`.
+    """
+
+    fn: Any
+    x64: bool
+
+    def __call__(self, *args):
+        with jax.enable_x64(self.x64):
+            return self.fn(*args)
+
+    def lower(self, *args):
+        with jax.enable_x64(self.x64):
+            return self.fn.lower(*args)
+
+
+def cast_args(tree, dtype: str):
+    """float64 -> float32 and int64 -> int32 leaves for a float32 run; unchanged otherwise."""
+    if dtype == "float64":
+        return tree
+
+    def cast(x):
+        if isinstance(x, jax.Array | np.ndarray):
+            if jnp.issubdtype(x.dtype, jnp.floating):
+                return jnp.asarray(x, jnp.float32)
+            if x.dtype == np.int64:
+                return jnp.asarray(x, jnp.int32)
+            if x.dtype == np.uint64:
+                return jnp.asarray(x, jnp.uint32)
+        return x
+
+    return jax.tree.map(cast, tree)
+
+
 class Prepared(NamedTuple):
     """A group ready to run: the jitted batch function, its arguments, the episode order."""
 
@@ -252,7 +290,9 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
         P_inv = jnp.asarray(structure.mats.H_inv)
     static = Static(structure, solver, c.admm_iters, c.admm_fail_res, idx, common.n_steps(structure_params))
     fn = _compiled(static, common.Keyed(model_axes, (key, _axes_sig(model_axes))))
-    return Prepared(fn, (model, ec, cc, carry, factors, P_inv), [specs[i] for i in order], order)
+    dtype = structure_params.dtype
+    args = cast_args((model, ec, cc, carry, factors, P_inv), dtype)
+    return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
 
 
 def execute(prep: Prepared) -> list[dict]:

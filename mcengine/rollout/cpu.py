@@ -77,6 +77,8 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     ``on_qp(k, qp_vectors, x)``, if given, sees every QP and its OSQP answer
     (used to record real QPs for the solver-equivalence tests).
     """
+    if params.dtype != "float64":
+        raise ValueError(f"dtype: the cpu reference path is float64 only, got {params.dtype!r}")
     spec = registry.get(controller)
     structure, cc, ec, cs, ss, tip0, s0 = common.start(params, spec, seed)
     model, idx = compile_model(params.plant)
