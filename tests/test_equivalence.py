@@ -187,3 +187,17 @@ def test_float32_runs_in_float32():
     assert int(final.status[0]) == common.STATUS_OK
     with pytest.raises(ValueError, match="float64 only"):
         run_episode(p, "preview_mpc", 0)
+
+
+def test_float32_with_noise_matches_float64_in_distribution():
+    """With sensor noise float32 draws other normals (same law), so compare across seeds:
+    the means over 40 seeds agree within 3 standard errors of their difference
+    (measured: free 7.173 vs 7.157 um, contact 1.093 vs 1.112 um; SE ~0.05 / 0.03)."""
+    p64 = Params.model_validate(SHORT)
+    p32 = p64.model_copy(update={"dtype": "float32"})
+    a = run_batch([EpisodeSpec(i, "preview_mpc", i, p64) for i in range(40)])
+    b = run_batch([EpisodeSpec(i, "preview_mpc", i, p32) for i in range(40)])
+    for m in ("rms_e_free_um", "rms_e_contact_um"):
+        x, y = (np.array([r[m] for r in rows]) for rows in (a, b))
+        se = math.sqrt(x.var(ddof=1) / len(x) + y.var(ddof=1) / len(y))
+        assert abs(x.mean() - y.mean()) <= 3 * se, (m, x.mean(), y.mean(), se)
