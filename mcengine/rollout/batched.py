@@ -9,6 +9,7 @@ switches and its own non-structural parameters (noise, latency, detune, budget, 
 Initial states are built per grid point with ``vmap`` over seeds, so preparing a
 100 000-episode batch costs about as much as preparing one per point.
 Time is the step index times ``Ts``; nothing accumulates a float time.
+``Params.dtype = "float32"`` runs a group in single precision (:class:`Precision`).
 
 One compiled function per (structure, batch size): a ``lax.scan`` over ticks of a
 ``vmap`` over episodes. Failures (QP infeasible, divergence) set a per-episode
