@@ -5,5 +5,6 @@ __version__ = "0.1.0"
 
 import jax as _jax
 
-# The engine computes in float64 (unit tests and the CPU reference rely on it).
+# The engine computes in float64 (unit tests and the CPU reference rely on it);
+# the batched path runs in float32 when ``Params.dtype`` says so.
 _jax.config.update("jax_enable_x64", True)

@@ -15,6 +15,7 @@ import json
 import os
 import platform
 import time
+import typing
 from pathlib import Path
 
 import jax
@@ -136,8 +137,8 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
            "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
-        cpu_points = [p.model_copy(update={"dtype": "float64"}) for p in points]
-        out["results"].append(bench_cpu(workload, cpu_episodes, cpu_points))
+        out["results"].append(bench_cpu(workload, cpu_episodes,
+                                        workload_params(workload, duration_s, admm_iters)))
     for n in sizes:
         out["results"].append(bench_jax(workload, n, points))
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
@@ -170,8 +171,9 @@ def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
          workload: str = "ablation", dtype: str = "float64") -> int:
     if workload not in WORKLOADS:
         raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
-    if dtype not in ("float64", "float32"):
-        raise SystemExit(f"unknown dtype {dtype!r}; choose float64 or float32")
+    dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
+    if dtype not in dtypes:
+        raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
     out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype)
     print(format_table(out))
     if json_out:

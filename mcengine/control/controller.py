@@ -148,16 +148,17 @@ def structure_key(params: Params, spec: ControllerSpec) -> tuple:
             params.plant.timestep_s, make_task(params.task))
 
 
-def make_consts(params: Params, spec: ControllerSpec, dtype=jnp.float64) -> CtrlConsts:
-    """Per-episode numbers. The 2x2 ablation switches are data, not structure, so the
-    four variants share one compiled rollout (and one batched call)."""
+def make_consts(params: Params, spec: ControllerSpec) -> CtrlConsts:
+    """Per-episode numbers (float64; a float32 batch casts them, ``batched.cast_args``).
+    The 2x2 ablation switches are data, not structure, so the four variants share one
+    compiled rollout (and one batched call)."""
     c, s, sen = params.controller, params.surface, params.sensor
     n_ax = params.plant.dof
     m_nom = params.plant.tip_mass_kg
     kf_r = (c.kf_r_um if c.kf_r_um is not None else max(sen.noise_um, 0.1)) * UM
     q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
     sample_dt = 1.0 / sen.rate_hz
-    f = lambda x: jnp.asarray(x, dtype=dtype)  # noqa: E731
+    f = lambda x: jnp.asarray(x, dtype=jnp.float64)  # noqa: E731
     Ts = params.plant.timestep_s
     omegas = f(exo.omegas_from(s.f_c_hz, s.f_r_hz))
     tau = c.latency_ms * 1e-3

@@ -27,10 +27,6 @@ class KFState(NamedTuple):
     w: jnp.ndarray  # (7,)
     S: jnp.ndarray  # (7, 7), lower triangular after each prediction
 
-    @property
-    def P(self) -> jnp.ndarray:
-        return self.S @ self.S.T
-
 
 def _rot(theta):
     c, s = jnp.cos(theta), jnp.sin(theta)
@@ -69,7 +65,7 @@ def _tria(M):
         sgn = jnp.where(x[0] >= 0, 1.0, -1.0)
         v = x.at[0].add(sgn * nx)
         vv = jnp.sum(v * v)
-        beta = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        beta = jnp.where(vv > 0, 2.0 / vv, 0.0)  # a zero column needs no reflection
         A = A.at[j:, j:].add(-beta * jnp.outer(v, v @ A[j:, j:]))
     return A[:NW].T
 
