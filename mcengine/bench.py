@@ -23,7 +23,7 @@ import numpy as np
 
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
-from mcengine.rollout import common
+from mcengine.rollout import tick
 
 WORKLOADS = {
     "ablation": {"controllers": ("neither", "preview_only", "offset_free_only", "full"),
@@ -77,7 +77,7 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         t0 = time.perf_counter()
         rows += batched._rows(final, prep.specs)
         setup_s += time.perf_counter() - t0
-    steps = len(specs) * common.n_steps(points[0])
+    steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
@@ -104,7 +104,7 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
     t0 = time.perf_counter()
     rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
     run_s = time.perf_counter() - t0
-    steps = len(specs) * common.n_steps(points[0])
+    steps = len(specs) * tick.n_steps(points[0])
     model, _ = compile_model(points[0].plant)
     data = mujoco.MjData(model)
     t1 = time.perf_counter()
@@ -123,7 +123,7 @@ def device_info() -> dict:
     dev = jax.devices()[0]
     return {"jax_backend": jax.default_backend(), "device_kind": dev.device_kind,
             "n_devices": jax.device_count(), "jax": jax.__version__, "cpu_count": os.cpu_count(),
-            "machine": platform.machine(), "x64": bool(jax.config.jax_enable_x64)}
+            "machine": platform.machine()}
 
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
@@ -151,7 +151,7 @@ def format_table(out: dict) -> str:
     d = out["device"]
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
              f"ADMM {out['admm_iters']} it, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
-             f"(x64={d['x64']}, jax {d['jax']})",
+             f"(jax {d['jax']})",
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
     for r in out["results"]:

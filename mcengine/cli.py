@@ -142,15 +142,20 @@ def report(
 def run(
     config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY/run/]", show_default=False),
+    seed: Optional[int] = typer.Option(None, "--seed", help="episode seed [default: the config's first seed]", show_default=False),
 ) -> None:
-    """One episode per controller (first grid point, first seed) with per-step traces and figures."""
+    """One episode per controller (first grid point, first seed) with per-step traces and figures.
+
+    Writes DIR/traces.parquet (one row per tick per controller) and DIR/traces.png, and
+    prints each controller's metrics and the paths.
+    """
 
     def body() -> None:
         from mcengine.config.load import load_config
 
         cfg = load_config(config, overrides or [])
-        _exit_with(_entry("mcengine.rollout.traces", "run")(config=cfg, out_dir=out))
+        _exit_with(_entry("mcengine.run", "run")(config=cfg, out_dir=out, seed=seed))
 
     _guarded(body)
 

@@ -1,20 +1,26 @@
-"""Per-episode metrics (SPEC §5) as an online accumulator shared by both paths.
+"""Per-episode metrics (SPEC §5), declared once as data and shared by both paths.
 
-The batched path updates the accumulator inside its ``lax.scan`` (no trajectory is
-stored); the CPU path records its per-tick signals and folds the *same* update
-over them (:func:`from_traces`).
+Each metric is one :class:`Metric` entry in :data:`METRICS`: a per-tick signal, a
+window, a reduction, the scale to its table unit, and the DOFs / task kind it applies
+to. The online accumulator, the finalisation to table columns and the report's main
+columns are generated from that list. The batched path folds the accumulator inside its
+``lax.scan`` (no trajectory stored); the CPU path records its per-tick signals and folds
+the *same* update over them (:func:`from_traces`).
 
-Per tick (all SI): ``e`` = axial placement error ``r_ref - r`` with ``r = p_tip -
-s`` from MuJoCo's actual tissue-body state; ``edot`` from MuJoCo velocities;
-``e_lat`` = norm of the lateral relative position (target 0); ``shear`` = norm of
-the lateral relative velocity; ``force`` = normal contact force on the tip;
-``friction`` = norm of the lateral constraint force on the tip; ``slack`` = the
-soft QP's max shear slack; ``fallback`` = the command came from the fallback.
+Per tick (all SI): ``e`` = axial placement error ``r_ref - r`` with ``r = p_tip - s``
+from MuJoCo's actual tissue-body state; ``edot`` from MuJoCo velocities; ``e_lat`` =
+norm of the lateral relative position (target 0); ``shear`` = norm of the lateral
+relative velocity; ``force`` = normal contact force on the tip; ``friction`` = norm of
+the lateral constraint force on the tip; ``slack`` = the soft QP's max slack;
+``fallback`` = the command came from the fallback.
+
+Adding a metric: one entry below (and a signal in :class:`Signals` plus its line in
+``rollout.tick.signals`` if it needs a new per-tick quantity).
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Literal, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +28,7 @@ import numpy as np
 
 from mcengine.params import TaskParams
 
-WINDOWS = ("free", "contact")
+WINDOWS = ("free", "contact", "drift", "all")  # "all": every valid tick of the episode
 
 
 class Signals(NamedTuple):
@@ -37,55 +43,114 @@ class Signals(NamedTuple):
     fallback: jnp.ndarray
 
 
-class Acc(NamedTuple):
-    n: jnp.ndarray  # (W,) ticks in window
-    sse: jnp.ndarray  # (W,) sum of e^2
-    sse_lat: jnp.ndarray  # (W,)
-    peak_edot: jnp.ndarray
-    peak_shear: jnp.ndarray
-    fmax: jnp.ndarray
-    fmin: jnp.ndarray
-    peak_friction: jnp.ndarray
-    n_violation: jnp.ndarray  # (W,) ticks with shear above the budget
-    max_slack: jnp.ndarray
-    n_fallback: jnp.ndarray  # (W,)
-    n_total: jnp.ndarray  # () valid ticks in the whole episode
-    n_fallback_total: jnp.ndarray  # ()
+Reduce = Literal["rms", "peak_abs", "max", "ripple", "time_above_budget", "count", "rate"]
+
+
+class Metric(NamedTuple):
+    """One result column: ``reduce`` of ``signal`` over ``window``, times ``scale``."""
+
+    name: str
+    signal: str
+    window: str
+    reduce: Reduce
+    scale: float  # SI -> table unit (time_above_budget: seconds -> ms, times Ts)
+    dofs: tuple[int, ...] = (1, 3)
+    task: Literal["insert", "hover", "any"] = "insert"
+    main: bool = False  # a column of the sweep summary
+    floor: float | None = None  # values below are clipped to it (e.g. a slack >= 0)
+
+
+UM, MM_S, MN = 1e6, 1e3, 1e3
+METRICS: tuple[Metric, ...] = (
+    # 1-DOF insertion (Table I)
+    Metric("rms_e_free_um", "e", "free", "rms", UM, (1,), main=True),
+    Metric("peak_edot_free_mm_s", "edot", "free", "peak_abs", MM_S, (1,)),
+    Metric("rms_e_contact_um", "e", "contact", "rms", UM, (1,), main=True),
+    Metric("peak_edot_contact_mm_s", "edot", "contact", "peak_abs", MM_S, (1,), main=True),
+    Metric("peak_force_contact_mN", "force", "contact", "max", MN, (1,), main=True),
+    Metric("force_ripple_contact_mN", "force", "contact", "ripple", MN, (1,)),
+    # 3-DOF insertion (Table III)
+    Metric("rms_lat_contact_um", "e_lat", "contact", "rms", UM, (3,), main=True),
+    Metric("rms_ax_contact_um", "e", "contact", "rms", UM, (3,), main=True),
+    Metric("rms_lat_free_um", "e_lat", "free", "rms", UM, (3,)),
+    Metric("rms_ax_free_um", "e", "free", "rms", UM, (3,)),
+    Metric("peak_shear_free_mm_s", "shear", "free", "max", MM_S, (3,)),
+    Metric("peak_shear_contact_mm_s", "shear", "contact", "max", MM_S, (3,), main=True),
+    Metric("peak_force_contact_mN", "force", "contact", "max", MN, (3,), main=True),
+    Metric("peak_friction_contact_mN", "friction", "contact", "max", MN, (3,)),
+    Metric("shear_violation_contact_ms", "shear", "contact", "time_above_budget", 1e3, (3,), main=True),
+    Metric("max_slack_contact_mm_s", "slack", "contact", "max", MM_S, (3,), floor=0.0),
+    Metric("fallback_contact_count", "fallback", "contact", "count", 1.0, (3,)),
+    # Cardiac-rate drift (Table IV): hover to the end; "pre" is the free window
+    Metric("rms_e_pre_um", "e", "free", "rms", UM, (1,), "hover", main=True),
+    Metric("rms_e_drift_um", "e", "drift", "rms", UM, (1,), "hover", main=True),
+    Metric("peak_e_drift_um", "e", "drift", "peak_abs", UM, (1,), "hover"),
+    Metric("peak_edot_drift_mm_s", "edot", "drift", "peak_abs", MM_S, (1,), "hover", main=True),
+    # Solver
+    Metric("fallback_count", "fallback", "all", "count", 1.0, task="any"),
+    Metric("fallback_rate", "fallback", "all", "rate", 1.0, task="any", main=True),
+)
+
+# The accumulator statistics each reduction needs (besides the window tick count "n").
+_STATS = {"rms": ("sumsq",), "peak_abs": ("maxabs",), "max": ("max",), "ripple": ("max", "min"),
+          "time_above_budget": ("above",), "count": ("sum",), "rate": ("sum",)}
+_INIT = {"sumsq": 0.0, "sum": 0.0, "above": 0.0, "max": -np.inf, "maxabs": -np.inf, "min": np.inf}
+
+
+def select(dof: int, hover: bool = False) -> tuple[Metric, ...]:
+    kind = "hover" if hover else "insert"
+    return tuple(m for m in METRICS if dof in m.dofs and m.task in (kind, "any"))
+
+
+def metric_columns(dof: int, hover: bool = False) -> list[str]:
+    """The metric column names of a row (excluding solver timing)."""
+    return [m.name for m in select(dof, hover)]
+
+
+MAIN_METRICS: tuple[str, ...] = tuple(dict.fromkeys(m.name for m in METRICS if m.main))
+"""Metrics the sweep summary shows when present (the report shows every metric)."""
+
+_STAT_KEYS: tuple[tuple[str, str], ...] = tuple(dict.fromkeys(
+    (stat, m.signal) for m in METRICS for stat in _STATS[m.reduce]))
+
+Acc = dict  # {"n": (W,), "<stat>/<signal>": (W,)}: a pytree of window vectors
 
 
 def windows(task: TaskParams) -> np.ndarray:
-    return np.array([task.free_window_s, task.contact_window_s], dtype=float)
+    """(W, 2) [start, end) times of :data:`WINDOWS`, s."""
+    spans = {"free": task.free_window_s, "contact": task.contact_window_s,
+             "drift": task.drift_window_s, "all": (0.0, np.inf)}
+    return np.array([spans[w] for w in WINDOWS], dtype=float)
 
 
-def init(n_windows: int, dtype=jnp.float64) -> Acc:
-    z = jnp.zeros(n_windows, dtype)
-    ninf = jnp.full(n_windows, -jnp.inf, dtype)
-    return Acc(z, z, z, ninf, ninf, ninf, jnp.full(n_windows, jnp.inf, dtype), ninf, z, ninf, z,
-               jnp.zeros((), dtype), jnp.zeros((), dtype))
+def init(dtype=jnp.float64) -> Acc:
+    W = len(WINDOWS)
+    acc = {"n": jnp.zeros(W, dtype)}
+    for stat, sig in _STAT_KEYS:
+        acc[f"{stat}/{sig}"] = jnp.full(W, _INIT[stat], dtype)
+    return acc
 
 
 def update(acc: Acc, win, v_budget, s: Signals, valid=True) -> Acc:
     """Fold one tick in. ``win``: (W, 2) [start, end) times; ``valid`` masks failed ticks."""
     inside = (s.t >= win[:, 0]) & (s.t < win[:, 1]) & valid
-
-    def peak(old, x):
-        return jnp.where(inside, jnp.maximum(old, x), old)
-
-    return Acc(
-        n=acc.n + inside,
-        sse=acc.sse + jnp.where(inside, s.e * s.e, 0.0),
-        sse_lat=acc.sse_lat + jnp.where(inside, s.e_lat * s.e_lat, 0.0),
-        peak_edot=peak(acc.peak_edot, jnp.abs(s.edot)),
-        peak_shear=peak(acc.peak_shear, s.shear),
-        fmax=peak(acc.fmax, s.force),
-        fmin=jnp.where(inside, jnp.minimum(acc.fmin, s.force), acc.fmin),
-        peak_friction=peak(acc.peak_friction, s.friction),
-        n_violation=acc.n_violation + (inside & (s.shear > v_budget)),
-        max_slack=peak(acc.max_slack, s.slack),
-        n_fallback=acc.n_fallback + (inside & s.fallback),
-        n_total=acc.n_total + jnp.asarray(valid, acc.n_total.dtype),
-        n_fallback_total=acc.n_fallback_total + (jnp.asarray(valid) & s.fallback),
-    )
+    out = {"n": acc["n"] + inside}
+    for stat, sig in _STAT_KEYS:
+        old, x = acc[f"{stat}/{sig}"], getattr(s, sig)
+        if stat == "sumsq":
+            new = old + jnp.where(inside, x * x, 0.0)
+        elif stat == "sum":
+            new = old + (inside & x) if x.dtype == bool else old + jnp.where(inside, x, 0.0)
+        elif stat == "above":
+            new = old + (inside & (x > v_budget))
+        elif stat == "max":
+            new = jnp.where(inside, jnp.maximum(old, x), old)
+        elif stat == "maxabs":
+            new = jnp.where(inside, jnp.maximum(old, jnp.abs(x)), old)
+        else:  # min
+            new = jnp.where(inside, jnp.minimum(old, x), old)
+        out[f"{stat}/{sig}"] = new
+    return out
 
 
 @jax.jit
@@ -95,56 +160,41 @@ def from_traces(win, v_budget, signals: Signals) -> Acc:
     def body(acc, s):
         return update(acc, win, v_budget, s), None
 
-    acc, _ = jax.lax.scan(body, init(win.shape[0], signals.e.dtype), signals)
+    acc, _ = jax.lax.scan(body, init(signals.e.dtype), signals)
     return acc
 
 
-def finalize_batch(acc: Acc, dof: int, Ts: float) -> dict[str, np.ndarray]:
+def _value(m: Metric, a: dict, seen, Ts: float):
+    i = WINDOWS.index(m.window)
+    ok = seen[..., i]
+    n = np.where(ok, a["n"][..., i], np.nan)
+    st = lambda name: np.where(ok, a[f"{name}/{m.signal}"][..., i], np.nan)  # noqa: E731
+    if m.reduce == "rms":
+        v = np.sqrt(st("sumsq") / n) * m.scale
+    elif m.reduce == "peak_abs":
+        v = st("maxabs") * m.scale
+    elif m.reduce == "max":
+        v = st("max") * m.scale
+    elif m.reduce == "ripple":
+        v = st("max") * m.scale - st("min") * m.scale
+    elif m.reduce == "time_above_budget":
+        v = st("above") * (Ts * m.scale)
+    elif m.reduce == "count":
+        v = st("sum") * m.scale
+    else:  # rate
+        v = st("sum") / n * m.scale
+    return v if m.floor is None else np.maximum(v, m.floor)
+
+
+def finalize_batch(acc: Acc, dof: int, Ts: float, hover: bool = False) -> dict[str, np.ndarray]:
     """Metric arrays in table units (µm, mm/s, mN, ms) for an accumulator whose leaves
     may carry leading batch axes; NaN where a window saw no tick."""
     a = jax.tree.map(np.asarray, acc)
-    seen = a.n > 0
-    n = np.where(seen, a.n, np.nan)
-    F, C = WINDOWS.index("free"), WINDOWS.index("contact")
-
-    def w(x, scale=1.0):
-        return np.where(seen, x, np.nan) * scale
-
-    rms = np.sqrt(a.sse / n) * 1e6
-    rms_lat = np.sqrt(a.sse_lat / n) * 1e6
-    fmax, fmin = w(a.fmax, 1e3), w(a.fmin, 1e3)
-    row: dict[str, np.ndarray] = {}
-    if dof == 1:
-        edot = w(a.peak_edot, 1e3)
-        for i, name in enumerate(WINDOWS):
-            row[f"rms_e_{name}_um"] = rms[..., i]
-            row[f"peak_edot_{name}_mm_s"] = edot[..., i]
-        row["peak_force_contact_mN"] = fmax[..., C]
-        row["force_ripple_contact_mN"] = fmax[..., C] - fmin[..., C]
-    else:
-        shear = w(a.peak_shear, 1e3)
-        row["rms_lat_contact_um"] = rms_lat[..., C]
-        row["rms_ax_contact_um"] = rms[..., C]
-        row["rms_lat_free_um"] = rms_lat[..., F]
-        row["rms_ax_free_um"] = rms[..., F]
-        row["peak_shear_free_mm_s"] = shear[..., F]
-        row["peak_shear_contact_mm_s"] = shear[..., C]
-        row["peak_force_contact_mN"] = fmax[..., C]
-        row["peak_friction_contact_mN"] = w(a.peak_friction, 1e3)[..., C]
-        row["shear_violation_contact_ms"] = w(a.n_violation, Ts * 1e3)[..., C]
-        row["max_slack_contact_mm_s"] = np.maximum(w(a.max_slack, 1e3)[..., C], 0.0)
-        row["fallback_contact_count"] = w(a.n_fallback)[..., C]
-    row["fallback_count"] = a.n_fallback_total * 1.0
+    seen = a["n"] > 0
     with np.errstate(invalid="ignore", divide="ignore"):
-        row["fallback_rate"] = np.where(a.n_total > 0, a.n_fallback_total / a.n_total, np.nan)
-    return row
+        return {m.name: _value(m, a, seen, Ts) for m in select(dof, hover)}
 
 
-def finalize(acc: Acc, dof: int, Ts: float) -> dict[str, float]:
+def finalize(acc: Acc, dof: int, Ts: float, hover: bool = False) -> dict[str, float]:
     """One episode's row values (see :func:`finalize_batch`)."""
-    return {k: float(v) for k, v in finalize_batch(acc, dof, Ts).items()}
-
-
-def metric_columns(dof: int) -> list[str]:
-    """The metric column names of a row (excluding solver timing)."""
-    return list(finalize(init(len(WINDOWS)), dof, 1e-3))
+    return {k: float(v) for k, v in finalize_batch(acc, dof, Ts, hover).items()}

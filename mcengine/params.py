@@ -15,6 +15,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 GRAVITY = 9.81  # m/s^2, MuJoCo's default |g| is 9.81
+SENSOR_BUFFER_TICKS = 128  # the sensor's ring buffer; > the largest latency allowed (100 ms at 1 kHz)
 
 
 def _only_default(model, value, info, feature: str):
@@ -109,6 +110,10 @@ class SensorParams(_Frozen):
     tip_noise_um: float = Field(0.0, ge=0, description="tip encoder noise σ")
     force_noise_mN: float = Field(
         0.02, ge=0, description="force-sensor noise (realism study; not implemented yet)")
+    prehistory: Literal["hold", "true_motion"] = Field(
+        "hold", description="start-up: 'hold' = the sensor's buffer holds d(0) before t = 0 and the "
+        "tissue starts at rest; 'true_motion' = the buffer holds the surface's motion before t = 0 "
+        "and the tissue starts with its velocity d'(0)")
 
     @field_validator("force_noise_mN")
     @classmethod
@@ -190,6 +195,10 @@ class TaskParams(_Frozen):
     free_window_s: tuple[float, float] = (1.0, 2.0)
     contact_window_s: tuple[float, float] = (3.0, 8.0)
     hover_only: bool = Field(False, description="drift study: hover to the end, no penetration")
+    drift_window_s: tuple[float, float] = Field((5.5, 8.0), description="drifted window of the drift study")
+    shear_budget_mm_s: float = Field(
+        0.80, gt=0, description="lateral shear budget of the violation metric (the controllers' "
+        "own v_shear_mm_s is a tuning, not the metric)")
 
 
 class Params(_Frozen):
@@ -209,8 +218,6 @@ class Params(_Frozen):
     def _ticks(self) -> "Params":
         """Latencies and the sample period must be whole ticks that the sensor's ring
         buffer can hold (``sensor.latency_ms``, ``controller.latency_ms``, ``sensor.rate_hz``)."""
-        from mcengine.scenario.sensor import BUFFER
-
         Ts_ms = self.plant.timestep_s * 1e3
         for name, ms in (("sensor.latency_ms", self.sensor.latency_ms),
                          ("controller.latency_ms", self.controller.latency_ms),
@@ -218,6 +225,6 @@ class Params(_Frozen):
             ticks = ms / Ts_ms
             if abs(ticks - round(ticks)) > 1e-9:
                 raise ValueError(f"{name}: {ms:g} ms is not a whole number of {Ts_ms:g} ms ticks")
-        if round(self.sensor.latency_ms / Ts_ms) >= BUFFER:
-            raise ValueError(f"sensor.latency_ms: at most {BUFFER - 1} ticks of latency are supported")
+        if round(self.sensor.latency_ms / Ts_ms) >= SENSOR_BUFFER_TICKS:
+            raise ValueError(f"sensor.latency_ms: at most {SENSOR_BUFFER_TICKS - 1} ticks of latency are supported")
         return self

@@ -53,8 +53,8 @@ def _lateral_qp(axis, rows, v_lat_mm_s, rho_s=1e8):
 def test_soft_slack_zero_when_hard_is_feasible(axis):
     cm_h, qp_h = _lateral_qp(axis, "hard", (0.3, 0.2))
     cm_s, qp_s = _lateral_qp(axis, "soft", (0.3, 0.2))
-    xh, sh, _, _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
-    xs, ss, _, _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
+    (xh, _, sh, *_), _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
+    (xs, _, ss, *_), _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
     assert sh == ss == QPStatus.SOLVED
     N = axis.H.shape[0]
     assert np.max(xs[3 * N:]) < 1e-9
@@ -66,8 +66,8 @@ def test_soft_slack_positive_and_feasible_when_hard_is_not(axis):
     # octagon on the first predicted step, so the hard form is infeasible.
     cm_h, qp_h = _lateral_qp(axis, "hard", (60.0, 0.0))
     cm_s, qp_s = _lateral_qp(axis, "soft", (60.0, 0.0))
-    _, sh, _, _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
-    xs, ss, _, _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
+    (_, _, sh, *_), _ = OSQPSolver(cm_h.H, cm_h.A, 1e-9).solve(*qp_h)
+    (xs, _, ss, *_), _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
     assert sh == QPStatus.PRIMAL_INFEASIBLE
     assert ss == QPStatus.SOLVED
     N = axis.H.shape[0]
@@ -97,7 +97,7 @@ def test_admm_matches_osqp_on_recorded_3dof_qps(axis, recorded3, rows, ctrl):
     N = axis.H.shape[0]
     worst = 0.0
     for (q, l, u), _ in recorded3[ctrl]:
-        x_ref, st, _, _ = ref.solve(q, l, u)
+        (x_ref, _, st, *_), _ = ref.solve(q, l, u)
         assert st == QPStatus.SOLVED
         sol, _ = solve(q, l, u)
         assert int(sol.status) in (QPStatus.SOLVED, QPStatus.MAX_ITER)
@@ -149,8 +149,8 @@ def test_mjx_matches_mujoco_c_3dof_with_friction():
 
     from mcengine.plant.mjx_import import mjx
     from mcengine.plant.model import compile_model
-    from mcengine.rollout.batched import mjx_model
-    from mcengine.rollout.common import episode_consts
+    from mcengine.plant.mjx_plant import mjx_model
+    from mcengine.rollout.tick import episode_consts
     from mcengine.scenario import surface as surf
 
     params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.0,

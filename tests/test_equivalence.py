@@ -30,8 +30,9 @@ from mcengine.plant.model import compile_model
 from mcengine.qp import admm
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.qp.types import QPStatus
-from mcengine.rollout.batched import mjx_model, prepare_group, run_batch
-from mcengine.rollout import common
+from mcengine.plant.mjx_plant import mjx_model
+from mcengine.rollout.batched import prepare_group, run_batch
+from mcengine.rollout import tick
 from mcengine.rollout.cpu import run_episode
 
 SHORT = {"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)}}
@@ -65,7 +66,7 @@ def test_mjx_matches_mujoco_c_on_recorded_controls(recorded):
     d.qpos[idx.tissue_q[0]] = tr["s"][0, 0]
     dx = mjx.make_data(mx)
     dx = dx.replace(qpos=jnp.asarray(d.qpos), qvel=jnp.asarray(d.qvel))
-    from mcengine.rollout.common import episode_consts
+    from mcengine.rollout.tick import episode_consts
     from mcengine.scenario import surface as surf
 
     ec = episode_consts(params, 0)
@@ -98,7 +99,7 @@ def test_admm_matches_osqp_on_recorded_qps(recorded):
     solve = jax.jit(lambda q, l, u: admm.admm_solve(factors, q, l, u, admm.admm_init_state(25, 50), 500))
     worst = 0.0
     for _, (q, l, u), _ in qps:
-        x_ref, st, _, _ = ref.solve(q, l, u)
+        (x_ref, _, st, *_), _ = ref.solve(q, l, u)
         assert st == QPStatus.SOLVED
         sol, _ = solve(q, l, u)
         assert int(sol.status) in (QPStatus.SOLVED, QPStatus.MAX_ITER)
@@ -183,8 +184,8 @@ def test_float32_runs_in_float32():
     floats = {x.dtype for x in jax.tree.leaves(prep.args) if jnp.issubdtype(x.dtype, jnp.floating)}
     assert floats == {jnp.dtype("float32")}
     final = prep.fn(*prep.args)
-    assert final.data.qpos.dtype == jnp.float32 and final.cs.kf.S.dtype == jnp.float32
-    assert int(final.status[0]) == common.STATUS_OK
+    assert final.data.qpos.dtype == jnp.float32 and final.ts.cs.kf.S.dtype == jnp.float32
+    assert int(final.ts.status[0]) == tick.STATUS_OK
     with pytest.raises(ValueError, match="float64 only"):
         run_episode(p, "preview_mpc", 0)
 

@@ -68,7 +68,7 @@ def test_osqp_solution_satisfies_kkt(mats, err_um, verr_mm_s):
     x0 = jnp.array([err_um * 1e-6, verr_mm_s * 1e-3])
     qp = mpc.qp_vectors(mats, x0, 0.0, jnp.zeros(N), jnp.zeros(N), 0.05, 2e-3)
     solver = OSQPSolver(mats.H, mats.A, eps=1e-9)
-    x, status, _, _ = solver.solve(qp.q, qp.l, qp.u)
+    (x, _, status, *_), _ = solver.solve(qp.q, qp.l, qp.u)
     assert status == QPStatus.SOLVED
     q, l, u = (np.asarray(v) for v in qp)
     Ax = mats.A @ x

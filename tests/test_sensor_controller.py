@@ -5,9 +5,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mcengine.control import controller as ctl
-from mcengine.control import registry
+from mcengine.control import observers, registry
+from mcengine.control.family import Obs
 from mcengine.params import Params
+from mcengine.rollout import tick
 from mcengine.scenario import sensor as sens
 
 
@@ -52,11 +53,10 @@ def test_observer_error_dynamics_are_the_stated_recursion():
     {0.408, 0.990 +- 0.024j}, all inside the unit circle. (The paper quotes eig(A - L C)
     = {0.42, 0.99 +- 0.024j}, checked in test_observers.py.)"""
     params = Params()
-    st = ctl.make_structure(params, registry.get("full"))
-    cc = ctl.make_consts(params, registry.get("full"))
-    f = lambda z: ctl._observer(st, cc, z[None, :], jnp.zeros(1), jnp.zeros(1))[0]  # noqa: E731
+    Ts, m = params.plant.timestep_s, params.plant.tip_mass_kg
+    L = jnp.asarray(params.controller.observer_gain)
+    f = lambda z: observers.luenberger(Ts, m, L, z[None, :], jnp.zeros(1), jnp.zeros(1))[0]  # noqa: E731
     J = np.asarray(jax.jacobian(f)(jnp.zeros(3)))
-    Ts = params.plant.timestep_s
     A = np.array([[1, Ts, 0], [0, 1, Ts], [0, 0, 1]])
     L = np.array(params.controller.observer_gain)
     np.testing.assert_allclose(J, (np.eye(3) - np.outer(L, [1, 0, 0])) @ A, atol=1e-15)
@@ -70,27 +70,29 @@ def test_observer_error_dynamics_are_the_stated_recursion():
 def test_fallback_holds_and_decays_then_recovers(controller):
     params = Params.model_validate({"plant": {"dof": 3}})
     spec = registry.get(controller)
-    st = ctl.make_structure(params, spec)
-    cc = ctl.make_consts(params, spec)
+    fam = spec.family
+    st = tick.make_structure(params, spec)
+    cc = fam.consts(params, st.static, spec.switches)
     z3 = jnp.zeros(3)
-    cs = ctl.control_init(st, cc, z3, z3, z3)
-    n = st.coupled.n if st.coupled is not None else st.N
+    cs = fam.init(st.static, cc, Obs(0, 0.0, z3, z3, z3, True))
+    N, coupled = params.controller.horizon, fam.name == "coupled"
+    n = st.qp.P.shape[0]
     x_good = jnp.zeros(n).at[0].set(0.01)
-    if st.coupled is not None:
-        x_good = x_good.at[st.N].set(-0.02).at[2 * st.N].set(0.03)
+    if coupled:
+        x_good = x_good.at[N].set(-0.02).at[2 * N].set(0.03)
     u_lat = jnp.array([0.0, 0.004, -0.005])  # axial_only: the lateral lab-frame PD's command
-    cs, u0, aux = ctl.control_post(st, cc, cs, u_lat, x_good, True)
+    cs, good, aux = fam.post(st.static, cc, cs, u_lat, x_good, True)
     assert not bool(aux.fallback)
-    good = np.asarray(u0) - np.array([st.m_nom * 9.81, 0, 0])
+    good = np.asarray(good)
     decay = params.controller.fallback_decay
     for n_bad in (1, 2, 3):
-        cs, u, aux = ctl.control_post(st, cc, cs, u_lat, jnp.zeros(n), False)
-        u = np.asarray(u) - np.array([st.m_nom * 9.81, 0, 0])
+        cs, u, aux = fam.post(st.static, cc, cs, u_lat, jnp.zeros(n), False)
+        u = np.asarray(u)
         assert bool(aux.fallback) and int(cs.n_fallback) == n_bad
-        if controller == "coupled_hard":
+        if coupled:
             np.testing.assert_allclose(u, good * decay**n_bad, rtol=1e-12)
         else:  # only the QP's axis is held; the lateral PD keeps commanding
             assert u[0] == pytest.approx(good[0] * decay**n_bad, rel=1e-12)
             np.testing.assert_allclose(u[1:], np.asarray(u_lat[1:]))
-    cs, u, aux = ctl.control_post(st, cc, cs, u_lat, x_good, True)
+    cs, u, aux = fam.post(st.static, cc, cs, u_lat, x_good, True)
     assert int(cs.n_infeasible) == 0 and int(cs.n_fallback) == 3 and not bool(aux.fallback)

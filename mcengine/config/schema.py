@@ -33,6 +33,7 @@ import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
+from mcengine.control import registry
 from mcengine.control.registry import CONTROLLERS
 from mcengine.params import Params
 
@@ -307,26 +308,30 @@ class StudyConfig(Params):
         seen: set[str] = set()
         for i, name in enumerate(self.controllers):
             where = f"controllers[{i}]"
-            spec = CONTROLLERS.get(name)
-            if spec is None:
+            if name not in CONTROLLERS and ":" not in name:
                 close = difflib.get_close_matches(name, CONTROLLERS, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                issues.append(Issue(where, f"unknown controller {name!r}{hint}; known: {', '.join(CONTROLLERS)}"))
+                if close:
+                    issues.append(Issue(where, f"unknown controller {name!r} (did you mean {close[0]!r}?); "
+                                        f"known: {', '.join(CONTROLLERS)}"))
+                    continue
+            try:
+                spec = registry.get(name, dofs[0])
+            except registry.UnknownController as e:
+                issues.append(Issue(where, str(e)))
                 continue
             if name in seen:
                 issues.append(Issue(where, f"controller {name!r} is listed twice"))
             seen.add(name)
-            if not spec.implemented:
-                ready = [n for n, s in CONTROLLERS.items() if s.implemented]
-                issues.append(Issue(where, f"controller {name!r} is not implemented yet; available now: {', '.join(ready)}"))
-            bad = sorted({d for d in dofs if d != spec.dof})
+            supported = (spec.dof,) if name in CONTROLLERS else spec.family.dofs
+            bad = sorted({d for d in dofs if d not in supported})
             if bad:
                 same = [n for n, s in CONTROLLERS.items() if s.dof == bad[0]]
                 issues.append(
                     Issue(
                         where,
-                        f"controller {name!r} is a {spec.dof}-DOF controller but {dof_src} = {bad[0]}; "
-                        f"{bad[0]}-DOF controllers: {', '.join(same)} (or set plant.dof: {spec.dof})",
+                        f"controller {name!r} is a {'/'.join(map(str, supported))}-DOF controller but "
+                        f"{dof_src} = {bad[0]}; {bad[0]}-DOF controllers: {', '.join(same)} "
+                        f"(or set plant.dof: {supported[0]})",
                     )
                 )
         issues += self._check_solver()
@@ -354,7 +359,7 @@ class StudyConfig(Params):
         if solver not in allowed:
             return [Issue("controller.solver", f"{solver!r} is not a solver of backend={self.backend}; "
                           f"allowed: {', '.join(allowed)} (or leave it unset)")]
-        if solver == "unconstrained" and any(CONTROLLERS[c].lateral == "mpc" for c in self.controllers
+        if solver == "unconstrained" and any(CONTROLLERS[c].family.name == "coupled" for c in self.controllers
                                              if c in CONTROLLERS):
             return [Issue("controller.solver", "'unconstrained' ignores the 3-DOF shear rows; "
                           "use admm for the coupled controllers")]

@@ -1,4 +1,9 @@
-"""Compiled plant: the MuJoCo model, its index map, and calibration probes."""
+"""The MuJoCo C plant: compiled model, index map, stepper (CPU reference path), calibration probes.
+
+:class:`CPlant` is the reference path's stepper: ``reset``, ``read`` (a
+:class:`~mcengine.rollout.tick.Reading`-shaped tuple of NumPy arrays), ``step`` and
+``tip_force``. The MJX twin is :mod:`mcengine.plant.mjx_plant`; both load the same MJCF.
+"""
 
 from __future__ import annotations
 
@@ -57,6 +62,37 @@ def compile_model(plant: PlantParams) -> tuple[mujoco.MjModel, Indices]:
     """MuJoCo C model of the plant (``mj_setConst`` runs at compile)."""
     model = mujoco.MjModel.from_xml_string(build_mjcf(plant))
     return model, indices(model, plant.dof)
+
+
+class CPlant:
+    """One MuJoCo C episode: the plant's state, read and stepped from Python."""
+
+    def __init__(self, plant: PlantParams):
+        self.model, idx = compile_model(plant)
+        self.data = mujoco.MjData(self.model)
+        self.tq, self.tv, self.sq, self.sv, self.tc, self.sc = (
+            list(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v, idx.tip_ctrl, idx.servo_ctrl))
+
+    def reset(self, tip0, s0, sdot0) -> None:
+        self.data.qpos[self.tq] = tip0
+        self.data.qpos[self.sq] = s0
+        self.data.qvel[self.sv] = sdot0
+
+    def read(self):
+        """(p, v, s, sdot, bad): tip and tissue state; ``bad`` when MuJoCo C reset a
+        state whose acceleration blew up (MJX would go non-finite instead)."""
+        d = self.data
+        bad = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        return d.qpos[self.tq].copy(), d.qvel[self.tv].copy(), d.qpos[self.sq].copy(), d.qvel[self.sv].copy(), bad
+
+    def step(self, u_cmd, servo) -> None:
+        self.data.ctrl[self.tc] = u_cmd
+        self.data.ctrl[self.sc] = servo
+        mujoco.mj_step(self.model, self.data)
+
+    def tip_force(self):
+        """The tip's constraint force of the step just taken (normal on z, friction on x, y)."""
+        return self.data.qfrc_constraint[self.tv].copy()
 
 
 def measure_static_stiffness(plant: PlantParams, force_N: float, settle_s: float = 3.0) -> float:

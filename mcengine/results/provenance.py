@@ -16,10 +16,8 @@ import datetime as _dt
 import hashlib
 import importlib.metadata
 import json
-import os
 import platform
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -77,22 +75,17 @@ def git_dirty() -> bool | None:
 
 
 def _jax_state(backend: str) -> dict[str, Any]:
-    """Device and x64 flag. Imports jax only for backend=jax or when it is already loaded."""
-    jax = sys.modules.get("jax")
-    if jax is None and backend == "jax":
-        import jax  # noqa: PLC0415 - lazy on purpose: importing jax costs seconds
-    if jax is None:
-        flag = os.environ.get("JAX_ENABLE_X64", "").lower() in ("1", "true", "yes", "on")
-        return {"device": "cpu", "jax_backend": None, "jax_enable_x64": flag}
-    x64 = bool(jax.config.read("jax_enable_x64"))
+    """The device. (The arithmetic is the config's ``dtype``: each rollout scopes its own
+    precision, so no global JAX flag describes it.) Imports jax only for backend=jax."""
     if backend != "jax":
-        return {"device": "cpu", "jax_backend": None, "jax_enable_x64": x64}
+        return {"device": "cpu", "jax_backend": None}
+    import jax  # noqa: PLC0415 - lazy on purpose: importing jax costs seconds
+
     devices = jax.devices()
     return {
         "device": f"{jax.default_backend()}:{devices[0].device_kind}",
         "jax_backend": jax.default_backend(),
         "jax_device_count": len(devices),
-        "jax_enable_x64": x64,
     }
 
 

@@ -54,6 +54,7 @@ __all__ = [
     "SweepStore",
     "read_results",
     "part_name",
+    "write_table",
 ]
 
 MANIFEST_NAME = "_manifest.json"
@@ -72,6 +73,25 @@ class ResultsDirError(Exception):
 
 class RunnerOutputError(RuntimeError):
     """The episode runner returned something that is not one row per spec."""
+
+
+def write_table(df: pd.DataFrame, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
+    """Write one Parquet table atomically (temp file in the same directory, fsync, rename)."""
+    path = Path(path)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    if metadata:
+        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
+                                               **{k.encode(): v.encode() for k, v in metadata.items()}})
+    tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            pq.write_table(table, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
 def part_name(index: int) -> str:

@@ -1,19 +1,21 @@
-"""Batched path: MJX plant + the shared controllers + JAX QP solvers in one jit(scan(vmap)).
+"""Batched path: MJX plant + the shared tick + JAX QP solvers in one jit(scan(vmap)).
 
-Episodes are grouped by *structure* (controller family and the constant QP
-matrices, the MJX model's static layout). Within a group every episode may have
-its own plant (a MuJoCo model compiled per distinct plant point, so that
-mass-derived constants such as ``body_invweight0`` and the calibrated contact are
-right; only the fields that differ are batched), its own seed, its own ablation
-switches and its own non-structural parameters (noise, latency, detune, budget, …).
-Initial states are built per grid point with ``vmap`` over seeds, so preparing a
-100 000-episode batch costs about as much as preparing one per point.
-Time is the step index times ``Ts``; nothing accumulates a float time.
-``Params.dtype = "float32"`` runs a group in single precision (:class:`Precision`).
+Episodes are grouped by *structure* (controller family and its static fields, the MJX
+model's static layout, solver settings, dtype). Within a group every episode may have
+its own plant (a MuJoCo model compiled per distinct plant point, so that mass-derived
+constants such as ``body_invweight0`` and the calibrated contact are right; only the
+fields that differ are batched), its own seed, its own ablation switches and its own
+non-structural parameters (noise, latency, detune, budget, …). Initial states are
+built per grid point with ``vmap`` over seeds, so preparing a 100 000-episode batch
+costs about as much as preparing one per point. Time is the step index times ``Ts``;
+nothing accumulates a float time. ``Params.dtype = "float32"`` runs a group in single
+precision (:class:`~mcengine.rollout.precision.Precision`).
 
-One compiled function per (structure, batch size): a ``lax.scan`` over ticks of a
-``vmap`` over episodes. Failures (QP infeasible, divergence) set a per-episode
-status and freeze that episode's metrics without stopping the batch.
+One compiled function per (structure, batch layout): a ``lax.scan`` over ticks whose
+body runs the tick driver's ``pre`` vmapped over the batch, then the QP solver on the
+whole batch, then ``post`` and the MJX step vmapped again. Failures (QP infeasible,
+divergence) set a per-episode status and freeze that episode's metrics without
+stopping the batch.
 """
 
 from __future__ import annotations
@@ -25,73 +27,26 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 
 from mcengine import metrics
-from mcengine.control import controller as ctl
 from mcengine.control import registry
-from mcengine.params import GRAVITY, Params
-from mcengine.plant.mjcf import build_mjcf
-from mcengine.plant.model import indices
-from mcengine.plant.mjx_import import mjx
-from mcengine.qp import admm
-from mcengine.qp.types import is_usable
-from mcengine.rollout import common
-from mcengine.scenario import sensor as sens
-from mcengine.scenario import surface as surf
-
-# (Newton iterations, line-search iterations) of MJX's constraint solver by DOF.
-# Under vmap its loops run to the batch maximum, so they are capped: for the
-# frictionless 1-DOF contact one iteration is exact (MJX = MuJoCo C to ~1e-16 m);
-# the 3-DOF elliptic friction cone needs 3/6 (6e-8 m after 0.9 s of sliding
-# contact, against 1.4e-5 m with 1/4). Both are tested against MuJoCo C.
-MJX_SOLVER = {1: (1, 4), 3: (3, 6)}
-
-
-@lru_cache(maxsize=64)
-def mjx_model(plant) -> tuple[Any, Any]:
-    """(mjx.Model, Indices) of a plant point; same MJCF as the CPU path."""
-    m = mujoco.MjModel.from_xml_string(build_mjcf(plant))
-    m.opt.iterations, m.opt.ls_iterations = MJX_SOLVER[plant.dof]
-    return mjx.put_model(m), indices(m, plant.dof)
-
-
-def stack_models(models):
-    """Stack distinct mjx models leaf by leaf: (model, in_axes) batching only what differs.
-
-    MJX keeps some fields (geom types, ...) as static tree structure: models are
-    grouped so that every model in one stack has the same structure.
-    """
-    treedefs = {jax.tree.structure(m) for m in models}
-    if len(treedefs) != 1:
-        raise ValueError("plant points with different MJX layouts (e.g. tip shapes) cannot share a batch")
-    leaves0, treedef = jax.tree.flatten(models[0])
-    all_leaves = [jax.tree.flatten(m)[0] for m in models]
-    out, axes = [], []
-    for i, leaf in enumerate(leaves0):
-        vals = [lv[i] for lv in all_leaves]
-        if all(np.array_equal(np.asarray(v), np.asarray(leaf)) for v in vals[1:]):
-            out.append(leaf)
-            axes.append(None)
-        else:
-            out.append(jnp.stack([jnp.asarray(v) for v in vals]))
-            axes.append(0)
-    return jax.tree.unflatten(treedef, out), jax.tree.unflatten(treedef, axes)
+from mcengine.params import Params
+from mcengine.plant import mjx_plant
+from mcengine.qp import admm, solvers
+from mcengine.rollout import tick
+from mcengine.rollout.precision import Precision, cast_args, float64
 
 
 class Carry(NamedTuple):
-    data: Any
-    cs: ctl.CtrlState
-    ss: sens.SensorState
+    data: Any  # (B, ...) mjx.Data
+    ts: tick.TickState
     acc: metrics.Acc
     qp: admm.ADMMState | None
-    status: jnp.ndarray
-    t_fail: jnp.ndarray
 
 
-def _solver_kind(params: Params, spec) -> str:
-    if not spec.uses_qp:
+def solver_kind(params: Params, S: tick.Structure) -> str:
+    if S.qp is None:
         return "none"
     solver = params.controller.solver or "admm"
     if solver == "osqp":
@@ -100,79 +55,75 @@ def _solver_kind(params: Params, spec) -> str:
     return solver
 
 
+@lru_cache(maxsize=4096)
 def structure_key(params: Params, controller: str):
     """Episodes with equal keys share one compiled rollout."""
-    spec = registry.get(controller)
+    spec = registry.get(controller, params.plant.dof)
     c = params.controller
-    return (ctl.structure_key(params, spec), params.plant.tip, params.duration_s,
-            _solver_kind(params, spec), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype)
+    S = tick.make_structure(params, spec)
+    return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
+            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype)
 
 
 class Static(NamedTuple):
     """What one compiled rollout closes over (hashable: the jit cache key)."""
 
-    structure: ctl.Structure
+    structure: tick.Structure
     solver: str
     iters: int
     fail_res: float
     idx: Any
     n_steps: int
+    record: bool = False  # also return every tick's raw trace (``mcengine run``)
 
 
-def _tick(S: Static, model, ec, cc, factors, P_inv, c: Carry, k):
-    st, idx = S.structure, S.idx
-    data = c.data
-    tq, tv, sq, sv = (jnp.array(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v))
-    p, v = data.qpos[tq], data.qvel[tv]
-    s, sdot = data.qpos[sq], data.qvel[sv]
-    t = k * st.Ts
-    diverged = (c.status == common.STATUS_OK) & common.bad_state(jnp, p, v, s, sdot)
-    status = jnp.where(diverged, common.STATUS_DIVERGED, c.status)
-    t_fail = jnp.where(diverged, t, c.t_fail)
-    p, v, s, sdot = (jnp.where(jnp.isfinite(a), a, 0.0) for a in (p, v, s, sdot))
-    z_s, z_p = common.draws(ec, k, st.dof)
-    cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, c.cs, c.ss, k, p, v, s, z_s, z_p)
-    qstate, x, ok = c.qp, None, jnp.asarray(True)
+def _solve(S: Static, factors, P_inv, qp, warm):
+    """The QP of every episode of the batch: ``(x, warm, usable)``, each with a batch axis."""
     if S.solver == "admm":
-        sol, qstate = admm.admm_solve(factors, qp.q, qp.l, qp.u, c.qp, S.iters)
-        # Infeasible: OSQP's certificate, or (fixed iterations may stop before the
-        # certificate forms) a primal residual far above what feasible solves reach.
-        ok = is_usable(sol.status) & (sol.prim_res <= S.fail_res)
-        x = jnp.where(ok, sol.x, 0.0)
-        qstate = jax.tree.map(lambda a: jnp.where(ok, a, 0.0), qstate)  # restart cold after a failure
-    elif S.solver == "unconstrained":
-        sol = admm.unconstrained_solve(P_inv, qp.q)
-        ok = is_usable(sol.status)
-        x = jnp.where(ok, sol.x, 0.0)
-    if st.spec.uses_qp and not st.fallback:  # 1-DOF MPC: an infeasible QP ends the episode
-        infeasible = (status == common.STATUS_OK) & ~ok
-        status = jnp.where(infeasible, common.STATUS_QP_INFEASIBLE, status)
-        t_fail = jnp.where(infeasible, t, t_fail)
-    cs, u_cmd, aux = ctl.control_post(st, cc, cs, u_direct, x, ok)
-    live = status == common.STATUS_OK
-    # A failed episode is parked: gravity compensation only, metrics frozen.
-    hold = jnp.zeros_like(u_cmd).at[0].set(st.m_nom * GRAVITY)
-    u_cmd = jnp.where(live, u_cmd, hold)
-    ctrl = data.ctrl.at[jnp.array(idx.tip_ctrl)].set(u_cmd)
-    ctrl = ctrl.at[jnp.array(idx.servo_ctrl)].set(surf.surface(ec.surface, t, st.dof))
-    data = mjx.step(model, data.replace(ctrl=ctrl))
-    sig = common.signals(st.task, t, p, v, s, sdot, data.qfrc_constraint[tv], aux.slack, aux.fallback)
-    acc = metrics.update(c.acc, ec.win, ec.v_budget, sig, live)
-    return Carry(data, cs, ss, acc, qstate, status, t_fail), None
+        sol, warm, usable = jax.vmap(
+            lambda q, l, u, w: solvers.admm_solve(factors, q, l, u, w, S.iters, S.fail_res))(
+            qp.q, qp.l, qp.u, warm)
+        return sol.x, warm, usable
+    sol, _, usable = jax.vmap(lambda q: solvers.unconstrained_solve(P_inv, q))(qp.q)
+    return sol.x, warm, usable
+
+
+def _tick(S: Static, model, model_axes, ec, cc, factors, P_inv, c: Carry, k):
+    st, idx = S.structure, S.idx
+    rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d)))(c.data)
+    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r: tick.pre(st, a, b, t_, r, k))(cc, ec, c.ts, rd)
+    warm, x, usable = c.qp, None, jnp.ones(rd.p.shape[0], bool)
+    if st.qp is not None:
+        x, warm, usable = _solve(S, factors, P_inv, qp, c.qp)
+    ts, u_cmd, servo, aux = jax.vmap(lambda a, b, t_, ud, xx, us: tick.post(st, a, b, t_, ud, xx, us, k))(
+        cc, ec, ts, u_direct, x, usable)
+    data = jax.vmap(lambda m, d, u, s: mjx_plant.step(m, idx, d, u, s), in_axes=(model_axes, 0, 0, 0))(
+        model, c.data, u_cmd, servo)
+    force = jax.vmap(lambda d: mjx_plant.tip_force(idx, d))(data)
+    live = ts.status == tick.STATUS_OK
+    t = k * st.Ts
+    sig = jax.vmap(lambda r, f, sl, fb: tick.signals(st.task, t, r.p, r.v, r.s, r.sdot, f, sl, fb))(
+        rd, force, aux.slack, aux.fallback)
+    acc = jax.vmap(metrics.update)(c.acc, ec.win, ec.v_budget, sig, live)
+    ys = None
+    if S.record:  # the raw per-tick record, the same fields as the CPU path's trace
+        ys = {"p": rd.p, "v": rd.v, "s": rd.s, "sdot": rd.sdot, "qfrc": force, "u": u_cmd,
+              "d_hat": aux.d_hat, "f_hat": aux.f_hat, "slack": aux.slack, "fallback": aux.fallback}
+    return Carry(data, ts, acc, warm), ys
 
 
 @lru_cache(maxsize=32)
-def _compiled(S: Static, model_axes: common.Keyed):
-    """The jit(vmap(scan)) of one structure; cached by structure and batch layout."""
+def _compiled(S: Static, model_axes: tick.Keyed):
+    """The jit(scan(vmap)) of one structure; cached by structure and batch layout."""
 
-    def episode_rollout(model, ec, cc, init: Carry, factors, P_inv):
+    def rollout(model, ec, cc, init: Carry, factors, P_inv):
         def body(c, k):
-            return _tick(S, model, ec, cc, factors, P_inv, c, k)
+            return _tick(S, model, model_axes.value, ec, cc, factors, P_inv, c, k)
 
-        final, _ = jax.lax.scan(body, init, jnp.arange(S.n_steps))
-        return final
+        final, ys = jax.lax.scan(body, init, jnp.arange(S.n_steps))
+        return (final, ys) if S.record else final
 
-    return jax.jit(jax.vmap(episode_rollout, in_axes=(model_axes.value, 0, 0, 0, None, None)))
+    return jax.jit(rollout)
 
 
 def _broadcast(tree, n: int):
@@ -183,61 +134,18 @@ def _concat(trees):
     return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
 
 
-def _init_point(structure, params: Params, spec, seeds, model, idx, solver):
+def _init_point(S: tick.Structure, params: Params, spec, seeds, model, idx, solver):
     """Batched initial carry of the episodes of one (grid point, controller): vmap over seeds."""
     n = len(seeds)
-    cc = ctl.make_consts(params, spec)
-    ec, cs, ss, tip0, s0 = jax.vmap(lambda sd: common.initial(structure, params, cc, sd))(
-        jnp.asarray(seeds))
-    data = _broadcast(mjx.make_data(model), n)
-    data = data.replace(qpos=data.qpos.at[:, jnp.array(idx.tip_q)].set(tip0)
-                        .at[:, jnp.array(idx.tissue_q)].set(s0))
-    acc = _broadcast(metrics.init(len(metrics.WINDOWS)), n)
+    cc = spec.family.consts(params, S.static, spec.switches)
+    ec, ts, tip0, s0, sdot0 = jax.vmap(lambda sd: tick.initial(S, params, cc, sd))(jnp.asarray(seeds))
+    data0 = mjx_plant.make_data(model)
+    data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
+    acc = _broadcast(metrics.init(), n)
     qstate = None
     if solver == "admm":
-        P, A = structure.qp_matrices
-        qstate = _broadcast(admm.admm_init_state(P.shape[0], A.shape[0]), n)
-    status = jnp.full((n,), common.STATUS_OK)
-    carry = Carry(data, cs, ss, acc, qstate, status, jnp.full((n,), jnp.nan))
-    return ec, _broadcast(cc, n), carry
-
-
-class Precision(NamedTuple):
-    """A jitted function traced and run at one precision (``Params.dtype``).
-
-    float32 traces with ``jax_enable_x64`` off, so every constant the rollout closes
-    over (structure matrices, gains, indices) becomes float32/int32 too; the
-    arguments are cast by :func:`cast_args`.
-    """
-
-    fn: Any
-    x64: bool
-
-    def __call__(self, *args):
-        with jax.enable_x64(self.x64):
-            return self.fn(*args)
-
-    def lower(self, *args):
-        with jax.enable_x64(self.x64):
-            return self.fn.lower(*args)
-
-
-def cast_args(tree, dtype: str):
-    """float64 -> float32 and int64 -> int32 leaves for a float32 run; unchanged otherwise."""
-    if dtype == "float64":
-        return tree
-
-    def cast(x):
-        if isinstance(x, jax.Array | np.ndarray):
-            if jnp.issubdtype(x.dtype, jnp.floating):
-                return jnp.asarray(x, jnp.float32)
-            if x.dtype == np.int64:
-                return jnp.asarray(x, jnp.int32)
-            if x.dtype == np.uint64:
-                return jnp.asarray(x, jnp.uint32)
-        return x
-
-    return jax.tree.map(cast, tree)
+        qstate = _broadcast(admm.admm_init_state(S.qp.P.shape[0], S.qp.A.shape[0]), n)
+    return ec, _broadcast(cc, n), Carry(data, ts, acc, qstate)
 
 
 class Prepared(NamedTuple):
@@ -249,31 +157,32 @@ class Prepared(NamedTuple):
     order: list[int]  # their positions in the group as given
 
 
-def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
+@float64
+def prepare_group(specs: Sequence, structure_params: Params, record: bool = False) -> Prepared:
     """Models, initial carries and solver factors for episodes sharing one structure.
 
     The episodes are reordered point by point (``Prepared.specs`` is that order).
     """
-    spec0 = registry.get(specs[0].controller)
-    structure = ctl.make_structure(structure_params, spec0)
-    solver = _solver_kind(structure_params, spec0)
+    dof = structure_params.plant.dof
+    S = tick.make_structure(structure_params, registry.get(specs[0].controller, dof))
+    solver = solver_kind(structure_params, S)
     key = structure_key(structure_params, specs[0].controller)
     plants = list(dict.fromkeys(s.params.plant for s in specs))
-    models = [mjx_model(pl)[0] for pl in plants]
-    idx = mjx_model(plants[0])[1]
+    models = [mjx_plant.mjx_model(pl)[0] for pl in plants]
+    idx = mjx_plant.mjx_model(plants[0])[1]
     points: dict[Any, list[int]] = defaultdict(list)
     for i, s in enumerate(specs):
         points[(s.params, s.controller)].append(i)
     order, parts, plant_of = [], [], []
     for (params, controller), members in points.items():
         model = models[plants.index(params.plant)]
-        parts.append(_init_point(structure, params, registry.get(controller),
+        parts.append(_init_point(S, params, registry.get(controller, dof),
                                  [specs[i].seed for i in members], model, idx, solver))
         order += members
         plant_of += [plants.index(params.plant)] * len(members)
     ec, cc, carry = (_concat(x) for x in zip(*parts))
     if len(models) > 1:
-        stacked, axes = stack_models(models)
+        stacked, axes = mjx_plant.stack_models(models)
         sel = jnp.asarray(plant_of)
         model = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[sel], stacked, axes,
                              is_leaf=lambda x: x is None)
@@ -283,14 +192,11 @@ def prepare_group(specs: Sequence, structure_params: Params) -> Prepared:
     factors = P_inv = None
     c = structure_params.controller
     if solver == "admm":
-        P, A = structure.qp_matrices
-        factors = admm.admm_setup(P, A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
+        factors = admm.admm_setup(S.qp.P, S.qp.A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
     elif solver == "unconstrained":
-        if structure.coupled is not None:
-            raise ValueError("controller.solver=unconstrained would ignore the shear rows; use admm for 3-DOF")
-        P_inv = jnp.asarray(structure.mats.H_inv)
-    static = Static(structure, solver, c.admm_iters, c.admm_fail_res, idx, common.n_steps(structure_params))
-    fn = _compiled(static, common.Keyed(model_axes, (key, _axes_sig(model_axes))))
+        P_inv = jnp.asarray(np.linalg.inv(S.qp.P))
+    static = Static(S, solver, c.admm_iters, c.admm_fail_res, idx, tick.n_steps(structure_params), record)
+    fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))))
     dtype = structure_params.dtype
     args = cast_args((model, ec, cc, carry, factors, P_inv), dtype)
     return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
@@ -316,15 +222,15 @@ def _axes_sig(model_axes):
 
 
 def _rows(final: Carry, specs) -> list[dict]:
-    status = np.asarray(final.status)
-    t_fail = np.asarray(final.t_fail)
+    status = np.asarray(final.ts.status)
+    t_fail = np.asarray(final.ts.t_fail)
     p0 = specs[0].params
-    cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s)
-    n_steps = common.n_steps(p0)
+    cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
+    n_steps = tick.n_steps(p0)
     rows = []
     for i in range(len(specs)):
-        ok = status[i] == common.STATUS_OK
-        row = {"status": common.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
+        ok = status[i] == tick.STATUS_OK
+        row = {"status": tick.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
         row.update({k: float(v[i]) if ok else float("nan") for k, v in cols.items()})
         row.update({"solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
                     "solve_max_us": float("nan"),
@@ -334,12 +240,21 @@ def _rows(final: Carry, specs) -> list[dict]:
     return rows
 
 
-def run_batch(specs: Sequence) -> list[dict]:
-    """Backend ``jax``: group by structure, one batched call per group, rows in input order."""
+def run_batch(specs: Sequence, record: bool = False) -> list[dict]:
+    """Backend ``jax``: group by structure, one batched call per group, rows in input order.
+
+    ``record``: each row also carries ``row["trace"]``, the episode's raw per-tick record
+    (the CPU path's fields; ticks after a failure are dropped).
+    """
     rows: list[dict | None] = [None] * len(specs)
     for members in groups(specs).values():
         group = [specs[i] for i in members]
-        prep = prepare_group(group, group[0].params)
-        for j, r in zip(prep.order, execute(prep)):
-            rows[members[j]] = r
+        prep = prepare_group(group, group[0].params, record)
+        out = prep.fn(*prep.args)
+        final, ys = out if record else (out, None)
+        for j, (b, r) in enumerate(zip(prep.order, _rows(final, prep.specs))):
+            if record:
+                n = r["steps"]
+                r["trace"] = {k: np.asarray(v[:n, j]) for k, v in ys.items()}
+            rows[members[b]] = r
     return rows  # type: ignore[return-value]

@@ -1,8 +1,9 @@
-"""CPU reference path: MuJoCo C plant + OSQP, one episode at a time.
+"""CPU reference path: the MuJoCo C plant + OSQP, one episode at a time.
 
-The controller, sensor and metrics are the shared jax.numpy functions (compiled
-once per controller structure); only the plant stepper (``mujoco.mj_step``) and
-the QP solver (OSQP) are specific to this path.
+The tick (:mod:`mcengine.rollout.tick`: status rules, sensor, controller, metrics
+signals) is the shared jax.numpy code, compiled once per controller structure; only the
+plant stepper (:class:`mcengine.plant.model.CPlant`) and the QP solver (OSQP) are this
+path's own.
 """
 
 from __future__ import annotations
@@ -11,148 +12,112 @@ from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-
 from jax.flatten_util import ravel_pytree
 
 from mcengine import metrics
-from mcengine.control import controller as ctl
 from mcengine.control import registry
 from mcengine.params import Params
-from mcengine.plant.model import compile_model
+from mcengine.plant.model import CPlant
 from mcengine.qp.osqp_ref import OSQPSolver
-from mcengine.qp.types import is_usable
-from mcengine.rollout import common
-from mcengine.scenario import surface as surf
+from mcengine.rollout import tick
+from mcengine.rollout.precision import float64
 
 
 class _Tick:
     """The two jit-compiled halves of a tick for one controller structure.
 
     Host-side jit dispatch costs about a microsecond per pytree leaf, and the
-    controller/sensor state has ~60 leaves, so the constants and the state cross
-    the jit boundary as two flat vectors (``ravel_pytree``) and are unflattened
+    controller/sensor state has tens of leaves, so the constants and the tick state
+    cross the jit boundary as two flat vectors (``ravel_pytree``) and are unflattened
     inside the compiled function: same equations, a fraction of the dispatch.
     """
 
-    def __init__(self, st: ctl.Structure, consts, state):
+    def __init__(self, S: tick.Structure, consts, state):
         _, unravel_c = ravel_pytree(consts)
         _, unravel_s = ravel_pytree(state)
 
-        def pre(cflat, sflat, k, p, v, s, zs, zp):
+        def pre(cflat, sflat, k, p, v, s, sdot, bad):
             cc, ec = unravel_c(cflat)
-            cs, ss = unravel_s(sflat)
-            cs, ss, qp, u_direct = common.tick_pre(st, cc, ec, cs, ss, k, p, v, s, zs, zp)
-            return ravel_pytree((cs, ss))[0], qp, u_direct
+            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), tick.Reading(p, v, s, sdot, bad), k)
+            return ravel_pytree(ts)[0], ts.status, qp, u_direct
 
-        def post(cflat, sflat, u_direct, x, ok):
-            cc, _ = unravel_c(cflat)
-            cs, ss = unravel_s(sflat)
-            cs, u_cmd, aux = ctl.control_post(st, cc, cs, u_direct, x, ok)
-            return ravel_pytree((cs, ss))[0], u_cmd, aux
+        def post(cflat, sflat, u_direct, x, usable, k):
+            cc, ec = unravel_c(cflat)
+            ts, u_cmd, servo, aux = tick.post(S, cc, ec, unravel_s(sflat), u_direct, x, usable, k)
+            return ravel_pytree(ts)[0], ts.status, u_cmd, servo, aux
 
         self.pre, self.post = jax.jit(pre), jax.jit(post)
         self.unravel_state = unravel_s
 
 
 @lru_cache(maxsize=32)
-def _compiled_tick(st: ctl.Structure, layout: common.Keyed) -> "_Tick":
-    return _Tick(st, *layout.value)
+def _compiled_tick(S: tick.Structure, layout: tick.Keyed) -> _Tick:
+    return _Tick(S, *layout.value)
 
 
-@partial(jax.jit, static_argnums=(1, 2, 3))
-def _episode_streams(ec: common.EpisodeConsts, dof: int, T: int, Ts: float):
-    """Servo targets and noise draws of every tick, from the shared per-tick functions."""
-    ks = jnp.arange(T)
-    d_target = jax.vmap(lambda k: surf.surface(ec.surface, k * Ts, dof))(ks)
-    z_s, z_p = jax.vmap(lambda k: common.draws(ec, k, dof))(ks)
-    return d_target, z_s, z_p
-
-
+@float64
 def run_episode(params: Params, controller: str, seed: int, record: bool = False,
                 on_qp=None) -> dict:
-    """One closed-loop episode; returns the result row (and traces if ``record``).
+    """One closed-loop episode; returns the result row (and ``row["trace"]`` if ``record``).
 
     ``on_qp(k, qp_vectors, x)``, if given, sees every QP and its OSQP answer
     (used to record real QPs for the solver-equivalence tests).
     """
     if params.dtype != "float64":
         raise ValueError(f"dtype: the cpu reference path is float64 only, got {params.dtype!r}")
-    spec = registry.get(controller)
-    structure, cc, ec, cs, ss, tip0, s0 = common.start(params, spec, seed)
-    model, idx = compile_model(params.plant)
-    data = mujoco.MjData(model)
-    dof = structure.dof
-    tq, tv, sq, sv = (list(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v))
-    data.qpos[tq] = tip0
-    data.qpos[sq] = s0
-    T = common.n_steps(params)
-    Ts = params.plant.timestep_s
-    times = np.arange(T) * Ts
-    # Prescribed servo targets for the whole episode, from the shared waveform.
-    d_target, z_s, z_p = (np.asarray(a) for a in _episode_streams(ec, dof, T, Ts))
-    solver = None
-    if spec.uses_qp:
-        P, A = structure.qp_matrices
-        solver = OSQPSolver(P, A, params.controller.osqp_eps)
-    tick = _compiled_tick(structure, common.Keyed(((cc, ec), (cs, ss)), common.layout_key((cc, ec), (cs, ss))))
-    cflat = ravel_pytree((cc, ec))[0]
-    sflat = ravel_pytree((cs, ss))[0]
+    spec = registry.get(controller, params.plant.dof)
+    S = tick.make_structure(params, spec)
+    cc = spec.family.consts(params, S.static, spec.switches)
+    ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
+    plant = CPlant(params.plant)
+    plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
+    dof, Ts, T = S.dof, S.Ts, tick.n_steps(params)
+    step = _compiled_tick(S, tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts)))
+    cflat, sflat = ravel_pytree((cc, ec))[0], ravel_pytree(ts)[0]
+    solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
     # Raw per-tick record: plant state at t_k, the tip's constraint force of the step
-    # taken from it, and the controller's diagnostics; signals and metrics come from
-    # the shared functions after the loop.
-    raw = {k: np.full((T, dof), np.nan) for k in ("p", "v", "s", "sdot", "qfrc", "u")}
-    slack = np.zeros(T)
+    # taken from it, the command and the controller's diagnostics; signals and metrics
+    # come from the shared functions after the loop.
+    raw = {k: np.full((T, dof), np.nan) for k in ("p", "v", "s", "sdot", "qfrc", "u", "d_hat")}
+    slack, f_hat = np.zeros(T), np.full(T, np.nan)
     fallback = np.zeros(T, dtype=bool)
-    y_trace = np.full((T, dof), np.nan) if record else None
     solve_times = []
-    status, t_fail = common.STATUS_OK, float("nan")
+    status = tick.STATUS_OK
     steps_done = 0
-    badqacc = mujoco.mjtWarning.mjWARN_BADQACC
     for k in range(T):
-        p = data.qpos[tq].copy()
-        v = data.qvel[tv].copy()
-        s = data.qpos[sq].copy()
-        sdot = data.qvel[sv].copy()
-        # MuJoCo C resets a state whose acceleration blew up (MJX would go non-finite):
-        # either way the episode has diverged.
-        if common.bad_state(np, p, v, s, sdot) or data.warning[badqacc].number > 0:
-            status, t_fail = common.STATUS_DIVERGED, k * Ts
+        p, v, s, sdot, bad = plant.read()
+        sflat, status, qp, u_direct = step.pre(cflat, sflat, k, p, v, s, sdot, bad)
+        if int(status) != tick.STATUS_OK:
             break
-        sflat, qp, u_direct = tick.pre(cflat, sflat, k, p, v, s, z_s[k], z_p[k])
-        x, ok = None, True
+        x, usable = None, True
         if solver is not None:
-            x, qst, t_solve, _ = solver.solve(qp.q, qp.l, qp.u)
-            solve_times.append(t_solve)
+            sol, usable = solver.solve(qp.q, qp.l, qp.u)
+            solve_times.append(solver.solve_time)
+            x = sol.x
             if on_qp is not None:
-                on_qp(k, qp, x)
-            ok = bool(is_usable(qst))
-            if not ok and not structure.fallback:
-                status, t_fail = common.STATUS_QP_INFEASIBLE, k * Ts
-                break
-            x = np.zeros(solver.n) if x is None or not ok else x
-        sflat, u_cmd, aux = tick.post(cflat, sflat, u_direct, x, ok)
+                on_qp(k, qp, x if usable else None)
+        sflat, status, u_cmd, servo, aux = step.post(cflat, sflat, u_direct, x, usable, k)
+        if int(status) != tick.STATUS_OK:
+            break
         u_cmd = np.asarray(u_cmd)
-        data.ctrl[list(idx.tip_ctrl)] = u_cmd
-        data.ctrl[list(idx.servo_ctrl)] = d_target[k]
-        mujoco.mj_step(model, data)
+        plant.step(u_cmd, np.asarray(servo))
         raw["p"][k], raw["v"][k], raw["s"][k], raw["sdot"][k] = p, v, s, sdot
-        raw["qfrc"][k] = data.qfrc_constraint[tv]
-        raw["u"][k] = u_cmd
-        slack[k], fallback[k] = float(aux.slack), bool(aux.fallback)
-        if record:
-            y_trace[k] = np.asarray(tick.unravel_state(sflat)[1].y_hold)
+        raw["qfrc"][k], raw["u"][k], raw["d_hat"][k] = plant.tip_force(), u_cmd, np.asarray(aux.d_hat)
+        slack[k], fallback[k], f_hat[k] = float(aux.slack), bool(aux.fallback), float(aux.f_hat)
         steps_done = k + 1
 
-    row = {"status": common.STATUS_NAMES[status], "t_fail_s": t_fail}
-    if status == common.STATUS_OK:
-        sig = _signals(structure.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
+    final = step.unravel_state(sflat)
+    status = int(final.status)
+    row = {"status": tick.STATUS_NAMES[status], "t_fail_s": float(final.t_fail)}
+    hover = params.task.hover_only
+    times = np.arange(T) * Ts
+    if status == tick.STATUS_OK:
+        sig = _signals(S.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
                        ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
-        acc = metrics.from_traces(ec.win, ec.v_budget, sig)
-        row.update(metrics.finalize(acc, dof, Ts))
+        row.update(metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover))
     else:
-        row.update({k: float("nan") for k in metrics.metric_columns(dof)})
+        row.update({k: float("nan") for k in metrics.metric_columns(dof, hover)})
     st = np.asarray(solve_times) * 1e6
     row.update({
         "solve_mean_us": float(st.mean()) if st.size else float("nan"),
@@ -161,13 +126,11 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         "steps": steps_done,
     })
     if record:
-        sig = _signals(structure.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
-                       ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
-        row["trace"] = {"t": times, **{k: np.asarray(getattr(sig, k)) for k in ("e", "edot", "force", "shear")},
-                        "p": raw["p"], "s": raw["s"], "u": raw["u"], "y": y_trace}
+        raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
+        row["trace"] = {k: v[:steps_done] for k, v in raw.items()}
     return row
 
 
 @partial(jax.jit, static_argnums=0)
 def _signals(task, t, p, v, s, sdot, qfrc, slack, fallback):
-    return jax.vmap(lambda *a: common.signals(task, *a))(t, p, v, s, sdot, qfrc, slack, fallback)
+    return jax.vmap(lambda *a: tick.signals(task, *a))(t, p, v, s, sdot, qfrc, slack, fallback)

@@ -14,7 +14,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-BUFFER = 128  # ticks; > the largest latency allowed by SensorParams (100 ms at 1 kHz)
+from mcengine.params import SENSOR_BUFFER_TICKS as BUFFER
 
 
 class SensorConsts(NamedTuple):
@@ -28,15 +28,19 @@ class SensorState(NamedTuple):
     y_hold: jnp.ndarray  # (n_ax,) last reported sample
 
 
-def sensor_init(s0) -> SensorState:
-    return SensorState(jnp.repeat(s0[:, None], BUFFER, axis=1), s0 + 0.0)
+def sensor_init(s0, history=None) -> SensorState:
+    """The sensor at t = 0. ``history``: (n_ax, BUFFER) surface of ticks -BUFFER..-1 in
+    ring order (slot i holds tick i - BUFFER; ``sensor.prehistory: true_motion``);
+    None holds ``s0`` in every slot (``hold``)."""
+    buf = jnp.repeat(s0[:, None], BUFFER, axis=1) if history is None else history
+    return SensorState(buf, s0 + 0.0)
 
 
 def sensor_step(sc: SensorConsts, st: SensorState, s_true, k, noise):
     """Record the true surface at tick k; return (state, reading, fresh-sample flag)."""
     buf = st.buf.at[:, k % BUFFER].set(s_true)
     delayed = buf[:, (k - sc.latency_steps) % BUFFER]
-    # For k < latency the slot still holds the initial surface (buffer pre-filled).
+    # For k < latency the slot still holds the pre-history (d(0) held, or the true motion).
     new = (k % sc.period_steps) == 0
     y = jnp.where(new, delayed + sc.noise_std * noise, st.y_hold)
     return SensorState(buf, y), y, new

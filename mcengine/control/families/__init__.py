@@ -1,0 +1,1 @@
+"""The built-in controller families, one module each (see :mod:`mcengine.control.family`)."""

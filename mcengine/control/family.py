@@ -1,0 +1,149 @@
+"""The controller-family protocol: what every controller, built-in or a user's, provides.
+
+A family is a :class:`Family` record of pure functions over its own pytrees (the shape
+of optax's ``GradientTransformation``; no base class, no hidden state)::
+
+    static  = family.build(view, switches)              # once per structure (host, NumPy)
+    consts  = family.consts(params, static, switches)   # per episode (batchable leaves)
+    state   = family.init(static, consts, obs0)
+    state, qp, u_direct = family.pre(static, consts, state, obs)
+    x, usable = <solver>(qp)                            # only if family.qp(static) is not None
+    state, u, aux       = family.post(static, consts, state, u_direct, x, usable)
+
+``u`` is the actuator force per axis (z[, x, y]) *without* the gravity feed-forward
+``m_nom g``, which the tick driver adds on z for every controller. ``build`` sees only
+the :class:`StaticView` of the dotted ``Params`` paths the family declares in
+``static_fields``, so the compile key (:func:`structure_key`) is derived from exactly
+what the static part was built from, never kept by hand. ``switches`` are the
+registry's per-name settings; those named in ``data_switches`` are per-episode data
+(``consts`` reads them; the 2x2 ablation variants share one compile), the rest are
+static and part of the key.
+
+A family whose ``qp(static)`` returns a :class:`QPSpec` gets its QP solved by the path's
+solver (OSQP on the CPU reference, ADMM / closed form on the batched path) between
+``pre`` and ``post``. ``QPSpec.on_infeasible`` says what an unusable solve means:
+``"end"`` ends the episode with status ``qp_infeasible`` (1-DOF MPC), ``"fallback"``
+hands ``usable=False`` to ``post`` (hold-and-decay, :func:`hold_and_decay`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any, Literal, NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+
+class Obs(NamedTuple):
+    """What a controller sees at tick ``k`` (arrays of shape (n_ax,) unless noted)."""
+
+    k: Any  # () int tick index
+    t: Any  # () time k * Ts, s
+    p: Any  # tip position (encoder, plus its noise)
+    v: Any  # tip velocity (encoder)
+    y: Any  # delayed, noisy, sample-and-held surface reading
+    new: Any  # () bool: y is a fresh sample this tick
+
+
+class Aux(NamedTuple):
+    """Per-tick diagnostics of a controller (metrics and traces)."""
+
+    slack: Any  # () max slack of the solve in its own units (shear: m/s; force: m); 0 if none
+    fallback: Any  # () bool: this tick's command came from the fallback
+    d_hat: Any  # (n_ax,) the controller's estimate of the current surface; NaN if it has none
+    f_hat: Any  # () estimated cardiac rate, Hz; NaN if the controller has no estimate
+
+
+def aux(n_ax: int, dtype, slack=None, fallback=None, d_hat=None, f_hat=None) -> Aux:
+    """An :class:`Aux` with the defaults filled in (no slack, no fallback, no estimates)."""
+    nan = jnp.full((), jnp.nan, dtype)
+    return Aux(jnp.zeros((), dtype) if slack is None else slack,
+               jnp.asarray(False) if fallback is None else jnp.asarray(fallback, bool),
+               jnp.full((n_ax,), jnp.nan, dtype) if d_hat is None else d_hat,
+               nan if f_hat is None else f_hat)
+
+
+class QPSpec(NamedTuple):
+    """The QP a family solves every tick: constant matrices of ``min ½x'Px + q'x,
+    l <= Ax <= u`` (q, l, u come from ``pre``)."""
+
+    P: np.ndarray
+    A: np.ndarray
+    on_infeasible: Literal["end", "fallback"]
+
+
+class StaticView(Mapping):
+    """Read-only ``{dotted Params path: value}`` of exactly the declared static fields."""
+
+    def __init__(self, values: Mapping[str, Any]):
+        self._values = dict(values)
+
+    def __getitem__(self, path: str) -> Any:
+        try:
+            return self._values[path]
+        except KeyError:
+            raise KeyError(f"{path!r} is not among the family's static_fields "
+                           f"({', '.join(self._values)}): declare it") from None
+
+    def __iter__(self):
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+
+def _no_qp(static) -> None:
+    return None
+
+
+class Family(NamedTuple):
+    """A controller family: its static fields and its pure functions (see module doc)."""
+
+    name: str
+    dofs: tuple[int, ...]
+    static_fields: tuple[str, ...]
+    build: Callable[[StaticView, Mapping[str, Any]], Any]
+    consts: Callable[[Any, Any, Mapping[str, Any]], Any]
+    init: Callable[[Any, Any, Obs], Any]
+    pre: Callable[[Any, Any, Any, Obs], tuple[Any, Any, Any]]
+    post: Callable[[Any, Any, Any, Any, Any, Any], tuple[Any, Any, Aux]]
+    qp: Callable[[Any], QPSpec | None] = _no_qp
+    data_switches: tuple[str, ...] = ()
+
+
+def param_at(params, path: str) -> Any:
+    """``params.<section>.<name>`` (or a whole section / top-level field) by dotted path."""
+    obj = params
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def static_view(family: Family, params) -> StaticView:
+    return StaticView({p: param_at(params, p) for p in family.static_fields})
+
+
+def static_switches(family: Family, switches: Mapping[str, Any]) -> tuple:
+    return tuple(sorted((k, v) for k, v in switches.items() if k not in family.data_switches))
+
+
+def structure_key(family: Family, switches: Mapping[str, Any], params) -> tuple:
+    """What forces a separate compile: the family, its static switches and the values
+    of its declared static fields (nothing else reaches ``build``)."""
+    return (family.name, static_switches(family, switches),
+            tuple((p, param_at(params, p)) for p in family.static_fields))
+
+
+def hold_and_decay(u_qp, usable, u_hold, n_infeasible, n_fallback, decay, from_qp):
+    """Fallback of a QP controller on an unusable solve (SPEC §3.4): hold the last good
+    command and decay it geometrically while infeasibility persists. ``from_qp`` marks
+    the axes the QP commands (others keep ``u_qp`` as given).
+
+    Returns ``(u, u_hold, n_infeasible, n_fallback)``.
+    """
+    usable = jnp.asarray(usable, bool)
+    n_inf = jnp.where(usable, 0, n_infeasible + 1)
+    held = u_hold * decay ** n_inf
+    u = jnp.where(usable | ~from_qp, u_qp, held)
+    return u, jnp.where(usable, u, u_hold), n_inf, n_fallback + (~usable)

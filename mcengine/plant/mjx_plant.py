@@ -1,0 +1,82 @@
+"""The MJX plant (batched path): the same MJCF as :mod:`mcengine.plant.model`, put on the
+device, stepped with ``mjx.step``; read / apply / step as pure functions of ``mjx.Data``.
+
+MJX's constraint solver runs its Newton and line-search loops to the batch maximum
+under ``vmap``, so they are capped per DOF (:data:`MJX_SOLVER`): for the frictionless
+1-DOF contact one iteration is exact (MJX = MuJoCo C to ~1e-16 m); the 3-DOF elliptic
+friction cone needs 3/6 (6e-8 m after 0.9 s of sliding contact, against 1.4e-5 m
+with 1/4). Both are tested against MuJoCo C.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from mcengine.plant.mjcf import build_mjcf
+from mcengine.plant.mjx_import import mjx
+from mcengine.plant.model import Indices, indices
+
+MJX_SOLVER = {1: (1, 4), 3: (3, 6)}  # (Newton iterations, line-search iterations) by DOF
+
+
+@lru_cache(maxsize=64)
+def mjx_model(plant) -> tuple[Any, Indices]:
+    """(mjx.Model, Indices) of a plant point; same MJCF as the CPU path."""
+    m = mujoco.MjModel.from_xml_string(build_mjcf(plant))
+    m.opt.iterations, m.opt.ls_iterations = MJX_SOLVER[plant.dof]
+    return mjx.put_model(m), indices(m, plant.dof)
+
+
+def stack_models(models):
+    """Stack distinct mjx models leaf by leaf: (model, in_axes) batching only what differs.
+
+    MJX keeps some fields (geom types, ...) as static tree structure: models are
+    grouped so that every model in one stack has the same structure.
+    """
+    treedefs = {jax.tree.structure(m) for m in models}
+    if len(treedefs) != 1:
+        raise ValueError("plant points with different MJX layouts (e.g. tip shapes) cannot share a batch")
+    leaves0, treedef = jax.tree.flatten(models[0])
+    all_leaves = [jax.tree.flatten(m)[0] for m in models]
+    out, axes = [], []
+    for i, leaf in enumerate(leaves0):
+        vals = [lv[i] for lv in all_leaves]
+        if all(np.array_equal(np.asarray(v), np.asarray(leaf)) for v in vals[1:]):
+            out.append(leaf)
+            axes.append(None)
+        else:
+            out.append(jnp.stack([jnp.asarray(v) for v in vals]))
+            axes.append(0)
+    return jax.tree.unflatten(treedef, out), jax.tree.unflatten(treedef, axes)
+
+
+def make_data(model):
+    return mjx.make_data(model)
+
+
+def reset(data, idx: Indices, tip0, s0, sdot0):
+    """Initial ``mjx.Data`` of one episode from a fresh ``make_data`` template."""
+    return data.replace(qpos=data.qpos.at[jnp.array(idx.tip_q)].set(tip0).at[jnp.array(idx.tissue_q)].set(s0),
+                        qvel=data.qvel.at[jnp.array(idx.tissue_v)].set(sdot0))
+
+
+def read(idx: Indices, data):
+    """(p, v, s, sdot, bad) of one episode (``bad``: MJX has no reset warning; a blow-up
+    shows as non-finite state, which the tick driver checks)."""
+    return (data.qpos[jnp.array(idx.tip_q)], data.qvel[jnp.array(idx.tip_v)],
+            data.qpos[jnp.array(idx.tissue_q)], data.qvel[jnp.array(idx.tissue_v)], jnp.asarray(False))
+
+
+def step(model, idx: Indices, data, u_cmd, servo):
+    ctrl = data.ctrl.at[jnp.array(idx.tip_ctrl)].set(u_cmd).at[jnp.array(idx.servo_ctrl)].set(servo)
+    return mjx.step(model, data.replace(ctrl=ctrl))
+
+
+def tip_force(idx: Indices, data):
+    return data.qfrc_constraint[jnp.array(idx.tip_v)]

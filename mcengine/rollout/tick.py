@@ -1,0 +1,263 @@
+"""The one tick driver both execution paths run (SPEC §7-8).
+
+A tick is split around the QP solve so that the paths differ only in the plant stepper
+(MuJoCo C vs MJX, :mod:`mcengine.plant`) and the QP solver (OSQP vs ADMM, :mod:`mcengine.qp`)::
+
+    reading              = stepper.read(data)                    # plant state at t_k
+    ts, qp, u_direct     = pre(S, cc, ec, ts, reading, k)        # status, sensor, family.pre
+    x, usable            = solver(qp)                            # if S.qp is not None
+    ts, u_cmd, servo, aux = post(S, cc, ec, ts, u_direct, x, usable, k)
+    data                 = stepper.step(data, u_cmd, servo)
+
+``pre`` and ``post`` hold every rule around the controller: divergence (non-finite
+state or a runaway gap -> ``diverged``), "an unusable solve ends a 1-DOF MPC episode"
+(``QPSpec.on_infeasible == "end"``), the gravity feed-forward, parking a failed
+episode (gravity compensation only; its metrics freeze), the tissue servo target.
+
+Random streams: the episode key is ``fold_in(PRNGKey(ROOT), seed)`` and each stream is
+``fold_in(episode_key, STREAM)``; per-tick draws fold in the tick index. So an
+episode's randomness depends on its seed only (paired across controllers and grid
+points, independent of batching and chunking), and the CPU path reproduces the
+batched path's streams exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from mcengine import metrics
+from mcengine.control import family as fam
+from mcengine.control.registry import ControllerSpec
+from mcengine.params import GRAVITY, Params
+from mcengine.scenario import sensor as sens
+from mcengine.scenario import surface as surf
+from mcengine.scenario.task import Task, make_task, reference
+
+ROOT = 20260514
+STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC = range(4)
+DIVERGED_GAP_M = 0.05  # |r| beyond 5 cm (100x the task's scale) counts as diverged
+
+STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = 0, 1, 2
+STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_INFEASIBLE: "qp_infeasible", STATUS_DIVERGED: "diverged"}
+
+
+# --------------------------------------------------------------------------- structure
+
+@dataclass(frozen=True, eq=False)
+class Structure:
+    """Static part of one controller on one plant: what is traced into a compiled tick.
+    Compared and hashed by ``key`` (:func:`structure_key`)."""
+
+    spec: ControllerSpec
+    static: Any  # the family's own static object
+    qp: fam.QPSpec | None
+    dof: int
+    Ts: float
+    m_nom: float
+    task: Task
+    key: tuple
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, Structure) and self.key == other.key
+
+    @property
+    def family(self) -> fam.Family:
+        return self.spec.family
+
+
+def structure_key(params: Params, spec: ControllerSpec) -> tuple:
+    """The family's key plus what the driver itself closes over (DOF, period, nominal
+    mass of the feed-forward, the task of the metric signals) and the dtype it is traced
+    in: each dtype gets its own static arrays (JAX caches a traced NumPy constant by
+    identity, so one array shared by a float64 and a float32 trace would carry float64
+    into the float32 program)."""
+    return (fam.structure_key(spec.family, spec.switches, params), params.plant.dof,
+            params.plant.timestep_s, params.plant.tip_mass_kg, make_task(params.task), params.dtype)
+
+
+def make_structure(params: Params, spec: ControllerSpec) -> Structure:
+    key = structure_key(params, spec)
+    static, qp = _build(Keyed((spec, fam.static_view(spec.family, params)), key))
+    return Structure(spec, static, qp, params.plant.dof, params.plant.timestep_s,
+                     params.plant.tip_mass_kg, make_task(params.task), key)
+
+
+@lru_cache(maxsize=64)
+def _build(held: "Keyed"):
+    spec, view = held.value
+    static = spec.family.build(view, spec.switches)
+    return static, spec.family.qp(static)
+
+
+class Keyed:
+    """An unhashable static object (pytrees, in_axes, a family's build inputs) carried
+    into an ``lru_cache``d build or compile, compared and hashed by ``key`` alone."""
+
+    def __init__(self, value, key):
+        self.value, self.key = value, key
+
+    def __hash__(self):
+        return hash(self.key)
+
+    def __eq__(self, other):
+        return isinstance(other, Keyed) and self.key == other.key
+
+
+def layout_key(*trees) -> tuple:
+    """Tree structure, shapes and dtypes: what a compiled function depends on."""
+    return tuple((str(jax.tree.structure(t)), tuple((jnp.shape(x), str(jnp.result_type(x)))
+                                                    for x in jax.tree.leaves(t))) for t in trees)
+
+
+# --------------------------------------------------------------------------- world side
+
+class EpisodeConsts(NamedTuple):
+    """Per-episode numbers for the world side (batchable leaves)."""
+
+    surface: surf.SurfaceTrue
+    sensor: sens.SensorConsts
+    tip_noise_std: jnp.ndarray
+    key: jax.Array
+    win: jnp.ndarray  # (W, 2) metric windows, s (metrics.WINDOWS order)
+    v_budget: jnp.ndarray  # shear budget of the violation metric, m/s
+
+
+def n_steps(params: Params) -> int:
+    return int(round(params.duration_s / params.plant.timestep_s))
+
+
+def episode_key(seed) -> jax.Array:
+    return jax.random.fold_in(jax.random.PRNGKey(ROOT), seed)
+
+
+def stream(key: jax.Array, which: int) -> jax.Array:
+    return jax.random.fold_in(key, which)
+
+
+def episode_consts(params: Params, seed) -> EpisodeConsts:
+    """World-side constants of one episode; ``seed`` may be traced (vmapped over seeds)."""
+    key = episode_key(seed)
+    s = surf.draw_surface(params.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC),
+                          params.task.contact_window_s)
+    Ts_ms = params.plant.timestep_s * 1e3
+    sc = sens.SensorConsts(
+        latency_steps=jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
+        period_steps=jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
+        noise_std=jnp.asarray(params.sensor.noise_um * 1e-6),
+    )
+    return EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
+                         jnp.asarray(metrics.windows(params.task)),
+                         jnp.asarray(params.task.shear_budget_mm_s * 1e-3))
+
+
+def draws(ec: EpisodeConsts, k, n_ax: int):
+    """Standard-normal draws of tick k: (surface sensor, tip encoder), each (n_ax,).
+
+    The batched path calls this inside its scan; the CPU path vmaps it over all
+    ticks once per episode (same values, no per-tick RNG dispatch on the host).
+    """
+    return (sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax),
+            sens.noise(stream(ec.key, STREAM_TIP), k, n_ax))
+
+
+def bad_state(p, v, s, sdot):
+    """True when the plant state is non-finite or the gap has run away (-> ``diverged``)."""
+    finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) \
+        & jnp.all(jnp.isfinite(sdot))
+    return ~finite | (jnp.abs(p[0] - s[0]) > DIVERGED_GAP_M)
+
+
+def signals(task, t, p, v, s, sdot, qfrc_tip, slack, fallback) -> metrics.Signals:
+    """The metric signals of one tick from the plant state at t and the tip's
+    constraint force of the step taken from it (both paths; vmap it over a trace)."""
+    r_ref, rdot_ref = reference(task, t)
+    rel_v = v - sdot
+    return metrics.Signals(
+        t=t, e=r_ref - (p[0] - s[0]), edot=rdot_ref - rel_v[0],
+        e_lat=jnp.linalg.norm(p[1:] - s[1:]), shear=jnp.linalg.norm(rel_v[1:]),
+        force=qfrc_tip[0], friction=jnp.linalg.norm(qfrc_tip[1:]), slack=slack, fallback=fallback)
+
+
+# --------------------------------------------------------------------------- the tick
+
+class Reading(NamedTuple):
+    """Plant state at t_k as a stepper reads it (each (n_ax,)), and the stepper's own
+    failure flag (MuJoCo C resets a state whose acceleration blew up)."""
+
+    p: Any
+    v: Any
+    s: Any
+    sdot: Any
+    bad: Any = False
+
+
+class TickState(NamedTuple):
+    cs: Any  # the family's state
+    ss: sens.SensorState
+    status: jnp.ndarray
+    t_fail: jnp.ndarray
+
+
+def initial(S: Structure, params: Params, cc, seed):
+    """World constants, initial tick state and the plant's initial (tip position, tissue
+    position, tissue velocity); vmappable over ``seed``. The tip starts at rest at the
+    start gap; the tissue at d(0), at rest with the sensor's buffer holding d(0)
+    (``sensor.prehistory: hold``) or moving with d'(0) and the buffer holding the
+    surface's motion before t = 0 (``true_motion``)."""
+    ec = episode_consts(params, seed)
+    s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
+    tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
+    if params.sensor.prehistory == "true_motion":
+        past = S.Ts * (jnp.arange(sens.BUFFER) - sens.BUFFER)
+        ss = sens.sensor_init(s0, jax.vmap(lambda t: surf.surface(ec.surface, t, S.dof), out_axes=1)(past))
+        sdot0 = jax.jacfwd(lambda t: surf.surface(ec.surface, t, S.dof))(jnp.asarray(0.0))
+    else:
+        ss = sens.sensor_init(s0)
+        sdot0 = jnp.zeros_like(s0)
+    z = jnp.zeros_like(tip0)
+    cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True)))
+    ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype))
+    return ec, ts, tip0, s0, sdot0
+
+
+def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k):
+    """Status, sensor and the family's ``pre`` for tick k. Returns
+    ``(ts, qp, u_direct, reading)`` with the reading made finite (a diverged episode
+    keeps running, parked, on zeros)."""
+    t = k * S.Ts
+    diverged = (ts.status == STATUS_OK) & (bad_state(rd.p, rd.v, rd.s, rd.sdot) | rd.bad)
+    status = jnp.where(diverged, STATUS_DIVERGED, ts.status)
+    t_fail = jnp.where(diverged, t, ts.t_fail)
+    p, v, s, sdot = (jnp.where(jnp.isfinite(a), a, 0.0) for a in (rd.p, rd.v, rd.s, rd.sdot))
+    z_s, z_p = draws(ec, k, S.dof)
+    ss, y, new = sens.sensor_step(ec.sensor, ts.ss, s, k, z_s)
+    ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new)
+    cs, qp, u_direct = S.family.pre(S.static, cc, ts.cs, ob)
+    return TickState(cs, ss, status, t_fail), qp, u_direct, Reading(p, v, s, sdot)
+
+
+def post(S: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable, k):
+    """The family's ``post``, the QP-failure rule, gravity feed-forward and parking.
+    Returns ``(ts, u_cmd, servo_target, aux)``; ``u_cmd`` is the tip actuator force."""
+    t = k * S.Ts
+    status, t_fail = ts.status, ts.t_fail
+    usable = jnp.asarray(usable, bool)
+    if S.qp is not None:
+        x = jnp.where(usable, x, 0.0)
+        if S.qp.on_infeasible == "end":
+            ended = (status == STATUS_OK) & ~usable
+            status = jnp.where(ended, STATUS_QP_INFEASIBLE, status)
+            t_fail = jnp.where(ended, t, t_fail)
+    cs, u, aux = S.family.post(S.static, cc, ts.cs, u_direct, x, usable)
+    gravity = jnp.zeros_like(u).at[0].set(S.m_nom * GRAVITY)
+    u_cmd = jnp.where(status == STATUS_OK, u + gravity, gravity)
+    servo = surf.surface(ec.surface, t, S.dof)
+    return TickState(cs, ts.ss, status, t_fail), u_cmd, servo, aux
