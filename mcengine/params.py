@@ -186,10 +186,27 @@ class TaskParams(_Frozen):
     hover_gap_mm: float = 0.5
     depth_mm: float = Field(-0.3, description="final gap (negative = penetration)")
     approach_s: tuple[float, float] = (0.0, 1.0)
-    ramp_s: tuple[float, float] = (2.0, 2.5)
+    ramp_s: tuple[float, float] = Field((2.0, 2.5), validate_default=True)  # checked against approach_s
     free_window_s: tuple[float, float] = (1.0, 2.0)
     contact_window_s: tuple[float, float] = (3.0, 8.0)
     hover_only: bool = Field(False, description="drift study: hover to the end, no penetration")
+
+    @field_validator("approach_s", "ramp_s", "free_window_s", "contact_window_s")
+    @classmethod
+    def _increasing(cls, v: tuple[float, float]) -> tuple[float, float]:
+        # A zero-length blend divides by zero: the reference would be NaN.
+        if not (0 <= v[0] < v[1]):
+            raise ValueError("must be two increasing non-negative numbers (start < end)")
+        return v
+
+    @field_validator("ramp_s")
+    @classmethod
+    def _ramp_after_approach(cls, v: tuple[float, float], info) -> tuple[float, float]:
+        a = info.data.get("approach_s")  # absent when approach_s itself is invalid
+        if a is not None and a[1] > v[0]:
+            raise ValueError(f"the ramp must start no earlier than the approach ends "
+                             f"(task.approach_s ends at {a[1]:g} s)")
+        return v
 
 
 class Params(_Frozen):

@@ -77,20 +77,33 @@ def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
     )
 
 
-def cardiac_phase(s: SurfaceTrue, t):
-    """phi_c(t) = 2 pi * integral_0^t f_c, f_c ramping linearly f_c0 -> f_c1 on [t0, t1]."""
+def _wrap(cycles):
+    """2 pi times the fractional part of a cycle count: a phase in [0, 2 pi).
+
+    Wrapping in cycles (before the multiplication by 2 pi) keeps the sine's argument
+    small, so a float32 episode of any length keeps the accuracy it has in its first
+    cycle; in float64 the change is at rounding level."""
+    return 2.0 * jnp.pi * (cycles - jnp.floor(cycles))
+
+
+def cardiac_cycles(s: SurfaceTrue, t):
+    """integral_0^t f_c, f_c ramping linearly f_c0 -> f_c1 on [t0, t1] (cycles, unwrapped)."""
     t0, t1 = s.t_drift0, s.t_drift1
     tc = jnp.clip(t, t0, t1)
     slope = (s.f_c1 - s.f_c0) / (t1 - t0)
-    cycles = s.f_c0 * t + 0.5 * slope * (tc - t0) ** 2 + (s.f_c1 - s.f_c0) * jnp.maximum(t - t1, 0.0)
-    return 2.0 * jnp.pi * cycles
+    return s.f_c0 * t + 0.5 * slope * (tc - t0) ** 2 + (s.f_c1 - s.f_c0) * jnp.maximum(t - t1, 0.0)
+
+
+def cardiac_phase(s: SurfaceTrue, t):
+    """phi_c(t) = 2 pi * integral_0^t f_c, wrapped to [0, 2 pi) (see :func:`_wrap`)."""
+    return _wrap(cardiac_cycles(s, t))
 
 
 def surface(s: SurfaceTrue, t, dof: int):
     """True prescribed surface position, shape (dof,) in axis order (z[, x, y])."""
     phi = cardiac_phase(s, t)
     z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
-         + s.a_r * jnp.sin(2.0 * jnp.pi * s.f_r * t + s.psi_r))
+         + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r))
     z = z + jnp.sum(s.bb_amp * jnp.sin(2.0 * jnp.pi * s.bb_freq * t + s.bb_phase))
     # Ectopic beat: one extra raised-cosine pulse of the given width.
     x = (t - s.ect_t) / s.ect_width
