@@ -299,3 +299,38 @@ def test_delegating_commands(tmp_path, monkeypatch):
     # `run` validates its config like `sweep` does
     bad = runner.invoke(app, ["run", str(cfg), "seeds.count=0"])
     assert bad.exit_code == 2 and "`seeds.count`" in bad.stderr and len(calls) == 4
+
+
+# Task profile ordering (a zero-length or reversed blend divides by zero: NaN reference).
+BAD_TASK = [
+    ("task-ramp-zero-length", GOOD, ["task.ramp_s=[2,2]"], ["`task.ramp_s`", "[2, 2]", "increasing"]),
+    ("task-ramp-reversed", GOOD + "task: {ramp_s: [2.5, 2.0]}\n", [], ["`task.ramp_s`", "increasing"]),
+    ("task-approach-negative", GOOD, ["task.approach_s=[-0.5,1]"], ["`task.approach_s`", "non-negative"]),
+    ("task-approach-zero-length", GOOD + "task: {approach_s: [0, 0]}\n", [], ["`task.approach_s`", "increasing"]),
+    ("task-ramp-before-approach-ends", GOOD + "task: {ramp_s: [0.5, 1.5]}\n", [],
+     ["`task.ramp_s`", "no earlier than the approach ends", "task.approach_s ends at 1 s"]),
+    ("task-approach-past-default-ramp", GOOD, ["task.approach_s=[0,3]"],
+     ["`task.ramp_s`", "task.approach_s ends at 3 s"]),
+    ("task-free-window-reversed", GOOD + "task: {free_window_s: [2, 1]}\n", [], ["`task.free_window_s`"]),
+    ("task-contact-window-empty", GOOD, ["task.contact_window_s=[3,3]"], ["`task.contact_window_s`"]),
+    ("task-grid-ramp", GOOD + "grid: {task.ramp_s: [[2, 2.5], [2, 2]]}\n", [], ["`grid.task.ramp_s[1]`", "increasing"]),
+]
+
+
+@pytest.mark.parametrize("text,overrides,expected", [c[1:] for c in BAD_TASK], ids=[c[0] for c in BAD_TASK])
+def test_bad_task_profile_exits_2_names_key(tmp_path, monkeypatch, no_compute, text, overrides, expected):
+    test_bad_input_exits_2_names_key_writes_nothing(tmp_path, monkeypatch, no_compute, text, overrides, expected)
+
+
+def test_task_profile_boundaries_are_valid_and_finite():
+    """Touching blends (approach ends where the ramp starts) are allowed and give a
+    finite reference; the defaults validate."""
+    import numpy as np
+
+    from mcengine.params import TaskParams
+    from mcengine.scenario.task import make_task, reference
+
+    p = TaskParams(approach_s=(0.0, 1.0), ramp_s=(1.0, 1.5), free_window_s=(0.5, 1.0))
+    r, rd = reference(make_task(p), np.linspace(0.0, 3.0, 301))
+    assert np.all(np.isfinite(np.asarray(r))) and np.all(np.isfinite(np.asarray(rd)))
+    assert TaskParams().ramp_s == (2.0, 2.5)
