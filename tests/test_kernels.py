@@ -198,10 +198,11 @@ def test_ectopic_beat_shape_amplitude_width():
 @pytest.mark.parametrize("drift", [False, True], ids=["fixed", "drift"])
 def test_float32_surface_over_600s_within_1um_of_float64(drift):
     """float32 inputs under x64 off, t = k * Ts as the float32 rollout computes it,
-    against float64 at the exact t. The phase is wrapped to [0, 2 pi) before the sine.
-    Measured max error over 600 s (z, x, y): before wrapping 0.27 / 0.11 / 0.08 um
-    (drift 0.32 / 0.14 / 0.09), after 0.15 / 0.06 / 0.04 um (drift 0.20 / 0.09 / 0.06);
-    what is left is mostly float32's resolution of t and of the cycle count itself."""
+    against float64 at the exact t (broadband on). Every phase (cardiac, respiration,
+    broadband) is wrapped to [0, 2 pi) before the sine. Measured max error over 600 s,
+    z / x / y in um: before wrapping 0.28 / 0.11 / 0.08 (drift 0.39 / 0.15 / 0.10), after
+    0.20 / 0.06 / 0.04 (drift 0.25 / 0.09 / 0.06). What is left is float32's resolution
+    of t and of the cycle count; the cardiac phase itself reached 4.5e3 rad unwrapped."""
     p = SurfaceParams(drift=drift, broadband_um=40.0)
     s64 = _draw(p, seed=1)
     ks = np.arange(0, 600001, 13)

@@ -81,8 +81,9 @@ def _wrap(cycles):
     """2 pi times the fractional part of a cycle count: a phase in [0, 2 pi).
 
     Wrapping in cycles (before the multiplication by 2 pi) keeps the sine's argument
-    small, so a float32 episode of any length keeps the accuracy it has in its first
-    cycle; in float64 the change is at rounding level."""
+    below 2 pi however long the episode: in float32 the rounding of a ~5e3 rad phase no
+    longer adds to that of t and of the cycle count (max surface error over 600 s
+    0.39 -> 0.25 um, tests/test_kernels.py); in float64 the change is ~3e-16 m."""
     return 2.0 * jnp.pi * (cycles - jnp.floor(cycles))
 
 
@@ -104,7 +105,7 @@ def surface(s: SurfaceTrue, t, dof: int):
     phi = cardiac_phase(s, t)
     z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
          + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r))
-    z = z + jnp.sum(s.bb_amp * jnp.sin(2.0 * jnp.pi * s.bb_freq * t + s.bb_phase))
+    z = z + jnp.sum(s.bb_amp * jnp.sin(_wrap(s.bb_freq * t) + s.bb_phase))
     # Ectopic beat: one extra raised-cosine pulse of the given width.
     x = (t - s.ect_t) / s.ect_width
     z = z + s.ect_amp * jnp.where(jnp.abs(x) < 0.5, 0.5 * (1.0 + jnp.cos(2.0 * jnp.pi * x)), 0.0)
