@@ -139,6 +139,32 @@ def report(
 
 
 @app.command()
+def sensitivity(
+    results_dir: Path = typer.Argument(..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]", show_default=False),
+    bootstrap: int = typer.Option(100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"),
+    seed: int = typer.Option(0, "--seed", help="seed of the bootstrap resampling"),
+) -> None:
+    """Sobol (S1, ST, S2) or Morris (mu*, sigma) indices of a design sweep, with CIs and N/4, N/2, N convergence.
+
+    Prints the table, writes indices.parquet (one row per controller, output, parameter,
+    n_base) and a bar chart indices.png. A dataset without a design exits 2.
+    """
+
+    def body() -> None:
+        from mcengine.analysis.sensitivity import SensitivityError
+
+        try:
+            _exit_with(_entry("mcengine.analysis.sensitivity", "sensitivity", "main")(
+                results_dir, out_dir=out, bootstrap=bootstrap, seed=seed))
+        except SensitivityError as e:
+            _err(str(e))
+            raise typer.Exit(EXIT_RUNTIME) from None
+
+    _guarded(body)
+
+
+@app.command()
 def run(
     config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),

@@ -96,7 +96,8 @@ def run_sweep(
             _run_chunks(store, pending, runner or _default_runner, quiet)
         df = store.read()
     if print_summary:
-        print(summary_text(df, plan.axes), flush=True)
+        # a design's rows are samples, not table rows: summarise per controller only
+        print(summary_text(df, () if plan.config.design is not None else plan.axes), flush=True)
         _note(f"wrote {len(df)} rows to {out}/", quiet)
     return df
 

@@ -26,7 +26,7 @@ from mcengine.config.schema import LEAVES, ConfigError, Issue, StudyConfig, fmt_
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 
-__all__ = ["Plan", "make_plan", "grid_points"]
+__all__ = ["Plan", "make_plan", "grid_points", "params_at"]
 
 
 def grid_points(config: StudyConfig) -> list[dict[str, Any]]:
@@ -38,10 +38,14 @@ def grid_points(config: StudyConfig) -> list[dict[str, Any]]:
     return [{k: v for part in combo for k, v in part.items()} for combo in itertools.product(*axes)]
 
 
-def _params_at(base: dict[str, Any], point: Mapping[str, Any]) -> Params:
+def params_at(base: dict[str, Any], point: Mapping[str, Any]) -> Params:
+    """``Params.model_validate(base <- point)``; keys of ``point`` that are not leaves
+    (``design_row``, ``design_block``) are ignored."""
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
     for path, value in point.items():
-        leaf = LEAVES[path]
+        leaf = LEAVES.get(path)
+        if leaf is None:
+            continue
         if leaf.section is None:
             data[leaf.name] = value
         else:
@@ -87,25 +91,41 @@ class Plan:
         return Plan(self.config, self.points, self.params, self.episodes, chunk_size)
 
 
+def design_plan_points(config: StudyConfig) -> list[dict[str, Any]]:
+    """The design's points as {design_row, design_block, path: value}, in SALib's row order."""
+    from mcengine.config.design import design_points
+
+    return [{"design_row": p.row, "design_block": p.block, **p.values} for p in design_points(config.design)]
+
+
 def make_plan(config: StudyConfig) -> Plan:
-    """Expand a validated config into its episodes; raise ConfigError on a bad grid point."""
+    """Expand a validated config into its episodes; raise ConfigError on a bad grid/design point.
+
+    With a ``design``, the points are its rows (SALib's order) instead of grid points;
+    ``noise: common`` gives controllers x rows x seeds, ``noise: per_row`` controllers x
+    rows with row i on seed ``seeds.start + i``.
+    """
     base = config.base_params().model_dump()
-    points = grid_points(config)
+    design = config.design
+    points = design_plan_points(config) if design is not None else grid_points(config)
+    kind = "design" if design is not None else "grid"
     params: list[Params] = []
     issues: list[Issue] = []
     for i, point in enumerate(points):
         try:
-            params.append(_params_at(base, point))
+            params.append(params_at(base, point))
         except ValidationError as err:
-            label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items())
+            label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items() if k in LEAVES)
             why = "; ".join(str(x) for x in issues_from_validation_error(err))
-            issues.append(Issue("grid", f"grid point {i} ({label}) is invalid as a combination: {why}"))
+            issues.append(Issue(kind, f"{kind} point {i} ({label}) is invalid as a combination: {why}"))
     if issues:
-        raise ConfigError(issues[:10] + ([Issue("grid", f"... and {len(issues) - 10} more")] if len(issues) > 10 else []))
+        raise ConfigError(issues[:10] + ([Issue(kind, f"... and {len(issues) - 10} more")] if len(issues) > 10 else []))
     frozen_points = tuple(MappingProxyType(dict(p)) for p in points)
     episodes: list[EpisodeSpec] = []
+    per_row = design is not None and design.noise == "per_row"
     for controller in config.controllers:
-        for point, p in zip(frozen_points, params):
-            for seed in config.seeds.values:
+        for i, (point, p) in enumerate(zip(frozen_points, params)):
+            seeds = [config.seeds.start + i] if per_row else config.seeds.values
+            for seed in seeds:
                 episodes.append(EpisodeSpec(len(episodes), controller, seed, p, point))
     return Plan(config, frozen_points, tuple(params), tuple(episodes), config.chunk_size)

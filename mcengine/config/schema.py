@@ -39,6 +39,8 @@ from mcengine.params import Params
 __all__ = [
     "ConfigError",
     "Issue",
+    "DesignConfig",
+    "DesignParameter",
     "SeedRange",
     "StudyConfig",
     "LEAVES",
@@ -207,6 +209,60 @@ class SeedRange(_Frozen):
         return range(self.start, self.start + self.count)
 
 
+class DesignParameter(_Frozen):
+    """One sampled parameter: uniform on ``bounds``; with ``step``, quantised to
+    ``lo, lo + step, ...`` (each level equally likely; the levels must stay <= hi)."""
+
+    bounds: tuple[float, float] = Field(description="[lo, hi], lo < hi, both valid values of the key")
+    step: float | None = Field(None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _list_is_bounds(cls, v: Any) -> Any:
+        return {"bounds": v} if isinstance(v, (list, tuple)) else v
+
+    @field_validator("bounds")
+    @classmethod
+    def _finite(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(x == x and abs(x) != float("inf") for x in v):
+            raise ValueError("bounds must be finite numbers")
+        return v
+
+
+class DesignConfig(_Frozen):
+    """A sampling design over Params keys (``mcengine.config.design``); replaces grid/zip.
+
+    Cross-checks that need the whole study (paths, bounds as values of their key,
+    structural keys, outputs of the controllers' DOF) run in
+    :func:`mcengine.config.design.design_issues`.
+    """
+
+    method: Literal["sobol", "morris", "latin"] = Field(
+        description="sobol (Saltelli design on a scrambled Sobol' sequence), morris (trajectories), latin (LHS)"
+    )
+    n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
+    second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
+    seed: StrictInt = Field(0, ge=0, description="sampler seed (Sobol' scramble / morris / LHS): bit-reproducible design")
+    levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
+    noise: Literal["common", "per_row"] = Field(
+        "common",
+        description="common: every row runs every seed (common random numbers, averaged per row); "
+        "per_row: row i runs seed seeds.start + i (the noise is then part of the model)",
+    )
+    on_fail: Literal["error", "worst"] | float = Field(
+        "error", description="metrics of status != ok episodes: error, worst (max over ok episodes), or a number"
+    )
+    parameters: dict[str, DesignParameter] = Field(min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}")
+    outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
+
+    @field_validator("on_fail")
+    @classmethod
+    def _finite_on_fail(cls, v: Any) -> Any:
+        if isinstance(v, float) and not (v == v and abs(v) != float("inf")):
+            raise ValueError("on_fail must be error, worst or a finite number")
+        return v
+
+
 def _loc_path(loc: Iterable[Any]) -> str:
     out = ""
     for part in loc:
@@ -233,6 +289,7 @@ class StudyConfig(Params):
     zip: dict[str, list[Any]] = Field(
         default_factory=dict, description="dotted Params path -> list, equal lengths; varied together as one axis"
     )
+    design: DesignConfig | None = Field(None, description="sampling design (sobol | morris | latin); replaces grid/zip")
     seeds: SeedRange = Field(default_factory=SeedRange)
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
@@ -259,6 +316,10 @@ class StudyConfig(Params):
             if p in self.grid:
                 issues.append(Issue(f"zip.{p}", f"`{p}` is both a grid axis and a zip axis; put it in one of them"))
         issues += self._check_controllers(grid, zipped)
+        if self.design is not None:
+            from mcengine.config.design import design_issues  # imports the rollout's structure_key
+
+            issues += design_issues(self, base)
         if issues:
             raise ConfigError(issues)
         # Store each axis value as its leaf validated it (5 -> 5.0, [1, 2] -> (1.0, 2.0)).
@@ -368,7 +429,10 @@ class StudyConfig(Params):
 
     @property
     def axes(self) -> tuple[str, ...]:
-        """Result columns for the grid: grid paths in file order, then zip paths."""
+        """Result columns for the grid: grid paths in file order, then zip paths;
+        for a design: design_row, design_block, then the sampled paths in file order."""
+        if self.design is not None:
+            return ("design_row", "design_block", *self.design.parameters)
         return tuple(self.grid) + tuple(self.zip)
 
 
