@@ -318,7 +318,6 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
                     va="center", transform=ax.transAxes, color="0.3")
             ax.set_yticks([])
             continue
-        ax.set_xticks(x, [p.replace(".", ".\n", 1) for p in params], fontsize=8)
         ax.axhline(0, color="0.3", lw=0.6)
         if design.method == "sobol":
             ax.set_ylabel("Sobol index (fraction of variance)")

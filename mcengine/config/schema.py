@@ -255,12 +255,19 @@ class DesignConfig(_Frozen):
     parameters: dict[str, DesignParameter] = Field(min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}")
     outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
 
-    @field_validator("on_fail")
+    @field_validator("on_fail", mode="plain")
     @classmethod
-    def _finite_on_fail(cls, v: Any) -> Any:
-        if isinstance(v, float) and not (v == v and abs(v) != float("inf")):
+    def _on_fail(cls, v: Any) -> Any:
+        """One clear message instead of pydantic's one-per-union-member."""
+        if v in ("error", "worst"):
+            return v
+        try:
+            x = float(v) if not isinstance(v, bool) else None
+        except (TypeError, ValueError):
+            x = None
+        if x is None or not (x == x and abs(x) != float("inf")):
             raise ValueError("on_fail must be error, worst or a finite number")
-        return v
+        return x
 
 
 def _loc_path(loc: Iterable[Any]) -> str:
@@ -468,6 +475,17 @@ def _unknown_axis_message(path: str) -> str:
 # --------------------------------------------------------------------------- pydantic -> Issue
 
 
+def _section_model(ann: Any) -> type[BaseModel] | None:
+    """The model of a section annotation, also through ``Model | None`` (the design section)."""
+    if _is_model(ann):
+        return ann
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(ann) if a is not type(None)]
+        if len(rest) == 1 and _is_model(rest[0]):
+            return rest[0]
+    return None
+
+
 def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | None]:
     """The FieldInfo at ``loc`` inside StudyConfig and the model that holds it."""
     model: type[BaseModel] | None = StudyConfig
@@ -480,7 +498,7 @@ def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | N
         if info is None:
             return None, model
         parent = model
-        model = info.annotation if _is_model(info.annotation) else None
+        model = _section_model(info.annotation)
     return info, parent
 
 
@@ -489,7 +507,7 @@ def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
     if not loc:
         return StudyConfig
     info, _ = _field_at(loc)
-    return info.annotation if info is not None and _is_model(info.annotation) else None
+    return _section_model(info.annotation) if info is not None else None
 
 
 def issues_from_validation_error(err: ValidationError) -> list[Issue]:
