@@ -143,7 +143,7 @@ def sensitivity(
     results_dir: Path = typer.Argument(..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]", show_default=False),
     bootstrap: int = typer.Option(100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"),
-    seed: int = typer.Option(0, "--seed", help="seed of the bootstrap resampling"),
+    seed: int = typer.Option(1, "--seed", help="seed of the bootstrap resampling (>= 1)"),
 ) -> None:
     """Sobol (S1, ST, S2) or Morris (mu*, sigma) indices of a design sweep, with CIs and N/4, N/2, N convergence.
 

@@ -194,7 +194,7 @@ def _analyze(design: DesignConfig, X: np.ndarray, y: np.ndarray, n_base: int, bo
                               num_levels=design.levels, seed=seed)
 
 
-def compute_indices(df: pd.DataFrame, design: DesignConfig, bootstrap: int = 100, seed: int = 0,
+def compute_indices(df: pd.DataFrame, design: DesignConfig, bootstrap: int = 100, seed: int = 1,
                     controllers: Sequence[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(indices, s2): one row per (controller, output, parameter, n_base); S2 pairs (sobol second order)."""
     controllers = list(controllers) if controllers is not None else list(dict.fromkeys(df["controller"]))
@@ -337,15 +337,16 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
 # --------------------------------------------------------------------------- command
 
 
-def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 0,
+def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 1,
                 quiet: bool = False) -> tuple[pd.DataFrame, pd.DataFrame, Path]:
     """Compute, print and write the indices; return (indices, s2, output directory)."""
     import sys
 
     if bootstrap < 2:
         raise ConfigError(f"--bootstrap: given {bootstrap}; the confidence half-widths need at least 2 resamples")
-    if seed < 0:
-        raise ConfigError(f"--seed: given {seed}; must be >= 0")
+    if seed < 1:
+        raise ConfigError(f"--seed: given {seed}; must be >= 1 (SALib's sobol.analyze treats seed 0 as "
+                          "'unseeded', so its confidence half-widths would not be reproducible)")
     df, design, _ = load_design(results_dir)
     ind, s2 = compute_indices(df, design, bootstrap=bootstrap, seed=seed)
     out = Path(out_dir) if out_dir is not None else Path(results_dir) / "_sensitivity"
@@ -363,6 +364,6 @@ def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, boot
     return ind, s2, out
 
 
-def main(results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 0) -> int:
+def main(results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 1) -> int:
     sensitivity(results_dir, out_dir, bootstrap, seed)
     return 0
