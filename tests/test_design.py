@@ -253,3 +253,22 @@ def test_schema_usable_without_yaml():
         validate_config({**raw, "design": {**raw["design"], "parameters": {"sensor.noise_um": [15, 1]}}})
     assert "design.parameters.sensor.noise_um" in str(e.value)
     assert math.isfinite(design_points(c.design)[0].values["sensor.noise_um"])
+
+
+def test_override_of_a_sampled_parameter_and_bad_override(tmp_path, no_compute):
+    cfg = _write(tmp_path, GOOD)
+    c = load_config(cfg, ["design.parameters.plant.mass_ratio=[0.8, 1.2]", "design.parameters.sensor.noise_um=[1, 10]", "design.n=16"])
+    assert c.design.parameters["plant.mass_ratio"].bounds == (0.8, 1.2) and "sensor.noise_um" in c.design.parameters
+    assert c.design.n == 16 and make_plan(c).n_episodes == 16 * (4 + 2)
+    with pytest.raises(ConfigError) as e:
+        load_config(cfg, ["design.parameters.plant.mass_ratio=[0.8, -1]"])
+    assert "`design.parameters.plant.mass_ratio`" in str(e.value) and "override" in str(e.value)
+
+
+def test_shipped_demo_config_plans():
+    from pathlib import Path
+
+    c = load_config(Path(__file__).resolve().parents[1] / "configs" / "sensitivity_demo.yaml")
+    p = make_plan(c)
+    assert c.design.method == "sobol" and p.n_episodes == 64 * (4 + 2)
+    assert {s.params.sensor.latency_ms for s in p.episodes} <= {float(v) for v in range(10, 26)}

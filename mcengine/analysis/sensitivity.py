@@ -287,7 +287,7 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
     outputs = list(dict.fromkeys(full["output"]))
     controllers = list(dict.fromkeys(full["controller"]))
     params = list(design.parameters)
-    ncol = min(3, len(outputs))
+    ncol = len(outputs) if len(outputs) <= 4 else 3
     nrow = -(-len(outputs) // ncol)
     fig, axes = plt.subplots(nrow, ncol, figsize=(4.8 * ncol, 3.8 * nrow), squeeze=False)
     if design.method == "sobol":
@@ -313,6 +313,7 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
         title = output + (f" (fail {rate:.0%})" if rate > 0 else "")
         ax.set_title(title, fontsize=10)
         ax.set_xticks(x, [p.replace(".", ".\n", 1) for p in params], fontsize=8)
+        ax.set_xlim(-0.5, len(params) - 0.5)
         if g[[c for c, _ in series]].isna().all().all():
             ax.text(0.5, 0.5, f"constant response ({rate:.0%} failed):\nindices undefined", ha="center",
                     va="center", transform=ax.transAxes, color="0.3")
@@ -322,7 +323,7 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
         if design.method == "sobol":
             ax.set_ylabel("Sobol index (fraction of variance)")
         else:
-            ax.set_ylabel(f"μ* ({unit or 'output units'} per unit range)" if output != FAILED else "μ* (failure prob. per unit range)")
+            ax.set_ylabel(f"μ* ({unit or 'output units'} per parameter range)" if output != FAILED else "μ* (failure prob. per parameter range)")
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(outputs):]:

@@ -8,7 +8,8 @@ key path; where the offending value came from an override, the message says so.
 Override syntax: ``KEY=VALUE`` where KEY is a dotted config path and VALUE is parsed
 as YAML (``5`` int, ``1.5`` float, ``cpu`` string, ``[5, 10]`` list, ``null``,
 ``.inf``). ``grid.<path>`` / ``zip.<path>`` set one axis (its path may itself
-contain dots: ``grid.sensor.noise_um=[5,10]``). Note that PyYAML reads ``1e-3``
+contain dots: ``grid.sensor.noise_um=[5,10]``), and so do ``design.parameters.<path>``
+(``design.parameters.plant.mass_ratio=[0.5,1.5]``). Note that PyYAML reads ``1e-3``
 as a string; the models convert numeric strings, so that still works.
 """
 
@@ -115,6 +116,8 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict
         parts = key.split(".")
         if parts[0] in _AXIS_KEYS and len(parts) > 1:  # the axis name is itself a dotted path
             parts = [parts[0], ".".join(parts[1:])]
+        elif parts[:2] == ["design", "parameters"] and len(parts) > 2:  # so is a sampled parameter's
+            parts = [*parts[:2], ".".join(parts[2:])]
         node: Any = data
         for depth, part in enumerate(parts[:-1]):
             nxt = node.get(part)
