@@ -81,6 +81,8 @@ BAD = [
     ("structural-timestep", _sub(MASS, "plant.timestep_s: [0.0005, 0.001]"), ["`design.parameters.plant.timestep_s`", "structural"]),
     ("int-key-without-step", _sub(MASS, "controller.admm_iters: [20, 60]"), ["`design.parameters.controller.admm_iters`", "integer key", "step: 1"]),
     ("step-too-large", _sub("step: 1", "step: 20"), ["`design.parameters.sensor.latency_ms.step`", "larger than"]),
+    ("morris-step-too-coarse", _sub("method: sobol", "method: morris").replace("step: 1", "step: 6"),
+     ["`design.parameters.sensor.latency_ms.step`", "3 levels", "design.levels = 4"]),
     ("step-not-positive", _sub("step: 1", "step: 0"), ["design.parameters.sensor.latency_ms.step", "greater than 0"]),
     ("step-not-whole-ticks", _sub("step: 1", "step: 0.5"), ["`design`", "design point", "latency_ms", "whole number"]),
     ("output-other-dof", _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_free_um, rms_lat_contact_um]"),

@@ -235,3 +235,16 @@ def test_incomplete_dataset_is_refused(tmp_path):
     df, design, _ = load_design(d)
     with pytest.raises(SensitivityError, match="10 of the design's 48 rows"):
         responses(df, design, "lab_pd")
+
+
+def test_per_row_noise_one_seed_per_row(tmp_path):
+    def noisy(specs, backend):
+        return [{"status": "ok", "t_fail_s": None, "rms_e_free_um": ishigami(s.point) + 0.01 * s.seed} for s in specs]
+
+    d = tmp_path / "pr"
+    cfg = _config(n=16, design_extra={"noise": "per_row"}, extra={"seeds": {"start": 5}})
+    df = run_sweep(cfg, d, quiet=True, runner=noisy, print_summary=False)
+    assert list(df.seed) == [5 + r for r in df.design_row] and len(df) == 16 * 6
+    _, design, _ = load_design(d)
+    Y, _, _ = responses(df, design, "lab_pd")
+    np.testing.assert_allclose(Y["rms_e_free_um"].to_numpy(), df.sort_values("design_row").rms_e_free_um.to_numpy(), rtol=0)

@@ -222,6 +222,10 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
         if p.step is not None and p.step > hi - lo:
             issues.append(Issue(f"{where}.step", f"step {fmt_value(p.step)} is larger than hi - lo = {fmt_value(hi - lo)}"))
             continue
+        if p.step is not None and d.method == "morris" and n_levels(lo, hi, p.step) < d.levels:
+            issues.append(Issue(f"{where}.step", f"gives {n_levels(lo, hi, p.step)} levels, fewer than design.levels = "
+                                f"{d.levels}: some Morris steps would not move it (use a smaller step or fewer levels)"))
+            continue
         hi_value = hi if p.step is None else lo + (n_levels(lo, hi, p.step) - 1) * p.step
         bad = False
         for name, v in (("lo", lo), ("hi", hi_value)):

@@ -8,6 +8,10 @@ this list. Each episode's :class:`Params` is built by
 combination that no single value betrays (e.g. two sensor keys that only clash
 together) is still rejected here, before anything runs.
 
+With a ``design:`` the points are the design's rows in SALib's order (each carrying
+``design_row`` and ``design_block``, which become result columns with the sampled
+values); ``noise: per_row`` gives row i the one seed ``seeds.start + i``.
+
 Everything random derives from ``seed`` alone (the numerics guarantee it): results
 are paired across controllers and grid points and do not depend on chunking.
 """

@@ -17,6 +17,10 @@ and the study runs their cartesian product (axes in file order); ``zip`` maps
 several paths to equally long lists that vary *together* as one more axis (placed
 after the grid axes), e.g. ``surface.slip_x_um``/``surface.slip_y_um``. A path may
 not be in both. ``grid: {}`` (or an empty ``grid:``) means a single point.
+
+Design semantics: ``design`` (:class:`DesignConfig`) replaces ``grid``/``zip`` with the
+rows of a SALib sampling design (sobol | morris | latin) over numeric, non-structural
+leaves; see :mod:`mcengine.config.design`.
 """
 
 from __future__ import annotations
