@@ -106,10 +106,41 @@ def sweep(
 
     def body() -> None:
         from mcengine.config.load import load_config
+        from mcengine.config.schema import ConfigError
         from mcengine.sweep import run_sweep
 
         cfg = load_config(config, overrides or [])
+        if cfg.boundary is not None:
+            raise ConfigError(f"{config}: invalid config: `boundary`: this is a boundary search; run it with "
+                              f"`mcengine boundary {config}` (or remove the `boundary:` section to sweep the grid)")
         run_sweep(cfg, out, force=force, quiet=quiet)
+
+    _guarded(body)
+
+
+@app.command(epilog=OVERRIDE_HELP)
+def boundary(
+    config: Path = typer.Argument(..., help="config YAML with a `boundary:` section, e.g. configs/mass_boundary.yaml", metavar="CONFIG", show_default=False),
+    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. boundary.tol=1e-3)", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory for boundary.parquet [default: out: key, else results/STUDY/]", show_default=False),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no per-round notes on stderr (the table still goes to stdout)"),
+) -> None:
+    """Find where a condition flips along one parameter, per grid point, by batched k-section.
+
+    Round 0 evaluates both bracket ends; each later round evaluates k interior points of
+    every open bracket in one batched call. Writes DIR/boundary.parquet (one row per
+    controller x grid point: boundary, lo, hi, found, rounds, episodes, condition) and
+    DIR/boundary_episodes.parquet (every episode evaluated), atomically, at the end; no resume.
+
+    Example: mcengine boundary configs/mass_boundary.yaml boundary.tol=1e-3 --out results/mb
+    """
+
+    def body() -> None:
+        from mcengine.boundary import run_boundary
+        from mcengine.config.load import load_config
+
+        cfg = load_config(config, overrides or [])
+        run_boundary(cfg, out, quiet=quiet)
 
     _guarded(body)
 

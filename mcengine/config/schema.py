@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import difflib
 import json
+import math
+import re
 import types
 import typing
 from collections.abc import Iterable, Mapping, Sequence
@@ -37,6 +39,8 @@ from mcengine.control.registry import CONTROLLERS
 from mcengine.params import Params
 
 __all__ = [
+    "BoundarySpec",
+    "Condition",
     "ConfigError",
     "Issue",
     "SeedRange",
@@ -108,6 +112,17 @@ class Leaf:
 
 def _is_model(ann: Any) -> bool:
     return isinstance(ann, type) and issubclass(ann, BaseModel)
+
+
+def _section_model(ann: Any) -> type[BaseModel] | None:
+    """The model of a section annotated ``Model`` or ``Model | None`` (the optional ``boundary:``)."""
+    if _is_model(ann):
+        return ann
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        models = [a for a in typing.get_args(ann) if _is_model(a)]
+        if len(models) == 1 and type(None) in typing.get_args(ann):
+            return models[0]
+    return None
 
 
 def _leaves() -> dict[str, Leaf]:
@@ -207,6 +222,88 @@ class SeedRange(_Frozen):
         return range(self.start, self.start + self.count)
 
 
+# --------------------------------------------------------------------------- boundary search
+
+_OPS = {">": float.__gt__, ">=": float.__ge__, "<": float.__lt__, "<=": float.__le__}
+_STATUS_OPS = ("==", "!=")
+_COND_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(==|!=|>=|<=|>|<)\s*(\S+)\s*$")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A parsed ``boundary.condition``: ``status != ok`` (or ``==``, any status name)
+    or ``<metric> <op> <number>`` with op one of ``> >= < <=``."""
+
+    lhs: str  # "status" or a metric column
+    op: str
+    rhs: str | float  # a status name or a threshold
+
+    @property
+    def on_status(self) -> bool:
+        return self.lhs == "status"
+
+    def __str__(self) -> str:
+        return f"{self.lhs} {self.op} {self.rhs if isinstance(self.rhs, str) else format(self.rhs, 'g')}"
+
+
+def _status_names() -> tuple[str, ...]:
+    from mcengine.rollout.common import STATUS_NAMES
+
+    return tuple(STATUS_NAMES.values())
+
+
+def parse_condition(text: str) -> Condition:
+    """``'status != ok'`` / ``'rms_e_contact_um > 20'`` -> :class:`Condition`; ValueError otherwise."""
+    m = _COND_RE.match(text)
+    usage = ("write `status != ok` (or `status == <status>`, statuses: " + ", ".join(_status_names())
+             + ") or `<metric> <op> <number>` with op one of >, >=, <, <=, e.g. `rms_e_contact_um > 20`")
+    if m is None:
+        raise ValueError(f"cannot parse condition {text!r}; {usage}")
+    lhs, op, rhs = m.groups()
+    if lhs == "status":
+        if op not in _STATUS_OPS:
+            raise ValueError(f"status is compared with == or !=, not {op!r}; {usage}")
+        if rhs not in _status_names():
+            raise ValueError(f"unknown status {rhs!r}; statuses: {', '.join(_status_names())}")
+        return Condition(lhs, op, rhs)
+    if op not in _OPS:
+        raise ValueError(f"a metric is compared with >, >=, < or <=, not {op!r}; {usage}")
+    try:
+        value = float(rhs)
+    except ValueError:
+        raise ValueError(f"threshold {rhs!r} is not a number; {usage}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"threshold {rhs!r} must be a finite number")
+    return Condition(lhs, op, value)
+
+
+class BoundarySpec(_Frozen):
+    """``boundary:``: where ``condition`` flips along ``parameter`` inside ``bracket``, by
+    batched k-section (``mcengine boundary``; see :mod:`mcengine.boundary`)."""
+
+    parameter: str = Field(description="dotted Params path of the numeric parameter searched along")
+    bracket: tuple[float, float] = Field(description="[lo, hi], increasing; both ends valid values of `parameter`")
+    condition: str = Field(description="`status != ok`, `status == <status>` or `<metric> <op> <number>` (op > >= < <=)")
+    tol: float = Field(1e-4, gt=0, description="stop when the bracket is narrower than this")
+    k: StrictInt = Field(7, ge=1, description="interior points per open bracket per round (width shrinks by k+1)")
+    max_rounds: StrictInt = Field(20, ge=1, description="at most this many k-section rounds after the end evaluation")
+    seeds_rule: Literal["any", "all"] = Field(
+        "any", description="with several seeds the condition holds at a point if it holds for any / all seeds")
+    on_fail: bool = Field(
+        True, description="metric conditions: the value of the condition for an episode whose status is not ok "
+        "(its metrics are NaN)")
+
+    @field_validator("condition")
+    @classmethod
+    def _parse(cls, v: str) -> str:
+        parse_condition(v)
+        return v
+
+    @property
+    def parsed(self) -> Condition:
+        return parse_condition(self.condition)
+
+
 def _loc_path(loc: Iterable[Any]) -> str:
     out = ""
     for part in loc:
@@ -237,6 +334,7 @@ class StudyConfig(Params):
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
+    boundary: BoundarySpec | None = Field(None, description="a boundary search (`mcengine boundary`), not a sweep")
 
     @field_validator("grid", "zip", mode="before")
     @classmethod
@@ -259,6 +357,8 @@ class StudyConfig(Params):
             if p in self.grid:
                 issues.append(Issue(f"zip.{p}", f"`{p}` is both a grid axis and a zip axis; put it in one of them"))
         issues += self._check_controllers(grid, zipped)
+        if self.boundary is not None:
+            issues += self._check_boundary(base, grid, zipped)
         if issues:
             raise ConfigError(issues)
         # Store each axis value as its leaf validated it (5 -> 5.0, [1, 2] -> (1.0, 2.0)).
@@ -360,6 +460,73 @@ class StudyConfig(Params):
                           "use admm for the coupled controllers")]
         return []
 
+    def _check_boundary(self, base: dict, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+        b = self.boundary
+        assert b is not None
+        issues: list[Issue] = []
+        where = "boundary.parameter"
+        leaf = LEAVES.get(b.parameter)
+        if leaf is None:
+            msg = _unknown_axis_message(b.parameter).replace("unknown grid axis", "unknown parameter")
+            return [Issue(where, msg)]
+        ann = leaf.info.annotation
+        if ann not in (float, int):
+            issues.append(Issue(where, f"`{b.parameter}` is {describe_field(leaf.info, b.parameter)}; the boundary "
+                                "parameter must be a number (a float key, e.g. plant.mass_ratio)"))
+        elif ann is int:
+            issues.append(Issue(where, f"`{b.parameter}` is an integer key; k-section needs a continuous (float) "
+                                "parameter: give the integer values as a grid axis instead"))
+        elif b.parameter in _TICK_KEYS:
+            issues.append(Issue(where, f"`{b.parameter}` is quantised to whole {self.plant.timestep_s * 1e3:g} ms ticks, "
+                                "so it has no continuous boundary; give its values as a grid axis instead"))
+        elif b.parameter == "plant.timestep_s":
+            issues.append(Issue(where, "`plant.timestep_s` sets the tick, and latencies must be whole ticks of it, "
+                                "so it has no continuous boundary; give its values as a grid axis instead"))
+        for kind, axes in (("grid", grid), ("zip", zipped)):
+            if b.parameter in axes:
+                issues.append(Issue(f"{kind}.{b.parameter}", f"`{b.parameter}` is the boundary parameter; it cannot "
+                                    f"also be a {kind} axis (remove it from `{kind}`)"))
+        if issues:
+            return issues
+        lo, hi = b.bracket
+        for i, v in enumerate(b.bracket):
+            try:
+                validate_leaf(base, leaf, v)
+            except ValidationError as e:
+                why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
+                issues.append(Issue(f"boundary.bracket[{i}]", f"given {fmt_value(v)}: {why} "
+                                    f"(allowed for {b.parameter}: {describe_field(leaf.info, b.parameter)})"))
+        if not lo < hi:
+            issues.append(Issue("boundary.bracket", f"given {fmt_value(list(b.bracket))}: must be increasing, [lo, hi] with lo < hi"))
+        elif not b.tol < hi - lo:
+            issues.append(Issue("boundary.tol", f"given {fmt_value(b.tol)}: must be smaller than the bracket width "
+                                f"{hi - lo:g}, or nothing is searched"))
+        issues += self._check_condition(b.parsed, grid, zipped)
+        return issues
+
+    def _check_condition(self, cond: Condition, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+        if cond.on_status:
+            return []
+        from mcengine.metrics import WINDOWS, metric_columns
+
+        dofs = sorted({CONTROLLERS[c].dof for c in self.controllers if c in CONTROLLERS})
+        for dof in dofs:
+            cols = metric_columns(dof)
+            if cond.lhs not in cols:
+                close = difflib.get_close_matches(cond.lhs, cols, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                return [Issue("boundary.condition", f"{cond.lhs!r} is not a metric of the {dof}-DOF controllers{hint}; "
+                              f"{dof}-DOF metrics: {', '.join(cols)}")]
+        durations = grid.get("duration_s") or zipped.get("duration_s") or [self.duration_s]
+        for w in WINDOWS:
+            if f"_{w}_" in cond.lhs:
+                start = getattr(self.task, f"{w}_window_s")[0]
+                if min(durations) <= start:
+                    return [Issue("boundary.condition", f"{cond.lhs!r} is measured in the {w} window, which starts at "
+                                  f"task.{w}_window_s[0] = {start:g} s, but duration_s = {min(durations):g} s ends "
+                                  "before it (the metric would be NaN); lengthen duration_s or move the window")]
+        return []
+
     # -- public helpers
 
     def base_params(self) -> Params:
@@ -370,6 +537,10 @@ class StudyConfig(Params):
     def axes(self) -> tuple[str, ...]:
         """Result columns for the grid: grid paths in file order, then zip paths."""
         return tuple(self.grid) + tuple(self.zip)
+
+
+_TICK_KEYS = ("sensor.latency_ms", "controller.latency_ms", "sensor.rate_hz")
+"""Keys that :class:`Params` requires to be whole ticks (no continuum to bisect)."""
 
 
 def validate_leaf(base: dict, leaf: Leaf, value: Any) -> Any:
@@ -416,7 +587,7 @@ def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | N
         if info is None:
             return None, model
         parent = model
-        model = info.annotation if _is_model(info.annotation) else None
+        model = _section_model(info.annotation)
     return info, parent
 
 
@@ -425,7 +596,7 @@ def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
     if not loc:
         return StudyConfig
     info, _ = _field_at(loc)
-    return info.annotation if info is not None and _is_model(info.annotation) else None
+    return _section_model(info.annotation) if info is not None else None
 
 
 def issues_from_validation_error(err: ValidationError) -> list[Issue]:

@@ -1,0 +1,394 @@
+"""Boundary search: where a condition flips along one parameter, by batched k-section.
+
+A ``boundary:`` config (:class:`mcengine.config.schema.BoundarySpec`) names a numeric
+``parameter``, a ``bracket`` [lo, hi] and a ``condition`` on an episode's row
+(``status != ok``, or a metric threshold such as ``rms_e_contact_um > 20``). Every
+*target* -- one controller at one grid point (``grid``/``zip`` over other
+parameters) -- gets its own bracket, and all targets advance together:
+
+- **Round 0** evaluates both ends of every bracket. Where the condition has the same
+  value at both ends, that target is closed (``found`` false, ``boundary`` NaN, the
+  ``note`` says which value): k-section assumes a bracket with exactly **one flip**;
+  an even number of flips inside it is not detected.
+- **Each later round** evaluates ``k`` equally spaced interior points of every open
+  bracket (width ``w`` -> ``w / (k + 1)``) and keeps the sub-bracket of the *first*
+  change from the lower end (if the bracket holds several flips, the lowest one the
+  points resolve is followed). A bracket closes when narrower than ``tol``
+  (``converged``) or after ``max_rounds`` rounds. So a search takes
+  ``ceil(log(width / tol) / log(k + 1))`` rounds (the smallest r with
+  ``width / (k+1)^r < tol``) and each round is **one** call of the runner
+  (``mcengine.episode.run_episodes(specs, backend)``) with every open bracket's
+  points x seeds in it: the JAX backend batches the whole round.
+- **Seeds**: at a point, the condition holds if it holds for ``any`` seed (default;
+  ``seeds_rule: all`` for every seed). Seeds are paired: every point uses the same
+  seeds, so the noise realisation does not move with the parameter.
+- **Metric conditions on failed episodes**: an episode whose status is not ok has NaN
+  metrics; the condition is then ``on_fail`` (default true: a failed episode counts
+  as satisfying e.g. ``rms_e_contact_um > 20``).
+
+The search itself is pure (:func:`start`, :func:`points`, :func:`advance`,
+:func:`holds`); :func:`run_boundary` is the driver: it validates every target's
+Params at both ends *before* any compute, runs the rounds, and writes one Parquet row
+per target (``boundary`` = midpoint of the final bracket, ``lo``, ``hi``, ``found``,
+``converged``, ``rounds``, ``episodes``, ...) atomically. There is no resume: an
+interrupted search writes nothing and is rerun from the start.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+
+from mcengine.config.plan import make_plan
+from mcengine.config.schema import LEAVES, BoundarySpec, Condition, ConfigError, Issue, StudyConfig, fmt_value, \
+    issues_from_validation_error
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+
+__all__ = [
+    "BOUNDARY_FILE",
+    "EPISODES_FILE",
+    "Bracket",
+    "BoundaryError",
+    "advance",
+    "episode_holds",
+    "holds",
+    "points",
+    "run_boundary",
+    "start",
+    "summary_text",
+]
+
+BOUNDARY_FILE = "boundary.parquet"
+EPISODES_FILE = "boundary_episodes.parquet"
+
+Runner = Callable[[Sequence[EpisodeSpec], str], Sequence[Mapping[str, Any]]]
+
+NEW, OPEN, CONVERGED, NO_FLIP, MAX_ROUNDS = "new", "open", "converged", "no_flip", "max_rounds"
+
+
+class BoundaryError(RuntimeError):
+    """A runtime failure of a boundary search (CLI exit 1; nothing is written)."""
+
+
+# --------------------------------------------------------------------------- the search (pure)
+
+
+@dataclass(frozen=True)
+class Bracket:
+    """One target's search state. ``c_lo``/``c_hi``: the condition at ``lo``/``hi``
+    (None before round 0); ``rounds``: k-section rounds done (round 0 not counted)."""
+
+    lo: float
+    hi: float
+    c_lo: bool | None = None
+    c_hi: bool | None = None
+    rounds: int = 0
+    episodes: int = 0
+    state: str = NEW
+
+    @property
+    def is_open(self) -> bool:
+        return self.state in (NEW, OPEN)
+
+    @property
+    def found(self) -> bool:
+        return self.state in (OPEN, CONVERGED, MAX_ROUNDS)
+
+
+def start(n: int, bracket: tuple[float, float]) -> tuple[Bracket, ...]:
+    """``n`` fresh brackets over ``bracket``."""
+    lo, hi = (float(x) for x in bracket)
+    return tuple(Bracket(lo, hi) for _ in range(n))
+
+
+def points(b: Bracket, k: int) -> tuple[float, ...]:
+    """The parameter values to evaluate next: both ends (round 0), ``k`` equally spaced
+    interior points (open), or none (closed)."""
+    if b.state == NEW:
+        return (b.lo, b.hi)
+    if b.state == OPEN:
+        w = b.hi - b.lo
+        return tuple(b.lo + w * i / (k + 1) for i in range(1, k + 1))
+    return ()
+
+
+def _close(b: Bracket, tol: float, max_rounds: int) -> Bracket:
+    if b.hi - b.lo < tol:
+        return replace(b, state=CONVERGED)
+    if b.rounds >= max_rounds:
+        return replace(b, state=MAX_ROUNDS)
+    return replace(b, state=OPEN)
+
+
+def advance(b: Bracket, xs: Sequence[float], cs: Sequence[bool], n_episodes: int, tol: float,
+            max_rounds: int) -> Bracket:
+    """The bracket after evaluating ``points(b, k)`` = ``xs`` with condition values ``cs``."""
+    if not b.is_open:
+        raise ValueError("advance() of a closed bracket")
+    if len(xs) != len(cs):
+        raise ValueError(f"{len(xs)} points but {len(cs)} condition values")
+    b = replace(b, episodes=b.episodes + n_episodes)
+    if b.state == NEW:
+        c_lo, c_hi = (bool(c) for c in cs)
+        b = replace(b, c_lo=c_lo, c_hi=c_hi)
+        return replace(b, state=NO_FLIP) if c_lo == c_hi else _close(b, tol, max_rounds)
+    xx = (b.lo, *xs, b.hi)
+    cc = (b.c_lo, *(bool(c) for c in cs), b.c_hi)
+    i = next(j for j in range(1, len(cc)) if cc[j] != cc[0])  # exists: cc[-1] != cc[0]
+    b = replace(b, lo=xx[i - 1], hi=xx[i], c_lo=cc[i - 1], c_hi=cc[i], rounds=b.rounds + 1)
+    return _close(b, tol, max_rounds)
+
+
+def episode_holds(cond: Condition, row: Mapping[str, Any], on_fail: bool = True) -> bool:
+    """The condition for one episode's row."""
+    status = row["status"]
+    if cond.on_status:
+        return (status == cond.rhs) if cond.op == "==" else (status != cond.rhs)
+    if status != "ok":
+        return on_fail
+    v = float(row[cond.lhs])
+    if math.isnan(v):
+        raise BoundaryError(f"{cond.lhs} is NaN in an episode with status ok (a metric window the episode "
+                            "did not reach?); the condition cannot be evaluated")
+    ops = {">": v.__gt__, ">=": v.__ge__, "<": v.__lt__, "<=": v.__le__}
+    return bool(ops[cond.op](float(cond.rhs)))
+
+
+def holds(cond: Condition, rows: Sequence[Mapping[str, Any]], rule: str = "any", on_fail: bool = True) -> bool:
+    """The condition at one point, over its seeds' rows: ``any`` or ``all`` of them."""
+    values = [episode_holds(cond, r, on_fail) for r in rows]
+    if not values:
+        raise ValueError("no rows")
+    return any(values) if rule == "any" else all(values)
+
+
+# --------------------------------------------------------------------------- targets and specs
+
+
+@dataclass(frozen=True)
+class Target:
+    """One independent search: a controller at a grid point."""
+
+    controller: str
+    point: Mapping[str, Any]
+    params: Params
+
+
+def _with(params: Params, path: str, value: float) -> Params:
+    leaf = LEAVES[path]
+    data = params.model_dump()
+    if leaf.section is None:
+        data[leaf.name] = value
+    else:
+        data[leaf.section][leaf.name] = value
+    return Params.model_validate(data)
+
+
+def targets(config: StudyConfig) -> list[Target]:
+    """Every (controller, grid point), with both bracket ends validated as full Params
+    (ConfigError naming the grid point otherwise), before anything runs."""
+    from pydantic import ValidationError
+
+    b = _spec(config)
+    plan = make_plan(config)  # validates every grid point
+    out: list[Target] = []
+    issues: list[Issue] = []
+    for point, params in zip(plan.points, plan.params):
+        for i, x in enumerate(b.bracket):
+            try:
+                _with(params, b.parameter, x)
+            except ValidationError as err:
+                label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items()) or "the base config"
+                why = "; ".join(str(e) for e in issues_from_validation_error(err))
+                issues.append(Issue(f"boundary.bracket[{i}]", f"{b.parameter}={x:g} is invalid at {label}: {why}"))
+    if issues:
+        raise ConfigError(issues[:10])
+    for controller in config.controllers:
+        for point, params in zip(plan.points, plan.params):
+            out.append(Target(controller, point, params))
+    return out
+
+
+def _spec(config: StudyConfig) -> BoundarySpec:
+    if config.boundary is None:
+        raise ConfigError([Issue("boundary", "this config has no `boundary:` section; `mcengine boundary` needs "
+                                 "one (parameter, bracket, condition, ...); for a plain sweep use `mcengine sweep`")])
+    return config.boundary
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
+    """``out`` argument > ``out:`` config key > ``results/<study>/``."""
+    if out is not None:
+        return Path(out)
+    return Path(config.out) if config.out is not None else Path("results") / config.study
+
+
+def _check_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise ConfigError([Issue("out", f"{out} exists and is not a directory")])
+    if out.is_dir() and any(out.glob("part-*.parquet")):
+        raise ConfigError([Issue("out", f"{out} holds a sweep dataset (part-*.parquet); {BOUNDARY_FILE} there would be "
+                                 "read with it by pandas.read_parquet(DIR): use another --out DIR")])
+
+
+def _default_runner(specs: Sequence[EpisodeSpec], backend: str) -> Sequence[Mapping[str, Any]]:
+    from mcengine import episode  # looked up per call, so tests can monkeypatch it
+
+    return episode.run_episodes(specs, backend)
+
+
+def _note(msg: str, quiet: bool) -> None:
+    if not quiet:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _note_text(b: Bracket, cond: Condition) -> str:
+    if b.state == NO_FLIP:
+        return f"no flip in the bracket: the condition is {str(b.c_lo).lower()} at both ends"
+    if b.state == MAX_ROUNDS:
+        return "max_rounds reached before tol"
+    return ""
+
+
+def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True,
+           ) -> tuple[list[Target], tuple[Bracket, ...], list[dict[str, Any]]]:
+    """Run the rounds: (targets, final brackets, one log row per evaluated episode)."""
+    b = _spec(config)
+    cond = b.parsed
+    tgts = targets(config)
+    if config.backend == "ray" and runner is None:
+        raise BoundaryError("backend 'ray' is not implemented yet; use backend=jax or backend=cpu")
+    run = runner or _default_runner
+    seeds = list(config.seeds.values)
+    state = start(len(tgts), b.bracket)
+    log: list[dict[str, Any]] = []
+    rnd = 0
+    while any(s.is_open for s in state):
+        asked = [(t, points(s, b.k)) for t, s in enumerate(state)]
+        specs: list[EpisodeSpec] = []
+        where: list[tuple[int, int]] = []  # (target, point index) per spec
+        for t, xs in asked:
+            tg = tgts[t]
+            for j, x in enumerate(xs):
+                params = _with(tg.params, b.parameter, x)
+                point = {**tg.point, b.parameter: x}
+                for seed in seeds:
+                    specs.append(EpisodeSpec(len(specs), tg.controller, seed, params, point))
+                    where.append((t, j))
+        n_open = sum(1 for _, xs in asked if xs)
+        t0 = time.perf_counter()
+        try:
+            rows = list(run(specs, config.backend))
+        except (KeyboardInterrupt, BoundaryError):
+            raise
+        except Exception as err:
+            raise BoundaryError(f"round {rnd} ({len(specs)} episodes) failed: {type(err).__name__}: {err}") from err
+        if len(rows) != len(specs):
+            raise BoundaryError(f"round {rnd}: the runner returned {len(rows)} rows for {len(specs)} episodes")
+        _note(f"round {rnd}: {len(specs)} episodes ({n_open} open brackets x "
+              f"{'2 ends' if rnd == 0 else f'{b.k} points'} x {len(seeds)} seeds) in {time.perf_counter() - t0:.1f} s",
+              quiet)
+        per: dict[tuple[int, int], list[Mapping[str, Any]]] = {}
+        for (t, j), spec, row in zip(where, specs, rows):
+            per.setdefault((t, j), []).append(row)
+            log.append({"target": t, "round": rnd, "controller": spec.controller, **tgts[t].point,
+                        b.parameter: spec.point[b.parameter], "seed": spec.seed, **dict(row),
+                        "holds": episode_holds(cond, row, b.on_fail)})
+        new = []
+        for t, xs in asked:
+            s = state[t]
+            if xs:
+                cs = [holds(cond, per[(t, j)], b.seeds_rule, b.on_fail) for j in range(len(xs))]
+                s = advance(s, xs, cs, len(xs) * len(seeds), b.tol, b.max_rounds)
+            new.append(s)
+        state = tuple(new)
+        rnd += 1
+    return tgts, state, log
+
+
+def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Bracket]) -> pd.DataFrame:
+    """One row per target: grid axes, controller, boundary, final bracket, counts, condition."""
+    b = _spec(config)
+    cond = b.parsed
+    rows = []
+    for tg, s in zip(tgts, state):
+        rows.append({
+            "study": config.study,
+            "controller": tg.controller,
+            **dict(tg.point),
+            "parameter": b.parameter,
+            "boundary": (s.lo + s.hi) / 2 if s.found else math.nan,
+            "lo": s.lo,
+            "hi": s.hi,
+            "found": s.found,
+            "converged": s.state == CONVERGED,
+            "holds_lo": s.c_lo,
+            "holds_hi": s.c_hi,
+            "rounds": s.rounds,
+            "episodes": s.episodes,
+            "condition": str(cond),
+            "seeds_rule": b.seeds_rule,
+            "seeds": config.seeds.count,
+            "tol": b.tol,
+            "k": b.k,
+            "backend": config.backend,
+            "note": _note_text(s, cond),
+        })
+    return pd.DataFrame(rows)
+
+
+def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
+    tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
+    try:
+        df.to_parquet(tmp, index=False)
+        with open(tmp, "rb") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
+    b = _spec(config)
+    cols = ["controller", *config.axes, "boundary", "lo", "hi", "found", "rounds", "episodes", "note"]
+    shown = df[cols].copy()
+    for c in ("boundary", "lo", "hi"):
+        shown[c] = shown[c].map(lambda v: "nan" if pd.isna(v) else f"{v:.6g}")
+    head = (f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
+            f"[{b.bracket[0]:g}, {b.bracket[1]:g}], tol {b.tol:g}, k {b.k}, seeds {config.seeds.count} "
+            f"({b.seeds_rule}), backend {config.backend}")
+    return head + "\n" + shown.to_string(index=False)
+
+
+def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner: Runner | None = None,
+                 quiet: bool = False, print_summary: bool = True) -> pd.DataFrame:
+    """Search, then write ``<out>/boundary.parquet`` (one row per target) and
+    ``<out>/boundary_episodes.parquet`` (every evaluated episode, with its round);
+    return the boundary frame. ConfigError before any compute on bad input."""
+    out = default_out_dir(config, out_dir)
+    _spec(config)
+    _check_out_dir(out)
+    t0 = time.perf_counter()
+    tgts, state, log = search(config, runner, quiet)
+    wall = time.perf_counter() - t0
+    df = result_frame(config, tgts, state)
+    df["wall_s"] = wall
+    out.mkdir(parents=True, exist_ok=True)
+    _atomic_parquet(pd.DataFrame(log), out / EPISODES_FILE)
+    _atomic_parquet(df, out / BOUNDARY_FILE)
+    if print_summary:
+        print(summary_text(df, config), flush=True)
+        _note(f"{int(df['episodes'].sum())} episodes in {wall:.1f} s; wrote {out / BOUNDARY_FILE}", quiet)
+    return df
