@@ -262,9 +262,14 @@ def _note_text(b: Bracket, cond: Condition) -> str:
     return ""
 
 
-def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True,
+def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True, pad: bool | None = None,
            ) -> tuple[list[Target], tuple[Bracket, ...], list[dict[str, Any]]]:
-    """Run the rounds: (targets, final brackets, one log row per evaluated episode)."""
+    """Run the rounds: (targets, final brackets, one log row per evaluated episode).
+
+    ``pad`` (default: on for backend jax) pads each round's batch to the largest one
+    (targets x max(2, k) x seeds) with repeats of its last episode, whose rows are
+    dropped: one compile for the whole search, at the price of computing the repeats.
+    The ``episodes`` counts are real evaluations only."""
     b = _spec(config)
     cond = b.parsed
     tgts = targets(config)
@@ -273,6 +278,9 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
     run = runner or _default_runner
     seeds = list(config.seeds.values)
     state = start(len(tgts), b.bracket)
+    # jax compiles one rollout per batch size: pad every round to one size (repeats of its
+    # last episode, discarded) so that the whole search compiles once.
+    pad_to = len(tgts) * max(2, b.k) * len(seeds) if (pad if pad is not None else config.backend == "jax") else 0
     log: list[dict[str, Any]] = []
     rnd = 0
     while any(s.is_open for s in state):
@@ -288,18 +296,23 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
                     specs.append(EpisodeSpec(len(specs), tg.controller, seed, params, point))
                     where.append((t, j))
         n_open = sum(1 for _, xs in asked if xs)
+        n_real = len(specs)
+        if pad_to:
+            specs += [replace(specs[-1], episode_id=n_real + i) for i in range(max(0, pad_to - n_real))]
         t0 = time.perf_counter()
         try:
-            rows = list(run(specs, config.backend))
+            rows = list(run(specs, config.backend))[:n_real]
         except (KeyboardInterrupt, BoundaryError):
             raise
         except Exception as err:
             raise BoundaryError(f"round {rnd} ({len(specs)} episodes) failed: {type(err).__name__}: {err}") from err
+        specs = specs[:n_real]
         if len(rows) != len(specs):
             raise BoundaryError(f"round {rnd}: the runner returned {len(rows)} rows for {len(specs)} episodes")
-        _note(f"round {rnd}: {len(specs)} episodes ({n_open} open brackets x "
-              f"{'2 ends' if rnd == 0 else f'{b.k} points'} x {len(seeds)} seeds) in {time.perf_counter() - t0:.1f} s",
-              quiet)
+        padded = f", padded to {pad_to}" if pad_to and pad_to > n_real else ""
+        _note(f"round {rnd}: {n_real} episodes ({n_open} open brackets x "
+              f"{'2 ends' if rnd == 0 else f'{b.k} points'} x {len(seeds)} seeds{padded}) in "
+              f"{time.perf_counter() - t0:.1f} s", quiet)
         per: dict[tuple[int, int], list[Mapping[str, Any]]] = {}
         for (t, j), spec, row in zip(where, specs, rows):
             per.setdefault((t, j), []).append(row)
@@ -318,12 +331,35 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
     return tgts, state, log
 
 
-def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Bracket]) -> pd.DataFrame:
-    """One row per target: grid axes, controller, boundary, final bracket, counts, condition."""
+def flips_seen(xs: Sequence[float], cs: Sequence[bool]) -> tuple[int, float, float]:
+    """Changes of the condition along the evaluated points sorted by x: (count, lower point
+    of the lowest change, upper point of the highest change); (0, nan, nan) if none.
+    More than one change means the one-flip assumption does not hold in the bracket."""
+    pts = sorted(dict(zip(xs, cs)).items())
+    at = [i for i in range(1, len(pts)) if pts[i][1] != pts[i - 1][1]]
+    if not at:
+        return 0, math.nan, math.nan
+    return len(at), pts[at[0] - 1][0], pts[at[-1]][0]
+
+
+def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Bracket],
+                 log: Sequence[Mapping[str, Any]] = ()) -> pd.DataFrame:
+    """One row per target: grid axes, controller, boundary, final bracket, counts, condition,
+    and the flips seen among all evaluated points (``flips_seen``, ``span_lo``, ``span_hi``)."""
     b = _spec(config)
     cond = b.parsed
+    seen: dict[int, dict[float, list[bool]]] = {}
+    for r in log:
+        seen.setdefault(r["target"], {}).setdefault(r[b.parameter], []).append(r["holds"])
+    agg = any if b.seeds_rule == "any" else all
     rows = []
-    for tg, s in zip(tgts, state):
+    for t, (tg, s) in enumerate(zip(tgts, state)):
+        pts = seen.get(t, {})
+        n_flips, span_lo, span_hi = flips_seen(list(pts), [agg(v) for v in pts.values()])
+        note = _note_text(s, cond)
+        if n_flips > 1:
+            note = "; ".join(x for x in (note, f"{n_flips} flips seen in [{span_lo:.6g}, {span_hi:.6g}]: "
+                                                "not one flip, the boundary is that band") if x)
         rows.append({
             "study": config.study,
             "controller": tg.controller,
@@ -344,7 +380,10 @@ def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Br
             "tol": b.tol,
             "k": b.k,
             "backend": config.backend,
-            "note": _note_text(s, cond),
+            "flips_seen": n_flips,
+            "span_lo": span_lo,
+            "span_hi": span_hi,
+            "note": note,
         })
     return pd.DataFrame(rows)
 
@@ -362,9 +401,10 @@ def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
 
 def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
     b = _spec(config)
-    cols = ["controller", *config.axes, "boundary", "lo", "hi", "found", "rounds", "episodes", "note"]
+    cols = ["controller", *config.axes, "boundary", "lo", "hi", "found", "rounds", "episodes", "flips_seen",
+            "span_lo", "span_hi", "note"]
     shown = df[cols].copy()
-    for c in ("boundary", "lo", "hi"):
+    for c in ("boundary", "lo", "hi", "span_lo", "span_hi"):
         shown[c] = shown[c].map(lambda v: "nan" if pd.isna(v) else f"{v:.6g}")
     head = (f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
             f"[{b.bracket[0]:g}, {b.bracket[1]:g}], tol {b.tol:g}, k {b.k}, seeds {config.seeds.count} "
@@ -373,7 +413,7 @@ def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
 
 
 def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner: Runner | None = None,
-                 quiet: bool = False, print_summary: bool = True) -> pd.DataFrame:
+                 quiet: bool = False, print_summary: bool = True, pad: bool | None = None) -> pd.DataFrame:
     """Search, then write ``<out>/boundary.parquet`` (one row per target) and
     ``<out>/boundary_episodes.parquet`` (every evaluated episode, with its round);
     return the boundary frame. ConfigError before any compute on bad input."""
@@ -381,9 +421,9 @@ def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner:
     _spec(config)
     _check_out_dir(out)
     t0 = time.perf_counter()
-    tgts, state, log = search(config, runner, quiet)
+    tgts, state, log = search(config, runner, quiet, pad)
     wall = time.perf_counter() - t0
-    df = result_frame(config, tgts, state)
+    df = result_frame(config, tgts, state, log)
     df["wall_s"] = wall
     out.mkdir(parents=True, exist_ok=True)
     _atomic_parquet(pd.DataFrame(log), out / EPISODES_FILE)

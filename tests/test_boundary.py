@@ -27,6 +27,7 @@ boundary:
   tol: 1.0e-4
   k: 8
 seeds: {start: 0, count: 1}
+backend: cpu
 """
 
 TRUE_X = 0.5123
@@ -197,6 +198,21 @@ def test_grid_mixed_no_flip_and_seed_rule(tmp_path):
         assert noisy["found"] and abs(noisy["boundary"] - want) < 1e-4
         assert noisy["episodes"] == 2 * (2 + 8 * noisy["rounds"])
         assert fake.calls[0] == 2 * 2 * 2 and set(fake.calls[1:]) == {8 * 2}
+
+
+def test_jax_rounds_padded_to_one_batch_size(tmp_path):
+    text = BASE.replace("backend: cpu", "backend: jax") + "grid: {sensor.noise_um: [1, 9]}\n"
+    edge = lambda point, seed: 0.0 if point["sensor.noise_um"] == 1 else TRUE_X  # noqa: E731
+    fake = FakeRunner(edge)
+    df = run_boundary(_cfg(tmp_path, text), tmp_path / "o", runner=fake, quiet=True, print_summary=False)
+    r = _rounds(0.5, 1e-4, 8)
+    assert fake.calls == [2 * 8] * (r + 1)  # one compiled batch size for the whole search
+    unpadded = FakeRunner(edge)
+    ref = run_boundary(_cfg(tmp_path, text), tmp_path / "o2", runner=unpadded, quiet=True, print_summary=False,
+                       pad=False)
+    assert unpadded.calls == [4] + [8] * r
+    pd.testing.assert_frame_equal(df.drop(columns="wall_s"), ref.drop(columns="wall_s"))
+    assert list(df["episodes"]) == [2, 2 + 8 * r]
 
 
 def test_max_rounds_noted(tmp_path):
