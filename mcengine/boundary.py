@@ -388,6 +388,17 @@ def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Br
     return pd.DataFrame(rows)
 
 
+def provenance_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
+    """What the Parquet files carry in their metadata (``pd.read_parquet(f).attrs``):
+    the resolved config with its ``boundary`` section, versions, commit, device."""
+    from mcengine.results import provenance
+
+    cfg = config.model_dump(mode="json")
+    cfg["boundary"] = _spec(config).model_dump(mode="json")
+    return {"mcengine.config": cfg, "mcengine.provenance": {**provenance.collect(config.backend),
+                                                            "finished_at": provenance.now(), "wall_s": wall_s}}
+
+
 def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
     tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
     try:
@@ -425,8 +436,11 @@ def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner:
     wall = time.perf_counter() - t0
     df = result_frame(config, tgts, state, log)
     df["wall_s"] = wall
+    df.attrs = provenance_attrs(config, wall)
+    eps = pd.DataFrame(log)
+    eps.attrs = df.attrs
     out.mkdir(parents=True, exist_ok=True)
-    _atomic_parquet(pd.DataFrame(log), out / EPISODES_FILE)
+    _atomic_parquet(eps, out / EPISODES_FILE)
     _atomic_parquet(df, out / BOUNDARY_FILE)
     if print_summary:
         print(summary_text(df, config), flush=True)

@@ -133,6 +133,8 @@ def test_converges_within_tol_in_log_rounds(tmp_path, k):
     assert row["episodes"] == 2 + k * r
     back = pd.read_parquet(tmp_path / "out" / "boundary.parquet")
     pd.testing.assert_frame_equal(back, df)
+    assert back.attrs["mcengine.config"]["boundary"]["k"] == k
+    assert back.attrs["mcengine.provenance"]["backend"] == "cpu"
     eps = pd.read_parquet(tmp_path / "out" / "boundary_episodes.parquet")
     assert len(eps) == row["episodes"] and sorted(eps["round"].unique()) == list(range(r + 1))
     assert not list((tmp_path / "out").glob(".tmp-*"))
@@ -327,3 +329,22 @@ def test_failing_runner_writes_nothing(tmp_path):
 def test_config_error_is_before_runner(tmp_path):
     with pytest.raises(ConfigError):
         _cfg(tmp_path, overrides=["boundary.bracket=[0.8, 0.3]"])
+
+
+# --------------------------------------------------------------------------- the real CPU runner
+
+
+def test_real_cpu_boundary_of_mass_ratio(tmp_path):
+    """Real episodes (CPU reference path, 0.3 s): the preview MPC's QP fails early below a
+    mass ratio of about 0.51 (0.45: within 0.03 s) and tracks above (0.6)."""
+    text = BASE.replace("bracket: [0.3, 0.8]", "bracket: [0.45, 0.6]").replace("tol: 1.0e-4", "tol: 0.04") \
+        .replace("k: 8", "k: 3") + "duration_s: 0.3\n"
+    cfg = _cfg(tmp_path, text)
+    (row,) = run_boundary(cfg, tmp_path / "o", quiet=True, print_summary=False).to_dict("records")
+    assert row["found"] and row["converged"] and row["rounds"] == 1 and row["episodes"] == 5
+    assert row["holds_lo"] is True and row["holds_hi"] is False
+    assert row["hi"] - row["lo"] == pytest.approx(0.0375)
+    assert 0.45 < row["boundary"] < 0.6
+    eps = pd.read_parquet(tmp_path / "o" / "boundary_episodes.parquet").set_index("plant.mass_ratio")
+    assert eps.loc[0.45, "status"] == "qp_infeasible" and eps.loc[0.45, "t_fail_s"] < 0.05
+    assert eps.loc[0.6, "status"] == "ok" and eps.loc[0.6, "steps"] == 300

@@ -334,7 +334,10 @@ class StudyConfig(Params):
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
-    boundary: BoundarySpec | None = Field(None, description="a boundary search (`mcengine boundary`), not a sweep")
+    # exclude=True: not in model_dump, so the config hash (and the resume key) of every sweep
+    # config is what it was before this section existed; a boundary config is never swept.
+    boundary: BoundarySpec | None = Field(
+        None, exclude=True, description="a boundary search (`mcengine boundary`), not a sweep")
 
     @field_validator("grid", "zip", mode="before")
     @classmethod
