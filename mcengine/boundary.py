@@ -36,6 +36,7 @@ interrupted search writes nothing and is rerun from the start.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -274,7 +275,8 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
     cond = b.parsed
     tgts = targets(config)
     if config.backend == "ray" and runner is None:
-        raise BoundaryError("backend 'ray' is not implemented yet; use backend=jax or backend=cpu")
+        raise ConfigError([Issue("backend", "backend 'ray' is not implemented for `mcengine boundary` yet; "
+                                 "use backend=jax (batched) or backend=cpu")])
     run = runner or _default_runner
     seeds = list(config.seeds.values)
     state = start(len(tgts), b.bracket)
@@ -393,8 +395,8 @@ def provenance_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
     the resolved config with its ``boundary`` section, versions, commit, device."""
     from mcengine.results import provenance
 
-    cfg = config.model_dump(mode="json")
-    cfg["boundary"] = _spec(config).model_dump(mode="json")
+    cfg = json.loads(provenance.config_json(config))  # inf stays inf (controller.f_max_mN)
+    cfg["boundary"] = _spec(config).model_dump(mode="python")
     return {"mcengine.config": cfg, "mcengine.provenance": {**provenance.collect(config.backend),
                                                             "finished_at": provenance.now(), "wall_s": wall_s}}
 

@@ -135,6 +135,7 @@ def test_converges_within_tol_in_log_rounds(tmp_path, k):
     pd.testing.assert_frame_equal(back, df)
     assert back.attrs["mcengine.config"]["boundary"]["k"] == k
     assert back.attrs["mcengine.provenance"]["backend"] == "cpu"
+    assert back.attrs["mcengine.config"]["controller"]["f_max_mN"] == math.inf
     eps = pd.read_parquet(tmp_path / "out" / "boundary_episodes.parquet")
     assert len(eps) == row["episodes"] and sorted(eps["round"].unique()) == list(range(r + 1))
     assert not list((tmp_path / "out").glob(".tmp-*"))
@@ -279,6 +280,7 @@ BAD = [
     ("max-rounds-zero", ["boundary.max_rounds=0"], ["`boundary.max_rounds`", ">= 1"]),
     ("seeds-rule", ["boundary.seeds_rule=most"], ["`boundary.seeds_rule`", "any"]),
     ("unknown-key", ["boundary.tolerance=1e-3"], ["`boundary.tolerance`", "unknown key"]),
+    ("ray-backend", ["backend=ray"], ["`backend`", "ray"]),
 ]
 
 
