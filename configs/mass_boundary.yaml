@@ -8,10 +8,18 @@
 # points of every open bracket in one batched call (bracket width / 8 per round: 5 rounds
 # to tol 1e-4 from a width of 0.5). One flip per bracket is assumed.
 #
-# duration_s: 3 s covers the approach (0-1 s, where the QP fails), the hover and the ramp
-# into contact (2-2.5 s) plus 0.5 s in contact, so a failure that only contact could cause
-# (the k_env_ratio axis) would show. Checked on the CPU path: 8 s and 3 s (and 1 s) give the
-# same status at mass ratios around the flip (see the report in the README).
+# duration_s: 3 s. The QP fails in two places: early in the approach (t = 0.003-0.2 s) and at
+# the end of the approach (t = 0.99-1.03 s, when the reference stops moving). 1 s episodes
+# miss the second kind (CPU path: 0.505994-0.506039 fail at 1.004-1.024 s with 3 s and 8 s,
+# are "ok" with 1 s, and the flip moves from 0.50599 to 0.50605). 3 s also covers the hover
+# and the ramp into contact (2-2.5 s) plus 0.5 s in contact, so that a failure only contact
+# could cause (the k_env_ratio axis) would show. Checked: 3 s and 8 s give the same status
+# at every one of the 37 points of the CPU search and of the 148 points of the JAX search
+# over latency (no failure after 1.03 s).
+#
+# The condition is not monotone near the edge: status alternates inside a band of about
+# 0.506-0.511 (flips_seen > 1, span_lo/span_hi in the output), so k-section to tol 1e-4
+# follows one flip of that band; the band, not the bisected digit, is the result.
 study: mass_boundary
 plant: {dof: 1}
 controllers: [preview_mpc]
