@@ -9,7 +9,7 @@
 # to tol 1e-4 from a width of 0.5). One flip per bracket is assumed.
 #
 # duration_s: 3 s. The QP fails in two places: early in the approach (t = 0.003-0.2 s) and at
-# the end of the approach (t = 0.99-1.03 s, when the reference stops moving). 1 s episodes
+# the end of the approach (t = 0.99-1.03 s; the approach ends at 1.0 s). 1 s episodes
 # miss the second kind (CPU path: 0.505994-0.506039 fail at 1.004-1.024 s with 3 s and 8 s,
 # are "ok" with 1 s, and the flip moves from 0.50599 to 0.50605). 3 s also covers the hover
 # and the ramp into contact (2-2.5 s) plus 0.5 s in contact, so that a failure only contact
