@@ -106,13 +106,13 @@ def sweep(
 
     def body() -> None:
         from mcengine.config.load import load_config
-        from mcengine.config.schema import ConfigError
+        from mcengine.config.schema import ConfigError, Issue
         from mcengine.sweep import run_sweep
 
         cfg = load_config(config, overrides or [])
         if cfg.boundary is not None:
-            raise ConfigError(f"{config}: invalid config: `boundary`: this is a boundary search; run it with "
-                              f"`mcengine boundary {config}` (or remove the `boundary:` section to sweep the grid)")
+            raise ConfigError([Issue("boundary", f"this is a boundary search; run it with `mcengine boundary {config}` "
+                                     "(or remove the `boundary:` section to sweep the grid)")], source=str(config))
         run_sweep(cfg, out, force=force, quiet=quiet)
 
     _guarded(body)
@@ -138,9 +138,13 @@ def boundary(
     def body() -> None:
         from mcengine.boundary import run_boundary
         from mcengine.config.load import load_config
+        from mcengine.config.schema import ConfigError
 
         cfg = load_config(config, overrides or [])
-        run_boundary(cfg, out, quiet=quiet)
+        try:
+            run_boundary(cfg, out, quiet=quiet)
+        except ConfigError as e:
+            raise e.with_source(e.source or str(config)) from None
 
     _guarded(body)
 
