@@ -1,0 +1,471 @@
+"""The paper's figures as PNG (the only matplotlib import in the package).
+
+Every figure is a pure function ``(DataFrame, path, ...) -> path``: it reads a
+per-step trace table (one row per tick per controller; the schema is listed in
+:data:`TRACE_COLUMNS`) or a sweep result table (one row per episode), draws with
+one style (:data:`STYLE`) and one colour per public controller name
+(:data:`COLORS`), and writes a 150-dpi PNG. Bad input (a missing column, an
+unknown metric or axis) raises :class:`FigureInputError` naming the column and
+the choices, before anything is drawn or written.
+
+Trace figures draw one episode per controller: the smallest seed in the table.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+__all__ = [
+    "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
+    "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
+]
+
+DPI = 150
+SPEC_BAND_UM = 20.0  # |e| < 20 µm placement spec (paper §VIII)
+SHEAR_BUDGET_MM_S = 0.80  # v_shear, the 3-DOF lateral shear budget
+
+STYLE: dict[str, object] = {
+    "font.size": 8,
+    "axes.titlesize": 8,
+    "axes.labelsize": 8,
+    "legend.fontsize": 7,
+    "xtick.labelsize": 7,
+    "ytick.labelsize": 7,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "grid.linewidth": 0.5,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "lines.linewidth": 1.0,
+    "legend.frameon": False,
+    "savefig.dpi": DPI,
+    "figure.dpi": DPI,
+}
+"""The one rc dict every figure is drawn under."""
+
+# Okabe-Ito colours. Names that never share a figure may share a colour (the lab-frame
+# PDs; impedance and axial-only); names drawn together never do.
+COLORS: dict[str, str] = {
+    # 1-DOF, Table I
+    "lab_pd": "#000000",
+    "impedance": "#E69F00",
+    "preview_mpc": "#0072B2",
+    # 1-DOF, 2x2 ablation
+    "neither": "#999999",
+    "preview_only": "#56B4E9",
+    "offset_free_only": "#D55E00",
+    "full": "#0072B2",
+    # 3-DOF, Table III / slip / noise
+    "lab_pd_3axis": "#000000",
+    "axial_only": "#E69F00",
+    "coupled_hard": "#D55E00",
+    "coupled_soft": "#0072B2",
+    "no_row": "#CC79A7",
+    # frequency drift, Table IV
+    "preview_fixed": "#D55E00",
+    "preview_adaptive": "#0072B2",
+    "preview_ekf": "#009E73",
+}
+_SPARE = ("#009E73", "#F0E442", "#56B4E9", "#CC79A7", "#882255", "#44AA99", "#AA4499", "#117733")
+
+# Shaded task windows (light fills) in trace figures; the others are only labelled.
+_WINDOW_FILL = {"free": "#56B4E9", "contact": "#E69F00", "pre": "#56B4E9", "drift": "#E69F00"}
+
+TRACE_COLUMNS: dict[str, tuple[str, ...]] = {
+    "common": ("controller", "seed", "tick", "t_s", "window", "r_ref_um", "r_um", "e_um", "edot_mm_s",
+               "p_um", "v_mm_s", "d_um", "d_hat_um", "u_mN", "force_mN", "status"),
+    "3dof": ("e_x_um", "e_y_um", "e_lat_um", "shear_mm_s", "friction_mN", "slack_mm_s", "fallback"),
+    "drift": ("f_hat_hz", "f_true_hz", "sensor.rate_hz"),
+}
+"""The trace table's columns: common, plus the 3-DOF and drift additions."""
+
+_UNITS = (  # name suffix -> unit, longest first
+    ("_mm_s", "mm/s"), ("_um", "µm"), ("_mN", "mN"), ("_ms", "ms"), ("_us", "µs"), ("_hz", "Hz"),
+    ("_N", "N"), ("_s", "s"), ("_ratio", "× nominal"), ("_rate", "fraction"), ("_count", "count"),
+    ("detune", "fraction"), ("steps", "count"),
+)
+
+
+class FigureInputError(ValueError):
+    """A figure was asked for data the table does not have (the message names it)."""
+
+
+def unit_of(name: str) -> str | None:
+    """The unit a column name's suffix states (``peak_shear_contact_mm_s`` -> ``mm/s``)."""
+    for suffix, unit in _UNITS:
+        if name.endswith(suffix):
+            return unit
+    return None
+
+
+def label_of(name: str) -> str:
+    """Axis label: the column name and its unit, '(–)' when the name states none."""
+    return f"{name} ({unit_of(name) or '–'})"
+
+
+def color_of(controller: str, others: Sequence[str] = ()) -> str:
+    """The controller's colour; an unknown name gets a spare colour by its place in ``others``."""
+    if controller in COLORS:
+        return COLORS[controller]
+    unknown = [c for c in others if c not in COLORS] or [controller]
+    i = unknown.index(controller) if controller in unknown else 0
+    return _SPARE[i % len(_SPARE)]
+
+
+def _require(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise FigureInputError(f"{what}: the table has no column(s) {', '.join(missing)}; "
+                               f"it has {', '.join(map(str, df.columns))}")
+
+
+def _save(fig, path: str | Path, layout: bool = True) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if layout:
+        fig.tight_layout()
+    fig.savefig(path, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def _ordered(names: Iterable[str], preferred: Sequence[str]) -> list[str]:
+    """``names`` (first-appearance order) with ``preferred`` ones first, in that order."""
+    names = list(dict.fromkeys(names))
+    return [n for n in preferred if n in names] + [n for n in names if n not in preferred]
+
+
+# --------------------------------------------------------------------------- traces
+
+
+def _episodes(df: pd.DataFrame, preferred: Sequence[str]) -> list[tuple[str, pd.DataFrame]]:
+    """(controller, its smallest seed's rows sorted by tick), preferred controllers first."""
+    out = []
+    for c in _ordered(df["controller"], preferred):
+        g = df[df["controller"] == c]
+        g = g[g["seed"] == g["seed"].min()].sort_values("tick", kind="stable")
+        out.append((c, g))
+    return out
+
+
+def _segments(t: np.ndarray, window: np.ndarray) -> list[tuple[str, float, float]]:
+    """Contiguous runs of one window value: (window, t_start, t_end)."""
+    if len(t) == 0:
+        return []
+    cut = np.flatnonzero(window[1:] != window[:-1]) + 1
+    starts = np.r_[0, cut]
+    ends = np.r_[cut, len(t)]
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+    return [(str(window[a]), float(t[a]), float(t[b - 1]) + dt) for a, b in zip(starts, ends)]
+
+
+def _shade_windows(axes, ref: pd.DataFrame, label_top: bool = True) -> None:
+    """Shade the free/contact (pre/drift) windows on every axis; name each window above the top one."""
+    segs = _segments(ref["t_s"].to_numpy(float), ref["window"].astype(str).to_numpy())
+    for ax in axes:
+        for w, a, b in segs:
+            if w in _WINDOW_FILL:
+                ax.axvspan(a, b, color=_WINDOW_FILL[w], alpha=0.10, lw=0, zorder=0)
+            ax.axvline(a, color="0.6", lw=0.4, ls=":", zorder=0)
+    if label_top:
+        top = axes[0]
+        tr = top.get_xaxis_transform()
+        for w, a, b in segs:
+            if w != "other":
+                top.text((a + b) / 2, 1.02, w, transform=tr, ha="center", va="bottom", fontsize=7, color="0.3")
+
+
+def _mark_failure(ax, g: pd.DataFrame, col: str, color: str) -> None:
+    """An 'x' at the last tick of an episode that did not end ok."""
+    status = g["status"].iloc[-1] if len(g) else "ok"
+    if status != "ok" and len(g):
+        last = g.iloc[-1]
+        ax.plot(last["t_s"], last[col], "x", color=color, ms=5, mew=1.2, label=None)
+
+
+def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred: Sequence[str],
+                  path: str | Path, title: str, decorate=None, width: float = 6.4) -> Path:
+    """Stacked panels sharing t: each (column, y label); one line per controller."""
+    episodes = _episodes(df, preferred)
+    names = [c for c, _ in episodes]
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width, 1.45 * len(panels) + 0.6),
+                                 layout="constrained")
+        axes = np.atleast_1d(axes)
+        for ax, (col, ylabel) in zip(axes, panels):
+            for c, g in episodes:
+                col_c = color_of(c, names)
+                ax.plot(g["t_s"], g[col], color=col_c, label=c)
+                _mark_failure(ax, g, col, col_c)
+            ax.set_ylabel(ylabel)
+        if decorate is not None:
+            decorate(axes)
+        _shade_windows(axes, episodes[0][1])
+        axes[-1].set_xlabel("t (s)")
+        axes[-1].set_xlim(float(df["t_s"].min()), float(df["t_s"].max()))
+        handles, labels = axes[0].get_legend_handles_labels()
+        keep = [(h, l) for h, l in zip(handles, labels) if l in names]
+        fig.legend([h for h, _ in keep], [l for _, l in keep], loc="outside upper center", ncol=min(len(keep), 4))
+        return _save(fig, path, layout=False)
+
+
+def _check_trace(df: pd.DataFrame, extra: Sequence[str], what: str) -> None:
+    _require(df, ("controller", "seed", "tick", "t_s", "window", "status", *extra), what)
+    if df.empty:
+        raise FigureInputError(f"{what}: the trace table has no rows")
+
+
+def _symlog_if_wide(ax, values: np.ndarray, linthresh: float) -> None:
+    """Symmetric-log y when the traces span more than ~20x the linear threshold (lab PD vs MPC)."""
+    v = np.abs(values[np.isfinite(values)])
+    if v.size and v.max() > 20 * linthresh:
+        ax.set_yscale("symlog", linthresh=linthresh, linscale=1.0)
+        mags = [linthresh] + [10.0 ** k for k in range(1, 7) if 10.0 ** k > 2 * linthresh and 10.0 ** k <= 1.5 * v.max()]
+        ticks = [0.0] + [s * m for m in mags for s in (1, -1)]
+        ax.yaxis.set_major_locator(matplotlib.ticker.FixedLocator(sorted(set(ticks))))
+        ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
+        ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
+        ax.set_ylabel(ax.get_ylabel().replace(")", ", symlog)"))
+
+
+def traces_1dof(df: pd.DataFrame, path: str | Path) -> Path:
+    """Fig. 1-DOF: e with the ±20 µm spec band, relative velocity, contact force."""
+    cols = ("e_um", "edot_mm_s", "force_mN")
+    _check_trace(df, cols, "traces_1dof")
+
+    def decorate(axes):
+        ax = axes[0]
+        ax.axhspan(-SPEC_BAND_UM, SPEC_BAND_UM, color="#009E73", alpha=0.15, lw=0, zorder=0)
+        ax.axhline(SPEC_BAND_UM, color="#009E73", lw=0.6, ls="--")
+        ax.axhline(-SPEC_BAND_UM, color="#009E73", lw=0.6, ls="--")
+        ax.text(0.005, SPEC_BAND_UM, "±20 µm spec", transform=ax.get_yaxis_transform(), ha="left", va="bottom",
+                fontsize=6, color="#007755", zorder=5, bbox=dict(fc="white", ec="none", alpha=0.7, pad=0.5))
+        _symlog_if_wide(ax, df["e_um"].to_numpy(float), SPEC_BAND_UM)
+
+    return _trace_panels(df, [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("force_mN", "contact force (mN)")],
+                         ("lab_pd", "impedance", "preview_mpc"), path,
+                         "1-DOF: relative placement e = r_ref − r, relative velocity, contact force", decorate)
+
+
+def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
+    """Fig. 3-DOF: lateral and axial placement, lateral shear with the 0.80 mm/s budget, contact force."""
+    cols = ("e_lat_um", "e_um", "shear_mm_s", "force_mN")
+    _check_trace(df, cols, "traces_3dof")
+
+    def decorate(axes):
+        _symlog_if_wide(axes[0], df["e_lat_um"].to_numpy(float), SPEC_BAND_UM)
+        ax = axes[1]
+        ax.axhspan(-SPEC_BAND_UM, SPEC_BAND_UM, color="#009E73", alpha=0.15, lw=0, zorder=0)
+        _symlog_if_wide(ax, df["e_um"].to_numpy(float), SPEC_BAND_UM)
+        ax = axes[2]
+        ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--")
+        ax.text(0.995, SHEAR_BUDGET_MM_S, "0.80 mm/s budget", transform=ax.get_yaxis_transform(),
+                ha="right", va="bottom", fontsize=6, color="#CC0000")
+
+    return _trace_panels(df, [("e_lat_um", "lateral ‖e_xy‖ (µm)"), ("e_um", "axial e (µm)"),
+                              ("shear_mm_s", "lateral shear (mm/s)"), ("force_mN", "contact force (mN)")],
+                         ("lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"), path,
+                         "3-DOF: lateral and axial placement, lateral shear ‖ṙ_xy‖, contact force", decorate)
+
+
+def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
+    """Fig. drift: e and relative velocity at each sensing rate (columns), f_hat against the true rate."""
+    _check_trace(df, ("e_um", "edot_mm_s", "f_hat_hz", "f_true_hz", "sensor.rate_hz"), "traces_drift")
+    preferred = ("impedance", "preview_fixed", "preview_adaptive", "preview_ekf")
+    rates = sorted(pd.unique(df["sensor.rate_hz"]))
+    names = _ordered(df["controller"], preferred)
+    rows = [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("f_hat_hz", "cardiac rate (Hz)")]
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(len(rows), len(rates), sharex=True, sharey="row", layout="constrained",
+                                 figsize=(3.3 * len(rates) + 0.4, 1.45 * len(rows) + 0.6), squeeze=False)
+        for j, rate in enumerate(rates):
+            sub = df[df["sensor.rate_hz"] == rate]
+            episodes = _episodes(sub, preferred)
+            col_axes = axes[:, j]
+            for (col, ylabel), ax in zip(rows, col_axes):
+                for c, g in episodes:
+                    if col == "f_hat_hz" and not g[col].notna().any():
+                        continue  # no frequency estimate (feedback, fixed preview)
+                    ax.plot(g["t_s"], g[col], color=color_of(c, names), label=c)
+                    _mark_failure(ax, g, col, color_of(c, names))
+                if j == 0:
+                    ax.set_ylabel(ylabel)
+            ref = episodes[0][1]
+            col_axes[2].plot(ref["t_s"], ref["f_true_hz"], color="0.3", ls="--", lw=0.9, label="true rate")
+            _shade_windows(col_axes, ref)
+            col_axes[0].set_title(f"{_rate_name(rate)} sensing", pad=12)
+            col_axes[-1].set_xlabel("t (s)")
+            col_axes[-1].set_xlim(float(sub["t_s"].min()), float(sub["t_s"].max()))
+        seen: dict[str, object] = {}
+        for ax in axes.ravel():
+            for h, l in zip(*ax.get_legend_handles_labels()):
+                seen.setdefault(l, h)
+        order = [n for n in names if n in seen] + ["true rate"] * ("true rate" in seen)
+        fig.legend([seen[n] for n in order], order, loc="outside upper center", ncol=min(len(order), 5))
+        return _save(fig, path, layout=False)
+
+
+def _rate_name(rate: float) -> str:
+    return f"{rate / 1000:g} kHz" if rate >= 1000 else f"{rate:g} Hz"
+
+
+# --------------------------------------------------------------------------- result tables
+
+
+def _ok(df: pd.DataFrame) -> pd.DataFrame:
+    return df[df["status"] == "ok"] if "status" in df.columns else df
+
+
+def noise_envelope(df: pd.DataFrame, path: str | Path, metric: str = "peak_shear_contact_mm_s",
+                   axis: str = "sensor.noise_um") -> Path:
+    """Mean peak contact shear vs sensor noise per controller; whiskers min–max over seeds; the
+    budget line; ``k/n`` above a point where k of n seeds violated the budget
+    (``shear_violation_contact_ms > 0``, as ``mcengine reproduce`` counts them)."""
+    _require(df, ("controller", "status", axis, metric, "shear_violation_contact_ms"), "noise_envelope")
+    names = list(dict.fromkeys(df["controller"]))
+    xs = np.sort(pd.unique(df[axis]).astype(float))
+    step = float(np.min(np.diff(xs))) if len(xs) > 1 else 1.0
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(5.0, 3.2))
+        for i, c in enumerate(names):
+            g = df[df["controller"] == c]
+            ok = _ok(g)
+            stats = ok.groupby(axis)[metric].agg(["mean", "min", "max"]).reindex(xs)
+            viol = ok.assign(v=ok["shear_violation_contact_ms"] > 0).groupby(axis)["v"].sum().reindex(xs)
+            total = g.groupby(axis).size().reindex(xs)
+            dx = (i - (len(names) - 1) / 2) * 0.06 * step  # dodge so whiskers do not overlap
+            x = xs + dx
+            m = stats["mean"].to_numpy()
+            err = np.vstack([m - stats["min"].to_numpy(), stats["max"].to_numpy() - m])
+            col = color_of(c, names)
+            ax.errorbar(x, m, yerr=err, color=col, marker="o", ms=3.5, capsize=2.5, lw=1.0, label=c)
+            for xi, hi, k, n in zip(x, stats["max"].to_numpy(), viol.to_numpy(), total.to_numpy()):
+                if np.isfinite(hi) and k and k > 0:
+                    ax.annotate(f"{int(k)}/{int(n)}", (xi, hi), xytext=(0, 3), textcoords="offset points",
+                                ha="center", va="bottom", fontsize=6, color=col)
+        ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--", label=f"budget {SHEAR_BUDGET_MM_S:.2f} mm/s")
+        ax.set_xlabel(f"sensor noise, RMS per axis ({unit_of(axis) or '–'})")
+        ax.set_ylabel("peak contact shear (mm/s)")
+        ax.set_xticks(xs)
+        ax.set_ylim(bottom=0)
+        ax.margins(y=0.12)
+        ax.legend(loc="upper left", title="mean, whiskers min–max over seeds; k/n = seeds violating", title_fontsize=6)
+        return _save(fig, path)
+
+
+ABLATION_VARIANTS = ("neither", "preview_only", "offset_free_only", "full")
+
+
+def ablation_bars(df: pd.DataFrame, path: str | Path,
+                  metrics: Sequence[str] = ("rms_e_free_um", "rms_e_contact_um"),
+                  paper: Mapping[str, Mapping[str, float]] | None = None) -> Path:
+    """The 2x2 ablation as grouped bars (one group per metric, one bar per variant), log y;
+    bar = mean over ok seeds, whiskers min–max; ``paper`` values, if given, as black ticks."""
+    _require(df, ("controller", "status", *metrics), "ablation_bars")
+    names = _ordered(df["controller"], ABLATION_VARIANTS)
+    ok = _ok(df)
+    width = 0.8 / max(len(names), 1)
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(5.0, 3.2))
+        for i, c in enumerate(names):
+            g = ok[ok["controller"] == c]
+            mean = np.array([g[m].mean() for m in metrics])
+            lo = np.array([g[m].min() for m in metrics])
+            hi = np.array([g[m].max() for m in metrics])
+            x = np.arange(len(metrics)) + (i - (len(names) - 1) / 2) * width
+            col = color_of(c, names)
+            ax.bar(x, mean, width * 0.9, color=col, label=f"{c} (n={len(g)})", zorder=2)
+            ax.errorbar(x, mean, yerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2",
+                        capsize=2, lw=0.8, zorder=3)
+            for xi, m in zip(x, metrics):
+                ref = (paper or {}).get(c, {}).get(m)
+                if ref is not None:
+                    ax.plot([xi - width * 0.45, xi + width * 0.45], [ref, ref], color="k", lw=1.4, zorder=4,
+                            label="paper" if (i, m) == (0, metrics[0]) else None)
+        ax.set_yscale("log")
+        ax.set_xticks(np.arange(len(metrics)))
+        ax.set_xticklabels([_metric_name(m) for m in metrics])
+        ax.set_ylabel(f"RMS relative placement error ({unit_of(metrics[0]) or '–'}, log)")
+        ax.grid(axis="x", visible=False)
+        handles, labels = ax.get_legend_handles_labels()
+        ax.legend(handles, labels, loc="upper left", ncol=2,
+                  title="mean over seeds; whiskers min–max" + ("; black: paper" if paper else ""), title_fontsize=6)
+        ax.margins(y=0.25)
+        return _save(fig, path)
+
+
+def _metric_name(metric: str) -> str:
+    named = {"rms_e_free_um": "free window (hover)", "rms_e_contact_um": "contact window (hold)"}
+    return named.get(metric, metric)
+
+
+def _axes_guess(df: pd.DataFrame) -> list[str]:
+    return [c for c in df.columns if "." in c]
+
+
+def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | None = None,
+                axes: Sequence[str] | None = None) -> Path:
+    """``metric`` against a grid axis per controller: mean ± std over ok seeds.
+
+    ``axes`` are the grid/zip axis columns (default: the dotted column names); ``x_axis``
+    defaults to the first. Other axes that vary independently of x split a controller's
+    line (one per value); zip partners of x (determined by it) do not.
+    """
+    axes = list(axes) if axes is not None else _axes_guess(df)
+    numeric = [c for c in df.columns if c not in axes and c not in ("episode_id", "seed")
+               and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
+    if metric not in numeric:
+        raise FigureInputError(f"--plot: {metric!r} is not a metric column; choose from {', '.join(numeric)}")
+    if not axes:
+        raise FigureInputError("--x: the results have no grid axis to plot against")
+    x_axis = x_axis or axes[0]
+    if x_axis not in axes:
+        raise FigureInputError(f"--x: {x_axis!r} is not a grid axis; choose from {', '.join(axes)}")
+    _require(df, ("controller", "status"), "metric_plot")
+    split = [a for a in axes if a != x_axis and df.groupby(x_axis)[a].nunique(dropna=False).max() > 1]
+    ok = _ok(df)
+    xs_all = pd.unique(df[x_axis])
+    numeric_x = pd.api.types.is_numeric_dtype(df[x_axis])
+    order = sorted(xs_all) if numeric_x else list(xs_all)
+    pos = {v: (float(v) if numeric_x else float(i)) for i, v in enumerate(order)}
+    names = list(dict.fromkeys(df["controller"]))
+    styles = ("-", "--", ":", "-.")
+    with plt.rc_context(STYLE):
+        fig, ax = plt.subplots(figsize=(5.0, 3.2))
+        for c in names:
+            g = ok[ok["controller"] == c]
+            groups = [((), g)] if not split else list(g.groupby(split, sort=True))
+            for k, (key, sub) in enumerate(groups):
+                st = sub.groupby(x_axis)[metric].agg(["mean", "std", "count"])
+                st = st.reindex([v for v in order if v in st.index])
+                x = np.array([pos[v] for v in st.index])
+                label = c if not split else f"{c}, " + ", ".join(
+                    f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
+                ax.errorbar(x, st["mean"], yerr=st["std"].fillna(0.0), color=color_of(c, names),
+                            ls=styles[k % len(styles)], marker="o", ms=3.5, capsize=2.5, label=label)
+        partners = [a for a in axes if a != x_axis and a not in split]
+        xlabel = label_of(x_axis) + ("; with " + ", ".join(partners) if partners else "")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label_of(metric))
+        if numeric_x:
+            ax.set_xticks([pos[v] for v in order])
+            ax.set_xticklabels([f"{v:g}" for v in order])
+        else:
+            ax.set_xticks([pos[v] for v in order])
+            ax.set_xticklabels([str(v) for v in order])
+        n_seeds = ok.groupby(["controller", *axes])[metric].count()
+        seeds = f"{int(n_seeds.min())}–{int(n_seeds.max())}" if len(n_seeds) and n_seeds.min() != n_seeds.max() \
+            else (f"{int(n_seeds.min())}" if len(n_seeds) else "0")
+        ax.set_title(f"{metric} vs {x_axis}: mean ± std over {seeds} ok seed(s)", loc="left")
+        ax.legend(loc="best")
+        return _save(fig, path)
