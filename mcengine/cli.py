@@ -119,13 +119,25 @@ def report(
     results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
     fmt: str = typer.Option("table", "--format", "-f", help="table | markdown | csv"),
     metrics: Optional[str] = typer.Option(None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False),
+    plot: Optional[str] = typer.Option(None, "--plot", "-p", help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead", metavar="METRIC", show_default=False),
+    x_axis: Optional[str] = typer.Option(None, "--x", help="with --plot: the grid axis [default: the first]", metavar="AXIS", show_default=False),
+    png: Optional[Path] = typer.Option(None, "--out", "-o", help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]", show_default=False),
 ) -> None:
-    """Mean ± std over seeds per controller and grid point, with n and non-ok status counts."""
+    """Mean ± std over seeds per controller and grid point, with n and non-ok status counts.
+
+    With --plot METRIC: a PNG of METRIC against a grid axis (--x, default the first) per
+    controller, mean ± std over the seeds of ok episodes; prints the PNG's path.
+    """
 
     def body() -> None:
         from mcengine.analysis.report import FORMATS, report_text
         from mcengine.config.schema import ConfigError
 
+        if plot is None and (x_axis is not None or png is not None):
+            raise ConfigError("--x and --out go with --plot METRIC")
+        if plot is not None:
+            typer.echo(_plot_metric(results_dir, plot, x_axis, png))
+            return
         if fmt not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, given {fmt!r}")
         chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
@@ -136,6 +148,27 @@ def report(
         typer.echo(text, nl=not text.endswith("\n"))
 
     _guarded(body)
+
+
+def _plot_metric(results_dir: Path, metric: str, x_axis: Optional[str], png: Optional[Path]) -> Path:
+    """``report --plot``: validate the metric and axis against the dataset, then draw."""
+    from mcengine.analysis import figures
+    from mcengine.analysis.report import axes_of
+    from mcengine.config.schema import ConfigError
+    from mcengine.results.store import read_results
+
+    df, meta = read_results(results_dir)
+    axes = axes_of(df, meta)
+    try:
+        figures.check_metric_plot(df, metric, x_axis, axes)
+    except figures.FigureInputError as e:
+        raise ConfigError(str(e)) from None
+    x = x_axis or axes[0]
+    if png is None:
+        png = results_dir.parent / f"{results_dir.name}_{metric}_vs_{x}.png"
+    if png.suffix.lower() != ".png":
+        raise ConfigError(f"--out: {png} is not a .png path")
+    return figures.metric_plot(df, metric, png, x, axes)
 
 
 @app.command()

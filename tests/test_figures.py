@@ -145,3 +145,91 @@ def test_units_from_names():
     assert figures.unit_of("plant.mass_ratio") == "× nominal"
     assert figures.label_of("fallback_rate") == "fallback_rate (fraction)"
     assert figures.label_of("weird") == "weird (–)"
+
+
+def results_table(kind: str) -> pd.DataFrame:
+    """A sweep result table (one row per episode) shaped like the noise / ablation / slip studies."""
+    rows = []
+    if kind == "noise":
+        for c, slope in (("no_row", 0.11), ("coupled_hard", 0.02), ("coupled_soft", 0.018)):
+            for noise in (5.0, 7.5, 10.0, 12.5, 15.0):
+                for seed in range(10):
+                    shear = 0.25 + slope * noise + 0.01 * (seed - 4.5)
+                    rows.append(dict(controller=c, seed=seed, **{"sensor.noise_um": noise}, status="ok",
+                                     peak_shear_contact_mm_s=shear,
+                                     shear_violation_contact_ms=5.0 if shear > 0.8 else 0.0))
+    elif kind == "ablation":
+        for c, free, contact in (("neither", 21.0, 147.0), ("preview_only", 7.0, 125.0),
+                                 ("offset_free_only", 21.0, 32.0), ("full", 7.0, 1.0)):
+            for seed in range(30):
+                rows.append(dict(controller=c, seed=seed, status="ok", rms_e_free_um=free + 0.01 * seed,
+                                 rms_e_contact_um=contact * (1 + 0.002 * seed)))
+    elif kind == "slip":
+        for c in ("axial_only", "coupled_hard"):
+            for x, y in zip((50.0, 100.0, 150.0), (33.0, 67.0, 100.0)):
+                for seed in range(2):
+                    rows.append(dict(controller=c, seed=seed, **{"surface.slip_x_um": x, "surface.slip_y_um": y},
+                                     status="ok", peak_shear_contact_mm_s=(x / 110 if c == "axial_only" else 0.26)
+                                     + 0.01 * seed, rms_lat_contact_um=1.0))
+    df = pd.DataFrame(rows)
+    df.insert(0, "episode_id", range(len(df)))
+    return df
+
+
+def test_noise_envelope_annotates_violating_seeds(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    notes = []
+    orig = matplotlib.axes.Axes.annotate
+    monkeypatch.setattr(matplotlib.axes.Axes, "annotate",
+                        lambda self, text, *a, **k: notes.append(text) or orig(self, text, *a, **k))
+    df = results_table("noise")
+    failed = (df.controller == "no_row") & (df["sensor.noise_um"] == 15.0) & (df.seed == 3)
+    df.loc[failed, ["status", "peak_shear_contact_mm_s"]] = ["qp_infeasible", np.nan]
+    _png(figures.noise_envelope(df, tmp_path / "noise.png"))
+    # no_row at x µm: 0.25 + 0.11 x + 0.01 (seed - 4.5) > 0.8 on seeds 5..9 at 5 µm, every seed above;
+    # the failed seed is counted in n but not as a violation; the coupled rows never violate
+    assert sorted(notes) == sorted(["5/10", "10/10", "10/10", "10/10", "9/10"])
+
+
+def test_noise_envelope_needs_violation_column(tmp_path):
+    with pytest.raises(FigureInputError, match="shear_violation_contact_ms"):
+        figures.noise_envelope(results_table("noise").drop(columns="shear_violation_contact_ms"), tmp_path / "n.png")
+    assert not (tmp_path / "n.png").exists()
+
+
+def test_ablation_bars_and_metric_plot(tmp_path):
+    _png(figures.ablation_bars(results_table("ablation"), tmp_path / "abl.png",
+                               paper={"full": {"rms_e_contact_um": 2.0}}))
+    df = results_table("slip")
+    out = figures.metric_plot(df, "peak_shear_contact_mm_s", tmp_path / "slip.png",
+                              axes=["surface.slip_x_um", "surface.slip_y_um"], hline=(0.8, "budget"))
+    _png(out)
+
+
+def test_metric_plot_bad_metric_or_axis_lists_choices(tmp_path):
+    df = results_table("slip")
+    axes = ["surface.slip_x_um", "surface.slip_y_um"]
+    with pytest.raises(FigureInputError, match=r"--plot: 'nope'.*peak_shear_contact_mm_s"):
+        figures.metric_plot(df, "nope", tmp_path / "a.png", axes=axes)
+    with pytest.raises(FigureInputError, match=r"--x: 'seed'.*surface.slip_x_um, surface.slip_y_um"):
+        figures.metric_plot(df, "peak_shear_contact_mm_s", tmp_path / "a.png", x_axis="seed", axes=axes)
+    with pytest.raises(FigureInputError, match="no grid axis"):
+        figures.metric_plot(results_table("ablation"), "rms_e_free_um", tmp_path / "a.png", axes=[])
+    with pytest.raises(FigureInputError, match="--plot: 'surface.slip_x_um'"):  # an axis is not a metric
+        figures.metric_plot(df, "surface.slip_x_um", tmp_path / "a.png", axes=axes)
+    allbad = df.assign(status="diverged")
+    with pytest.raises(FigureInputError, match="no value in any status=ok"):
+        figures.metric_plot(allbad, "peak_shear_contact_mm_s", tmp_path / "a.png", axes=axes)
+    assert not list(tmp_path.iterdir())
+
+
+def test_metric_plot_splits_lines_by_independent_axes(tmp_path, monkeypatch):
+    seen = _line_colors(monkeypatch)
+    rows = [dict(episode_id=i, controller=c, seed=0, status="ok", **{"sensor.noise_um": n, "plant.mass_ratio": m},
+                 rms_e_free_um=n * m)
+            for i, (c, n, m) in enumerate((c, n, m) for c in ("lab_pd", "preview_mpc") for n in (5.0, 10.0) for m in (1.0, 1.5))]
+    figures.metric_plot(pd.DataFrame(rows), "rms_e_free_um", tmp_path / "m.png", axes=["sensor.noise_um", "plant.mass_ratio"])
+    labels = [l for l, _ in seen]
+    assert labels == ["lab_pd, plant.mass_ratio=1.0", "lab_pd, plant.mass_ratio=1.5",
+                      "preview_mpc, plant.mass_ratio=1.0", "preview_mpc, plant.mass_ratio=1.5"]

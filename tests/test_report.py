@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import io
 import math
+import os
 
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from mcengine.analysis.report import _num
+from mcengine.analysis.report import fmt_num
 from mcengine.cli import app
 from mcengine.config.schema import StudyConfig
 from mcengine.sweep import run_sweep
@@ -54,7 +55,7 @@ def test_table_has_controllers_means_and_counts(results):
     ok = df[df.status == "ok"]
     for (ctrl, noise), grp in ok.groupby(["controller", "sensor.noise_um"]):
         mean, sd = grp.rms_e_free_um.mean(), grp.rms_e_free_um.std()
-        assert f"{_num(mean)} ± {_num(sd)}" in text, (ctrl, noise)
+        assert f"{fmt_num(mean)} ± {fmt_num(sd)}" in text, (ctrl, noise)
     assert "qp_infeasible" in text  # a column counting non-ok episodes
     line = next(l for l in text.splitlines() if l.split()[:2] == ["preview_mpc", "10"])
     assert line.split()[2:5] == ["3", "2", "1"]  # n, ok, qp_infeasible
@@ -98,3 +99,143 @@ def test_sweep_prints_summary_on_stdout(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "lab_pd" in text and "rms_e_free_um" in text and "qp_infeasible" in text
     assert " 106 " in text  # lab_pd at 5 µm: mean of 105, 106, 107
+
+
+# --------------------------------------------------------------------------- report --plot
+
+
+def test_report_plot_writes_png_and_prints_path(results, tmp_path):
+    out, _ = results
+    r = CliRunner().invoke(app, ["report", str(out), "--plot", "rms_e_free_um"])
+    assert r.exit_code == 0, r.output
+    png = out.parent / f"{out.name}_rms_e_free_um_vs_sensor.noise_um.png"
+    assert r.stdout.strip() == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    target = tmp_path / "f" / "force.png"
+    r = CliRunner().invoke(app, ["report", str(out), "--plot", "peak_force_contact_mN", "--x", "sensor.noise_um",
+                                 "--out", str(target)])
+    assert r.exit_code == 0 and r.stdout.strip() == str(target) and target.is_file()
+    assert not [p for p in out.iterdir() if p.suffix == ".png"]  # nothing inside the dataset directory
+
+
+def test_report_plot_bad_usage_exits_2_and_writes_nothing(results, tmp_path):
+    out, _ = results
+    before = sorted(out.parent.glob("*.png"))
+    for args, needles in (
+        (["--plot", "rms_nope"], ("--plot", "rms_nope", "rms_e_free_um", "peak_force_contact_mN")),
+        (["--plot", "rms_e_free_um", "--x", "plant.mass_ratio"], ("--x", "plant.mass_ratio", "sensor.noise_um")),
+        (["--plot", "sensor.noise_um"], ("--plot", "choose from")),
+        (["--plot", "rms_e_free_um", "--out", str(tmp_path / "x.pdf")], ("--out", ".png")),
+        (["--x", "sensor.noise_um"], ("--plot",)),
+    ):
+        r = CliRunner().invoke(app, ["report", str(out), *args])
+        assert r.exit_code == 2 and "Traceback" not in r.output, (args, r.output)
+        assert all(n in r.stderr for n in needles), (args, r.stderr)
+    assert not list(tmp_path.iterdir()) and sorted(out.parent.glob("*.png")) == before
+
+
+# --------------------------------------------------------------------------- reproduce report
+
+
+def _study_runner(specs, backend):
+    """Fake episode rows for the noise, slip and ablation studies (metric shapes like the real ones)."""
+    rows = []
+    for s in specs:
+        noise = s.point.get("sensor.noise_um", 5.0)
+        slip = s.point.get("surface.slip_x_um", 150.0)
+        if s.controller == "no_row":
+            shear = 0.11 * noise + 0.01 * s.seed
+        elif s.controller == "axial_only":
+            shear = slip / 110.0
+        else:
+            shear = 0.25 + 0.01 * noise + 0.01 * s.seed
+        bad = s.controller == "coupled_hard" and noise == 10.0 and s.seed == 1
+        rows.append({
+            "status": "qp_infeasible" if bad else "ok", "t_fail_s": 0.5 if bad else math.nan,
+            "peak_shear_contact_mm_s": math.nan if bad else shear,
+            "shear_violation_contact_ms": math.nan if bad else (3.0 if shear > 0.8 else 0.0),
+            "rms_lat_contact_um": 1.5, "rms_e_free_um": 21.0 - 14.0 * ("preview" in s.controller or s.controller == "full") + 0.1 * s.seed,
+            "rms_e_contact_um": {"neither": 146.0, "preview_only": 125.0, "offset_free_only": 32.0}.get(s.controller, 1.0),
+            "peak_edot_contact_mm_s": 0.1, "peak_force_contact_mN": 3.6,
+        })
+    return rows
+
+
+STUDY_CONFIGS = {
+    "noise": {"study": "noise", "plant": {"dof": 3}, "controllers": ["no_row", "coupled_hard", "coupled_soft"],
+              "grid": {"sensor.noise_um": [5.0, 10.0]}, "seeds": {"start": 0, "count": 3}},
+    "slip": {"study": "slip", "plant": {"dof": 3}, "controllers": ["axial_only", "coupled_hard"],
+             "zip": {"surface.slip_x_um": [50.0, 150.0], "surface.slip_y_um": [33.0, 100.0]}, "seeds": {"start": 0, "count": 1}},
+    "ablation": {"study": "ablation", "controllers": ["neither", "preview_only", "offset_free_only", "full"],
+                 "seeds": {"start": 0, "count": 3}},
+}
+
+
+@pytest.fixture(scope="module")
+def studies(tmp_path_factory):
+    root = tmp_path_factory.mktemp("repro")
+    for name, cfg in STUDY_CONFIGS.items():
+        run_sweep(StudyConfig.model_validate({**cfg, "backend": "cpu"}), root / name, runner=_study_runner,
+                  quiet=True, print_summary=False)
+    return root
+
+
+def _section(text: str, study: str) -> str:
+    start = text.index(f"## {study} ")
+    nxt = text.find("\n## ", start + 1)
+    return text[start: nxt if nxt >= 0 else len(text)]
+
+
+def test_reproduce_report_embeds_figures_under_their_tables(studies, tmp_path):
+    from mcengine import reproduce
+
+    trace = tmp_path / "traces_1dof.png"  # a figure made elsewhere (mcengine run), outside the results
+    trace.write_bytes(b"\x89PNG\r\n\x1a\n")
+    text = reproduce.report(studies, ("ablation", "slip", "noise", "table1"),
+                            extra_figures={"noise": [("extra noise fig", studies / "x.png")],
+                                           "table1": [("1-DOF traces", trace)]})
+    for study, png in (("noise", "noise_envelope.png"), ("ablation", "ablation_bars.png"), ("slip", "slip_peak_shear.png")):
+        sec = _section(text, study)
+        table_end = sec.rindex("|")
+        assert sec.index(f"]({png})") > table_end, study  # embedded below its table, path relative to REPORT.md
+        assert (studies / png).read_bytes()[:4] == b"\x89PNG", png
+    assert "![extra noise fig](x.png)" in _section(text, "noise")
+    # a study with extra figures but no dataset gets a figures-only section
+    assert "## table1\n" in text and f"![1-DOF traces]({os.path.relpath(trace, studies)})" in text
+    assert not list((studies / "noise").glob("*.png"))  # figures beside REPORT.md, not in the datasets
+
+
+def test_reproduce_noise_table_cells(studies):
+    from mcengine import reproduce
+
+    text = reproduce.report(studies, ("noise",), draw=False)
+    assert "![" not in text
+    lines = {l.split(" | ")[0].lstrip("| "): l for l in text.splitlines() if l.startswith("| ")}
+    # no_row at 10 µm: shears 1.1, 1.11, 1.12 -> mean ± std, worst, 3/3 violating; paper (0.988), (1.175), 10/10
+    row = lines["no_row 10 um"].split(" | ")
+    assert row[1:3] == ["3", "ok 3"]
+    assert row[3] == f"{fmt_num(1.11)} ± {fmt_num(0.01)} (0.988)"
+    assert row[4] == "1.12 (1.175)" and row[5].rstrip(" |") == "3/3 (10/10)"
+    bad = lines["coupled_hard 10 um"].split(" | ")
+    assert bad[2] == "ok 2, qp_infeasible 1 at 0.5 s" and bad[5].rstrip(" |") == "0/3 (1/10)"
+    assert lines["no_row 5 um"].split(" | ")[5].rstrip(" |") == "0/3 (0/10)"  # 0.55..0.57 < 0.8
+
+
+def test_study_table_shares_the_report_formatter(studies):
+    from mcengine.analysis.paper import study_table
+    from mcengine.results.store import read_results
+
+    df, _ = read_results(studies / "ablation")
+    table = study_table("ablation", df)
+    full = df[df.controller == "full"].rms_e_free_um
+    assert f"| full | 3 | ok 3 | {fmt_num(full.mean())} ± {fmt_num(full.std())} (11.4) |" in table
+    assert table.splitlines()[0] == ("| row | n | status | rms_e_free_um | rms_e_contact_um | "
+                                     "peak_edot_contact_mm_s | peak_force_contact_mN |")
+    # a study the paper has no numbers for: the main metrics present, no paper cells
+    other = study_table("mystudy", df)
+    assert other.splitlines()[0].startswith("| row | n | status | rms_e_free_um | rms_e_contact_um |") and "(" not in other
+
+
+def test_reproduce_unknown_study_exits_2(tmp_path):
+    r = CliRunner().invoke(app, ["reproduce", "--only", "table1,tabel3", "--out", str(tmp_path / "o")])
+    assert r.exit_code == 2 and "tabel3" in r.stderr and "Traceback" not in r.output
+    assert not (tmp_path / "o").exists()

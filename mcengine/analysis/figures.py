@@ -28,6 +28,7 @@ import pandas as pd  # noqa: E402
 __all__ = [
     "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
     "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
+    "check_metric_plot", "plottable_metrics",
 ]
 
 DPI = 150
@@ -413,25 +414,39 @@ def _axes_guess(df: pd.DataFrame) -> list[str]:
     return [c for c in df.columns if "." in c]
 
 
+def plottable_metrics(df: pd.DataFrame, axes: Sequence[str]) -> list[str]:
+    """Numeric, non-bool columns that are not identity, axes or run columns."""
+    skip = {"episode_id", "seed", "t_fail_s", *axes}
+    return [c for c in df.columns if c not in skip and pd.api.types.is_numeric_dtype(df[c])
+            and not pd.api.types.is_bool_dtype(df[c])]
+
+
+def check_metric_plot(df: pd.DataFrame, metric: str, x_axis: str | None, axes: Sequence[str]) -> None:
+    """Raise FigureInputError (naming --plot / --x and the choices) unless the plot can be drawn."""
+    _require(df, ("controller", "status"), "metric_plot")
+    choices = plottable_metrics(df, axes)
+    if metric not in choices:
+        raise FigureInputError(f"--plot: {metric!r} is not a metric column; choose from {', '.join(choices)}")
+    if not axes:
+        raise FigureInputError("--x: the results have no grid axis to plot against (the study has no grid: or zip:)")
+    if x_axis is not None and x_axis not in axes:
+        raise FigureInputError(f"--x: {x_axis!r} is not a grid axis; choose from {', '.join(axes)}")
+    if not df.loc[df["status"] == "ok", metric].notna().any():
+        raise FigureInputError(f"--plot: {metric} has no value in any status=ok episode")
+
+
 def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | None = None,
-                axes: Sequence[str] | None = None) -> Path:
+                axes: Sequence[str] | None = None, hline: tuple[float, str] | None = None) -> Path:
     """``metric`` against a grid axis per controller: mean ± std over ok seeds.
 
     ``axes`` are the grid/zip axis columns (default: the dotted column names); ``x_axis``
     defaults to the first. Other axes that vary independently of x split a controller's
-    line (one per value); zip partners of x (determined by it) do not.
+    line (one per value); zip partners of x (determined by it) do not. ``hline``:
+    (value, label) of a reference line (a budget).
     """
     axes = list(axes) if axes is not None else _axes_guess(df)
-    numeric = [c for c in df.columns if c not in axes and c not in ("episode_id", "seed")
-               and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
-    if metric not in numeric:
-        raise FigureInputError(f"--plot: {metric!r} is not a metric column; choose from {', '.join(numeric)}")
-    if not axes:
-        raise FigureInputError("--x: the results have no grid axis to plot against")
+    check_metric_plot(df, metric, x_axis, axes)
     x_axis = x_axis or axes[0]
-    if x_axis not in axes:
-        raise FigureInputError(f"--x: {x_axis!r} is not a grid axis; choose from {', '.join(axes)}")
-    _require(df, ("controller", "status"), "metric_plot")
     split = [a for a in axes if a != x_axis and df.groupby(x_axis)[a].nunique(dropna=False).max() > 1]
     ok = _ok(df)
     xs_all = pd.unique(df[x_axis])
@@ -453,6 +468,8 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
                     f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
                 ax.errorbar(x, st["mean"], yerr=st["std"].fillna(0.0), color=color_of(c, names),
                             ls=styles[k % len(styles)], marker="o", ms=3.5, capsize=2.5, label=label)
+        if hline is not None:
+            ax.axhline(hline[0], color="#CC0000", lw=0.8, ls="--", label=hline[1])
         partners = [a for a in axes if a != x_axis and a not in split]
         xlabel = label_of(x_axis) + ("; with " + ", ".join(partners) if partners else "")
         ax.set_xlabel(xlabel)

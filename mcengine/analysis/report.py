@@ -5,6 +5,10 @@ many with each other status, then for each metric the mean and the sample standa
 deviation over seeds. Metric statistics are taken over the ``ok`` episodes only (a
 diverged or infeasible episode is counted, not averaged); a group with no ``ok``
 episode shows ``n/a``.
+
+The number and ``mean ± std`` formatting here (:func:`fmt_num`, :func:`fmt_mean_std`,
+:func:`markdown_table`) is the one formatter: the paper-vs-ours tables of
+``mcengine reproduce`` (:mod:`mcengine.analysis.paper`) use it too.
 """
 
 from __future__ import annotations
@@ -14,14 +18,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 
 from mcengine.results.store import fixed_columns, read_results
 
-__all__ = ["PAPER_NUMBERS", "MAIN_METRICS", "metric_columns", "summarize", "render", "report_text"]
-
-PAPER_NUMBERS: dict[str, dict[str, Any]] = {}
-"""Hook for paper-vs-ours tables: study -> {(controller, metric): paper value}. Filled by the owner."""
+__all__ = ["MAIN_METRICS", "metric_columns", "summarize", "fmt_num", "fmt_mean_std", "markdown_table", "render",
+           "report_text"]
 
 MAIN_METRICS = (
     # 1-DOF
@@ -84,7 +87,10 @@ def summarize(df: pd.DataFrame, axes: Sequence[str], metrics: Sequence[str]) -> 
     return pd.DataFrame.from_records(records)
 
 
-def _num(x: Any) -> str:
+def fmt_num(x: Any) -> str:
+    """A table cell: 4 significant digits, integers above 1e4, ``n/a`` for NaN/None."""
+    if isinstance(x, np.floating):
+        x = float(x)
     if x is None or (isinstance(x, float) and math.isnan(x)):
         return "n/a"
     if isinstance(x, float):
@@ -92,21 +98,26 @@ def _num(x: Any) -> str:
     return str(x)
 
 
+def fmt_mean_std(mean: Any, std: Any) -> str:
+    """``mean ± std``, or just the mean where the std is undefined (fewer than 2 values)."""
+    if std is None or (isinstance(std, (float, np.floating)) and math.isnan(std)):
+        return fmt_num(mean)
+    return f"{fmt_num(mean)} ± {fmt_num(std)}"
+
+
 def _display(summary: pd.DataFrame, metrics: Sequence[str], std: bool) -> pd.DataFrame:
     cols = [c for c in summary.columns if not c.endswith(("_mean", "_std"))]
     out = summary[cols].copy()
     for c in cols:
-        out[c] = out[c].map(_num)
+        out[c] = out[c].map(fmt_num)
     for m in metrics:
         mean, sd = summary[f"{m}_mean"], summary[f"{m}_std"]
-        if std:
-            out[m] = [_num(a) if (isinstance(b, float) and math.isnan(b)) else f"{_num(a)} ± {_num(b)}" for a, b in zip(mean, sd)]
-        else:
-            out[m] = mean.map(_num)
+        out[m] = [fmt_mean_std(a, b) for a, b in zip(mean, sd)] if std else mean.map(fmt_num)
     return out
 
 
-def _markdown(df: pd.DataFrame) -> str:
+def markdown_table(df: pd.DataFrame) -> str:
+    """A GitHub markdown table of a frame of display strings."""
     head = "| " + " | ".join(df.columns) + " |"
     rule = "|" + "|".join("---" for _ in df.columns) + "|"
     body = ["| " + " | ".join(str(v) for v in row) + " |" for row in df.itertuples(index=False)]
@@ -119,7 +130,7 @@ def render(summary: pd.DataFrame, metrics: Sequence[str], fmt: str = "table", st
     if fmt == "csv":
         return summary.to_csv(index=False)
     shown = _display(summary, metrics, std)
-    return _markdown(shown) if fmt == "markdown" else shown.to_string(index=False)
+    return markdown_table(shown) if fmt == "markdown" else shown.to_string(index=False)
 
 
 def header(df: pd.DataFrame, std: bool) -> str:

@@ -1,0 +1,155 @@
+"""The paper's numbers and the ours-vs-paper study tables of ``mcengine reproduce`` (SPEC §6).
+
+:data:`PAPER` holds the paper's numbers by study; :func:`study_table` lays one study's
+results beside them as a markdown table whose cells read ``ours (paper)``. Ours are
+grouped and formatted by :mod:`mcengine.analysis.report` (the one formatter: the same
+``summarize``, ``fmt_num`` and ``fmt_mean_std`` as ``mcengine report``): mean ± std over
+the seeds of status-ok episodes, non-ok episodes counted in the status cell.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import pandas as pd
+
+from mcengine.analysis.report import MAIN_METRICS, fmt_mean_std, fmt_num, markdown_table, summarize
+
+__all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "row_labels", "study_table"]
+
+STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3")
+
+# Paper numbers by study: {row label: {metric: value}}; rows are matched to ours by
+# the row key function of each study below.
+PAPER: dict[str, dict] = {
+    "table1": {
+        "lab_pd": dict(rms_e_free_um=286.1, rms_e_contact_um=275.5, peak_edot_free_mm_s=2.16,
+                       peak_edot_contact_mm_s=1.95, peak_force_contact_mN=3.26, force_ripple_contact_mN=3.26),
+        "impedance": dict(rms_e_free_um=18.3, rms_e_contact_um=176.8, peak_edot_free_mm_s=1.06,
+                          peak_edot_contact_mm_s=0.29, peak_force_contact_mN=2.00, force_ripple_contact_mN=1.15),
+        "preview_mpc": dict(rms_e_free_um=12.0, rms_e_contact_um=1.9, peak_edot_free_mm_s=0.66,
+                            peak_edot_contact_mm_s=0.22, peak_force_contact_mN=3.43, force_ripple_contact_mN=1.32),
+    },
+    "ablation": {
+        "neither": dict(rms_e_free_um=21.1, rms_e_contact_um=147.4, peak_edot_contact_mm_s=1.71, peak_force_contact_mN=3.26),
+        "preview_only": dict(rms_e_free_um=11.4, rms_e_contact_um=88.9, peak_edot_contact_mm_s=0.08, peak_force_contact_mN=2.14),
+        "offset_free_only": dict(rms_e_free_um=21.1, rms_e_contact_um=30.3, peak_edot_contact_mm_s=1.39, peak_force_contact_mN=3.74),
+        "full": dict(rms_e_free_um=11.4, rms_e_contact_um=2.0, peak_edot_contact_mm_s=0.24, peak_force_contact_mN=3.48),
+    },
+    "robustness": {
+        "nominal": dict(rms_e_free_um=12.0, rms_e_contact_um=1.9, peak_edot_contact_mm_s=0.22, peak_force_contact_mN=3.43),
+        "mass +50%": dict(rms_e_free_um=12.0, rms_e_contact_um=2.0, peak_edot_contact_mm_s=0.18, peak_force_contact_mN=4.84),
+        "mass -40%": dict(rms_e_free_um=12.0, rms_e_contact_um=1.8, peak_edot_contact_mm_s=0.28, peak_force_contact_mN=2.27),
+        "mass -50%": dict(status="qp_infeasible", t_fail_s=0.14),
+        "detune +8%": dict(rms_e_free_um=12.6, rms_e_contact_um=11.8, peak_edot_contact_mm_s=0.43, peak_force_contact_mN=3.66),
+        "latency 20 ms": dict(rms_e_free_um=14.9, rms_e_contact_um=8.2, peak_edot_contact_mm_s=0.29, peak_force_contact_mN=3.54),
+        "stiffness +50%": dict(rms_e_free_um=12.0, rms_e_contact_um=1.9, peak_edot_contact_mm_s=0.21, peak_force_contact_mN=5.56),
+        "broadband+ectopic": dict(rms_e_free_um=36.9, rms_e_contact_um=37.4, peak_edot_contact_mm_s=7.49, peak_force_contact_mN=7.93),
+        "all combined": dict(rms_e_free_um=44.1, rms_e_contact_um=42.8, peak_edot_contact_mm_s=6.62, peak_force_contact_mN=10.45),
+    },
+    "table3": {
+        "lab_pd_3axis": dict(rms_lat_contact_um=134.5, rms_ax_contact_um=248.7, peak_shear_free_mm_s=1.38,
+                             peak_shear_contact_mm_s=1.35, peak_force_contact_mN=1.77, peak_friction_contact_mN=0.17),
+        "axial_only": dict(rms_lat_contact_um=134.6, rms_ax_contact_um=2.0, peak_shear_free_mm_s=1.33,
+                           peak_shear_contact_mm_s=1.34, peak_force_contact_mN=1.18, peak_friction_contact_mN=0.13),
+        "coupled_hard": dict(rms_lat_contact_um=2.1, rms_ax_contact_um=1.9, peak_shear_free_mm_s=0.63,
+                             peak_shear_contact_mm_s=0.50, peak_force_contact_mN=1.45, peak_friction_contact_mN=0.49),
+        "coupled_soft": dict(rms_lat_contact_um=2.1, rms_ax_contact_um=1.9, peak_shear_free_mm_s=0.62,
+                             peak_shear_contact_mm_s=0.50, peak_force_contact_mN=1.43, peak_friction_contact_mN=0.40),
+    },
+    "slip": {
+        f"{c} ({x:g}, {y:g})": dict(peak_shear_contact_mm_s=v)
+        for c, vals in (("axial_only", (0.44, 0.90, 1.34, 2.01, 2.68)), ("coupled_hard", (0.50, 0.50, 0.50, 0.50, 0.51)))
+        for (x, y), v in zip(((50, 33), (100, 67), (150, 100), (225, 150), (300, 200)), vals)
+    },
+    "noise": {  # mean shear, worst shear, seeds with a violation (of 10)
+        f"{c} {s:g} um": dict(peak_shear_contact_mm_s=m, worst_shear_contact_mm_s=w, seeds_violating=v)
+        for c, rows in (
+            ("no_row", ((5, .455, .492, 0), (7.5, .681, .739, 0), (10, .988, 1.175, 10), (12.5, 1.308, 1.607, 10), (15, 1.525, 1.969, 10))),
+            ("coupled_hard", ((5, .484, .508, 0), (7.5, .583, .597, 0), (10, 12.756, 121.648, 1), (12.5, .751, .843, 1), (15, .853, .952, 9))),
+            ("coupled_soft", ((5, .480, .508, 0), (7.5, .579, .597, 0), (10, .653, .712, 0), (12.5, .739, .794, 0), (15, .820, .941, 7))),
+        ) for s, m, w, v in rows
+    },
+    "montecarlo3": {
+        "coupled_hard": dict(rms_lat_contact_um=2.02, peak_shear_contact_mm_s=0.48, peak_force_contact_mN=1.50),
+    },
+}
+
+ROBUSTNESS_CASES = ("nominal", "mass +50%", "mass -40%", "mass -50%", "detune +8%", "latency 20 ms",
+                    "stiffness +50%", "broadband+ectopic", "all combined")
+
+
+# Metrics of the noise table that are not means: the worst seed and the violation count.
+WORST, VIOLATING = "worst_shear_contact_mm_s", "seeds_violating"
+
+
+def row_labels(study: str, df: pd.DataFrame) -> pd.Series:
+    """The paper's row label of every episode (the key :data:`PAPER` rows are matched by)."""
+    if study == "robustness":  # the zip axis, in file order
+        key = list(zip(df["plant.mass_ratio"], df["surface.detune"], df["sensor.latency_ms"],
+                       df["plant.k_env_ratio"], df["surface.broadband_um"]))
+        order = list(dict.fromkeys(key))
+        if len(order) > len(ROBUSTNESS_CASES):
+            raise ValueError(f"robustness: {len(order)} cases in the results, the paper lists {len(ROBUSTNESS_CASES)}")
+        return pd.Series([ROBUSTNESS_CASES[order.index(k)] for k in key], index=df.index)
+    if study == "slip":
+        return df["controller"] + " (" + df["surface.slip_x_um"].map("{:g}".format) + ", " \
+            + df["surface.slip_y_um"].map("{:g}".format) + ")"
+    if study == "noise":
+        return df["controller"] + " " + df["sensor.noise_um"].map("{:g}".format) + " um"
+    return df["controller"].astype(str)
+
+
+def table_metrics(study: str, df: pd.DataFrame) -> list[str]:
+    """The study's columns: the paper's metrics, else the main metrics the results have."""
+    paper = PAPER.get(study, {})
+    named = list(dict.fromkeys(m for row in paper.values() for m in row if m not in ("status", "t_fail_s")))
+    return named or [m for m in MAIN_METRICS if m in df.columns]
+
+
+def _status_cell(rec: pd.Series, statuses: Sequence[str], t_fail: float, ref: dict) -> str:
+    parts = [f"{s} {int(rec[s])}" for s in statuses if rec.get(s, 0)]
+    cell = ", ".join(parts)
+    if t_fail == t_fail:  # not NaN: some episode failed
+        cell += f" at {fmt_num(float(t_fail))} s"
+    if "status" in ref:
+        cell += f" ({ref['status']} at {ref['t_fail_s']} s)"
+    return cell
+
+
+def study_table(study: str, df: pd.DataFrame) -> str:
+    """Markdown table: one row per paper label, cells ``ours (paper)``; ours = mean ± std over
+    the seeds of ok episodes (the worst seed and ``k/n`` violating seeds for the noise table)."""
+    paper = PAPER.get(study, {})
+    metrics = table_metrics(study, df)
+    if df.empty:
+        return markdown_table(pd.DataFrame(columns=["row", "n", "status", *metrics]))
+    labelled = df.assign(label=row_labels(study, df))
+    means = [m for m in metrics if m not in (WORST, VIOLATING) and m in df.columns]
+    summary = summarize(labelled, ["label"], means).groupby("label", sort=False).first()
+    ok = labelled[labelled["status"] == "ok"]
+    by_label = labelled.groupby("label", sort=False)
+    t_fail = by_label["t_fail_s"].mean()
+    worst = ok.groupby("label")["peak_shear_contact_mm_s"].max() if WORST in metrics else None
+    violating = (ok.assign(v=ok["shear_violation_contact_ms"] > 0).groupby("label")["v"].sum()
+                 if VIOLATING in metrics and "shear_violation_contact_ms" in ok else None)
+    statuses = ["ok", *(s for s in pd.unique(labelled["status"]) if s != "ok")]
+    rows = []
+    for label, rec in summary.iterrows():
+        ref = paper.get(label, {})
+        row = {"row": label, "n": int(rec["n"]), "status": _status_cell(rec, statuses, t_fail[label], ref)}
+        for m in metrics:
+            if m == VIOLATING:
+                ours = f"{int(violating.get(label, 0))}/{int(rec['n'])}" if violating is not None and rec["ok"] else "n/a"
+                want = f"{int(ref[m])}/10" if m in ref else None
+            else:
+                if m == WORST:
+                    ours = fmt_num(float(worst.get(label, float("nan"))))
+                elif m in means:
+                    ours = fmt_mean_std(rec[f"{m}_mean"], rec[f"{m}_std"])
+                else:
+                    ours = "n/a"
+                want = fmt_num(float(ref[m])) if m in ref else None
+            row[m] = f"{ours} ({want})" if want is not None else ours
+        rows.append(row)
+    return markdown_table(pd.DataFrame(rows, columns=["row", "n", "status", *metrics]))
