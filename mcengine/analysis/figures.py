@@ -55,7 +55,7 @@ STYLE: dict[str, object] = {
 """The one rc dict every figure is drawn under."""
 
 # Okabe-Ito colours. Names that never share a figure may share a colour (the lab-frame
-# PDs; impedance and axial-only); names drawn together never do.
+# PDs, preview_mpc and full, ...); names drawn together never do (tests/test_figures.py).
 COLORS: dict[str, str] = {
     # 1-DOF, Table I
     "lab_pd": "#000000",
@@ -68,14 +68,14 @@ COLORS: dict[str, str] = {
     "full": "#0072B2",
     # 3-DOF, Table III / slip / noise
     "lab_pd_3axis": "#000000",
-    "axial_only": "#E69F00",
+    "axial_only": "#009E73",
     "coupled_hard": "#D55E00",
     "coupled_soft": "#0072B2",
     "no_row": "#CC79A7",
     # frequency drift, Table IV
-    "preview_fixed": "#D55E00",
+    "preview_fixed": "#009E73",
     "preview_adaptive": "#0072B2",
-    "preview_ekf": "#009E73",
+    "preview_ekf": "#CC79A7",
 }
 _SPARE = ("#009E73", "#F0E442", "#56B4E9", "#CC79A7", "#882255", "#44AA99", "#AA4499", "#117733")
 
@@ -454,7 +454,7 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
     order = sorted(xs_all) if numeric_x else list(xs_all)
     pos = {v: (float(v) if numeric_x else float(i)) for i, v in enumerate(order)}
     names = list(dict.fromkeys(df["controller"]))
-    styles = ("-", "--", ":", "-.")
+    styles, markers = ("-", "--", ":", "-."), ("o", "s", "^", "D", "v", "P")
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(5.0, 3.2))
         for c in names:
@@ -467,22 +467,38 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
                 label = c if not split else f"{c}, " + ", ".join(
                     f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
                 ax.errorbar(x, st["mean"], yerr=st["std"].fillna(0.0), color=color_of(c, names),
-                            ls=styles[k % len(styles)], marker="o", ms=3.5, capsize=2.5, label=label)
+                            ls=styles[k % len(styles)], marker=markers[k % len(markers)], ms=3.5, capsize=2.5,
+                            label=label)
         if hline is not None:
             ax.axhline(hline[0], color="#CC0000", lw=0.8, ls="--", label=hline[1])
+        for v in order:  # grid values where no episode ended ok: say why nothing is drawn there
+            at = df[df[x_axis] == v]
+            if not (at["status"] == "ok").any():
+                why = ", ".join(sorted(map(str, pd.unique(at["status"]))))
+                ax.annotate(f"no ok episode ({why})", (pos[v], 0.5), xycoords=("data", "axes fraction"),
+                            ha="center", va="center", rotation=90, fontsize=6, color="0.35")
         partners = [a for a in axes if a != x_axis and a not in split]
         xlabel = label_of(x_axis) + ("; with " + ", ".join(partners) if partners else "")
         ax.set_xlabel(xlabel)
         ax.set_ylabel(label_of(metric))
-        if numeric_x:
-            ax.set_xticks([pos[v] for v in order])
-            ax.set_xticklabels([f"{v:g}" for v in order])
-        else:
-            ax.set_xticks([pos[v] for v in order])
+        ticks = [pos[v] for v in order]
+        span = (max(ticks) - min(ticks)) or 1.0
+        ax.set_xlim(min(ticks) - 0.06 * span, max(ticks) + 0.06 * span)
+        if not numeric_x:
+            ax.set_xticks(ticks)
             ax.set_xticklabels([str(v) for v in order])
+        elif len(ticks) < 2 or np.min(np.diff(ticks)) > 0.06 * span:  # one tick per value unless they crowd
+            ax.set_xticks(ticks)
+            ax.set_xticklabels([f"{v:g}" for v in order])
         n_seeds = ok.groupby(["controller", *axes])[metric].count()
         seeds = f"{int(n_seeds.min())}–{int(n_seeds.max())}" if len(n_seeds) and n_seeds.min() != n_seeds.max() \
             else (f"{int(n_seeds.min())}" if len(n_seeds) else "0")
         ax.set_title(f"{metric} vs {x_axis}: mean ± std over {seeds} ok seed(s)", loc="left")
-        ax.legend(loc="best")
-        return _save(fig, path)
+        handles, labels = ax.get_legend_handles_labels()
+        below = len(labels) > 6 or max(map(len, labels), default=0) > 40
+        if below:  # long case labels: a legend under the axes, which keep their size
+            fig.tight_layout()
+            ax.legend(loc="upper left", bbox_to_anchor=(0.0, -0.2), ncol=1)
+        else:
+            ax.legend(loc="best")
+        return _save(fig, path, layout=not below)
