@@ -96,6 +96,7 @@ def test_trace_figures_write_pngs_with_public_colours(tmp_path, monkeypatch):
     seen = _line_colors(monkeypatch)
     one = synthetic_traces(["lab_pd", "impedance", "preview_mpc"], seeds=(0, 1), fail="impedance")
     three = synthetic_traces(["lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"], dof=3)
+    three.loc[(three.controller == "coupled_hard") & three.t_s.between(3.0, 3.1), "fallback"] = True
     drift = pd.concat([synthetic_traces(["impedance", "preview_fixed", "preview_adaptive"], drift=True, rate_hz=r,
                                         duration_s=6.0) for r in (25.0, 1000.0)], ignore_index=True)
     for fn, df in ((figures.traces_1dof, one), (figures.traces_3dof, three), (figures.traces_drift, drift)):

@@ -262,6 +262,7 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
     """Fig. 3-DOF: lateral and axial placement, lateral shear with the 0.80 mm/s budget, contact force."""
     cols = ("e_lat_um", "e_um", "shear_mm_s", "force_mN")
     _check_trace(df, cols, "traces_3dof")
+    preferred = ("lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft")
 
     def decorate(axes):
         _symlog_if_wide(axes[0], df["e_lat_um"].to_numpy(float), SPEC_BAND_UM)
@@ -272,10 +273,22 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
         ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--")
         ax.text(0.995, SHEAR_BUDGET_MM_S, "0.80 mm/s budget", transform=ax.get_yaxis_transform(),
                 ha="right", va="bottom", fontsize=6, color="#CC0000")
+        if "fallback" in df.columns:  # ticks where the QP fell back to the decaying command: rings on the curve
+            episodes = _episodes(df, preferred)
+            names = [c for c, _ in episodes]
+            counts = []
+            for c, g in episodes:
+                fb = g[g["fallback"].astype(bool)]
+                if len(fb):
+                    ax.plot(fb["t_s"], fb["shear_mm_s"], "o", ms=3, mfc="none", mew=0.6, color=color_of(c, names))
+                    counts.append(f"{c} {len(fb)}")
+            if counts:
+                ax.text(0.005, 0.97, "○ QP fallback ticks: " + ", ".join(counts), transform=ax.transAxes,
+                        ha="left", va="top", fontsize=6, color="0.25", bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
 
     return _trace_panels(df, [("e_lat_um", "lateral ‖e_xy‖ (µm)"), ("e_um", "axial e (µm)"),
                               ("shear_mm_s", "lateral shear (mm/s)"), ("force_mN", "contact force (mN)")],
-                         ("lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"), path,
+                         preferred, path,
                          "3-DOF: lateral and axial placement, lateral shear ‖ṙ_xy‖, contact force", decorate)
 
 
