@@ -186,16 +186,20 @@ def _shade_windows(axes, ref: pd.DataFrame, label_top: bool = True) -> None:
                 top.text((a + b) / 2, 1.02, w, transform=tr, ha="center", va="bottom", fontsize=7, color="0.3")
 
 
-def _mark_failure(ax, g: pd.DataFrame, col: str, color: str) -> None:
-    """An 'x' at the last tick of an episode that did not end ok."""
+def _mark_failure(ax, g: pd.DataFrame, col: str, color: str, say: bool = False) -> None:
+    """An 'x' at the last tick of an episode that did not end ok (``say``: and its status and time)."""
     status = g["status"].iloc[-1] if len(g) else "ok"
     if status != "ok" and len(g):
         last = g.iloc[-1]
         ax.plot(last["t_s"], last[col], "x", color=color, ms=5, mew=1.2, label=None)
+        if say:
+            ax.annotate(f"{status} at {last['t_s']:.3g} s", (last["t_s"], last[col]), xytext=(4, 4),
+                        textcoords="offset points", fontsize=6, color=color, zorder=6,
+                        bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
 
 
 def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred: Sequence[str],
-                  path: str | Path, title: str, decorate=None, width: float = 6.4) -> Path:
+                  path: str | Path, decorate=None, width: float = 6.4) -> Path:
     """Stacked panels sharing t: each (column, y label); one line per controller."""
     episodes = _episodes(df, preferred)
     names = [c for c, _ in episodes]
@@ -203,15 +207,15 @@ def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred
         fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width, 1.45 * len(panels) + 0.6),
                                  layout="constrained")
         axes = np.atleast_1d(axes)
-        for ax, (col, ylabel) in zip(axes, panels):
+        for i, (ax, (col, ylabel)) in enumerate(zip(axes, panels)):
             for c, g in episodes:
                 col_c = color_of(c, names)
                 ax.plot(g["t_s"], g[col], color=col_c, label=c)
-                _mark_failure(ax, g, col, col_c)
+                _mark_failure(ax, g, col, col_c, say=i == 0)
             ax.set_ylabel(ylabel)
         if decorate is not None:
             decorate(axes)
-        _shade_windows(axes, episodes[0][1])
+        _shade_windows(axes, max((g for _, g in episodes), key=len))  # the longest episode has every window
         axes[-1].set_xlabel("t (s)")
         axes[-1].set_xlim(float(df["t_s"].min()), float(df["t_s"].max()))
         handles, labels = axes[0].get_legend_handles_labels()
@@ -254,8 +258,7 @@ def traces_1dof(df: pd.DataFrame, path: str | Path) -> Path:
         _symlog_if_wide(ax, df["e_um"].to_numpy(float), SPEC_BAND_UM)
 
     return _trace_panels(df, [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("force_mN", "contact force (mN)")],
-                         ("lab_pd", "impedance", "preview_mpc"), path,
-                         "1-DOF: relative placement e = r_ref − r, relative velocity, contact force", decorate)
+                         ("lab_pd", "impedance", "preview_mpc"), path, decorate)
 
 
 def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
@@ -288,8 +291,7 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
 
     return _trace_panels(df, [("e_lat_um", "lateral ‖e_xy‖ (µm)"), ("e_um", "axial e (µm)"),
                               ("shear_mm_s", "lateral shear (mm/s)"), ("force_mN", "contact force (mN)")],
-                         preferred, path,
-                         "3-DOF: lateral and axial placement, lateral shear ‖ṙ_xy‖, contact force", decorate)
+                         preferred, path, decorate)
 
 
 def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
@@ -311,10 +313,10 @@ def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
                     if col == "f_hat_hz" and not g[col].notna().any():
                         continue  # no frequency estimate (feedback, fixed preview)
                     ax.plot(g["t_s"], g[col], color=color_of(c, names), label=c)
-                    _mark_failure(ax, g, col, color_of(c, names))
+                    _mark_failure(ax, g, col, color_of(c, names), say=col == "e_um")
                 if j == 0:
                     ax.set_ylabel(ylabel)
-            ref = episodes[0][1]
+            ref = max((g for _, g in episodes), key=len)
             col_axes[2].plot(ref["t_s"], ref["f_true_hz"], color="0.3", ls="--", lw=0.9, label="true rate")
             _shade_windows(col_axes, ref)
             col_axes[0].set_title(f"{_rate_name(rate)} sensing", pad=12)
