@@ -135,6 +135,8 @@ def report(
 
         if plot is None and (x_axis is not None or png is not None):
             raise ConfigError("--x and --out go with --plot METRIC")
+        if plot is not None and (metrics is not None or fmt != "table"):
+            raise ConfigError("--plot draws one metric: drop --metrics/--format")
         if plot is not None:
             typer.echo(_plot_metric(results_dir, plot, x_axis, png))
             return

@@ -126,6 +126,8 @@ def test_report_plot_bad_usage_exits_2_and_writes_nothing(results, tmp_path):
         (["--plot", "sensor.noise_um"], ("--plot", "choose from")),
         (["--plot", "rms_e_free_um", "--out", str(tmp_path / "x.pdf")], ("--out", ".png")),
         (["--x", "sensor.noise_um"], ("--plot",)),
+        (["--plot", "rms_e_free_um", "-m", "rms_e_free_um"], ("--metrics",)),
+        (["--plot", "rms_e_free_um", "--format", "csv"], ("--format",)),
     ):
         r = CliRunner().invoke(app, ["report", str(out), *args])
         assert r.exit_code == 2 and "Traceback" not in r.output, (args, r.output)

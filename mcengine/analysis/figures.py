@@ -28,7 +28,7 @@ import pandas as pd  # noqa: E402
 __all__ = [
     "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
     "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
-    "check_metric_plot", "plottable_metrics",
+    "check_metric_plot", "plottable_metrics", "TRACE_FIGURES",
 ]
 
 DPI = 150
@@ -517,3 +517,7 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
         else:
             ax.legend(loc="best")
         return _save(fig, path, layout=not below)
+
+
+TRACE_FIGURES = {"table1": traces_1dof, "table3": traces_3dof, "freqdrift": traces_drift}
+"""The trace figure of a study's ``mcengine run`` traces (study -> figure function)."""
