@@ -70,12 +70,10 @@ def study_figures(study: str, df: pd.DataFrame, out_dir: Path) -> tuple[list[tup
 
 
 def _embed(title: str, path: Path, report_dir: Path) -> str:
-    p = Path(path)
-    try:
-        ref = p.resolve().relative_to(report_dir.resolve()).as_posix()
-    except ValueError:
-        ref = os.path.relpath(p.resolve(), report_dir.resolve()) if p.is_absolute() else p.as_posix()
-    return f"![{title}]({Path(ref).as_posix()})"
+    """A markdown image whose link is relative to the report's directory (a relative ``path``
+    is taken from the working directory, like every path the CLI is given)."""
+    ref = Path(os.path.relpath(Path(path).resolve(), report_dir.resolve())).as_posix()
+    return f"![{title}]({ref})"
 
 
 def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
@@ -86,7 +84,7 @@ def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
     the report (``results/*.png``) and embedded under its table. ``extra_figures``
     (study -> [(title, png path)], e.g. the trace figures of ``mcengine run``) are
     embedded after them; a study with extra figures but no dataset gets a section of
-    figures only. Paths are written relative to ``results`` (where REPORT.md goes).
+    figures only. Links are relative to ``results`` (where REPORT.md goes).
     """
     results = Path(results)
     extra = {s: list(f) for s, f in (extra_figures or {}).items()}

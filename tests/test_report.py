@@ -241,3 +241,16 @@ def test_reproduce_unknown_study_exits_2(tmp_path):
     r = CliRunner().invoke(app, ["reproduce", "--only", "table1,tabel3", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "tabel3" in r.stderr and "Traceback" not in r.output
     assert not (tmp_path / "o").exists()
+
+
+def test_reproduce_report_notes_a_figure_it_cannot_draw(studies, tmp_path):
+    from mcengine import reproduce
+    from mcengine.results.store import read_results
+
+    df, _ = read_results(studies / "noise")
+    (tmp_path / "noise").mkdir()
+    df.drop(columns="shear_violation_contact_ms").to_parquet(tmp_path / "noise" / "part-00000.parquet")
+    text = reproduce.report(tmp_path, ("noise",))
+    assert "_noise_envelope.png not drawn: noise_envelope: the table has no column(s) shear_violation_contact_ms" in text
+    assert "![" not in text and not list(tmp_path.glob("*.png"))
+    assert "| no_row 10 um | 3 | ok 3 |" in text and "n/a (10/10)" in text  # the table still comes

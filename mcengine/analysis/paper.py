@@ -130,7 +130,8 @@ def study_table(study: str, df: pd.DataFrame) -> str:
     ok = labelled[labelled["status"] == "ok"]
     by_label = labelled.groupby("label", sort=False)
     t_fail = by_label["t_fail_s"].mean()
-    worst = ok.groupby("label")["peak_shear_contact_mm_s"].max() if WORST in metrics else None
+    worst = (ok.groupby("label")["peak_shear_contact_mm_s"].max()
+             if WORST in metrics and "peak_shear_contact_mm_s" in ok else pd.Series(dtype=float))
     violating = (ok.assign(v=ok["shear_violation_contact_ms"] > 0).groupby("label")["v"].sum()
                  if VIOLATING in metrics and "shear_violation_contact_ms" in ok else None)
     statuses = ["ok", *(s for s in pd.unique(labelled["status"]) if s != "ok")]
