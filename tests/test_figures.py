@@ -234,3 +234,21 @@ def test_metric_plot_splits_lines_by_independent_axes(tmp_path, monkeypatch):
     labels = [l for l, _ in seen]
     assert labels == ["lab_pd, plant.mass_ratio=1.0", "lab_pd, plant.mass_ratio=1.5",
                       "preview_mpc, plant.mass_ratio=1.0", "preview_mpc, plant.mass_ratio=1.5"]
+
+
+def test_focus_ylim_clips_only_a_tall_approach_transient():
+    import matplotlib.pyplot as plt
+
+    t = np.arange(0.0, 3.0, TS)
+    g = pd.DataFrame({"t_s": t, "window": _windows_insertion(t), "shear_mm_s": np.where(t < 0.05, 7.0, 0.5)})
+    fig, ax = plt.subplots()
+    ax.plot(t, g.shear_mm_s)
+    figures._focus_ylim(ax, [("a", g)], "shear_mm_s")
+    assert ax.get_ylim()[1] < 1.0 and "approach clipped" in ax.get_ylabel()
+    fig2, ax2 = plt.subplots()
+    g2 = g.assign(shear_mm_s=np.where(t < 0.05, 0.9, 0.5 + 0.1 * np.sin(t)))
+    ax2.plot(t, g2.shear_mm_s)
+    before = ax2.get_ylim()
+    figures._focus_ylim(ax2, [("a", g2)], "shear_mm_s")
+    assert ax2.get_ylim() == before and "clipped" not in ax2.get_ylabel()
+    plt.close(fig), plt.close(fig2)

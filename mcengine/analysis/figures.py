@@ -79,6 +79,12 @@ COLORS: dict[str, str] = {
 }
 _SPARE = ("#009E73", "#F0E442", "#56B4E9", "#CC79A7", "#882255", "#44AA99", "#AA4499", "#117733")
 
+# Dashed where a controller's curves can coincide with another's drawn first (hard and
+# soft octagon: identical until the shear row binds), so both stay visible.
+LINESTYLES: dict[str, str] = {"coupled_soft": "--"}
+
+_FOCUS = ("edot_mm_s", "shear_mm_s")  # velocity panels: the approach transient must not set the scale
+
 # Shaded task windows (light fills) in trace figures; the others are only labelled.
 _WINDOW_FILL = {"free": "#56B4E9", "contact": "#E69F00", "pre": "#56B4E9", "drift": "#E69F00"}
 
@@ -198,6 +204,25 @@ def _mark_failure(ax, g: pd.DataFrame, col: str, color: str, say: bool = False) 
                         bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
 
 
+def _focus_ylim(ax, episodes: Sequence[tuple[str, pd.DataFrame]], col: str) -> None:
+    """Clip the y range to the ticks after the approach when an approach transient is more
+    than twice as tall as anything later; say so on the axis."""
+    full, later = [], []
+    for _, g in episodes:
+        v = g[col].to_numpy(float)
+        full.append(v)
+        later.append(v[g["window"].astype(str).to_numpy() != "approach"])
+    full, later = np.concatenate(full), np.concatenate(later)
+    full, later = full[np.isfinite(full)], later[np.isfinite(later)]
+    if not later.size or not full.size:
+        return
+    lo, hi = float(later.min()), float(later.max())
+    span = (hi - lo) or abs(hi) or 1.0
+    if float(full.max()) - float(full.min()) > 2.0 * span:
+        ax.set_ylim(lo - 0.12 * span, hi + 0.12 * span)
+        ax.set_ylabel(ax.get_ylabel() + "\n(approach clipped)")
+
+
 def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred: Sequence[str],
                   path: str | Path, decorate=None, width: float = 6.4) -> Path:
     """Stacked panels sharing t: each (column, y label); one line per controller."""
@@ -210,9 +235,12 @@ def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred
         for i, (ax, (col, ylabel)) in enumerate(zip(axes, panels)):
             for c, g in episodes:
                 col_c = color_of(c, names)
-                ax.plot(g["t_s"], g[col], color=col_c, label=c)
+                ax.plot(g["t_s"], g[col], color=col_c, ls=LINESTYLES.get(c, "-"), label=c)
                 _mark_failure(ax, g, col, col_c, say=i == 0)
             ax.set_ylabel(ylabel)
+        for ax, (col, _) in zip(axes, panels):
+            if col in _FOCUS:
+                _focus_ylim(ax, episodes, col)
         if decorate is not None:
             decorate(axes)
         _shade_windows(axes, max((g for _, g in episodes), key=len))  # the longest episode has every window
@@ -236,7 +264,10 @@ def _symlog_if_wide(ax, values: np.ndarray, linthresh: float) -> None:
     if v.size and v.max() > 20 * linthresh:
         ax.set_yscale("symlog", linthresh=linthresh, linscale=1.0)
         mags = [linthresh] + [10.0 ** k for k in range(1, 7) if 10.0 ** k > 2 * linthresh and 10.0 ** k <= 1.5 * v.max()]
-        ticks = [0.0] + [s * m for m in mags for s in (1, -1)]
+        signs = (1,) if np.nanmin(values) >= 0 else (1, -1)  # a norm: no negative ticks
+        if len(signs) == 1:
+            ax.set_ylim(bottom=0.0)
+        ticks = [0.0] + [s * m for m in mags for s in signs]
         ax.yaxis.set_major_locator(matplotlib.ticker.FixedLocator(sorted(set(ticks))))
         ax.yaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(lambda y, _: f"{y:g}"))
         ax.yaxis.set_minor_locator(matplotlib.ticker.NullLocator())
@@ -275,7 +306,8 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
         ax = axes[2]
         ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--")
         ax.text(0.995, SHEAR_BUDGET_MM_S, "0.80 mm/s budget", transform=ax.get_yaxis_transform(),
-                ha="right", va="bottom", fontsize=6, color="#CC0000")
+                ha="right", va="bottom", fontsize=6, color="#CC0000", zorder=5,
+                bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
         if "fallback" in df.columns:  # ticks where the QP fell back to the decaying command: rings on the curve
             episodes = _episodes(df, preferred)
             names = [c for c, _ in episodes]
@@ -312,7 +344,7 @@ def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
                 for c, g in episodes:
                     if col == "f_hat_hz" and not g[col].notna().any():
                         continue  # no frequency estimate (feedback, fixed preview)
-                    ax.plot(g["t_s"], g[col], color=color_of(c, names), label=c)
+                    ax.plot(g["t_s"], g[col], color=color_of(c, names), ls=LINESTYLES.get(c, "-"), label=c)
                     _mark_failure(ax, g, col, color_of(c, names), say=col == "e_um")
                 if j == 0:
                     ax.set_ylabel(ylabel)
@@ -364,7 +396,8 @@ def noise_envelope(df: pd.DataFrame, path: str | Path, metric: str = "peak_shear
             m = stats["mean"].to_numpy()
             err = np.vstack([m - stats["min"].to_numpy(), stats["max"].to_numpy() - m])
             col = color_of(c, names)
-            ax.errorbar(x, m, yerr=err, color=col, marker="o", ms=3.5, capsize=2.5, lw=1.0, label=c)
+            ax.errorbar(x, m, yerr=err, color=col, ls=LINESTYLES.get(c, "-"), marker="o", ms=3.5, capsize=2.5,
+                        lw=1.0, label=c)
             for xi, hi, k, n in zip(x, stats["max"].to_numpy(), viol.to_numpy(), total.to_numpy()):
                 if np.isfinite(hi) and k and k > 0:
                     ax.annotate(f"{int(k)}/{int(n)}", (xi, hi), xytext=(0, 3), textcoords="offset points",
@@ -482,7 +515,8 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
                 label = c if not split else f"{c}, " + ", ".join(
                     f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
                 ax.errorbar(x, st["mean"], yerr=st["std"].fillna(0.0), color=color_of(c, names),
-                            ls=styles[k % len(styles)], marker=markers[k % len(markers)], ms=3.5, capsize=2.5,
+                            ls=styles[k % len(styles)] if split else LINESTYLES.get(c, "-"),
+                            marker=markers[k % len(markers)], ms=3.5, capsize=2.5,
                             label=label)
         if hline is not None:
             ax.axhline(hline[0], color="#CC0000", lw=0.8, ls="--", label=hline[1])
