@@ -246,7 +246,7 @@ def test_focus_ylim_clips_only_a_tall_approach_transient():
     figures._focus_ylim(ax, [("a", g)], "shear_mm_s")
     assert ax.get_ylim()[1] < 1.0 and "approach clipped" in ax.get_ylabel()
     fig2, ax2 = plt.subplots()
-    g2 = g.assign(shear_mm_s=np.where(t < 0.05, 0.9, 0.5 + 0.1 * np.sin(t)))
+    g2 = g.assign(shear_mm_s=np.where(t < 0.05, 0.7, 0.5 + 0.1 * np.sin(2 * np.pi * t)))  # transient within 2x
     ax2.plot(t, g2.shear_mm_s)
     before = ax2.get_ylim()
     figures._focus_ylim(ax2, [("a", g2)], "shear_mm_s")
