@@ -254,3 +254,21 @@ def test_reproduce_report_notes_a_figure_it_cannot_draw(studies, tmp_path):
     assert "_noise_envelope.png not drawn: noise_envelope: the table has no column(s) shear_violation_contact_ms" in text
     assert "![" not in text and not list(tmp_path.glob("*.png"))
     assert "| no_row 10 um | 3 | ok 3 |" in text and "n/a (10/10)" in text  # the table still comes
+
+
+def test_reproduce_main_writes_report_and_figures(studies, tmp_path, monkeypatch, capsys):
+    import json
+    import shutil
+
+    from mcengine import reproduce
+
+    out = tmp_path / "results"
+    shutil.copytree(studies / "noise", out / "noise")
+    swept = []
+    monkeypatch.setattr("mcengine.sweep.run_sweep", lambda cfg, d, **k: swept.append((cfg.study, d)))
+    assert reproduce.main(only=["noise"], out_dir=out) == 0
+    assert swept == [("noise", out / "noise")]
+    report_md = (out / "REPORT.md").read_text()
+    assert "## noise " in report_md and "![Sensor-noise envelope" in report_md and "(noise_envelope.png)" in report_md
+    last = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert last == {"report": str(out / "REPORT.md"), "figures": [str(out / "noise_envelope.png")]}

@@ -447,6 +447,8 @@ def ablation_bars(df: pd.DataFrame, path: str | Path,
         ax.set_ylabel(f"RMS relative placement error ({unit_of(metrics[0]) or '–'}, log)")
         ax.grid(axis="x", visible=False)
         handles, labels = ax.get_legend_handles_labels()
+        order = sorted(range(len(labels)), key=lambda i: labels[i] == "paper")  # the variants first
+        handles, labels = [handles[i] for i in order], [labels[i] for i in order]
         ax.legend(handles, labels, loc="upper left", ncol=2,
                   title="mean over seeds; whiskers min–max" + ("; black: paper" if paper else ""), title_fontsize=6)
         ax.margins(y=0.25)
