@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import math
 import os
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -262,6 +263,7 @@ def test_reproduce_main_writes_report_and_figures(studies, tmp_path, monkeypatch
 
     from mcengine import reproduce
 
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])  # main reads configs/<study>.yaml
     out = tmp_path / "results"
     shutil.copytree(studies / "noise", out / "noise")
     swept = []
