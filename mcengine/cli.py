@@ -167,7 +167,8 @@ def _plot_metric(results_dir: Path, metric: str, x_axis: Optional[str], png: Opt
         raise ConfigError(str(e)) from None
     x = x_axis or axes[0]
     if png is None:
-        png = results_dir.parent / f"{results_dir.name}_{metric}_vs_{x}.png"
+        rd = results_dir.resolve()  # "." has no name
+        png = rd.parent / f"{rd.name}_{metric}_vs_{x}.png"
     if png.suffix.lower() != ".png":
         raise ConfigError(f"--out: {png} is not a .png path")
     return figures.metric_plot(df, metric, png, x, axes)

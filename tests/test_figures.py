@@ -6,7 +6,6 @@ import numpy as np
 import pandas as pd
 import pytest
 from PIL import Image
-from typer.testing import CliRunner
 
 from mcengine.analysis import figures
 from mcengine.analysis.figures import COLORS, FigureInputError
@@ -127,6 +126,10 @@ def test_trace_figure_missing_column_names_it(tmp_path):
         figures.traces_3dof(synthetic_traces(["axial_only"]), tmp_path / "y.png")
     with pytest.raises(FigureInputError, match="f_hat_hz"):
         figures.traces_drift(synthetic_traces(["impedance"]), tmp_path / "z.png")
+    with pytest.raises(FigureInputError, match="no rows"):
+        figures.traces_1dof(synthetic_traces(["lab_pd"]).iloc[:0], tmp_path / "e.png")
+    with pytest.raises(FigureInputError, match="no rows"):
+        figures.noise_envelope(results_table("noise").iloc[:0], tmp_path / "e.png")
     assert not list(tmp_path.iterdir())
 
 

@@ -28,7 +28,7 @@ import pandas as pd  # noqa: E402
 __all__ = [
     "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
     "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
-    "check_metric_plot", "plottable_metrics", "TRACE_FIGURES",
+    "check_metric_plot", "plottable_metrics", "TRACE_FIGURES", "LINESTYLES", "ABLATION_VARIANTS",
 ]
 
 DPI = 150
@@ -134,6 +134,8 @@ def _require(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
     if missing:
         raise FigureInputError(f"{what}: the table has no column(s) {', '.join(missing)}; "
                                f"it has {', '.join(map(str, df.columns))}")
+    if df.empty:
+        raise FigureInputError(f"{what}: the table has no rows")
 
 
 def _save(fig, path: str | Path, layout: bool = True) -> Path:
@@ -254,8 +256,6 @@ def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred
 
 def _check_trace(df: pd.DataFrame, extra: Sequence[str], what: str) -> None:
     _require(df, ("controller", "seed", "tick", "t_s", "window", "status", *extra), what)
-    if df.empty:
-        raise FigureInputError(f"{what}: the trace table has no rows")
 
 
 def _symlog_if_wide(ax, values: np.ndarray, linthresh: float) -> None:
