@@ -6,6 +6,11 @@ directory *before* any compute or any write; then for each pending chunk it call
 the same signature) and writes the rows as one atomic Parquet part. Progress goes
 to stderr (tqdm; hidden with ``quiet`` or when stderr is not a terminal), the
 summary table to stdout.
+
+``backend: ray`` plans, checks, commits, reports and resumes the same way; only the
+chunks run elsewhere, on Ray actors (:mod:`mcengine.backends.ray_backend`, imported
+only then), each calling ``run_episodes(specs, ray.inner_backend)`` -- or the injected
+``runner``, which is then shipped to the actors.
 """
 
 from __future__ import annotations
@@ -47,12 +52,6 @@ def _default_runner(specs: Sequence[EpisodeSpec], backend: str) -> Sequence[Mapp
     return episode.run_episodes(specs, backend)
 
 
-def _check_backend(config: StudyConfig, runner: Runner | None) -> None:
-    if config.backend == "ray" and runner is None:
-        # Owner: remove once mcengine.episode.run_episodes handles backend="ray".
-        raise SweepError("backend 'ray' is not implemented yet; use backend=jax or backend=cpu")
-
-
 def _note(msg: str, quiet: bool) -> None:
     if not quiet:
         print(msg, file=sys.stderr, flush=True)
@@ -82,7 +81,6 @@ def run_sweep(
     """
     plan = make_plan(config)
     out = default_out_dir(config, out_dir)
-    _check_backend(config, runner)
     with SweepStore(out, plan, force=force) as store:
         plan = store.plan  # a complete sweep is read back with its stored chunk size
         stored_commit = (store.manifest or {}).get("git_commit")
@@ -92,7 +90,12 @@ def run_sweep(
         pending = store.pending
         if store.done:
             _note(f"{out}: {len(store.done)}/{plan.n_chunks} chunks already done, {len(pending)} to run", quiet)
-        if pending:
+        if pending and config.backend == "ray":
+            from mcengine.backends import ray_backend
+
+            with _progress_bar(store, quiet) as bar:
+                ray_backend.run_chunks(store, pending, bar, runner, quiet)
+        elif pending:
             _run_chunks(store, pending, runner or _default_runner, quiet)
         df = store.read()
     if print_summary:
@@ -101,22 +104,26 @@ def run_sweep(
     return df
 
 
-def _run_chunks(store: SweepStore, pending: Sequence[int], runner: Runner, quiet: bool) -> None:
+def _progress_bar(store: SweepStore, quiet: bool):
+    """The episode progress bar of every backend (stderr; on a terminal only, never when quiet)."""
     from tqdm import tqdm
 
-    plan = store.plan
-    backend = plan.config.backend
-    prov: dict[str, Any] | None = None
-    bar = tqdm(
-        total=plan.n_episodes,
+    return tqdm(
+        total=store.plan.n_episodes,
         initial=store.done_episodes,
         unit="ep",
-        desc=plan.config.study,
+        desc=store.plan.config.study,
         file=sys.stderr,
         disable=True if quiet else None,  # None: shown on a terminal only
         dynamic_ncols=True,
     )
-    with bar:
+
+
+def _run_chunks(store: SweepStore, pending: Sequence[int], runner: Runner, quiet: bool) -> None:
+    plan = store.plan
+    backend = plan.config.backend
+    prov: dict[str, Any] | None = None
+    with _progress_bar(store, quiet) as bar:
         for index in pending:
             specs = plan.chunk(index)
             try:

@@ -228,9 +228,7 @@ def test_cli_runtime_failures_exit_1(tmp_path, monkeypatch):
     monkeypatch.setattr(mcengine.episode, "run_episodes", lambda specs, backend: [{"status": "ok"}])  # 1 row for 2
     r = CliRunner().invoke(app, ["sweep", str(c), "--out", str(tmp_path / "o"), "-q"])
     assert r.exit_code == 1 and "1 rows for 2 episodes" in r.stderr
-    assert not (tmp_path / "o").exists()
-    r = CliRunner().invoke(app, ["sweep", str(c), "backend=ray", "--out", str(tmp_path / "o"), "-q"])
-    assert r.exit_code == 1 and "ray" in r.stderr and not (tmp_path / "o").exists()
+    assert not (tmp_path / "o").exists()  # backend=ray without Ray (exit 2): tests/test_ray.py
 
 
 def test_keyboard_interrupt_keeps_whole_chunks(tmp_path):

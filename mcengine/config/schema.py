@@ -4,7 +4,8 @@
 ``surface``, ``sensor``, ``controller``, ``task``, ``duration_s``; it subclasses
 ``Params`` so every default lives in :mod:`mcengine.params` only) plus what makes it a
 study: ``study``, ``controllers``, ``grid``, ``zip``, ``seeds``, ``backend``,
-``chunk_size`` and ``out``.
+``chunk_size``, ``out`` and the ``ray:`` section (:class:`RaySettings`, read only when
+``backend: ray``).
 
 Validation is complete before anything runs: unknown keys at any depth, wrong
 types and impossible values are rejected by the pydantic models; the checks that
@@ -22,6 +23,7 @@ not be in both. ``grid: {}`` (or an empty ``grid:``) means a single point.
 from __future__ import annotations
 
 import difflib
+import importlib.util
 import json
 import types
 import typing
@@ -39,6 +41,7 @@ from mcengine.params import Params
 __all__ = [
     "ConfigError",
     "Issue",
+    "RaySettings",
     "SeedRange",
     "StudyConfig",
     "LEAVES",
@@ -207,6 +210,31 @@ class SeedRange(_Frozen):
         return range(self.start, self.start + self.count)
 
 
+RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
+
+
+class RaySettings(_Frozen):
+    """``ray:`` -- how ``backend: ray`` runs the chunks (execution only, except ``inner_backend``).
+
+    The driver plans and commits chunks as every backend does; each chunk runs on one of
+    ``actors`` long-lived Ray actors, which calls ``run_episodes(specs, inner_backend)``.
+    """
+
+    address: str | None = Field(
+        None, description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
+        "null: the RAY_ADDRESS environment variable, else a local Ray instance is started")
+    inner_backend: Literal["jax", "cpu"] = Field("jax", description="what each actor runs a chunk with")
+    actors: StrictInt | None = Field(
+        None, ge=1, description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs")
+    cpus_per_actor: float = Field(1.0, gt=0, description="Ray CPUs reserved by each actor")
+    gpus_per_actor: float | None = Field(
+        None, ge=0, le=1, description="Ray GPUs per actor; null: 1 where the cluster has GPUs, else 0; "
+        "below 1 actors share a GPU (JAX preallocation is then turned off)")
+    max_restarts: StrictInt = Field(3, ge=-1, description="restarts of a dead actor (-1: unlimited)")
+    max_task_retries: StrictInt = Field(
+        3, ge=-1, description="re-runs of a chunk whose actor died while running it (-1: unlimited)")
+
+
 def _loc_path(loc: Iterable[Any]) -> str:
     out = ""
     for part in loc:
@@ -237,6 +265,7 @@ class StudyConfig(Params):
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
+    ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
 
     @field_validator("grid", "zip", mode="before")
     @classmethod
@@ -331,17 +360,33 @@ class StudyConfig(Params):
                 )
         issues += self._check_solver()
         issues += self._check_dtype()
+        issues += self._check_ray()
         return issues
+
+    @property
+    def numerics_backend(self) -> Literal["jax", "cpu"]:
+        """The path that computes the episodes: ``backend``, or ``ray.inner_backend`` under ray."""
+        return self.ray.inner_backend if self.backend == "ray" else self.backend
+
+    def _backend_key(self) -> str:
+        """The key that chose the numerics (for messages)."""
+        return f"ray.inner_backend={self.ray.inner_backend}" if self.backend == "ray" else f"backend={self.backend}"
+
+    def _check_ray(self) -> list[Issue]:
+        """backend=ray needs the optional dependency; found without importing it."""
+        if self.backend == "ray" and importlib.util.find_spec("ray") is None:
+            return [Issue("backend", f"backend=ray needs Ray, which is not installed: {RAY_INSTALL_HINT}")]
+        return []
 
     def _check_dtype(self) -> list[Issue]:
         """float32 is an option of the batched path; the CPU reference is float64 only."""
-        if self.backend != "cpu":
+        if self.numerics_backend != "cpu":
             return []
         for where, values in (("dtype", [self.dtype]), ("grid.dtype", self.grid.get("dtype", [])),
                               ("zip.dtype", self.zip.get("dtype", []))):
             if "float32" in values:
-                return [Issue(where, "float32 is an option of backend=jax; the cpu reference path "
-                              "(MuJoCo C + OSQP) is float64 only")]
+                return [Issue(where, f"float32 is an option of backend=jax; the cpu reference path "
+                              f"(MuJoCo C + OSQP, {self._backend_key()}) is float64 only")]
         return []
 
     def _check_solver(self) -> list[Issue]:
@@ -350,9 +395,9 @@ class StudyConfig(Params):
         solver = self.controller.solver
         if solver is None:
             return []
-        allowed = ("osqp",) if self.backend == "cpu" else ("admm", "unconstrained")
+        allowed = ("osqp",) if self.numerics_backend == "cpu" else ("admm", "unconstrained")
         if solver not in allowed:
-            return [Issue("controller.solver", f"{solver!r} is not a solver of backend={self.backend}; "
+            return [Issue("controller.solver", f"{solver!r} is not a solver of {self._backend_key()}; "
                           f"allowed: {', '.join(allowed)} (or leave it unset)")]
         if solver == "unconstrained" and any(CONTROLLERS[c].lateral == "mpc" for c in self.controllers
                                              if c in CONTROLLERS):

@@ -4,7 +4,10 @@ The **config hash** identifies the *results* a config produces: sha256 of the
 canonical JSON of the fully resolved config (every default filled in) without the
 pure execution keys :data:`EXECUTION_KEYS` (``chunk_size``, ``out``), which do not
 change any row. ``backend`` *is* included: rows carry it and the JAX and CPU paths
-agree only to a tolerance (SPEC §8). Canonical JSON = sorted keys, no whitespace,
+agree only to a tolerance (SPEC §8). ``backend: ray`` is an executor, not a numerics
+path: it is hashed as its ``ray.inner_backend`` and the ``ray:`` section (address,
+actors, retries) is an execution key, so a ray sweep and a jax sweep of the same
+config have the same hash and rows, and either can resume the other. Canonical JSON = sorted keys, no whitespace,
 floats by ``repr`` (exact), ``inf`` as ``Infinity``; ``grid``/``zip`` are written as
 ordered ``[path, values]`` pairs because their order fixes the episode order.
 Code changes do not change the hash (the git commit is recorded beside it).
@@ -25,7 +28,7 @@ from typing import Any
 
 from mcengine.config.schema import StudyConfig
 
-EXECUTION_KEYS = ("chunk_size", "out")
+EXECUTION_KEYS = ("chunk_size", "out", "ray")
 """Config keys that change how a sweep runs but not what it computes."""
 
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "osqp", "numpy", "pyarrow", "pandas", "pydantic")
@@ -38,6 +41,7 @@ def config_json(config: StudyConfig) -> str:
 
 def canonical_config(config: StudyConfig) -> dict[str, Any]:
     data = config.model_dump(mode="python", exclude=set(EXECUTION_KEYS))
+    data["backend"] = config.numerics_backend
     for key in ("grid", "zip"):
         data[key] = [[path, list(values)] for path, values in data[key].items()]
     return data

@@ -148,7 +148,8 @@ def chunk_table(plan: Plan, index: int, rows: Sequence[Mapping[str, Any]], axis_
     }
     for axis in plan.axes:
         columns[axis] = pa.array([_py(s.point[axis]) for s in specs], axis_types[axis])
-    columns["backend"] = pa.array([cfg.backend] * len(specs), pa.string())
+    # the numerics path (jax|cpu): under backend=ray its inner backend, so ray and jax rows are equal
+    columns["backend"] = pa.array([cfg.numerics_backend] * len(specs), pa.string())
     columns["status"] = pa.array([str(r["status"]) for r in rows], pa.string())
     columns["t_fail_s"] = pa.array(
         [math.nan if r.get("t_fail_s") is None else float(_py(r["t_fail_s"])) for r in rows], pa.float64()
