@@ -40,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 RAW = {
     "study": "raytest",
-    "controllers": ["lab_pd"],
+    "controllers": ["impedance"],
     "duration_s": 0.3,
     "task": {"free_window_s": [0.1, 0.2], "contact_window_s": [0.2, 0.3]},
     "seeds": {"start": 0, "count": 4},
@@ -188,7 +188,7 @@ def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
     jax_out = capsys.readouterr().out
     pd.testing.assert_frame_equal(ray_df, jax_df, check_exact=True)  # every column, bit for bit
     pd.testing.assert_frame_equal(frame(tmp_path / "ray"), frame(tmp_path / "jax"), check_exact=True)
-    assert ray_out == jax_out and "lab_pd" in ray_out  # the summary, byte for byte
+    assert ray_out == jax_out and "impedance" in ray_out  # the summary, byte for byte
     assert ray_df.rms_e_free_um.nunique() == 4 and set(ray_df.status) == {"ok"}  # not vacuous
     assert set(ray_df.backend) == {"jax"}
     for part in sorted((tmp_path / "ray").glob("part-*.parquet")):
