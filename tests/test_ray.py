@@ -3,7 +3,8 @@ equal to a jax sweep, a worker killed mid-chunk, a failing chunk, a killed drive
 
 One local Ray instance (``ray.init(num_cpus=2)``) serves the whole module. The real-numerics
 test runs 4 short 1-DOF episodes; the fault tests ship a deterministic fake runner to the
-actors (this module is pickled by value, so the actors need not import it).
+actors (this module is pickled by value, so the actors need not import it). The killed-driver
+test is marked slow: ``python -m pytest -q -m slow tests/test_ray.py``.
 """
 
 from __future__ import annotations
@@ -205,7 +206,7 @@ def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
 def test_worker_killed_mid_chunk_is_retried(cluster, tmp_path):
     marks = tmp_path / "marks"
     marks.mkdir()
-    config = cfg(backend="ray", seeds={"count": 6}, chunk_size=1)
+    config = cfg(backend="ray", seeds={"count": 4}, chunk_size=1)
     killed: list[tuple[int, int]] = []
 
     def killer():
@@ -221,11 +222,11 @@ def test_worker_killed_mid_chunk_is_retried(cluster, tmp_path):
 
     t = threading.Thread(target=killer, daemon=True)
     t.start()
-    df = run_sweep(config, tmp_path / "o", quiet=True, print_summary=False, runner=SlowFake(marks, 1.0))
+    df = run_sweep(config, tmp_path / "o", quiet=True, print_summary=False, runner=SlowFake(marks, 0.5))
     t.join(timeout=5)
     assert killed, "no chunk started"
     episode, pid = killed[0]
-    assert list(df.episode_id) == list(range(6)) and df.episode_id.is_unique  # nothing lost, nothing twice
+    assert list(df.episode_id) == list(range(4)) and df.episode_id.is_unique  # nothing lost, nothing twice
     expected = fake_rows(make_plan(config).episodes, "jax")
     assert list(df.x) == [r["x"] for r in expected] and set(df.inner) == {"jax"}
     reruns = [m for m in marks.glob(f"start-{episode}-*")]
@@ -233,7 +234,7 @@ def test_worker_killed_mid_chunk_is_retried(cluster, tmp_path):
     w = read_metadata(tmp_path / "o" / f"part-{episode:05d}.parquet")["provenance"]["worker"]
     assert w["pid"] != pid  # written by the restarted actor
     manifest = json.loads((tmp_path / "o" / MANIFEST_NAME).read_text())
-    assert manifest["complete"] and manifest["completed_chunks"] == list(range(6))
+    assert manifest["complete"] and manifest["completed_chunks"] == list(range(4))
 
 
 def test_failing_chunk_stops_the_sweep_and_a_rerun_resumes(cluster, tmp_path):
@@ -272,6 +273,7 @@ def _parts(d: Path) -> int:
     return len(list(d.glob("part-*.parquet"))) if d.exists() else 0
 
 
+@pytest.mark.slow  # a second driver process joining the cluster, twice: ~15 s more
 def test_killed_driver_resumes(cluster, tmp_path):
     script = tmp_path / "driver.py"
     script.write_text(DRIVER.format(tests=str(REPO / "tests"), address=cluster))

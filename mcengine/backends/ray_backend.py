@@ -17,6 +17,12 @@ whose runner *raises* is not retried (it would raise again): the sweep stops wit
 SweepError, completed chunks stay on disk and a rerun resumes. A killed driver takes
 its actors with it (they are owned by the driver) and resumes like any sweep.
 
+Cluster: ``ray.address`` (or RAY_ADDRESS) joins a running cluster, otherwise a local
+instance is started and shut down at the end. The actors get the driver's mcengine
+directory on PYTHONPATH, which is enough on one machine; on other nodes mcengine and
+its dependencies must be installed (each part's provenance records the worker's
+versions and git commit beside the driver's).
+
 JAX + Ray: the driver never initialises a JAX backend (it only plans and writes);
 Ray is started first. Each actor configures its own JAX (``jax_enable_x64`` as the
 local path; ``JAX_PLATFORMS=cpu`` for CPU actors; ``XLA_PYTHON_CLIENT_PREALLOCATE=false``
@@ -106,7 +112,8 @@ class ChunkWorker:
             "node_id": ctx.get_node_id(),
             "actor_id": ctx.get_actor_id(),
             "gpu_ids": [str(g) for g in ray.get_gpu_ids()],
-            **{k: facts.get(k) for k in ("device", "jax_backend", "jax_device_count", "jax_enable_x64", "python")},
+            **{k: facts.get(k) for k in ("device", "jax_backend", "jax_device_count", "jax_enable_x64", "python",
+                                         "git_commit", "git_dirty")},
             "versions": facts["versions"],
         }
 
