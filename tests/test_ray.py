@@ -114,6 +114,8 @@ def test_backend_ray_without_ray_exits_2_naming_the_extra(tmp_path, monkeypatch)
         ("ray.max_restarts=-2", "`ray.max_restarts`"),
         ("ray.adress=auto", "`ray.adress`"),
         ("ray=3", "`ray`"),
+        ("ray.address=''", "`ray.address`"),
+        ("ray.actors=1.5", "`ray.actors`"),
     ],
 )
 def test_bad_ray_section_exits_2_naming_the_key(tmp_path, override, key):
@@ -122,6 +124,10 @@ def test_bad_ray_section_exits_2_naming_the_key(tmp_path, override, key):
     r = CliRunner().invoke(app, ["sweep", str(c), override, "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and key in r.stderr, r.stderr
     assert not (tmp_path / "o").exists()
+
+
+def test_empty_ray_section_is_the_defaults():
+    assert cfg(backend="ray", ray=None).ray == RaySettings()
 
 
 def test_inner_cpu_backend_keeps_the_cpu_rules():
@@ -257,14 +263,14 @@ from mcengine.config.schema import StudyConfig
 from mcengine.sweep import run_sweep
 sys.path.insert(0, {tests!r})
 import ray, test_ray
-ray.init(address={address!r}, logging_level="WARNING", log_to_driver=False)  # the test module's cluster
-ray.cloudpickle.register_pickle_by_value(test_ray)
+ray.cloudpickle.register_pickle_by_value(test_ray)  # Ray itself is started by run_sweep
 def jax_state():
     jax = sys.modules.get("jax")
     from jax._src import xla_bridge
     print("driver jax initialised:", bool(jax and xla_bridge.backends_are_initialized()), flush=True)
 atexit.register(jax_state)
-cfg = test_ray.cfg(backend="ray", seeds={{"count": 6}}, chunk_size=1, ray={{"actors": 1}})
+address = {{"actors": 1, "address": sys.argv[4]}} if len(sys.argv) > 4 else {{"actors": 1}}  # else RAY_ADDRESS
+cfg = test_ray.cfg(backend="ray", seeds={{"count": 6}}, chunk_size=1, ray=address)
 run_sweep(cfg, sys.argv[1], quiet=True, print_summary=False, runner=test_ray.SlowFake(sys.argv[2], float(sys.argv[3])))
 """
 
@@ -276,11 +282,12 @@ def _parts(d: Path) -> int:
 @pytest.mark.slow  # a second driver process joining the cluster, twice: ~15 s more
 def test_killed_driver_resumes(cluster, tmp_path):
     script = tmp_path / "driver.py"
-    script.write_text(DRIVER.format(tests=str(REPO / "tests"), address=cluster))
+    script.write_text(DRIVER.format(tests=str(REPO / "tests")))
     out, marks = tmp_path / "o", tmp_path / "marks"
     marks.mkdir()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.Popen([sys.executable, str(script), str(out), str(marks), "0.5"], env=env,
+    # the first driver finds the module's cluster through RAY_ADDRESS, the second through ray.address
+    proc = subprocess.Popen([sys.executable, str(script), str(out), str(marks), "0.5"], env={**env, "RAY_ADDRESS": cluster},
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     try:
@@ -295,7 +302,8 @@ def test_killed_driver_resumes(cluster, tmp_path):
         proc.stderr.close()
     before = _parts(out)
     assert 2 <= before < 6
-    r = subprocess.run([sys.executable, str(script), str(out), str(marks), "0"], env=env,
+    env.pop("RAY_ADDRESS", None)
+    r = subprocess.run([sys.executable, str(script), str(out), str(marks), "0", cluster], env=env,
                        capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, r.stderr
     assert "driver jax initialised: False" in r.stdout  # Ray came first and the driver never started JAX
@@ -305,3 +313,6 @@ def test_killed_driver_resumes(cluster, tmp_path):
     assert list(df.x) == [r["x"] for r in fake_rows(make_plan(config).episodes, "jax")]
     assert not [p for p in os.listdir(out) if p.startswith(".tmp-")]
     assert json.loads((out / MANIFEST_NAME).read_text())["complete"]
+    provs = [read_metadata(p)["provenance"] for p in sorted(out.glob("part-*.parquet"))]
+    assert {p["ray"]["address"] for p in provs} == {p["ray"]["gcs_address"] for p in provs} == {cluster}
+    assert len({p["worker"]["pid"] for p in provs}) == 2  # one actor per driver

@@ -221,11 +221,11 @@ class RaySettings(_Frozen):
     """
 
     address: str | None = Field(
-        None, description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
+        None, min_length=1, description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
         "null: the RAY_ADDRESS environment variable, else a local Ray instance is started")
     inner_backend: Literal["jax", "cpu"] = Field("jax", description="what each actor runs a chunk with")
-    actors: StrictInt | None = Field(
-        None, ge=1, description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs")
+    actors: int | None = Field(
+        None, ge=1, strict=True, description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs")
     cpus_per_actor: float = Field(1.0, gt=0, description="Ray CPUs reserved by each actor")
     gpus_per_actor: float | None = Field(
         None, ge=0, le=1, description="Ray GPUs per actor; null: 1 where the cluster has GPUs, else 0; "
@@ -267,7 +267,7 @@ class StudyConfig(Params):
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
     ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
 
-    @field_validator("grid", "zip", mode="before")
+    @field_validator("grid", "zip", "ray", mode="before")
     @classmethod
     def _none_is_empty(cls, v: Any) -> Any:
         return {} if v is None else v
