@@ -9,6 +9,7 @@ test is marked slow: ``python -m pytest -q -m slow tests/test_ray.py``.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -31,13 +32,11 @@ from mcengine.config.plan import make_plan
 from mcengine.config.schema import ConfigError, RaySettings, StudyConfig
 from mcengine.results.provenance import config_hash
 from mcengine.results.store import MANIFEST_NAME, SweepStore, read_metadata
+from mcengine.backends.ray_backend import actor_layout  # imports no Ray
 from mcengine.sweep import SweepError, run_sweep
 
-ray = pytest.importorskip("ray")
-
-from mcengine.backends.ray_backend import actor_layout  # noqa: E402 - after the importorskip
-
 REPO = Path(__file__).resolve().parents[1]
+needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray not installed (the [ray] extra)")
 
 RAW = {
     "study": "raytest",
@@ -82,6 +81,7 @@ def frame(d) -> pd.DataFrame:
 
 @pytest.fixture(scope="module")
 def cluster():
+    ray = pytest.importorskip("ray")  # the tests above this fixture's users run without Ray
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING", log_to_driver=False)
     ray.cloudpickle.register_pickle_by_value(sys.modules[__name__])
     try:
@@ -126,10 +126,12 @@ def test_bad_ray_section_exits_2_naming_the_key(tmp_path, override, key):
     assert not (tmp_path / "o").exists()
 
 
+@needs_ray
 def test_empty_ray_section_is_the_defaults():
     assert cfg(backend="ray", ray=None).ray == RaySettings()
 
 
+@needs_ray
 def test_inner_cpu_backend_keeps_the_cpu_rules():
     with pytest.raises(ConfigError, match=r"`dtype`.*float64 only"):
         cfg(backend="ray", ray={"inner_backend": "cpu"}, dtype="float32")
@@ -138,6 +140,7 @@ def test_inner_cpu_backend_keeps_the_cpu_rules():
     assert cfg(backend="ray", ray={"inner_backend": "cpu"}, controller={"solver": "osqp"}).numerics_backend == "cpu"
 
 
+@needs_ray
 def test_ray_is_hashed_as_its_inner_backend():
     jax_hash = config_hash(cfg(backend="jax"))
     assert config_hash(cfg(backend="ray")) == jax_hash
