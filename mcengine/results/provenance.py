@@ -7,8 +7,8 @@ change any row. ``backend`` *is* included: rows carry it and the JAX and CPU pat
 agree only to a tolerance (SPEC §8). ``backend: ray`` is an executor, not a numerics
 path: it is hashed as its ``ray.inner_backend`` and the ``ray:`` section (address,
 actors, retries) is an execution key, so a ray sweep and a jax sweep of the same
-config have the same hash and rows, and either can resume the other. Canonical JSON = sorted keys, no whitespace,
-floats by ``repr`` (exact), ``inf`` as ``Infinity``; ``grid``/``zip`` are written as
+config have the same hash and rows, and either can resume the other. Canonical JSON =
+sorted keys, no whitespace, floats by ``repr`` (exact), ``inf`` as ``Infinity``; ``grid``/``zip`` are written as
 ordered ``[path, values]`` pairs because their order fixes the episode order.
 Code changes do not change the hash (the git commit is recorded beside it).
 """
