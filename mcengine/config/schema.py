@@ -372,6 +372,8 @@ class BoundarySpec(_Frozen):
     @property
     def parsed(self) -> Condition:
         return parse_condition(self.condition)
+
+
 RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
 
 
