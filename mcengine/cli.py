@@ -106,10 +106,45 @@ def sweep(
 
     def body() -> None:
         from mcengine.config.load import load_config
+        from mcengine.config.schema import ConfigError, Issue
         from mcengine.sweep import run_sweep
 
         cfg = load_config(config, overrides or [])
+        if cfg.boundary is not None:
+            raise ConfigError([Issue("boundary", f"this is a boundary search; run it with `mcengine boundary {config}` "
+                                     "(or remove the `boundary:` section to sweep the grid)")], source=str(config))
         run_sweep(cfg, out, force=force, quiet=quiet)
+
+    _guarded(body)
+
+
+@app.command(epilog=OVERRIDE_HELP)
+def boundary(
+    config: Path = typer.Argument(..., help="config YAML with a `boundary:` section, e.g. configs/mass_boundary.yaml", metavar="CONFIG", show_default=False),
+    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. boundary.tol=1e-3)", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory for boundary.parquet [default: out: key, else results/STUDY/]", show_default=False),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no per-round notes on stderr (the table still goes to stdout)"),
+) -> None:
+    """Find where a condition flips along one parameter, per grid point, by batched k-section.
+
+    Round 0 evaluates both bracket ends; each later round evaluates k interior points of
+    every open bracket in one batched call. Writes DIR/boundary.parquet (one row per
+    controller x grid point: boundary, lo, hi, found, rounds, episodes, condition) and
+    DIR/boundary_episodes.parquet (every episode evaluated), atomically, at the end; no resume.
+
+    Example: mcengine boundary configs/mass_boundary.yaml boundary.tol=1e-3 --out results/mb
+    """
+
+    def body() -> None:
+        from mcengine.boundary import run_boundary
+        from mcengine.config.load import load_config
+        from mcengine.config.schema import ConfigError
+
+        cfg = load_config(config, overrides or [])
+        try:
+            run_boundary(cfg, out, quiet=quiet)
+        except ConfigError as e:
+            raise e.with_source(e.source or str(config)) from None
 
     _guarded(body)
 
@@ -119,13 +154,27 @@ def report(
     results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
     fmt: str = typer.Option("table", "--format", "-f", help="table | markdown | csv"),
     metrics: Optional[str] = typer.Option(None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False),
+    plot: Optional[str] = typer.Option(None, "--plot", "-p", help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead", metavar="METRIC", show_default=False),
+    x_axis: Optional[str] = typer.Option(None, "--x", help="with --plot: the grid axis [default: the first]", metavar="AXIS", show_default=False),
+    png: Optional[Path] = typer.Option(None, "--out", "-o", help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]", show_default=False),
 ) -> None:
-    """Mean ± std over seeds per controller and grid point, with n and non-ok status counts."""
+    """Mean ± std over seeds per controller and grid point, with n and non-ok status counts.
+
+    With --plot METRIC: a PNG of METRIC against a grid axis (--x, default the first) per
+    controller, mean ± std over the seeds of ok episodes; prints the PNG's path.
+    """
 
     def body() -> None:
         from mcengine.analysis.report import FORMATS, report_text
         from mcengine.config.schema import ConfigError
 
+        if plot is None and (x_axis is not None or png is not None):
+            raise ConfigError("--x and --out go with --plot METRIC")
+        if plot is not None and (metrics is not None or fmt != "table"):
+            raise ConfigError("--plot draws one metric: drop --metrics/--format")
+        if plot is not None:
+            typer.echo(_plot_metric(results_dir, plot, x_axis, png))
+            return
         if fmt not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, given {fmt!r}")
         chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
@@ -134,6 +183,54 @@ def report(
         except ValueError as e:
             raise ConfigError(f"--metrics: {e}") from None
         typer.echo(text, nl=not text.endswith("\n"))
+
+    _guarded(body)
+
+
+def _plot_metric(results_dir: Path, metric: str, x_axis: Optional[str], png: Optional[Path]) -> Path:
+    """``report --plot``: validate the metric and axis against the dataset, then draw."""
+    from mcengine.analysis import figures
+    from mcengine.analysis.report import axes_of
+    from mcengine.config.schema import ConfigError
+    from mcengine.results.store import read_results
+
+    df, meta = read_results(results_dir)
+    axes = axes_of(df, meta)
+    try:
+        figures.check_metric_plot(df, metric, x_axis, axes)
+    except figures.FigureInputError as e:
+        raise ConfigError(str(e)) from None
+    x = x_axis or axes[0]
+    if png is None:
+        rd = results_dir.resolve()  # "." has no name
+        png = rd.parent / f"{rd.name}_{metric}_vs_{x}.png"
+    if png.suffix.lower() != ".png":
+        raise ConfigError(f"--out: {png} is not a .png path")
+    return figures.metric_plot(df, metric, png, x, axes)
+
+
+@app.command()
+def sensitivity(
+    results_dir: Path = typer.Argument(..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]", show_default=False),
+    bootstrap: int = typer.Option(100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"),
+    seed: int = typer.Option(1, "--seed", help="seed of the bootstrap resampling (>= 1)"),
+) -> None:
+    """Sobol (S1, ST, S2) or Morris (mu*, sigma) indices of a design sweep, with CIs and N/4, N/2, N convergence.
+
+    Prints the table, writes indices.parquet (one row per controller, output, parameter,
+    n_base) and a bar chart indices.png. A dataset without a design exits 2.
+    """
+
+    def body() -> None:
+        from mcengine.analysis.sensitivity import SensitivityError
+
+        try:
+            _exit_with(_entry("mcengine.analysis.sensitivity", "sensitivity", "main")(
+                results_dir, out_dir=out, bootstrap=bootstrap, seed=seed))
+        except SensitivityError as e:
+            _err(str(e))
+            raise typer.Exit(EXIT_RUNTIME) from None
 
     _guarded(body)
 

@@ -4,7 +4,8 @@
 ``surface``, ``sensor``, ``controller``, ``task``, ``duration_s``; it subclasses
 ``Params`` so every default lives in :mod:`mcengine.params` only) plus what makes it a
 study: ``study``, ``controllers``, ``grid``, ``zip``, ``seeds``, ``backend``,
-``chunk_size`` and ``out``.
+``chunk_size``, ``out`` and the ``ray:`` section (:class:`RaySettings`, read only when
+``backend: ray``).
 
 Validation is complete before anything runs: unknown keys at any depth, wrong
 types and impossible values are rejected by the pydantic models; the checks that
@@ -17,12 +18,19 @@ and the study runs their cartesian product (axes in file order); ``zip`` maps
 several paths to equally long lists that vary *together* as one more axis (placed
 after the grid axes), e.g. ``surface.slip_x_um``/``surface.slip_y_um``. A path may
 not be in both. ``grid: {}`` (or an empty ``grid:``) means a single point.
+
+Design semantics: ``design`` (:class:`DesignConfig`) replaces ``grid``/``zip`` with the
+rows of a SALib sampling design (sobol | morris | latin) over numeric, non-structural
+leaves; see :mod:`mcengine.config.design`.
 """
 
 from __future__ import annotations
 
 import difflib
+import importlib.util
 import json
+import math
+import re
 import types
 import typing
 from collections.abc import Iterable, Mapping, Sequence
@@ -38,8 +46,13 @@ from mcengine.control.registry import CONTROLLERS
 from mcengine.params import Params
 
 __all__ = [
+    "BoundarySpec",
+    "Condition",
     "ConfigError",
     "Issue",
+    "DesignConfig",
+    "DesignParameter",
+    "RaySettings",
     "SeedRange",
     "StudyConfig",
     "LEAVES",
@@ -109,6 +122,17 @@ class Leaf:
 
 def _is_model(ann: Any) -> bool:
     return isinstance(ann, type) and issubclass(ann, BaseModel)
+
+
+def _section_model(ann: Any) -> type[BaseModel] | None:
+    """The model of a section annotated ``Model`` or ``Model | None`` (the optional ``boundary:``)."""
+    if _is_model(ann):
+        return ann
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        models = [a for a in typing.get_args(ann) if _is_model(a)]
+        if len(models) == 1 and type(None) in typing.get_args(ann):
+            return models[0]
+    return None
 
 
 def _leaves() -> dict[str, Leaf]:
@@ -208,6 +232,174 @@ class SeedRange(_Frozen):
         return range(self.start, self.start + self.count)
 
 
+class DesignParameter(_Frozen):
+    """One sampled parameter: uniform on ``bounds``; with ``step``, quantised to
+    ``lo, lo + step, ...`` (each level equally likely; the levels must stay <= hi)."""
+
+    bounds: tuple[float, float] = Field(description="[lo, hi], lo < hi, both valid values of the key")
+    step: float | None = Field(None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _list_is_bounds(cls, v: Any) -> Any:
+        return {"bounds": v} if isinstance(v, (list, tuple)) else v
+
+    @field_validator("bounds")
+    @classmethod
+    def _finite(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(x == x and abs(x) != float("inf") for x in v):
+            raise ValueError("bounds must be finite numbers")
+        return v
+
+
+class DesignConfig(_Frozen):
+    """A sampling design over Params keys (``mcengine.config.design``); replaces grid/zip.
+
+    Cross-checks that need the whole study (paths, bounds as values of their key,
+    structural keys, outputs of the controllers' DOF) run in
+    :func:`mcengine.config.design.design_issues`.
+    """
+
+    method: Literal["sobol", "morris", "latin"] = Field(
+        description="sobol (Saltelli design on a scrambled Sobol' sequence), morris (trajectories), latin (LHS)"
+    )
+    n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
+    second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
+    seed: StrictInt = Field(0, ge=0, description="sampler seed (Sobol' scramble / morris / LHS): bit-reproducible design")
+    levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
+    noise: Literal["common", "per_row"] = Field(
+        "common",
+        description="common: every row runs every seed (common random numbers, averaged per row); "
+        "per_row: row i runs seed seeds.start + i (the noise is then part of the model)",
+    )
+    on_fail: Literal["error", "worst"] | float = Field(
+        "error", description="metrics of status != ok episodes: error, worst (max over ok episodes), or a number"
+    )
+    parameters: dict[str, DesignParameter] = Field(min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}")
+    outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
+
+    @field_validator("on_fail", mode="plain")
+    @classmethod
+    def _on_fail(cls, v: Any) -> Any:
+        """One clear message instead of pydantic's one-per-union-member."""
+        if v in ("error", "worst"):
+            return v
+        try:
+            x = float(v) if not isinstance(v, bool) else None
+        except (TypeError, ValueError):
+            x = None
+        if x is None or not (x == x and abs(x) != float("inf")):
+            raise ValueError("on_fail must be error, worst or a finite number")
+        return x
+
+
+# --------------------------------------------------------------------------- boundary search
+
+_OPS = {">": float.__gt__, ">=": float.__ge__, "<": float.__lt__, "<=": float.__le__}
+_STATUS_OPS = ("==", "!=")
+_COND_RE = re.compile(r"^\s*([A-Za-z_][A-Za-z0-9_]*)\s*(==|!=|>=|<=|>|<)\s*(\S+)\s*$")
+
+
+@dataclass(frozen=True)
+class Condition:
+    """A parsed ``boundary.condition``: ``status != ok`` (or ``==``, any status name)
+    or ``<metric> <op> <number>`` with op one of ``> >= < <=``."""
+
+    lhs: str  # "status" or a metric column
+    op: str
+    rhs: str | float  # a status name or a threshold
+
+    @property
+    def on_status(self) -> bool:
+        return self.lhs == "status"
+
+    def __str__(self) -> str:
+        return f"{self.lhs} {self.op} {self.rhs if isinstance(self.rhs, str) else format(self.rhs, 'g')}"
+
+
+def _status_names() -> tuple[str, ...]:
+    from mcengine.rollout.common import STATUS_NAMES
+
+    return tuple(STATUS_NAMES.values())
+
+
+def parse_condition(text: str) -> Condition:
+    """``'status != ok'`` / ``'rms_e_contact_um > 20'`` -> :class:`Condition`; ValueError otherwise."""
+    m = _COND_RE.match(text)
+    usage = ("write `status != ok` (or `status == <status>`, statuses: " + ", ".join(_status_names())
+             + ") or `<metric> <op> <number>` with op one of >, >=, <, <=, e.g. `rms_e_contact_um > 20`")
+    if m is None:
+        raise ValueError(f"cannot parse condition {text!r}; {usage}")
+    lhs, op, rhs = m.groups()
+    if lhs == "status":
+        if op not in _STATUS_OPS:
+            raise ValueError(f"status is compared with == or !=, not {op!r}; {usage}")
+        if rhs not in _status_names():
+            raise ValueError(f"unknown status {rhs!r}; statuses: {', '.join(_status_names())}")
+        return Condition(lhs, op, rhs)
+    if op not in _OPS:
+        raise ValueError(f"a metric is compared with >, >=, < or <=, not {op!r}; {usage}")
+    try:
+        value = float(rhs)
+    except ValueError:
+        raise ValueError(f"threshold {rhs!r} is not a number; {usage}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"threshold {rhs!r} must be a finite number")
+    return Condition(lhs, op, value)
+
+
+class BoundarySpec(_Frozen):
+    """``boundary:``: where ``condition`` flips along ``parameter`` inside ``bracket``, by
+    batched k-section (``mcengine boundary``; see :mod:`mcengine.boundary`)."""
+
+    parameter: str = Field(description="dotted Params path of the numeric parameter searched along")
+    bracket: tuple[float, float] = Field(description="[lo, hi], increasing; both ends valid values of `parameter`")
+    condition: str = Field(description="`status != ok`, `status == <status>` or `<metric> <op> <number>` (op > >= < <=)")
+    tol: float = Field(1e-4, gt=0, description="stop when the bracket is narrower than this")
+    k: StrictInt = Field(7, ge=1, description="interior points per open bracket per round (width shrinks by k+1)")
+    max_rounds: StrictInt = Field(20, ge=1, description="at most this many k-section rounds after the end evaluation")
+    seeds_rule: Literal["any", "all"] = Field(
+        "any", description="with several seeds the condition holds at a point if it holds for any / all seeds")
+    on_fail: bool = Field(
+        True, description="metric conditions: the value of the condition for an episode whose status is not ok "
+        "(its metrics are NaN)")
+
+    @field_validator("condition")
+    @classmethod
+    def _parse(cls, v: str) -> str:
+        parse_condition(v)
+        return v
+
+    @property
+    def parsed(self) -> Condition:
+        return parse_condition(self.condition)
+
+
+RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
+
+
+class RaySettings(_Frozen):
+    """``ray:`` -- how ``backend: ray`` runs the chunks (execution only, except ``inner_backend``).
+
+    The driver plans and commits chunks as every backend does; each chunk runs on one of
+    ``actors`` long-lived Ray actors, which calls ``run_episodes(specs, inner_backend)``.
+    """
+
+    address: str | None = Field(
+        None, min_length=1, description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
+        "null: the RAY_ADDRESS environment variable, else a local Ray instance is started")
+    inner_backend: Literal["jax", "cpu"] = Field("jax", description="what each actor runs a chunk with")
+    actors: int | None = Field(
+        None, ge=1, strict=True, description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs")
+    cpus_per_actor: float = Field(1.0, gt=0, description="Ray CPUs reserved by each actor")
+    gpus_per_actor: float | None = Field(
+        None, ge=0, le=1, description="Ray GPUs per actor; null: 1 where the cluster has GPUs, else 0; "
+        "below 1 actors share a GPU (JAX preallocation is then turned off)")
+    max_restarts: StrictInt = Field(3, ge=-1, description="restarts of a dead actor (-1: unlimited)")
+    max_task_retries: StrictInt = Field(
+        3, ge=-1, description="re-runs of a chunk whose actor died while running it (-1: unlimited)")
+
+
 def _loc_path(loc: Iterable[Any]) -> str:
     out = ""
     for part in loc:
@@ -234,12 +426,18 @@ class StudyConfig(Params):
     zip: dict[str, list[Any]] = Field(
         default_factory=dict, description="dotted Params path -> list, equal lengths; varied together as one axis"
     )
+    design: DesignConfig | None = Field(None, description="sampling design (sobol | morris | latin); replaces grid/zip")
     seeds: SeedRange = Field(default_factory=SeedRange)
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
+    # exclude=True: not in model_dump, so the config hash (and the resume key) of every sweep
+    # config is what it was before this section existed; a boundary config is never swept.
+    boundary: BoundarySpec | None = Field(
+        None, exclude=True, description="a boundary search (`mcengine boundary`), not a sweep")
+    ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
 
-    @field_validator("grid", "zip", mode="before")
+    @field_validator("grid", "zip", "ray", mode="before")
     @classmethod
     def _none_is_empty(cls, v: Any) -> Any:
         return {} if v is None else v
@@ -260,6 +458,13 @@ class StudyConfig(Params):
             if p in self.grid:
                 issues.append(Issue(f"zip.{p}", f"`{p}` is both a grid axis and a zip axis; put it in one of them"))
         issues += self._check_controllers(grid, zipped)
+        if self.design is not None:
+            from mcengine.config.design import design_issues  # imports the rollout's structure_key
+
+            issues += design_issues(self, base)
+
+        if self.boundary is not None:
+            issues += self._check_boundary(base, grid, zipped)
         if issues:
             raise ConfigError(issues)
         # Store each axis value as its leaf validated it (5 -> 5.0, [1, 2] -> (1.0, 2.0)).
@@ -336,17 +541,33 @@ class StudyConfig(Params):
                 )
         issues += self._check_solver()
         issues += self._check_dtype()
+        issues += self._check_ray()
         return issues
+
+    @property
+    def numerics_backend(self) -> Literal["jax", "cpu"]:
+        """The path that computes the episodes: ``backend``, or ``ray.inner_backend`` under ray."""
+        return self.ray.inner_backend if self.backend == "ray" else self.backend
+
+    def _backend_key(self) -> str:
+        """The key that chose the numerics (for messages)."""
+        return f"ray.inner_backend={self.ray.inner_backend}" if self.backend == "ray" else f"backend={self.backend}"
+
+    def _check_ray(self) -> list[Issue]:
+        """backend=ray needs the optional dependency; found without importing it."""
+        if self.backend == "ray" and importlib.util.find_spec("ray") is None:
+            return [Issue("backend", f"backend=ray needs Ray, which is not installed: {RAY_INSTALL_HINT}")]
+        return []
 
     def _check_dtype(self) -> list[Issue]:
         """float32 is an option of the batched path; the CPU reference is float64 only."""
-        if self.backend != "cpu":
+        if self.numerics_backend != "cpu":
             return []
         for where, values in (("dtype", [self.dtype]), ("grid.dtype", self.grid.get("dtype", [])),
                               ("zip.dtype", self.zip.get("dtype", []))):
             if "float32" in values:
-                return [Issue(where, "float32 is an option of backend=jax; the cpu reference path "
-                              "(MuJoCo C + OSQP) is float64 only")]
+                return [Issue(where, f"float32 is an option of backend=jax; the cpu reference path "
+                              f"(MuJoCo C + OSQP, {self._backend_key()}) is float64 only")]
         return []
 
     def _check_solver(self) -> list[Issue]:
@@ -355,14 +576,81 @@ class StudyConfig(Params):
         solver = self.controller.solver
         if solver is None:
             return []
-        allowed = ("osqp",) if self.backend == "cpu" else ("admm", "unconstrained")
+        allowed = ("osqp",) if self.numerics_backend == "cpu" else ("admm", "unconstrained")
         if solver not in allowed:
-            return [Issue("controller.solver", f"{solver!r} is not a solver of backend={self.backend}; "
+            return [Issue("controller.solver", f"{solver!r} is not a solver of {self._backend_key()}; "
                           f"allowed: {', '.join(allowed)} (or leave it unset)")]
         if solver == "unconstrained" and any(CONTROLLERS[c].family.name == "coupled" for c in self.controllers
                                              if c in CONTROLLERS):
             return [Issue("controller.solver", "'unconstrained' ignores the 3-DOF shear rows; "
                           "use admm for the coupled controllers")]
+        return []
+
+    def _check_boundary(self, base: dict, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+        b = self.boundary
+        assert b is not None
+        issues: list[Issue] = []
+        where = "boundary.parameter"
+        leaf = LEAVES.get(b.parameter)
+        if leaf is None:
+            msg = _unknown_axis_message(b.parameter).replace("unknown grid axis", "unknown parameter")
+            return [Issue(where, msg)]
+        ann = leaf.info.annotation
+        if ann not in (float, int):
+            issues.append(Issue(where, f"`{b.parameter}` is {describe_field(leaf.info, b.parameter)}; the boundary "
+                                "parameter must be a number (a float key, e.g. plant.mass_ratio)"))
+        elif ann is int:
+            issues.append(Issue(where, f"`{b.parameter}` is an integer key; k-section needs a continuous (float) "
+                                "parameter: give the integer values as a grid axis instead"))
+        elif b.parameter in _TICK_KEYS:
+            issues.append(Issue(where, f"`{b.parameter}` is quantised to whole {self.plant.timestep_s * 1e3:g} ms ticks, "
+                                "so it has no continuous boundary; give its values as a grid axis instead"))
+        elif b.parameter == "plant.timestep_s":
+            issues.append(Issue(where, "`plant.timestep_s` sets the tick, and latencies must be whole ticks of it, "
+                                "so it has no continuous boundary; give its values as a grid axis instead"))
+        for kind, axes in (("grid", grid), ("zip", zipped)):
+            if b.parameter in axes:
+                issues.append(Issue(f"{kind}.{b.parameter}", f"`{b.parameter}` is the boundary parameter; it cannot "
+                                    f"also be a {kind} axis (remove it from `{kind}`)"))
+        if issues:
+            return issues
+        lo, hi = b.bracket
+        for i, v in enumerate(b.bracket):
+            try:
+                validate_leaf(base, leaf, v)
+            except ValidationError as e:
+                why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
+                issues.append(Issue(f"boundary.bracket[{i}]", f"given {fmt_value(v)}: {why} "
+                                    f"(allowed for {b.parameter}: {describe_field(leaf.info, b.parameter)})"))
+        if not lo < hi:
+            issues.append(Issue("boundary.bracket", f"given {fmt_value(list(b.bracket))}: must be increasing, [lo, hi] with lo < hi"))
+        elif not b.tol < hi - lo:
+            issues.append(Issue("boundary.tol", f"given {fmt_value(b.tol)}: must be smaller than the bracket width "
+                                f"{hi - lo:g}, or nothing is searched"))
+        issues += self._check_condition(b.parsed, grid, zipped)
+        return issues
+
+    def _check_condition(self, cond: Condition, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+        if cond.on_status:
+            return []
+        from mcengine.metrics import WINDOWS, metric_columns
+
+        dofs = sorted({CONTROLLERS[c].dof for c in self.controllers if c in CONTROLLERS})
+        for dof in dofs:
+            cols = metric_columns(dof)
+            if cond.lhs not in cols:
+                close = difflib.get_close_matches(cond.lhs, cols, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                return [Issue("boundary.condition", f"{cond.lhs!r} is not a metric of the {dof}-DOF controllers{hint}; "
+                              f"{dof}-DOF metrics: {', '.join(cols)}")]
+        durations = grid.get("duration_s") or zipped.get("duration_s") or [self.duration_s]
+        for w in WINDOWS:
+            if f"_{w}_" in cond.lhs:
+                start = getattr(self.task, f"{w}_window_s")[0]
+                if min(durations) <= start:
+                    return [Issue("boundary.condition", f"{cond.lhs!r} is measured in the {w} window, which starts at "
+                                  f"task.{w}_window_s[0] = {start:g} s, but duration_s = {min(durations):g} s ends "
+                                  "before it (the metric would be NaN); lengthen duration_s or move the window")]
         return []
 
     # -- public helpers
@@ -373,8 +661,15 @@ class StudyConfig(Params):
 
     @property
     def axes(self) -> tuple[str, ...]:
-        """Result columns for the grid: grid paths in file order, then zip paths."""
+        """Result columns for the grid: grid paths in file order, then zip paths;
+        for a design: design_row, design_block, then the sampled paths in file order."""
+        if self.design is not None:
+            return ("design_row", "design_block", *self.design.parameters)
         return tuple(self.grid) + tuple(self.zip)
+
+
+_TICK_KEYS = ("sensor.latency_ms", "controller.latency_ms", "sensor.rate_hz")
+"""Keys that :class:`Params` requires to be whole ticks (no continuum to bisect)."""
 
 
 def validate_leaf(base: dict, leaf: Leaf, value: Any) -> Any:
@@ -409,6 +704,17 @@ def _unknown_axis_message(path: str) -> str:
 # --------------------------------------------------------------------------- pydantic -> Issue
 
 
+def _section_model(ann: Any) -> type[BaseModel] | None:
+    """The model of a section annotation, also through ``Model | None`` (the design section)."""
+    if _is_model(ann):
+        return ann
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(ann) if a is not type(None)]
+        if len(rest) == 1 and _is_model(rest[0]):
+            return rest[0]
+    return None
+
+
 def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | None]:
     """The FieldInfo at ``loc`` inside StudyConfig and the model that holds it."""
     model: type[BaseModel] | None = StudyConfig
@@ -421,7 +727,7 @@ def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | N
         if info is None:
             return None, model
         parent = model
-        model = info.annotation if _is_model(info.annotation) else None
+        model = _section_model(info.annotation)
     return info, parent
 
 
@@ -430,7 +736,7 @@ def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
     if not loc:
         return StudyConfig
     info, _ = _field_at(loc)
-    return info.annotation if info is not None and _is_model(info.annotation) else None
+    return _section_model(info.annotation) if info is not None else None
 
 
 def issues_from_validation_error(err: ValidationError) -> list[Issue]:

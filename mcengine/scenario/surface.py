@@ -77,21 +77,35 @@ def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
     )
 
 
-def cardiac_phase(s: SurfaceTrue, t):
-    """phi_c(t) = 2 pi * integral_0^t f_c, f_c ramping linearly f_c0 -> f_c1 on [t0, t1]."""
+def _wrap(cycles):
+    """2 pi times the fractional part of a cycle count: a phase in [0, 2 pi).
+
+    Wrapping in cycles (before the multiplication by 2 pi) keeps the sine's argument
+    below 2 pi however long the episode: in float32 the rounding of a ~5e3 rad phase no
+    longer adds to that of t and of the cycle count (max surface error over 600 s
+    0.39 -> 0.25 um, tests/test_kernels.py); in float64 the change is ~3e-16 m."""
+    return 2.0 * jnp.pi * (cycles - jnp.floor(cycles))
+
+
+def cardiac_cycles(s: SurfaceTrue, t):
+    """integral_0^t f_c, f_c ramping linearly f_c0 -> f_c1 on [t0, t1] (cycles, unwrapped)."""
     t0, t1 = s.t_drift0, s.t_drift1
     tc = jnp.clip(t, t0, t1)
     slope = (s.f_c1 - s.f_c0) / (t1 - t0)
-    cycles = s.f_c0 * t + 0.5 * slope * (tc - t0) ** 2 + (s.f_c1 - s.f_c0) * jnp.maximum(t - t1, 0.0)
-    return 2.0 * jnp.pi * cycles
+    return s.f_c0 * t + 0.5 * slope * (tc - t0) ** 2 + (s.f_c1 - s.f_c0) * jnp.maximum(t - t1, 0.0)
+
+
+def cardiac_phase(s: SurfaceTrue, t):
+    """phi_c(t) = 2 pi * integral_0^t f_c, wrapped to [0, 2 pi) (see :func:`_wrap`)."""
+    return _wrap(cardiac_cycles(s, t))
 
 
 def surface(s: SurfaceTrue, t, dof: int):
     """True prescribed surface position, shape (dof,) in axis order (z[, x, y])."""
     phi = cardiac_phase(s, t)
     z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
-         + s.a_r * jnp.sin(2.0 * jnp.pi * s.f_r * t + s.psi_r))
-    z = z + jnp.sum(s.bb_amp * jnp.sin(2.0 * jnp.pi * s.bb_freq * t + s.bb_phase))
+         + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r))
+    z = z + jnp.sum(s.bb_amp * jnp.sin(_wrap(s.bb_freq * t) + s.bb_phase))
     # Ectopic beat: one extra raised-cosine pulse of the given width.
     x = (t - s.ect_t) / s.ect_width
     z = z + s.ect_amp * jnp.where(jnp.abs(x) < 0.5, 0.5 * (1.0 + jnp.cos(2.0 * jnp.pi * x)), 0.0)
