@@ -17,6 +17,9 @@ from typing import Any
 from mcengine.params import Params
 
 
+STATUSES = ("ok", "qp_infeasible", "diverged")  # a row's `status`; codes are their indices
+
+
 @dataclass(frozen=True)
 class EpisodeSpec:
     episode_id: int

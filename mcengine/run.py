@@ -109,7 +109,7 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
     return rows, table
 
 
-def run(config, out_dir: str | Path | None = None, seed: int | None = None) -> int:
+def main(config, out_dir: str | Path | None = None, seed: int | None = None) -> int:
     """`mcengine run`: write the trace table and figure, print the metrics and the paths."""
     from mcengine.analysis import figures
     from mcengine.results.store import write_table

@@ -284,7 +284,7 @@ def test_delegating_commands(tmp_path, monkeypatch):
     calls = {}
     fake = types.ModuleType("fake")
     fake.main = lambda *a, **k: calls.setdefault(len(calls), (a, k)) and 0
-    for mod in ("mcengine.bench", "mcengine.analysis.certificate", "mcengine.reproduce", "mcengine.rollout.traces"):
+    for mod in ("mcengine.bench", "mcengine.analysis.certificate", "mcengine.reproduce", "mcengine.run"):
         monkeypatch.setitem(sys.modules, mod, fake)
     assert runner.invoke(app, ["certificate", "--json"]).exit_code == 0
     assert runner.invoke(app, ["bench", "--cpu-episodes", "3", "--sizes", "8,16"]).exit_code == 0

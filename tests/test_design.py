@@ -17,7 +17,7 @@ from mcengine.cli import app
 from mcengine.config.design import block_labels, design_points, salib_problem
 from mcengine.config.load import ConfigError, load_config, validate_config
 from mcengine.config.plan import make_plan
-from mcengine.results.store import MANIFEST_NAME, read_metadata
+from mcengine.results.store import read_metadata
 from mcengine.sweep import run_sweep
 
 GOOD = """\

@@ -331,10 +331,10 @@ def test_sensor_noise_statistics_and_hold():
 
 def test_sensor_params_become_whole_tick_consts():
     """SensorParams -> the sensor's ticks: 20 ms latency = 20 ticks, 25 Hz = every 40."""
-    from mcengine.rollout import common
+    from mcengine.rollout import tick
 
     p = Params(sensor=SensorParams(latency_ms=20.0, rate_hz=25.0, noise_um=7.5))
-    sc = common.episode_consts(p, 0).sensor
+    sc = tick.episode_consts(p, 0).sensor
     assert (int(sc.latency_steps), int(sc.period_steps)) == (20, 40)
     assert float(sc.noise_std) == pytest.approx(7.5e-6, rel=1e-15)
 

@@ -1,8 +1,5 @@
 """Offset-free observer and harmonic exosystem preview / Kalman filter."""
 
-import inspect
-from types import SimpleNamespace
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,36 +9,13 @@ from mcengine.control import exosystem as exo
 from mcengine.params import Params
 
 
-# -- adapter: the project's Luenberger observer, wherever it lives (it is moving from
-# controller._observer to observers.luenberger with the same arguments).
-def _project_observer():
-    try:
-        from mcengine.control.observers import luenberger as fn
-    except ImportError:
-        from mcengine.control.controller import _observer as fn
-    return fn
-
-
 def _observer_map(params: Params):
-    """``(zeta, u, p) -> zeta'`` for one axis: the project's observer at ``params``.
+    """``(zeta, u, p) -> zeta'`` for one axis: the project's observer
+    (:func:`mcengine.control.observers.luenberger`) at ``params``."""
+    from mcengine.control.observers import luenberger
 
-    It is called as ``fn(structure, consts, zeta (1, 3), u_prev (1,), p_meas (1,))``; the
-    structure and consts are the project's own (``make_structure`` / ``make_consts`` of
-    the ``full`` controller) where those exist, else a namespace with the only fields the
-    observer reads (Ts, m_nom, L)."""
-    fn = _project_observer()
-    assert len(inspect.signature(fn).parameters) == 5
-    try:
-        from mcengine.control import controller as ctl
-        from mcengine.control import registry
-
-        spec = registry.get("full")
-        st, cc = ctl.make_structure(params, spec), ctl.make_consts(params, spec)
-    except (ImportError, AttributeError):
-        st = cc = SimpleNamespace(Ts=params.plant.timestep_s, m_nom=params.plant.tip_mass_kg,
-                                  L=jnp.asarray(params.controller.observer_gain))
-
-    step = jax.jit(lambda zeta, u, p: fn(st, cc, zeta[None, :], u[None], p[None])[0])
+    Ts, m, L = params.plant.timestep_s, params.plant.tip_mass_kg, jnp.asarray(params.controller.observer_gain)
+    step = jax.jit(lambda zeta, u, p: luenberger(Ts, m, L, zeta[None, :], u[None], p[None])[0])
 
     def f(zeta, u, p):
         return np.asarray(step(jnp.asarray(zeta, float), jnp.asarray(u, float), jnp.asarray(p, float)))

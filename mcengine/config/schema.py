@@ -125,7 +125,8 @@ def _is_model(ann: Any) -> bool:
 
 
 def _section_model(ann: Any) -> type[BaseModel] | None:
-    """The model of a section annotated ``Model`` or ``Model | None`` (the optional ``boundary:``)."""
+    """The model of a section annotated ``Model`` or ``Model | None`` (the optional ``design:``,
+    ``boundary:``)."""
     if _is_model(ann):
         return ann
     if typing.get_origin(ann) in (typing.Union, types.UnionType):
@@ -318,9 +319,9 @@ class Condition:
 
 
 def _status_names() -> tuple[str, ...]:
-    from mcengine.rollout.common import STATUS_NAMES
+    from mcengine.episode import STATUSES
 
-    return tuple(STATUS_NAMES.values())
+    return STATUSES
 
 
 def parse_condition(text: str) -> Condition:
@@ -702,17 +703,6 @@ def _unknown_axis_message(path: str) -> str:
 
 
 # --------------------------------------------------------------------------- pydantic -> Issue
-
-
-def _section_model(ann: Any) -> type[BaseModel] | None:
-    """The model of a section annotation, also through ``Model | None`` (the design section)."""
-    if _is_model(ann):
-        return ann
-    if typing.get_origin(ann) in (typing.Union, types.UnionType):
-        rest = [a for a in typing.get_args(ann) if a is not type(None)]
-        if len(rest) == 1 and _is_model(rest[0]):
-            return rest[0]
-    return None
 
 
 def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | None]:

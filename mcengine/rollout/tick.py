@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from mcengine import metrics
 from mcengine.control import family as fam
 from mcengine.control.registry import ControllerSpec
+from mcengine.episode import STATUSES
 from mcengine.params import GRAVITY, Params
 from mcengine.scenario import sensor as sens
 from mcengine.scenario import surface as surf
@@ -42,8 +43,8 @@ ROOT = 20260514
 STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC = range(4)
 DIVERGED_GAP_M = 0.05  # |r| beyond 5 cm (100x the task's scale) counts as diverged
 
-STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = 0, 1, 2
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_QP_INFEASIBLE: "qp_infeasible", STATUS_DIVERGED: "diverged"}
+STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = (STATUSES.index(s) for s in ("ok", "qp_infeasible", "diverged"))
+STATUS_NAMES = dict(enumerate(STATUSES))
 
 
 # --------------------------------------------------------------------------- structure
