@@ -79,8 +79,10 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         setup_s += time.perf_counter() - t0
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
+    n_dev = jax.local_device_count()
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
+            "devices": n_dev, "steps_per_s_per_device": steps / run_s / n_dev,
             "end_to_end_episodes_per_s": len(specs) / (setup_s + compile_s + run_s), "ok": ok}
 
 
@@ -156,9 +158,10 @@ def format_table(out: dict) -> str:
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
     for r in out["results"]:
         sp = f"{r['speedup_vs_cpu']:.1f}" if r["speedup_vs_cpu"] else "-"
+        dev = f" ({r['devices']} devices, {r['steps_per_s_per_device']:.3g} steps/s each)" if r.get("devices", 1) > 1 else ""
         lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['setup_s']:8.1f} {r['compile_s']:10.1f} "
                      f"{r['run_s']:9.2f} {r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
-                     f"{r['end_to_end_episodes_per_s']:16.2f} {r['ok']:>4d}/{r['episodes']}")
+                     f"{r['end_to_end_episodes_per_s']:16.2f} {r['ok']:>4d}/{r['episodes']}{dev}")
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
     if cpu:
         lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"

@@ -29,8 +29,11 @@ class EpisodeSpec:
     point: Mapping[str, Any] = field(default_factory=dict)
 
 
-def run_episodes(specs: Sequence[EpisodeSpec], backend: str = "cpu") -> list[dict[str, Any]]:
-    """Run episodes and return one row dict per spec (``status``, ``t_fail_s``, metrics)."""
+def run_episodes(specs: Sequence[EpisodeSpec], backend: str = "cpu", devices: Any = "all") -> list[dict[str, Any]]:
+    """Run episodes and return one row dict per spec (``status``, ``t_fail_s``, metrics).
+
+    ``devices`` (backend ``jax``): ``"all"`` local devices, a count, or a list of device ids;
+    the batch axis is sharded over them (results do not depend on the count)."""
     if backend == "cpu":
         from mcengine.rollout.cpu import run_episode
 
@@ -38,5 +41,5 @@ def run_episodes(specs: Sequence[EpisodeSpec], backend: str = "cpu") -> list[dic
     if backend == "jax":
         from mcengine.rollout.batched import run_batch
 
-        return run_batch(specs)
+        return run_batch(specs, devices=devices)
     raise ValueError(f"unknown backend {backend!r}")

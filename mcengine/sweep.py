@@ -16,6 +16,7 @@ only then), each calling ``run_episodes(specs, ray.inner_backend)`` -- or the in
 from __future__ import annotations
 
 import sys
+from functools import partial
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ from typing import Any
 import pandas as pd
 
 from mcengine.config.plan import make_plan
-from mcengine.config.schema import StudyConfig
+from mcengine.config.schema import Issue, StudyConfig
 from mcengine.episode import EpisodeSpec
 from mcengine.results import provenance
 from mcengine.results.store import SweepStore
@@ -46,10 +47,10 @@ def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
     return Path("results") / config.study
 
 
-def _default_runner(specs: Sequence[EpisodeSpec], backend: str) -> Sequence[Mapping[str, Any]]:
+def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
     from mcengine import episode  # looked up per call, so tests can monkeypatch it
 
-    return episode.run_episodes(specs, backend)
+    return episode.run_episodes(specs, backend, devices)
 
 
 def _note(msg: str, quiet: bool) -> None:
@@ -81,6 +82,14 @@ def run_sweep(
     """
     plan = make_plan(config)
     out = default_out_dir(config, out_dir)
+    if config.backend == "jax" and config.devices != "all":
+        from mcengine.config.schema import ConfigError
+        from mcengine.rollout.devices import local_devices
+
+        try:
+            local_devices(config.devices)
+        except ValueError as e:
+            raise ConfigError([Issue("devices", str(e))]) from None
     with SweepStore(out, plan, force=force) as store:
         plan = store.plan  # a complete sweep is read back with its stored chunk size
         stored_commit = (store.manifest or {}).get("git_commit")
@@ -96,7 +105,7 @@ def run_sweep(
             with _progress_bar(store, quiet) as bar:
                 ray_backend.run_chunks(store, pending, bar, runner, quiet)
         elif pending:
-            _run_chunks(store, pending, runner or _default_runner, quiet)
+            _run_chunks(store, pending, runner or partial(_default_runner, devices=config.devices), quiet)
         df = store.read()
     if print_summary:
         # a design's rows are samples, not table rows: summarise per controller only

@@ -35,7 +35,7 @@ import types
 import typing
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import annotated_types
 from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator, model_validator
@@ -431,6 +431,9 @@ class StudyConfig(Params):
     seeds: SeedRange = Field(default_factory=SeedRange)
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
+    devices: Literal["all"] | Annotated[int, Field(strict=True, ge=1)] | list[Annotated[int, Field(strict=True, ge=0)]] = Field(
+        "all", description="backend=jax: shard the batch over all local devices, the first N, or these device "
+        "ids (execution only; results do not depend on it)")
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
     # exclude=True: not in model_dump, so the config hash (and the resume key) of every sweep
     # config is what it was before this section existed; a boundary config is never swept.

@@ -26,7 +26,7 @@ from typing import Any
 
 from mcengine.config.schema import StudyConfig
 
-EXECUTION_KEYS = ("chunk_size", "out", "ray")
+EXECUTION_KEYS = ("chunk_size", "out", "ray", "devices")
 """Config keys that change how a sweep runs but not what it computes."""
 
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "osqp", "numpy", "pyarrow", "pandas", "pydantic")

@@ -28,12 +28,14 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec
 
 from mcengine import metrics
 from mcengine.control import registry
 from mcengine.params import Params
 from mcengine.plant import mjx_plant
 from mcengine.qp import admm, solvers
+from mcengine.rollout import devices as devices_mod
 from mcengine.rollout import tick
 from mcengine.rollout.precision import Precision, cast_args, float64
 
@@ -113,8 +115,9 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, P_inv, c: Carry, k):
 
 
 @lru_cache(maxsize=32)
-def _compiled(S: Static, model_axes: tick.Keyed):
-    """The jit(scan(vmap)) of one structure; cached by structure and batch layout."""
+def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
+    """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
+    On several devices each runs the whole scan on its shard of the batch (shard_map)."""
 
     def rollout(model, ec, cc, init: Carry, factors, P_inv):
         def body(c, k):
@@ -123,7 +126,41 @@ def _compiled(S: Static, model_axes: tick.Keyed):
         final, ys = jax.lax.scan(body, init, jnp.arange(S.n_steps))
         return (final, ys) if S.record else final
 
-    return jax.jit(rollout)
+    if mesh.value is None:
+        return jax.jit(rollout)
+    b = PartitionSpec(devices_mod.AXIS)
+    out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
+    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=_in_specs(model_axes.value),
+                                 out_specs=out, check_vma=False))
+
+
+def _in_specs(model_axes):
+    """(model, ec, cc, carry, factors, P_inv): batch-sharded or replicated."""
+    b, rep = PartitionSpec(devices_mod.AXIS), PartitionSpec()
+    model_spec = rep if model_axes is None else jax.tree.map(
+        lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
+    return (model_spec, b, b, b, rep, rep)
+
+
+def _place(args, model_axes, mesh):
+    """Put each argument on the mesh as the rollout's shard_map expects it."""
+    out = []
+    for a, spec in zip(args, _in_specs(model_axes)):
+        if isinstance(spec, PartitionSpec):
+            out.append(jax.device_put(a, NamedSharding(mesh, spec)))
+        else:  # the model: one spec per leaf
+            out.append(jax.tree.map(lambda leaf, sp: jax.device_put(leaf, NamedSharding(mesh, sp)), a, spec,
+                                    is_leaf=lambda x: x is None))
+    return tuple(out)
+
+
+def _pad(tree, n: int):
+    """Append copies of the first episode so the leading (batch) axis has length ``n``."""
+    def pad(x):
+        extra = n - x.shape[0]
+        return x if extra == 0 else jnp.concatenate([x, jnp.broadcast_to(x[:1], (extra,) + x.shape[1:])])
+
+    return jax.tree.map(pad, tree)
 
 
 def _broadcast(tree, n: int):
@@ -158,10 +195,13 @@ class Prepared(NamedTuple):
 
 
 @float64
-def prepare_group(specs: Sequence, structure_params: Params, record: bool = False) -> Prepared:
+def prepare_group(specs: Sequence, structure_params: Params, record: bool = False,
+                  devices: Any = "all") -> Prepared:
     """Models, initial carries and solver factors for episodes sharing one structure.
 
-    The episodes are reordered point by point (``Prepared.specs`` is that order).
+    The episodes are reordered point by point (``Prepared.specs`` is that order). On
+    several devices the batch is padded to a multiple of their count (rows beyond
+    ``len(Prepared.specs)`` are padding).
     """
     dof = structure_params.plant.dof
     S = tick.make_structure(structure_params, registry.get(specs[0].controller, dof))
@@ -196,9 +236,19 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     elif solver == "unconstrained":
         P_inv = jnp.asarray(np.linalg.inv(S.qp.P))
     static = Static(S, solver, c.admm_iters, c.admm_fail_res, idx, tick.n_steps(structure_params), record)
-    fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))))
+    mesh = devices_mod.mesh(devices)
+    if mesh is not None:
+        n = devices_mod.padded(len(order), mesh.size)
+        ec, cc, carry = _pad((ec, cc, carry), n)
+        if model_axes is not None:
+            model = jax.tree.map(lambda leaf, ax: leaf if ax is None else _pad(leaf, n), model, model_axes,
+                                 is_leaf=lambda x: x is None)
+    fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
+                   tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
     dtype = structure_params.dtype
     args = cast_args((model, ec, cc, carry, factors, P_inv), dtype)
+    if mesh is not None:
+        args = _place(args, model_axes, mesh)
     return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
 
 
@@ -240,7 +290,7 @@ def _rows(final: Carry, specs) -> list[dict]:
     return rows
 
 
-def run_batch(specs: Sequence, record: bool = False) -> list[dict]:
+def run_batch(specs: Sequence, record: bool = False, devices: Any = "all") -> list[dict]:
     """Backend ``jax``: group by structure, one batched call per group, rows in input order.
 
     ``record``: each row also carries ``row["trace"]``, the episode's raw per-tick record
@@ -249,7 +299,7 @@ def run_batch(specs: Sequence, record: bool = False) -> list[dict]:
     rows: list[dict | None] = [None] * len(specs)
     for members in groups(specs).values():
         group = [specs[i] for i in members]
-        prep = prepare_group(group, group[0].params, record)
+        prep = prepare_group(group, group[0].params, record, devices)
         out = prep.fn(*prep.args)
         final, ys = out if record else (out, None)
         for j, (b, r) in enumerate(zip(prep.order, _rows(final, prep.specs))):
