@@ -51,7 +51,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from mcengine.qp.types import QPSolution, QPStatus
+from mcengine.qp.types import QPSolution, QPStatus, is_usable
 
 # --- OSQP constants (osqp/include/private/constants.h, osqp 1.x) -------------------
 OSQP_SIGMA = 1e-6  # SIGMA
@@ -429,6 +429,13 @@ def _finish(f: ADMMFactors, q, l, u, it: _Iter, iters):
     return sol, state
 
 
+def _iterate(factors, Kq, l_s, u_s, it: _Iter, iters: int, precision, unroll) -> _Iter:
+    step = lambda _, s: _admm_step(factors, Kq, l_s, u_s, s, precision)  # noqa: E731
+    if iters == 0:
+        return it
+    return lax.fori_loop(0, iters, step, it, unroll=max(1, min(int(unroll), iters)))
+
+
 def admm_solve(
     factors: ADMMFactors,
     q,
@@ -438,6 +445,7 @@ def admm_solve(
     iters: int = ADMMSettings.iters,
     *,
     precision=lax.Precision.HIGHEST,
+    unroll: int = 1,
 ) -> tuple[QPSolution, ADMMState]:
     """Solve one QP with a fixed number of ADMM iterations (no early exit).
 
@@ -449,6 +457,10 @@ def admm_solve(
         precision: matmul precision of the iteration. ``HIGHEST`` (default) keeps
             float32 matmuls in full float32 on GPUs/TPUs, whose default may be
             TF32/bf16 passes; it changes nothing on CPU or in float64.
+        unroll: iterations per trip of the compiled loop (``lax.fori_loop``'s
+            ``unroll``; ``iters`` = fully unrolled), so XLA may fuse consecutive
+            iterations. Same arithmetic, same answer (up to XLA's reassociation);
+            1 (default) measured fastest on the 2-core CPU, see the README.
 
     Returns:
         ``(QPSolution, ADMMState)``: the unscaled answer with residuals and status, and
@@ -457,8 +469,88 @@ def admm_solve(
     """
     iters = int(iters)
     q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm, precision)
-    it = lax.fori_loop(0, iters, lambda _, s: _admm_step(factors, Kq, l_s, u_s, s, precision), it)
+    it = _iterate(factors, Kq, l_s, u_s, it, iters, precision, unroll)
     return _finish(factors, q, l, u, it, iters)
+
+
+# Defaults of the usability rule (:func:`admm_solve_usable`).
+FAIL_RES = 1e-4  # = ControllerParams.admm_fail_res's default
+EXTEND_FACTOR = 4  # max_iters defaults to this times the fixed iteration count
+CHECK_EVERY = 10  # iterations per extension block
+
+
+def usable(sol: QPSolution, fail_res) -> jax.Array:
+    """The one usability rule of a fixed-iteration ADMM answer.
+
+    Usable = SOLVED or MAX_ITER (:func:`mcengine.qp.types.is_usable`) **and**
+    ``prim_res <= fail_res``: a fixed iteration budget may stop before OSQP's
+    certificate forms on an infeasible QP, so a primal residual far above what
+    feasible solves reach also counts as infeasible. Elementwise on batches.
+    """
+    return is_usable(sol.status) & (sol.prim_res <= fail_res)
+
+
+def _needs_more(sol: QPSolution, fail_res):
+    return (sol.status == QPStatus.MAX_ITER) & (sol.prim_res > fail_res)
+
+
+def admm_solve_usable(
+    factors: ADMMFactors,
+    q,
+    l,
+    u,
+    warm: ADMMState,
+    iters: int = ADMMSettings.iters,
+    fail_res: float = FAIL_RES,
+    *,
+    max_iters: int | None = None,
+    check_every: int = CHECK_EVERY,
+    precision=lax.Precision.HIGHEST,
+    unroll: int = 1,
+) -> tuple[QPSolution, ADMMState, jax.Array]:
+    """:func:`admm_solve` plus the usability rule: ``(QPSolution, ADMMState, usable)``.
+
+    After the fixed ``iters`` iterations, a solve that is neither SOLVED nor
+    certified infeasible and whose primal residual is still above ``fail_res``
+    keeps iterating, in blocks of ``check_every``, until the residual falls below
+    ``fail_res``, the certificate forms, or ``max_iters`` (default
+    ``EXTEND_FACTOR * iters``; ``max_iters <= iters`` = no extension, the old
+    rule) is spent. Solves that are fine after ``iters`` (all but a few in 10⁵ on
+    the shipped workloads) are returned unchanged; the extension only rescues
+    slow-converging feasible QPs (the soft shear QP's rare false fallbacks) and
+    gives a genuinely infeasible one more iterations to certify. ``sol.iters`` is
+    the count actually run. Under ``vmap`` the extension is a ``lax.while_loop``
+    that runs until the batch's slowest member stops (finished members frozen).
+
+    ``usable`` is :func:`usable` of the final answer; where it is false the
+    returned warm state is the cold start (zeros), so the next solve does not
+    start from a diverged iterate.
+    """
+    iters = int(iters)
+    max_iters = EXTEND_FACTOR * iters if max_iters is None else int(max_iters)
+    check_every = max(int(check_every), 1)
+    n_blocks = max(-(-(max_iters - iters) // check_every), 0)
+    q, l, u, Kq, l_s, u_s, it = _scale_problem(factors, q, l, u, warm, precision)
+    it = _iterate(factors, Kq, l_s, u_s, it, iters, precision, unroll)
+    sol, state = _finish(factors, q, l, u, it, iters)
+    fail_res = jnp.asarray(fail_res, sol.prim_res.dtype)
+    if n_blocks > 0:
+
+        def cond(carry):
+            k, _, s, _ = carry
+            return (k < n_blocks) & _needs_more(s, fail_res)
+
+        def body(carry):
+            k, t, _, _ = carry
+            t = _iterate(factors, Kq, l_s, u_s, t, check_every, precision, unroll)
+            s, st = _finish(factors, q, l, u, t, iters + (k + 1) * check_every)
+            return k + 1, t, s, st
+
+        k0 = jnp.asarray(0, jnp.int32)
+        _, _, sol, state = lax.while_loop(cond, body, (k0, it, sol, state))
+    ok = usable(sol, fail_res)
+    state = jax.tree.map(lambda a: jnp.where(ok, a, jnp.zeros_like(a)), state)
+    return sol, state, ok
 
 
 def admm_solve_tol(
@@ -534,5 +626,7 @@ __all__ = [
     "admm_setup",
     "admm_solve",
     "admm_solve_tol",
+    "admm_solve_usable",
+    "usable",
     "unconstrained_solve",
 ]
