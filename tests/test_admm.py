@@ -28,7 +28,9 @@ from mcengine.qp.admm import (  # noqa: E402
     admm_setup,
     admm_solve,
     admm_solve_tol,
+    admm_solve_usable,
     unconstrained_solve,
+    usable,
 )
 from mcengine.qp.types import QPSolution, QPStatus, is_usable  # noqa: E402
 
@@ -564,3 +566,55 @@ def test_settings_and_patterns_validated():
         admm_setup(MPC["H"], MPC["A"], l_pattern=np.zeros(NC, bool))
     with pytest.raises(ValueError):
         admm_setup(MPC["H"], MPC["A"][:, :3])
+
+
+def test_unroll_gives_the_same_answer(factors, qp_set):
+    """admm_solve(unroll=k) is the same iteration: equal answers up to XLA's
+    reassociation of the fused loop body."""
+    b = qp_set["q"].shape[0]
+    @functools.partial(jax.jit, static_argnums=4)
+    def f(q, l, u, w, k):
+        return jax.vmap(lambda *a: admm_solve(factors, *a, 50, unroll=k))(q, l, u, w)
+
+    args = (qp_set["q"], qp_set["l"], qp_set["u"], cold_batch(b))
+    ref, _ = f(*args, 1)
+    for k in (5, 50):
+        sol, _ = f(*args, k)
+        np.testing.assert_allclose(sol.x, ref.x, rtol=0, atol=1e-12 * np.abs(np.asarray(ref.x)).max())
+        np.testing.assert_array_equal(np.asarray(sol.status), np.asarray(ref.status))
+        np.testing.assert_array_equal(np.asarray(sol.iters), 50)
+
+
+def test_usable_rule_and_extension(factors, qp_set):
+    """admm_solve_usable: unchanged where 50 iterations pass the rule; a feasible QP
+    whose residual is still above fail_res after a short budget is iterated on until
+    SOLVED (not declared infeasible); an infeasible one stays unusable, warm reset."""
+    b = qp_set["q"].shape[0]
+    @functools.partial(jax.jit, static_argnums=(4, 5))
+    def usable_solve(q, l, u, w, it, mi):
+        return jax.vmap(lambda *a: admm_solve_usable(factors, *a, it, 1e-4, max_iters=mi))(q, l, u, w)
+
+    args = (qp_set["q"], qp_set["l"], qp_set["u"], cold_batch(b))
+    sol, state, ok = usable_solve(*args, 50, None)
+    ref, ref_state = solve_batch(factors, *args, 50)
+    assert np.all(np.asarray(ok)) and np.all(np.asarray(sol.iters) == 50)
+    for a, c in ((sol.x, ref.x), (state.y, ref_state.y)):  # same iteration, another program
+        np.testing.assert_allclose(a, c, rtol=0, atol=1e-12 * np.abs(np.asarray(c)).max())
+    # 5 cold iterations: some residuals are far above 1e-4 (the old rule: infeasible)
+    short, _ = solve_batch(factors, *args, 5)
+    stuck = np.asarray(usable(short, 1e-4)) == 0
+    assert stuck.sum() >= 5
+    sol, _, ok = usable_solve(*args, 5, 200)
+    it = np.asarray(sol.iters)
+    print(f"\n5 cold iterations: {stuck.sum()}/{b} fail the residual rule; extended to {it[stuck].min()}.."
+          f"{it[stuck].max()} iterations, all usable: {bool(np.all(ok))}")
+    assert np.all(np.asarray(ok))
+    assert np.all(np.asarray(sol.status)[stuck] == QPStatus.SOLVED) and np.all(it[~stuck] == 5)
+    assert np.all((it[stuck] > 5) & (it[stuck] <= 200) & ((it[stuck] - 5) % 10 == 0))
+    # infeasible QPs: never usable, warm start reset to the cold one
+    qps = _infeasible_qps(np.random.default_rng(3))
+    q, l, u = (jnp.asarray(np.stack(v)) for v in zip(*qps))
+    warm = ADMMState(jnp.ones((len(qps), NV)), jnp.ones((len(qps), NC)), jnp.ones((len(qps), NC)))
+    sol, state, ok = usable_solve(q, l, u, warm, 50, None)
+    assert not np.any(np.asarray(ok))
+    assert all(np.all(np.asarray(a) == 0) for a in state)

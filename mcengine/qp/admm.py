@@ -511,13 +511,15 @@ def admm_solve_usable(
     """:func:`admm_solve` plus the usability rule: ``(QPSolution, ADMMState, usable)``.
 
     After the fixed ``iters`` iterations, a solve that is neither SOLVED nor
-    certified infeasible and whose primal residual is still above ``fail_res``
-    keeps iterating, in blocks of ``check_every``, until the residual falls below
-    ``fail_res``, the certificate forms, or ``max_iters`` (default
-    ``EXTEND_FACTOR * iters``; ``max_iters <= iters`` = no extension, the old
-    rule) is spent. Solves that are fine after ``iters`` (all but a few in 10⁵ on
-    the shipped workloads) are returned unchanged; the extension only rescues
-    slow-converging feasible QPs (the soft shear QP's rare false fallbacks) and
+    certified infeasible and whose primal residual is still above ``fail_res`` (the
+    old rule would call it infeasible) keeps iterating, in blocks of
+    ``check_every``, until it is SOLVED (OSQP's eps_abs/eps_rel test), the
+    certificate forms, or ``max_iters`` (default ``EXTEND_FACTOR * iters``;
+    ``max_iters <= iters`` = no extension, the old rule) is spent; then the rule
+    decides. Solves that pass after ``iters`` (all but a few in 10⁵ on the shipped
+    workloads) are returned unchanged. The extension rescues slow-converging
+    feasible QPs (the soft shear QP's false fallbacks in the start-up transient:
+    prim_res 1.1e-4..1.6e-4 after 50 warm iterations, SOLVED after 80..110) and
     gives a genuinely infeasible one more iterations to certify. ``sol.iters`` is
     the count actually run. Under ``vmap`` the extension is a ``lax.while_loop``
     that runs until the batch's slowest member stops (finished members frozen).
@@ -536,9 +538,11 @@ def admm_solve_usable(
     fail_res = jnp.asarray(fail_res, sol.prim_res.dtype)
     if n_blocks > 0:
 
+        rescue = _needs_more(sol, fail_res)  # decided once, after the fixed iterations
+
         def cond(carry):
             k, _, s, _ = carry
-            return (k < n_blocks) & _needs_more(s, fail_res)
+            return rescue & (k < n_blocks) & (s.status == QPStatus.MAX_ITER)
 
         def body(carry):
             k, t, _, _ = carry

@@ -1,0 +1,340 @@
+"""Batch QP solve with the exact unconstrained shortcut (mcengine.qp.batch) and the
+ADMM usability rule (admm.admm_solve_usable), on QPs of real episodes.
+
+Data (tests/data/): recorded_qps.npz holds 48 QPs each of a 1-DOF preview-MPC
+episode and 3-DOF coupled_hard / coupled_soft episodes at 5 µm sensor noise, with
+the warm start the rollout carries (tests/data/record_qps.py regenerates it);
+soft_trips.npz the six soft-shear QPs that the old rule (50 iterations,
+prim_res <= 1e-4) declared unusable in the noise study (15 µm, seeds 0..9), with
+their warm starts from the batched path (tests/data/find_trips.py).
+Measured values are printed (``pytest -s``).
+"""
+
+import functools
+from pathlib import Path
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from mcengine.control import controller as ctl  # noqa: E402
+from mcengine.control import mpc, registry  # noqa: E402
+from mcengine.params import ControllerParams, Params  # noqa: E402
+from mcengine.qp import admm, batch  # noqa: E402
+from mcengine.qp.admm import ADMMSettings, ADMMState  # noqa: E402
+from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
+from mcengine.qp.types import QPStatus  # noqa: E402
+
+DATA = Path(__file__).parent / "data"
+RHO, ITERS, FAIL_RES = 0.03, 50, 1e-4
+N = ControllerParams().horizon
+FIRST_MOVE_TOL = 1e-6  # N: the ADMM-vs-OSQP tolerance of the equivalence tests
+WORKLOADS = {  # recorded workload: (params, controller, first-move indices)
+    "mpc1": ({}, "preview_mpc", [0]),
+    "hard3": ({"plant": {"dof": 3}}, "coupled_hard", [0, N, 2 * N]),
+    "soft3": ({"plant": {"dof": 3}}, "coupled_soft", [0, N, 2 * N]),
+}
+
+
+@functools.lru_cache(maxsize=None)
+def matrices(name):
+    p, controller, _ = WORKLOADS[name]
+    return ctl.make_structure(Params.model_validate(p), registry.get(controller)).qp_matrices
+
+
+@functools.lru_cache(maxsize=None)
+def factors(name, dtype=jnp.float64):
+    P, A = matrices(name)
+    return batch.batch_setup(jnp.asarray(P, dtype), jnp.asarray(A, dtype), ADMMSettings(rho=RHO))
+
+
+@pytest.fixture(scope="module")
+def recorded():
+    d = np.load(DATA / "recorded_qps.npz")
+    out = {}
+    for name in WORKLOADS:
+        g = {f: d[f"{name}/{f}"] for f in ("k", "q", "l", "u", "wx", "wz", "wy")}
+        out[name] = dict(k=g["k"], q=g["q"], l=g["l"], u=g["u"], warm=ADMMState(g["wx"], g["wz"], g["wy"]))
+    return out
+
+
+@pytest.fixture(scope="module")
+def synthetic():
+    """40 1-DOF MPC QPs from random initial errors (10-300 µm, ~1 mm/s) about a
+    previewed 200 µm / 1.2 Hz motion: most have active rows; cold starts."""
+    P, A = matrices("mpc1")
+    c, pl = ControllerParams(), Params().plant
+    mats = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
+    rng = np.random.default_rng(0)
+    w = 2 * np.pi * 1.2
+    t = pl.timestep_s * np.arange(1, N + 1)
+    qs, ls, us = [], [], []
+    for _ in range(40):
+        ph = rng.uniform(0, 2 * np.pi)
+        e = np.array([rng.choice([-1, 1]) * rng.uniform(10e-6, 300e-6), rng.normal(0, 1e-3)])
+        x0 = 200e-6 * np.array([np.sin(ph), w * np.cos(ph)]) + e
+        v = mpc.qp_vectors(mats, jnp.asarray(x0), 0.0, 200e-6 * np.sin(w * t + ph),
+                           200e-6 * w * np.cos(w * t + ph), c.u_max_N, c.v_max_mm_s * 1e-3)
+        qs.append(np.asarray(v.q)), ls.append(np.asarray(v.l)), us.append(np.asarray(v.u))
+    cold = ADMMState(np.zeros((40, P.shape[0])), np.zeros((40, A.shape[0])), np.zeros((40, A.shape[0])))
+    return dict(q=np.stack(qs), l=np.stack(ls), u=np.stack(us), warm=cold)
+
+
+@functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters"))
+def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None):
+    return batch.solve_batch(bf, q, l, u, warm, iters=iters, capacity=capacity,
+                             fail_res=FAIL_RES, max_iters=max_iters)
+
+
+@functools.partial(jax.jit, static_argnames=("iters", "max_iters"))
+def run_plain(f, q, l, u, warm, iters=ITERS, max_iters=None):
+    """The reference: the plain vmapped warm-started ADMM with the usability rule."""
+    solve = functools.partial(admm.admm_solve_usable, iters=iters, fail_res=FAIL_RES, max_iters=max_iters)
+    return jax.vmap(lambda qi, li, ui, wi: solve(f, qi, li, ui, wi))(q, l, u, warm)
+
+
+def assert_same(r, ref):
+    """Same statuses, flags and iteration counts; floats equal up to the rounding of a
+    different batch layout (XLA vectorises a 7-row and a 40-row solve differently)."""
+    for (path, a), b in zip(jax.tree_util.tree_leaves_with_path(r), jax.tree.leaves(ref)):
+        a, b = np.asarray(a), np.asarray(b)
+        if "res" in jax.tree_util.keystr(path):  # residuals: differences of much larger terms
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-300)
+        elif np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12 * max(np.abs(b).max(), 1e-300))
+        else:
+            np.testing.assert_array_equal(a, b)
+
+
+def data_of(d):
+    return d["q"], d["l"], d["u"], d["warm"]
+
+
+# ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("name", list(WORKLOADS))
+def test_batch_equals_plain_admm_and_shortcut_is_exact(recorded, name):
+    bf = factors(name)
+    P, A = matrices(name)
+    q, l, u, warm = data_of(recorded[name])
+    res = run_batch(bf, q, l, u, warm)
+    sol_p, warm_p, ok_p = run_plain(bf.admm, q, l, u, warm)
+    used = np.asarray(res.used_admm)
+    short = ~used
+    fm = WORKLOADS[name][2]
+    x, xp = np.asarray(res.sol.x), np.asarray(sol_p.x)
+    d_first = np.abs(x[:, fm] - xp[:, fm]).max()
+    print(f"\n{name}: {short.sum()}/{len(short)} recorded ticks take the shortcut; "
+          f"max |first move - plain ADMM| {d_first:.1e} N (shortcut rows "
+          f"{np.abs(x[short][:, fm] - xp[short][:, fm]).max():.1e})")
+    # both regimes are exercised (the 3-DOF start-up transient keeps rows active)
+    assert short.sum() >= (10 if name == "mpc1" else 3) and used.sum() >= 10
+    # the shortcut is exactly the unconstrained minimiser, feasible as computed
+    x_u = -np.linalg.solve(P, q.T).T
+    np.testing.assert_allclose(x[short], x_u[short], rtol=1e-9, atol=1e-12 * np.abs(x_u).max())
+    x_b, _, feas = batch.unconstrained_batch(bf, q, l, u)
+    np.testing.assert_array_equal(np.asarray(feas), short)
+    np.testing.assert_array_equal(x[short], np.asarray(x_b)[short])
+    Ax = x[short] @ A.T
+    assert np.all(Ax >= l[short]) and np.all(Ax <= u[short])
+    assert np.all(np.asarray(res.sol.status)[short] == QPStatus.SOLVED)
+    assert np.all(np.asarray(res.sol.iters)[short] == 0)
+    assert np.all(np.asarray(res.sol.prim_res)[short] == 0)
+    assert np.all(np.asarray(res.sol.y)[short] == 0)
+    # rows that needed ADMM are the plain solve's answers
+    np.testing.assert_allclose(x[used], xp[used], rtol=0, atol=1e-12 * np.abs(xp).max())
+    np.testing.assert_array_equal(np.asarray(res.sol.status)[used], np.asarray(sol_p.status)[used])
+    np.testing.assert_array_equal(np.asarray(res.usable), np.asarray(ok_p))
+    assert d_first <= FIRST_MOVE_TOL
+    # the new warm state of a shortcut row is the exact pair (x, Ax, 0)
+    np.testing.assert_array_equal(np.asarray(res.warm.x)[short], x[short])
+    np.testing.assert_allclose(np.asarray(res.warm.z)[short], Ax, rtol=0, atol=1e-15 * np.abs(Ax).max())
+    assert np.all(np.asarray(res.warm.y)[short] == 0)
+
+
+@pytest.mark.parametrize("name", ["mpc1", "soft3"])
+def test_shortcut_warm_state_is_an_admm_fixed_point(recorded, name):
+    """Warm-starting ADMM from a shortcut row's state on the same QP stays at the
+    optimum (through the Ruiz scaling): the state is consistent with admm.py's."""
+    bf = factors(name)
+    q, l, u, warm = data_of(recorded[name])
+    res = run_batch(bf, q, l, u, warm)
+    short = ~np.asarray(res.used_admm)
+    sol, _, ok = run_plain(bf.admm, q[short], l[short], u[short], jax.tree.map(lambda a: a[short], res.warm))
+    x0 = np.asarray(res.sol.x)[short]
+    dev = np.abs(np.asarray(sol.x) - x0).max() / np.abs(x0).max()
+    print(f"\n{name}: 50 ADMM iterations from the shortcut's state move x by {dev:.1e} (relative)")
+    assert dev <= 1e-9
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED) and np.all(np.asarray(ok))
+
+
+@pytest.mark.parametrize("name", ["mpc1", "soft3"])
+def test_warm_start_chain_over_consecutive_ticks(recorded, name):
+    """The recorded start-up ticks 0..23 in sequence, each solve warm-started from the
+    previous one's state: the batch solver's chain equals the plain ADMM chain."""
+    bf = factors(name)
+    d = recorded[name]
+    sel = np.nonzero(d["k"] < 24)[0]
+    assert np.array_equal(d["k"][sel], np.arange(24))
+    q, l, u = (jnp.asarray(d[k][sel][:, None]) for k in ("q", "l", "u"))  # (T, B=1, .)
+    cold = jax.tree.map(lambda a: jnp.zeros_like(jnp.asarray(a[:1])), d["warm"])
+
+    @jax.jit
+    def chains(q, l, u):
+        def step_batch(w, x):
+            r = batch.solve_batch(bf, *x, w, iters=ITERS, fail_res=FAIL_RES)
+            return r.warm, (r.sol.x[0], r.used_admm[0])
+
+        def step_plain(w, x):
+            s, w, _ = admm.admm_solve_usable(bf.admm, x[0][0], x[1][0], x[2][0], w, ITERS, FAIL_RES)
+            return w, s.x
+
+        _, (xb, used) = jax.lax.scan(step_batch, cold, (q, l, u))
+        _, xp = jax.lax.scan(step_plain, jax.tree.map(lambda a: a[0], cold), (q, l, u))
+        return xb, used, xp
+
+    xb, used, xp = (np.asarray(v) for v in chains(q, l, u))
+    fm = WORKLOADS[name][2]
+    d_first = np.abs(xb[:, fm] - xp[:, fm]).max()
+    print(f"\n{name} ticks 0..23: ADMM on {used.sum()} of 24, max |first move| difference {d_first:.1e} N")
+    assert d_first <= FIRST_MOVE_TOL
+
+
+def test_synthetic_active_constraints_and_overflow(synthetic):
+    """Capacity smaller than the number of constrained episodes: further passes give the
+    same answers as one full pass; also no constrained episode at all, and exactly
+    `capacity` of them."""
+    bf = factors("mpc1")
+    q, l, u, warm = data_of(synthetic)
+    full = run_batch(bf, q, l, u, warm)
+    n_used = int(np.asarray(full.used_admm).sum())
+    print(f"\nsynthetic: {n_used}/40 need ADMM")
+    assert 20 <= n_used < 40
+    for cap in (1, 7, n_used):
+        assert_same(run_batch(bf, q, l, u, warm, capacity=cap), full)
+    # first moves against OSQP (tight) on the constrained rows
+    P, A = matrices("mpc1")
+    ref = OSQPSolver(P, A, 1e-9)
+    x_ref = np.stack([ref.solve(*d)[0] for d in zip(q, l, u)])
+    err = np.abs(np.asarray(full.sol.x)[:, 0] - x_ref[:, 0]).max()
+    print(f"synthetic: max |u0 - OSQP| {err:.1e} N (cold, 50 iterations)")
+    assert err <= FIRST_MOVE_TOL
+    # only shortcut rows (the while loop takes no pass) and a batch of 8 with 3 constrained
+    short = np.nonzero(~np.asarray(full.used_admm))[0]
+    cons = np.nonzero(np.asarray(full.used_admm))[0]
+    pick = np.concatenate([short, cons[:8 - len(short)]]) if len(short) < 8 else short[:8]
+    for rows in (short, pick):
+        sub = jax.tree.map(lambda a: a[rows], (q, l, u, warm))
+        assert_same(run_batch(bf, *sub, capacity=2), jax.tree.map(lambda a: a[rows], full))
+
+
+def test_float32(recorded, synthetic):
+    bf32 = factors("mpc1", jnp.float32)
+    assert all(v.dtype == jnp.float32 for v in jax.tree.leaves(bf32))
+    bf64 = factors("mpc1")
+    for d in (recorded["mpc1"], synthetic):
+        q, l, u, warm = data_of(d)
+        r32 = run_batch(bf32, *(jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), (q, l, u, warm))), capacity=8)
+        r64 = run_batch(bf64, q, l, u, warm, capacity=8)
+        assert r32.sol.x.dtype == jnp.float32 and r32.warm.y.dtype == jnp.float32
+        assert np.all(np.asarray(r32.usable))
+        diff = np.abs(np.asarray(r32.sol.x[:, 0], np.float64) - np.asarray(r64.sol.x[:, 0])).max()
+        agree = np.mean(np.asarray(r32.used_admm) == np.asarray(r64.used_admm))
+        print(f"\nfloat32 vs float64: max |du0| {diff:.1e} N; shortcut decision agrees on {agree:.0%}")
+        assert diff <= 2e-7
+
+
+def test_soft_qp_false_fallbacks_are_fixed():
+    """The six soft-shear QPs the old rule declared unusable (feasible by OSQP) are
+    usable now, and their first moves match OSQP within the equivalence tolerance."""
+    d = np.load(DATA / "soft_trips.npz")
+    bf = factors("soft3")
+    P, A = matrices("soft3")
+    warm = ADMMState(d["wx"], d["wz"], d["wy"])
+    q, l, u = d["q"], d["l"], d["u"]
+    old = jax.jit(jax.vmap(lambda *a: admm.admm_solve(bf.admm, *a, ITERS)))(q, l, u, warm)[0]
+    assert not np.any(np.asarray(admm.usable(old, FAIL_RES)))  # what the study tripped on
+    np.testing.assert_allclose(np.asarray(old.prim_res), d["prim"], rtol=1e-6)
+    sol, w, ok = run_plain(bf.admm, q, l, u, warm)
+    res = run_batch(bf, q, l, u, warm, capacity=2)
+    ref = OSQPSolver(P, A, 1e-9)
+    fm = WORKLOADS["soft3"][2]
+    errs = []
+    for i in range(len(q)):
+        x_ref, st, _, _ = ref.solve(q[i], l[i], u[i])
+        assert st == QPStatus.SOLVED
+        errs.append(np.abs(np.asarray(sol.x)[i, fm] - x_ref[fm]).max())
+    print(f"\nsoft trips (seed, tick) {list(zip(d['seed'], d['k']))}: old prim_res {d['prim']}; now "
+          f"iterations {np.asarray(sol.iters)}, prim_res {np.asarray(sol.prim_res).max():.1e}, "
+          f"max |first move - OSQP| {max(errs):.1e} N")
+    assert np.all(np.asarray(ok)) and np.all(np.asarray(res.usable))
+    assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
+    assert max(errs) <= FIRST_MOVE_TOL
+    assert np.all(np.asarray(res.used_admm))
+    np.testing.assert_array_equal(np.asarray(res.sol.x), np.asarray(sol.x))
+    # without the extension (max_iters = iters) the old verdict comes back
+    _, _, ok_old = run_plain(bf.admm, q, l, u, warm, max_iters=ITERS)
+    assert not np.any(np.asarray(ok_old))
+
+
+def _lateral_qp(rows, v_mm_s, axis_index):
+    """3-DOF QP at rest with a velocity error of v_mm_s on one axis (0 = axial)."""
+    c = ControllerParams()
+    name = {"hard": "hard3", "soft": "soft3"}[rows]
+    P, A = matrices(name)
+    pl = Params().plant
+    ax = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
+    cm = mpc.build_coupled(ax, rows, c.rho_s)
+    np.testing.assert_array_equal(cm.A, A)
+    x0 = np.zeros((3, 2))
+    x0[axis_index, 1] = v_mm_s * 1e-3
+    z = jnp.zeros((3, N))
+    vf = mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)
+    v = mpc.coupled_vectors(cm, jnp.asarray(x0), jnp.zeros(3), z, z, c.u_max_N, c.v_max_mm_s * 1e-3, vf)
+    return name, tuple(np.asarray(a) for a in v)
+
+
+@pytest.mark.parametrize("rows, axis_index", [("hard", 1), ("soft", 0)])
+def test_infeasible_qps_still_flagged(rows, axis_index):
+    """The hard octagon with 60 mm/s of lateral velocity, and the *soft* form with 60
+    mm/s of axial velocity (its input box and axial rows can conflict: the soft QP
+    is not feasible by construction), are infeasible (OSQP) and flagged unusable,
+    with the warm state reset; a feasible QP in the same batch is unaffected."""
+    name, bad = _lateral_qp(rows, 60.0, axis_index)
+    _, good = _lateral_qp(rows, 0.3, 1)
+    P, A = matrices(name)
+    assert OSQPSolver(P, A, 1e-9).solve(*bad)[1] == QPStatus.PRIMAL_INFEASIBLE
+    assert OSQPSolver(P, A, 1e-9).solve(*good)[1] == QPStatus.SOLVED
+    q, l, u = (np.stack([b, g]) for b, g in zip(bad, good))
+    rng = np.random.default_rng(1)
+    warm = ADMMState(rng.normal(0, 1e-3, (2, P.shape[0])), rng.normal(0, 1e-3, (2, A.shape[0])),
+                     rng.normal(0, 1.0, (2, A.shape[0])))
+    bf = factors(name)
+    for r in (run_batch(bf, q, l, u, warm, capacity=1),
+              batch.BatchResult(*run_plain(bf.admm, q, l, u, warm), used_admm=None)):
+        ok = np.asarray(r.usable)
+        assert not ok[0] and ok[1]
+        assert all(np.all(np.asarray(a)[0] == 0) for a in r.warm)  # cold restart after a failure
+        assert np.any(np.asarray(r.warm.x)[1] != 0)
+    print(f"\n{rows}: infeasible QP status {int(r.sol.status[0])} after {int(r.sol.iters[0])} iterations, "
+          f"prim_res {float(r.sol.prim_res[0]):.1e}")
+
+
+def test_non_finite_episode_is_isolated(synthetic):
+    bf = factors("mpc1")
+    q, l, u = (np.array(a) for a in data_of(synthetic)[:3])
+    warm = synthetic["warm"]
+    q[3, 2] = np.nan
+    l[5, 30] = np.nan
+    full = run_batch(bf, q, l, u, warm, capacity=4)
+    clean = run_batch(bf, *data_of(synthetic), capacity=4)
+    st, ok = np.asarray(full.sol.status), np.asarray(full.usable)
+    assert st[3] == st[5] == QPStatus.NON_FINITE and not ok[3] and not ok[5]
+    assert all(np.all(np.asarray(a)[[3, 5]] == 0) for a in full.warm)
+    keep = np.setdiff1d(np.arange(40), [3, 5])
+    np.testing.assert_array_equal(np.asarray(full.sol.x)[keep], np.asarray(clean.sol.x)[keep])
