@@ -85,9 +85,9 @@ def synthetic():
 
 
 @functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters"))
-def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None):
+def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None, active=None):
     return batch.solve_batch(bf, q, l, u, warm, iters=iters, capacity=capacity,
-                             fail_res=FAIL_RES, max_iters=max_iters)
+                             fail_res=FAIL_RES, max_iters=max_iters, active=active)
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "max_iters"))
@@ -323,6 +323,14 @@ def test_infeasible_qps_still_flagged(rows, axis_index):
         assert np.any(np.asarray(r.warm.x)[1] != 0)
     print(f"\n{rows}: infeasible QP status {int(r.sol.status[0])} after {int(r.sol.iters[0])} iterations, "
           f"prim_res {float(r.sol.prim_res[0]):.1e}")
+    # an inactive (parked) episode costs nothing and is not usable; the rest is unchanged
+    r = run_batch(bf, q, l, u, warm, capacity=1, active=np.array([False, True]))
+    assert not r.used_admm[0] and list(np.asarray(r.usable)) == [False, True]
+    assert int(r.sol.iters[0]) == 0 and all(np.all(np.asarray(a)[0] == 0) for a in r.warm)
+    # extend=False: the fixed budget only (the old rule's verdict, from 50 iterations)
+    sol, _, ok = admm.admm_solve_usable(bf.admm, q[0], l[0], u[0], jax.tree.map(lambda a: a[0], warm),
+                                        ITERS, FAIL_RES, extend=False)
+    assert int(sol.iters) == ITERS and not bool(ok)
 
 
 def test_non_finite_episode_is_isolated(synthetic):

@@ -507,6 +507,7 @@ def admm_solve_usable(
     check_every: int = CHECK_EVERY,
     precision=lax.Precision.HIGHEST,
     unroll: int = 1,
+    extend=True,
 ) -> tuple[QPSolution, ADMMState, jax.Array]:
     """:func:`admm_solve` plus the usability rule: ``(QPSolution, ADMMState, usable)``.
 
@@ -524,6 +525,11 @@ def admm_solve_usable(
     the count actually run. Under ``vmap`` the extension is a ``lax.while_loop``
     that runs until the batch's slowest member stops (finished members frozen).
 
+    ``extend`` (a bool, may be traced) switches the extension off per solve: pass
+    False for an episode whose answer is not applied (a failed, parked episode
+    whose QP stays infeasible would otherwise spend ``max_iters`` every tick and,
+    under ``vmap``, hold the whole batch there).
+
     ``usable`` is :func:`usable` of the final answer; where it is false the
     returned warm state is the cold start (zeros), so the next solve does not
     start from a diverged iterate.
@@ -538,7 +544,7 @@ def admm_solve_usable(
     fail_res = jnp.asarray(fail_res, sol.prim_res.dtype)
     if n_blocks > 0:
 
-        rescue = _needs_more(sol, fail_res)  # decided once, after the fixed iterations
+        rescue = _needs_more(sol, fail_res) & jnp.asarray(extend, bool)  # decided once
 
         def cond(carry):
             k, _, s, _ = carry

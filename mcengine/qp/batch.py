@@ -142,6 +142,7 @@ def solve_batch(
     check_every: int = admm.CHECK_EVERY,
     precision=lax.Precision.HIGHEST,
     unroll: int = 1,
+    active=None,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -155,6 +156,11 @@ def solve_batch(
             one pass over the whole batch. Smaller values make a pass cheaper; a
             tick with more than ``capacity`` constrained episodes takes
             ⌈count / capacity⌉ passes and returns the same answers.
+        active: optional (B,) bool, the episodes whose answer will be applied.
+            An inactive episode (failed, parked) is never sent to ADMM: it takes no
+            buffer row and no iterations; its answer is the unconstrained minimiser,
+            ``usable`` False, ``used_admm`` False and its warm state the cold start.
+            Default: all active.
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -168,20 +174,24 @@ def solve_batch(
     sol, state = _shortcut(bf, q, x_u, Ax)
     ok = jnp.all(jnp.isfinite(x_u), axis=-1)  # equal to True on every shortcut row
     need = ~feasible
+    if active is not None:
+        active = jnp.asarray(active, bool)
+        need = need & active
+        ok = ok & active
     dtype = f.G.dtype
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     warm = jax.tree.map(lambda a: jnp.asarray(a, dtype), warm)
 
-    def solve(qb, lb, ub, wb):
+    def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
-            lambda qi, li, ui, wi: admm.admm_solve_usable(
+            lambda qi, li, ui, wi, ei: admm.admm_solve_usable(
                 f, qi, li, ui, wi, iters, fail_res, max_iters=max_iters,
-                check_every=check_every, precision=precision, unroll=unroll,
+                check_every=check_every, precision=precision, unroll=unroll, extend=ei,
             )
-        )(qb, lb, ub, wb)
+        )(qb, lb, ub, wb, ext)
 
     if cap == B:
-        s_a, w_a, ok_a = solve(q, l, u, warm)
+        s_a, w_a, ok_a = solve(q, l, u, warm, need)
         sol = _where_rows(need, s_a, sol)
         state = _where_rows(need, w_a, state)
         ok = jnp.where(need, ok_a, ok)
@@ -194,7 +204,7 @@ def solve_batch(
             remaining, sol, state, ok = carry
             (idx,) = jnp.nonzero(remaining, size=cap, fill_value=B)  # B: an empty slot
             take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
-            s_a, w_a, ok_a = solve(take(q), take(l), take(u), jax.tree.map(take, warm))
+            s_a, w_a, ok_a = solve(take(q), take(l), take(u), jax.tree.map(take, warm), idx < B)
             put = lambda dst, src: dst.at[idx].set(src, mode="drop")  # noqa: E731
             sol = jax.tree.map(put, sol, s_a)
             state = jax.tree.map(put, state, w_a)
