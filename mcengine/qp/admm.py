@@ -12,6 +12,12 @@ control step and may differ per episode: :func:`admm_solve` is a pure function o
 immutable pytrees, safe under ``jit``, ``vmap`` (over q, l, u, state with the
 factors unbatched: ``in_axes=(None, 0, 0, 0, 0)``) and inside ``lax.scan``.
 
+The rollouts call :func:`admm_solve_usable`, which adds the one usability rule
+(:func:`usable`: SOLVED/MAX_ITER and ``prim_res <= fail_res``), iterates on past
+the fixed budget only where that rule would otherwise fail, and resets the warm
+start after an unusable answer. :mod:`mcengine.qp.batch` wraps it for a whole
+batch with the exact unconstrained shortcut.
+
 The algorithm is OSQP's (B. Stellato, G. Banjac, P. Goulart, A. Bemporad, S. Boyd,
 "OSQP: an operator splitting solver for quadratic programs", Math. Prog. Comp.
 12, 2020, Algorithm 1) with OSQP's Ruiz equilibration (``src/scaling.c``), per-row
