@@ -465,8 +465,9 @@ def admm_solve(
             TF32/bf16 passes; it changes nothing on CPU or in float64.
         unroll: iterations per trip of the compiled loop (``lax.fori_loop``'s
             ``unroll``; ``iters`` = fully unrolled), so XLA may fuse consecutive
-            iterations. Same arithmetic, same answer (up to XLA's reassociation);
-            1 (default) measured fastest on the 2-core CPU, see the README.
+            iterations. Same arithmetic, same answer (up to XLA's reassociation).
+            On the 2-core CPU, B = 120, 1 (default) and 2 are equal and 5 / 10 / 50
+            are 1.2-1.6x / 1.7-2.6x / 5-11x slower (1-DOF and 3-DOF soft QPs).
 
     Returns:
         ``(QPSolution, ADMMState)``: the unscaled answer with residuals and status, and
