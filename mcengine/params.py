@@ -156,6 +156,12 @@ class ControllerParams(_Frozen):
     admm_fail_res: float = Field(
         1e-4, gt=0, description="ADMM primal residual above which a fixed-iteration solve counts "
         "as infeasible (feasible warm-started solves stay below 1e-5)")
+    qp_shortcut: bool = Field(
+        True, description="batched ADMM: take the unconstrained minimiser -H^-1 q wherever it is "
+        "feasible on every row (then it is the exact QP optimum); ADMM only for the rest")
+    admm_buffer: float = Field(
+        0.25, gt=0, le=1, description="with qp_shortcut: the ADMM buffer as a fraction of the batch "
+        "(more constrained episodes take further passes; 1 = one full pass)")
     osqp_eps: float = Field(1e-7, gt=0)
 
     # `f_max_mN` may legitimately be +inf (SPEC §3): allow inf on this field only.

@@ -1,35 +1,56 @@
-"""The batched path's QP solvers, each with one shape: ``(solution, warm, usable)``.
+"""The batched path's QP solvers, on the whole batch at once: ``(x, warm, usable, used_admm)``.
 
-The usability rule lives here, once: a fixed-iteration ADMM solve is usable when it
-carries no infeasibility certificate (status SOLVED or MAX_ITER) *and* its primal
-residual is at most ``fail_res`` (fixed iterations may stop before the certificate
-forms; feasible warm-started solves stay below 1e-5). An unusable solve's warm start is
-reset, so the next solve starts cold. (The CPU reference's OSQP is
+* ``admm`` with the exact unconstrained shortcut (:func:`mcengine.qp.batch.solve_batch`,
+  the default): ``x = -P^-1 q`` where that is feasible on every row (the QP's optimum),
+  the warm-started fixed-iteration ADMM for the rest, compacted into a buffer of
+  ``capacity`` rows.
+* ``admm`` without the shortcut (``controller.qp_shortcut: false``): every episode runs the
+  ADMM (:func:`mcengine.qp.admm.admm_solve_usable`, vmapped).
+* ``unconstrained``: the closed form for every episode (ignores the constraints).
+
+The usability rule is :func:`mcengine.qp.admm.usable` (certificate or primal residual),
+written once; an unusable solve's warm start is reset. (The CPU reference's OSQP is
 :class:`mcengine.qp.osqp_ref.OSQPSolver`, which keeps its own warm start.)
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from mcengine.qp import admm
+from mcengine.qp import admm, batch
 from mcengine.qp.types import is_usable
 
 
-def admm_usable(sol, fail_res):
-    return is_usable(sol.status) & (sol.prim_res <= fail_res)
+class Settings(NamedTuple):
+    """Static solver settings of one compiled rollout (hashable)."""
+
+    kind: str  # "admm" | "unconstrained"
+    iters: int
+    fail_res: float
+    shortcut: bool
+    capacity: int | None  # ADMM buffer rows per pass (None: the whole batch)
 
 
-def admm_solve(factors, q, l, u, warm, iters: int, fail_res):
-    """Warm-started fixed-iteration ADMM on one QP: ``(solution, warm, usable)``."""
-    sol, warm = admm.admm_solve(factors, q, l, u, warm, iters)
-    usable = admm_usable(sol, fail_res)
-    warm = jax.tree.map(lambda a: jnp.where(usable, a, 0.0), warm)  # restart cold after a failure
-    return sol, warm, usable
+def setup(P, A, kind: str, rho: float, iters: int):
+    """The factors a solver needs (once per structure)."""
+    if kind == "unconstrained":
+        return jnp.asarray(np.linalg.inv(P))
+    return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho, iters=iters))
 
 
-def unconstrained_solve(P_inv, q):
-    """The closed form ``x = -P^-1 q``: ``(solution, None, usable)`` (usable if finite)."""
-    sol = admm.unconstrained_solve(P_inv, q)
-    return sol, None, is_usable(sol.status)
+def solve(s: Settings, factors, qp, warm, active):
+    """Every episode's QP; ``active`` (B,) marks the episodes whose answer is applied."""
+    if s.kind == "unconstrained":
+        sol = jax.vmap(lambda q: admm.unconstrained_solve(factors, q))(qp.q)
+        return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
+    if s.shortcut:
+        r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, iters=s.iters, capacity=s.capacity,
+                              fail_res=s.fail_res, active=active)
+        return r.sol.x, r.warm, r.usable, r.used_admm
+    sol, warm, ok = jax.vmap(lambda q, l, u, w, a: admm.admm_solve_usable(
+        factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a))(qp.q, qp.l, qp.u, warm, active)
+    return sol.x, warm, ok, active

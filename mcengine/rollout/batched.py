@@ -20,6 +20,7 @@ stopping the batch.
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 from collections.abc import Sequence
 from functools import lru_cache
@@ -45,6 +46,7 @@ class Carry(NamedTuple):
     ts: tick.TickState
     acc: metrics.Acc
     qp: admm.ADMMState | None
+    n_admm: jnp.ndarray  # (B,) live ticks whose QP needed the ADMM (the shortcut did not apply)
 
 
 def solver_kind(params: Params, S: tick.Structure) -> str:
@@ -64,39 +66,29 @@ def structure_key(params: Params, controller: str):
     c = params.controller
     S = tick.make_structure(params, spec)
     return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
-            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype)
+            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, c.qp_shortcut,
+            c.admm_buffer, params.dtype)
 
 
 class Static(NamedTuple):
     """What one compiled rollout closes over (hashable: the jit cache key)."""
 
     structure: tick.Structure
-    solver: str
-    iters: int
-    fail_res: float
+    solver: solvers.Settings | None  # None: the family has no QP
     idx: Any
     n_steps: int
     record: bool = False  # also return every tick's raw trace (``mcengine run``)
 
 
-def _solve(S: Static, factors, P_inv, qp, warm):
-    """The QP of every episode of the batch: ``(x, warm, usable)``, each with a batch axis."""
-    if S.solver == "admm":
-        sol, warm, usable = jax.vmap(
-            lambda q, l, u, w: solvers.admm_solve(factors, q, l, u, w, S.iters, S.fail_res))(
-            qp.q, qp.l, qp.u, warm)
-        return sol.x, warm, usable
-    sol, _, usable = jax.vmap(lambda q: solvers.unconstrained_solve(P_inv, q))(qp.q)
-    return sol.x, warm, usable
-
-
-def _tick(S: Static, model, model_axes, ec, cc, factors, P_inv, c: Carry, k):
+def _tick(S: Static, model, model_axes, ec, cc, factors, c: Carry, k):
     st, idx = S.structure, S.idx
     rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d)))(c.data)
     ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r: tick.pre(st, a, b, t_, r, k))(cc, ec, c.ts, rd)
-    warm, x, usable = c.qp, None, jnp.ones(rd.p.shape[0], bool)
+    warm, x, usable, n_admm = c.qp, None, jnp.ones(rd.p.shape[0], bool), c.n_admm
     if st.qp is not None:
-        x, warm, usable = _solve(S, factors, P_inv, qp, c.qp)
+        active = ts.status == tick.STATUS_OK
+        x, warm, usable, used_admm = solvers.solve(S.solver, factors, qp, c.qp, active)
+        n_admm = n_admm + (used_admm & active)
     ts, u_cmd, servo, aux = jax.vmap(lambda a, b, t_, ud, xx, us: tick.post(st, a, b, t_, ud, xx, us, k))(
         cc, ec, ts, u_direct, x, usable)
     data = jax.vmap(lambda m, d, u, s: mjx_plant.step(m, idx, d, u, s), in_axes=(model_axes, 0, 0, 0))(
@@ -111,7 +103,7 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, P_inv, c: Carry, k):
     if S.record:  # the raw per-tick record, the same fields as the CPU path's trace
         ys = {"p": rd.p, "v": rd.v, "s": rd.s, "sdot": rd.sdot, "qfrc": force, "u": u_cmd,
               "d_hat": aux.d_hat, "f_hat": aux.f_hat, "slack": aux.slack, "fallback": aux.fallback}
-    return Carry(data, ts, acc, warm), ys
+    return Carry(data, ts, acc, warm, n_admm), ys
 
 
 @lru_cache(maxsize=32)
@@ -119,9 +111,9 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
     """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
     On several devices each runs the whole scan on its shard of the batch (shard_map)."""
 
-    def rollout(model, ec, cc, init: Carry, factors, P_inv):
+    def rollout(model, ec, cc, init: Carry, factors):
         def body(c, k):
-            return _tick(S, model, model_axes.value, ec, cc, factors, P_inv, c, k)
+            return _tick(S, model, model_axes.value, ec, cc, factors, c, k)
 
         final, ys = jax.lax.scan(body, init, jnp.arange(S.n_steps))
         return (final, ys) if S.record else final
@@ -135,11 +127,11 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
 
 
 def _in_specs(model_axes):
-    """(model, ec, cc, carry, factors, P_inv): batch-sharded or replicated."""
+    """(model, ec, cc, carry, factors): batch-sharded or replicated."""
     b, rep = PartitionSpec(devices_mod.AXIS), PartitionSpec()
     model_spec = rep if model_axes is None else jax.tree.map(
         lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
-    return (model_spec, b, b, b, rep, rep)
+    return (model_spec, b, b, b, rep)
 
 
 def _place(args, model_axes, mesh):
@@ -182,7 +174,7 @@ def _init_point(S: tick.Structure, params: Params, spec, seeds, model, idx, solv
     qstate = None
     if solver == "admm":
         qstate = _broadcast(admm.admm_init_state(S.qp.P.shape[0], S.qp.A.shape[0]), n)
-    return ec, _broadcast(cc, n), Carry(data, ts, acc, qstate)
+    return ec, _broadcast(cc, n), Carry(data, ts, acc, qstate, jnp.zeros(n, jnp.int32))
 
 
 class Prepared(NamedTuple):
@@ -229,13 +221,13 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         model_axes = axes
     else:
         model, model_axes = models[0], None
-    factors = P_inv = None
+    factors, settings = None, None
     c = structure_params.controller
-    if solver == "admm":
-        factors = admm.admm_setup(S.qp.P, S.qp.A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
-    elif solver == "unconstrained":
-        P_inv = jnp.asarray(np.linalg.inv(S.qp.P))
-    static = Static(S, solver, c.admm_iters, c.admm_fail_res, idx, tick.n_steps(structure_params), record)
+    if solver != "none":
+        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho, c.admm_iters)
+        capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
+        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity)
+    static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     mesh = devices_mod.mesh(devices)
     if mesh is not None:
         n = devices_mod.padded(len(order), mesh.size)
@@ -246,7 +238,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
                    tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
     dtype = structure_params.dtype
-    args = cast_args((model, ec, cc, carry, factors, P_inv), dtype)
+    args = cast_args((model, ec, cc, carry, factors), dtype)
     if mesh is not None:
         args = _place(args, model_axes, mesh)
     return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
@@ -274,6 +266,8 @@ def _axes_sig(model_axes):
 def _rows(final: Carry, specs) -> list[dict]:
     status = np.asarray(final.ts.status)
     t_fail = np.asarray(final.ts.t_fail)
+    n_admm = np.asarray(final.n_admm)
+    has_qp = final.qp is not None
     p0 = specs[0].params
     cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
     n_steps = tick.n_steps(p0)
@@ -282,10 +276,13 @@ def _rows(final: Carry, specs) -> list[dict]:
         ok = status[i] == tick.STATUS_OK
         row = {"status": tick.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
         row.update({k: float(v[i]) if ok else float("nan") for k, v in cols.items()})
+        steps = n_steps if ok else int(round(t_fail[i] / p0.plant.timestep_s))
         row.update({"solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
                     "solve_max_us": float("nan"),
+                    # share of the ticks whose QP the exact shortcut could not take (ADMM ran)
+                    "admm_fraction": float(n_admm[i]) / max(steps, 1) if has_qp else float("nan"),
                     # ticks completed (a failed episode stops at its failure tick)
-                    "steps": n_steps if ok else int(round(t_fail[i] / p0.plant.timestep_s))})
+                    "steps": steps})
         rows.append(row)
     return rows
 

@@ -123,6 +123,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         "solve_mean_us": float(st.mean()) if st.size else float("nan"),
         "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
         "solve_max_us": float(st.max()) if st.size else float("nan"),
+        "admm_fraction": float("nan"),  # batched path only
         "steps": steps_done,
     })
     if record:
