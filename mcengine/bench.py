@@ -36,9 +36,9 @@ WORKLOADS = {
 
 
 def workload_params(workload: str, duration_s: float, admm_iters: int | None,
-                    dtype: str = "float64") -> list[Params]:
+                    dtype: str = "float64", shortcut: bool = True) -> list[Params]:
     w = WORKLOADS[workload]
-    ctrl = {} if admm_iters is None else {"admm_iters": admm_iters}
+    ctrl = {"qp_shortcut": shortcut} if admm_iters is None else {"admm_iters": admm_iters, "qp_shortcut": shortcut}
     return [Params.model_validate({"duration_s": duration_s, "controller": ctrl, "dtype": dtype,
                                    "plant": {"dof": w["dof"]}, "sensor": {"noise_um": s}})
             for s in w["noise_um"]]
@@ -79,10 +79,11 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         setup_s += time.perf_counter() - t0
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
+    admm = float(np.nanmean([r["admm_fraction"] for r in rows])) if rows and "admm_fraction" in rows[0] else float("nan")
     n_dev = jax.local_device_count()
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
-            "devices": n_dev, "steps_per_s_per_device": steps / run_s / n_dev,
+            "devices": n_dev, "steps_per_s_per_device": steps / run_s / n_dev, "admm_fraction": admm,
             "end_to_end_episodes_per_s": len(specs) / (setup_s + compile_s + run_s), "ok": ok}
 
 
@@ -129,14 +130,15 @@ def device_info() -> dict:
 
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
-        workload: str = "ablation", dtype: str = "float64") -> dict:
+        workload: str = "ablation", dtype: str = "float64", shortcut: bool = True) -> dict:
     """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic."""
-    points = workload_params(workload, duration_s, admm_iters, dtype)
+    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     w = WORKLOADS[workload]
     out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
            "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
+           "qp_shortcut": shortcut,
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
         out["results"].append(bench_cpu(workload, cpu_episodes,
@@ -152,7 +154,7 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
 def format_table(out: dict) -> str:
     d = out["device"]
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
-             f"ADMM {out['admm_iters']} it, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
+             f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
              f"(jax {d['jax']})",
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
@@ -171,13 +173,14 @@ def format_table(out: dict) -> str:
 
 def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
          admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json",
-         workload: str = "ablation", dtype: str = "float64") -> int:
+         workload: str = "ablation", dtype: str = "float64", shortcut: bool = True) -> int:
     if workload not in WORKLOADS:
         raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
-    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype)
+    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype,
+              shortcut)
     print(format_table(out))
     if json_out:
         path = Path(json_out)

@@ -288,10 +288,11 @@ def bench(
     json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
     workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF) or lab_pd (no QP)", show_default=False),
     dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
+    shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
-             "json_out": json_out, "workload": workload, "dtype": dtype}
+             "json_out": json_out, "workload": workload, "dtype": dtype, "shortcut": None if shortcut else False}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
     _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 

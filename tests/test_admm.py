@@ -244,7 +244,7 @@ def test_kkt_at_500_iterations(factors, qp_set):
     sol, state = solve_batch(factors, qp_set["q"], qp_set["l"], qp_set["u"], cold_batch(b), 500)
     x, y, z = (np.asarray(v) for v in (sol.x, sol.y, state.z))
     q, l, u = (np.asarray(qp_set[k]) for k in ("q", "l", "u"))
-    P, A = MPC["H"], MPC["A"]
+    A = MPC["A"]
     q_scale = np.abs(q).max(axis=1)
     print(
         f"\n500 iters: prim_res max {np.max(sol.prim_res):.1e}, dual_res/|q| max "

@@ -6,7 +6,7 @@ episode and 3-DOF coupled_hard / coupled_soft episodes at 5 µm sensor noise, wi
 the warm start the rollout carries (tests/data/record_qps.py regenerates it);
 soft_trips.npz the six soft-shear QPs that the old rule (50 iterations,
 prim_res <= 1e-4) declared unusable in the noise study (15 µm, seeds 0..9), with
-their warm starts from the batched path (tests/data/find_trips.py).
+their warm starts from the batched path (found with a probe of the batched rollout).
 Measured values are printed (``pytest -s``).
 """
 
@@ -21,7 +21,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from mcengine.control import controller as ctl  # noqa: E402
+from mcengine.rollout import tick  # noqa: E402
 from mcengine.control import mpc, registry  # noqa: E402
 from mcengine.params import ControllerParams, Params  # noqa: E402
 from mcengine.qp import admm, batch  # noqa: E402
@@ -43,7 +43,7 @@ WORKLOADS = {  # recorded workload: (params, controller, first-move indices)
 @functools.lru_cache(maxsize=None)
 def matrices(name):
     p, controller, _ = WORKLOADS[name]
-    return ctl.make_structure(Params.model_validate(p), registry.get(controller)).qp_matrices
+    return tuple(tick.make_structure(Params.model_validate(p), registry.get(controller)).qp[:2])
 
 
 @functools.lru_cache(maxsize=None)

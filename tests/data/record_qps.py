@@ -19,7 +19,7 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from mcengine.control import controller as ctl  # noqa: E402
+from mcengine.rollout import tick  # noqa: E402
 from mcengine.control import registry  # noqa: E402
 from mcengine.params import Params  # noqa: E402
 from mcengine.qp import admm  # noqa: E402
@@ -43,7 +43,7 @@ def record(p, controller, seed):
     row = run_episode(params, controller, seed,
                       on_qp=lambda k, qp, x: qps.append((k, *(np.asarray(v) for v in qp))))
     assert row["status"] == "ok", row["status"]
-    P, A = ctl.make_structure(params, registry.get(controller)).qp_matrices
+    P, A = tuple(tick.make_structure(params, registry.get(controller)).qp[:2])
     c = params.controller
     f = admm.admm_setup(P, A, admm.ADMMSettings(rho=c.admm_rho))
     k, q, l, u = (np.stack(v) for v in zip(*qps))
