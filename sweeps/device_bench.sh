@@ -11,10 +11,11 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
 # Largest batch first (the target), with and without the exact QP shortcut (before/after).
-stage 110 --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
-stage 110 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
-stage 100 --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
-stage 90 --sizes 10000,1000,120 --cpu-episodes 0 --json-out "$OUT/gpu_10k_1k_120.json"
-stage 90 --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
+stage ${T1:-110} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
+stage ${T1:-110} --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
+stage ${T2:-100} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
+stage ${T2:-100} --sizes 10000,1000,120 --cpu-episodes 0 --json-out "$OUT/gpu_10k_1k_120.json"
+stage ${T2:-90} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
+[ -n "${SHORT:-}" ] && exit 0  # a call with little device time left stops here
 stage 60 --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
 stage 80 --sizes 120 --cpu-episodes 4 --duration-s 2 --json-out "$OUT/gpu_120_cpu.json"

@@ -17,6 +17,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 from typer.testing import CliRunner
@@ -143,3 +144,17 @@ def test_chunking_does_not_change_rows_real_runner(tmp_path):
     assert len(list((tmp_path / "a").glob("part-*"))) == 3 and len(list((tmp_path / "b").glob("part-*"))) == 1
     pd.testing.assert_frame_equal(a, b, check_exact=True)
     assert a.rms_e_free_um.nunique() == 3  # seeds differ, so the check is not vacuous
+
+
+def test_chunking_changes_jax_rows_only_by_reduction_order(tmp_path):
+    """On the JAX path a chunk is one batch; XLA's reduction order depends on the batch
+    shape, so another chunk_size may change rows by ~1e-12 relative (not bit for bit)."""
+    base = tmp_path / "c.yaml"
+    base.write_text(CONFIG)
+    common = ["backend=jax", "controllers=[full,neither]", "grid={}", "seeds.count=3", "duration_s=0.4",
+              "task.free_window_s=[0.1,0.4]"]
+    a = run_sweep(load_config(base, common + ["chunk_size=1"]), tmp_path / "a", quiet=True, print_summary=False)
+    b = run_sweep(load_config(base, common + ["chunk_size=6"]), tmp_path / "b", quiet=True, print_summary=False)
+    assert (a["status"] == b["status"]).all() and a["rms_e_free_um"].nunique() == 6
+    for m in ("rms_e_free_um", "peak_edot_free_mm_s"):
+        np.testing.assert_allclose(a[m], b[m], rtol=1e-12, atol=0)

@@ -76,6 +76,7 @@ OSQP_EPS_PRIM_INF = 1e-4  # EPS_PRIM_INF (OSQP's default)
 # A bound at or beyond this magnitude is "infinite" for the infeasibility test and
 # the row classification (OSQP: `u[i] > OSQP_INFTY * MIN_SCALING`).
 INF_BOUND = OSQP_INFTY * OSQP_MIN_SCALING
+ITERS = 50  # default fixed iteration count (= ControllerParams.admm_iters's default)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +101,6 @@ class ADMMSettings:
             units of the bounds (δy is ∞-normalised), so with bounds in m/s or m a
             QP infeasible by less than eps_pinf (1e-4 m/s here) is never flagged.
             The ``‖Aᵀδy‖∞ < eps_pinf·‖δy‖∞`` half is the same in both.
-        iters: default fixed iteration count of :func:`admm_solve`.
     """
 
     rho: float = OSQP_RHO
@@ -114,15 +114,14 @@ class ADMMSettings:
     eps_rel: float = 1e-5
     eps_pinf: float = OSQP_EPS_PRIM_INF
     pinf_strict: bool = False
-    iters: int = 50
 
     def __post_init__(self):
         if not (self.rho > 0 and self.sigma > 0):
             raise ValueError("rho and sigma must be positive")
         if not (0.0 < self.alpha < 2.0):
             raise ValueError("alpha must lie in (0, 2)")
-        if self.scaling_iters < 0 or self.iters < 0:
-            raise ValueError("scaling_iters and iters must be >= 0")
+        if self.scaling_iters < 0:
+            raise ValueError("scaling_iters must be >= 0")
         if not (self.eps_abs >= 0 and self.eps_rel >= 0 and self.eps_pinf > 0):
             raise ValueError("tolerances must be non-negative (eps_pinf positive)")
 
@@ -448,7 +447,7 @@ def admm_solve(
     l,
     u,
     warm: ADMMState,
-    iters: int = ADMMSettings.iters,
+    iters: int = ITERS,
     *,
     precision=lax.Precision.HIGHEST,
     unroll: int = 1,
@@ -507,7 +506,7 @@ def admm_solve_usable(
     l,
     u,
     warm: ADMMState,
-    iters: int = ADMMSettings.iters,
+    iters: int = ITERS,
     fail_res: float = FAIL_RES,
     *,
     max_iters: int | None = None,

@@ -135,7 +135,7 @@ def solve_batch(
     u,
     warm: ADMMState,
     *,
-    iters: int = ADMMSettings.iters,
+    iters: int = admm.ITERS,
     capacity: int | None = None,
     fail_res: float = admm.FAIL_RES,
     max_iters: int | None = None,

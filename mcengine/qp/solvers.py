@@ -35,11 +35,11 @@ class Settings(NamedTuple):
     capacity: int | None  # ADMM buffer rows per pass (None: the whole batch)
 
 
-def setup(P, A, kind: str, rho: float, iters: int):
+def setup(P, A, kind: str, rho: float):
     """The factors a solver needs (once per structure)."""
     if kind == "unconstrained":
         return jnp.asarray(np.linalg.inv(P))
-    return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho, iters=iters))
+    return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho))
 
 
 def solve(s: Settings, factors, qp, warm, active):

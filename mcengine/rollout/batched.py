@@ -224,7 +224,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     factors, settings = None, None
     c = structure_params.controller
     if solver != "none":
-        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho, c.admm_iters)
+        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
         capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
         settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity)
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
