@@ -43,7 +43,7 @@ class Signals(NamedTuple):
     fallback: jnp.ndarray
 
 
-Reduce = Literal["rms", "peak_abs", "max", "ripple", "time_above_budget", "count", "rate"]
+Reduce = Literal["rms", "mean", "peak_abs", "max", "ripple", "time_above_budget", "count", "rate"]
 
 
 class Metric(NamedTuple):
@@ -78,6 +78,7 @@ METRICS: tuple[Metric, ...] = (
     Metric("peak_shear_contact_mm_s", "shear", "contact", "max", MM_S, (3,), main=True),
     Metric("peak_force_contact_mN", "force", "contact", "max", MN, (3,), main=True),
     Metric("peak_friction_contact_mN", "friction", "contact", "max", MN, (3,)),
+    Metric("mean_force_contact_mN", "force", "contact", "mean", MN),
     Metric("shear_violation_contact_ms", "shear", "contact", "time_above_budget", 1e3, (3,), main=True),
     Metric("max_slack_contact_mm_s", "slack", "contact", "max", MM_S, (3,), floor=0.0),
     Metric("fallback_contact_count", "fallback", "contact", "count", 1.0, (3,)),
@@ -92,7 +93,7 @@ METRICS: tuple[Metric, ...] = (
 )
 
 # The accumulator statistics each reduction needs (besides the window tick count "n").
-_STATS = {"rms": ("sumsq",), "peak_abs": ("maxabs",), "max": ("max",), "ripple": ("max", "min"),
+_STATS = {"rms": ("sumsq",), "mean": ("sum",), "peak_abs": ("maxabs",), "max": ("max",), "ripple": ("max", "min"),
           "time_above_budget": ("above",), "count": ("sum",), "rate": ("sum",)}
 _INIT = {"sumsq": 0.0, "sum": 0.0, "above": 0.0, "max": -np.inf, "maxabs": -np.inf, "min": np.inf}
 
@@ -181,7 +182,7 @@ def _value(m: Metric, a: dict, seen, Ts: float):
         v = st("above") * (Ts * m.scale)
     elif m.reduce == "count":
         v = st("sum") * m.scale
-    else:  # rate
+    else:  # mean, rate
         v = st("sum") / n * m.scale
     return v if m.floor is None else np.maximum(v, m.floor)
 
