@@ -1,6 +1,7 @@
 """``mcengine run``: one episode per controller with its per-step trace and figures.
 
-The episode is the first grid point (or design point) and the first seed of the config
+The episode is the first grid point (or design point; every grid point of a hover /
+drift study, whose figure compares them) and the first seed of the config
 (``--seed`` picks another), run on the config's backend through the same rollout as
 ``sweep`` (the batched path records with a flag, the CPU path appends per tick). The
 trace table ``DIR/traces.parquet`` has one row per tick per controller (columns in
@@ -89,8 +90,10 @@ def _episodes(config, seed: int | None):
 
     plan = make_plan(config)
     seed = plan.episodes[0].seed if seed is None else seed
-    params = plan.params[0]
-    return [EpisodeSpec(i, c, seed, params, plan.points[0]) for i, c in enumerate(config.controllers)]
+    # A hover (drift) study's figure compares its grid points (the sensing rates): run them all.
+    n_points = len(plan.points) if config.task.hover_only else 1
+    pairs = [(c, j) for j in range(n_points) for c in config.controllers]
+    return [EpisodeSpec(i, c, seed, plan.params[j], plan.points[j]) for i, (c, j) in enumerate(pairs)]
 
 
 def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFrame]:
@@ -121,9 +124,10 @@ def main(config, out_dir: str | Path | None = None, seed: int | None = None) -> 
     dof, hover = config.plant.dof, config.task.hover_only
     draw = figures.traces_drift if hover else (figures.traces_3dof if dof == 3 else figures.traces_1dof)
     paths.append(draw(table, out / "traces.png"))
-    summary = pd.DataFrame([{"controller": c, **{k: r[k] for k in ("status", "t_fail_s")},
+    summary = pd.DataFrame([{"controller": s.controller, **dict(s.point),
+                             **{k: r[k] for k in ("status", "t_fail_s")},
                              **{k: v for k, v in r.items() if k.endswith(("_um", "_mm_s", "_mN"))}}
-                            for c, r in zip(config.controllers, rows)])
+                            for s, r in zip(_episodes(config, seed), rows)])
     print(summary.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     for p in paths:
         print(p)

@@ -15,7 +15,7 @@ from importlib.metadata import entry_points
 from types import MappingProxyType
 from typing import Any
 
-from mcengine.control.families import coupled, impedance, lab_pd, preview_mpc
+from mcengine.control.families import coupled, impedance, lab_pd, preview_adaptive, preview_ekf, preview_mpc
 from mcengine.control.family import Family
 
 ENTRY_POINT_GROUP = "mcengine.controllers"
@@ -47,6 +47,10 @@ _SPECS = [
     _spec("coupled_hard", 3, coupled.FAMILY, rows="hard"),
     _spec("coupled_soft", 3, coupled.FAMILY, rows="soft"),
     _spec("no_row", 3, coupled.FAMILY, rows="none"),
+    # Cardiac-rate drift (SPEC §3.5): fixed-frequency preview is preview_mpc at the assumed rate.
+    _spec("preview_fixed", 1, preview_mpc.FAMILY),
+    _spec("preview_adaptive", 1, preview_adaptive.FAMILY),
+    _spec("preview_ekf", 1, preview_ekf.FAMILY),
 ]
 
 CONTROLLERS: dict[str, ControllerSpec] = {s.name: s for s in _SPECS}

@@ -97,13 +97,24 @@ def observe(static, cc: Consts, st: State, ob):
     """
     e = cc.exo
     kf = obs.kf_bank_step(st.kf, e.phi, ob.y, ob.new, e.q_var, e.r_var)
-    zeta = obs.luenberger(static.Ts, static.m_nom, cc.L, st.zeta, st.u_prev, ob.p)
-    d_hat, d_dot = obs.preview(e.rows_p, e.rows_v, kf.w, cc.preview)
+    zeta, x0, a_hat, p_des, d_dot = track(static, cc, st.zeta, st.u_prev, kf.w, ob)
+    return st._replace(kf=kf, zeta=zeta), x0, a_hat, p_des, d_dot
+
+
+def track(static, cc: Consts, zeta, u_prev, w, ob):
+    """The bias observer one step and the MPC's references from an exosystem estimate
+    ``w`` (n_ax, 7) previewed by ``cc.exo.rows_p/rows_v`` (shared with the
+    frequency-adaptive families, which pass their own rows).
+
+    Returns ``(zeta, x0, a_hat, p_des, d_dot)`` as :func:`observe`.
+    """
+    zeta = obs.luenberger(static.Ts, static.m_nom, cc.L, zeta, u_prev, ob.p)
+    d_hat, d_dot = obs.preview(cc.exo.rows_p, cc.exo.rows_v, w, cc.preview)
     r_fut, _ = reference(static.task, ob.t + static.Ts * jnp.arange(1, static.N + 1))
     p_des = d_hat.at[0].add(r_fut)
     a_hat = jnp.where(cc.offset_free > 0, zeta[:, 2], 0.0)
     x0 = jnp.stack([ob.p, ob.v], axis=1)
-    return st._replace(kf=kf, zeta=zeta), x0, a_hat, p_des, d_dot
+    return zeta, x0, a_hat, p_des, d_dot
 
 
 def pre(static: Static, cc: Consts, st: State, ob):
