@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from mcengine.analysis.paper import PAPER, STUDIES, study_table
+from mcengine.analysis.paper import ORDERINGS, PAPER, STUDIES, study_table
 
 __all__ = ["STUDIES", "PAPER", "STUDY_FIGURES", "study_table", "study_figures", "report", "main"]
 
@@ -99,6 +99,8 @@ def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
             df = pd.read_parquet(d)
             backend = ", ".join(sorted(df["backend"].unique()))
             parts += ["", f"## {study} (backend {backend}, {len(df)} episodes)", "", study_table(study, df)]
+            if study in ORDERINGS:
+                parts += ["", *(f"- {'holds' if ok else 'DOES NOT HOLD'}: {text}" for text, ok in ORDERINGS[study](df))]
             if draw:
                 figs, notes = study_figures(study, df, results)
         elif study in extra:

@@ -15,9 +15,10 @@ import pandas as pd
 
 from mcengine.analysis.report import MAIN_METRICS, fmt_mean_std, fmt_num, markdown_table, summarize
 
-__all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "row_labels", "study_table"]
+__all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "ORDERINGS", "row_labels", "study_table", "freqdrift_orderings"]
 
-STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3")
+STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3", "freqdrift",
+           "freqdrift_ekf")
 
 # Paper numbers by study: {row label: {metric: value}}; rows are matched to ours by
 # the row key function of each study below.
@@ -73,7 +74,16 @@ PAPER: dict[str, dict] = {
     "montecarlo3": {
         "coupled_hard": dict(rms_lat_contact_um=2.02, peak_shear_contact_mm_s=0.48, peak_force_contact_mN=1.50),
     },
+    "freqdrift": {  # Table IV: pre RMS, drift RMS, drift peak, drift peak relative velocity
+        f"{c} {rate}": dict(rms_e_pre_um=a, rms_e_drift_um=b, peak_e_drift_um=pk, peak_edot_drift_mm_s=v)
+        for rate, rows in (("25 Hz", (("impedance", 46.0, 69.8, 157.3, 3.44), ("preview_fixed", 24.0, 70.8, 154.2, 6.53),
+                                      ("preview_adaptive", 37.6, 24.8, 72.2, 3.42))),
+                           ("1 kHz", (("impedance", 23.1, 37.1, 76.0, 1.31), ("preview_fixed", 11.8, 37.1, 66.5, 1.48),
+                                      ("preview_adaptive", 19.2, 12.7, 37.1, 1.07))))
+        for c, a, b, pk, v in rows
+    },
 }
+DRIFT_METRICS = ("rms_e_pre_um", "rms_e_drift_um", "peak_e_drift_um", "peak_edot_drift_mm_s")
 
 ROBUSTNESS_CASES = ("nominal", "mass +50%", "mass -40%", "mass -50%", "detune +8%", "latency 20 ms",
                     "stiffness +50%", "broadband+ectopic", "all combined")
@@ -97,11 +107,16 @@ def row_labels(study: str, df: pd.DataFrame) -> pd.Series:
             + df["surface.slip_y_um"].map("{:g}".format) + ")"
     if study == "noise":
         return df["controller"] + " " + df["sensor.noise_um"].map("{:g}".format) + " um"
+    if study in ("freqdrift", "freqdrift_ekf"):
+        rate = df["sensor.rate_hz"].map(lambda r: f"{r / 1000:g} kHz" if r >= 1000 else f"{r:g} Hz")
+        return df["controller"] + " " + rate
     return df["controller"].astype(str)
 
 
 def table_metrics(study: str, df: pd.DataFrame) -> list[str]:
     """The study's columns: the paper's metrics, else the main metrics the results have."""
+    if study == "freqdrift_ekf":  # no paper numbers; Table IV's columns
+        return list(DRIFT_METRICS)
     paper = PAPER.get(study, {})
     named = list(dict.fromkeys(m for row in paper.values() for m in row if m not in ("status", "t_fail_s")))
     return named or [m for m in MAIN_METRICS if m in df.columns]
@@ -154,3 +169,28 @@ def study_table(study: str, df: pd.DataFrame) -> str:
             row[m] = f"{ours} ({want})" if want is not None else ours
         rows.append(row)
     return markdown_table(pd.DataFrame(rows, columns=["row", "n", "status", *metrics]))
+
+
+def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
+    """The orderings that carry Table IV's message, on seed means of ok episodes:
+    [(statement, holds)]. A missing row makes its statements False."""
+    ok = df[df["status"] == "ok"]
+    mean = ok.groupby(["controller", "sensor.rate_hz"])[list(DRIFT_METRICS)].mean()
+
+    def m(c, rate, metric):
+        return float(mean[metric].get((c, float(rate)), float("nan"))) if len(mean) else float("nan")
+
+    return [
+        ("25 Hz: fixed-frequency preview's drift peak velocity exceeds feedback's",
+         m("preview_fixed", 25, "peak_edot_drift_mm_s") > m("impedance", 25, "peak_edot_drift_mm_s")),
+        ("25 Hz: adaptive cuts drift RMS to under half of fixed preview's",
+         m("preview_adaptive", 25, "rms_e_drift_um") < 0.5 * m("preview_fixed", 25, "rms_e_drift_um")),
+        ("1 kHz: adaptive cuts drift RMS to under half of fixed preview's",
+         m("preview_adaptive", 1000, "rms_e_drift_um") < 0.5 * m("preview_fixed", 1000, "rms_e_drift_um")),
+        ("25 Hz: adaptive pays a pre-drift cost (pre RMS above fixed preview's)",
+         m("preview_adaptive", 25, "rms_e_pre_um") > m("preview_fixed", 25, "rms_e_pre_um")),
+    ]
+
+
+ORDERINGS = {"freqdrift": freqdrift_orderings}
+"""Per study: the paper's qualitative claims checked on our results (``mcengine reproduce``)."""
