@@ -173,7 +173,9 @@ def study_table(study: str, df: pd.DataFrame) -> str:
 
 def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
     """The orderings that carry Table IV's message, on seed means of ok episodes:
-    [(statement, holds)]. A missing row makes its statements False."""
+    [(statement, holds)]. A missing row makes its statements False. The pre-drift cost
+    needs a 5 % margin (paper: 37.6 vs 24.0 um) so that a rounding-level difference does
+    not count as a cost."""
     ok = df[df["status"] == "ok"]
     mean = ok.groupby(["controller", "sensor.rate_hz"])[list(DRIFT_METRICS)].mean()
 
@@ -187,8 +189,8 @@ def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
          m("preview_adaptive", 25, "rms_e_drift_um") < 0.5 * m("preview_fixed", 25, "rms_e_drift_um")),
         ("1 kHz: adaptive cuts drift RMS to under half of fixed preview's",
          m("preview_adaptive", 1000, "rms_e_drift_um") < 0.5 * m("preview_fixed", 1000, "rms_e_drift_um")),
-        ("25 Hz: adaptive pays a pre-drift cost (pre RMS above fixed preview's)",
-         m("preview_adaptive", 25, "rms_e_pre_um") > m("preview_fixed", 25, "rms_e_pre_um")),
+        ("25 Hz: adaptive pays a pre-drift cost (pre RMS over 5 % above fixed preview's)",
+         m("preview_adaptive", 25, "rms_e_pre_um") > 1.05 * m("preview_fixed", 25, "rms_e_pre_um")),
     ]
 
 
