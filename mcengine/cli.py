@@ -239,7 +239,7 @@ def sensitivity(
 def run(
     config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY/run/]", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False),
     seed: Optional[int] = typer.Option(None, "--seed", help="episode seed [default: the config's first seed]", show_default=False),
 ) -> None:
     """One episode per controller (first grid point, first seed) with per-step traces and figures.

@@ -117,7 +117,7 @@ def main(config, out_dir: str | Path | None = None, seed: int | None = None) -> 
     from mcengine.analysis import figures
     from mcengine.results.store import write_table
 
-    out = Path(out_dir) if out_dir else Path("results") / config.study / "run"
+    out = Path(out_dir) if out_dir else Path("results") / f"{config.study}_run"
     rows, table = run_traces(config, seed)
     out.mkdir(parents=True, exist_ok=True)
     paths = [write_table(table, out / "traces.parquet")]

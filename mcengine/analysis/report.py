@@ -21,29 +21,11 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from mcengine.metrics import MAIN_METRICS  # the declared list (metrics.Metric.main)
 from mcengine.results.store import fixed_columns, read_results
 
 __all__ = ["MAIN_METRICS", "metric_columns", "summarize", "fmt_num", "fmt_mean_std", "markdown_table", "render",
            "report_text"]
-
-MAIN_METRICS = (
-    # 1-DOF
-    "rms_e_free_um",
-    "rms_e_contact_um",
-    "peak_edot_contact_mm_s",
-    "peak_force_contact_mN",
-    # 3-DOF
-    "rms_lat_contact_um",
-    "rms_ax_contact_um",
-    "peak_shear_contact_mm_s",
-    "shear_violation_contact_ms",
-    # drift
-    "rms_e_pre_um",
-    "rms_e_drift_um",
-    # solver
-    "fallback_rate",
-)
-"""Metrics the sweep summary shows when present (the report shows every metric)."""
 
 FORMATS = ("table", "markdown", "csv")
 
