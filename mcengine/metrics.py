@@ -43,7 +43,7 @@ class Signals(NamedTuple):
     fallback: jnp.ndarray
 
 
-Reduce = Literal["rms", "peak_abs", "max", "ripple", "time_above_budget", "count", "rate"]
+Reduce = Literal["rms", "peak_abs", "max", "ripple", "time_above_budget", "count", "rate", "mean"]
 
 
 class Metric(NamedTuple):
@@ -86,6 +86,10 @@ METRICS: tuple[Metric, ...] = (
     Metric("rms_e_drift_um", "e", "drift", "rms", UM, (1,), "hover", main=True),
     Metric("peak_e_drift_um", "e", "drift", "peak_abs", UM, (1,), "hover"),
     Metric("peak_edot_drift_mm_s", "edot", "drift", "peak_abs", MM_S, (1,), "hover", main=True),
+    # Force-constrained MPC (Table force): the soft force row's slack (m), per-tick max
+    Metric("max_slack_f_contact_um", "slack", "contact", "max", UM, (1,), floor=0.0),
+    Metric("mean_slack_f_contact_um", "slack", "contact", "mean", UM, (1,)),
+    Metric("fallback_rate_contact", "fallback", "contact", "rate", 1.0, (1,)),
     # Solver
     Metric("fallback_count", "fallback", "all", "count", 1.0, task="any"),
     Metric("fallback_rate", "fallback", "all", "rate", 1.0, task="any", main=True),
@@ -93,7 +97,8 @@ METRICS: tuple[Metric, ...] = (
 
 # The accumulator statistics each reduction needs (besides the window tick count "n").
 _STATS = {"rms": ("sumsq",), "peak_abs": ("maxabs",), "max": ("max",), "ripple": ("max", "min"),
-          "time_above_budget": ("above",), "count": ("sum",), "rate": ("sum",)}
+          "time_above_budget": ("above",), "count": ("sum",), "rate": ("sum",),
+          "mean": ("sum",)}
 _INIT = {"sumsq": 0.0, "sum": 0.0, "above": 0.0, "max": -np.inf, "maxabs": -np.inf, "min": np.inf}
 
 
@@ -181,7 +186,7 @@ def _value(m: Metric, a: dict, seen, Ts: float):
         v = st("above") * (Ts * m.scale)
     elif m.reduce == "count":
         v = st("sum") * m.scale
-    else:  # rate
+    else:  # rate, mean
         v = st("sum") / n * m.scale
     return v if m.floor is None else np.maximum(v, m.floor)
 

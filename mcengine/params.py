@@ -109,16 +109,11 @@ class SensorParams(_Frozen):
     rate_hz: float = Field(1000.0, gt=0, le=1000, description="surface sample-and-hold rate")
     tip_noise_um: float = Field(0.0, ge=0, description="tip encoder noise σ")
     force_noise_mN: float = Field(
-        0.02, ge=0, description="force-sensor noise (realism study; not implemented yet)")
+        0.02, ge=0, description="force-sensor noise σ of the contact-force reading (force_soft_sensed)")
     prehistory: Literal["hold", "true_motion"] = Field(
         "hold", description="start-up: 'hold' = the sensor's buffer holds d(0) before t = 0 and the "
         "tissue starts at rest; 'true_motion' = the buffer holds the surface's motion before t = 0 "
         "and the tissue starts with its velocity d'(0)")
-
-    @field_validator("force_noise_mN")
-    @classmethod
-    def _force_sensor_unused(cls, v: float, info) -> float:
-        return _only_default(cls, v, info, "the force sensor (realism study)")
 
 
 class ControllerParams(_Frozen):
@@ -143,10 +138,13 @@ class ControllerParams(_Frozen):
     k_m: float = Field(10.0, gt=0, description="impedance stiffness K_m, N/m (baselines)")
     vel_filter_hz: float = Field(10.0, gt=0, description="impedance baseline velocity filter cutoff")
     f_max_mN: float = Field(math.inf, gt=0, description="force cap (force studies); inf = none")
+    force_sensor: bool = Field(
+        False, description="force_hard/force_soft: correct the force row's bound by the sensed-minus-"
+        "predicted contact force gap (realism study)")
     v_shear_mm_s: float = Field(0.8, gt=0)
     facet_backoff: float = Field(0.70, gt=0, le=1)
     rho_s: float = Field(1e8, gt=0, description="soft shear slack weight (SI)")
-    rho_f: float = Field(5e7, gt=0, description="soft force slack weight (force study; not implemented yet)")
+    rho_f: float = Field(5e7, gt=0, description="soft force slack weight (force_soft), SI")
     fallback_decay: float = Field(0.98, ge=0, lt=1, description="per-step decay of a held command")
     solver: Literal["osqp", "admm", "unconstrained"] | None = Field(
         None, description="None = osqp on backend=cpu, admm on backend=jax"
@@ -168,19 +166,11 @@ class ControllerParams(_Frozen):
             raise ValueError("must be a finite number")
         return v
 
-    @field_validator("rho_f")
-    @classmethod
-    def _rho_f_unused(cls, v: float, info) -> float:
-        return _only_default(cls, v, info, "the force-constrained controllers")
-
     @field_validator("f_max_mN", mode="after")
     @classmethod
     def _not_nan(cls, v: float) -> float:
         if math.isnan(v):
             raise ValueError("must be a number (inf allowed), not NaN")
-        if math.isfinite(v):
-            raise ValueError("the force-constrained controllers (force_hard, force_soft) are not "
-                             "implemented yet; only inf (no force cap) is accepted")
         return v
 
 

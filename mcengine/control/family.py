@@ -44,6 +44,8 @@ class Obs(NamedTuple):
     v: Any  # tip velocity (encoder)
     y: Any  # delayed, noisy, sample-and-held surface reading
     new: Any  # () bool: y is a fresh sample this tick
+    f: Any = None  # contact-force reading: the tip's constraint force of the previous step plus
+    #               N(0, sensor.force_noise_mN) (normal on z; force-sensor controllers only read it)
 
 
 class Aux(NamedTuple):

@@ -179,3 +179,52 @@ def coupled_vectors(cm: Coupled3, x0, a_hat, p_des, v_des, u_max, v_max, v_facet
         lo.append(jnp.zeros(N))
         hi.append(jnp.full(N, jnp.inf))
     return QPVectors(q, jnp.concatenate(lo), jnp.concatenate(hi))
+
+
+# --------------------------------------------------------------------------- force rows
+class ForceQP(NamedTuple):
+    """Constant matrices of the 1-DOF QP with the contact-force rows (§Appendix force).
+
+    Variables ``[U (, s)]``. Rows: input box (N), relative-velocity rows (N), the force
+    rows ``p_i (+ s_i) >= s_hat_i - F_max / K_env`` on predicted steps i = 1..N (N) and,
+    soft, ``s >= 0`` (N). The soft slack (m) is per step, unbounded above, penalised
+    ``rho_f ||s||^2`` as the paper writes it (``rho sl^2``; the shear slack's
+    ``rho_s / 2`` convention would halve it).
+    """
+
+    axis: MPCMatrices
+    soft: bool
+    H: np.ndarray
+    A: np.ndarray
+
+
+def build_force(axis: MPCMatrices, soft: bool, rho_f: float) -> ForceQP:
+    N = axis.H.shape[0]
+    n = 2 * N if soft else N
+    H = np.zeros((n, n))
+    H[:N, :N] = axis.H
+    rows = np.zeros((N, n))
+    rows[:, :N] = axis.Su_p
+    blocks = [np.hstack([axis.A, np.zeros((2 * N, n - N))]), rows]
+    if soft:
+        H[N:, N:] = 2.0 * rho_f * np.eye(N)
+        rows[:, N:] = np.eye(N)
+        blocks.append(np.hstack([np.zeros((N, N)), np.eye(N)]))
+    return ForceQP(axis, soft, H, np.vstack(blocks))
+
+
+def force_vectors(fq: ForceQP, x0, a_hat, p_des, v_des, u_max, v_max, p_min) -> QPVectors:
+    """Per-step data of :class:`ForceQP`: :func:`qp_vectors` plus the force rows' lower
+    bounds ``p_min - free_p`` (``p_min``: (N,) the lowest tip position the cap allows,
+    ``s_hat - F_max / K_env``; -inf for no cap)."""
+    ax = fq.axis
+    base = qp_vectors(ax, x0, a_hat, p_des, v_des, u_max, v_max)
+    N = ax.H.shape[0]
+    free_p = ax.Sx_p @ x0 + ax.Sa_p * a_hat
+    lo, hi = [base.l, p_min - free_p], [base.u, jnp.full(N, jnp.inf)]
+    q = base.q
+    if fq.soft:
+        q = jnp.concatenate([q, jnp.zeros(N)])
+        lo.append(jnp.zeros(N))
+        hi.append(jnp.full(N, jnp.inf))
+    return QPVectors(q, jnp.concatenate(lo), jnp.concatenate(hi))

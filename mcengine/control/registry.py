@@ -15,7 +15,7 @@ from importlib.metadata import entry_points
 from types import MappingProxyType
 from typing import Any
 
-from mcengine.control.families import coupled, impedance, lab_pd, preview_mpc
+from mcengine.control.families import coupled, force_mpc, impedance, lab_pd, preview_mpc
 from mcengine.control.family import Family
 
 ENTRY_POINT_GROUP = "mcengine.controllers"
@@ -41,6 +41,8 @@ _SPECS = [
     _spec("preview_only", 1, preview_mpc.FAMILY, preview=True, offset_free=False),
     _spec("offset_free_only", 1, preview_mpc.FAMILY, preview=False, offset_free=True),
     _spec("full", 1, preview_mpc.FAMILY),
+    _spec("force_hard", 1, force_mpc.FAMILY, soft=False),  # SPEC §3.6
+    _spec("force_soft", 1, force_mpc.FAMILY, soft=True),
     # 3-DOF (SPEC §3.4).
     _spec("lab_pd_3axis", 3, lab_pd.FAMILY),
     _spec("axial_only", 3, preview_mpc.FAMILY),

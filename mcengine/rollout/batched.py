@@ -90,7 +90,7 @@ def _solve(S: Static, factors, P_inv, qp, warm):
 
 def _tick(S: Static, model, model_axes, ec, cc, factors, P_inv, c: Carry, k):
     st, idx = S.structure, S.idx
-    rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d)))(c.data)
+    rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d), mjx_plant.tip_force(idx, d)))(c.data)
     ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r: tick.pre(st, a, b, t_, r, k))(cc, ec, c.ts, rd)
     warm, x, usable = c.qp, None, jnp.ones(rd.p.shape[0], bool)
     if st.qp is not None:

@@ -37,9 +37,9 @@ class _Tick:
         _, unravel_c = ravel_pytree(consts)
         _, unravel_s = ravel_pytree(state)
 
-        def pre(cflat, sflat, k, p, v, s, sdot, bad):
+        def pre(cflat, sflat, k, p, v, s, sdot, bad, f):
             cc, ec = unravel_c(cflat)
-            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), tick.Reading(p, v, s, sdot, bad), k)
+            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), tick.Reading(p, v, s, sdot, bad, f), k)
             return ravel_pytree(ts)[0], ts.status, qp, u_direct
 
         def post(cflat, sflat, u_direct, x, usable, k):
@@ -87,7 +87,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     steps_done = 0
     for k in range(T):
         p, v, s, sdot, bad = plant.read()
-        sflat, status, qp, u_direct = step.pre(cflat, sflat, k, p, v, s, sdot, bad)
+        sflat, status, qp, u_direct = step.pre(cflat, sflat, k, p, v, s, sdot, bad, plant.tip_force())
         if int(status) != tick.STATUS_OK:
             break
         x, usable = None, True

@@ -40,7 +40,7 @@ from mcengine.scenario import surface as surf
 from mcengine.scenario.task import Task, make_task, reference
 
 ROOT = 20260514
-STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC = range(4)
+STREAM_SENSOR, STREAM_TIP, STREAM_BROADBAND, STREAM_ECTOPIC, STREAM_FORCE = range(5)
 DIVERGED_GAP_M = 0.05  # |r| beyond 5 cm (100x the task's scale) counts as diverged
 
 STATUS_OK, STATUS_QP_INFEASIBLE, STATUS_DIVERGED = (STATUSES.index(s) for s in ("ok", "qp_infeasible", "diverged"))
@@ -129,6 +129,7 @@ class EpisodeConsts(NamedTuple):
     key: jax.Array
     win: jnp.ndarray  # (W, 2) metric windows, s (metrics.WINDOWS order)
     v_budget: jnp.ndarray  # shear budget of the violation metric, m/s
+    force_noise_std: jnp.ndarray  # force-sensor noise, N
 
 
 def n_steps(params: Params) -> int:
@@ -156,7 +157,8 @@ def episode_consts(params: Params, seed) -> EpisodeConsts:
     )
     return EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
                          jnp.asarray(metrics.windows(params.task)),
-                         jnp.asarray(params.task.shear_budget_mm_s * 1e-3))
+                         jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
+                         jnp.asarray(params.sensor.force_noise_mN * 1e-3))
 
 
 def draws(ec: EpisodeConsts, k, n_ax: int):
@@ -198,6 +200,7 @@ class Reading(NamedTuple):
     s: Any
     sdot: Any
     bad: Any = False
+    f: Any = None  # the tip's constraint force of the previous step (None: zeros)
 
 
 class TickState(NamedTuple):
@@ -224,7 +227,7 @@ def initial(S: Structure, params: Params, cc, seed):
         ss = sens.sensor_init(s0)
         sdot0 = jnp.zeros_like(s0)
     z = jnp.zeros_like(tip0)
-    cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True)))
+    cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
     ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype))
     return ec, ts, tip0, s0, sdot0
 
@@ -240,9 +243,11 @@ def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k):
     p, v, s, sdot = (jnp.where(jnp.isfinite(a), a, 0.0) for a in (rd.p, rd.v, rd.s, rd.sdot))
     z_s, z_p = draws(ec, k, S.dof)
     ss, y, new = sens.sensor_step(ec.sensor, ts.ss, s, k, z_s)
-    ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new)
+    f = jnp.zeros_like(p) if rd.f is None else jnp.where(jnp.isfinite(rd.f), rd.f, 0.0)
+    z_f = sens.noise(stream(ec.key, STREAM_FORCE), k, S.dof)
+    ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new, f + ec.force_noise_std * z_f)
     cs, qp, u_direct = S.family.pre(S.static, cc, ts.cs, ob)
-    return TickState(cs, ss, status, t_fail), qp, u_direct, Reading(p, v, s, sdot)
+    return TickState(cs, ss, status, t_fail), qp, u_direct, Reading(p, v, s, sdot, f=f)
 
 
 def post(S: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable, k):
