@@ -9,6 +9,7 @@ the seeds of status-ok episodes, non-ok episodes counted in the status cell.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import pandas as pd
@@ -17,7 +18,7 @@ from mcengine.analysis.report import MAIN_METRICS, fmt_mean_std, fmt_num, markdo
 
 __all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "row_labels", "study_table"]
 
-STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3")
+STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3", "force", "realism")
 
 # Paper numbers by study: {row label: {metric: value}}; rows are matched to ours by
 # the row key function of each study below.
@@ -73,7 +74,26 @@ PAPER: dict[str, dict] = {
     "montecarlo3": {
         "coupled_hard": dict(rms_lat_contact_um=2.02, peak_shear_contact_mm_s=0.48, peak_force_contact_mN=1.50),
     },
+    # Table force: fallback as a fraction of the episode's ticks; the paper gives the soft
+    # row's slack only as a range (0-9.6 um), so max_slack_f_contact_um has no paper cells.
+    "force": {
+        **{f"force_hard {f:g}": dict(rms_e_contact_um=r, peak_force_contact_mN=pk, fallback_rate=fb)
+           for f, r, pk, fb in ((math.inf, 1.9, 3.44, 0.0), (3.0, 24.7, 2.55, 0.68), (2.5, 35.0, 2.46, 0.70),
+                                (2.0, 122.3, 1.77, 0.70), (1.5, 145.6, 1.62, 0.70))},
+        **{f"force_soft {f:g}": dict(rms_e_contact_um=r, peak_force_contact_mN=pk, fallback_rate=0.0)
+           for f, r, pk in ((math.inf, 1.9, 3.35), (5.0, 1.9, 3.35), (4.5, 20.9, 4.27), (4.0, 51.4, 4.55),
+                            (3.0, 113.4, 4.60), (2.0, 175.7, 4.29), (1.5, 206.9, 4.15))},
+    },
+    "realism": {
+        c: dict(rms_e_contact_um=r, peak_force_contact_mN=pk, force_gap_mN=g)
+        for c, r, pk, g in (("baseline", 175.7, 4.29, 2.29), ("needle geometry", 175.7, 4.31, 2.31),
+                            ("phantom compliance", 175.7, 4.26, 2.26), ("force sensor", 330.7, 3.78, 1.78),
+                            ("all three", 257.3, 3.99, 1.99))
+    },
 }
+
+REALISM_CASES = ("baseline", "needle geometry", "phantom compliance", "force sensor", "all three")
+REALISM_F_MAX_MN = 2.0  # configs/realism.yaml: the soft row's cap (the measured-vs-cap gap's reference)
 
 ROBUSTNESS_CASES = ("nominal", "mass +50%", "mass -40%", "mass -50%", "detune +8%", "latency 20 ms",
                     "stiffness +50%", "broadband+ectopic", "all combined")
@@ -97,6 +117,14 @@ def row_labels(study: str, df: pd.DataFrame) -> pd.Series:
             + df["surface.slip_y_um"].map("{:g}".format) + ")"
     if study == "noise":
         return df["controller"] + " " + df["sensor.noise_um"].map("{:g}".format) + " um"
+    if study == "force":
+        return df["controller"] + " " + df["controller.f_max_mN"].map("{:g}".format)
+    if study == "realism":  # the zip axis, in file order
+        key = list(zip(df["plant.tip"], df["plant.phantom"], df["controller.force_sensor"]))
+        order = list(dict.fromkeys(key))
+        if len(order) > len(REALISM_CASES):
+            raise ValueError(f"realism: {len(order)} cases in the results, the paper lists {len(REALISM_CASES)}")
+        return pd.Series([REALISM_CASES[order.index(k)] for k in key], index=df.index)
     return df["controller"].astype(str)
 
 
@@ -122,6 +150,8 @@ def study_table(study: str, df: pd.DataFrame) -> str:
     the seeds of ok episodes (the worst seed and ``k/n`` violating seeds for the noise table)."""
     paper = PAPER.get(study, {})
     metrics = table_metrics(study, df)
+    if study == "realism" and "peak_force_contact_mN" in df:  # measured-vs-cap gap, mN
+        df = df.assign(force_gap_mN=df["peak_force_contact_mN"] - REALISM_F_MAX_MN)
     if df.empty:
         return markdown_table(pd.DataFrame(columns=["row", "n", "status", *metrics]))
     labelled = df.assign(label=row_labels(study, df))

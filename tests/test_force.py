@@ -1,0 +1,143 @@
+"""Force-constrained MPC (force_hard / force_soft, SPEC §3.6) and the force reading.
+
+Stated tolerances:
+* JAX (MJX + ADMM) vs CPU (MuJoCo C + OSQP), force_soft at F_max = 2 mN, with and without
+  the force-sensor correction: the Table I tolerance (2 % or 0.2 um / 0.05 mN), same status.
+* Hard form on QPs recorded from a real CPU episode: the warm-started ADMM of the batched
+  path flags a solve unusable on the same ticks as OSQP, up to 2 % of the recorded ticks.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from mcengine.control import mpc, registry
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+from mcengine.qp import admm, solvers
+from mcengine.qp.osqp_ref import OSQPSolver
+from mcengine.rollout.batched import run_batch
+from mcengine.rollout.cpu import run_episode
+
+# Short episodes through first contact (ramp 2.0-2.5 s) into the hold.
+SHORT = {"duration_s": 3.5, "task": {"contact_window_s": (2.6, 3.5)}, "plant": {"contact": "stiff_contact"}}
+K_ENV = 16.0
+
+
+def _params(**controller):
+    return Params.model_validate({**SHORT, "controller": controller})
+
+
+def _close(metric, a, b):
+    tol = {"um": 0.2, "mN": 0.05}.get(metric.rsplit("_", 1)[1], 0.0)
+    return abs(a - b) <= max(0.02 * abs(b), tol)
+
+
+def _mats(N=6):
+    return mpc.build(N, 1e-3, 1e-3, 5e8, 1e5, 1.0)
+
+
+def test_params_accept_force_keys():
+    p = Params.model_validate({"controller": {"f_max_mN": 2.0, "rho_f": 5e5, "force_sensor": True},
+                               "sensor": {"force_noise_mN": 0.05}})
+    assert p.controller.f_max_mN == 2.0 and p.controller.rho_f == 5e5
+    assert math.isinf(Params.model_validate({"controller": {"f_max_mN": "inf"}}).controller.f_max_mN)
+    for bad in ({"f_max_mN": float("nan")}, {"f_max_mN": -1.0}, {"rho_f": 0.0}):
+        with pytest.raises(ValidationError):
+            Params.model_validate({"controller": bad})
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_force_rows_enforce_the_cap(soft):
+    """OSQP on the force QP: the predicted tip positions respect p_i (+ s_i) >= p_min_i; the
+    hard row binds (a reference below the cap ends on it); an inf cap is the plain MPC."""
+    mats = _mats()
+    fq = mpc.build_force(mats, soft, 5e7)
+    N = 6
+    x0, a_hat = jnp.array([-120e-6, 0.0]), 0.0  # near the cap, pulled below it
+    p_des, v_des = jnp.full(N, -300e-6), jnp.zeros(N)
+    p_min = jnp.full(N, -125e-6)
+    qp = mpc.force_vectors(fq, x0, a_hat, p_des, v_des, 10.0, 10.0, p_min)
+    x, usable = OSQPSolver(fq.H, fq.A, 1e-9).solve(*(np.asarray(v) for v in qp))
+    assert usable
+    x = np.asarray(x.x)
+    p = mats.Sx_p @ np.asarray(x0) + mats.Su_p @ x[:N]
+    s = x[N:] if soft else np.zeros(N)
+    assert np.all(p + s >= np.asarray(p_min) - 1e-9)
+    if not soft:
+        assert np.min(p) == pytest.approx(-125e-6, abs=1e-8)
+    else:
+        assert np.max(s) > 1e-6  # weight 5e7 against q_p 5e8: the slack takes most of the conflict
+    no_cap = mpc.force_vectors(fq, x0, a_hat, p_des, v_des, 10.0, 10.0, jnp.full(N, -jnp.inf))
+    base = mpc.qp_vectors(mats, x0, a_hat, p_des, v_des, 10.0, 10.0)
+    assert np.all(np.isneginf(np.asarray(no_cap.l[2 * N:3 * N])))
+    x_inf, ok = OSQPSolver(fq.H, fq.A, 1e-9).solve(*(np.asarray(v) for v in no_cap))
+    x_ref, ok_ref = OSQPSolver(mats.H, mats.A, 1e-9).solve(*(np.asarray(v) for v in base))
+    assert ok and ok_ref
+    np.testing.assert_allclose(np.asarray(x_inf.x)[:N], np.asarray(x_ref.x), atol=1e-7)
+
+
+def test_registry_names():
+    for name, soft in (("force_hard", False), ("force_soft", True)):
+        spec = registry.get(name)
+        assert spec.dof == 1 and spec.family.name == "force_mpc" and spec.switches["soft"] is soft
+
+
+@pytest.fixture(scope="module")
+def soft_both():
+    ps = [_params(f_max_mN=2.0), _params(f_max_mN=2.0, force_sensor=True)]
+    specs = [EpisodeSpec(i, "force_soft", 0, p) for i, p in enumerate(ps)]
+    return ps, run_batch(specs), [run_episode(p, "force_soft", 0) for p in ps]
+
+
+def test_force_soft_jax_equals_cpu(soft_both):
+    _, jx, cp = soft_both
+    for a, b in zip(jx, cp):
+        assert a["status"] == b["status"] == "ok"
+        for m in ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN", "max_slack_f_contact_um",
+                  "mean_slack_f_contact_um"):
+            assert _close(m, a[m], b[m]), (m, a[m], b[m])
+        assert a["fallback_count"] == b["fallback_count"] == 0
+
+
+def test_force_sensor_row_changes_the_episode(soft_both):
+    """The sensed-force correction reaches the controller on both paths (the two variants
+    differ), and the soft row never falls back."""
+    _, jx, cp = soft_both
+    for rows in (jx, cp):
+        assert abs(rows[0]["rms_e_contact_um"] - rows[1]["rms_e_contact_um"]) > 0.5
+
+
+@pytest.fixture(scope="module")
+def hard_recorded():
+    params = _params(f_max_mN=2.0)
+    qps = []
+    row = run_episode(params, "force_hard", 0, on_qp=lambda k, qp, x: qps.append(
+        ([np.asarray(v) for v in qp], x is not None)) if k >= 2000 else None)
+    return params, row, qps
+
+
+def test_hard_admm_flags_what_osqp_flags(hard_recorded):
+    """The recorded hard-row QPs from the contact phase, replayed through the batched path's
+    warm-started ADMM in tick order: its unusable flags agree with OSQP's on >= 98 % of ticks,
+    and both see the joint infeasibility on a large share of them."""
+    params, row, qps = hard_recorded
+    c = params.controller
+    fq = mpc.build_force(_mats(c.horizon), False, c.rho_f)
+    factors = admm.admm_setup(fq.H, fq.A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
+    q, l, u = (jnp.asarray(np.stack([r[0][i] for r in qps])) for i in range(3))
+
+    def body(warm, qlu):
+        _, warm, usable = solvers.admm_solve(factors, *qlu, warm, c.admm_iters, c.admm_fail_res)
+        return warm, usable
+
+    _, usable = jax.jit(lambda q, l, u: jax.lax.scan(body, admm.admm_init_state(*fq.A.shape[::-1]), (q, l, u)))(q, l, u)
+    osqp_ok = np.array([r[1] for r in qps])
+    admm_ok = np.asarray(usable)
+    assert len(qps) == 1500 and row["status"] == "ok"
+    assert (~osqp_ok).mean() > 0.3, "the hard row must be infeasible on many contact ticks"
+    assert (admm_ok != osqp_ok).mean() <= 0.02, ((~osqp_ok).sum(), (~admm_ok).sum(), (admm_ok != osqp_ok).sum())
