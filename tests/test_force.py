@@ -141,3 +141,24 @@ def test_hard_admm_flags_what_osqp_flags(hard_recorded):
     assert len(qps) == 1500 and row["status"] == "ok"
     assert (~osqp_ok).mean() > 0.3, "the hard row must be infeasible on many contact ticks"
     assert (admm_ok != osqp_ok).mean() <= 0.02, ((~osqp_ok).sum(), (~admm_ok).sum(), (admm_ok != osqp_ok).sum())
+
+
+def test_paper_tables_label_force_and_realism_rows():
+    import pandas as pd
+
+    from mcengine.analysis.paper import PAPER, row_labels, study_table
+
+    force = pd.DataFrame({"controller": ["force_hard", "force_soft"], "controller.f_max_mN": [math.inf, 2.0],
+                          "status": "ok", "t_fail_s": math.nan, "seed": 0, "rms_e_contact_um": [1.0, 2.0],
+                          "peak_force_contact_mN": [4.8, 4.6], "fallback_rate": [0.0, 0.0]})
+    assert list(row_labels("force", force)) == ["force_hard inf", "force_soft 2"]
+    assert set(row_labels("force", force)) <= set(PAPER["force"])
+    realism = pd.DataFrame({"controller": "force_soft", "status": "ok", "t_fail_s": math.nan, "seed": 0,
+                            "episode_id": range(5),
+                            "plant.tip": ["capsule", "probe_box", "capsule", "capsule", "probe_box"],
+                            "plant.phantom": ["stiff", "stiff", "soft", "stiff", "soft"],
+                            "controller.force_sensor": [False, False, False, True, True],
+                            "rms_e_contact_um": 1.0, "peak_force_contact_mN": [4.0, 4.1, 4.2, 3.5, 3.6]})
+    assert list(row_labels("realism", realism)) == list(PAPER["realism"])
+    table = study_table("realism", realism)
+    assert "| force sensor | 1 | ok 1 | 1 (330.7) | 3.5 (3.78) | 1.5 (1.78) |" in table

@@ -128,10 +128,17 @@ def row_labels(study: str, df: pd.DataFrame) -> pd.Series:
     return df["controller"].astype(str)
 
 
+# Columns a study's table shows beside the paper's (ours only: the paper has no per-row value).
+EXTRA_METRICS: dict[str, tuple[str, ...]] = {
+    "force": ("max_slack_f_contact_um", "mean_slack_f_contact_um", "fallback_rate_contact"),
+}
+
+
 def table_metrics(study: str, df: pd.DataFrame) -> list[str]:
     """The study's columns: the paper's metrics, else the main metrics the results have."""
     paper = PAPER.get(study, {})
     named = list(dict.fromkeys(m for row in paper.values() for m in row if m not in ("status", "t_fail_s")))
+    named += [m for m in EXTRA_METRICS.get(study, ()) if m in df.columns]
     return named or [m for m in MAIN_METRICS if m in df.columns]
 
 
