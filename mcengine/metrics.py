@@ -87,6 +87,10 @@ METRICS: tuple[Metric, ...] = (
     Metric("rms_e_drift_um", "e", "drift", "rms", UM, (1,), "hover", main=True),
     Metric("peak_e_drift_um", "e", "drift", "peak_abs", UM, (1,), "hover"),
     Metric("peak_edot_drift_mm_s", "edot", "drift", "peak_abs", MM_S, (1,), "hover", main=True),
+    # Force-constrained MPC (Table force): the soft force row's slack (m), per-tick max
+    Metric("max_slack_f_contact_um", "slack", "contact", "max", UM, (1,), floor=0.0),
+    Metric("mean_slack_f_contact_um", "slack", "contact", "mean", UM, (1,)),
+    Metric("fallback_rate_contact", "fallback", "contact", "rate", 1.0, (1,)),
     # Solver
     Metric("fallback_count", "fallback", "all", "count", 1.0, task="any"),
     Metric("fallback_rate", "fallback", "all", "rate", 1.0, task="any", main=True),
