@@ -4,14 +4,26 @@ The tick (:mod:`mcengine.rollout.tick`: status rules, sensor, controller, metric
 signals) is the shared jax.numpy code, compiled once per controller structure; only the
 plant stepper (:class:`mcengine.plant.model.CPlant`) and the QP solver (OSQP) are this
 path's own.
+
+Speed (the per-tick cost is host overhead, not arithmetic: the tick's programs are a
+few hundred tiny XLA:CPU ops): each half of the tick is an ahead-of-time compiled
+executable called directly, the constants and the tick state cross the call as flat
+vectors (the state stays a device array from one call to the next), the plant reading
+goes in as one vector and everything the host needs comes out as one vector (QP
+vectors; command, servo target and diagnostics), recorded into preallocated arrays.
+A structure without a QP runs its whole tick as one call. JAX's threefry hash is
+lowered unrolled for these programs (:func:`_unrolled_threefry`): on CPU JAX lowers it
+as a 5-trip loop, and each trip of a loop costs the executor a round of dispatch.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -24,31 +36,110 @@ from mcengine.rollout import tick
 from mcengine.rollout.precision import float64
 
 
-class _Tick:
-    """The two jit-compiled halves of a tick for one controller structure.
+@contextmanager
+def _unrolled_threefry():
+    """While active, JAX lowers its threefry2x32 hash for CPU unrolled (its lowering for
+    every other platform) instead of as a ``fori_loop``. Integer arithmetic, same
+    rounds: bit-identical draws. Uses JAX internals; if they moved, nothing changes
+    but speed."""
+    try:
+        from jax._src.interpreters import mlir
+        from jax._src.random import threefry2x32 as tf
+        table = mlir._platform_specific_lowerings["cpu"]
+        prim, old, rule = tf.threefry2x32_p, table[tf.threefry2x32_p], tf._threefry2x32_lowering_rule
+    except (ImportError, AttributeError, KeyError):
+        yield
+        return
+    table[prim] = mlir.LoweringRuleEntry(rule, False)
+    try:
+        yield
+    finally:
+        table[prim] = old
 
-    Host-side jit dispatch costs about a microsecond per pytree leaf, and the
-    controller/sensor state has tens of leaves, so the constants and the tick state
-    cross the jit boundary as two flat vectors (``ravel_pytree``) and are unflattened
-    inside the compiled function: same equations, a fraction of the dispatch.
+
+def _pack(*arrays):
+    """One float64 vector of the given arrays (bools and ints as 0/1, exact)."""
+    return jnp.concatenate([jnp.ravel(a).astype(jnp.float64) for a in arrays])
+
+
+class _Tick:
+    """The compiled tick of one controller structure (see the module docstring).
+
+    Calls (``sflat`` is donated; host vectors are NumPy float64):
+    with a QP, ``pre(cflat, sflat, reading, k) -> (sflat, u_direct, [status, q, l, u])``
+    and ``post(cflat, sflat, u_direct, [x, usable], k) -> (sflat, out)``;
+    without, ``whole(cflat, sflat, reading, k) -> (sflat, [status_pre, *out])``;
+    ``out = [status, u_cmd, servo, slack, fallback, f_hat, d_hat]`` (:attr:`out_slices`).
     """
 
     def __init__(self, S: tick.Structure, consts, state):
-        _, unravel_c = ravel_pytree(consts)
-        _, unravel_s = ravel_pytree(state)
+        cflat, unravel_c = ravel_pytree(consts)
+        sflat, unravel_s = ravel_pytree(state)
+        n = S.dof
 
-        def pre(cflat, sflat, k, p, v, s, sdot, bad):
+        def reading(rd):
+            return tick.Reading(rd[:n], rd[n:2 * n], rd[2 * n:3 * n], rd[3 * n:4 * n], rd[4 * n] != 0)
+
+        def pre(cflat, sflat, rd, k):
             cc, ec = unravel_c(cflat)
-            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), tick.Reading(p, v, s, sdot, bad), k)
-            return ravel_pytree(ts)[0], ts.status, qp, u_direct
+            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), reading(rd), k)
+            return ts, qp, u_direct
 
-        def post(cflat, sflat, u_direct, x, usable, k):
+        def post(cflat, ts, u_direct, x, usable, k):
             cc, ec = unravel_c(cflat)
-            ts, u_cmd, servo, aux = tick.post(S, cc, ec, unravel_s(sflat), u_direct, x, usable, k)
-            return ravel_pytree(ts)[0], ts.status, u_cmd, servo, aux
+            ts, u_cmd, servo, aux = tick.post(S, cc, ec, ts, u_direct, x, usable, k)
+            out = (ts.status, u_cmd, servo, aux.slack, aux.fallback, aux.f_hat, aux.d_hat)
+            return ravel_pytree(ts)[0], out
 
-        self.pre, self.post = jax.jit(pre), jax.jit(post)
+        rd0 = np.zeros(4 * n + 1)
+        if S.qp is not None:
+            nx = S.qp.P.shape[0]
+
+            def pre_call(cflat, sflat, rd, k):
+                ts, qp, u_direct = pre(cflat, sflat, rd, k)
+                return ravel_pytree(ts)[0], u_direct, _pack(ts.status, qp.q, qp.l, qp.u)
+
+            def post_call(cflat, sflat, u_direct, xu, k):
+                sf, out = post(cflat, unravel_s(sflat), u_direct, xu[:nx], xu[nx] != 0, k)
+                return sf, _pack(*out)
+
+            u_direct0 = jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1]
+            with _unrolled_threefry():
+                self.pre = _aot(pre_call, cflat, sflat, rd0, 0)
+                self.post = _aot(post_call, cflat, sflat, u_direct0, np.zeros(nx + 1), 0)
+            m = S.qp.A.shape[0]
+            self.q_slices = _slices([1, nx, m, m])[1:]
+        else:
+            nx = None
+
+            def whole(cflat, sflat, rd, k):
+                ts, _, u_direct = pre(cflat, sflat, rd, k)
+                sf, out = post(cflat, ts, u_direct, None, True, k)
+                return sf, _pack(ts.status, *out)
+
+            with _unrolled_threefry():
+                self.whole = _aot(whole, cflat, sflat, rd0, 0)
+
+        def out_of(cflat, sflat, rd):
+            ts, _, u_direct = pre(cflat, sflat, rd, 0)
+            return post(cflat, ts, u_direct, None if nx is None else jnp.zeros(nx), True, 0)[1]
+
+        out_shapes = jax.eval_shape(out_of, cflat, sflat, rd0)
+        sizes = [int(np.prod(o.shape)) for o in out_shapes]
+        self.out_slices = dict(zip(("status", "u_cmd", "servo", "slack", "fallback", "f_hat", "d_hat"),
+                                   _slices(sizes)))
+        self.out_size = sum(sizes)
         self.unravel_state = unravel_s
+
+
+def _slices(sizes):
+    ends = np.cumsum(sizes)
+    return [slice(int(e - s), int(e)) for s, e in zip(sizes, ends)]
+
+
+def _aot(fn, *args):
+    """``fn`` compiled ahead of time for ``args``' shapes, its state argument donated."""
+    return jax.jit(fn, donate_argnums=1).lower(*args).compile()
 
 
 @lru_cache(maxsize=32)
@@ -76,35 +167,55 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     step = _compiled_tick(S, tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts)))
     cflat, sflat = ravel_pytree((cc, ec))[0], ravel_pytree(ts)[0]
     solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
-    # Raw per-tick record: plant state at t_k, the tip's constraint force of the step
-    # taken from it, the command and the controller's diagnostics; signals and metrics
-    # come from the shared functions after the loop.
-    raw = {k: np.full((T, dof), np.nan) for k in ("p", "v", "s", "sdot", "qfrc", "u", "d_hat")}
-    slack, f_hat = np.zeros(T), np.full(T, np.nan)
-    fallback = np.zeros(T, dtype=bool)
-    solve_times = []
-    status = tick.STATUS_OK
-    steps_done = 0
+    # Raw per-tick record: the plant reading at t_k (p, v, s, sdot, bad), the tip's
+    # constraint force of the step taken from it and the tick's host vector (command,
+    # servo target, diagnostics); signals and metrics come from the shared functions
+    # after the loop.
+    reads = np.full((T, 4 * dof + 1), np.nan)
+    qfrc = np.full((T, dof), np.nan)
+    outs = np.full((T, step.out_size), np.nan)
+    solve_times = np.empty(T)
+    model, data = plant.model, plant.data
+    warnings = data.warning.number  # live view; MuJoCo C counts a blown-up acceleration here
+    q_idx, v_idx = np.r_[plant.tq, plant.sq], np.r_[plant.tv, plant.sv]
+    ctrl_idx = np.r_[plant.tc, plant.sc]
+    i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start,
+                                                          step.out_slices["servo"].stop)
+    if solver is not None:
+        sq, sl, su = step.q_slices
+        xu = np.empty(S.qp.P.shape[0] + 1)
+    ok = float(tick.STATUS_OK)
+    n_solves = steps_done = 0
     for k in range(T):
-        p, v, s, sdot, bad = plant.read()
-        sflat, status, qp, u_direct = step.pre(cflat, sflat, k, p, v, s, sdot, bad)
-        if int(status) != tick.STATUS_OK:
-            break
-        x, usable = None, True
-        if solver is not None:
-            sol, usable = solver.solve(qp.q, qp.l, qp.u)
-            solve_times.append(solver.solve_time)
-            x = sol.x
+        rd = reads[k]
+        rd[0:dof], rd[2 * dof:3 * dof] = data.qpos[q_idx[:dof]], data.qpos[q_idx[dof:]]
+        rd[dof:2 * dof], rd[3 * dof:4 * dof] = data.qvel[v_idx[:dof]], data.qvel[v_idx[dof:]]
+        rd[4 * dof] = warnings[mujoco.mjtWarning.mjWARN_BADQACC] > 0
+        if solver is None:
+            sflat, out = step.whole(cflat, sflat, rd, k)
+            out = np.asarray(out)
+            if out[0] != ok:
+                break
+            out = out[1:]
+        else:
+            sflat, u_direct, host = step.pre(cflat, sflat, rd, k)
+            host = np.asarray(host)
+            if host[0] != ok:
+                break
+            sol, usable = solver.solve(host[sq], host[sl], host[su])
+            solve_times[n_solves] = solver.solve_time
+            n_solves += 1
             if on_qp is not None:
-                on_qp(k, qp, x if usable else None)
-        sflat, status, u_cmd, servo, aux = step.post(cflat, sflat, u_direct, x, usable, k)
-        if int(status) != tick.STATUS_OK:
+                on_qp(k, _qp_vectors(host[sq], host[sl], host[su]), sol.x if usable else None)
+            xu[:-1], xu[-1] = sol.x, usable
+            sflat, out = step.post(cflat, sflat, u_direct, xu, k)
+            out = np.asarray(out)
+        if out[i_st] != ok:
             break
-        u_cmd = np.asarray(u_cmd)
-        plant.step(u_cmd, np.asarray(servo))
-        raw["p"][k], raw["v"][k], raw["s"][k], raw["sdot"][k] = p, v, s, sdot
-        raw["qfrc"][k], raw["u"][k], raw["d_hat"][k] = plant.tip_force(), u_cmd, np.asarray(aux.d_hat)
-        slack[k], fallback[k], f_hat[k] = float(aux.slack), bool(aux.fallback), float(aux.f_hat)
+        outs[k] = out
+        data.ctrl[ctrl_idx] = out[i_cmd]
+        mujoco.mj_step(model, data)
+        qfrc[k] = data.qfrc_constraint[v_idx[:dof]]
         steps_done = k + 1
 
     final = step.unravel_state(sflat)
@@ -112,13 +223,20 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     row = {"status": tick.STATUS_NAMES[status], "t_fail_s": float(final.t_fail)}
     hover = params.task.hover_only
     times = np.arange(T) * Ts
+    col = {k: outs[:, s] for k, s in step.out_slices.items()}
+    raw = {"p": reads[:, :dof], "v": reads[:, dof:2 * dof], "s": reads[:, 2 * dof:3 * dof],
+           "sdot": reads[:, 3 * dof:4 * dof], "qfrc": qfrc, "u": col["u_cmd"], "d_hat": col["d_hat"]}
+    for k in ("p", "v", "s", "sdot"):  # a tick that was not completed records nothing
+        raw[k][steps_done:] = np.nan
+    slack, fallback, f_hat = np.zeros(T), np.zeros(T, dtype=bool), col["f_hat"][:, 0]
+    slack[:steps_done], fallback[:steps_done] = col["slack"][:steps_done, 0], col["fallback"][:steps_done, 0] == 1.0
     if status == tick.STATUS_OK:
         sig = _signals(S.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
                        ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
         row.update(metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover))
     else:
         row.update({k: float("nan") for k in metrics.metric_columns(dof, hover)})
-    st = np.asarray(solve_times) * 1e6
+    st = solve_times[:n_solves] * 1e6
     row.update({
         "solve_mean_us": float(st.mean()) if st.size else float("nan"),
         "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
@@ -127,8 +245,13 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     })
     if record:
         raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
-        row["trace"] = {k: v[:steps_done] for k, v in raw.items()}
+        row["trace"] = {k: np.array(v[:steps_done]) for k, v in raw.items()}
     return row
+
+
+def _qp_vectors(q, l, u):
+    from mcengine.control.mpc import QPVectors  # noqa: PLC0415
+    return QPVectors(q, l, u)
 
 
 @partial(jax.jit, static_argnums=0)
