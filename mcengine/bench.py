@@ -162,7 +162,8 @@ def format_table(out: dict) -> str:
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
     if cpu:
         lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"
-                     f" + mj_step {cpu['mj_step_us']:.1f} us + shared jax.numpy tick (host dispatch) and Python")
+                     f" + mj_step {cpu['mj_step_us']:.1f} us + shared jax.numpy tick (host dispatch) and Python"
+                     f" ({cpu['tick_us'] / cpu['osqp_solve_mean_us']:.1f}x OSQP's own solve)")
     return "\n".join(lines)
 
 
@@ -174,7 +175,8 @@ def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
-    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype)
+    batch = [int(s) for s in sizes.split(",") if s and int(s) > 0]  # 0 or "": CPU path only
+    out = run(batch, cpu_episodes, duration_s, admm_iters, workload, dtype)
     print(format_table(out))
     if json_out:
         path = Path(json_out)

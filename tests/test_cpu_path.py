@@ -1,0 +1,106 @@
+"""The fast CPU reference loop (mcengine.rollout.cpu) runs the shared tick exactly.
+
+``_plain_episode`` below is the straightforward loop: ``jax.jit`` of ``tick.pre`` and
+``tick.post`` on pytrees, :class:`CPlant` read/step, :class:`OSQPSolver`. The fast
+path (AOT executables, packed vectors, unrolled threefry) must give the same trace
+bit for bit, on a QP structure, on a structure without QP (one call per tick) and on
+an episode that ends at its first tick.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcengine import bench
+from mcengine.control import registry
+from mcengine.params import Params
+from mcengine.plant.model import CPlant
+from mcengine.qp.osqp_ref import OSQPSolver
+from mcengine.rollout import cpu, tick
+
+FIELDS = ("p", "v", "s", "sdot", "qfrc", "u", "d_hat", "slack", "fallback", "f_hat")
+
+
+def _plain_episode(params, controller, seed):
+    spec = registry.get(controller, params.plant.dof)
+    S = tick.make_structure(params, spec)
+    cc = spec.family.consts(params, S.static, spec.switches)
+    ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
+    plant = CPlant(params.plant)
+    plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
+    pre = jax.jit(lambda cc, ec, ts, rd, k: tick.pre(S, cc, ec, ts, rd, k)[:3])
+    post = jax.jit(lambda cc, ec, ts, ud, x, usable, k: tick.post(S, cc, ec, ts, ud, x, usable, k))
+    solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
+    tr = {f: [] for f in FIELDS}
+    for k in range(tick.n_steps(params)):
+        p, v, s, sdot, bad = plant.read()
+        ts, qp, ud = pre(cc, ec, ts, tick.Reading(p, v, s, sdot, bad), k)
+        if int(ts.status) != tick.STATUS_OK:
+            break
+        x, usable = None, True
+        if solver is not None:
+            sol, usable = solver.solve(qp.q, qp.l, qp.u)
+            x = sol.x
+        ts, u_cmd, servo, aux = post(cc, ec, ts, ud, x, usable, k)
+        if int(ts.status) != tick.STATUS_OK:
+            break
+        plant.step(np.asarray(u_cmd), np.asarray(servo))
+        for f, val in zip(FIELDS, (p, v, s, sdot, plant.tip_force(), u_cmd, aux.d_hat, aux.slack,
+                                   aux.fallback, aux.f_hat)):
+            tr[f].append(np.asarray(val))
+    return tick.STATUS_NAMES[int(ts.status)], float(ts.t_fail), {f: np.array(v) for f, v in tr.items()}
+
+
+def _assert_same(params, controller, seed=0):
+    status, t_fail, ref = _plain_episode(params, controller, seed)
+    row = cpu.run_episode(params, controller, seed, record=True)
+    assert row["status"] == status
+    np.testing.assert_array_equal(row["t_fail_s"], t_fail)
+    assert row["steps"] == len(ref["p"])
+    for f in FIELDS:
+        got = row["trace"][f].reshape(ref[f].shape)
+        np.testing.assert_array_equal(got, ref[f], err_msg=f"{controller}: {f}")
+    return row
+
+
+def test_qp_structure_bit_identical_to_plain_loop():
+    row = _assert_same(Params.model_validate({"duration_s": 0.4}), "full")
+    assert row["status"] == "ok" and row["steps"] == 400 and row["solve_mean_us"] > 0
+
+
+def test_no_qp_structure_bit_identical_and_first_tick_failure():
+    row = _assert_same(Params.model_validate({"duration_s": 0.4}), "lab_pd")
+    assert row["status"] == "ok" and np.isnan(row["solve_mean_us"])
+    # A start gap beyond the divergence limit ends the episode in its first pre.
+    far = Params.model_validate({"duration_s": 0.4, "task": {"start_gap_mm": 60.0}})
+    row = _assert_same(far, "lab_pd")
+    assert row["status"] == "diverged" and row["steps"] == 0 and row["t_fail_s"] == 0.0
+
+
+def test_unrolled_threefry_draws_are_bit_identical_and_scoped():
+    def draws(key, k):
+        return jax.random.normal(jax.random.fold_in(key, k), (3,))
+
+    key = jax.random.PRNGKey(7)
+    # A fresh function object for each lowering (as each compiled tick is): jit caches
+    # the lowering of one function object. The nested random jits were lowered rolled
+    # first, as in a process where the batched path ran before.
+    plain = jax.jit(lambda key, k: draws(key, k)).lower(key, 5)
+    with cpu._unrolled_threefry():
+        unrolled = jax.jit(lambda key, k: draws(key, k)).lower(key, 5)
+    after = jax.jit(lambda key, k: draws(key, k)).lower(key, 5)
+    assert "while" in plain.as_text() and "while" in after.as_text()
+    assert "while" not in unrolled.as_text()
+    np.testing.assert_array_equal(unrolled.compile()(key, 5), plain.compile()(key, 5))
+
+
+def test_bench_sizes_zero_runs_the_cpu_path_only(monkeypatch, tmp_path):
+    monkeypatch.setattr(bench, "bench_jax", lambda *a: pytest.fail("JAX path ran for --sizes 0"))
+    fake = {"backend": "cpu", "episodes": 1, "compile_s": 1.0, "run_s": 1.0, "episodes_per_s": 1.0,
+            "steps_per_s": 1e3, "ok": 1, "osqp_solve_mean_us": 50.0, "mj_step_us": 3.0, "tick_us": 120.0,
+            "setup_s": 0.0, "end_to_end_episodes_per_s": 0.5}
+    monkeypatch.setattr(bench, "bench_cpu", lambda *a: dict(fake))
+    assert bench.main(sizes="0", cpu_episodes=1, duration_s=0.1, json_out=str(tmp_path / "b.json")) == 0
+    assert [r["backend"] for r in bench.run([], 1, 0.1)["results"]] == ["cpu"]
+    assert "2.4x OSQP" in bench.format_table(bench.run([], 1, 0.1))
