@@ -52,9 +52,9 @@ def _plain_episode(params, controller, seed):
     return tick.STATUS_NAMES[int(ts.status)], float(ts.t_fail), {f: np.array(v) for f, v in tr.items()}
 
 
-def _assert_same(params, controller, seed=0):
+def _assert_same(params, controller, seed=0, on_qp=None):
     status, t_fail, ref = _plain_episode(params, controller, seed)
-    row = cpu.run_episode(params, controller, seed, record=True)
+    row = cpu.run_episode(params, controller, seed, record=True, on_qp=on_qp)
     assert row["status"] == status
     np.testing.assert_array_equal(row["t_fail_s"], t_fail)
     assert row["steps"] == len(ref["p"])
@@ -65,8 +65,14 @@ def _assert_same(params, controller, seed=0):
 
 
 def test_qp_structure_bit_identical_to_plain_loop():
-    row = _assert_same(Params.model_validate({"duration_s": 0.4}), "full")
+    seen = []
+    row = _assert_same(Params.model_validate({"duration_s": 0.4}), "full",
+                       on_qp=lambda k, qp, x: seen.append((k, [np.array(v) for v in qp], np.array(x))))
     assert row["status"] == "ok" and row["steps"] == 400 and row["solve_mean_us"] > 0
+    assert [k for k, _, _ in seen] == list(range(400))
+    (_, (q, lo, hi), x), n = seen[-1], 25  # 1-DOF MPC: n = 25 moves, 2n rows
+    assert q.shape == (n,) and lo.shape == hi.shape == (2 * n,) and x.shape == (n,)
+    assert np.all(lo <= hi) and np.any(q != 0)
 
 
 def test_no_qp_structure_bit_identical_and_first_tick_failure():

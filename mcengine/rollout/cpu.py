@@ -29,6 +29,7 @@ from jax.flatten_util import ravel_pytree
 
 from mcengine import metrics
 from mcengine.control import registry
+from mcengine.control.mpc import QPVectors
 from mcengine.params import Params
 from mcengine.plant.model import CPlant
 from mcengine.qp.osqp_ref import OSQPSolver
@@ -206,7 +207,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
             solve_times[n_solves] = solver.solve_time
             n_solves += 1
             if on_qp is not None:
-                on_qp(k, _qp_vectors(host[sq], host[sl], host[su]), sol.x if usable else None)
+                on_qp(k, QPVectors(host[sq], host[sl], host[su]), sol.x if usable else None)
             xu[:-1], xu[-1] = sol.x, usable
             sflat, out = step.post(cflat, sflat, u_direct, xu, k)
             out = np.asarray(out)
@@ -248,11 +249,6 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
         row["trace"] = {k: np.array(v[:steps_done]) for k, v in raw.items()}
     return row
-
-
-def _qp_vectors(q, l, u):
-    from mcengine.control.mpc import QPVectors  # noqa: PLC0415
-    return QPVectors(q, l, u)
 
 
 @partial(jax.jit, static_argnums=0)
