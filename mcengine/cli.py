@@ -149,6 +149,37 @@ def boundary(
     _guarded(body)
 
 
+@app.command(epilog=OVERRIDE_HELP)
+def gradient(
+    config: Path = typer.Argument(..., help="config YAML with a `gradient:` section, e.g. configs/gradient_demo.yaml", metavar="CONFIG", show_default=False),
+    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. gradient.fd_step=1e-4)", show_default=False),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory for gradient.parquet [default: out: key, else results/STUDY/]", show_default=False),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="no timing notes on stderr (the table still goes to stdout)"),
+) -> None:
+    """d(metric)/d(parameter) at the config's point (first grid point) by automatic differentiation.
+
+    Differentiates the smooth metrics (rms_*) through the batched rollout (MJX + fixed-iteration
+    ADMM), per seed, forward- or reverse-mode by the parameter count, and checks each derivative
+    against a central finite difference of the same rollout (steps h and 2h). Prints the table
+    and writes DIR/gradient.parquet. Peaks, counts, rates, status, integer, tick-quantised and
+    structural parameters are refused (exit 2) before any compute.
+
+    Example: mcengine gradient configs/gradient_demo.yaml --out results/gradient_demo
+    """
+
+    def body() -> None:
+        from mcengine.config.load import load_config
+        from mcengine.config.schema import ConfigError
+
+        cfg = load_config(config, overrides or [])
+        try:
+            _exit_with(_entry("mcengine.gradient", "gradient")(cfg, out_dir=out, quiet=quiet))
+        except ConfigError as e:
+            raise e.with_source(e.source or str(config)) from None
+
+    _guarded(body)
+
+
 @app.command()
 def report(
     results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),

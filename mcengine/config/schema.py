@@ -52,6 +52,7 @@ __all__ = [
     "Issue",
     "DesignConfig",
     "DesignParameter",
+    "GradientSpec",
     "RaySettings",
     "SeedRange",
     "StudyConfig",
@@ -376,6 +377,19 @@ class BoundarySpec(_Frozen):
         return parse_condition(self.condition)
 
 
+class GradientSpec(_Frozen):
+    """``gradient:``: d(output)/d(parameter) at the config's point by automatic
+    differentiation of the batched rollout, checked by central differences
+    (``mcengine gradient``; see :mod:`mcengine.gradient`)."""
+
+    parameters: list[str] = Field(min_length=1, description="dotted Params paths of float, non-structural keys")
+    outputs: list[str] = Field(min_length=1, description="smooth metrics (the rms_* columns) of the controllers' DOF")
+    fd_step: float = Field(1e-3, gt=0, le=0.1, description="relative central-difference step h / |p| (absolute where p = 0)")
+    mode: Literal["auto", "forward", "reverse"] = Field(
+        "auto", description="forward (one jvp per parameter), reverse (one vjp per seed x output), auto: "
+        "forward when parameters <= seeds x outputs")
+
+
 RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
 
 
@@ -436,6 +450,8 @@ class StudyConfig(Params):
     # config is what it was before this section existed; a boundary config is never swept.
     boundary: BoundarySpec | None = Field(
         None, exclude=True, description="a boundary search (`mcengine boundary`), not a sweep")
+    gradient: GradientSpec | None = Field(
+        None, exclude=True, description="local derivatives at the point (`mcengine gradient`), not a sweep")
     ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
 
     @field_validator("grid", "zip", "ray", mode="before")

@@ -1,0 +1,467 @@
+"""Local sensitivities by automatic differentiation: d(metric)/d(parameter) at a point.
+
+``mcengine gradient CONFIG`` differentiates the smooth metrics (the RMS columns,
+``reduce == "rms"``) of the batched rollout (:mod:`mcengine.rollout.batched`: MJX plant,
+fixed-iteration ADMM, all inside one ``lax.scan``) with respect to the parameters of a
+``gradient:`` section, at the config's point (its first grid point), for every seed of
+``seeds`` at once, and checks every derivative against a central finite difference of
+the same rollout.
+
+**How a parameter reaches the rollout.** The rollout is a function ``R(A)`` of its
+argument pytree ``A = (model, ec, cc, carry, factors, P_inv)``, which
+:func:`mcengine.rollout.batched.prepare_group` builds from a :class:`Params` point
+(MuJoCo's compiler for the MJX model, ``tick.episode_consts`` / ``family.consts`` /
+``tick.initial`` for the rest). We build ``A`` at ``p``, ``p + h`` and ``p - h`` and
+take the tangent of the construction as the central secant
+``dA = (A(p + h) - A(p - h)) / 2h`` on its float leaves. For the leaves that are affine
+in the parameter (noise standard deviations, KF variances, amplitudes, ...) this is the
+exact derivative up to rounding; for leaves MuJoCo's C compiler derives nonlinearly
+(e.g. ``body_invweight0`` from a mass, ``geom_solref`` from a stiffness) it is a
+second-order finite difference of those leaves (error O(h^2)). The metric is then
+differentiated *exactly* through the whole scan along ``dA``:
+``dm/dp = J_R(A) dA``, where ``m = sqrt(sumsq/n) * scale`` of the final accumulator.
+
+**Forward or reverse.** ``mode: auto`` picks forward mode (one ``jax.jvp`` per
+parameter, each giving every seed's and every output's derivative) when the parameter
+count P is at most seeds x outputs, else reverse mode (one ``jax.vjp`` and a vmapped
+pull-back of the seeds x outputs unit cotangents, each giving every parameter at once,
+contracted with the P tangents ``dA``). Forward mode needs no stored trajectory
+(memory of one rollout); reverse mode stores the scan's residuals.
+
+**The check.** The same compiled rollout is run at ``A(p +- h)`` and ``A(p +- 2h)``:
+``fd = (m(p+h) - m(p-h)) / 2h`` and ``fd_2h`` likewise. A central difference's
+truncation error is ``C h^2``, so ``|fd - fd_2h| / 3`` estimates the error of ``fd``
+(``fd_err``); ``rel_diff = |derivative - fd| / |fd|`` is reported beside it. The FD is
+the arbiter: a derivative far from it where ``fd_err`` is small points to a
+non-smooth point (a contact or constraint switching inside the step).
+
+**Step.** ``h = fd_step * |p|`` (``fd_step`` relative, default 1e-3), or
+``h = fd_step`` in the parameter's own unit where ``p = 0``.
+
+**Not differentiable, refused (exit 2):** peaks/maxima (``peak_*``: the derivative of a
+max over ticks is the derivative of one tick, and jumps where the argmax moves),
+ripple (max - min), counts, rates and time-above-budget (integer-valued: derivative 0
+almost everywhere, the FD measures jumps), status; integer parameters and the keys
+quantised to whole ticks (latencies, sensor rate); structural parameters (those that
+change the compiled rollout: :func:`mcengine.rollout.batched.structure_key` differs at
+``p`` and ``p(1 +- 2 fd_step)``) and parameters that change an integer leaf of the
+rollout's arguments.
+"""
+
+from __future__ import annotations
+
+import difflib
+import os
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+
+from mcengine import metrics
+from mcengine.config.schema import LEAVES, ConfigError, GradientSpec, Issue, StudyConfig, _TICK_KEYS, \
+    _unknown_axis_message, describe_field, issues_from_validation_error
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+
+__all__ = ["GRADIENT_FILE", "Problem", "check", "gradient_table", "main", "run_gradient", "step_of"]
+
+GRADIENT_FILE = "gradient.parquet"
+
+_WHY_NOT = {
+    "peak_abs": "a peak is the max of |signal| over ticks: its derivative is that of one tick and jumps "
+                "where the argmax tick moves",
+    "max": "a maximum over ticks: its derivative is that of one tick and jumps where the argmax tick moves",
+    "ripple": "a ripple is max - min over ticks: derivatives of two ticks that jump where they move",
+    "time_above_budget": "a count of ticks above a budget is integer-valued (derivative 0 almost everywhere)",
+    "count": "a count is integer-valued (derivative 0 almost everywhere)",
+    "rate": "a rate of a boolean is piecewise constant (derivative 0 almost everywhere)",
+}
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def step_of(value: float, fd_step: float) -> float:
+    """The central-difference step: relative ``fd_step`` of ``value``, absolute where it is 0."""
+    return fd_step * abs(value) if value != 0 else fd_step
+
+
+def _spec(config: StudyConfig) -> GradientSpec:
+    if config.gradient is None:
+        raise ConfigError([Issue("gradient", "this config has no `gradient:` section; `mcengine gradient` needs "
+                                 "one (parameters, outputs, fd_step)")])
+    return config.gradient
+
+
+def _with(params: Params, path: str, value: float) -> Params:
+    from mcengine.config.plan import params_at
+
+    return params_at(params.model_dump(), {path: value})
+
+
+def _metric(name: str, dof: int, hover: bool) -> metrics.Metric | None:
+    return next((m for m in metrics.select(dof, hover) if m.name == name), None)
+
+
+def check(config: StudyConfig) -> list[Issue]:
+    """Every problem of the ``gradient:`` section at the config's point (dotted paths)."""
+    from pydantic import ValidationError
+
+    from mcengine.config.plan import make_plan
+    from mcengine.control import registry
+    from mcengine.rollout.batched import structure_key
+
+    g = _spec(config)
+    issues: list[Issue] = []
+    if config.dtype != "float64":
+        issues.append(Issue("dtype", f"given {config.dtype!r}: derivatives and their finite-difference check need "
+                            "float64 (a float32 central difference at fd_step is rounding noise)"))
+    if config.controller.solver == "osqp":
+        issues.append(Issue("controller.solver", "osqp is the CPU reference solver and is not differentiable; "
+                            "gradients run through the batched path's admm (or unconstrained)"))
+    params = make_plan(config).params[0]
+    seen: set[str] = set()
+    for i, path in enumerate(g.parameters):
+        where = f"gradient.parameters[{i}]"
+        if path in seen:
+            issues.append(Issue(where, f"`{path}` is listed twice"))
+            continue
+        seen.add(path)
+        leaf = LEAVES.get(path)
+        if leaf is None:
+            issues.append(Issue(where, _unknown_axis_message(path).replace("unknown grid axis", "unknown parameter")))
+            continue
+        ann = leaf.info.annotation
+        if ann is int:
+            issues.append(Issue(where, f"`{path}` is an integer key: it has no derivative"))
+            continue
+        if ann is not float:
+            issues.append(Issue(where, f"`{path}` is {describe_field(leaf.info, path)}: not a number, no derivative"))
+            continue
+        if path in _TICK_KEYS or path == "plant.timestep_s":
+            issues.append(Issue(where, f"`{path}` is quantised to whole ticks (or sets the tick): the rollout is "
+                                "piecewise constant in it, no derivative"))
+            continue
+        p = float(getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name))
+        h = step_of(p, g.fd_step)
+        bad = False
+        for k in (-2, -1, 1, 2):
+            try:
+                q = _with(params, path, p + k * h)
+            except ValidationError as err:
+                why = "; ".join(str(e) for e in issues_from_validation_error(err))
+                issues.append(Issue(where, f"`{path}` = {p:g}: the difference point {p + k * h:g} (p {'+-'[k < 0]} "
+                                    f"{abs(k)}h, h = {h:g}) is invalid: {why}; a central difference needs both "
+                                    "sides (move the point inside the range, or lower gradient.fd_step)"))
+                bad = True
+                break
+            differ = [c for c in config.controllers if structure_key(q, c) != structure_key(params, c)]
+            if differ:
+                issues.append(Issue(where, f"`{path}` is structural for {', '.join(differ)}: it changes the compiled "
+                                    "rollout (controller matrices, model layout, step count, ...), so the rollout is "
+                                    "not one differentiable function of it"))
+                bad = True
+                break
+        if bad:
+            continue
+
+    hover = params.task.hover_only
+    dofs = sorted({registry.get(c, params.plant.dof).dof for c in config.controllers})
+    seen = set()
+    for i, name in enumerate(g.outputs):
+        where = f"gradient.outputs[{i}]"
+        if name in seen:
+            issues.append(Issue(where, f"output {name!r} is listed twice"))
+            continue
+        seen.add(name)
+        if name in ("status", "t_fail_s", "failed"):
+            issues.append(Issue(where, f"{name!r} is not differentiable: the status is discrete"))
+            continue
+        for dof in dofs:
+            m = _metric(name, dof, hover)
+            if m is None:
+                cols = metrics.metric_columns(dof, hover)
+                close = difflib.get_close_matches(name, cols, n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                smooth = [c for c in cols if _metric(c, dof, hover).reduce == "rms"]
+                issues.append(Issue(where, f"{name!r} is not a metric of the {dof}-DOF controllers{hint}; "
+                                    f"differentiable {dof}-DOF metrics: {', '.join(smooth)}"))
+                break
+            if m.reduce != "rms":
+                issues.append(Issue(where, f"{name!r} is not differentiable: {_WHY_NOT[m.reduce]}; differentiable "
+                                    "metrics are the RMS columns (rms_*)"))
+                break
+            if m.window != "all":
+                start = getattr(params.task, f"{m.window}_window_s")[0]
+                if params.duration_s <= start:
+                    issues.append(Issue(where, f"{name!r} is measured in the {m.window} window, which starts at "
+                                        f"task.{m.window}_window_s[0] = {start:g} s, after duration_s = "
+                                        f"{params.duration_s:g} s"))
+                    break
+    return issues
+
+
+# --------------------------------------------------------------------------- the derivatives
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One controller at one point: what to differentiate."""
+
+    controller: str
+    params: Params
+    seeds: tuple[int, ...]
+    parameters: tuple[str, ...]
+    outputs: tuple[str, ...]
+    fd_step: float = 1e-3
+    mode: str = "auto"
+
+
+def _value(params: Params, path: str) -> float:
+    leaf = LEAVES[path]
+    return float(getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name))
+
+
+def _is_float(x) -> bool:
+    return jnp.issubdtype(jnp.result_type(x), jnp.floating)
+
+
+def _split(args):
+    leaves, tree = jax.tree.flatten(args)
+    mask = tuple(_is_float(x) for x in leaves)
+    flt = [jnp.asarray(x) for x, m in zip(leaves, mask) if m]
+    ints = [x for x, m in zip(leaves, mask) if not m]
+    return flt, ints, (tree, mask)
+
+
+def _merge(flt, ints, layout):
+    tree, mask = layout
+    fi, ii = iter(flt), iter(ints)
+    return jax.tree.unflatten(tree, [next(fi) if m else next(ii) for m in mask])
+
+
+def _prepare(problem: Problem, params: Params):
+    from mcengine.rollout.batched import prepare_group
+
+    specs = [EpisodeSpec(i, problem.controller, s, params, {}) for i, s in enumerate(problem.seeds)]
+    prep = prepare_group(specs, params)
+    if [s.seed for s in prep.specs] != list(problem.seeds):
+        raise RuntimeError("prepare_group reordered the seeds of one point")
+    return prep
+
+
+def _metric_fn(problem: Problem):
+    """final carry -> (B, M) metric values in table units (jnp), and the statuses."""
+    p = problem.params
+    ms = [_metric(name, p.plant.dof, p.task.hover_only) for name in problem.outputs]
+
+    def fn(final):
+        acc = final.acc
+        cols = []
+        for m in ms:
+            i = metrics.WINDOWS.index(m.window)
+            cols.append(jnp.sqrt(acc[f"sumsq/{m.signal}"][:, i] / acc["n"][:, i]) * m.scale)
+        return jnp.stack(cols, axis=1), final.ts.status
+
+    return fn
+
+
+def _diff_fns(rollout, metric_fn, layout):
+    """Jitted (values, statuses) and the forward / reverse derivative functions."""
+
+    def f(flt, ints):
+        return metric_fn(rollout(*_merge(flt, ints, layout)))
+
+    def primal(flt, ints):
+        return f(flt, ints)
+
+    def forward(flt, ints, dflt):
+        (y, st), (dy, _) = jax.jvp(lambda x: f(x, ints), (flt,), (dflt,))
+        return y, st, dy
+
+    def reverse(flt, ints):
+        (y, st), pull = jax.vjp(lambda x: f(x, ints), flt)
+        B, M = y.shape
+        basis = jnp.eye(B * M, dtype=y.dtype).reshape(B * M, B, M)
+        zero_st = np.zeros(st.shape, jax.dtypes.float0)
+        (g,) = jax.vmap(lambda ct: pull((ct, zero_st)))(basis)
+        return y, st, g  # g: list of (B*M, *leaf.shape)
+
+    return jax.jit(primal), jax.jit(forward), jax.jit(reverse)
+
+
+def _check_ints(problem: Problem, path: str, ints0, ints1, sign: str):
+    for a, b in zip(ints0, ints1):
+        if jnp.issubdtype(jnp.result_type(a), jax.dtypes.prng_key):
+            a, b = jax.random.key_data(a), jax.random.key_data(b)
+        if not np.array_equal(np.asarray(a), np.asarray(b)):
+            raise ConfigError([Issue(f"gradient.parameters[{problem.parameters.index(path)}]",
+                                     f"`{path}` changes an integer argument of the rollout at p {sign} h (a tick "
+                                     "count, an index, a seed): it is piecewise constant there, no derivative")])
+
+
+def differentiate(problem: Problem, quiet: bool = True) -> dict[str, Any]:
+    """Derivatives of every (parameter, output), per seed, and their central FD checks.
+
+    Returns a dict of arrays: ``value`` (B, M) at p, ``derivative`` (P, B, M),
+    ``fd`` and ``fd_2h`` (P, B, M), ``p`` and ``h`` (P,), ``mode``."""
+    from mcengine.rollout.precision import float64
+
+    return float64(_differentiate)(problem, quiet)
+
+
+def _note(msg: str, quiet: bool) -> None:
+    if not quiet:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    base = _prepare(problem, problem.params)
+    flt0, ints0, layout = _split(base.args)
+    rollout = base.fn.fn  # the jitted scan (float64 here)
+    primal, forward, reverse = _diff_fns(rollout, _metric_fn(problem), layout)
+    P, B, M = len(problem.parameters), len(problem.seeds), len(problem.outputs)
+    ps = np.array([_value(problem.params, x) for x in problem.parameters])
+    hs = np.array([step_of(p, problem.fd_step) for p in ps])
+    # tangents of the construction (central secant of the argument pytree) and the FD values
+    tangents, fd, fd2 = [], np.zeros((P, B, M)), np.zeros((P, B, M))
+    y0, st0 = (np.asarray(a) for a in primal(flt0, ints0))
+    bad = [(problem.params, y0, st0)]
+    for j, path in enumerate(problem.parameters):
+        ys = {}
+        for k in (-2, -1, 1, 2):
+            prep = _prepare(problem, _with(problem.params, path, ps[j] + k * hs[j]))
+            flt, ints, lay = _split(prep.args)
+            if lay != layout:
+                raise ConfigError([Issue(f"gradient.parameters[{j}]", f"`{path}` changes the rollout's argument "
+                                         "layout: structural, no derivative")])
+            _check_ints(problem, path, ints0, ints, "+-"[k < 0])
+            y, st = (np.asarray(a) for a in primal(flt, ints))
+            ys[k] = y
+            bad.append((path, k, st))
+            if k == -1:
+                flt_m = flt
+            if k == 1:
+                tangents.append([((a - b) / (2 * hs[j])).astype(a.dtype) for a, b in zip(flt, flt_m)])
+        fd[j] = (ys[1] - ys[-1]) / (2 * hs[j])
+        fd2[j] = (ys[2] - ys[-2]) / (4 * hs[j])
+    failed = [b for b in bad[1:] if np.any(b[2] != 0)]
+    if np.any(st0 != 0) or failed:
+        raise RuntimeError("an episode failed (status != ok) at the point or at a difference point "
+                           f"{[(b[0], b[1]) for b in failed]}: the metrics are not differentiable through a failure")
+    _note(f"values and finite differences: {(2 * 2 * P + 1)} batched rollouts of {B} seeds in "
+          f"{time.perf_counter() - t0:.1f} s", quiet)
+    t1 = time.perf_counter()
+    mode = problem.mode
+    if mode == "auto":
+        mode = "forward" if P <= B * M else "reverse"
+    der = np.zeros((P, B, M))
+    if mode == "forward":
+        for j, dflt in enumerate(tangents):
+            y, st, dy = forward(flt0, ints0, dflt)
+            der[j] = np.asarray(dy)
+    else:
+        y, st, g = reverse(flt0, ints0)
+        for j, dflt in enumerate(tangents):
+            tot = sum(jnp.tensordot(gl, dl, axes=dl.ndim) for gl, dl in zip(g, dflt))
+            der[j] = np.asarray(tot).reshape(B, M)
+    _note(f"{mode}-mode derivatives in {time.perf_counter() - t1:.1f} s", quiet)
+    return {"value": y0, "derivative": der, "fd": fd, "fd_2h": fd2, "p": ps, "h": hs, "mode": mode}
+
+
+def gradient_table(problem: Problem, res: dict[str, Any]) -> pd.DataFrame:
+    """One row per (parameter, output): the seed-mean derivative beside its FD check."""
+    rows = []
+    for j, path in enumerate(problem.parameters):
+        for m, out in enumerate(problem.outputs):
+            d = res["derivative"][j, :, m]
+            fd = res["fd"][j, :, m]
+            fd2 = res["fd_2h"][j, :, m]
+            dm, fdm = float(d.mean()), float(fd.mean())
+            rows.append({
+                "controller": problem.controller,
+                "parameter": path,
+                "output": out,
+                "p": float(res["p"][j]),
+                "h": float(res["h"][j]),
+                "value": float(res["value"][:, m].mean()),
+                "derivative": dm,
+                "fd": fdm,
+                "fd_2h": float(fd2.mean()),
+                "fd_err": abs(fdm - float(fd2.mean())) / 3.0,
+                "rel_diff": abs(dm - fdm) / abs(fdm) if fdm != 0 else (0.0 if dm == 0 else float("inf")),
+                "seed_mean": dm,
+                "seed_std": float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
+                "seeds": len(d),
+                "per_seed": [float(x) for x in d],
+                "per_seed_fd": [float(x) for x in fd],
+                "mode": res["mode"],
+            })
+    return pd.DataFrame(rows)
+
+
+# --------------------------------------------------------------------------- driver
+
+
+def problems(config: StudyConfig) -> list[Problem]:
+    from mcengine.config.plan import make_plan
+
+    g = _spec(config)
+    params = make_plan(config).params[0]
+    return [Problem(c, params, tuple(config.seeds.values), tuple(g.parameters), tuple(g.outputs), g.fd_step, g.mode)
+            for c in config.controllers]
+
+
+def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
+    if out is not None:
+        return Path(out)
+    return Path(config.out) if config.out is not None else Path("results") / config.study
+
+
+def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool = False) -> pd.DataFrame:
+    """Check (exit-2 errors before any compute), differentiate, print, write gradient.parquet."""
+    _spec(config)
+    issues = check(config)
+    if issues:
+        raise ConfigError(issues)
+    out_dir = default_out_dir(config, out)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError([Issue("out", f"{out_dir} exists and is not a directory")])
+    if out_dir.is_dir() and any(out_dir.glob("part-*.parquet")):
+        raise ConfigError([Issue("out", f"{out_dir} holds a sweep dataset (part-*.parquet); {GRADIENT_FILE} there "
+                                 "would be read with it by pandas.read_parquet(DIR): use another --out DIR")])
+    frames = []
+    for pb in problems(config):
+        _note(f"{pb.controller}: d({', '.join(pb.outputs)}) / d({', '.join(pb.parameters)}) over "
+              f"{len(pb.seeds)} seeds", quiet)
+        frames.append(gradient_table(pb, differentiate(pb, quiet)))
+    df = pd.concat(frames, ignore_index=True)
+    df.insert(0, "study", config.study)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path = out_dir / GRADIENT_FILE
+    tmp = out_dir / f".{GRADIENT_FILE}.tmp-{os.getpid()}"
+    df.to_parquet(tmp, index=False)
+    os.replace(tmp, path)
+    print(summary_text(df))
+    print(f"wrote {path}")
+    return df
+
+
+def summary_text(df: pd.DataFrame) -> str:
+    cols = ["controller", "parameter", "output", "p", "value", "derivative", "fd", "fd_err", "rel_diff",
+            "seed_mean", "seed_std"]
+    show = df[cols].copy()
+    return show.to_string(index=False, float_format=lambda v: f"{v:.6g}")
+
+
+def main(config: StudyConfig, out_dir: str | Path | None = None, quiet: bool = False) -> int:
+    run_gradient(config, out_dir, quiet)
+    return 0
