@@ -25,8 +25,12 @@ differentiated *exactly* through the whole scan along ``dA``:
 parameter, each giving every seed's and every output's derivative) when the parameter
 count P is at most seeds x outputs, else reverse mode (one ``jax.vjp`` and a vmapped
 pull-back of the seeds x outputs unit cotangents, each giving every parameter at once,
-contracted with the P tangents ``dA``). Forward mode needs no stored trajectory
-(memory of one rollout); reverse mode stores the scan's residuals.
+contracted with the P tangents ``dA``, over the leaves each one moves). Forward mode
+needs no stored trajectory (memory of one rollout); reverse mode stores the scan's
+residuals. MJX's pull-back is NaN on ``geom_solmix`` / ``geom_solimp`` (a 0 * inf in its
+mixing rule), so a parameter that moved those leaves would get a NaN reverse-mode
+derivative, shown beside its FD (forward mode is unaffected; ``auto`` picks forward
+whenever P <= seeds x outputs).
 
 **The check.** The same compiled rollout is run at ``A(p +- h)`` and ``A(p +- 2h)``:
 ``fd = (m(p+h) - m(p-h)) / 2h`` and ``fd_2h`` likewise. A central difference's
@@ -371,7 +375,10 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     else:
         y, st, g = reverse(flt0, ints0)
         for j, dflt in enumerate(tangents):
-            tot = sum(jnp.tensordot(gl, dl, axes=dl.ndim) for gl, dl in zip(g, dflt))
+            # only the leaves the parameter moves: MJX's pull-back is NaN on some leaves no
+            # parameter here reaches (geom_solmix / geom_solimp: 0 * inf in the mixing rule)
+            tot = sum(jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
+                      for gl, dl in zip(g, dflt) if bool(jnp.any(dl != 0))) + jnp.zeros(B * M)
             der[j] = np.asarray(tot).reshape(B, M)
     _note(f"{mode}-mode derivatives in {time.perf_counter() - t1:.1f} s", quiet)
     return {"value": y0, "derivative": der, "fd": fd, "fd_2h": fd2, "p": ps, "h": hs, "mode": mode}

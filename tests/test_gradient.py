@@ -118,3 +118,17 @@ def test_table_columns(result):
               "per_seed"):
         assert c in df.columns
     assert isinstance(df, pd.DataFrame) and len(df) == 3
+
+
+def test_reverse_mode_equals_forward_mode():
+    """Reverse mode (vjp of every seed x output, contracted with the tangents) gives the
+    forward-mode derivatives; a 0.1 s episode keeps its compile short."""
+    cfg = load_config(DEMO, ["duration_s=0.1", "task.free_window_s=[0.05,0.1]", "seeds.count=1",
+                             "gradient.outputs=[rms_e_free_um]", "gradient.mode=reverse",
+                             "gradient.parameters=[sensor.noise_um,controller.kf_q_um]"])
+    pb = G.problems(cfg)[0]
+    rev = G.differentiate(pb)
+    assert rev["mode"] == "reverse"
+    fwd = G.differentiate(G.Problem(**{**pb.__dict__, "mode": "forward"}))
+    np.testing.assert_allclose(rev["derivative"], fwd["derivative"], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(rev["derivative"], rev["fd"], rtol=REL_TOL)
