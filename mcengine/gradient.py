@@ -60,6 +60,7 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -261,10 +262,14 @@ def _prepare(problem: Problem, params: Params):
     return prep
 
 
-def _metric_fn(problem: Problem):
-    """final carry -> (B, M) metric values in table units (jnp), and the statuses."""
+def _metric_key(problem: Problem) -> tuple:
     p = problem.params
-    ms = [_metric(name, p.plant.dof, p.task.hover_only) for name in problem.outputs]
+    return tuple(problem.outputs), p.plant.dof, p.task.hover_only
+
+
+def _metric_fn(outputs: tuple[str, ...], dof: int, hover: bool):
+    """final carry -> (B, M) metric values in table units (jnp), and the statuses."""
+    ms = [_metric(name, dof, hover) for name in outputs]
 
     def fn(final):
         acc = final.acc
@@ -277,8 +282,11 @@ def _metric_fn(problem: Problem):
     return fn
 
 
-def _diff_fns(rollout, metric_fn, layout):
-    """Jitted (values, statuses) and the forward / reverse derivative functions."""
+@lru_cache(maxsize=16)
+def _diff_fns(rollout, metric_key, layout):
+    """Jitted (values, statuses) and the forward / reverse derivative functions of one
+    compiled rollout, metric list and argument layout (cached: one compile each)."""
+    metric_fn = _metric_fn(*metric_key)
 
     def f(flt, ints):
         return metric_fn(rollout(*_merge(flt, ints, layout)))
@@ -299,6 +307,13 @@ def _diff_fns(rollout, metric_fn, layout):
         return y, st, g  # g: list of (B*M, *leaf.shape)
 
     return jax.jit(primal), jax.jit(forward), jax.jit(reverse)
+
+
+def _secant(a, b, width):
+    """(a - b) / width, 0 where the leaf did not move (equal values, NaN or +-inf at both
+    ends: ``t_fail``'s NaN, the accumulators' -inf/+inf starts)."""
+    same = (a == b) | (jnp.isnan(a) & jnp.isnan(b))
+    return jnp.where(same, 0.0, (a - b) / width).astype(a.dtype)
 
 
 def _check_ints(problem: Problem, path: str, ints0, ints1, sign: str):
@@ -331,7 +346,7 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     base = _prepare(problem, problem.params)
     flt0, ints0, layout = _split(base.args)
     rollout = base.fn.fn  # the jitted scan (float64 here)
-    primal, forward, reverse = _diff_fns(rollout, _metric_fn(problem), layout)
+    primal, forward, reverse = _diff_fns(rollout, _metric_key(problem), layout)
     P, B, M = len(problem.parameters), len(problem.seeds), len(problem.outputs)
     ps = np.array([_value(problem.params, x) for x in problem.parameters])
     hs = np.array([step_of(p, problem.fd_step) for p in ps])
@@ -354,7 +369,7 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
             if k == -1:
                 flt_m = flt
             if k == 1:
-                tangents.append([((a - b) / (2 * hs[j])).astype(a.dtype) for a, b in zip(flt, flt_m)])
+                tangents.append([_secant(a, b, 2 * hs[j]) for a, b in zip(flt, flt_m)])
         fd[j] = (ys[1] - ys[-1]) / (2 * hs[j])
         fd2[j] = (ys[2] - ys[-2]) / (4 * hs[j])
     failed = [b for b in bad[1:] if np.any(b[2] != 0)]

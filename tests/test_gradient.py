@@ -120,6 +120,7 @@ def test_table_columns(result):
     assert isinstance(df, pd.DataFrame) and len(df) == 3
 
 
+@pytest.mark.slow  # two more compiles (reverse and forward) of a new rollout length: minutes on 2 cores
 def test_reverse_mode_equals_forward_mode():
     """Reverse mode (vjp of every seed x output, contracted with the tangents) gives the
     forward-mode derivatives; a 0.1 s episode keeps its compile short."""
