@@ -114,6 +114,20 @@ def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
     return "\n".join(parts) + "\n"
 
 
+TRACE_STUDIES = ("table1", "table3", "freqdrift")  # studies whose traces are a paper figure
+
+
+def trace_figure(config, path: Path) -> Path:
+    """The trace figure of a study's first grid point(s) and seed, from the same rollout as
+    ``mcengine run`` (its trace table is not kept: ``mcengine run`` writes it)."""
+    from mcengine.analysis import figures
+    from mcengine.run import run_traces
+
+    _, table = run_traces(config)
+    draw = {"freqdrift": figures.traces_drift, "table3": figures.traces_3dof}.get(config.study, figures.traces_1dof)
+    return draw(table, path)
+
+
 def main(only: list[str] | None = None, out_dir: Path | None = None,
          extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None) -> int:
     from mcengine.config.load import load_config
@@ -125,10 +139,14 @@ def main(only: list[str] | None = None, out_dir: Path | None = None,
     unknown = sorted(set(only or []) - set(STUDIES))
     if unknown:  # before any compute: exit 2 through the CLI
         raise ConfigError(f"--only: unknown studies {', '.join(unknown)}; choose from {', '.join(STUDIES)}")
+    extra = {s: list(f) for s, f in (extra_figures or {}).items()}
     for study in studies:
         cfg = load_config(Path("configs") / f"{study}.yaml")
         run_sweep(cfg, out / study, quiet=False)
-    text = report(out, studies, extra_figures=extra_figures)
+        if study in TRACE_STUDIES:  # one episode per controller, as `mcengine run` draws it
+            extra.setdefault(study, []).append((f"{study} traces (`mcengine run configs/{study}.yaml`)",
+                                                trace_figure(cfg, out / f"{study}_traces.png")))
+    text = report(out, studies, extra_figures=extra)
     (out / "REPORT.md").write_text(text)
     print(text)
     print(json.dumps({"report": str(out / "REPORT.md"),
