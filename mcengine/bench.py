@@ -7,6 +7,9 @@ Workloads: ``ablation`` (the paper's 2x2, 4 variants x seeds, 1-DOF), ``noise``
 process on the same machine; compile time is measured separately (explicit
 ``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
 the same way. Throughput = episodes / wall time of the run itself.
+
+``timing`` is another kind of workload: time per QP (OSQP on the CPU reference,
+the batched ADMM amortised), solve-only on recorded QPs; see :mod:`mcengine.bench_timing`.
 """
 
 from __future__ import annotations
@@ -166,16 +169,30 @@ def format_table(out: dict) -> str:
     return "\n".join(lines)
 
 
-def main(sizes: str = "120", cpu_episodes: int = 8, duration_s: float = 8.0,
-         admm_iters: int | None = None, json_out: str | None = "results/bench/bench.json",
-         workload: str = "ablation", dtype: str = "float64") -> int:
-    if workload not in WORKLOADS:
-        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}")
+def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.0,
+         admm_iters: int | None = None, json_out: str | None = "default",
+         workload: str = "ablation", dtype: str = "float64", reps: int = 20, qps: int = 200) -> int:
+    """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
+    the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run."""
+    if workload not in WORKLOADS and workload != "timing":
+        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
-    out = run([int(s) for s in sizes.split(",") if s], cpu_episodes, duration_s, admm_iters, workload, dtype)
-    print(format_table(out))
+    if workload == "timing":
+        from mcengine import bench_timing
+
+        if admm_iters is not None:
+            raise SystemExit("--admm-iters: the timing workload uses controller.admm_iters (default 50)")
+        batches = [int(s) for s in (sizes or "1,120,10000").split(",") if s]
+        out = bench_timing.run(duration_s, reps, batches, qps, dtype=dtype)
+        print(bench_timing.format_table(out))
+        json_out = "results/bench/timing.json" if json_out == "default" else json_out
+    else:
+        out = run([int(s) for s in (sizes or "120").split(",") if s], cpu_episodes, duration_s, admm_iters,
+                  workload, dtype)
+        print(format_table(out))
+        json_out = "results/bench/bench.json" if json_out == "default" else json_out
     if json_out:
         path = Path(json_out)
         path.parent.mkdir(parents=True, exist_ok=True)
