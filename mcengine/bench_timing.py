@@ -189,7 +189,7 @@ def format_table(out: dict) -> str:
             lines.append(f"{w:6s} {o['controller']:13s} {o['n_var']:>3d} x {o['n_con']:<3d} "
                          f"{o['n_qp']:>5d} x {o['reps']:<4d} {label:12s} {s['mean_us']:8.1f} {s['p95_us']:8.1f} "
                          f"{s['max_us']:9.1f}   {pm if key == 'wall' else '':>24s} "
-                         f"{o['iters_mean'] if key == 'wall' else '':>6}")
+                         f"{format(o['iters_mean'], '.1f') if key == 'wall' else '':>6}")
         lines.append(f"{'':6s} re-solve vs recorded answer: max |dx| = {o['max_abs_dx_vs_recorded']:.2e}")
     lines.append("Batched ADMM (jit(scan(vmap(admm_solve))), after compile), amortised per QP:")
     lines.append(f"{'QP':6s} {'batch':>7s} {'QPs':>5s} {'iters':>5s} {'dtype':8s} {'compile s':>9s} "

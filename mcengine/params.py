@@ -71,6 +71,12 @@ class PlantParams(_Frozen):
 class SurfaceParams(_Frozen):
     """SPEC §2 surface motion. Amplitudes in µm, frequencies in Hz, phases in rad."""
 
+    kind: Literal["harmonic", "recorded"] = Field(
+        "harmonic", description="'harmonic' = the cardiac/respiratory lines below; 'recorded' = "
+        "surface.trace replaces them (a0, broadband and ectopic still add)")
+    trace: str | None = Field(
+        None, validate_default=True, description="recorded kind: CSV or Parquet with time_s (s) and "
+        "z_um (µm) [, x_um, y_um], periodically extended (mcengine/scenario/recorded.py)")
     a0_um: float = 0.0
     f_c_hz: float = Field(1.2, gt=0, description="cardiac frequency the controller assumes")
     detune: float = Field(0.0, gt=-1, description="true f_c = (1 + detune) * f_c_hz")
@@ -92,6 +98,21 @@ class SurfaceParams(_Frozen):
     drift: bool = False
     drift_to_hz: float = Field(1.6, gt=0)
     drift_window_s: tuple[float, float] = (2.0, 5.0)
+
+    @field_validator("trace")
+    @classmethod
+    def _trace_readable(cls, v: str | None, info) -> str | None:
+        kind = info.data.get("kind")
+        if kind == "recorded" and v is None:
+            raise ValueError("surface.kind is 'recorded': give surface.trace, a CSV or Parquet file "
+                             "with columns time_s and z_um")
+        if v is not None:
+            if kind != "recorded":
+                raise ValueError("a trace is only read with surface.kind: recorded")
+            from mcengine.scenario.recorded import load_trace  # I/O at the edge: checked here, once
+
+            load_trace(v)
+        return v
 
     @field_validator("broadband_band_hz", "drift_window_s")
     @classmethod

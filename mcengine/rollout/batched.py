@@ -36,6 +36,7 @@ from mcengine.plant import mjx_plant
 from mcengine.qp import admm, solvers
 from mcengine.rollout import tick
 from mcengine.rollout.precision import Precision, cast_args, float64
+from mcengine.scenario import surface as surf
 
 
 class Carry(NamedTuple):
@@ -62,7 +63,8 @@ def structure_key(params: Params, controller: str):
     c = params.controller
     S = tick.make_structure(params, spec)
     return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
-            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype)
+            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, params.dtype,
+            surf.table_key(params.surface, params.plant.timestep_s))
 
 
 class Static(NamedTuple):

@@ -147,7 +147,7 @@ def episode_consts(params: Params, seed) -> EpisodeConsts:
     """World-side constants of one episode; ``seed`` may be traced (vmapped over seeds)."""
     key = episode_key(seed)
     s = surf.draw_surface(params.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC),
-                          params.task.contact_window_s)
+                          params.task.contact_window_s, params.plant.timestep_s)
     Ts_ms = params.plant.timestep_s * 1e3
     sc = sens.SensorConsts(
         latency_steps=jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),

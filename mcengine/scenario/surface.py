@@ -11,6 +11,14 @@ beat time) are drawn once from the episode key by :func:`draw_surface`; the
 resulting :class:`SurfaceTrue` pytree plus ``t`` fully determine d(t), so the
 CPU path can evaluate the same waveform on a whole time grid and the batched
 path one step at a time.
+
+``surface.kind: recorded`` replaces the cardiac, second-harmonic, respiratory and
+lateral-slip lines by a recorded trace (:mod:`mcengine.scenario.recorded`),
+resampled once to a fixed table carried in :class:`SurfaceTrue` (``rec``, (3, N) in m)
+and interpolated linearly at ``t mod rec_period`` inside jit; ``a0`` and the
+broadband and ectopic components still add on top. A harmonic surface carries an
+empty (3, 0) table: the branch is on that static shape, so the harmonic code path is
+unchanged. Episodes batch together when their tables have the same length.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from mcengine.params import SurfaceParams
+from mcengine.scenario import recorded
 
 N_BROADBAND = 24  # sinusoids in the band-limited component
 UM = 1e-6
@@ -50,10 +59,12 @@ class SurfaceTrue(NamedTuple):
     ect_amp: jnp.ndarray
     ect_t: jnp.ndarray
     ect_width: jnp.ndarray
+    rec: jnp.ndarray  # (3, N) recorded (z, x, y) in m on its periodic grid; (3, 0) if harmonic
+    rec_period: jnp.ndarray  # period of the recorded table, s (1 if harmonic, unused)
 
 
 def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
-                 contact_window: tuple[float, float]) -> SurfaceTrue:
+                 contact_window: tuple[float, float], Ts: float = 1e-3) -> SurfaceTrue:
     f0 = p.f_c_hz * (1.0 + p.detune)
     f1 = p.drift_to_hz if p.drift else f0
     kf, kp = jax.random.split(key_bb)
@@ -65,6 +76,10 @@ def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
     c0, c1 = contact_window
     ect_t = jax.random.uniform(key_ect, (), minval=c0 + 0.5, maxval=max(c0 + 0.5, c1 - 0.5))
     f = jnp.asarray
+    if p.kind == "recorded":
+        table, period = recorded.resampled(p.trace, Ts)
+    else:
+        table, period = jnp.zeros((3, 0)), 1.0
     return SurfaceTrue(
         a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
         t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
@@ -73,8 +88,13 @@ def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
         slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
         bb_amp=bb_amp, bb_freq=bb_freq, bb_phase=bb_phase,
         ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0), ect_t=ect_t,
-        ect_width=f(p.ectopic_width_s),
+        ect_width=f(p.ectopic_width_s), rec=f(table), rec_period=f(period),
     )
+
+
+def table_key(p: SurfaceParams, Ts: float) -> int:
+    """The recorded table's length (0 if harmonic): episodes batch only with equal ones."""
+    return recorded.table_len(p.trace, Ts) if p.kind == "recorded" else 0
 
 
 def _wrap(cycles):
@@ -100,8 +120,29 @@ def cardiac_phase(s: SurfaceTrue, t):
     return _wrap(cardiac_cycles(s, t))
 
 
+def recorded_at(s: SurfaceTrue, t):
+    """The recorded table (z, x, y) linearly interpolated at ``t mod rec_period``, (3,)."""
+    n = s.rec.shape[-1]
+    u = (t / s.rec_period - jnp.floor(t / s.rec_period)) * n  # in [0, n]
+    i0 = jnp.floor(u)
+    w = u - i0
+    i = jnp.mod(i0.astype(jnp.int32), n)
+    return s.rec[:, i] * (1.0 - w) + s.rec[:, jnp.mod(i + 1, n)] * w
+
+
+def _extras(s: SurfaceTrue, t):
+    """Broadband and ectopic components (axial)."""
+    z = jnp.sum(s.bb_amp * jnp.sin(_wrap(s.bb_freq * t) + s.bb_phase))
+    x = (t - s.ect_t) / s.ect_width
+    return z + s.ect_amp * jnp.where(jnp.abs(x) < 0.5, 0.5 * (1.0 + jnp.cos(2.0 * jnp.pi * x)), 0.0)
+
+
 def surface(s: SurfaceTrue, t, dof: int):
     """True prescribed surface position, shape (dof,) in axis order (z[, x, y])."""
+    if s.rec.shape[-1] > 0:  # recorded (a static shape: the harmonic path below is untouched)
+        r = recorded_at(s, t)
+        z = s.a0 + r[0] + _extras(s, t)
+        return z[None] if dof == 1 else jnp.stack([z, r[1], r[2]])
     phi = cardiac_phase(s, t)
     z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
          + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r))
