@@ -13,7 +13,8 @@ Two measurements, both solve-only on QPs recorded from real closed-loop episodes
   repetition's answers are checked against the recorded ones (``max_dx``).
 * **Batched ADMM (JAX).** ``qp.solvers.admm_solve`` vmapped over a batch and scanned
   over the recorded sequence (warm start carried, as in the rollout), jitted, timed
-  after compile; amortised cost = wall / (batch x QPs). Each batch member solves the
+  after compile; amortised cost = wall / (batch x QPs), QPs = min(qps, max(3, 40 000 /
+  batch)), the median of ``admm_reps`` runs (and the fastest). Each batch member solves the
   recorded QP with its linear cost scaled by a fixed factor in [0.999, 1.001], so the
   lanes carry distinct data (the fixed-iteration ADMM does the same work regardless).
 """
@@ -33,6 +34,7 @@ from mcengine.params import Params
 # Paper §IX / App. "Real-Time Budget": mean / p95 / max, µs.
 PAPER_US = {"1dof": (45.8, 51.7, 201.0), "3dof": (209.4, 368.5, 1626.5)}
 QPS = {"1dof": ("preview_mpc", 1), "3dof": ("coupled_hard", 3)}
+ADMM_SOLVES = 40_000  # batch x QPs of one timed ADMM run, about (big batches scan fewer QPs)
 
 
 def machine_info() -> dict:
@@ -169,7 +171,10 @@ def run(duration_s: float = 8.0, reps: int = 20, batches=(1, 120, 10_000), admm_
         o.update(controller=rec["controller"], episode_status=rec["status"],
                  paper_mean_p95_max_us=PAPER_US[w], eps=rec["eps"])
         out["osqp"][w] = o
-        out["admm"][w] = [time_admm(rec, b, admm_qps, admm_reps, dtype) for b in batches]
+        # QPs per ADMM run: at most admm_qps, fewer for big batches (>= 3; a run solves
+        # batch x QPs problems either way)
+        out["admm"][w] = [time_admm(rec, b, max(3, min(admm_qps, ADMM_SOLVES // b)), admm_reps, dtype)
+                          for b in batches]
     out["machine"]["loadavg_after"] = [round(x, 2) for x in os.getloadavg()]
     return out
 

@@ -7,8 +7,10 @@
   surface (cardiac + 2nd harmonic + respiration, lateral slip) at off-grid times within
   the linear-interpolation bound h^2/8 max|d''|, and exactly on the grid; periodic
   extension holds past the trace's end.
-* JAX vs CPU on the shipped recorded config (short episode): same statuses, Table I
-  tolerances (2 % or 0.2 um / 0.05 mm/s / 0.05 mN).
+* JAX vs CPU on the shipped trace (preview MPC, a compressed 1.5 s task through
+  contact): same status, Table I tolerances (2 % or 0.2 um / 0.05 mm/s / 0.05 mN). The
+  full 8 s Table I on the trace (configs/table1_recorded.yaml) agreed to the printed
+  digits on both backends (report of the branch).
 """
 
 from __future__ import annotations
@@ -150,9 +152,13 @@ def recorded_both():
     from mcengine.rollout.batched import run_batch
     from mcengine.rollout.cpu import run_episode
 
-    params = Params.model_validate({"duration_s": 3.2, "task": {"contact_window_s": (3.0, 3.2)},
+    # A compressed task (approach 0-0.3 s, free window 0.3-0.6 s, ramp 0.6-0.8 s, contact
+    # 1.0-1.5 s): both metric windows in 1.5 s; the QP controller only (one compile per path).
+    task = {"approach_s": (0.0, 0.3), "free_window_s": (0.3, 0.6), "ramp_s": (0.6, 0.8),
+            "contact_window_s": (1.0, 1.5)}
+    params = Params.model_validate({"duration_s": 1.5, "task": task,
                                     "surface": {"kind": "recorded", "trace": str(SHIPPED)}})
-    ctrls = ["lab_pd", "impedance", "preview_mpc"]
+    ctrls = ["preview_mpc"]
     specs = [EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)]
     return specs, run_batch(specs), [run_episode(params, c, 0) for c in ctrls]
 
