@@ -186,14 +186,14 @@ def format_table(out: dict) -> str:
              f"{m.get('loadavg_after')}; jax {m['jax']} on {m['jax_backend']}:{m['device_kind']}",
              "CPU reference, OSQP re-solving the recorded sequence in order, warm-started (µs per QP):",
              f"{'QP':6s} {'ctrl':13s} {'n x m':>8s} {'QPs x reps':>11s} {'clock':12s} {'mean':>8s} "
-             f"{'p95':>8s} {'max':>9s}   {'paper mean / p95 / max':>24s} {'iters':>6s}"]
+             f"{'p95':>8s} {'max':>9s} {'median':>8s}   {'paper mean / p95 / max':>24s} {'iters':>6s}"]
     for w, o in out["osqp"].items():
         pm = " / ".join(f"{x:g}" for x in o["paper_mean_p95_max_us"])
         for label, key in (("osqp info", "osqp_solve_time"), ("wall (call)", "wall")):
             s = o[key]
             lines.append(f"{w:6s} {o['controller']:13s} {o['n_var']:>3d} x {o['n_con']:<3d} "
                          f"{o['n_qp']:>5d} x {o['reps']:<4d} {label:12s} {s['mean_us']:8.1f} {s['p95_us']:8.1f} "
-                         f"{s['max_us']:9.1f}   {pm if key == 'wall' else '':>24s} "
+                         f"{s['max_us']:9.1f} {s['median_us']:8.1f}   {pm if key == 'wall' else '':>24s} "
                          f"{format(o['iters_mean'], '.1f') if key == 'wall' else '':>6}")
         lines.append(f"{'':6s} re-solve vs recorded answer: max |dx| = {o['max_abs_dx_vs_recorded']:.2e}")
     lines.append("Batched ADMM (jit(scan(vmap(admm_solve))), after compile), amortised per QP:")
