@@ -11,7 +11,10 @@ Two measurements, both solve-only on QPs recorded from real closed-loop episodes
   ``OSQPSolver.solve`` call (vector update + solve + Python wrapper). Mean, p95 and max
   over all (QP, repetition) samples, beside the paper's numbers. The first
   repetition's answers are checked against the recorded ones (``max_dx``).
-* **Batched ADMM (JAX).** ``qp.solvers.admm_solve`` vmapped over a batch and scanned
+* **Batched ADMM (JAX).** The batched path's solver (``qp.solvers.solve``: ADMM on
+  every lane, mode ``admm``, and the default exact unconstrained shortcut with ADMM
+  only where that is infeasible, mode ``shortcut``; column ``ADMM`` = the fraction of
+  lane-solves that ran the ADMM) over a batch and scanned
   over the recorded sequence (warm start carried, as in the rollout), jitted, timed
   after compile; amortised cost = wall / (batch x QPs), QPs = min(qps, max(3, 40 000 /
   batch)), the median of ``admm_reps`` runs (and the fastest). Each batch member solves the
@@ -21,9 +24,11 @@ Two measurements, both solve-only on QPs recorded from real closed-loop episodes
 
 from __future__ import annotations
 
+import math
 import os
 import platform
 import time
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -109,37 +114,51 @@ def time_osqp(rec: dict, reps: int) -> dict:
             "max_abs_dx_vs_recorded": max_dx}
 
 
-def _admm_fn(factors, iters: int, fail_res: float):
+class _QP(NamedTuple):
+    q: Any
+    l: Any
+    u: Any
+
+
+def _admm_fn(factors, settings):
     from mcengine.qp import solvers
 
     def run(q_seq, l_seq, u_seq, scale, warm):
+        active = jnp.ones(scale.shape[0], bool)
+
         def body(w, qlu):
             q, l, u = qlu
-            sol, w, usable = jax.vmap(
-                lambda s, ww: solvers.admm_solve(factors, q * s, l, u, ww, iters, fail_res))(scale, w)
-            return w, (jnp.sum(usable), sol.x[0, 0])
+            b = scale.shape[0]
+            qp = _QP(q[None, :] * scale, jnp.broadcast_to(l, (b,) + l.shape), jnp.broadcast_to(u, (b,) + u.shape))
+            x, w, usable, used_admm = solvers.solve(settings, factors, qp, w, active)
+            return w, (jnp.sum(usable), jnp.sum(used_admm), x[0, 0])
 
-        w, (n_usable, x0) = jax.lax.scan(body, warm, (q_seq, l_seq, u_seq))
-        return w, n_usable, x0
+        w, (n_usable, n_admm, x0) = jax.lax.scan(body, warm, (q_seq, l_seq, u_seq))
+        return w, n_usable, n_admm, x0
 
     return jax.jit(run)
 
 
-def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64") -> dict:
-    """Amortised batched ADMM cost per QP: ``batch`` lanes x ``n_qp`` recorded QPs."""
-    from mcengine.qp import admm
+def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64",
+              shortcut: bool = False) -> dict:
+    """Amortised batched ADMM cost per QP: ``batch`` lanes x ``n_qp`` recorded QPs, through
+    the batched path's own solver (:func:`mcengine.qp.solvers.solve`): every lane ADMM
+    (``shortcut=False``) or the default exact unconstrained shortcut + ADMM for the rest."""
+    from mcengine.qp import admm, solvers
     from mcengine.rollout.precision import cast_args, float64
 
     c = rec["params"].controller
     dt = jnp.float64 if dtype == "float64" else jnp.float32
+    capacity = None if (not shortcut or c.admm_buffer >= 1.0) else max(1, math.ceil(c.admm_buffer * batch))
+    settings = solvers.Settings("admm", c.admm_iters, c.admm_fail_res, shortcut, capacity)
 
     @float64
     def build():
-        return admm.admm_setup(rec["P"], rec["A"], admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
+        return solvers.setup(rec["P"], rec["A"], "admm", c.admm_rho, c.admm_iters)
 
     factors = cast_args(build(), dtype)
     with jax.enable_x64(dtype == "float64"):
-        fn = _admm_fn(factors, c.admm_iters, c.admm_fail_res)
+        fn = _admm_fn(factors, settings)
         k = min(n_qp, rec["q"].shape[0])
         q, l, u = (jnp.asarray(rec[x][:k], dt) for x in ("q", "l", "u"))
         scale = jnp.asarray(1.0 + 1e-3 * np.linspace(-1.0, 1.0, batch), dt)[:, None]
@@ -155,15 +174,19 @@ def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64
             out = jax.block_until_ready(compiled(q, l, u, scale, warm))
             runs.append(time.perf_counter() - t0)
         usable = float(np.asarray(out[1]).sum()) / (batch * k)
+        admm_frac = float(np.asarray(out[2]).sum()) / (batch * k)
     best, med = min(runs), float(np.median(runs))
     return {"batch": batch, "n_qp": k, "reps": reps, "dtype": dtype, "iters": c.admm_iters,
+            "mode": "shortcut" if shortcut else "admm", "admm_fraction": admm_frac,
             "compile_s": compile_s, "run_s_median": med, "run_s_min": best,
             "per_qp_us_median": med / (batch * k) * 1e6, "per_qp_us_min": best / (batch * k) * 1e6,
             "per_tick_batch_us_median": med / k * 1e6, "usable_fraction": usable}
 
 
+
 def run(duration_s: float = 8.0, reps: int = 20, batches=(1, 120, 10_000), admm_qps: int = 200,
-        admm_reps: int = 3, which=("1dof", "3dof"), dtype: str = "float64") -> dict:
+        admm_reps: int = 3, which=("1dof", "3dof"), dtype: str = "float64",
+        shortcut_modes=(False, True)) -> dict:
     out = {"workload": "timing", "duration_s": duration_s, "machine": machine_info(), "osqp": {}, "admm": {}}
     for w in which:
         rec = record_qps(w, duration_s)
@@ -173,8 +196,8 @@ def run(duration_s: float = 8.0, reps: int = 20, batches=(1, 120, 10_000), admm_
         out["osqp"][w] = o
         # QPs per ADMM run: at most admm_qps, fewer for big batches (>= 3; a run solves
         # batch x QPs problems either way)
-        out["admm"][w] = [time_admm(rec, b, max(3, min(admm_qps, ADMM_SOLVES // b)), admm_reps, dtype)
-                          for b in batches]
+        out["admm"][w] = [time_admm(rec, b, max(3, min(admm_qps, ADMM_SOLVES // b)), admm_reps, dtype, sc)
+                          for sc in shortcut_modes for b in batches]
     out["machine"]["loadavg_after"] = [round(x, 2) for x in os.getloadavg()]
     return out
 
@@ -197,11 +220,11 @@ def format_table(out: dict) -> str:
                          f"{format(o['iters_mean'], '.1f') if key == 'wall' else '':>6}")
         lines.append(f"{'':6s} re-solve vs recorded answer: max |dx| = {o['max_abs_dx_vs_recorded']:.2e}")
     lines.append("Batched ADMM (jit(scan(vmap(admm_solve))), after compile), amortised per QP:")
-    lines.append(f"{'QP':6s} {'batch':>7s} {'QPs':>5s} {'iters':>5s} {'dtype':8s} {'compile s':>9s} "
-                 f"{'per QP µs (med)':>16s} {'(min)':>9s} {'per tick µs':>12s} {'usable':>7s}")
+    lines.append(f"{'QP':6s} {'mode':9s} {'batch':>7s} {'QPs':>5s} {'iters':>5s} {'dtype':8s} {'compile s':>9s} "
+                 f"{'per QP µs (med)':>16s} {'(min)':>9s} {'per tick µs':>12s} {'usable':>7s} {'ADMM':>6s}")
     for w, rows in out["admm"].items():
         for r in rows:
-            lines.append(f"{w:6s} {r['batch']:7d} {r['n_qp']:5d} {r['iters']:5d} {r['dtype']:8s} "
+            lines.append(f"{w:6s} {r['mode']:9s} {r['batch']:7d} {r['n_qp']:5d} {r['iters']:5d} {r['dtype']:8s} "
                          f"{r['compile_s']:9.1f} {r['per_qp_us_median']:16.3f} {r['per_qp_us_min']:9.3f} "
-                         f"{r['per_tick_batch_us_median']:12.1f} {r['usable_fraction']:7.3f}")
+                         f"{r['per_tick_batch_us_median']:12.1f} {r['usable_fraction']:7.3f} {r['admm_fraction']:6.2f}")
     return "\n".join(lines)
