@@ -219,7 +219,7 @@ def format_table(out: dict) -> str:
                          f"{s['max_us']:9.1f} {s['median_us']:8.1f}   {pm if key == 'wall' else '':>24s} "
                          f"{format(o['iters_mean'], '.1f') if key == 'wall' else '':>6}")
         lines.append(f"{'':6s} re-solve vs recorded answer: max |dx| = {o['max_abs_dx_vs_recorded']:.2e}")
-    lines.append("Batched ADMM (jit(scan(vmap(admm_solve))), after compile), amortised per QP:")
+    lines.append("Batched path solver (jit(scan(qp.solvers.solve)) over the batch, after compile), amortised per QP; ADMM = fraction of lane-solves that ran the ADMM:")
     lines.append(f"{'QP':6s} {'mode':9s} {'batch':>7s} {'QPs':>5s} {'iters':>5s} {'dtype':8s} {'compile s':>9s} "
                  f"{'per QP µs (med)':>16s} {'(min)':>9s} {'per tick µs':>12s} {'usable':>7s} {'ADMM':>6s}")
     for w, rows in out["admm"].items():
