@@ -39,6 +39,7 @@ from mcengine.qp import admm, solvers
 from mcengine.rollout import devices as devices_mod
 from mcengine.rollout import tick
 from mcengine.rollout.precision import Precision, cast_args, float64
+from mcengine.scenario import surface as surf
 
 
 class Carry(NamedTuple):
@@ -67,7 +68,7 @@ def structure_key(params: Params, controller: str):
     S = tick.make_structure(params, spec)
     return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
             solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, c.qp_shortcut,
-            c.admm_buffer, params.dtype)
+            c.admm_buffer, params.dtype, surf.table_key(params.surface, params.plant.timestep_s))
 
 
 class Static(NamedTuple):
