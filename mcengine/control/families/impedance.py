@@ -9,15 +9,9 @@ from typing import NamedTuple
 import jax.numpy as jnp
 
 from mcengine.control import observers as obs
-from mcengine.control.families.lab_pd import axis_reference
+from mcengine.control.families.lab_pd import Static, axis_reference, build  # the same static part
 from mcengine.control.family import Family, aux
 from mcengine.control.observers import f64
-from mcengine.scenario.task import make_task
-
-
-class Static(NamedTuple):
-    dof: int
-    task: object
 
 
 class Consts(NamedTuple):
@@ -30,10 +24,6 @@ class Consts(NamedTuple):
 class State(NamedTuple):
     y_prev: jnp.ndarray  # (n_ax,) previous fresh sample
     v_filt: jnp.ndarray  # (n_ax,)
-
-
-def build(view, switches) -> Static:
-    return Static(view["plant.dof"], make_task(view["task"]))
 
 
 def consts(params, static, switches) -> Consts:
