@@ -97,7 +97,7 @@ BAD = [
     ("float32-grid-on-cpu", GOOD + "grid: {dtype: [float64, float32]}\n", [], ["`grid.dtype`", "float64 only"]),
     ("bad-dtype", GOOD + "dtype: float16\n", [], ["`dtype`", "float64", "float32"]),
     ("latency-not-whole-ticks", GOOD + "sensor: {latency_ms: 15.5}\n", [], ["latency_ms", "whole number"]),
-    ("force-cap-not-implemented", GOOD + "controller: {f_max_mN: 3.0}\n", [], ["`controller.f_max_mN`", "not implemented"]),
+    ("force-cap-not-positive", GOOD + "controller: {f_max_mN: -1.0}\n", [], ["`controller.f_max_mN`", "greater than 0"]),
 ]
 
 
