@@ -8,7 +8,7 @@ fixed-iteration ADMM, all inside one ``lax.scan``) with respect to the parameter
 the same rollout.
 
 **How a parameter reaches the rollout.** The rollout is a function ``R(A)`` of its
-argument pytree ``A = (model, ec, cc, carry, factors, P_inv)``, which
+argument pytree ``A = (model, ec, cc, carry, factors)``, which
 :func:`mcengine.rollout.batched.prepare_group` builds from a :class:`Params` point
 (MuJoCo's compiler for the MJX model, ``tick.episode_consts`` / ``family.consts`` /
 ``tick.initial`` for the rest). We build ``A`` at ``p``, ``p + h`` and ``p - h`` and

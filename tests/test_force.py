@@ -18,7 +18,7 @@ from pydantic import ValidationError
 from mcengine.control import mpc, registry
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
-from mcengine.qp import admm, solvers
+from mcengine.qp import admm
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.rollout.batched import run_batch
 from mcengine.rollout.cpu import run_episode
@@ -131,11 +131,11 @@ def test_hard_admm_flags_what_osqp_flags(hard_recorded):
     params, row, qps = hard_recorded
     c = params.controller
     fq = mpc.build_force(_mats(c.horizon), False, c.rho_f)
-    factors = admm.admm_setup(fq.H, fq.A, admm.ADMMSettings(rho=c.admm_rho, iters=c.admm_iters))
+    factors = admm.admm_setup(fq.H, fq.A, admm.ADMMSettings(rho=c.admm_rho))
     q, l, u = (jnp.asarray(np.stack([r[0][i] for r in qps])) for i in range(3))
 
     def body(warm, qlu):
-        _, warm, usable = solvers.admm_solve(factors, *qlu, warm, c.admm_iters, c.admm_fail_res)
+        _, warm, usable = admm.admm_solve_usable(factors, *qlu, warm, c.admm_iters, c.admm_fail_res)
         return warm, usable
 
     _, usable = jax.jit(lambda q, l, u: jax.lax.scan(body, admm.admm_init_state(*fq.A.shape[::-1]), (q, l, u)))(q, l, u)
