@@ -220,7 +220,7 @@ def test_synthetic_active_constraints_and_overflow(synthetic):
     # first moves against OSQP (tight) on the constrained rows
     P, A = matrices("mpc1")
     ref = OSQPSolver(P, A, 1e-9)
-    x_ref = np.stack([ref.solve(*d)[0] for d in zip(q, l, u)])
+    x_ref = np.stack([ref.solve(*d)[0].x for d in zip(q, l, u)])
     err = np.abs(np.asarray(full.sol.x)[:, 0] - x_ref[:, 0]).max()
     print(f"synthetic: max |u0 - OSQP| {err:.1e} N (cold, 50 iterations)")
     assert err <= FIRST_MOVE_TOL
@@ -266,7 +266,7 @@ def test_soft_qp_false_fallbacks_are_fixed():
     fm = WORKLOADS["soft3"][2]
     errs = []
     for i in range(len(q)):
-        x_ref, st, _, _ = ref.solve(q[i], l[i], u[i])
+        (x_ref, _, st, *_), _ = ref.solve(q[i], l[i], u[i])
         assert st == QPStatus.SOLVED
         errs.append(np.abs(np.asarray(sol.x)[i, fm] - x_ref[fm]).max())
     print(f"\nsoft trips (seed, tick) {list(zip(d['seed'], d['k']))}: old prim_res {d['prim']}; now "
@@ -308,8 +308,8 @@ def test_infeasible_qps_still_flagged(rows, axis_index):
     name, bad = _lateral_qp(rows, 60.0, axis_index)
     _, good = _lateral_qp(rows, 0.3, 1)
     P, A = matrices(name)
-    assert OSQPSolver(P, A, 1e-9).solve(*bad)[1] == QPStatus.PRIMAL_INFEASIBLE
-    assert OSQPSolver(P, A, 1e-9).solve(*good)[1] == QPStatus.SOLVED
+    assert OSQPSolver(P, A, 1e-9).solve(*bad)[0].status == QPStatus.PRIMAL_INFEASIBLE
+    assert OSQPSolver(P, A, 1e-9).solve(*good)[0].status == QPStatus.SOLVED
     q, l, u = (np.stack([b, g]) for b, g in zip(bad, good))
     rng = np.random.default_rng(1)
     warm = ADMMState(rng.normal(0, 1e-3, (2, P.shape[0])), rng.normal(0, 1e-3, (2, A.shape[0])),
