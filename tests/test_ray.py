@@ -206,7 +206,7 @@ def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
         w = prov["worker"]
         assert prov["backend"] == "ray" and prov["ray"]["actors"] == 2 and prov["ray"]["inner_backend"] == "jax"
         assert w["pid"] != os.getpid() and w["hostname"] and w["chunk_seconds"] > 0
-        assert prov["device"] == w["device"] == "cpu:cpu" and w["jax_enable_x64"] is True
+        assert prov["device"] == w["device"] == "cpu:cpu"
     # a jax sweep resumes a ray sweep's directory (same hash): nothing left to run
     again = run_sweep(cfg(backend="jax", seeds={"start": 0, "count": 4}), tmp_path / "ray", quiet=True, print_summary=False)
     pd.testing.assert_frame_equal(again, jax_df, check_exact=True)

@@ -112,7 +112,7 @@ class ChunkWorker:
             "node_id": ctx.get_node_id(),
             "actor_id": ctx.get_actor_id(),
             "gpu_ids": [str(g) for g in ray.get_gpu_ids()],
-            **{k: facts.get(k) for k in ("device", "jax_backend", "jax_device_count", "jax_enable_x64", "python",
+            **{k: facts.get(k) for k in ("device", "jax_backend", "jax_device_count", "python",
                                          "git_commit", "git_dirty")},
             "versions": facts["versions"],
         }
@@ -245,7 +245,7 @@ def run_chunks(store, pending: Sequence[int], bar, runner: Runner | None = None,
             if base is None:
                 base = {**provenance.collect("ray"), "sweep_started_at": provenance.now()}
             worker = {**out["worker"], "submit_to_result_seconds": time.perf_counter() - t_submit}
-            prov = {**base, **{k: worker.get(k) for k in ("device", "jax_backend", "jax_device_count", "jax_enable_x64")},
+            prov = {**base, **{k: worker.get(k) for k in ("device", "jax_backend", "jax_device_count")},
                     "ray": info, "worker": worker}
             store.write_chunk(index, out["rows"], prov)
             bar.update(len(r))
