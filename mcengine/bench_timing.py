@@ -154,7 +154,7 @@ def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64
 
     @float64
     def build():
-        return solvers.setup(rec["P"], rec["A"], "admm", c.admm_rho, c.admm_iters)
+        return solvers.setup(rec["P"], rec["A"], "admm", c.admm_rho)
 
     factors = cast_args(build(), dtype)
     with jax.enable_x64(dtype == "float64"):

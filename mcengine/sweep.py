@@ -50,7 +50,8 @@ def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
 def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
     from mcengine import episode  # looked up per call, so tests can monkeypatch it
 
-    return episode.run_episodes(specs, backend, devices)
+    # two arguments unless devices are chosen: a runner stays any (specs, backend) callable
+    return episode.run_episodes(specs, backend) if devices == "all" else episode.run_episodes(specs, backend, devices)
 
 
 def _note(msg: str, quiet: bool) -> None:
