@@ -191,6 +191,10 @@ def test_store_takes_chunks_out_of_order_and_resumes_the_holes(tmp_path):
 # --------------------------------------------------------------------------- on the local Ray
 
 
+# The tests on a live local Ray instance run with `-m slow`: with Ray's threads inside the
+# pytest process, a later XLA compile in the same process segfaulted in a full CI run
+# (`python -m pytest -q -m slow tests/test_ray.py` runs them in a process of their own).
+@pytest.mark.slow
 def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
     ray_df = run_sweep(cfg(backend="ray"), tmp_path / "ray", quiet=True)
     ray_out = capsys.readouterr().out
@@ -212,6 +216,7 @@ def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
     pd.testing.assert_frame_equal(again, jax_df, check_exact=True)
 
 
+@pytest.mark.slow
 def test_worker_killed_mid_chunk_is_retried(cluster, tmp_path):
     marks = tmp_path / "marks"
     marks.mkdir()
@@ -246,6 +251,7 @@ def test_worker_killed_mid_chunk_is_retried(cluster, tmp_path):
     assert manifest["complete"] and manifest["completed_chunks"] == list(range(4))
 
 
+@pytest.mark.slow
 def test_failing_chunk_stops_the_sweep_and_a_rerun_resumes(cluster, tmp_path):
     marks = tmp_path / "marks"
     marks.mkdir()
