@@ -8,6 +8,9 @@ process on the same machine; compile time is measured separately (explicit
 ``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
 the same way. Throughput = episodes / wall time of the run itself.
 
+``sobol`` times a sampling design against a grid of the same size (preparation of a
+100 000-row design, run cost per episode); see :mod:`mcengine.bench_design`.
+
 ``timing`` is another kind of workload: time per QP (OSQP on the CPU reference,
 the batched ADMM amortised), solve-only on recorded QPs; see :mod:`mcengine.bench_timing`.
 """
@@ -178,11 +181,15 @@ def format_table(out: dict) -> str:
 def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.0,
          admm_iters: int | None = None, json_out: str | None = "default",
          workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
-         reps: int = 20, qps: int = 200) -> int:
+         reps: int = 20, qps: int = 200, prep_rows: int | None = None) -> int:
     """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
-    the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run."""
-    if workload not in WORKLOADS and workload != "timing":
-        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing")
+    the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
+    ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
+    preparation is timed (default 100 000)."""
+    if workload not in WORKLOADS and workload not in ("timing", "sobol"):
+        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing, sobol")
+    if prep_rows is not None and workload != "sobol":
+        raise SystemExit("--prep-rows is an option of --workload sobol")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
@@ -195,6 +202,15 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
         out = bench_timing.run(duration_s, reps, batches, qps, dtype=dtype)
         print(bench_timing.format_table(out))
         json_out = "results/bench/timing.json" if json_out == "default" else json_out
+    elif workload == "sobol":
+        from mcengine import bench_design
+
+        if admm_iters is not None or not shortcut or cpu_episodes != 8:
+            raise SystemExit("--admm-iters/--no-shortcut/--cpu-episodes: the sobol workload runs the defaults on JAX")
+        batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]
+        out = bench_design.run(batch, 100_000 if prep_rows is None else prep_rows, duration_s, dtype)
+        print(bench_design.format_table(out))
+        json_out = "results/bench/sobol.json" if json_out == "default" else json_out
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
         out = run(batch, cpu_episodes, duration_s, admm_iters, workload, dtype, shortcut)

@@ -45,7 +45,39 @@ def _slip_shear(df: pd.DataFrame, path: Path) -> Path:
                                hline=(figures.SHEAR_BUDGET_MM_S, "budget 0.80 mm/s"))
 
 
+def _cases(study: str, metrics: Sequence[str], hlines: Mapping[str, tuple[float, str]] | None = None):
+    """A study's rows as bars beside the paper's (:func:`mcengine.analysis.figures.case_bars`)."""
+    def draw(df: pd.DataFrame, path: Path) -> Path:
+        from mcengine.analysis import figures
+        from mcengine.analysis.paper import row_labels
+
+        return figures.case_bars(df, row_labels(study, df), metrics, path, paper=PAPER.get(study), hlines=hlines)
+
+    return draw
+
+
+_SHEAR = {"peak_shear_contact_mm_s": (0.80, "budget 0.80 mm/s")}
+
 STUDY_FIGURES: dict[str, list[Figure]] = {
+    "table1": [("Table I: ours (bars, min–max over seeds) and the paper's (black ticks)", "table1_bars.png",
+                _cases("table1", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")))],
+    "robustness": [("Robustness cases: RMS per window and peak force; a failed case shows its status",
+                    "robustness_bars.png",
+                    _cases("robustness", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")))],
+    "table3": [("Table III: lateral RMS, contact shear (budget dashed) and peak force", "table3_bars.png",
+                _cases("table3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"), _SHEAR))],
+    "montecarlo3": [("3-DOF Monte Carlo: mean over seeds, whiskers min–max", "montecarlo3_bars.png",
+                     _cases("montecarlo3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"),
+                            _SHEAR))],
+    "freqdrift": [("Table IV: pre-drift and drifted error, drifted relative-velocity peak", "freqdrift_bars.png",
+                   _cases("freqdrift", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")))],
+    "freqdrift_ekf": [("Drift with the EKF: mean over seeds, whiskers min–max", "freqdrift_ekf_bars.png",
+                       _cases("freqdrift_ekf", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")))],
+    "force": [("Contact-force trade-off: RMS, peak force and fallback share per form and cap", "force_bars.png",
+               _cases("force", ("rms_e_contact_um", "peak_force_contact_mN", "fallback_rate")))],
+    "realism": [("Hardware-realism ablation (soft row, cap 2.0 mN dashed)", "realism_bars.png",
+                 _cases("realism", ("rms_e_contact_um", "peak_force_contact_mN"),
+                        {"peak_force_contact_mN": (2.0, "cap 2.0 mN")}))],
     "ablation": [("2×2 ablation: RMS relative placement per window, mean and min–max over seeds, "
                   "paper values as black ticks", "ablation_bars.png", _ablation_bars)],
     "slip": [("Peak contact shear vs lateral slip amplitude (x; y moves with it), budget 0.80 mm/s",

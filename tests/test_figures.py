@@ -255,3 +255,31 @@ def test_focus_ylim_clips_only_a_tall_approach_transient():
     figures._focus_ylim(ax2, [("a", g2)], "shear_mm_s")
     assert ax2.get_ylim() == before and "clipped" not in ax2.get_ylabel()
     plt.close(fig), plt.close(fig2)
+
+
+def test_case_bars_every_study_with_a_figure_draws_from_its_rows(tmp_path, monkeypatch):
+    """Each registered study figure draws from a results-shaped table (the paper's own
+    numbers as 'ours'), marks a failed row with its status, and a missing metric names it."""
+    import math
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_force import _paper_frames
+
+    from mcengine.reproduce import STUDY_FIGURES
+
+    force, realism = _paper_frames()
+    realism.loc[1, "status"] = "diverged"
+    calls = []
+    real = figures.case_bars
+    monkeypatch.setattr(figures, "case_bars", lambda df, labels, *a, **k: calls.append(list(labels)) or real(df, labels, *a, **k))
+    for study, df in (("force", force), ("realism", realism)):
+        (_, name, draw), = STUDY_FIGURES[study]
+        out = draw(df, tmp_path / name)
+        assert Image.open(out).size[0] > 600
+    assert calls[1][1] == "needle geometry"
+    with pytest.raises(FigureInputError, match="rms_e_free_um"):
+        figures.case_bars(force.drop(columns=["status"]).assign(status="ok"), force["controller"],
+                          ["rms_e_free_um"], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists() and math.isfinite(force["rms_e_contact_um"].sum())

@@ -165,3 +165,38 @@ def test_paper_tables_label_force_and_realism_rows():
     assert list(row_labels("realism", realism)) == list(PAPER["realism"])
     table = study_table("realism", realism)
     assert "| force sensor | 1 | ok 1 | 1 (330.7) | 3.5 (3.78) | 1.5 (1.78) |" in table
+
+
+def _paper_frames():
+    import pandas as pd
+
+    from mcengine.analysis.paper import PAPER, REALISM_CASES
+
+    force = pd.DataFrame([{"controller": lab.split()[0], "controller.f_max_mN": float(lab.split()[1]),
+                           "status": "ok", "t_fail_s": math.nan, "seed": 0, **vals}
+                          for lab, vals in PAPER["force"].items()])
+    zips = {"baseline": ("capsule", "stiff", False), "needle geometry": ("probe_box", "stiff", False),
+            "phantom compliance": ("capsule", "soft", False), "force sensor": ("capsule", "stiff", True),
+            "all three": ("probe_box", "soft", True)}
+    realism = pd.DataFrame([{"controller": "force_soft", "status": "ok", "t_fail_s": math.nan, "seed": 0,
+                             "plant.tip": zips[c][0], "plant.phantom": zips[c][1],
+                             "controller.force_sensor": zips[c][2], **PAPER["realism"][c]} for c in REALISM_CASES])
+    return force, realism
+
+
+def test_force_and_realism_orderings_hold_on_the_paper_numbers_and_can_fail():
+    from mcengine.analysis.paper import force_orderings, realism_orderings
+
+    force, realism = _paper_frames()
+    checks = force_orderings(force) + realism_orderings(realism)
+    assert len(checks) == 11 and all(ok for _, ok in checks), [t for t, ok in checks if not ok]
+    # our own finding: a soft cap that barely binds (16 um at 2.0 mN) fails the trade-off claim
+    weak = force.copy()
+    for cap, rms in ((4.5, 1.9), (4.0, 4.7), (3.0, 10.3), (2.0, 16.0), (1.5, 18.8)):  # our rho_f = 5e7 run
+        weak.loc[(weak.controller == "force_soft") & (weak["controller.f_max_mN"] == cap), "rms_e_contact_um"] = rms
+    assert [ok for _, ok in force_orderings(weak)] == [True] * 5 + [False, True]
+    # a sensor row that changes nothing fails both of its claims
+    same = realism.copy()
+    i = same.index[same["controller.force_sensor"] & (same["plant.tip"] == "capsule")][0]
+    same.loc[i, ["rms_e_contact_um", "peak_force_contact_mN"]] = [175.7, 4.29]
+    assert [ok for _, ok in realism_orderings(same)] == [True, True, False, False]

@@ -28,7 +28,7 @@ import pandas as pd  # noqa: E402
 __all__ = [
     "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
     "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
-    "check_metric_plot", "plottable_metrics", "TRACE_FIGURES", "LINESTYLES", "ABLATION_VARIANTS",
+    "check_metric_plot", "plottable_metrics", "case_bars", "TRACE_FIGURES", "LINESTYLES", "ABLATION_VARIANTS",
 ]
 
 DPI = 150
@@ -452,6 +452,69 @@ def ablation_bars(df: pd.DataFrame, path: str | Path,
         ax.legend(handles, labels, loc="upper left", ncol=2,
                   title="mean over seeds; whiskers min–max" + ("; black: paper" if paper else ""), title_fontsize=6)
         ax.margins(y=0.25)
+        return _save(fig, path)
+
+
+def case_bars(df: pd.DataFrame, labels: pd.Series, metrics: Sequence[str], path: str | Path,
+              paper: Mapping[str, Mapping[str, float]] | None = None, title: str | None = None,
+              hlines: Mapping[str, tuple[float, str]] | None = None) -> Path:
+    """A study's rows side by side: one panel per metric, one horizontal bar per row label
+    (``labels``, aligned with ``df``; first-appearance order) = mean over ok seeds, whiskers
+    min–max, ``paper`` values as black ticks, a failed row's status written in its place; a
+    panel whose values span more than 30x is drawn on a log axis. ``hlines``: metric ->
+    (value, label) reference lines (a budget, a cap)."""
+    _require(df, ("status", *metrics), "case_bars")
+    if len(labels) != len(df):
+        raise FigureInputError(f"case_bars: {len(labels)} labels for {len(df)} rows")
+    labels = pd.Series(np.asarray(labels), index=df.index)
+    rows = list(dict.fromkeys(labels))
+    y = np.arange(len(rows))
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(1, len(metrics), figsize=(2.2 + 2.3 * len(metrics), 0.9 + 0.22 * len(rows)),
+                                 squeeze=False, sharey=True)
+        for ax, m in zip(axes[0], metrics):
+            mean, lo, hi, notes = [], [], [], []
+            for r in rows:
+                g = df[labels == r]
+                v = g.loc[g["status"] == "ok", m].astype(float)
+                v = v[np.isfinite(v)]
+                mean.append(v.mean() if len(v) else np.nan)
+                lo.append(v.min() if len(v) else np.nan)
+                hi.append(v.max() if len(v) else np.nan)
+                bad = g["status"][g["status"] != "ok"]
+                notes.append(", ".join(f"{k} {n}/{len(g)}" for k, n in bad.value_counts().items()))
+            mean, lo, hi = (np.array(a, float) for a in (mean, lo, hi))
+            ax.barh(y, np.nan_to_num(mean), 0.7, color="#0072B2", alpha=0.85, zorder=2,
+                    label="ours (mean over ok seeds)")
+            ax.errorbar(mean, y, xerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2", capsize=2,
+                        lw=0.8, zorder=3)
+            refs = [(paper or {}).get(r, {}).get(m) for r in rows]
+            ry = [yi for yi, v in zip(y, refs) if v is not None and np.isfinite(v)]
+            rv = [v for v in refs if v is not None and np.isfinite(v)]
+            if rv:
+                ax.plot(rv, ry, "|", color="k", ms=9, mew=1.6, zorder=4, label="paper")
+            for yi, note in zip(y, notes):
+                if note:
+                    ax.text(0.02, yi, note, transform=ax.get_yaxis_transform(), va="center", fontsize=6, color="#D55E00")
+            if hlines and m in hlines:
+                value, text = hlines[m]
+                ax.axvline(value, color="#D55E00", ls="--", lw=0.8, label=text)
+            pos = np.concatenate([v[np.isfinite(v) & (v > 0)] for v in (lo, hi, np.array(rv, float))])
+            if pos.size and pos.max() / pos.min() > 30:
+                ax.set_xscale("log")
+            ax.set_xlabel(f"{m} ({unit_of(m) or '–'})")
+            ax.set_yticks(y, rows)
+            ax.set_ylim(len(rows) - 0.5, -0.5)
+            ax.grid(axis="y", visible=False)
+        handles, names = [], []
+        for ax in axes[0]:  # one legend above the panels, each entry once
+            for h, n in zip(*ax.get_legend_handles_labels()):
+                if n not in names:
+                    handles.append(h)
+                    names.append(n)
+        axes[0, 0].legend(handles, names, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=len(names), fontsize=6)
+        if title:
+            fig.suptitle(title, fontsize=8)
         return _save(fig, path)
 
 

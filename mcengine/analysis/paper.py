@@ -16,7 +16,8 @@ import pandas as pd
 
 from mcengine.analysis.report import MAIN_METRICS, fmt_mean_std, fmt_num, markdown_table, summarize
 
-__all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "ORDERINGS", "row_labels", "study_table", "freqdrift_orderings"]
+__all__ = ["STUDIES", "PAPER", "ROBUSTNESS_CASES", "ORDERINGS", "row_labels", "study_table", "freqdrift_orderings",
+           "force_orderings", "realism_orderings"]
 
 STUDIES = ("table1", "ablation", "robustness", "table3", "slip", "noise", "montecarlo3", "freqdrift",
            "freqdrift_ekf", "force", "realism")
@@ -231,5 +232,67 @@ def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
     ]
 
 
-ORDERINGS = {"freqdrift": freqdrift_orderings}
+def _label_means(study: str, df: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
+    ok = df[df["status"] == "ok"]
+    if not len(ok):
+        return pd.DataFrame(columns=list(metrics))
+    return ok.assign(_row=row_labels(study, ok)).groupby("_row")[list(metrics)].mean()
+
+
+def _get(mean: pd.DataFrame, row: str, metric: str) -> float:
+    return float(mean[metric].get(row, float("nan"))) if metric in mean else float("nan")
+
+
+HARD_CAPS = (3.0, 2.5, 2.0, 1.5)  # the paper's finite caps of each form (configs/force.yaml runs all)
+SOFT_CAPS = (4.5, 4.0, 3.0, 2.0, 1.5)
+
+
+def force_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
+    """The claims of the contact-force trade-off table, on seed means of ok episodes."""
+    mean = _label_means("force", df, ("rms_e_contact_um", "peak_force_contact_mN", "fallback_rate"))
+
+    def col(form, metric, caps):
+        return [_get(mean, f"{form} {c:g}", metric) for c in caps]
+
+    hard_rms, soft_rms = col("force_hard", "rms_e_contact_um", HARD_CAPS), col("force_soft", "rms_e_contact_um", SOFT_CAPS)
+    hard_fb = col("force_hard", "fallback_rate", HARD_CAPS)
+    soft_fb = col("force_soft", "fallback_rate", (math.inf, 5.0) + SOFT_CAPS)
+    rising = lambda xs: all(a < b for a, b in zip(xs, xs[1:]))  # noqa: E731
+    return [
+        ("hard form: falls back on about two thirds of the ticks at every finite cap (0.6-0.75 of the episode)",
+         all(0.6 <= f <= 0.75 for f in hard_fb)),
+        ("hard form: contact RMS grows as the cap tightens (3.0 -> 1.5 mN)", rising(hard_rms)),
+        ("hard form: peak force falls as the cap tightens (3.0 -> 1.5 mN)",
+         rising(col("force_hard", "peak_force_contact_mN", HARD_CAPS)[::-1])),
+        ("soft form: never falls back", all(f == 0.0 for f in soft_fb)),
+        ("soft form: contact RMS grows as the cap tightens (4.5 -> 1.5 mN)", rising(soft_rms)),
+        ("soft form at 2.0 mN: the cap costs tracking like the hard form's (RMS within a factor 2 of "
+         "force_hard 2.0; paper 175.7 vs 122.3 um)",
+         0.5 <= _get(mean, "force_soft 2", "rms_e_contact_um") / _get(mean, "force_hard 2", "rms_e_contact_um") <= 2.0),
+        ("soft form: the measured peak force stays above the cap at 2.0 mN (paper 4.29 mN)",
+         _get(mean, "force_soft 2", "peak_force_contact_mN") > 2.0),
+    ]
+
+
+def realism_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
+    """The hardware-realism ablation's message: geometry and compliance change nothing;
+    the force-sensor row narrows the measured-vs-cap gap at a large cost in RMS."""
+    mean = _label_means("realism", df, ("rms_e_contact_um", "peak_force_contact_mN"))
+
+    def close(case):
+        return all(abs(_get(mean, case, m) / _get(mean, "baseline", m) - 1.0) <= 0.02
+                   for m in ("rms_e_contact_um", "peak_force_contact_mN"))
+
+    gap = {c: _get(mean, c, "peak_force_contact_mN") - REALISM_F_MAX_MN for c in REALISM_CASES}
+    return [
+        ("needle geometry changes nothing (contact RMS and peak force within 2 % of baseline)", close("needle geometry")),
+        ("phantom compliance changes nothing (within 2 % of baseline)", close("phantom compliance")),
+        ("the force-sensor row narrows the measured-vs-cap gap by over 10 % (paper 22 %)",
+         gap["force sensor"] < 0.9 * gap["baseline"]),
+        ("the force-sensor row costs contact RMS (over 25 % above baseline; paper 330.7 vs 175.7 um)",
+         _get(mean, "force sensor", "rms_e_contact_um") > 1.25 * _get(mean, "baseline", "rms_e_contact_um")),
+    ]
+
+
+ORDERINGS = {"freqdrift": freqdrift_orderings, "force": force_orderings, "realism": realism_orderings}
 """Per study: the paper's qualitative claims checked on our results (``mcengine reproduce``)."""

@@ -277,7 +277,8 @@ def _unit(output: str) -> str:
 
 
 def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) -> None:
-    """One panel per output: bars per parameter (and controller) at full N with CI whiskers."""
+    """One panel per (controller, output): a horizontal bar per parameter at full N with
+    CI whiskers, each panel on its own scale (a controller's indices are read apart)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -285,51 +286,54 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
 
     full = ind[ind.n_base == ind.n_base.max()]
     outputs = list(dict.fromkeys(full["output"]))
+    main_cols = ["S1", "ST"] if design.method == "sobol" else ["mu_star"]
+    no_failures = FAILED in outputs and full.loc[full.output == FAILED, main_cols].isna().all().all()
+    if no_failures and len(outputs) > 1:
+        outputs.remove(FAILED)  # constant indicator: no panel, said in the title
     controllers = list(dict.fromkeys(full["controller"]))
     params = list(design.parameters)
-    ncol = len(outputs) if len(outputs) <= 4 else 3
-    nrow = -(-len(outputs) // ncol)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(4.8 * ncol, 3.8 * nrow), squeeze=False)
+    nrow, ncol = len(controllers), len(outputs)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol + 1.6, (0.24 * len(params) + 1.1) * nrow),
+                             squeeze=False, sharey=True)
     if design.method == "sobol":
         series = [("S1", "S1 (first order)"), ("ST", "ST (total)")]
     else:
         series = [("mu_star", "μ*")]
-    nbar = len(series) * len(controllers)
-    width = 0.8 / nbar
-    x = np.arange(len(params))
+    height = 0.8 / len(series)
+    y = np.arange(len(params))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, output in zip(axes.flat, outputs):
-        g = full[full.output == output]
-        k = 0
-        for controller in controllers:
-            gc = g[g.controller == controller].set_index("parameter").loc[params]
-            for col, label in series:
-                lab = label if len(controllers) == 1 else f"{label}, {controller}"
-                ax.bar(x - 0.4 + width * (k + 0.5), gc[col].to_numpy(), width, yerr=gc[f"{col}_conf"].to_numpy(),
-                       capsize=3, label=lab, color=colors[k % len(colors)], error_kw={"elinewidth": 1})
-                k += 1
-        unit = _unit(output)
-        rate = float(g["fail_rate"].iloc[0]) if len(g) else 0.0
-        title = output + (f" (fail {rate:.0%})" if rate > 0 else "")
-        ax.set_title(title, fontsize=10)
-        ax.set_xticks(x, [p.replace(".", ".\n", 1) for p in params], fontsize=8)
-        ax.set_xlim(-0.5, len(params) - 0.5)
-        if g[[c for c, _ in series]].isna().all().all():
-            ax.text(0.5, 0.5, f"constant response ({rate:.0%} failed):\nindices undefined", ha="center",
-                    va="center", transform=ax.transAxes, color="0.3")
-            ax.set_yticks([])
-            continue
-        ax.axhline(0, color="0.3", lw=0.6)
-        if design.method == "sobol":
-            ax.set_ylabel("Sobol index (fraction of variance)")
-        else:
-            ax.set_ylabel(f"μ* ({unit or 'output units'} per parameter range)" if output != FAILED else "μ* (failure prob. per parameter range)")
-        ax.grid(axis="y", alpha=0.3)
-        ax.legend(fontsize=7)
-    for ax in list(axes.flat)[len(outputs):]:
-        ax.set_visible(False)
+    for r, controller in enumerate(controllers):
+        for c, output in enumerate(outputs):
+            ax = axes[r, c]
+            g = full[(full.output == output) & (full.controller == controller)].set_index("parameter").reindex(params)
+            for k, (col, label) in enumerate(series):
+                ax.barh(y - 0.4 + height * (k + 0.5), g[col].to_numpy(), height, xerr=g[f"{col}_conf"].to_numpy(),
+                        capsize=2, label=label, color=colors[k], error_kw={"elinewidth": 0.8})
+            unit = _unit(output)
+            rate = float(g["fail_rate"].dropna().iloc[0]) if g["fail_rate"].notna().any() else 0.0
+            ax.set_title(f"{controller}: {output}" + (f" (fail {rate:.0%})" if rate > 0 else ""), fontsize=8)
+            ax.set_yticks(y, params, fontsize=7)
+            ax.set_ylim(len(params) - 0.5, -0.5)
+            ax.tick_params(axis="x", labelsize=7)
+            if g[[col for col, _ in series]].isna().all().all():
+                ax.text(0.5, 0.5, f"constant response ({rate:.0%} failed):\nindices undefined", ha="center",
+                        va="center", transform=ax.transAxes, color="0.3", fontsize=8)
+                ax.set_xticks([])
+                continue
+            ax.axvline(0, color="0.3", lw=0.6)
+            if r == nrow - 1:
+                if design.method == "sobol":
+                    ax.set_xlabel("Sobol index (fraction of variance)", fontsize=8)
+                elif output == FAILED:
+                    ax.set_xlabel("μ* (failure prob. per parameter range)", fontsize=8)
+                else:
+                    ax.set_xlabel(f"μ* ({unit or 'output units'} per parameter range)", fontsize=8)
+            ax.grid(axis="x", alpha=0.3)
+            if len(series) > 1 and r == 0 and c == 0:
+                ax.legend(fontsize=7)
     fig.suptitle(f"{design.method} indices, n = {design.n}; whiskers: {int(CONF_LEVEL * 100)} % bootstrap CI "
-                 f"(SALib normal approx., {bootstrap} resamples)", fontsize=10)
+                 f"(SALib normal approx., {bootstrap} resamples)" + ("; no episode failed" if no_failures else ""),
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

@@ -19,6 +19,7 @@ checks the result against the compiled model.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 from mcengine.params import PlantParams
 
@@ -52,6 +53,27 @@ def inv_weight_sum(plant: PlantParams) -> float:
     return share * (1.0 / (plant.tip_mass_kg * plant.mass_ratio) + 1.0 / plant.tissue_mass_kg)
 
 
+class Numbers(NamedTuple):
+    """The plant's numbers as they enter the MJCF (true, not nominal, values)."""
+
+    m_tip: float  # kg
+    m_tissue: float  # kg
+    kp: float  # tissue servo stiffness, N/m
+    kv: float  # tissue servo damping, N s/m
+    stiff: float  # -solref[0] (direct form)
+    damp: float  # -solref[1]
+    d: float  # solimp impedance
+    friction: float
+
+
+def numbers(plant: PlantParams) -> Numbers:
+    kp, kv = plant.servo_gains
+    k_env, b_env, d = contact_constants(plant)
+    a_hat = inv_weight_sum(plant)
+    return Numbers(plant.tip_mass_kg * plant.mass_ratio, plant.tissue_mass_kg, kp, kv,
+                   k_env * (1.0 - d) * a_hat, b_env * (1.0 - d) * a_hat, d, plant.friction)
+
+
 def _slides(prefix: str, dof: int) -> str:
     axes = [("z", "0 0 1")] if dof == 1 else [("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1")]
     return "\n".join(
@@ -63,12 +85,7 @@ def _slides(prefix: str, dof: int) -> str:
 def build_mjcf(plant: PlantParams) -> str:
     """MJCF text of the plant for the given parameters (true, not nominal, values)."""
     dof = plant.dof
-    m_tip = plant.tip_mass_kg * plant.mass_ratio
-    kp, kv = plant.servo_gains
-    k_env, b_env, d = contact_constants(plant)
-    a_hat = inv_weight_sum(plant)
-    stiff = k_env * (1.0 - d) * a_hat
-    damp = b_env * (1.0 - d) * a_hat
+    m_tip, m_tissue, kp, kv, stiff, damp, d, mu = numbers(plant)
     if plant.tip == "capsule":
         r, h = CAPSULE_RADIUS, CAPSULE_HALF_LENGTH
         tip_geom = (
@@ -82,7 +99,7 @@ def build_mjcf(plant: PlantParams) -> str:
     # condim 3 with the elliptic cone, which keeps the normal calibration exact.
     condim = 1 if dof == 1 else 3
     cone = "pyramidal" if dof == 1 else "elliptic"
-    friction = f"{plant.friction} 0.005 0.0001"
+    friction = f"{mu} 0.005 0.0001"
     tx, ty, tz = TISSUE_HALF
     actuators = []
     axes = ["z"] if dof == 1 else ["x", "y", "z"]
@@ -105,7 +122,7 @@ def build_mjcf(plant: PlantParams) -> str:
     <body name="tissue" pos="0 0 0" gravcomp="1">
 {_slides("tissue", dof)}
       <geom name="tissue" type="box" size="{tx} {ty} {tz}" pos="0 0 {-tz}"
-            mass="{plant.tissue_mass_kg}" condim="{condim}" friction="{friction}"
+            mass="{m_tissue}" condim="{condim}" friction="{friction}"
             solref="{-stiff} {-damp}" solimp="{d} {d} 0.001 0.5 2"/>
     </body>
     <body name="tip" pos="0 0 0">

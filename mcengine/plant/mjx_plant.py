@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from mcengine.plant import fields
 from mcengine.plant.mjcf import build_mjcf
 from mcengine.plant.mjx_import import mjx
 from mcengine.plant.model import Indices, indices
@@ -31,6 +32,52 @@ def mjx_model(plant) -> tuple[Any, Indices]:
     m = mujoco.MjModel.from_xml_string(build_mjcf(plant))
     m.opt.iterations, m.opt.ls_iterations = MJX_SOLVER[plant.dof]
     return mjx.put_model(m), indices(m, plant.dof)
+
+
+def plant_batch(plants) -> tuple[Any, Any, Indices]:
+    """One MJX model for a list of distinct plant points: ``(model, in_axes, idx)``.
+
+    Plants that differ only in :data:`mcengine.plant.fields.KEYS` share their layout's
+    model with the differing fields stacked on a leading axis (one row per plant,
+    ``in_axes`` 0 on those leaves, None elsewhere); no model is compiled per plant.
+    Plants of several layouts are compiled and stacked leaf by leaf
+    (:func:`stack_models`). Row i of a batched leaf is ``plants[i]``'s.
+    """
+    layouts = list(dict.fromkeys(fields.layout(p) for p in plants))
+    if len(layouts) > 1:
+        stacked, axes = stack_models([with_fields(p) for p in plants])
+        return stacked, axes, mjx_model(plants[0])[1]
+    base, idx = mjx_model(layouts[0])
+    per = [fields.model_fields(p) for p in plants]
+    varying = {}
+    for name in per[0]:
+        col = np.stack([f[name] for f in per])
+        if not (col == col[:1]).all() or len(plants) == 1:
+            varying[name] = col
+    if len(plants) == 1:
+        return _replace(base, {k: v[0] for k, v in varying.items()}), None, idx
+    model = _replace(base, varying)
+    axes = _replace(jax.tree.map(lambda _: None, base), {k: 0 for k in varying})
+    return model, axes, idx
+
+
+def with_fields(plant):
+    """The MJX model of one plant through its layout's model (== ``mjx_model(plant)``)."""
+    model, _, _ = plant_batch([plant])
+    return model
+
+
+def _replace(model, values: dict):
+    """``model`` with the named leaves replaced (``stat.x`` names model.stat's), in the
+    leaves' own dtype (an int in_axes marker is left as it is)."""
+    def cast(old, new):
+        return new if isinstance(new, int) or old is None else jnp.asarray(new, dtype=jnp.asarray(old).dtype)
+
+    top = {k: cast(getattr(model, k), v) for k, v in values.items() if not k.startswith("stat.")}
+    stat = {k[5:]: cast(getattr(model.stat, k[5:]), v) for k, v in values.items() if k.startswith("stat.")}
+    if stat:
+        top["stat"] = model.stat.replace(**stat)
+    return model.replace(**top)
 
 
 def stack_models(models):

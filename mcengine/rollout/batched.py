@@ -34,7 +34,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 from mcengine import metrics
 from mcengine.control import registry
 from mcengine.params import Params
-from mcengine.plant import mjx_plant
+from mcengine.plant import fields, mjx_plant
 from mcengine.qp import admm, solvers
 from mcengine.rollout import devices as devices_mod
 from mcengine.rollout import tick
@@ -164,18 +164,22 @@ def _concat(trees):
     return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
 
 
-def _init_point(S: tick.Structure, params: Params, spec, seeds, model, idx, solver):
-    """Batched initial carry of the episodes of one (grid point, controller): vmap over seeds."""
+def _init_key(params: Params) -> Params:
+    """The point with the true plant's numbers (fields.KEYS) at their defaults."""
+    return params.model_copy(update={"plant": fields.layout(params.plant)})
+
+
+def _init_point(S: tick.Structure, params: Params, spec, seeds, solver):
+    """Batched initial carry of the episodes of one (point, controller): vmap over seeds.
+    The carry's ``data`` holds (tip0, s0, sdot0) until the caller builds the MJX data."""
     n = len(seeds)
     cc = spec.family.consts(params, S.static, spec.switches)
     ec, ts, tip0, s0, sdot0 = jax.vmap(lambda sd: tick.initial(S, params, cc, sd))(jnp.asarray(seeds))
-    data0 = mjx_plant.make_data(model)
-    data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
     acc = _broadcast(metrics.init(), n)
     qstate = None
     if solver == "admm":
         qstate = _broadcast(admm.admm_init_state(S.qp.P.shape[0], S.qp.A.shape[0]), n)
-    return ec, _broadcast(cc, n), Carry(data, ts, acc, qstate, jnp.zeros(n, jnp.int32))
+    return ec, _broadcast(cc, n), Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32))
 
 
 class Prepared(NamedTuple):
@@ -201,27 +205,28 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     solver = solver_kind(structure_params, S)
     key = structure_key(structure_params, specs[0].controller)
     plants = list(dict.fromkeys(s.params.plant for s in specs))
-    models = [mjx_plant.mjx_model(pl)[0] for pl in plants]
-    idx = mjx_plant.mjx_model(plants[0])[1]
+    model, model_axes, idx = mjx_plant.plant_batch(plants)
+    row = {pl: i for i, pl in enumerate(plants)}
+    # Episodes whose points differ only in the true plant's numbers (fields.KEYS, which no
+    # controller reads) share one initial-carry computation, vmapped over their seeds.
     points: dict[Any, list[int]] = defaultdict(list)
     for i, s in enumerate(specs):
-        points[(s.params, s.controller)].append(i)
+        points[(_init_key(s.params), s.controller)].append(i)
     order, parts, plant_of = [], [], []
     for (params, controller), members in points.items():
-        model = models[plants.index(params.plant)]
         parts.append(_init_point(S, params, registry.get(controller, dof),
-                                 [specs[i].seed for i in members], model, idx, solver))
+                                 [specs[i].seed for i in members], solver))
         order += members
-        plant_of += [plants.index(params.plant)] * len(members)
+        plant_of += [row[specs[i].params.plant] for i in members]
     ec, cc, carry = (_concat(x) for x in zip(*parts))
-    if len(models) > 1:
-        stacked, axes = mjx_plant.stack_models(models)
+    data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
+    tip0, s0, sdot0 = carry.data
+    data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
+    carry = carry._replace(data=data)
+    if model_axes is not None:
         sel = jnp.asarray(plant_of)
-        model = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[sel], stacked, axes,
+        model = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[sel], model, model_axes,
                              is_leaf=lambda x: x is None)
-        model_axes = axes
-    else:
-        model, model_axes = models[0], None
     factors, settings = None, None
     c = structure_params.controller
     if solver != "none":
