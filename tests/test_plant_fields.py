@@ -100,3 +100,22 @@ def test_batched_plants_equal_one_plant_at_a_time():
             assert row[k] == pytest.approx(alone[k], rel=1e-12, abs=1e-12), k
     # the plants did differ
     assert len({r["rms_e_free_um"] for r in together}) == 3
+
+
+def test_bench_sobol_prepares_a_plant_design_as_one_structure(tmp_path, capsys):
+    """``mcengine bench --workload sobol`` bookkeeping at a tiny size (preparation only:
+    no timed assertion, no compile): the design's rows share one compiled structure and
+    one layout, the row counts follow the Saltelli scheme."""
+    import json
+
+    from mcengine import bench, bench_design
+
+    assert bench_design._sobol_n(100_000) == 16384 and bench_design._sobol_n(120, at_least=True) == 32
+    out_json = tmp_path / "sobol.json"
+    assert bench.main(sizes="0", duration_s=0.1, workload="sobol", prep_rows=100, json_out=str(out_json)) == 0
+    out = json.loads(out_json.read_text())
+    assert out["prep"]["design_n"] == 16 and out["prep"]["rows"] == 16 * (len(bench_design.PARAMETERS) + 2)
+    assert out["prep"]["prepare_s"] > 0 and out["results"] == []
+    assert "96-row design" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="prep-rows"):
+        bench.main(workload="ablation", prep_rows=10)

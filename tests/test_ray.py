@@ -191,9 +191,8 @@ def test_store_takes_chunks_out_of_order_and_resumes_the_holes(tmp_path):
 # --------------------------------------------------------------------------- on the local Ray
 
 
-# The tests on a live local Ray instance run with `-m slow`: with Ray's threads inside the
-# pytest process, a later XLA compile in the same process segfaulted in a full CI run
-# (`python -m pytest -q -m slow tests/test_ray.py` runs them in a process of their own).
+# The tests on a live local Ray instance run with `-m slow` (a cluster start and real
+# rollouts: outside CI's time budget): `python -m pytest -q -m slow tests/test_ray.py`.
 @pytest.mark.slow
 def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
     ray_df = run_sweep(cfg(backend="ray"), tmp_path / "ray", quiet=True)
