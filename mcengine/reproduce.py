@@ -164,6 +164,7 @@ def main(only: list[str] | None = None, out_dir: Path | None = None,
          extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None) -> int:
     from mcengine.config.load import load_config
     from mcengine.config.schema import ConfigError
+    from mcengine.rollout.compiled import release_compiled
     from mcengine.sweep import run_sweep
 
     out = Path(out_dir) if out_dir else Path("results")
@@ -178,6 +179,7 @@ def main(only: list[str] | None = None, out_dir: Path | None = None,
         if study in TRACE_STUDIES:  # one episode per controller, as `mcengine run` draws it
             extra.setdefault(study, []).append((f"{study} traces (`mcengine run configs/{study}.yaml`)",
                                                 trace_figure(cfg, out / f"{study}_traces.png")))
+        release_compiled()  # one process runs every study: keep its XLA mappings bounded
     text = report(out, studies, extra_figures=extra)
     (out / "REPORT.md").write_text(text)
     print(text)

@@ -37,3 +37,20 @@ def test_stiffness_ratio_scales_contact():
 def test_3dof_elliptic_cone_keeps_normal_calibration():
     p = PlantParams(dof=3)
     assert 3.42e-3 / measure_static_stiffness(p, 3.42e-3) == pytest.approx(11.4, rel=1e-4)
+
+
+@pytest.mark.parametrize("dof", [1, 3])
+def test_probe_box_tip_keeps_the_calibrated_stiffness(dof):
+    """The box tip touches at 4 points; the total static stiffness is still K_env."""
+    import mujoco
+
+    from mcengine.plant.mjcf import CONTACT_POINTS
+    from mcengine.plant.model import compile_model
+
+    p = PlantParams(dof=dof, tip="probe_box")
+    assert 2e-3 / measure_static_stiffness(p, 2e-3) == pytest.approx(11.4, rel=1e-4)
+    m, idx = compile_model(p)
+    d = mujoco.MjData(m)
+    d.qpos[idx.tip_q[0]] = -100e-6
+    mujoco.mj_forward(m, d)
+    assert d.ncon == CONTACT_POINTS["probe_box"]

@@ -82,6 +82,9 @@ _SPARE = ("#009E73", "#F0E442", "#56B4E9", "#CC79A7", "#882255", "#44AA99", "#AA
 # Dashed where a controller's curves can coincide with another's drawn first (hard and
 # soft octagon: identical until the shear row binds), so both stay visible.
 LINESTYLES: dict[str, str] = {"coupled_soft": "--"}
+# Drawn wider where a controller's curve lies under later ones on some panels (axial_only's
+# axial error and force are the coupled forms'), so it shows as an outline.
+LINEWIDTHS: dict[str, float] = {"axial_only": 1.9}
 
 _FOCUS = ("edot_mm_s", "shear_mm_s")  # velocity panels: the approach transient must not set the scale
 
@@ -237,7 +240,8 @@ def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred
         for i, (ax, (col, ylabel)) in enumerate(zip(axes, panels)):
             for c, g in episodes:
                 col_c = color_of(c, names)
-                ax.plot(g["t_s"], g[col], color=col_c, ls=LINESTYLES.get(c, "-"), label=c)
+                ax.plot(g["t_s"], g[col], color=col_c, ls=LINESTYLES.get(c, "-"), lw=LINEWIDTHS.get(c, 1.0),
+                        label=c)
                 _mark_failure(ax, g, col, col_c, say=i == 0)
             ax.set_ylabel(ylabel)
         for ax, (col, _) in zip(axes, panels):

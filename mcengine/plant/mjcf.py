@@ -27,6 +27,11 @@ TISSUE_HALF = (0.01, 0.01, 0.005)  # tissue block half-sizes, m (top face at bod
 CAPSULE_RADIUS = 2e-4  # m
 CAPSULE_HALF_LENGTH = 1e-3  # m
 PROBE_BOX_HALF = (2.5e-3, 87.5e-6, 15e-6)  # 5 mm x 175 um x 30 um probe (realism preset)
+# Contact points MuJoCo generates for the tip's face on the tissue (the slides keep the
+# faces parallel): the capsule touches at one point, the box's flat face at its 4 corners.
+# Each point gets 1/n of the calibrated stiffness and damping, so that the *total* static
+# stiffness is K_env whatever the tip (checked on the compiled model in tests/test_plant.py).
+CONTACT_POINTS = {"capsule": 1, "probe_box": 4}
 
 
 def contact_constants(plant: PlantParams) -> tuple[float, float, float]:
@@ -70,8 +75,9 @@ def numbers(plant: PlantParams) -> Numbers:
     kp, kv = plant.servo_gains
     k_env, b_env, d = contact_constants(plant)
     a_hat = inv_weight_sum(plant)
+    n = CONTACT_POINTS[plant.tip]
     return Numbers(plant.tip_mass_kg * plant.mass_ratio, plant.tissue_mass_kg, kp, kv,
-                   k_env * (1.0 - d) * a_hat, b_env * (1.0 - d) * a_hat, d, plant.friction)
+                   k_env * (1.0 - d) * a_hat / n, b_env * (1.0 - d) * a_hat / n, d, plant.friction)
 
 
 def _slides(prefix: str, dof: int) -> str:

@@ -1,0 +1,37 @@
+"""Releasing compiled programs in a long-lived process.
+
+XLA's CPU backend maps every compiled executable (each jitted rollout, and each eager
+JAX op at each new shape) into memory with its own mappings. A process that runs many
+studies one after another — ``mcengine reproduce``, the test suite — accumulates them
+until Linux's ``vm.max_map_count`` (65 530 by default) is reached, and the next compile
+aborts the interpreter ("LLVM ERROR: Unable to allocate section memory"). Between
+independent units of work, drop them: JAX's own caches and mcengine's ``lru_cache``s,
+which hold jitted functions and built structures. Everything is rebuilt on demand.
+"""
+
+from __future__ import annotations
+
+import functools
+import sys
+
+import jax
+
+
+def release_compiled() -> None:
+    """Clear every mcengine ``functools.lru_cache`` and JAX's compilation caches."""
+    for name, module in list(sys.modules.items()):
+        if not name.startswith("mcengine") or module is None:
+            continue
+        for obj in list(vars(module).values()):
+            if isinstance(obj, functools._lru_cache_wrapper):
+                obj.cache_clear()
+    jax.clear_caches()
+
+
+def mapping_count() -> int | None:
+    """This process's memory mappings (Linux ``/proc/self/maps``), or None elsewhere."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            return sum(1 for _ in f)
+    except OSError:
+        return None
