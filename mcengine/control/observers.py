@@ -52,12 +52,21 @@ def exo_consts(params, horizon: int) -> ExoConsts:
     Ts = params.plant.timestep_s
     kf_r = (c.kf_r_um if c.kf_r_um is not None else max(sen.noise_um, 0.1)) * UM
     q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
-    omegas = exo.omegas_from(s.f_c_hz, s.f_r_hz)
     tau = c.latency_ms * 1e-3
-    rows_p, rows_v = exo.preview_rows(omegas, tau + Ts * jnp.arange(horizon + 1))
+    phi, rows_p, rows_v = _exo_tables(s.f_c_hz, s.f_r_hz, tau + Ts * np.arange(horizon + 1), Ts)
     f = f64
-    return ExoConsts(f(exo.transition(omegas, Ts)), f(rows_p), f(rows_v), f(np.square(q_ax)),
-                     f(kf_r**2), f(c.kf_p0_um * UM))
+    return ExoConsts(phi, rows_p, rows_v, f(np.square(q_ax)), f(kf_r**2), f(c.kf_p0_um * UM))
+
+
+@jax.jit
+def _exo_tables(f_c, f_r, times, Ts):
+    """``e^{S Ts}`` and the preview rows at ``times`` (one compiled call per point instead
+    of ~50 eager ops; products, sines and cosines only, no multiply-add for XLA to fuse:
+    the same numbers as the eager ops). ``times``: NumPy, as ``tau + Ts * arange`` rounds
+    in float64 either way."""
+    omegas = exo.omegas_from(f_c, f_r)
+    rows_p, rows_v = exo.preview_rows(omegas, times)
+    return exo.transition(omegas, Ts), rows_p, rows_v
 
 
 def kf_bank_init(y0, p0) -> exo.KFState:

@@ -6,8 +6,9 @@ its own plant (a MuJoCo model compiled per distinct plant point, so that mass-de
 constants such as ``body_invweight0`` and the calibrated contact are right; only the
 fields that differ are batched), its own seed, its own ablation switches and its own
 non-structural parameters (noise, latency, detune, budget, …). Initial states are
-built per grid point with ``vmap`` over seeds, so preparing a 100 000-episode batch
-costs about as much as preparing one per point. Time is the step index times ``Ts``;
+built by one ``vmap`` over all episodes of a group, from per-point constants that are
+NumPy (:func:`~mcengine.rollout.tick.point_consts`) or one compiled call, so preparing a
+batch costs a fixed part plus about a millisecond or two per distinct point. Time is the step index times ``Ts``;
 nothing accumulates a float time. ``Params.dtype = "float32"`` runs a group in single
 precision (:class:`~mcengine.rollout.precision.Precision`).
 
@@ -160,26 +161,53 @@ def _broadcast(tree, n: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
 
 
-def _concat(trees):
-    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
-
-
 def _init_key(params: Params) -> Params:
     """The point with the true plant's numbers (fields.KEYS) at their defaults."""
     return params.model_copy(update={"plant": fields.layout(params.plant)})
 
 
-def _init_point(S: tick.Structure, params: Params, spec, seeds, solver):
-    """Batched initial carry of the episodes of one (point, controller): vmap over seeds.
-    The carry's ``data`` holds (tip0, s0, sdot0) until the caller builds the MJX data."""
+def _stack(trees, sel):
+    """Leaf-wise NumPy stack of per-point pytrees, rows picked by ``sel`` (one per episode)."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs])[sel], *trees)
+
+
+def _init_batch(S: tick.Structure, points, seeds, solver):
+    """Batched initial carry of a group: ``points`` is one (params, spec) per distinct
+    (point, controller), ``seeds`` (point index, seed) per episode. The world constants
+    (:func:`tick.point_consts`) and the family's constants are built per point on the
+    host and stacked per episode; one ``vmap`` of ``tick.initial_from`` over all episodes
+    (one per ``sensor.prehistory`` present) draws every episode's randomness and initial
+    state. That vmap runs op by op, not jitted: XLA's fusion of a jitted init contracts
+    multiply-adds (FMA) and rounds differently from the eager computation, and this way
+    every initial state stays bit-identical to the CPU path's (and to the former
+    per-point vmap); its cost is fixed per group (plus one compile of each op per new
+    batch size), whatever the number of points. The carry's ``data`` holds
+    (tip0, s0, sdot0) until the caller builds the MJX data."""
     n = len(seeds)
-    cc = spec.family.consts(params, S.static, spec.switches)
-    ec, ts, tip0, s0, sdot0 = jax.vmap(lambda sd: tick.initial(S, params, cc, sd))(jnp.asarray(seeds))
+    sel = np.asarray([i for i, _ in seeds], dtype=np.intp)
+    seed = np.asarray([s for _, s in seeds])
+    pc = _stack([tick.point_consts(p) for p, _ in points], sel)
+    cc = jax.tree.map(jnp.asarray, _stack([spec.family.consts(p, S.static, spec.switches) for p, spec in points], sel))
+    kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
+    for e, i in enumerate(sel):
+        kinds[points[i][0].sensor.prehistory].append(e)
+    parts, perm = [], []
+    for kind, members in kinds.items():
+        m = np.asarray(members, dtype=np.intp)
+        take = (lambda t: t) if len(kinds) == 1 else (lambda t: jax.tree.map(lambda x: x[m], t))
+        parts.append(jax.vmap(lambda p, c, sd: tick.initial_from(S, p, c, sd, kind))(
+            take(pc), take(cc), jnp.asarray(take(seed))))
+        perm += members
+    if len(parts) == 1:
+        ec, ts, tip0, s0, sdot0 = parts[0]
+    else:
+        inv = np.argsort(np.asarray(perm))
+        ec, ts, tip0, s0, sdot0 = jax.tree.map(lambda *xs: jnp.concatenate(xs)[inv], *parts)
     acc = _broadcast(metrics.init(), n)
     qstate = None
     if solver == "admm":
         qstate = _broadcast(admm.admm_init_state(S.qp.P.shape[0], S.qp.A.shape[0]), n)
-    return ec, _broadcast(cc, n), Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32))
+    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32))
 
 
 class Prepared(NamedTuple):
@@ -212,13 +240,13 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     points: dict[Any, list[int]] = defaultdict(list)
     for i, s in enumerate(specs):
         points[(_init_key(s.params), s.controller)].append(i)
-    order, parts, plant_of = [], [], []
-    for (params, controller), members in points.items():
-        parts.append(_init_point(S, params, registry.get(controller, dof),
-                                 [specs[i].seed for i in members], solver))
+    order, plant_of, per_point, seeds = [], [], [], []
+    for j, ((params, controller), members) in enumerate(points.items()):
+        per_point.append((params, registry.get(controller, dof)))
+        seeds += [(j, specs[i].seed) for i in members]
         order += members
         plant_of += [row[specs[i].params.plant] for i in members]
-    ec, cc, carry = (_concat(x) for x in zip(*parts))
+    ec, cc, carry = _init_batch(S, per_point, seeds, solver)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     tip0, s0, sdot0 = carry.data
     data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)

@@ -29,6 +29,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcengine import metrics
 from mcengine.control import family as fam
@@ -144,21 +145,47 @@ def stream(key: jax.Array, which: int) -> jax.Array:
     return jax.random.fold_in(key, which)
 
 
-def episode_consts(params: Params, seed) -> EpisodeConsts:
-    """World-side constants of one episode; ``seed`` may be traced (vmapped over seeds)."""
-    key = episode_key(seed)
-    s = surf.draw_surface(params.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC),
-                          params.task.contact_window_s, params.plant.timestep_s)
+class PointConsts(NamedTuple):
+    """The deterministic numbers of one point's world side (NumPy leaves, built without
+    JAX dispatch; :func:`point_consts`): what :func:`episode_consts_from` and
+    :func:`initial_from` combine with an episode's seed. Stacks along a batch axis."""
+
+    surface: surf.SurfacePoint
+    sensor: sens.SensorConsts
+    tip_noise_std: Any
+    win: Any  # (W, 2)
+    v_budget: Any
+    force_noise_std: Any
+    start_gap: Any  # the tip's initial gap above the surface, m
+
+
+def point_consts(params: Params) -> PointConsts:
+    """The world side's deterministic numbers of a point (pure NumPy/Python)."""
     Ts_ms = params.plant.timestep_s * 1e3
     sc = sens.SensorConsts(
-        latency_steps=jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
-        period_steps=jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
-        noise_std=jnp.asarray(params.sensor.noise_um * 1e-6),
+        latency_steps=np.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
+        period_steps=np.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
+        noise_std=np.asarray(params.sensor.noise_um * 1e-6),
     )
-    return EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
-                         jnp.asarray(metrics.windows(params.task)),
-                         jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
-                         jnp.asarray(params.sensor.force_noise_mN * 1e-3))
+    return PointConsts(surf.surface_point(params.surface, params.task.contact_window_s, params.plant.timestep_s),
+                       sc, np.asarray(params.sensor.tip_noise_um * 1e-6), np.asarray(metrics.windows(params.task)),
+                       np.asarray(params.task.shear_budget_mm_s * 1e-3),
+                       np.asarray(params.sensor.force_noise_mN * 1e-3), np.asarray(params.task.start_gap_mm * 1e-3))
+
+
+def episode_consts_from(pc: PointConsts, seed) -> EpisodeConsts:
+    """World-side constants of one episode from its point's :class:`PointConsts`;
+    traceable (``pc`` and ``seed`` may be traced, vmapped over episodes)."""
+    key = episode_key(seed)
+    s = surf.draw_from(pc.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC))
+    f = jnp.asarray
+    return EpisodeConsts(s, sens.SensorConsts(*(f(x) for x in pc.sensor)), f(pc.tip_noise_std), key,
+                         f(pc.win), f(pc.v_budget), f(pc.force_noise_std))
+
+
+def episode_consts(params: Params, seed) -> EpisodeConsts:
+    """World-side constants of one episode; ``seed`` may be traced (vmapped over seeds)."""
+    return episode_consts_from(point_consts(params), seed)
 
 
 def draws(ec: EpisodeConsts, k, n_ax: int):
@@ -211,15 +238,21 @@ class TickState(NamedTuple):
 
 
 def initial(S: Structure, params: Params, cc, seed):
+    """:func:`initial_from` of the point's :func:`point_consts`."""
+    return initial_from(S, point_consts(params), cc, seed, params.sensor.prehistory)
+
+
+def initial_from(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
     """World constants, initial tick state and the plant's initial (tip position, tissue
-    position, tissue velocity); vmappable over ``seed``. The tip starts at rest at the
-    start gap; the tissue at d(0), at rest with the sensor's buffer holding d(0)
-    (``sensor.prehistory: hold``) or moving with d'(0) and the buffer holding the
-    surface's motion before t = 0 (``true_motion``)."""
-    ec = episode_consts(params, seed)
+    position, tissue velocity); traceable and vmappable over (``pc``, ``cc``, ``seed``).
+    The tip starts at rest at the start gap; the tissue at d(0), at rest with the
+    sensor's buffer holding d(0) (``prehistory == "hold"``) or moving with d'(0) and the
+    buffer holding the surface's motion before t = 0 (``"true_motion"``, a static
+    choice: ``sensor.prehistory``)."""
+    ec = episode_consts_from(pc, seed)
     s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
-    tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
-    if params.sensor.prehistory == "true_motion":
+    tip0 = s0.at[0].add(pc.start_gap)
+    if prehistory == "true_motion":
         past = S.Ts * (jnp.arange(sens.BUFFER) - sens.BUFFER)
         ss = sens.sensor_init(s0, jax.vmap(lambda t: surf.surface(ec.surface, t, S.dof), out_axes=1)(past))
         sdot0 = jax.jacfwd(lambda t: surf.surface(ec.surface, t, S.dof))(jnp.asarray(0.0))

@@ -27,6 +27,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from mcengine.params import SurfaceParams
 from mcengine.scenario import recorded
@@ -63,33 +64,76 @@ class SurfaceTrue(NamedTuple):
     rec_period: jnp.ndarray  # period of the recorded table, s (1 if harmonic, unused)
 
 
-def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
-                 contact_window: tuple[float, float], Ts: float = 1e-3) -> SurfaceTrue:
+class SurfacePoint(NamedTuple):
+    """The deterministic part of a surface (NumPy leaves, built without JAX dispatch) and
+    the bounds of its random draws: :class:`SurfaceTrue` less ``bb_freq``, ``bb_phase``
+    and ``ect_t``. Stacks along a batch axis like any pytree."""
+
+    a0: np.ndarray
+    f_c0: np.ndarray
+    f_c1: np.ndarray
+    t_drift0: np.ndarray
+    t_drift1: np.ndarray
+    a_c: np.ndarray
+    a_2c: np.ndarray
+    f_r: np.ndarray
+    a_r: np.ndarray
+    psi_c: np.ndarray
+    psi_2c: np.ndarray
+    psi_r: np.ndarray
+    slip_x: np.ndarray
+    slip_y: np.ndarray
+    slip_phase: np.ndarray
+    bb_amp: np.ndarray  # (N_BROADBAND,)
+    ect_amp: np.ndarray
+    ect_width: np.ndarray
+    rec: np.ndarray  # (3, N)
+    rec_period: np.ndarray
+    bb_lo: np.ndarray  # broadband frequencies are uniform on [bb_lo, bb_hi), Hz
+    bb_hi: np.ndarray
+    ect_lo: np.ndarray  # the ectopic beat's time is uniform on [ect_lo, ect_hi), s
+    ect_hi: np.ndarray
+
+
+def surface_point(p: SurfaceParams, contact_window: tuple[float, float], Ts: float = 1e-3) -> SurfacePoint:
+    """Everything of the surface that does not depend on the episode key (pure NumPy)."""
     f0 = p.f_c_hz * (1.0 + p.detune)
     f1 = p.drift_to_hz if p.drift else f0
-    kf, kp = jax.random.split(key_bb)
     lo, hi = p.broadband_band_hz
-    bb_freq = jax.random.uniform(kf, (N_BROADBAND,), minval=lo, maxval=hi)
-    bb_phase = jax.random.uniform(kp, (N_BROADBAND,), maxval=2 * jnp.pi)
-    # Each sinusoid has RMS amp/sqrt(2): equal amplitudes give the requested total RMS.
-    bb_amp = jnp.full((N_BROADBAND,), p.broadband_um * UM * jnp.sqrt(2.0 / N_BROADBAND))
     c0, c1 = contact_window
-    ect_t = jax.random.uniform(key_ect, (), minval=c0 + 0.5, maxval=max(c0 + 0.5, c1 - 0.5))
-    f = jnp.asarray
     if p.kind == "recorded":
         table, period = recorded.resampled(p.trace, Ts)
     else:
-        table, period = jnp.zeros((3, 0)), 1.0
-    return SurfaceTrue(
+        table, period = np.zeros((3, 0)), 1.0
+    f = np.asarray
+    # Each sinusoid has RMS amp/sqrt(2): equal amplitudes give the requested total RMS.
+    bb_amp = np.full((N_BROADBAND,), p.broadband_um * UM * np.sqrt(2.0 / N_BROADBAND))
+    return SurfacePoint(
         a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
         t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
         a_c=f(p.a_c_um * UM), a_2c=f(p.a_2c_um * UM), f_r=f(p.f_r_hz), a_r=f(p.a_r_um * UM),
         psi_c=f(p.phase_c), psi_2c=f(p.phase_2c), psi_r=f(p.phase_r),
         slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
-        bb_amp=bb_amp, bb_freq=bb_freq, bb_phase=bb_phase,
-        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0), ect_t=ect_t,
-        ect_width=f(p.ectopic_width_s), rec=f(table), rec_period=f(period),
+        bb_amp=bb_amp, ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0),
+        ect_width=f(p.ectopic_width_s), rec=f(table, dtype=float), rec_period=f(period),
+        bb_lo=f(lo), bb_hi=f(hi), ect_lo=f(c0 + 0.5), ect_hi=f(max(c0 + 0.5, c1 - 0.5)),
     )
+
+
+def draw_from(sp: SurfacePoint, key_bb: jax.Array, key_ect: jax.Array) -> SurfaceTrue:
+    """The episode's surface: ``sp`` plus its random draws (traceable; ``sp`` may be traced)."""
+    kf, kp = jax.random.split(key_bb)
+    bb_freq = jax.random.uniform(kf, (N_BROADBAND,), minval=sp.bb_lo, maxval=sp.bb_hi)
+    bb_phase = jax.random.uniform(kp, (N_BROADBAND,), maxval=2 * jnp.pi)
+    ect_t = jax.random.uniform(key_ect, (), minval=sp.ect_lo, maxval=sp.ect_hi)
+    fixed = {k: jnp.asarray(getattr(sp, k)) for k in SurfaceTrue._fields if k in SurfacePoint._fields}
+    return SurfaceTrue(bb_freq=bb_freq, bb_phase=bb_phase, ect_t=ect_t, **fixed)
+
+
+def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
+                 contact_window: tuple[float, float], Ts: float = 1e-3) -> SurfaceTrue:
+    """:func:`draw_from` of :func:`surface_point`."""
+    return draw_from(surface_point(p, contact_window, Ts), key_bb, key_ect)
 
 
 def table_key(p: SurfaceParams, Ts: float) -> int:
