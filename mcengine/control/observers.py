@@ -53,9 +53,9 @@ def exo_consts(params, horizon: int) -> ExoConsts:
     kf_r = (c.kf_r_um if c.kf_r_um is not None else max(sen.noise_um, 0.1)) * UM
     q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
     tau = c.latency_ms * 1e-3
-    phi, rows_p, rows_v = _exo_tables(s.f_c_hz, s.f_r_hz, tau + Ts * np.arange(horizon + 1), Ts)
+    tables = _exo_tables(s.f_c_hz, s.f_r_hz, tau + Ts * np.arange(horizon + 1), Ts)
     f = f64
-    return ExoConsts(phi, rows_p, rows_v, f(np.square(q_ax)), f(kf_r**2), f(c.kf_p0_um * UM))
+    return ExoConsts(*(f(x) for x in tables), f(np.square(q_ax)), f(kf_r**2), f(c.kf_p0_um * UM))
 
 
 @jax.jit
@@ -108,5 +108,7 @@ def velocity_filter(y_prev, v_filt, y, new, alpha, sample_dt):
 
 
 def f64(x):
-    """Constants are built in float64 (a float32 batch casts them, ``batched.cast_args``)."""
-    return jnp.asarray(x, dtype=jnp.float64)
+    """Constants are built in float64 (a float32 batch casts them, ``batched.cast_args``):
+    NumPy arrays, as a family's ``consts`` runs on the host once per point (a JAX array
+    would cost a device dispatch per constant); jitted code takes them as arguments."""
+    return np.asarray(x, dtype=np.float64)

@@ -29,6 +29,7 @@ import math
 from typing import NamedTuple
 
 import jax.numpy as jnp
+import numpy as np
 
 from mcengine.control import exosystem as exo
 from mcengine.control import observers as obs
@@ -84,7 +85,7 @@ def exo_at(e: obs.ExoConsts, f_c, f_r, Ts, times) -> obs.ExoConsts:
 
 def preview_times(params):
     Ts, c = params.plant.timestep_s, params.controller
-    return f64(c.latency_ms * 1e-3 + Ts * jnp.arange(c.horizon + 1))
+    return f64(c.latency_ms * 1e-3 + Ts * np.arange(c.horizon + 1))  # NumPy: the same float64 rounding
 
 
 def consts(params, static, switches) -> Consts:
