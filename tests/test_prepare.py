@@ -1,0 +1,172 @@
+"""Preparing a batch (``batched.prepare_group``): per-point constants on the host, one vmap
+of ``tick.initial_from`` over all episodes of a group.
+
+* Several distinct non-plant points (sensor noise and latency, cardiac phase, KF
+  tuning, broadband/ectopic, both ``sensor.prehistory`` choices, two controllers of one
+  family; a 3-DOF pair) prepared together give the same world constants, controller
+  constants and initial carry, leaf for leaf and bit for bit, as each point prepared
+  alone.
+* ``tick.initial`` (``point_consts`` + ``initial_from``) equals the former formula (the
+  surface drawn with Python-float bounds, everything built eagerly from ``Params``), and
+  ``observers.exo_consts`` (one jitted call for its tables) equals the former eager ops.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from mcengine import metrics
+from mcengine.control import exosystem as exo
+from mcengine.control import family as fam
+from mcengine.control import observers as obs
+from mcengine.control import registry
+from mcengine.episode import EpisodeSpec
+from mcengine.params import Params
+from mcengine.rollout import batched, tick
+from mcengine.scenario import sensor as sens
+from mcengine.scenario import surface as surf
+
+UM = 1e-6
+
+
+def _args(prep):
+    """(ec, cc, carry) of a prepared group: the per-episode leaves."""
+    return jax.tree.leaves(prep.args[1:4])
+
+
+def _assert_rows_equal(together, alone, j):
+    for x, y in zip(_args(together), _args(alone)):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape[1:] == y.shape[1:]
+        np.testing.assert_array_equal(x[j], y[0])
+
+
+def _check_together_equals_alone(specs):
+    together = batched.prepare_group(specs, specs[0].params)
+    assert len(_args(together)) > 0
+    for j, s in enumerate(together.specs):
+        alone = batched.prepare_group([s], specs[0].params)
+        _assert_rows_equal(together, alone, j)
+
+
+def test_distinct_points_together_equal_alone_1dof():
+    base = Params()
+    points = [base,
+              base.model_copy(update={"sensor": base.sensor.model_copy(update={"noise_um": 2.0})}),
+              base.model_copy(update={"surface": base.surface.model_copy(update={"phase_c": 1.3})}),
+              base.model_copy(update={"controller": base.controller.model_copy(update={"kf_q_um": 0.4})}),
+              base.model_copy(update={"sensor": base.sensor.model_copy(update={"latency_ms": 12.0})}),
+              base.model_copy(update={"surface": base.surface.model_copy(update={"broadband_um": 10.0,
+                                                                                  "ectopic": True})}),
+              base.model_copy(update={"sensor": base.sensor.model_copy(update={"prehistory": "true_motion"})})]
+    specs = [EpisodeSpec(len(points) * 2 * k + 2 * i + j, c, seed, p)
+             for k, seed in enumerate((0, 3)) for i, p in enumerate(points) for j, c in enumerate(("full", "neither"))]
+    assert len(batched.groups(specs)) == 1
+    _check_together_equals_alone(specs)
+
+
+def test_distinct_points_together_equal_alone_3dof():
+    base = Params.model_validate({"plant": {"dof": 3}})
+    other = Params.model_validate({"plant": {"dof": 3}, "surface": {"slip_x_um": 80.0, "phase_c": 0.4},
+                                   "sensor": {"noise_um": 3.0}, "controller": {"kf_q_lat_um": 0.5}})
+    specs = [EpisodeSpec(i, "coupled_soft", s, p) for i, (p, s) in enumerate(((base, 0), (other, 0), (other, 5)))]
+    _check_together_equals_alone(specs)
+
+
+# --------------------------------------------------------------------------- the former formulas
+
+def _old_draw_surface(p, key_bb, key_ect, contact_window, Ts):
+    f0 = p.f_c_hz * (1.0 + p.detune)
+    f1 = p.drift_to_hz if p.drift else f0
+    kf, kp = jax.random.split(key_bb)
+    lo, hi = p.broadband_band_hz
+    bb_freq = jax.random.uniform(kf, (surf.N_BROADBAND,), minval=lo, maxval=hi)
+    bb_phase = jax.random.uniform(kp, (surf.N_BROADBAND,), maxval=2 * jnp.pi)
+    bb_amp = jnp.full((surf.N_BROADBAND,), p.broadband_um * UM * jnp.sqrt(2.0 / surf.N_BROADBAND))
+    c0, c1 = contact_window
+    ect_t = jax.random.uniform(key_ect, (), minval=c0 + 0.5, maxval=max(c0 + 0.5, c1 - 0.5))
+    f = jnp.asarray
+    assert p.kind == "harmonic"
+    return surf.SurfaceTrue(
+        a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
+        t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
+        a_c=f(p.a_c_um * UM), a_2c=f(p.a_2c_um * UM), f_r=f(p.f_r_hz), a_r=f(p.a_r_um * UM),
+        psi_c=f(p.phase_c), psi_2c=f(p.phase_2c), psi_r=f(p.phase_r),
+        slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
+        bb_amp=bb_amp, bb_freq=bb_freq, bb_phase=bb_phase,
+        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0), ect_t=ect_t,
+        ect_width=f(p.ectopic_width_s), rec=jnp.zeros((3, 0)), rec_period=f(1.0))
+
+
+def _old_initial(S, params, cc, seed):
+    key = tick.episode_key(seed)
+    s = _old_draw_surface(params.surface, tick.stream(key, tick.STREAM_BROADBAND),
+                          tick.stream(key, tick.STREAM_ECTOPIC), params.task.contact_window_s, params.plant.timestep_s)
+    Ts_ms = params.plant.timestep_s * 1e3
+    sc = sens.SensorConsts(jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
+                           jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
+                           jnp.asarray(params.sensor.noise_um * 1e-6))
+    ec = tick.EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
+                            jnp.asarray(metrics.windows(params.task)), jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
+                            jnp.asarray(params.sensor.force_noise_mN * 1e-3))
+    s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
+    tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
+    if params.sensor.prehistory == "true_motion":
+        past = S.Ts * (jnp.arange(sens.BUFFER) - sens.BUFFER)
+        ss = sens.sensor_init(s0, jax.vmap(lambda t: surf.surface(ec.surface, t, S.dof), out_axes=1)(past))
+        sdot0 = jax.jacfwd(lambda t: surf.surface(ec.surface, t, S.dof))(jnp.asarray(0.0))
+    else:
+        ss = sens.sensor_init(s0)
+        sdot0 = jnp.zeros_like(s0)
+    z = jnp.zeros_like(tip0)
+    cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
+    ts = tick.TickState(cs, ss, jnp.asarray(tick.STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype))
+    return ec, ts, tip0, s0, sdot0
+
+
+@pytest.mark.parametrize("controller, update", [
+    ("preview_mpc", {}),
+    ("neither", {"surface": {"broadband_um": 20.0, "ectopic": True, "drift": True, "phase_c": 1.1, "a0_um": 40.0},
+                 "sensor": {"noise_um": 2.0, "latency_ms": 13.0, "tip_noise_um": 0.5}}),
+    ("preview_only", {"sensor": {"prehistory": "true_motion", "rate_hz": 500.0},
+                      "surface": {"broadband_um": 5.0, "ectopic": True, "detune": 0.1}}),
+    ("preview_ekf", {"task": {"start_gap_mm": 1.5, "shear_budget_mm_s": 0.5}}),
+    ("coupled_soft", {"plant": {"dof": 3}, "surface": {"slip_x_um": 80.0, "broadband_um": 4.0},
+                      "sensor": {"prehistory": "true_motion"}}),
+])
+def test_initial_equals_former_formula(controller, update):
+    params = Params.model_validate(update)
+    spec = registry.get(controller, params.plant.dof)
+    S = tick.make_structure(params, spec)
+    cc = spec.family.consts(params, S.static, spec.switches)
+    for seed in (0, 11):
+        new, old = tick.initial(S, params, cc, seed), _old_initial(S, params, cc, seed)
+        assert jax.tree.structure(new) == jax.tree.structure(old)
+        for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(old)):
+            assert np.asarray(x).dtype == np.asarray(y).dtype
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_uniform_array_bounds_equal_float_bounds():
+    """The surface's draws take their bounds as (batched) arrays now: same bits as floats."""
+    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    for lo, hi in ((0.5, 6.0), (3.5, 7.5), (0.1, 0.1 + 1e-9)):
+        a = jax.vmap(lambda k: jax.random.uniform(k, (24,), minval=lo, maxval=hi))(keys)
+        b = jax.vmap(lambda k, x, y: jax.random.uniform(k, (24,), minval=x, maxval=y))(
+            keys, np.full(8, lo), np.full(8, hi))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_exo_tables_equal_eager_ops():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        f_c, f_r, tau = rng.uniform(0.5, 3.0), rng.uniform(0.1, 0.5), rng.uniform(0.0, 0.1)
+        Ts, h = float(rng.choice([5e-4, 1e-3, 2e-3])), int(rng.integers(2, 60))
+        om = exo.omegas_from(f_c, f_r)
+        rows_p, rows_v = exo.preview_rows(om, tau + Ts * jnp.arange(h + 1))
+        new = obs._exo_tables(f_c, f_r, tau + Ts * np.arange(h + 1), Ts)
+        for x, y in zip(new, (exo.transition(om, Ts), rows_p, rows_v)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
