@@ -110,7 +110,8 @@ def _old_initial(S, params, cc, seed):
                            jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
                            jnp.asarray(params.sensor.noise_um * 1e-6))
     ec = tick.EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
-                            jnp.asarray(metrics.windows(params.task)), jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
+                            jnp.asarray(metrics.windows(params.task)),
+                            jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
                             jnp.asarray(params.sensor.force_noise_mN * 1e-3))
     s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
     tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
