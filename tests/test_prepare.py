@@ -171,3 +171,17 @@ def test_exo_tables_equal_eager_ops():
         new = obs._exo_tables(f_c, f_r, tau + Ts * np.arange(h + 1), Ts)
         for x, y in zip(new, (exo.transition(om, Ts), rows_p, rows_v)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_prepared_args_are_device_arrays_of_the_run_dtype(dtype):
+    """No host (NumPy) leaf reaches the compiled call: `mcengine bench` runs the AOT
+    executable outside the float64 context, where a float64 NumPy leaf would be cast to
+    float32 and rejected."""
+    p = Params.model_validate({"duration_s": 0.1, "dtype": dtype})
+    prep = batched.prepare_group([EpisodeSpec(0, "preview_mpc", 0, p)], p)
+    leaves = jax.tree.leaves(prep.args)
+    assert leaves and not [x for x in leaves if isinstance(x, np.ndarray)]
+    # the world, controller and carry leaves (MJX keeps its rendering fields in float32)
+    ours = jax.tree.leaves(prep.args[1:])
+    assert {str(x.dtype) for x in ours if jnp.issubdtype(x.dtype, jnp.floating)} == {dtype}

@@ -273,6 +273,10 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
                    tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
     dtype = structure_params.dtype
     args = cast_args((model, ec, cc, carry, factors), dtype)
+    # Host (NumPy) leaves become device arrays here, under float64: a caller that runs an
+    # AOT-compiled `fn.lower(*args).compile()` outside the float64 context (mcengine bench)
+    # must not see them converted to float32 at the call.
+    args = jax.tree.map(lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, args)
     if mesh is not None:
         args = _place(args, model_axes, mesh)
     return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
