@@ -62,6 +62,32 @@ def _specs(workload: str, n_episodes: int, points: list[Params]) -> list[Episode
     return specs
 
 
+class GroupTiming(typing.NamedTuple):
+    setup_s: float  # prepare_group (until its arguments are ready) + the rows from the result
+    compile_s: float  # explicit lower().compile()
+    run_s: float  # the compiled call
+    rows: list
+
+
+def time_group(group) -> GroupTiming:
+    """Set up, compile and run one structure group of the batched path, each timed apart."""
+    from mcengine.rollout import batched
+
+    t0 = time.perf_counter()
+    prep = batched.prepare_group(group, group[0].params)
+    jax.block_until_ready(prep.args)
+    setup_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    compiled = prep.fn.lower(*prep.args).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    final = jax.block_until_ready(compiled(*prep.args))
+    run_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rows = batched._rows(final, prep.specs)
+    return GroupTiming(setup_s + time.perf_counter() - t0, compile_s, run_s, rows)
+
+
 def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     from mcengine.rollout import batched
 
@@ -69,20 +95,9 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     setup_s = compile_s = run_s = 0.0
     rows = []
     for members in batched.groups(specs).values():
-        group = [specs[i] for i in members]
-        t0 = time.perf_counter()
-        prep = batched.prepare_group(group, group[0].params)
-        jax.block_until_ready(prep.args)
-        setup_s += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        compiled = prep.fn.lower(*prep.args).compile()
-        compile_s += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        final = jax.block_until_ready(compiled(*prep.args))
-        run_s += time.perf_counter() - t0
-        t0 = time.perf_counter()
-        rows += batched._rows(final, prep.specs)
-        setup_s += time.perf_counter() - t0
+        t = time_group([specs[i] for i in members])
+        setup_s, compile_s, run_s = setup_s + t.setup_s, compile_s + t.compile_s, run_s + t.run_s
+        rows += t.rows
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
     admm = float(np.nanmean([r["admm_fraction"] for r in rows])) if rows and "admm_fraction" in rows[0] else float("nan")

@@ -46,30 +46,29 @@ def _sobol_n(rows: int, at_least: bool = False) -> int:
     return 1 << max(2, int(np.ceil(x)) if at_least else round(x))
 
 
-def _prepare(specs):
+def _one_group(specs):
+    from mcengine.rollout import batched
+
+    assert len(batched.groups(specs)) == 1, "a design over plant fields is one compiled structure"
+    return list(specs)
+
+
+def _prepare(specs) -> float:
+    """Seconds to prepare the batch of ``specs`` (arguments ready, nothing run)."""
     from mcengine.rollout import batched
 
     t0 = time.perf_counter()
-    groups = list(batched.groups(specs).values())
-    assert len(groups) == 1, "a design over plant fields is one compiled structure"
-    prep = batched.prepare_group([specs[i] for i in groups[0]], specs[0].params)
-    jax.block_until_ready(prep.args)
-    return prep, time.perf_counter() - t0
+    group = _one_group(specs)
+    jax.block_until_ready(batched.prepare_group(group, group[0].params).args)
+    return time.perf_counter() - t0
 
 
 def _run(specs) -> dict:
-    from mcengine.rollout import batched
+    from mcengine.bench import time_group
 
-    prep, setup_s = _prepare(specs)
-    t0 = time.perf_counter()
-    compiled = prep.fn.lower(*prep.args).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    final = jax.block_until_ready(compiled(*prep.args))
-    run_s = time.perf_counter() - t0
-    rows = batched._rows(final, prep.specs)
-    return {"episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s, "run_s": run_s,
-            "episodes_per_s": len(specs) / run_s, "ok": sum(r["status"] == "ok" for r in rows)}
+    t = time_group(_one_group(specs))
+    return {"episodes": len(specs), "setup_s": t.setup_s, "compile_s": t.compile_s, "run_s": t.run_s,
+            "episodes_per_s": len(specs) / t.run_s, "ok": sum(r["status"] == "ok" for r in t.rows)}
 
 
 def run(sizes: list[int], prep_rows: int, duration_s: float, dtype: str = "float64") -> dict:
@@ -82,7 +81,7 @@ def run(sizes: list[int], prep_rows: int, duration_s: float, dtype: str = "float
         t0 = time.perf_counter()
         plan = make_plan(_config(duration_s, dtype, n=n))
         plan_s = time.perf_counter() - t0
-        _, prep_s = _prepare(list(plan.episodes))
+        prep_s = _prepare(plan.episodes)
         out["prep"] = {"design_n": n, "rows": plan.n_episodes, "plan_s": plan_s, "prepare_s": prep_s,
                        "us_per_row": (plan_s + prep_s) / plan.n_episodes * 1e6}
     for size in sizes:

@@ -49,13 +49,13 @@ def plant_batch(plants) -> tuple[Any, Any, Indices]:
         return stacked, axes, mjx_model(plants[0])[1]
     base, idx = mjx_model(layouts[0])
     per = [fields.model_fields(p) for p in plants]
+    if len(plants) == 1:
+        return _replace(base, per[0]), None, idx
     varying = {}
     for name in per[0]:
         col = np.stack([f[name] for f in per])
-        if not (col == col[:1]).all() or len(plants) == 1:
+        if not (col == col[:1]).all():
             varying[name] = col
-    if len(plants) == 1:
-        return _replace(base, {k: v[0] for k, v in varying.items()}), None, idx
     model = _replace(base, varying)
     axes = _replace(jax.tree.map(lambda _: None, base), {k: 0 for k in varying})
     return model, axes, idx

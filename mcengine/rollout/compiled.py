@@ -27,11 +27,3 @@ def release_compiled() -> None:
                 obj.cache_clear()
     jax.clear_caches()
 
-
-def mapping_count() -> int | None:
-    """This process's memory mappings (Linux ``/proc/self/maps``), or None elsewhere."""
-    try:
-        with open("/proc/self/maps", "rb") as f:
-            return sum(1 for _ in f)
-    except OSError:
-        return None
