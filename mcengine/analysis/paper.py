@@ -209,16 +209,26 @@ def study_table(study: str, df: pd.DataFrame) -> str:
     return markdown_table(pd.DataFrame(rows, columns=["row", "n", "status", *metrics]))
 
 
+def _label_means(study: str, df: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
+    ok = df[df["status"] == "ok"]
+    if not len(ok):
+        return pd.DataFrame(columns=list(metrics))
+    return ok.assign(_row=row_labels(study, ok)).groupby("_row")[list(metrics)].mean()
+
+
+def _get(mean: pd.DataFrame, row: str, metric: str) -> float:
+    return float(mean[metric].get(row, float("nan"))) if metric in mean else float("nan")
+
+
 def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
     """The orderings that carry Table IV's message, on seed means of ok episodes:
     [(statement, holds)]. A missing row makes its statements False. The pre-drift cost
     needs a 5 % margin (paper: 37.6 vs 24.0 um) so that a rounding-level difference does
     not count as a cost."""
-    ok = df[df["status"] == "ok"]
-    mean = ok.groupby(["controller", "sensor.rate_hz"])[list(DRIFT_METRICS)].mean()
+    mean = _label_means("freqdrift", df, DRIFT_METRICS)
 
     def m(c, rate, metric):
-        return float(mean[metric].get((c, float(rate)), float("nan"))) if len(mean) else float("nan")
+        return _get(mean, f"{c} {'1 kHz' if rate == 1000 else f'{rate:g} Hz'}", metric)
 
     return [
         ("25 Hz: fixed-frequency preview's drift peak velocity exceeds feedback's",
@@ -230,17 +240,6 @@ def freqdrift_orderings(df: pd.DataFrame) -> list[tuple[str, bool]]:
         ("25 Hz: adaptive pays a pre-drift cost (pre RMS over 5 % above fixed preview's)",
          m("preview_adaptive", 25, "rms_e_pre_um") > 1.05 * m("preview_fixed", 25, "rms_e_pre_um")),
     ]
-
-
-def _label_means(study: str, df: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
-    ok = df[df["status"] == "ok"]
-    if not len(ok):
-        return pd.DataFrame(columns=list(metrics))
-    return ok.assign(_row=row_labels(study, ok)).groupby("_row")[list(metrics)].mean()
-
-
-def _get(mean: pd.DataFrame, row: str, metric: str) -> float:
-    return float(mean[metric].get(row, float("nan"))) if metric in mean else float("nan")
 
 
 HARD_CAPS = (3.0, 2.5, 2.0, 1.5)  # the paper's finite caps of each form (configs/force.yaml runs all)
