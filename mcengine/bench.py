@@ -42,9 +42,14 @@ WORKLOADS = {
 
 
 def workload_params(workload: str, duration_s: float, admm_iters: int | None,
-                    dtype: str = "float64", shortcut: bool = True) -> list[Params]:
+                    dtype: str = "float64", shortcut: bool = True,
+                    active_rounds: int | None = None) -> list[Params]:
     w = WORKLOADS[workload]
-    ctrl = {"qp_shortcut": shortcut} if admm_iters is None else {"admm_iters": admm_iters, "qp_shortcut": shortcut}
+    ctrl = {"qp_shortcut": shortcut}
+    if admm_iters is not None:
+        ctrl["admm_iters"] = admm_iters
+    if active_rounds is not None:
+        ctrl["qp_active_set_rounds"] = active_rounds
     return [Params.model_validate({"duration_s": duration_s, "controller": ctrl, "dtype": dtype,
                                    "plant": {"dof": w["dof"]}, "sensor": {"noise_um": s}})
             for s in w["noise_um"]]
@@ -151,15 +156,16 @@ def device_info() -> dict:
 
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
-        workload: str = "ablation", dtype: str = "float64", shortcut: bool = True) -> dict:
+        workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
+        active_rounds: int | None = None) -> dict:
     """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic."""
-    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut)
+    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut, active_rounds)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     w = WORKLOADS[workload]
     out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
            "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
-           "qp_shortcut": shortcut,
+           "qp_shortcut": shortcut, "qp_active_set_rounds": points[0].controller.qp_active_set_rounds,
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
         out["results"].append(bench_cpu(workload, cpu_episodes,
@@ -175,7 +181,8 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
 def format_table(out: dict) -> str:
     d = out["device"]
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
-             f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
+             f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
+             f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
              f"(jax {d['jax']})",
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
@@ -196,7 +203,8 @@ def format_table(out: dict) -> str:
 def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.0,
          admm_iters: int | None = None, json_out: str | None = "default",
          workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
-         reps: int = 20, qps: int = 200, prep_rows: int | None = None) -> int:
+         reps: int = 20, qps: int = 200, prep_rows: int | None = None,
+         active_rounds: int | None = None) -> int:
     """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
     the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
     ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
@@ -205,6 +213,8 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
         raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing, sobol")
     if prep_rows is not None and workload != "sobol":
         raise SystemExit("--prep-rows is an option of --workload sobol")
+    if active_rounds is not None and (workload not in WORKLOADS or not 0 <= active_rounds <= 25):
+        raise SystemExit("--active-rounds: 0..25, for the ablation, noise and lab_pd workloads")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
@@ -228,7 +238,7 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
         json_out = "results/bench/sobol.json" if json_out == "default" else json_out
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
-        out = run(batch, cpu_episodes, duration_s, admm_iters, workload, dtype, shortcut)
+        out = run(batch, cpu_episodes, duration_s, admm_iters, workload, dtype, shortcut, active_rounds)
         print(format_table(out))
         json_out = "results/bench/bench.json" if json_out == "default" else json_out
     if json_out:

@@ -321,12 +321,13 @@ def bench(
     reps: Optional[int] = typer.Option(None, "--reps", help="timing: OSQP repetitions of the recorded QP sequence", show_default=False),
     dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
     shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
+    active_rounds: Optional[int] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off)", show_default=False),
     prep_rows: Optional[int] = typer.Option(None, "--prep-rows", help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
              "json_out": json_out, "workload": workload, "dtype": dtype, "shortcut": None if shortcut else False,
-             "reps": reps, "prep_rows": prep_rows}
+             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
     _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 

@@ -173,11 +173,14 @@ class ControllerParams(_Frozen):
     admm_iters: int = Field(50, ge=1, le=10000)
     admm_rho: float = Field(0.03, gt=0)
     admm_fail_res: float = Field(
-        1e-4, gt=0, description="ADMM primal residual above which a fixed-iteration solve counts "
-        "as infeasible (feasible warm-started solves stay below 1e-5)")
+        1e-4, gt=0, description="ADMM primal residual above which a solve counts as infeasible "
+        "(after iterating on up to 4 x admm_iters while above it)")
     qp_shortcut: bool = Field(
         True, description="batched ADMM: take the unconstrained minimiser -H^-1 q wherever it is "
         "feasible on every row (then it is the exact QP optimum); ADMM only for the rest")
+    qp_active_set_rounds: int = Field(
+        2, ge=0, le=25, description="with qp_shortcut: guesses of the active rows (solved exactly, "
+        "accepted only where the KKT conditions hold) before ADMM; 0 = straight to ADMM")
     admm_buffer: float = Field(
         0.25, gt=0, le=1, description="with qp_shortcut: the ADMM buffer as a fraction of the batch "
         "(more constrained episodes take further passes; 1 = one full pass)")

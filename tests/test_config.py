@@ -97,6 +97,9 @@ BAD = [
     ("float32-grid-on-cpu", GOOD + "grid: {dtype: [float64, float32]}\n", [], ["`grid.dtype`", "float64 only"]),
     ("bad-dtype", GOOD + "dtype: float16\n", [], ["`dtype`", "float64", "float32"]),
     ("latency-not-whole-ticks", GOOD + "sensor: {latency_ms: 15.5}\n", [], ["latency_ms", "whole number"]),
+    ("devices-zero", GOOD.replace("backend: cpu", "backend: jax") + "devices: 0\n", [], ["`devices", "greater than or equal to 1"]),
+    ("devices-too-many", GOOD.replace("backend: cpu", "backend: jax") + "devices: 64\n", [], ["`devices`", "64 devices asked for"]),
+    ("devices-unknown-id", GOOD.replace("backend: cpu", "backend: jax"), ["devices=[7]"], ["`devices`", "[7] not among the local ones"]),
     ("force-cap-not-positive", GOOD + "controller: {f_max_mN: -1.0}\n", [], ["`controller.f_max_mN`", "greater than 0"]),
 ]
 

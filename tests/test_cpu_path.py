@@ -109,3 +109,27 @@ def test_bench_sizes_zero_runs_the_cpu_path_only(monkeypatch, tmp_path):
     assert bench.main(sizes="0", cpu_episodes=1, duration_s=0.1, json_out=str(tmp_path / "b.json")) == 0
     assert [r["backend"] for r in bench.run([], 1, 0.1)["results"]] == ["cpu"]
     assert "2.4x OSQP" in bench.format_table(bench.run([], 1, 0.1))
+
+
+def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
+    """bench_jax's row carries the local device count and steps/s per device, and the
+    table prints them when there are several (one device: no extra column)."""
+    import jax
+
+    captured = {}
+
+    def fake_group(group):
+        captured["n"] = len(group)
+        return bench.GroupTiming(0.1, 0.2, 2.0, [{"status": "ok", "admm_fraction": 0.25}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+    monkeypatch.setattr(jax, "local_device_count", lambda: 4)
+    pts = bench.workload_params("lab_pd", 0.1, None)
+    r = bench.bench_jax("lab_pd", 8, pts)
+    assert r["devices"] == 4 and r["steps_per_s"] == pytest.approx(8 * 100 / 2.0)
+    assert r["steps_per_s_per_device"] == pytest.approx(r["steps_per_s"] / 4)
+    out = {"workload": "lab_pd", "duration_s": 0.1, "admm_iters": 50, "dtype": "float64", "qp_shortcut": True,
+           "device": bench.device_info(), "results": [{**r, "speedup_vs_cpu": None}]}
+    assert "(4 devices, 100 steps/s each)" in bench.format_table(out)
+    out["results"][0]["devices"] = 1
+    assert "devices" not in bench.format_table(out).splitlines()[-1]

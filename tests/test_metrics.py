@@ -61,3 +61,29 @@ def test_a_window_without_ticks_gives_nan_and_masked_ticks_do_not_count():
     row = metrics.finalize(acc, 1, Ts)
     assert row["rms_e_free_um"] == pytest.approx(1e-3 * 1e6)
     assert np.isnan(row["rms_e_contact_um"]) and np.isnan(row["peak_force_contact_mN"])
+
+
+def test_shear_metric_budget_is_the_task_key_not_the_controller_tuning():
+    """The violation metric's budget is ``task.shear_budget_mm_s`` (default 0.80 mm/s):
+    sweeping the controllers' ``v_shear_mm_s`` tuning leaves it where it is, and a
+    constant 0.7 mm/s shear violates 0.5 mm/s for the whole contact window but not 0.8."""
+    from mcengine.params import Params
+    from mcengine.rollout import tick
+
+    base = Params.model_validate({"plant": {"dof": 3}})
+    assert base.task.shear_budget_mm_s == 0.80
+    budgets = {v: float(tick.point_consts(base.model_copy(update={"controller": base.controller.model_copy(
+        update={"v_shear_mm_s": v})})).v_budget) for v in (0.3, 0.8, 2.0)}
+    assert set(budgets.values()) == {0.8e-3}
+    tighter = Params.model_validate({"plant": {"dof": 3}, "task": {"shear_budget_mm_s": 0.5}})
+    assert float(tick.point_consts(tighter).v_budget) == 0.5e-3
+    t = np.arange(9000) * Ts
+    z = jnp.zeros_like(jnp.asarray(t))
+    s = metrics.Signals(t=jnp.asarray(t), e=z, edot=z, e_lat=z, shear=z + 0.7e-3, force=z, friction=z,
+                        slack=z, fallback=z)
+    win = jnp.asarray(metrics.windows(base.task))
+    with jax.enable_x64(True):
+        for p, want in ((base, 0.0), (tighter, 5000.0)):
+            acc = metrics.from_traces(win, jnp.asarray(tick.point_consts(p).v_budget), s)
+            got = metrics.finalize(acc, 3, Ts)["shear_violation_contact_ms"]
+            assert got == pytest.approx(want, abs=1.0), p.task.shear_budget_mm_s

@@ -52,3 +52,27 @@ def test_registry_resolves_import_paths(on_path):
     assert spec.name == PLUGIN and spec.dof == 1 and spec.family.name == "predictive_pd"
     with pytest.raises(registry.UnknownController, match="not an mcengine Family"):
         registry.get("predictive_pd:math")
+
+
+def test_registry_resolves_entry_points(monkeypatch, on_path):
+    """A controller installed by a package under the ``mcengine.controllers`` entry point
+    group is found by its entry-point name (the group is faked: no package is installed)."""
+    from importlib.metadata import EntryPoint
+
+    ep = EntryPoint(name="my_pd", value=PLUGIN, group=registry.ENTRY_POINT_GROUP)
+    seen = []
+
+    def fake(group=None):
+        seen.append(group)
+        return [ep] if group == registry.ENTRY_POINT_GROUP else []
+
+    monkeypatch.setattr(registry, "entry_points", fake)
+    registry._plugin.cache_clear()
+    try:
+        spec = registry.get("my_pd")
+        assert spec.name == "my_pd" and spec.family.name == "predictive_pd" and spec.dof == 1
+        assert seen == [registry.ENTRY_POINT_GROUP]
+        with pytest.raises(registry.UnknownController, match="entry point in mcengine.controllers"):
+            registry.get("not_installed")
+    finally:
+        registry._plugin.cache_clear()

@@ -84,10 +84,12 @@ def synthetic():
     return dict(q=np.stack(qs), l=np.stack(ls), u=np.stack(us), warm=cold)
 
 
-@functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters"))
-def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None, active=None):
+@functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters", "rounds"))
+def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None, active=None, rounds=0):
+    """The batch solver; ``rounds=0`` (default here): shortcut + ADMM, the active-set tier
+    off, so the ADMM tier is what these tests compare; the tier has its own tests."""
     return batch.solve_batch(bf, q, l, u, warm, iters=iters, capacity=capacity,
-                             fail_res=FAIL_RES, max_iters=max_iters, active=active)
+                             fail_res=FAIL_RES, max_iters=max_iters, active=active, active_rounds=rounds)
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "max_iters"))
@@ -187,7 +189,7 @@ def test_warm_start_chain_over_consecutive_ticks(recorded, name):
     @jax.jit
     def chains(q, l, u):
         def step_batch(w, x):
-            r = batch.solve_batch(bf, *x, w, iters=ITERS, fail_res=FAIL_RES)
+            r = batch.solve_batch(bf, *x, w, iters=ITERS, fail_res=FAIL_RES, active_rounds=0)
             return r.warm, (r.sol.x[0], r.used_admm[0])
 
         def step_plain(w, x):
@@ -299,8 +301,9 @@ def _lateral_qp(rows, v_mm_s, axis_index):
     return name, tuple(np.asarray(a) for a in v)
 
 
+@pytest.mark.parametrize("rounds", [0, batch.ACTIVE_ROUNDS])
 @pytest.mark.parametrize("rows, axis_index", [("hard", 1), ("soft", 0)])
-def test_infeasible_qps_still_flagged(rows, axis_index):
+def test_infeasible_qps_still_flagged(rows, axis_index, rounds):
     """The hard octagon with 60 mm/s of lateral velocity, and the *soft* form with 60
     mm/s of axial velocity (its input box and axial rows can conflict: the soft QP
     is not feasible by construction), are infeasible (OSQP) and flagged unusable,
@@ -315,7 +318,7 @@ def test_infeasible_qps_still_flagged(rows, axis_index):
     warm = ADMMState(rng.normal(0, 1e-3, (2, P.shape[0])), rng.normal(0, 1e-3, (2, A.shape[0])),
                      rng.normal(0, 1.0, (2, A.shape[0])))
     bf = factors(name)
-    for r in (run_batch(bf, q, l, u, warm, capacity=1),
+    for r in (run_batch(bf, q, l, u, warm, capacity=1, rounds=rounds),
               batch.BatchResult(*run_plain(bf.admm, q, l, u, warm), used_admm=None)):
         ok = np.asarray(r.usable)
         assert not ok[0] and ok[1]
@@ -324,7 +327,7 @@ def test_infeasible_qps_still_flagged(rows, axis_index):
     print(f"\n{rows}: infeasible QP status {int(r.sol.status[0])} after {int(r.sol.iters[0])} iterations, "
           f"prim_res {float(r.sol.prim_res[0]):.1e}")
     # an inactive (parked) episode costs nothing and is not usable; the rest is unchanged
-    r = run_batch(bf, q, l, u, warm, capacity=1, active=np.array([False, True]))
+    r = run_batch(bf, q, l, u, warm, capacity=1, active=np.array([False, True]), rounds=rounds)
     assert not r.used_admm[0] and list(np.asarray(r.usable)) == [False, True]
     assert int(r.sol.iters[0]) == 0 and all(np.all(np.asarray(a)[0] == 0) for a in r.warm)
     # extend=False: the fixed budget only (the old rule's verdict, from 50 iterations)
@@ -333,16 +336,97 @@ def test_infeasible_qps_still_flagged(rows, axis_index):
     assert int(sol.iters) == ITERS and not bool(ok)
 
 
-def test_non_finite_episode_is_isolated(synthetic):
+@pytest.mark.parametrize("rounds", [0, batch.ACTIVE_ROUNDS])
+def test_non_finite_episode_is_isolated(synthetic, rounds):
     bf = factors("mpc1")
     q, l, u = (np.array(a) for a in data_of(synthetic)[:3])
     warm = synthetic["warm"]
     q[3, 2] = np.nan
     l[5, 30] = np.nan
-    full = run_batch(bf, q, l, u, warm, capacity=4)
-    clean = run_batch(bf, *data_of(synthetic), capacity=4)
+    full = run_batch(bf, q, l, u, warm, capacity=4, rounds=rounds)
+    clean = run_batch(bf, *data_of(synthetic), capacity=4, rounds=rounds)
     st, ok = np.asarray(full.sol.status), np.asarray(full.usable)
     assert st[3] == st[5] == QPStatus.NON_FINITE and not ok[3] and not ok[5]
     assert all(np.all(np.asarray(a)[[3, 5]] == 0) for a in full.warm)
     keep = np.setdiff1d(np.arange(40), [3, 5])
     np.testing.assert_array_equal(np.asarray(full.sol.x)[keep], np.asarray(clean.sol.x)[keep])
+
+
+# --- the exact active-set tier ---------------------------------------------------------
+
+
+def _kkt_violation(P, A, q, l, u, x, y):
+    """Independent NumPy check of the QP's KKT conditions at (x, y), OSQP's convention
+    (y > 0 on an upper bound): stationarity, primal feasibility, complementarity and
+    dual signs, each relative to the scale of its terms."""
+    Ax = A @ x
+    scale_x = np.abs(A).sum(1) * np.abs(x).max() + np.abs(np.where(np.isfinite(u), u, 0))
+    stat = np.abs(P @ x + q + A.T @ y).max() / (np.abs(P @ x).max() + np.abs(q).max() + np.abs(A.T @ y).max())
+    prim = np.max(np.maximum(l - Ax, Ax - u) / scale_x)
+    upper, lower = y > 0, y < 0
+    comp = max(np.max(np.abs(Ax - u)[upper] / scale_x[upper], initial=0.0),
+               np.max(np.abs(Ax - l)[lower] / scale_x[lower], initial=0.0))
+    return max(stat, prim, comp)
+
+
+@pytest.mark.parametrize("name", list(WORKLOADS))
+def test_active_set_tier_is_exact(recorded, synthetic, name):
+    """Where the unconstrained minimiser is infeasible, an accepted active-set guess is
+    the QP's optimum: KKT to rounding (checked in NumPy), status SOLVED, 0 iterations,
+    and at least as close to a tight OSQP as the 50-iteration ADMM it replaces; its warm
+    state is an ADMM fixed point; the rest runs the ADMM exactly as without the tier."""
+    bf = factors(name)
+    P, A = matrices(name)
+    sets = [recorded[name]] + ([synthetic] if name == "mpc1" else [])
+    ref = OSQPSolver(P, A, 1e-10)
+    fm = WORKLOADS[name][2]
+    for d in sets:
+        q, l, u, warm = data_of(d)
+        tier = run_batch(bf, q, l, u, warm, rounds=batch.ACTIVE_ROUNDS)
+        plain = run_batch(bf, q, l, u, warm, rounds=0)
+        cons = np.asarray(plain.used_admm)  # the unconstrained minimiser is infeasible
+        exact = cons & ~np.asarray(tier.used_admm)
+        print(f"\n{name}: {exact.sum()} of {cons.sum()} constrained QPs solved exactly by the tier")
+        # 1-DOF: nearly all; 3-DOF start-up ticks (ADMM warm starts, up to 45 active rows,
+        # octagon vertices with dependent rows) about 40 % at 2 rounds
+        assert exact.sum() >= (0.8 if name == "mpc1" else 0.33) * cons.sum() and exact.sum() >= 3
+        assert not np.any(np.asarray(tier.used_admm) & ~cons)  # the tier never adds ADMM work
+        x, y = np.asarray(tier.sol.x), np.asarray(tier.sol.y)
+        for i in np.nonzero(exact)[0]:
+            assert _kkt_violation(P, A, q[i], l[i], u[i], x[i], y[i]) <= 1e-11
+            x_ref = ref.solve(q[i], l[i], u[i])[0].x
+            e_tier = np.abs(x[i, fm] - x_ref[fm]).max()
+            e_admm = np.abs(np.asarray(plain.sol.x)[i, fm] - x_ref[fm]).max()
+            assert e_tier <= max(e_admm, 1e-9)
+        assert np.all(np.asarray(tier.sol.status)[exact] == QPStatus.SOLVED)
+        assert np.all(np.asarray(tier.sol.iters)[exact] == 0) and np.all(np.asarray(tier.usable)[exact])
+        np.testing.assert_array_equal(np.asarray(tier.warm.x)[exact], x[exact])
+        np.testing.assert_array_equal(np.asarray(tier.warm.y)[exact], y[exact])
+        rest = np.asarray(tier.used_admm)
+        np.testing.assert_array_equal(x[rest], np.asarray(plain.sol.x)[rest])
+        np.testing.assert_array_equal(np.asarray(tier.usable), np.asarray(plain.usable))
+        # 50 ADMM iterations from an accepted pair stay there (a fixed point, through the scaling)
+        sel = np.nonzero(exact)[0][:8]
+        sol, _, ok = run_plain(bf.admm, q[sel], l[sel], u[sel], jax.tree.map(lambda a: np.asarray(a)[sel], tier.warm))
+        assert np.abs(np.asarray(sol.x) - x[sel]).max() <= 1e-7 * np.abs(x[sel]).max() and np.all(np.asarray(ok))
+
+
+def test_active_set_guesses_rejected_when_not_optimal(synthetic):
+    """A guess is accepted only if it is the optimum: with one round from a cold start
+    (the violated rows of the unconstrained minimiser) few guesses hold, and every one
+    that is rejected goes to ADMM; more rounds accept more. Dependent active rows (the
+    input row j with the velocity rows j and j+1 of the 1-DOF QP) are never accepted."""
+    bf = factors("mpc1")
+    P, A = matrices("mpc1")
+    q, l, u, warm = data_of(synthetic)
+    acc = [int((~np.asarray(run_batch(bf, q, l, u, warm, rounds=r).used_admm)).sum()) for r in (0, 1, 2, 3)]
+    print(f"\nsynthetic (cold): QPs taken without ADMM at 0..3 rounds: {acc}")
+    assert acc[0] <= acc[1] <= acc[2] <= acc[3] and acc[3] > acc[1]
+    # a dependent set: u_j fixed at its bound and v_{j+1} - v_j = Ts/m u_j both fixed
+    n = P.shape[0]
+    x_u, Ax, _ = (np.asarray(v) for v in batch.unconstrained_batch(bf, q[:1], l[:1], u[:1]))
+    y = np.zeros(A.shape[0])
+    y[[3, n + 3, n + 4]] = 1.0  # rows: u_3, v_4 (= v_3 + Ts/m u_3), v_3 -> dependent
+    lo, hi = l[0].copy(), u[0].copy()
+    xa, Axa, ya, ok = batch._active_set_one(bf, x_u[0], Ax[0], lo, hi, y, 1, 25)
+    assert not bool(ok)

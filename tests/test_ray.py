@@ -3,8 +3,8 @@ equal to a jax sweep, a worker killed mid-chunk, a failing chunk, a killed drive
 
 One local Ray instance (``ray.init(num_cpus=2)``) serves the whole module. The real-numerics
 test runs 4 short 1-DOF episodes; the fault tests ship a deterministic fake runner to the
-actors (this module is pickled by value, so the actors need not import it). The killed-driver
-test is marked slow: ``python -m pytest -q -m slow tests/test_ray.py``.
+actors (this module is pickled by value, so the actors need not import it). Every test that
+starts a live Ray cluster is marked slow: ``python -m pytest -q -m slow tests/test_ray.py``.
 """
 
 from __future__ import annotations

@@ -47,6 +47,7 @@ def rows():
 def test_sharded_rows_equal_one_device(rows):
     n = "all"
     one, many = rows["1"], rows[n]
+    assert len(one) == len(many) == 7  # the padding episode is dropped
     assert [r["status"] for r in one] == [r["status"] for r in many]
     assert "qp_infeasible" in {r["status"] for r in one} and "ok" in {r["status"] for r in one}
     for a, b in zip(one, many):

@@ -58,6 +58,9 @@ class BatchFactors(NamedTuple):
 
     admm: ADMMFactors
     P_inv: jax.Array  # (n, n) inverse of the unscaled P (the unconstrained minimiser)
+    W: jax.Array  # (n, m) P⁻¹ Aᵀ (an active row's pull on the minimiser)
+    S: jax.Array  # (m, m) A P⁻¹ Aᵀ (the active-set systems are its principal blocks)
+    row_norm: jax.Array  # (m,) ‖Aᵢ‖₁ (the rounding scale of a row's value)
 
 
 class BatchResult(NamedTuple):
@@ -88,7 +91,13 @@ def batch_setup(
     L = jnp.linalg.cholesky(Pw)
     P_inv = jax.scipy.linalg.cho_solve((L, True), jnp.eye(n, dtype=wdt))
     P_inv = 0.5 * (P_inv + P_inv.T)
-    return BatchFactors(f, P_inv.astype(f.G.dtype))
+    Aw = jnp.asarray(A).astype(wdt)
+    W = P_inv @ Aw.T
+    S = Aw @ W
+    S = 0.5 * (S + S.T)
+    dt = f.G.dtype
+    return BatchFactors(f, P_inv.astype(dt), W.astype(dt), S.astype(dt),
+                        jnp.sum(jnp.abs(Aw), axis=1).astype(dt))
 
 
 def unconstrained_batch(bf: BatchFactors, q, l, u):
@@ -123,9 +132,109 @@ def _shortcut(bf: BatchFactors, q, x, Ax):
     return sol, ADMMState(x, Ax, y)
 
 
+ACTIVE_ROUNDS = 2  # default guesses of the active-set tier (= ControllerParams.qp_active_set_rounds)
+ACTIVE_ROWS = 48  # most active rows a guess may hold (fewer when n is smaller)
+_WARM_ACTIVE = 1e-3  # a warm multiplier above this share of the largest marks its row active
+_ROUND_TOL = 1e3  # rounding allowance of the KKT test, in units of eps times the row's scale
+
+
+def _first_guess(Ax_u, l, u, y_warm):
+    """Rows' sides of the first active-set guess (+1 upper, −1 lower, 0 inactive): the
+    previous answer's active rows (``|y_warm|`` above ``_WARM_ACTIVE`` of its largest:
+    an ADMM answer's inactive multipliers are small but not zero), the rows the
+    unconstrained minimiser violates, and every equality row."""
+    big = jnp.abs(y_warm) > _WARM_ACTIVE * jnp.max(jnp.abs(y_warm), initial=0.0)
+    side = jnp.where(big & (y_warm > 0), 1, jnp.where(big & (y_warm < 0), -1, 0))
+    side = jnp.where(Ax_u > u, 1, jnp.where(Ax_u < l, -1, side))
+    return jnp.where(l == u, 1, side).astype(jnp.int32)
+
+
+def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int):
+    """One QP's candidate optimum for one guess of its active set:
+    ``(x, Ax, y, accepted, next_side)``.
+
+    A guess gives each row a side (+1 upper, −1 lower, 0 inactive); the rows on a side
+    hold as equalities, ``A_K x = b_K``, so ``x = x_u − W_K λ`` with
+    ``S_KK λ = A_K x_u − b_K`` (``W = P⁻¹Aᵀ``, ``S = A P⁻¹ Aᵀ``, one K×K Cholesky solve;
+    ``S_KK`` is positive definite exactly when the active rows are independent). The
+    pair ``(x, y)``, ``y_K = λ``, satisfies the KKT conditions of the QP, and is
+    therefore its unique optimum, when every row holds, every active row holds with
+    equality and every multiplier has its side's sign (OSQP's convention: ``y > 0`` on
+    an upper bound), each up to rounding (``_ROUND_TOL``·eps·scale): then it is
+    accepted. A guess with more than ``rows`` active rows, a singular (dependent) set
+    or a non-finite value is not. ``next_side`` is the primal–dual active-set
+    correction of a rejected guess (drop wrong-sign rows, add violated ones).
+    """
+    m = l.shape[0]
+    dtype = x_u.dtype
+    eps = jnp.finfo(dtype).eps
+    eq = l == u
+    act = side != 0
+    b = jnp.where(side > 0, u, l)
+    (idx,) = jnp.nonzero(act, size=rows, fill_value=m)
+    valid = idx < m
+    ic = jnp.minimum(idx, m - 1)
+    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic][:, ic], jnp.eye(rows, dtype=dtype))
+    r = jnp.where(valid, Ax_u[ic] - b[ic], 0.0)
+    lam = jnp.where(valid, jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(M), True), r), 0.0)
+    x = x_u - jnp.matmul(bf.W[:, ic], lam, precision=_HI)
+    Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
+    y = jnp.zeros((m,), dtype).at[idx].set(lam, mode="drop")
+    tol = _ROUND_TOL * eps * (bf.row_norm * jnp.max(jnp.abs(x)) + jnp.abs(jnp.where(act, b, 0.0)))
+    tol_y = _ROUND_TOL * eps * jnp.max(jnp.abs(y), initial=1.0)
+    dual_ok = eq | (side * y >= -tol_y)
+    # every row within its bounds (NaN bounds fail), the active ones at their bound
+    held = (l - tol <= Ax) & (Ax <= u + tol) & (~act | (jnp.abs(Ax - b) <= tol))
+    ok = (jnp.sum(act) <= rows) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) \
+        & jnp.all(held) & jnp.all(dual_ok)
+    new = jnp.where(act & ~dual_ok, 0, side)
+    new = jnp.where(~act & (Ax > u + tol), 1, jnp.where(~act & (Ax < l - tol), -1, new))
+    return x, Ax, y, ok, jnp.where(eq, 1, new).astype(side.dtype)
+
+
+def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int):
+    """Up to ``rounds`` guesses for one QP from :func:`_first_guess`: ``(x, Ax, y, accepted)``
+    (for tests and single QPs; :func:`solve_batch` runs each round on the rejected rows only)."""
+    side = _first_guess(Ax_u, l, u, y_warm)
+    x, Ax, y, ok, side = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows)
+    for _ in range(rounds - 1):
+        x2, Ax2, y2, ok2, side2 = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows)
+        x, Ax, y = (jnp.where(ok, a, b) for a, b in ((x, x2), (Ax, Ax2), (y, y2)))
+        side = jnp.where(ok, side, side2)
+        ok = ok | ok2
+    return x, Ax, y, ok
+
+
 def _where_rows(mask, a, b):
     """Row-wise select of two pytrees with a leading batch axis."""
     return jax.tree.map(lambda s, t: jnp.where(mask.reshape((-1,) + (1,) * (s.ndim - 1)), s, t), a, b)
+
+
+def _compacted(fn, mask, cap: int, inputs, outputs):
+    """``fn`` on the rows where ``mask`` holds, ``cap`` rows per pass, scattered into ``outputs``.
+
+    ``fn(*rows, valid)`` maps a batch of input rows (and a (b,) bool of the rows that are
+    real) to a pytree shaped like ``outputs`` with that batch. Under ``vmap`` a branch
+    does not skip work, so the masked rows are gathered into a buffer of ``cap`` rows
+    (``jnp.nonzero(size=cap)``); a ``lax.while_loop`` takes further passes while any is
+    left, so the answer never depends on ``cap``, only the time does, and a tick with no
+    masked row costs one test. ``cap >= B``: one pass over the whole batch with a select.
+    """
+    B = mask.shape[0]
+    if cap >= B:
+        res = fn(*inputs, mask)
+        return jax.tree.map(lambda new, old: jnp.where(mask.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
+                            res, outputs)
+
+    def body(carry):
+        remaining, out = carry
+        (idx,) = jnp.nonzero(remaining, size=cap, fill_value=B)  # B: an empty slot
+        rows = jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
+        res = fn(*rows, idx < B)
+        out = jax.tree.map(lambda dst, src: dst.at[idx].set(src, mode="drop"), out, res)
+        return remaining.at[idx].set(False, mode="drop"), out
+
+    return lax.while_loop(lambda c: jnp.any(c[0]), body, (mask, outputs))[1]
 
 
 def solve_batch(
@@ -143,6 +252,7 @@ def solve_batch(
     precision=lax.Precision.HIGHEST,
     unroll: int = 1,
     active=None,
+    active_rounds: int = ACTIVE_ROUNDS,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -161,6 +271,10 @@ def solve_batch(
             buffer row and no iterations; its answer is the unconstrained minimiser,
             ``usable`` False, ``used_admm`` False and its warm state the cold start.
             Default: all active.
+        active_rounds: guesses of the active-set tier (:func:`_active_set_one`) for the
+            episodes whose unconstrained minimiser is infeasible, before ADMM; an
+            accepted guess is the exact optimum (status SOLVED, iters 0) and that
+            episode skips ADMM. 0: off (every such episode runs ADMM).
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -181,6 +295,27 @@ def solve_batch(
     dtype = f.G.dtype
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     warm = jax.tree.map(lambda a: jnp.asarray(a, dtype), warm)
+    if active_rounds > 0:
+        rows = min(ACTIVE_ROWS, x_u.shape[-1], l.shape[-1])
+
+        def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
+            xa, Axa, ya, acc, nxt = jax.vmap(
+                lambda *a: _active_set_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb)
+            prim, dual, _, _ = jax.vmap(lambda *a: admm._residuals(f, *a))(qb, xa, Axa, ya)
+            n_b = xa.shape[0]
+            s_b = QPSolution(xa, ya, jnp.full((n_b,), QPStatus.SOLVED, jnp.int32), prim, dual,
+                             jnp.zeros((n_b,), jnp.int32))
+            return s_b, ADMMState(xa, Axa, ya), acc, nxt
+
+        # each round on the rows still without an answer; an accepted row takes the exact
+        # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess
+        side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
+        for _ in range(int(active_rounds)):
+            sol, state, acc, side = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q),
+                                               (sol, state, jnp.zeros_like(need), side))
+            acc = acc & need
+            ok = ok | acc
+            need = need & ~acc
 
     def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
@@ -190,29 +325,7 @@ def solve_batch(
             )
         )(qb, lb, ub, wb, ext)
 
-    if cap == B:
-        s_a, w_a, ok_a = solve(q, l, u, warm, need)
-        sol = _where_rows(need, s_a, sol)
-        state = _where_rows(need, w_a, state)
-        ok = jnp.where(need, ok_a, ok)
-    else:
-
-        def cond(carry):
-            return jnp.any(carry[0])
-
-        def body(carry):
-            remaining, sol, state, ok = carry
-            (idx,) = jnp.nonzero(remaining, size=cap, fill_value=B)  # B: an empty slot
-            take = lambda a: jnp.take(a, idx, axis=0, mode="clip")  # noqa: E731
-            s_a, w_a, ok_a = solve(take(q), take(l), take(u), jax.tree.map(take, warm), idx < B)
-            put = lambda dst, src: dst.at[idx].set(src, mode="drop")  # noqa: E731
-            sol = jax.tree.map(put, sol, s_a)
-            state = jax.tree.map(put, state, w_a)
-            ok = put(ok, ok_a)
-            return put(remaining, jnp.zeros((cap,), bool)), sol, state, ok
-
-        _, sol, state, ok = lax.while_loop(cond, body, (need, sol, state, ok))
-
+    sol, state, ok = _compacted(solve, need, cap, (q, l, u, warm), (sol, state, ok))
     state = _where_rows(ok, state, jax.tree.map(jnp.zeros_like, state))
     return BatchResult(sol, state, ok, need)
 

@@ -2,8 +2,9 @@
 
 * ``admm`` with the exact unconstrained shortcut (:func:`mcengine.qp.batch.solve_batch`,
   the default): ``x = -P^-1 q`` where that is feasible on every row (the QP's optimum),
-  the warm-started fixed-iteration ADMM for the rest, compacted into a buffer of
-  ``capacity`` rows.
+  then the exact active-set tier (``active_rounds`` guesses of the active rows, accepted
+  only where the KKT conditions hold), and the warm-started fixed-iteration ADMM for the
+  rest, compacted into a buffer of ``capacity`` rows.
 * ``admm`` without the shortcut (``controller.qp_shortcut: false``): every episode runs the
   ADMM (:func:`mcengine.qp.admm.admm_solve_usable`, vmapped).
 * ``unconstrained``: the closed form for every episode (ignores the constraints).
@@ -33,6 +34,7 @@ class Settings(NamedTuple):
     fail_res: float
     shortcut: bool
     capacity: int | None  # ADMM buffer rows per pass (None: the whole batch)
+    active_rounds: int = batch.ACTIVE_ROUNDS  # active-set guesses before ADMM (0: none)
 
 
 def setup(P, A, kind: str, rho: float):
@@ -49,7 +51,7 @@ def solve(s: Settings, factors, qp, warm, active):
         return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
     if s.shortcut:
         r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, iters=s.iters, capacity=s.capacity,
-                              fail_res=s.fail_res, active=active)
+                              fail_res=s.fail_res, active=active, active_rounds=s.active_rounds)
         return r.sol.x, r.warm, r.usable, r.used_admm
     sol, warm, ok = jax.vmap(lambda q, l, u, w, a: admm.admm_solve_usable(
         factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a))(qp.q, qp.l, qp.u, warm, active)

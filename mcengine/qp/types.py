@@ -33,26 +33,6 @@ class QPStatus:
     DUAL_INFEASIBLE = 5  # unbounded below (only possible when P is not PD)
 
 
-QP_STATUS_MESSAGES: dict[int, str] = {
-    QPStatus.UNSOLVED: "Not solved.",
-    QPStatus.SOLVED: "Solved to the requested tolerance.",
-    QPStatus.MAX_ITER: (
-        "The iteration budget was spent before the residuals met the tolerance; "
-        "the iterate is returned and usable. Increase the iteration count for a tighter answer."
-    ),
-    QPStatus.PRIMAL_INFEASIBLE: (
-        "Primal infeasible: no x satisfies l <= Ax <= u (certificate: the last dual step)."
-    ),
-    QPStatus.NON_FINITE: "Non-finite values (NaN/inf) appeared in the data or the iterates.",
-    QPStatus.DUAL_INFEASIBLE: "Dual infeasible: the problem is unbounded below.",
-}
-
-
-def status_message(status: int) -> str:
-    """Human-readable message for a status code (host side, not for traced code)."""
-    return QP_STATUS_MESSAGES.get(int(status), f"Unknown status {int(status)}.")
-
-
 def is_usable(status: Any) -> Any:
     """True where the primal ``x`` may be applied (SOLVED or MAX_ITER).
 
@@ -83,4 +63,4 @@ class QPSolution(NamedTuple):
     iters: Any
 
 
-__all__ = ["QPStatus", "QP_STATUS_MESSAGES", "QPSolution", "is_usable", "status_message"]
+__all__ = ["QPStatus", "QPSolution", "is_usable"]

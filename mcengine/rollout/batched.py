@@ -69,7 +69,7 @@ def structure_key(params: Params, controller: str):
     S = tick.make_structure(params, spec)
     return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
             solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, c.qp_shortcut,
-            c.admm_buffer, params.dtype, surf.table_key(params.surface, params.plant.timestep_s))
+            c.admm_buffer, c.qp_active_set_rounds, params.dtype, surf.table_key(params.surface, params.plant.timestep_s))
 
 
 class Static(NamedTuple):
@@ -260,7 +260,8 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     if solver != "none":
         factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
         capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
-        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity)
+        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
+                                    c.qp_active_set_rounds)
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     mesh = devices_mod.mesh(devices)
     if mesh is not None:
