@@ -10,20 +10,21 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
-# PART=1: the 1-DOF curve; PART=2: 3-DOF, kernels per step, no-QP baseline; unset: both.
+# One call (<= 10 min): the stages in order of value; each has its own time limit.
+# PART=2 adds the no-QP baseline, plain ADMM and the CPU reference beside batch 120.
 if [ "${PART:-1}" = 1 ]; then
-# Largest batch first (the target): default (shortcut + active-set tier), shortcut only, plain ADMM.
-stage ${T1:-110} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
-stage ${T1:-110} --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
-stage ${T1:-110} --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
-stage ${T2:-100} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
-stage ${T2:-150} --sizes 10000,1000,120 --cpu-episodes 0 --json-out "$OUT/gpu_10k_1k_120.json"
-fi
-[ -n "${SHORT:-}" ] && exit 0  # a call with little device time left stops here
-if [ "${PART:-2}" = 2 ]; then
-stage ${T2:-150} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
-timeout ${T3:-200} python3 sweeps/gpu_profile.py --sizes 120,1000,10000,100000 --duration-s 0.2 \
+stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
+stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
+stage ${T1:-70} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
+stage ${T2:-130} --sizes 10000,1000,120 --cpu-episodes 0 --json-out "$OUT/gpu_10k_1k_120.json"
+stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
+timeout ${T3:-90} python3 sweeps/gpu_profile.py --sizes 120,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
+fi
+if [ "${PART:-1}" = 2 ]; then
+stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
 stage 60 --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
+timeout 120 python3 sweeps/gpu_profile.py --sizes 1000,10000 --duration-s 0.2 \
+    --json-out "$OUT/gpu_profile2.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
 stage 80 --sizes 120 --cpu-episodes 4 --duration-s 2 --json-out "$OUT/gpu_120_cpu.json"
 fi

@@ -313,16 +313,10 @@ def _rows(final: Carry, specs) -> list[dict]:
     rows = []
     for i in range(len(specs)):
         ok = status[i] == tick.STATUS_OK
-        row = {"status": tick.STATUS_NAMES[int(status[i])], "t_fail_s": float(t_fail[i])}
-        row.update({k: float(v[i]) if ok else float("nan") for k, v in cols.items()})
         steps = n_steps if ok else int(round(t_fail[i] / p0.plant.timestep_s))
-        row.update({"solve_mean_us": float("nan"), "solve_p95_us": float("nan"),
-                    "solve_max_us": float("nan"),
-                    # share of the ticks whose QP the exact shortcut could not take (ADMM ran)
-                    "admm_fraction": float(n_admm[i]) / max(steps, 1) if has_qp else float("nan"),
-                    # ticks completed (a failed episode stops at its failure tick)
-                    "steps": steps})
-        rows.append(row)
+        rows.append(tick.result_row(int(status[i]), float(t_fail[i]), {k: v[i] for k, v in cols.items()},
+                                    p0.plant.dof, p0.task.hover_only, steps,
+                                    admm_fraction=float(n_admm[i]) / max(steps, 1) if has_qp else float("nan")))
     return rows
 
 

@@ -223,7 +223,6 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
 
     final = step.unravel_state(sflat)
     status = int(final.status)
-    row = {"status": tick.STATUS_NAMES[status], "t_fail_s": float(final.t_fail)}
     hover = params.task.hover_only
     times = np.arange(T) * Ts
     col = {k: outs[:, s] for k, s in step.out_slices.items()}
@@ -233,20 +232,13 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         raw[k][steps_done:] = np.nan
     slack, fallback, f_hat = np.zeros(T), np.zeros(T, dtype=bool), col["f_hat"][:, 0]
     slack[:steps_done], fallback[:steps_done] = col["slack"][:steps_done, 0], col["fallback"][:steps_done, 0] == 1.0
+    values = {}
     if status == tick.STATUS_OK:
         sig = _signals(S.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
                        ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
-        row.update(metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover))
-    else:
-        row.update({k: float("nan") for k in metrics.metric_columns(dof, hover)})
-    st = solve_times[:n_solves] * 1e6
-    row.update({
-        "solve_mean_us": float(st.mean()) if st.size else float("nan"),
-        "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
-        "solve_max_us": float(st.max()) if st.size else float("nan"),
-        "admm_fraction": float("nan"),  # batched path only
-        "steps": steps_done,
-    })
+        values = metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover)
+    row = tick.result_row(status, float(final.t_fail), values, dof, hover, steps_done,
+                          solve_us=solve_times[:n_solves] * 1e6)
     if record:
         raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
         row["trace"] = {k: np.array(v[:steps_done]) for k, v in raw.items()}

@@ -218,6 +218,28 @@ def signals(task, t, p, v, s, sdot, qfrc_tip, slack, fallback) -> metrics.Signal
 
 # --------------------------------------------------------------------------- the tick
 
+def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps: int,
+               solve_us=None, admm_fraction: float = float("nan")) -> dict:
+    """One episode's result row, the same columns on both paths: status, failure time, every
+    metric of (dof, hover) in table units (NaN unless the episode ended ``ok``), the QP
+    solve-time statistics (µs; the CPU reference's OSQP only, NaN without), the share of
+    ticks that ran ADMM (batched path only) and the ticks completed. ``values`` maps each
+    metric name to its value (e.g. :func:`mcengine.metrics.finalize`)."""
+    ok = status == STATUS_OK
+    row = {"status": STATUS_NAMES[int(status)], "t_fail_s": float(t_fail)}
+    row.update({k: float(values[k]) if ok else float("nan") for k in metrics.metric_columns(dof, hover)})
+    st = np.asarray(solve_us if solve_us is not None else [], dtype=float)
+    row.update({
+        "solve_mean_us": float(st.mean()) if st.size else float("nan"),
+        "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
+        "solve_max_us": float(st.max()) if st.size else float("nan"),
+        # share of the ticks whose QP neither exact tier could take (ADMM ran)
+        "admm_fraction": float(admm_fraction),
+        "steps": int(steps),  # ticks completed (a failed episode stops at its failure tick)
+    })
+    return row
+
+
 class Reading(NamedTuple):
     """Plant state at t_k as a stepper reads it (each (n_ax,)), and the stepper's own
     failure flag (MuJoCo C resets a state whose acceleration blew up)."""
