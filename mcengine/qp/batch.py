@@ -17,18 +17,27 @@ computed and within rounding of the true optimum (if rounding hides a true
 violation of order eps·‖A x_u‖, the true optimum lies within that distance on the
 boundary); a tolerance would only trade exactness for a few more shortcut ticks.
 
+Where the unconstrained minimiser is infeasible, the **active-set tier** guesses
+which rows are active (the previous answer's, plus the violated ones), solves the
+equality-constrained QP those rows define in closed form (one K×K Cholesky of a
+principal block of ``A P⁻¹ Aᵀ``) and accepts the answer only where the KKT
+conditions hold to rounding, which makes it the exact optimum; a rejected guess is
+corrected (drop wrong-sign rows, add violated ones) for up to ``active_rounds``
+guesses (:func:`_active_set_guess`). On the shipped 1-DOF workloads this takes all
+but ~1e-4 of the constrained ticks.
+
 The remaining episodes (``used_admm``) run the warm-started fixed-iteration ADMM
 with the usability rule, :func:`mcengine.qp.admm.admm_solve_usable`. Under ``vmap``
-a branch does not skip work, so they are compacted instead: the indices of the
-episodes that need ADMM are gathered into a buffer of ``capacity`` rows
-(``jnp.nonzero(size=capacity)``), solved by the vmapped ADMM and scattered back;
-if more than ``capacity`` episodes need ADMM, a ``lax.while_loop`` takes further
-passes of ``capacity`` rows until none is left (so the answer never depends on
-``capacity``, only the time does). ``capacity >= B`` solves the full batch in one
-vmapped pass with a select (no gather).
+a branch does not skip work, so each tier's episodes are compacted instead
+(:func:`_compacted`): their indices are gathered into a buffer of ``capacity`` rows
+(``jnp.nonzero(size=capacity)``), solved vmapped and scattered back; if more than
+``capacity`` episodes are left, a ``lax.while_loop`` takes further passes of
+``capacity`` rows until none is left (so the answer never depends on ``capacity``,
+only the time does), and a tier with no episode left costs one test.
+``capacity >= B`` solves the full batch in one vmapped pass with a select (no gather).
 
-Warm start: a shortcut episode's new state is the exact primal-dual pair in
-OSQP's convention, ``(x, z, y) = (x_u, A x_u, 0)`` in unscaled variables (the
+Warm start: a shortcut or active-set episode's new state is the exact primal-dual pair in
+OSQP's convention, ``(x, z, y) = (x_u, A x_u, 0)`` (or the tier's ``(x, A x, y)``) in unscaled variables (the
 state :class:`~mcengine.qp.admm.ADMMState` holds; :func:`~mcengine.qp.admm.admm_solve`
 applies the Ruiz scaling itself). It is a fixed point of the ADMM iteration, so
 an episode whose next QP needs ADMM starts from the optimum of this one. An
@@ -132,7 +141,7 @@ def _shortcut(bf: BatchFactors, q, x, Ax):
     return sol, ADMMState(x, Ax, y)
 
 
-ACTIVE_ROUNDS = 2  # default guesses of the active-set tier (= ControllerParams.qp_active_set_rounds)
+ACTIVE_ROUNDS = 4  # default guesses of the active-set tier (= ControllerParams.qp_active_set_rounds)
 ACTIVE_ROWS = 48  # most active rows a guess may hold (fewer when n is smaller)
 _WARM_ACTIVE = 1e-3  # a warm multiplier above this share of the largest marks its row active
 _ROUND_TOL = 1e3  # rounding allowance of the KKT test, in units of eps times the row's scale
