@@ -15,11 +15,12 @@ stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^W
 if [ "${PART:-1}" = 1 ]; then
 stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
 stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
-stage ${T1:-70} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
-stage ${T2:-130} --sizes 10000,1000,120 --cpu-episodes 0 --json-out "$OUT/gpu_10k_1k_120.json"
-stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
 timeout ${T3:-90} python3 sweeps/gpu_profile.py --sizes 120,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
+stage ${T2:-120} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
+[ -n "${SHORT:-}" ] && exit 0  # a call with little device time left stops here
+stage ${T1:-70} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
+stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
 fi
 if [ "${PART:-1}" = 2 ]; then
 stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"

@@ -94,6 +94,22 @@ class CPlant:
         """The tip's constraint force of the step just taken (normal on z, friction on x, y)."""
         return self.data.qfrc_constraint[self.tv].copy()
 
+    def read_into(self, row) -> None:
+        """:meth:`read` and :meth:`tip_force` packed into ``row`` in place (the CPU rollout's
+        per-tick reading, no allocation): ``[p, v, s, sdot, bad, force]``, dof each but bad."""
+        d, n = self.data, len(self.tq)
+        row[0:n], row[2 * n:3 * n] = d.qpos[self.tq], d.qpos[self.sq]
+        row[n:2 * n], row[3 * n:4 * n] = d.qvel[self.tv], d.qvel[self.sv]
+        row[4 * n] = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
+        row[4 * n + 1:] = d.qfrc_constraint[self.tv]
+
+    def step_packed(self, cmd) -> None:
+        """:meth:`step` with ``[u_cmd, servo]`` as one vector."""
+        n = len(self.tc)
+        self.data.ctrl[self.tc] = cmd[:n]
+        self.data.ctrl[self.sc] = cmd[n:]
+        mujoco.mj_step(self.model, self.data)
+
 
 def measure_static_stiffness(plant: PlantParams, force_N: float, settle_s: float = 3.0) -> float:
     """Penetration (m) under a constant downward force on the tip, tissue held at 0.

@@ -23,7 +23,6 @@ from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from jax.flatten_util import ravel_pytree
 
@@ -177,10 +176,6 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     qfrc = np.full((T, dof), np.nan)
     outs = np.full((T, step.out_size), np.nan)
     solve_times = np.empty(T)
-    model, data = plant.model, plant.data
-    warnings = data.warning.number  # live view; MuJoCo C counts a blown-up acceleration here
-    q_idx, v_idx = np.r_[plant.tq, plant.sq], np.r_[plant.tv, plant.sv]
-    ctrl_idx = np.r_[plant.tc, plant.sc]
     i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start,
                                                           step.out_slices["servo"].stop)
     if solver is not None:
@@ -190,10 +185,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     n_solves = steps_done = 0
     for k in range(T):
         rd = reads[k]
-        rd[0:dof], rd[2 * dof:3 * dof] = data.qpos[q_idx[:dof]], data.qpos[q_idx[dof:]]
-        rd[dof:2 * dof], rd[3 * dof:4 * dof] = data.qvel[v_idx[:dof]], data.qvel[v_idx[dof:]]
-        rd[4 * dof] = warnings[mujoco.mjtWarning.mjWARN_BADQACC] > 0
-        rd[4 * dof + 1:] = data.qfrc_constraint[v_idx[:dof]]  # the previous step's tip force (force sensor)
+        plant.read_into(rd)  # the previous step's tip force rides along (force sensor)
         if solver is None:
             sflat, out = step.whole(cflat, sflat, rd, k)
             out = np.asarray(out)
@@ -216,9 +208,8 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
         if out[i_st] != ok:
             break
         outs[k] = out
-        data.ctrl[ctrl_idx] = out[i_cmd]
-        mujoco.mj_step(model, data)
-        qfrc[k] = data.qfrc_constraint[v_idx[:dof]]
+        plant.step_packed(out[i_cmd])
+        qfrc[k] = plant.tip_force()
         steps_done = k + 1
 
     final = step.unravel_state(sflat)
