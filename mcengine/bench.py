@@ -200,20 +200,49 @@ def format_table(out: dict) -> str:
     return "\n".join(lines)
 
 
+def format_ratios(outs: list[dict]) -> str:
+    """Run times of several bench runs of one process, and their ratios to the last."""
+    def label(o):
+        w = o["workload"].split(" ")[0]
+        return f"{w} (active set x{o['qp_active_set_rounds']})" if WORKLOADS[w]["controllers"] != ("lab_pd",) else w
+
+    lines = ["run times in this process (JAX path, s), ratio to the last:"]
+    sizes = [r["episodes"] for r in outs[-1]["results"] if r["backend"] == "jax"]
+    for k, n in enumerate(sizes):
+        ref = [r for r in outs[-1]["results"] if r["backend"] == "jax"][k]["run_s"]
+        parts = []
+        for o in outs:
+            r = [x for x in o["results"] if x["backend"] == "jax"][k]
+            parts.append(f"{label(o)} {r['run_s']:.2f} ({r['run_s'] / ref:.2f}x)")
+        lines.append(f"  {n} episodes: " + ", ".join(parts))
+    return "\n".join(lines)
+
+
 def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.0,
          admm_iters: int | None = None, json_out: str | None = "default",
          workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
          reps: int = 20, qps: int = 200, prep_rows: int | None = None,
-         active_rounds: int | None = None) -> int:
+         active_rounds: int | str | None = None) -> int:
     """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
     the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
     ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
-    preparation is timed (default 100 000)."""
-    if workload not in WORKLOADS and workload not in ("timing", "sobol"):
+    preparation is timed (default 100 000).
+    Several ``workload``s (``ablation,lab_pd``) and/or ``active_rounds`` (``4,0``), comma-
+    separated, run one after the other in this process (the CPU reference once, with the
+    first), and their run times are compared (ratios to the last), so the ratios are of one
+    run on one machine state."""
+    names = [w for w in workload.split(",") if w]
+    if len(names) > 1 and any(w not in WORKLOADS for w in names):
+        raise SystemExit(f"several workloads: choose among {', '.join(WORKLOADS)}")
+    if not names or any(w not in WORKLOADS and w not in ("timing", "sobol") for w in names):
         raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing, sobol")
     if prep_rows is not None and workload != "sobol":
         raise SystemExit("--prep-rows is an option of --workload sobol")
-    if active_rounds is not None and (workload not in WORKLOADS or not 0 <= active_rounds <= 25):
+    try:
+        rounds = [None] if active_rounds is None else [int(r) for r in str(active_rounds).split(",") if r]
+    except ValueError:
+        raise SystemExit(f"--active-rounds: integers 0..25, comma-separated, got {active_rounds!r}") from None
+    if active_rounds is not None and (names[0] not in WORKLOADS or not rounds or not all(0 <= r <= 25 for r in rounds)):
         raise SystemExit("--active-rounds: 0..25, for the ablation, noise and lab_pd workloads")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
@@ -238,8 +267,14 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
         json_out = "results/bench/sobol.json" if json_out == "default" else json_out
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
-        out = run(batch, cpu_episodes, duration_s, admm_iters, workload, dtype, shortcut, active_rounds)
-        print(format_table(out))
+        outs = []
+        variants = [(w, r) for w in names for r in (rounds if w != "lab_pd" else [None])]
+        for i, (w, r) in enumerate(variants):
+            outs.append(run(batch, cpu_episodes if i == 0 else 0, duration_s, admm_iters, w, dtype, shortcut, r))
+            print(format_table(outs[-1]), flush=True)
+        out = outs[0] if len(outs) == 1 else {"runs": outs}
+        if len(outs) > 1:
+            print(format_ratios(outs))
         json_out = "results/bench/bench.json" if json_out == "default" else json_out
     if json_out:
         path = Path(json_out)

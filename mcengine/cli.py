@@ -317,11 +317,11 @@ def bench(
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
     admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
     json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
-    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF), lab_pd (no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid)", show_default=False),
+    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF), lab_pd (no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process", show_default=False),
     reps: Optional[int] = typer.Option(None, "--reps", help="timing: OSQP repetitions of the recorded QP sequence", show_default=False),
     dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
     shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
-    active_rounds: Optional[int] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off)", show_default=False),
+    active_rounds: Optional[str] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared", show_default=False),
     prep_rows: Optional[int] = typer.Option(None, "--prep-rows", help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""

@@ -7,13 +7,15 @@ bit for bit, on a QP structure, on a structure without QP (one call per tick) an
 an episode that ends at its first tick.
 """
 
+import json
+
 import jax
 import numpy as np
 import pytest
 
 from mcengine import bench
 from mcengine.control import registry
-from mcengine.params import Params
+from mcengine.params import ControllerParams, Params
 from mcengine.plant.model import CPlant
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.rollout import cpu, tick
@@ -133,3 +135,30 @@ def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
     assert "(4 devices, 100 steps/s each)" in bench.format_table(out)
     out["results"][0]["devices"] = 1
     assert "devices" not in bench.format_table(out).splitlines()[-1]
+
+
+def test_bench_compares_several_runs_in_one_process(monkeypatch, tmp_path, capsys):
+    """``--workload ablation,lab_pd --active-rounds 4,0``: three runs in this process (lab_pd
+    once), each with its own settings, and their run-time ratios to the last."""
+    seen = []
+
+    def fake_group(group):
+        c = group[0].params.controller
+        seen.append((group[0].controller, c.qp_active_set_rounds))
+        run_s = 1.0 if group[0].controller == "lab_pd" else (2.0 if c.qp_active_set_rounds else 4.0)
+        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+    path = tmp_path / "b.json"
+    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
+                      active_rounds="4,0", json_out=str(path)) == 0
+    runs = json.loads(path.read_text())["runs"]
+    assert [r["qp_active_set_rounds"] for r in runs] == [4, 0, ControllerParams().qp_active_set_rounds]
+    assert runs[2]["workload"].startswith("lab_pd")
+    assert {r for _, r in seen if _ != "lab_pd"} == {4, 0}
+    out = capsys.readouterr().out
+    assert "ablation (active set x4) 2.00 (2.00x), ablation (active set x0) 4.00 (4.00x), lab_pd 1.00 (1.00x)" in out
+    with pytest.raises(SystemExit, match="active-rounds"):
+        bench.main(sizes="8", cpu_episodes=0, workload="ablation", active_rounds="4,x", json_out=None)
+    with pytest.raises(SystemExit, match="several workloads"):
+        bench.main(sizes="8", cpu_episodes=0, workload="ablation,timing", json_out=None)
