@@ -388,7 +388,7 @@ def test_active_set_tier_is_exact(recorded, synthetic, name):
         exact = cons & ~np.asarray(tier.used_admm)
         print(f"\n{name}: {exact.sum()} of {cons.sum()} constrained QPs solved exactly by the tier")
         # 1-DOF: nearly all; 3-DOF start-up ticks (ADMM warm starts, up to 45 active rows,
-        # octagon vertices with dependent rows) about 40 % at 2 rounds
+        # many rows changing at once) 50-60 % at the default 4 rounds
         assert exact.sum() >= (0.8 if name == "mpc1" else 0.33) * cons.sum() and exact.sum() >= 3
         assert not np.any(np.asarray(tier.used_admm) & ~cons)  # the tier never adds ADMM work
         x, y = np.asarray(tier.sol.x), np.asarray(tier.sol.y)
