@@ -318,13 +318,18 @@ def solve_batch(
 
         # each round on the rows still without an answer; an accepted row takes the exact
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess
-        side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
-        for _ in range(int(active_rounds)):
+        # (a while loop, not unrolled: one compiled round, and no round once none is open)
+        def one_round(c):
+            r, need, sol, state, ok, side = c
             sol, state, acc, side = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q),
                                                (sol, state, jnp.zeros_like(need), side))
             acc = acc & need
-            ok = ok | acc
-            need = need & ~acc
+            return r + 1, need & ~acc, sol, state, ok | acc, side
+
+        side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
+        _, need, sol, state, ok, _ = lax.while_loop(
+            lambda c: (c[0] < int(active_rounds)) & jnp.any(c[1]), one_round,
+            (jnp.asarray(0, jnp.int32), need, sol, state, ok, side))
 
     def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
