@@ -123,10 +123,11 @@ def unconstrained_batch(bf: BatchFactors, q, l, u):
     return x, Ax, feasible
 
 
-def _shortcut(bf: BatchFactors, q, x, Ax):
-    """QPSolution and warm state of the exact pair (x_u, z = A x_u, y = 0)."""
+def _shortcut(bf: BatchFactors, q, x, Ax, y=None):
+    """QPSolution (SOLVED, 0 iterations) and warm state of an exact pair (x, z = A x, y);
+    ``y`` defaults to 0 (the unconstrained minimiser)."""
     f = bf.admm
-    y = jnp.zeros_like(Ax)
+    y = jnp.zeros_like(Ax) if y is None else y
     q = jnp.asarray(q, x.dtype)
     prim, dual, _, _ = jax.vmap(lambda qi, xi, zi, yi: admm._residuals(f, qi, xi, zi, yi))(q, x, Ax, y)
     B = x.shape[0]
@@ -231,9 +232,7 @@ def _compacted(fn, mask, cap: int, inputs, outputs):
     """
     B = mask.shape[0]
     if cap >= B:
-        res = fn(*inputs, mask)
-        return jax.tree.map(lambda new, old: jnp.where(mask.reshape((-1,) + (1,) * (old.ndim - 1)), new, old),
-                            res, outputs)
+        return _where_rows(mask, fn(*inputs, mask), outputs)
 
     def body(carry):
         remaining, out = carry
@@ -310,11 +309,7 @@ def solve_batch(
         def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
             xa, Axa, ya, acc, nxt = jax.vmap(
                 lambda *a: _active_set_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb)
-            prim, dual, _, _ = jax.vmap(lambda *a: admm._residuals(f, *a))(qb, xa, Axa, ya)
-            n_b = xa.shape[0]
-            s_b = QPSolution(xa, ya, jnp.full((n_b,), QPStatus.SOLVED, jnp.int32), prim, dual,
-                             jnp.zeros((n_b,), jnp.int32))
-            return s_b, ADMMState(xa, Axa, ya), acc, nxt
+            return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
 
         # each round on the rows still without an answer; an accepted row takes the exact
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess
