@@ -114,16 +114,18 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
 
 
 def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
-    """CPU reference on a sample of the workload (every controller and point, few seeds).
+    """CPU reference on a sample of the workload (every controller and point, few seeds),
+    run as a sweep runs it: episodes of one structure in lockstep (``rollout.cpu.WIDTH``).
 
     Also reports the time per tick spent in OSQP (its own solve time) and in
     ``mj_step``, so that the shared controller code's share (jit dispatch of the
-    jax.numpy tick on the host) is visible.
+    jax.numpy tick on the host) is visible, and the time per tick of one episode run
+    alone (``tick_us_alone``: the compiled calls are not shared).
     """
     import mujoco
 
     from mcengine.plant.model import compile_model
-    from mcengine.rollout.cpu import run_episode
+    from mcengine.rollout.cpu import run_episode, run_episodes
 
     specs = _specs(workload, n_episodes, points)
     t0 = time.perf_counter()
@@ -131,9 +133,12 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
         run_episode(points[0], c, 10_000)
     compile_s = time.perf_counter() - t0  # includes one episode per controller
     t0 = time.perf_counter()
-    rows = [run_episode(s.params, s.controller, s.seed) for s in specs]
+    rows = run_episodes([(s.params, s.controller, s.seed) for s in specs])
     run_s = time.perf_counter() - t0
     steps = len(specs) * tick.n_steps(points[0])
+    t0 = time.perf_counter()
+    alone = run_episode(specs[0].params, specs[0].controller, specs[0].seed)
+    alone_us = (time.perf_counter() - t0) / tick.n_steps(points[0]) * 1e6
     model, _ = compile_model(points[0].plant)
     data = mujoco.MjData(model)
     t1 = time.perf_counter()
@@ -144,7 +149,8 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
     return {"backend": "cpu", "episodes": len(specs), "compile_s": compile_s, "run_s": run_s,
             "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
             "ok": sum(r["status"] == "ok" for r in rows), "osqp_solve_mean_us": solve,
-            "mj_step_us": mj_us, "tick_us": run_s / steps * 1e6, "setup_s": 0.0,
+            "mj_step_us": mj_us, "tick_us": run_s / steps * 1e6, "tick_us_alone": alone_us,
+            "osqp_solve_mean_us_alone": float(alone["solve_mean_us"]), "setup_s": 0.0,
             "end_to_end_episodes_per_s": len(specs) / (compile_s + run_s)}
 
 
@@ -196,7 +202,11 @@ def format_table(out: dict) -> str:
     if cpu:
         lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"
                      f" + mj_step {cpu['mj_step_us']:.1f} us + shared jax.numpy tick (host dispatch) and Python"
-                     f" ({cpu['tick_us'] / cpu['osqp_solve_mean_us']:.1f}x OSQP's own solve)")
+                     f" ({cpu['tick_us'] / cpu['osqp_solve_mean_us']:.1f}x OSQP's own solve; episodes in lockstep)")
+        alone_osqp = cpu.get("osqp_solve_mean_us_alone", float("nan"))
+        lines.append(f"one episode alone ({cpu['tick_us_alone']:.0f} us a tick" +
+                     (f", {cpu['tick_us_alone'] / alone_osqp:.1f}x its OSQP {alone_osqp:.0f} us)" if alone_osqp == alone_osqp
+                      else ", no QP)"))
     return "\n".join(lines)
 
 

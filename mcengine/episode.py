@@ -35,9 +35,9 @@ def run_episodes(specs: Sequence[EpisodeSpec], backend: str = "cpu", devices: An
     ``devices`` (backend ``jax``): ``"all"`` local devices, a count, or a list of device ids;
     the batch axis is sharded over them (results do not depend on the count)."""
     if backend == "cpu":
-        from mcengine.rollout.cpu import run_episode
+        from mcengine.rollout.cpu import run_episodes as run_cpu
 
-        return [run_episode(s.params, s.controller, s.seed) for s in specs]
+        return run_cpu([(s.params, s.controller, s.seed) for s in specs])
     if backend == "jax":
         from mcengine.rollout.batched import run_batch
 

@@ -100,9 +100,9 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
     """Rows and the trace table of one episode per controller on the config's backend."""
     specs = _episodes(config, seed)
     if config.backend == "cpu":
-        from mcengine.rollout.cpu import run_episode
+        from mcengine.rollout.cpu import run_episodes as run_cpu
 
-        rows = [run_episode(s.params, s.controller, s.seed, record=True) for s in specs]
+        rows = run_cpu([(s.params, s.controller, s.seed) for s in specs], record=True)
     else:
         from mcengine.rollout.batched import run_batch
 

@@ -11,18 +11,22 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
 # One call (<= 10 min): the stages in order of value; each has its own time limit.
-# PART=2 adds the no-QP baseline, plain ADMM and the CPU reference beside batch 120.
-if [ "${PART:-1}" = 1 ]; then
+# PART=2 adds the no-QP baseline, plain ADMM and the CPU reference beside batch 120;
+# PART=3 is what PART=1 leaves after SHORT (float32, 3-DOF) followed by PART=2.
+PART=${PART:-1}
+if [ "$PART" = 1 ]; then
 stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
 stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
 timeout ${T3:-90} python3 sweeps/gpu_profile.py --sizes 120,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
 stage ${T2:-120} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
 [ -n "${SHORT:-}" ] && exit 0  # a call with little device time left stops here
+fi
+if [ "$PART" = 1 ] || [ "$PART" = 3 ]; then
 stage ${T1:-70} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
 stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
 fi
-if [ "${PART:-1}" = 2 ]; then
+if [ "$PART" = 2 ] || [ "$PART" = 3 ]; then
 stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
 stage 60 --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
 timeout 120 python3 sweeps/gpu_profile.py --sizes 1000,10000 --duration-s 0.2 \

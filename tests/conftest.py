@@ -4,12 +4,32 @@ Every module's compiled programs are released after it
 (:func:`mcengine.rollout.compiled.release_compiled`): the whole suite's XLA executables
 together exceed Linux's default ``vm.max_map_count`` in one process, where the next
 compile aborts the interpreter.
+
+The session shares one persistent compilation cache (a fresh temporary directory, also
+seen by the subprocesses the tests start): a program that a later module builds again
+after that release is loaded instead of compiled again. Each program is still compiled
+once per session; the cache only changes how long the suite takes.
 """
+
+import os
+import shutil
+import tempfile
 
 import jax
 import pytest
 
 jax.config.update("jax_enable_x64", True)
+
+_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+
+
+def pytest_unconfigure(config):
+    if _CACHE.startswith(tempfile.gettempdir()) and "mcengine-jax-cache-" in _CACHE:
+        shutil.rmtree(_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -121,10 +121,11 @@ def test_admm_flags_infeasible_hard_3dof_qp(axis):
     assert int(sol.status) == QPStatus.PRIMAL_INFEASIBLE
 
 
-def test_table3_jax_equals_cpu_within_5_percent():
-    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.5,
-                                    "task": {"contact_window_s": (3.0, 3.5)}})
-    ctrls = ["lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"]
+TABLE3_PARAMS = {"plant": {"dof": 3}, "duration_s": 3.5, "task": {"contact_window_s": (3.0, 3.5)}}
+
+
+def _jax_equals_cpu_3dof(ctrls):
+    params = Params.model_validate(TABLE3_PARAMS)
     jx = run_batch([EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)])
     for c, a in zip(ctrls, jx):
         b = run_episode(params, c, 0)
@@ -133,7 +134,18 @@ def test_table3_jax_equals_cpu_within_5_percent():
                   "peak_shear_contact_mm_s", "peak_force_contact_mN", "peak_friction_contact_mN"]:
             assert a[m] == pytest.approx(b[m], rel=0.05, abs=0.02), (c, m, a[m], b[m])
         assert a["fallback_count"] == b["fallback_count"]
-    lab, ax, hard, soft = jx
+    return jx
+
+
+def test_coupled_soft_jax_equals_cpu_within_5_percent():
+    """The default suite's 3-DOF closed-loop JAX-vs-CPU check: the coupled soft form
+    (facet rows, shear slack, lateral friction); all four rows: the slow test below."""
+    _jax_equals_cpu_3dof(["coupled_soft"])
+
+
+@pytest.mark.slow
+def test_table3_jax_equals_cpu_within_5_percent():
+    lab, ax, hard, soft = _jax_equals_cpu_3dof(["lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"])
     # The paper's ordering: only the coupled forms regulate the lateral axes.
     assert hard["rms_lat_contact_um"] < 10 < ax["rms_lat_contact_um"]
     assert ax["rms_ax_contact_um"] < 10 < lab["rms_ax_contact_um"]

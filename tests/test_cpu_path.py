@@ -1,10 +1,12 @@
 """The fast CPU reference loop (mcengine.rollout.cpu) runs the shared tick exactly.
 
 ``_plain_episode`` below is the straightforward loop: ``jax.jit`` of ``tick.pre`` and
-``tick.post`` on pytrees, :class:`CPlant` read/step, :class:`OSQPSolver`. The fast
-path (AOT executables, packed vectors, unrolled threefry) must give the same trace
-bit for bit, on a QP structure, on a structure without QP (one call per tick) and on
-an episode that ends at its first tick.
+``tick.post`` on pytrees, ``vmap``-ed over ``cpu.WIDTH`` copies of the episode (the
+fast path always runs that many slots), :class:`CPlant` read/step,
+:class:`OSQPSolver`. The fast path (AOT executables, packed vectors, unrolled
+threefry, episodes in lockstep) must give the same trace bit for bit, on a QP
+structure, on a structure without QP (one call per tick) and on an episode that ends at
+its first tick, and an episode's row must not depend on the episodes it runs with.
 """
 
 import json
@@ -30,26 +32,40 @@ def _plain_episode(params, controller, seed):
     ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
     plant = CPlant(params.plant)
     plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
-    pre = jax.jit(lambda cc, ec, ts, rd, k: tick.pre(S, cc, ec, ts, rd, k)[:3])
-    post = jax.jit(lambda cc, ec, ts, ud, x, usable, k: tick.post(S, cc, ec, ts, ud, x, usable, k))
+    W = cpu.WIDTH
+
+    def wide(tree):  # W copies along a new leading axis
+        return jax.tree.map(lambda a: np.stack([np.asarray(a)] * W), tree)
+
+    def first(tree):
+        return jax.tree.map(lambda a: np.asarray(a)[0], tree)
+
+    pre = jax.jit(jax.vmap(lambda cc, ec, ts, rd, k: tick.pre(S, cc, ec, ts, rd, k)[:3],
+                           in_axes=(0, 0, 0, 0, None)))
+    post = jax.jit(jax.vmap(lambda cc, ec, ts, ud, x, usable, k: tick.post(S, cc, ec, ts, ud, x, usable, k),
+                            in_axes=(0, 0, 0, 0, 0, 0, None)))
+    cc, ec, ts = wide(cc), wide(ec), wide(ts)
     solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
     tr = {f: [] for f in FIELDS}
     for k in range(tick.n_steps(params)):
         p, v, s, sdot, bad = plant.read()
-        ts, qp, ud = pre(cc, ec, ts, tick.Reading(p, v, s, sdot, bad), k)
-        if int(ts.status) != tick.STATUS_OK:
+        ts, qp, ud = pre(cc, ec, ts, wide(tick.Reading(p, v, s, sdot, bad)), k)
+        if int(first(ts).status) != tick.STATUS_OK:
             break
         x, usable = None, True
         if solver is not None:
+            qp = first(qp)
             sol, usable = solver.solve(qp.q, qp.l, qp.u)
-            x = sol.x
-        ts, u_cmd, servo, aux = post(cc, ec, ts, ud, x, usable, k)
+            x = wide(sol.x)
+        ts, u_cmd, servo, aux = first(post(cc, ec, ts, ud, x, wide(usable), k))
         if int(ts.status) != tick.STATUS_OK:
             break
-        plant.step(np.asarray(u_cmd), np.asarray(servo))
+        ts = wide(ts)
+        plant.step(u_cmd, servo)
         for f, val in zip(FIELDS, (p, v, s, sdot, plant.tip_force(), u_cmd, aux.d_hat, aux.slack,
                                    aux.fallback, aux.f_hat)):
             tr[f].append(np.asarray(val))
+    ts = first(ts)
     return tick.STATUS_NAMES[int(ts.status)], float(ts.t_fail), {f: np.array(v) for f, v in tr.items()}
 
 
@@ -85,6 +101,30 @@ def test_no_qp_structure_bit_identical_and_first_tick_failure():
     assert row["status"] == "diverged" and row["steps"] == 0 and row["t_fail_s"] == 0.0
 
 
+def _without_timing(row):
+    return {k: v for k, v in row.items() if not k.startswith("solve_") and k != "trace"}
+
+
+@pytest.mark.parametrize("controller", ["full", "lab_pd"])
+def test_an_episode_row_does_not_depend_on_its_lockstep_group(controller):
+    """Alone, in a group of several (other seeds, an off-nominal point, one that diverges at
+    once) and in a group longer than ``WIDTH`` (two passes): the same rows and traces, bit
+    for bit, in the order given."""
+    p = Params.model_validate({"duration_s": 0.3})
+    heavy = p.model_copy(update={"plant": p.plant.model_copy(update={"mass_ratio": 1.5})})
+    far = Params.model_validate({"duration_s": 0.3, "task": {"start_gap_mm": 60.0}})
+    items = [(p, controller, 0), (heavy, controller, 1), (far, controller, 2)] + \
+        [(p, controller, s) for s in range(3, 3 + cpu.WIDTH)]
+    together = cpu.run_episodes(items, record=True)
+    alone = [cpu.run_episode(*it, record=True) for it in (items[0], items[1], items[2], items[-1])]
+    for a, b in zip([together[0], together[1], together[2], together[-1]], alone):
+        np.testing.assert_equal(_without_timing(a), _without_timing(b))  # NaN == NaN here
+        for f in FIELDS:
+            np.testing.assert_array_equal(a["trace"][f], b["trace"][f], err_msg=f)
+    assert [r["status"] for r in together[:3]] == ["ok", "ok", "diverged"]
+    assert len({r["rms_e_free_um"] for r in together if r["status"] == "ok"}) == len(items) - 1
+
+
 def test_unrolled_threefry_draws_are_bit_identical_and_scoped():
     def draws(key, k):
         return jax.random.normal(jax.random.fold_in(key, k), (3,))
@@ -105,7 +145,7 @@ def test_unrolled_threefry_draws_are_bit_identical_and_scoped():
 def test_bench_sizes_zero_runs_the_cpu_path_only(monkeypatch, tmp_path):
     monkeypatch.setattr(bench, "bench_jax", lambda *a: pytest.fail("JAX path ran for --sizes 0"))
     fake = {"backend": "cpu", "episodes": 1, "compile_s": 1.0, "run_s": 1.0, "episodes_per_s": 1.0,
-            "steps_per_s": 1e3, "ok": 1, "osqp_solve_mean_us": 50.0, "mj_step_us": 3.0, "tick_us": 120.0,
+            "steps_per_s": 1e3, "ok": 1, "osqp_solve_mean_us": 50.0, "mj_step_us": 3.0, "tick_us": 120.0, "tick_us_alone": 400.0,
             "setup_s": 0.0, "end_to_end_episodes_per_s": 0.5}
     monkeypatch.setattr(bench, "bench_cpu", lambda *a: dict(fake))
     assert bench.main(sizes="0", cpu_episodes=1, duration_s=0.1, json_out=str(tmp_path / "b.json")) == 0

@@ -164,7 +164,8 @@ def test_ablation_variants_in_one_batch_match_their_single_runs():
     assert contact[2] < contact[0] and contact[3] < contact[1]  # offset-free helps in contact
 
 
-@pytest.mark.parametrize("dof,ctrls", [(1, ["lab_pd", "impedance", "preview_mpc"]), (3, ["coupled_hard"])])
+@pytest.mark.parametrize("dof,ctrls", [(1, ["lab_pd", "impedance", "preview_mpc"]),
+                                       pytest.param(3, ["coupled_hard"], marks=pytest.mark.slow)])
 def test_float32_matches_float64_without_sensor_noise(dof, ctrls):
     p64 = Params.model_validate({**SHORT, "plant": {"dof": dof}, "sensor": {"noise_um": 0.0}})
     p32 = p64.model_copy(update={"dtype": "float32"})
@@ -190,6 +191,7 @@ def test_float32_runs_in_float32():
         run_episode(p, "preview_mpc", 0)
 
 
+@pytest.mark.slow
 def test_float32_with_noise_matches_float64_in_distribution():
     """With sensor noise float32 draws other normals (same law), so compare across seeds:
     the means over 40 seeds agree within 3 standard errors of their difference

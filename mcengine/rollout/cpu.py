@@ -1,4 +1,4 @@
-"""CPU reference path: the MuJoCo C plant + OSQP, one episode at a time.
+"""CPU reference path: the MuJoCo C plant + OSQP, one solver and one plant per episode.
 
 The tick (:mod:`mcengine.rollout.tick`: status rules, sensor, controller, metrics
 signals) is the shared jax.numpy code, compiled once per controller structure; only the
@@ -6,20 +6,28 @@ plant stepper (:class:`mcengine.plant.model.CPlant`) and the QP solver (OSQP) ar
 path's own.
 
 Speed (the per-tick cost is host overhead, not arithmetic: the tick's programs are a
-few hundred tiny XLA:CPU ops): each half of the tick is an ahead-of-time compiled
-executable called directly, the constants and the tick state cross the call as flat
-vectors (the state stays a device array from one call to the next), the plant reading
-goes in as one vector and everything the host needs comes out as one vector (QP
+few hundred tiny XLA:CPU ops, ~1 µs each whatever their size): episodes of one
+structure run in lockstep, ``WIDTH`` at a time, so one call of each compiled half tick
+serves all of them (:func:`run_episodes`); each half of the tick is an ahead-of-time
+compiled executable called directly, the constants and the tick state cross the call as
+flat vectors (the state stays a device array from one call to the next), the plant
+readings go in as one array and everything the host needs comes out as one array (QP
 vectors; command, servo target and diagnostics), recorded into preallocated arrays.
 A structure without a QP runs its whole tick as one call. JAX's threefry hash is
 lowered unrolled for these programs (:func:`_unrolled_threefry`): on CPU JAX lowers it
 as a 5-trip loop, and each trip of a loop costs the executor a round of dispatch.
+
+The programs always have ``WIDTH`` slots, whether one episode runs or eight: a
+batched product rounds differently from an unbatched one (GEMM vs GEMV), and with a
+fixed width an episode's arithmetic, and so its row, does not depend on which episodes
+share its call or on how a sweep is chunked.
 """
 
 from __future__ import annotations
 
 from contextlib import contextmanager
 from functools import lru_cache, partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -63,7 +71,9 @@ def _pack(*arrays):
 
 
 class _Tick:
-    """The compiled tick of one controller structure (see the module docstring).
+    """The compiled tick of one controller structure, ``jax.vmap``-ed over ``WIDTH``
+    episodes (see the module docstring): every array argument and result has a leading
+    episode axis of ``WIDTH``.
 
     Calls (``sflat`` is donated; host vectors are NumPy float64):
     with a QP, ``pre(cflat, sflat, reading, k) -> (sflat, u_direct, [status, q, l, u])``
@@ -75,11 +85,11 @@ class _Tick:
     def __init__(self, S: tick.Structure, consts, state):
         cflat, unravel_c = ravel_pytree(consts)
         sflat, unravel_s = ravel_pytree(state)
-        n = S.dof
+        d = S.dof
 
         def reading(rd):
-            return tick.Reading(rd[:n], rd[n:2 * n], rd[2 * n:3 * n], rd[3 * n:4 * n], rd[4 * n] != 0,
-                                rd[4 * n + 1:5 * n + 1])
+            return tick.Reading(rd[:d], rd[d:2 * d], rd[2 * d:3 * d], rd[3 * d:4 * d], rd[4 * d] != 0,
+                                rd[4 * d + 1:5 * d + 1])
 
         def pre(cflat, sflat, rd, k):
             cc, ec = unravel_c(cflat)
@@ -92,7 +102,14 @@ class _Tick:
             out = (ts.status, u_cmd, servo, aux.slack, aux.fallback, aux.f_hat, aux.d_hat)
             return ravel_pytree(ts)[0], out
 
-        rd0 = np.zeros(5 * n + 1)
+        def lockstep(fn, n_args):
+            """``fn`` over a leading episode axis of its first ``n_args`` arguments."""
+            return jax.vmap(fn, in_axes=(0,) * n_args + (None,))
+
+        def batch(a):
+            return np.zeros((WIDTH,) + np.shape(a))
+
+        rd0 = np.zeros(5 * d + 1)
         if S.qp is not None:
             nx = S.qp.P.shape[0]
 
@@ -104,10 +121,12 @@ class _Tick:
                 sf, out = post(cflat, unravel_s(sflat), u_direct, xu[:nx], xu[nx] != 0, k)
                 return sf, _pack(*out)
 
-            u_direct0 = jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1]
+            u_direct0 = jax.tree.map(lambda a: np.zeros(a.shape),
+                                     jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1])
             with _unrolled_threefry():
-                self.pre = _aot(pre_call, cflat, sflat, rd0, 0)
-                self.post = _aot(post_call, cflat, sflat, u_direct0, np.zeros(nx + 1), 0)
+                self.pre = _aot(lockstep(pre_call, 3), batch(cflat), batch(sflat), batch(rd0), 0)
+                self.post = _aot(lockstep(post_call, 4), batch(cflat), batch(sflat),
+                                 jax.tree.map(batch, u_direct0), np.zeros((WIDTH, nx + 1)), 0)
             m = S.qp.A.shape[0]
             self.q_slices = _slices([1, nx, m, m])[1:]
         else:
@@ -119,7 +138,7 @@ class _Tick:
                 return sf, _pack(ts.status, *out)
 
             with _unrolled_threefry():
-                self.whole = _aot(whole, cflat, sflat, rd0, 0)
+                self.whole = _aot(lockstep(whole, 3), batch(cflat), batch(sflat), batch(rd0), 0)
 
         def out_of(cflat, sflat, rd):
             ts, _, u_direct = pre(cflat, sflat, rd, 0)
@@ -148,7 +167,9 @@ def _compiled_tick(S: tick.Structure, layout: tick.Keyed) -> _Tick:
     return _Tick(S, *layout.value)
 
 
-@float64
+WIDTH = 8  # episodes one compiled tick steps in lockstep (a short group is padded)
+
+
 def run_episode(params: Params, controller: str, seed: int, record: bool = False,
                 on_qp=None) -> dict:
     """One closed-loop episode; returns the result row (and ``row["trace"]`` if ``record``).
@@ -156,65 +177,143 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     ``on_qp(k, qp_vectors, x)``, if given, sees every QP and its OSQP answer
     (used to record real QPs for the solver-equivalence tests).
     """
-    if params.dtype != "float64":
-        raise ValueError(f"dtype: the cpu reference path is float64 only, got {params.dtype!r}")
-    spec = registry.get(controller, params.plant.dof)
-    S = tick.make_structure(params, spec)
-    cc = spec.family.consts(params, S.static, spec.switches)
-    ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
-    plant = CPlant(params.plant)
-    plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
-    dof, Ts, T = S.dof, S.Ts, tick.n_steps(params)
-    step = _compiled_tick(S, tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts)))
-    cflat, sflat = ravel_pytree((cc, ec))[0], ravel_pytree(ts)[0]
-    solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
-    # Raw per-tick record: the plant reading at t_k (p, v, s, sdot, bad), the tip's
-    # constraint force of the step taken from it and the tick's host vector (command,
-    # servo target, diagnostics); signals and metrics come from the shared functions
-    # after the loop.
-    reads = np.full((T, 5 * dof + 1), np.nan)
-    qfrc = np.full((T, dof), np.nan)
-    outs = np.full((T, step.out_size), np.nan)
-    solve_times = np.empty(T)
+    hook = None if on_qp is None else (lambda i, k, qp, x: on_qp(k, qp, x))
+    return run_episodes([(params, controller, seed)], record, hook)[0]
+
+
+def run_episodes(items, record: bool = False, on_qp=None) -> list[dict]:
+    """Episodes ``(params, controller, seed)``: one result row each, in order.
+
+    Episodes of one controller structure (same compiled tick, same length) run in
+    lockstep, ``WIDTH`` at a time: one compiled call per half tick for all of them, each
+    with its own MuJoCo C plant and its own warm-started OSQP solver. The programs
+    always have ``WIDTH`` slots (a short group is padded with copies of its first
+    episode, never read), so an episode's arithmetic is the same alone or in any group,
+    in any slot: its row is bit-identical however the episodes are grouped (tested).
+    ``on_qp(i, k, qp_vectors, x)`` sees episode ``i``'s QPs.
+    """
+    items = list(items)
+    rows: list[dict | None] = [None] * len(items)
+    groups: dict = {}
+    for i, (params, controller, seed) in enumerate(items):
+        if params.dtype != "float64":
+            raise ValueError(f"dtype: the cpu reference path is float64 only, got {params.dtype!r}")
+        ep = _Episode.start(params, controller, seed)
+        groups.setdefault((ep.S, ep.layout, ep.T), []).append((i, ep))
+    for (S, layout, T), members in groups.items():
+        for j in range(0, len(members), WIDTH):
+            part = members[j:j + WIDTH]
+            hook = None if on_qp is None else [partial(on_qp, i) for i, _ in part]
+            for (i, _), row in zip(part, _run_group(S, layout, T, [ep for _, ep in part], record, hook)):
+                rows[i] = row
+    return rows
+
+
+class _Episode(NamedTuple):
+    params: Params
+    S: tick.Structure
+    layout: tick.Keyed
+    cflat: np.ndarray
+    sflat: np.ndarray
+    ec: tick.EpisodeConsts
+    plant: CPlant
+    T: int
+
+    @staticmethod
+    @float64
+    def start(params: Params, controller: str, seed: int) -> "_Episode":
+        spec = registry.get(controller, params.plant.dof)
+        S = tick.make_structure(params, spec)
+        cc = spec.family.consts(params, S.static, spec.switches)
+        ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
+        plant = CPlant(params.plant)
+        plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
+        layout = tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts))
+        return _Episode(params, S, layout, np.asarray(ravel_pytree((cc, ec))[0]),
+                        np.asarray(ravel_pytree(ts)[0]), ec, plant, tick.n_steps(params))
+
+
+@float64
+def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record: bool, on_qp) -> list[dict]:
+    n, dof = len(eps), S.dof
+    step = _compiled_tick(S, layout)
+    pad = [eps[0]] * (WIDTH - n)  # slots past n compute a copy of the first episode, unread
+    cflat = np.stack([e.cflat for e in eps + pad])
+    sflat = jnp.asarray(np.stack([e.sflat for e in eps + pad]))
+    solvers = [OSQPSolver(S.qp.P, S.qp.A, e.params.controller.osqp_eps) for e in eps] \
+        if S.qp is not None else None
+    # Raw per-tick record of each episode: the plant reading at t_k (p, v, s, sdot, bad),
+    # the tip's constraint force of the step taken from it and the tick's host vector
+    # (command, servo target, diagnostics); signals and metrics come from the shared
+    # functions after the loop.
+    reads = np.full((n, T, 5 * dof + 1), np.nan)
+    rd = np.zeros((WIDTH, 5 * dof + 1))
+    qfrc = np.full((n, T, dof), np.nan)
+    outs = np.full((n, T, step.out_size), np.nan)
+    solve_times = np.empty((n, T))
     i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start,
                                                           step.out_slices["servo"].stop)
-    if solver is not None:
+    if solvers is not None:
         sq, sl, su = step.q_slices
-        xu = np.empty(S.qp.P.shape[0] + 1)
+        xu = np.zeros((WIDTH, S.qp.P.shape[0] + 1))
     ok = float(tick.STATUS_OK)
-    n_solves = steps_done = 0
+    n_solves, steps_done = np.zeros(n, int), np.zeros(n, int)
+    final: list = [None] * n  # an ended episode's tick state (flat), taken when it ends
+    live = list(range(n))
     for k in range(T):
-        rd = reads[k]
-        plant.read_into(rd)  # the previous step's tip force rides along (force sensor)
-        if solver is None:
+        for e in live:
+            eps[e].plant.read_into(rd[e])  # the previous step's tip force rides along (force sensor)
+        reads[live, k] = rd[live]
+        if solvers is None:
             sflat, out = step.whole(cflat, sflat, rd, k)
             out = np.asarray(out)
-            if out[0] != ok:
-                break
-            out = out[1:]
+            ended = [e for e in live if out[e, 0] != ok]
+            out = out[:, 1:]
         else:
             sflat, u_direct, host = step.pre(cflat, sflat, rd, k)
             host = np.asarray(host)
-            if host[0] != ok:
-                break
-            sol, usable = solver.solve(host[sq], host[sl], host[su])
-            solve_times[n_solves] = solver.solve_time
-            n_solves += 1
-            if on_qp is not None:
-                on_qp(k, QPVectors(host[sq], host[sl], host[su]), sol.x if usable else None)
-            xu[:-1], xu[-1] = sol.x, usable
+            ended = [e for e in live if host[e, 0] != ok]
+            if ended:
+                flat = np.asarray(sflat)
+                for e in ended:
+                    final[e] = flat[e].copy()
+                live = [e for e in live if e not in ended]
+                ended = []
+            for e in live:
+                h, solver = host[e], solvers[e]
+                sol, usable = solver.solve(h[sq], h[sl], h[su])
+                solve_times[e, n_solves[e]] = solver.solve_time
+                n_solves[e] += 1
+                if on_qp is not None:
+                    on_qp[e](k, QPVectors(h[sq], h[sl], h[su]), sol.x if usable else None)
+                xu[e, :-1], xu[e, -1] = sol.x, usable
             sflat, out = step.post(cflat, sflat, u_direct, xu, k)
             out = np.asarray(out)
-        if out[i_st] != ok:
+        ended += [e for e in live if out[e, i_st] != ok and e not in ended]
+        if ended:
+            flat = np.asarray(sflat)
+            for e in ended:
+                final[e] = flat[e].copy()
+            live = [e for e in live if e not in ended]
+        for e in live:
+            outs[e, k] = out[e]
+            eps[e].plant.step_packed(out[e, i_cmd])
+            qfrc[e, k] = eps[e].plant.tip_force()
+            steps_done[e] = k + 1
+        if not live:
             break
-        outs[k] = out
-        plant.step_packed(out[i_cmd])
-        qfrc[k] = plant.tip_force()
-        steps_done = k + 1
+    flat = np.asarray(sflat)
+    return [_row(S, eps[e], step, reads[e], qfrc[e], outs[e], int(steps_done[e]),
+                 step.unravel_state(final[e] if final[e] is not None else flat[e]),
+                 solve_times[e, :n_solves[e]], record) for e in range(n)]
 
-    final = step.unravel_state(sflat)
+
+def _row(S: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final,
+         solve_times, record: bool) -> dict:
+    """An episode's result row from its raw per-tick record (shared signals and metrics)."""
+    dof, Ts, T, ec = S.dof, S.Ts, ep.T, ep.ec
     status = int(final.status)
-    hover = params.task.hover_only
+    hover = ep.params.task.hover_only
     times = np.arange(T) * Ts
     col = {k: outs[:, s] for k, s in step.out_slices.items()}
     raw = {"p": reads[:, :dof], "v": reads[:, dof:2 * dof], "s": reads[:, 2 * dof:3 * dof],
@@ -229,7 +328,7 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
                        ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
         values = metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover)
     row = tick.result_row(status, float(final.t_fail), values, dof, hover, steps_done,
-                          solve_us=solve_times[:n_solves] * 1e6)
+                          solve_us=solve_times * 1e6)
     if record:
         raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
         row["trace"] = {k: np.array(v[:steps_done]) for k, v in raw.items()}
