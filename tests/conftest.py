@@ -6,7 +6,7 @@ together exceed Linux's default ``vm.max_map_count`` in one process, where the n
 compile aborts the interpreter.
 
 The session shares one persistent compilation cache (a fresh temporary directory, also
-seen by the subprocesses the tests start): a program that a later module builds again
+seen by the xdist workers and the subprocesses the tests start): a program that a later module builds again
 after that release is loaded instead of compiled again. Each program is still compiled
 once per session; the cache only changes how long the suite takes.
 """
@@ -20,7 +20,9 @@ import pytest
 
 jax.config.update("jax_enable_x64", True)
 
-_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-"))
+_OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ  # xdist workers inherit the controller's
+_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-")
+                               if _OWN_CACHE else "")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
@@ -28,7 +30,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs",
 
 
 def pytest_unconfigure(config):
-    if _CACHE.startswith(tempfile.gettempdir()) and "mcengine-jax-cache-" in _CACHE:
+    if _OWN_CACHE:  # the process that made the directory removes it (a user's own cache stays)
         shutil.rmtree(_CACHE, ignore_errors=True)
 
 
