@@ -105,7 +105,8 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         rows += t.rows
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
-    admm = float(np.nanmean([r["admm_fraction"] for r in rows])) if rows and "admm_fraction" in rows[0] else float("nan")
+    fractions = [r["admm_fraction"] for r in rows if r.get("admm_fraction", float("nan")) == r.get("admm_fraction")]
+    admm = float(np.mean(fractions)) if fractions else float("nan")  # NaN: no QP
     n_dev = jax.local_device_count()
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
