@@ -18,6 +18,7 @@ the batched ADMM amortised), solve-only on recorded QPs; see :mod:`mcengine.benc
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -105,7 +106,7 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         rows += t.rows
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
-    fractions = [r["admm_fraction"] for r in rows if r.get("admm_fraction", float("nan")) == r.get("admm_fraction")]
+    fractions = [r["admm_fraction"] for r in rows if not math.isnan(r.get("admm_fraction", math.nan))]
     admm = float(np.mean(fractions)) if fractions else float("nan")  # NaN: no QP
     n_dev = jax.local_device_count()
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
@@ -206,8 +207,8 @@ def format_table(out: dict) -> str:
                      f" ({cpu['tick_us'] / cpu['osqp_solve_mean_us']:.1f}x OSQP's own solve; episodes in lockstep)")
         alone_osqp = cpu.get("osqp_solve_mean_us_alone", float("nan"))
         lines.append(f"one episode alone ({cpu['tick_us_alone']:.0f} us a tick" +
-                     (f", {cpu['tick_us_alone'] / alone_osqp:.1f}x its OSQP {alone_osqp:.0f} us)" if alone_osqp == alone_osqp
-                      else ", no QP)"))
+                     (", no QP)" if math.isnan(alone_osqp)
+                      else f", {cpu['tick_us_alone'] / alone_osqp:.1f}x its OSQP {alone_osqp:.0f} us)"))
     return "\n".join(lines)
 
 

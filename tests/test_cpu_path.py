@@ -16,9 +16,7 @@ import numpy as np
 import pytest
 
 from mcengine import bench
-from mcengine.control import registry
 from mcengine.params import ControllerParams, Params
-from mcengine.plant.model import CPlant
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.rollout import cpu, tick
 
@@ -26,12 +24,8 @@ FIELDS = ("p", "v", "s", "sdot", "qfrc", "u", "d_hat", "slack", "fallback", "f_h
 
 
 def _plain_episode(params, controller, seed):
-    spec = registry.get(controller, params.plant.dof)
-    S = tick.make_structure(params, spec)
-    cc = spec.family.consts(params, S.static, spec.switches)
-    ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
-    plant = CPlant(params.plant)
-    plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
+    ep = cpu._Episode.start(params, controller, seed)  # structure, constants, initial state, plant
+    S, plant, ((cc, ec), ts) = ep.S, ep.plant, ep.layout.value
     W = cpu.WIDTH
 
     def wide(tree):  # W copies along a new leading axis

@@ -267,18 +267,13 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
         if solvers is None:
             sflat, out = step.whole(cflat, sflat, rd, k)
             out = np.asarray(out)
-            ended = [e for e in live if out[e, 0] != ok]
+            pre_failed = out[:, 0] != ok
             out = out[:, 1:]
         else:
             sflat, u_direct, host = step.pre(cflat, sflat, rd, k)
             host = np.asarray(host)
-            ended = [e for e in live if host[e, 0] != ok]
-            if ended:
-                flat = np.asarray(sflat)
-                for e in ended:
-                    final[e] = flat[e].copy()
-                live = [e for e in live if e not in ended]
-                ended = []
+            live = _retire(live, [e for e in live if host[e, 0] != ok], sflat, final)
+            pre_failed = np.zeros(WIDTH, bool)
             for e in live:
                 h, solver = host[e], solvers[e]
                 sol, usable = solver.solve(h[sq], h[sl], h[su])
@@ -289,12 +284,7 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
                 xu[e, :-1], xu[e, -1] = sol.x, usable
             sflat, out = step.post(cflat, sflat, u_direct, xu, k)
             out = np.asarray(out)
-        ended += [e for e in live if out[e, i_st] != ok and e not in ended]
-        if ended:
-            flat = np.asarray(sflat)
-            for e in ended:
-                final[e] = flat[e].copy()
-            live = [e for e in live if e not in ended]
+        live = _retire(live, [e for e in live if pre_failed[e] or out[e, i_st] != ok], sflat, final)
         for e in live:
             outs[e, k] = out[e]
             eps[e].plant.step_packed(out[e, i_cmd])
@@ -306,6 +296,17 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
     return [_row(S, eps[e], step, reads[e], qfrc[e], outs[e], int(steps_done[e]),
                  step.unravel_state(final[e] if final[e] is not None else flat[e]),
                  solve_times[e, :n_solves[e]], record) for e in range(n)]
+
+
+def _retire(live: list, ended: list, sflat, final: list) -> list:
+    """``live`` without the ``ended`` episodes, whose tick state (their row of ``sflat``)
+    is kept in ``final``: later calls still compute their slots, unread."""
+    if not ended:
+        return live
+    flat = np.asarray(sflat)
+    for e in ended:
+        final[e] = flat[e].copy()
+    return [e for e in live if e not in ended]
 
 
 def _row(S: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final,
