@@ -164,7 +164,7 @@ def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64
         scale = jnp.asarray(1.0 + 1e-3 * np.linspace(-1.0, 1.0, batch), dt)[:, None]
         n, m = rec["P"].shape[0], rec["A"].shape[0]
         warm = jax.tree.map(lambda a: jnp.broadcast_to(a, (batch,) + a.shape),
-                            admm.admm_init_state(n, m, dt))
+                            solvers.initial_state(settings, n, m))
         t0 = time.perf_counter()
         compiled = fn.lower(q, l, u, scale, warm).compile()
         compile_s = time.perf_counter() - t0

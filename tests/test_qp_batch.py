@@ -207,6 +207,87 @@ def test_warm_start_chain_over_consecutive_ticks(recorded, name):
     assert d_first <= FIRST_MOVE_TOL
 
 
+def _cache_chains(bf, step_qp, x0, T: int, B: int, active):
+    """``T`` ticks of ``B`` episodes through :func:`batch.solve_batch` with the tier, with
+    and without the factor cache: ``(results with, results without, cache hits)``.
+    ``step_qp(state, k) -> (q, l, u)`` poses tick k's QPs; ``state`` (B, n) is advanced
+    by the caller's model from the answers (``advance``); hits: episodes whose first
+    guess was their cached set."""
+    n = bf.P_inv.shape[0]
+    m = bf.S.shape[0]
+    cold = ADMMState(jnp.zeros((B, n)), jnp.zeros((B, m)), jnp.zeros((B, m)))
+    empty = jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), batch.empty_cache(n, m))
+
+    def chain(c0):
+        def step(carry, k):
+            st, w, c = carry
+            q, l, u, advance = step_qp(st, k)
+            r = batch.solve_batch(bf, q, l, u, w, iters=ITERS, fail_res=FAIL_RES, capacity=1,
+                                  active=active, cache=c)
+            hit = jnp.zeros(B, bool)
+            if c is not None:
+                _, Ax, feas = batch.unconstrained_batch(bf, q, l, u)
+                side = jax.vmap(batch._first_guess)(Ax, l, u, w.y)
+                hit = ~feas & active & jnp.all(side == c.side, axis=-1)
+            return (advance(r.sol.x), r.warm, r.cache), (r, hit)
+
+        return jax.lax.scan(step, (x0, cold, c0), jnp.arange(T))[1]
+
+    (r_c, hits), (r_0, _) = jax.jit(lambda: (chain(empty), chain(None)))()
+    return r_c, r_0, np.asarray(hits)
+
+
+def _assert_identical(a, b):
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_factor_cache_changes_no_answer_on_a_saturated_approach():
+    """A 1-DOF closed loop from 1 mm off target (the relative-velocity rows active for
+    most of the 60 ticks): with the per-episode factor cache every answer, warm state and
+    flag is bit-identical to the chain without it, and the cached factor serves most
+    constrained ticks. Three episodes (0.4, 1 and -0.7 mm off), the second inactive."""
+    bf = factors("mpc1")
+    c, pl = ControllerParams(), Params().plant
+    mats = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
+    Ts, mass = pl.timestep_s, pl.tip_mass_kg
+    zero = jnp.zeros(N)
+    active = jnp.array([True, False, True])
+
+    def step_qp(st, k):
+        v = jax.vmap(lambda x0: mpc.qp_vectors(mats, x0, 0.0, zero, zero, c.u_max_N, c.v_max_mm_s * 1e-3))(st)
+
+        def advance(x):
+            a = x[:, 0] / mass
+            return jnp.stack([st[:, 0] + Ts * st[:, 1] + 0.5 * Ts**2 * a, st[:, 1] + Ts * a], axis=1)
+
+        return v.q, v.l, v.u, advance
+
+    x0 = jnp.array([[0.4e-3, 0.0], [1e-3, 0.0], [-0.7e-3, 0.5e-3]])
+    r_c, r_0, hits = _cache_chains(bf, step_qp, x0, 60, 3, active)
+    _assert_identical(r_c, r_0)
+    constrained = np.asarray(r_0.used_admm) | (np.asarray(r_0.sol.iters) == 0) & (np.abs(np.asarray(r_0.sol.y)).max(-1) > 0)
+    print(f"\nsaturated approach: the cached factor served {hits[:, 0].sum()} and {hits[:, 2].sum()} "
+          f"of {constrained[:, 0].sum()} and {constrained[:, 2].sum()} constrained ticks")
+    assert not hits[:, 1].any()
+    assert hits[:, 0].sum() >= 0.5 * constrained[:, 0].sum() > 0 and hits[:, 2].sum() >= 0.5 * constrained[:, 2].sum() > 0
+    assert not np.asarray(r_0.used_admm).any()  # every constrained tick was exact
+
+
+@pytest.mark.parametrize("name", ["mpc1", "soft3"])
+def test_factor_cache_changes_no_answer_on_recorded_start_up(recorded, name):
+    """The recorded start-up ticks 0..23 (active sets changing from tick to tick), one
+    episode posed three times, the second inactive: bit-identical with and without the cache."""
+    bf = factors(name)
+    d = recorded[name]
+    sel = np.nonzero(d["k"] < 24)[0]
+    q, l, u = (jnp.asarray(np.repeat(d[k][sel][:, None], 3, axis=1)) for k in ("q", "l", "u"))
+    r_c, r_0, hits = _cache_chains(bf, lambda st, k: (q[k], l[k], u[k], lambda x: st), jnp.zeros(3), 24, 3,
+                                   jnp.array([True, False, True]))
+    _assert_identical(r_c, r_0)
+    assert not hits[:, 1].any()
+
+
 def test_synthetic_active_constraints_and_overflow(synthetic):
     """Capacity smaller than the number of constrained episodes: further passes give the
     same answers as one full pass; also no constrained episode at all, and exactly

@@ -72,6 +72,24 @@ class BatchFactors(NamedTuple):
     row_norm: jax.Array  # (m,) ‖Aᵢ‖₁ (the rounding scale of a row's value)
 
 
+class FactorCache(NamedTuple):
+    """Per episode, the last active set the tier accepted and its factor (leading axis B
+    in a batch): a first guess equal to ``side`` reuses ``L`` instead of factoring again.
+    ``L`` depends on the set alone, so the reuse changes no arithmetic."""
+
+    side: jax.Array  # (m,) int8: the set's sides (+1 upper, −1 lower, 0 inactive); 2: no set yet
+    idx: jax.Array  # (rows,) int32: its rows, as :func:`_factor` lists them
+    L: jax.Array  # (rows, rows): the Cholesky factor of its block of S
+
+
+def empty_cache(n: int, m: int, dtype=None) -> FactorCache:
+    """One episode's cache before any accepted set (``n`` variables, ``m`` rows)."""
+    rows = active_rows(n, m)
+    dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    return FactorCache(jnp.full((m,), 2, jnp.int8), jnp.full((rows,), m, jnp.int32),
+                       jnp.eye(rows, dtype=dtype))
+
+
 class BatchResult(NamedTuple):
     """One batch solve; every field has the leading batch axis B."""
 
@@ -79,6 +97,7 @@ class BatchResult(NamedTuple):
     warm: ADMMState  # the next warm start (cold where the answer is unusable)
     usable: jax.Array  # (B,) bool: the answer may be applied (admm.usable's rule)
     used_admm: jax.Array  # (B,) bool: the unconstrained minimiser was infeasible, ADMM ran
+    cache: FactorCache | None = None  # the next factor cache (when one was given)
 
 
 def batch_setup(
@@ -148,6 +167,11 @@ _WARM_ACTIVE = 1e-3  # a warm multiplier above this share of the largest marks i
 _ROUND_TOL = 1e3  # rounding allowance of the KKT test, in units of eps times the row's scale
 
 
+def active_rows(n: int, m: int) -> int:
+    """Most active rows a guess may hold for ``n`` variables and ``m`` rows."""
+    return min(ACTIVE_ROWS, n, m)
+
+
 def _first_guess(Ax_u, l, u, y_warm):
     """Rows' sides of the first active-set guess (+1 upper, −1 lower, 0 inactive): the
     previous answer's active rows (``|y_warm|`` above ``_WARM_ACTIVE`` of its largest:
@@ -159,9 +183,24 @@ def _first_guess(Ax_u, l, u, y_warm):
     return jnp.where(l == u, 1, side).astype(jnp.int32)
 
 
-def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int):
-    """One QP's candidate optimum for one guess of its active set:
-    ``(x, Ax, y, accepted, next_side)``.
+def _factor(bf: BatchFactors, side, rows: int):
+    """The active rows of a guess and the Cholesky factor of their block of ``S``:
+    ``(idx, L)``. ``idx`` holds the active rows' indices in order, padded with ``m``
+    (no row); the padding's block is the identity. ``L`` depends on the set alone
+    (``S`` is shared), so it can be kept and reused (:class:`FactorCache`); a set with
+    more than ``rows`` rows keeps its first ``rows`` (the guess is then rejected), a
+    dependent set gives a non-finite ``L`` (rejected too)."""
+    m = side.shape[0]
+    (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
+    valid = idx < m
+    ic = jnp.minimum(idx, m - 1)
+    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic][:, ic], jnp.eye(rows, dtype=bf.S.dtype))
+    return idx.astype(jnp.int32), jnp.linalg.cholesky(M)
+
+
+def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, L, rows: int):
+    """One QP's candidate optimum for one guess of its active set, given the guess's
+    :func:`_factor`: ``(x, Ax, y, accepted, next_side)``.
 
     A guess gives each row a side (+1 upper, −1 lower, 0 inactive); the rows on a side
     hold as equalities, ``A_K x = b_K``, so ``x = x_u − W_K λ`` with
@@ -181,12 +220,10 @@ def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int):
     eq = l == u
     act = side != 0
     b = jnp.where(side > 0, u, l)
-    (idx,) = jnp.nonzero(act, size=rows, fill_value=m)
     valid = idx < m
     ic = jnp.minimum(idx, m - 1)
-    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic][:, ic], jnp.eye(rows, dtype=dtype))
     r = jnp.where(valid, Ax_u[ic] - b[ic], 0.0)
-    lam = jnp.where(valid, jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(M), True), r), 0.0)
+    lam = jnp.where(valid, jax.scipy.linalg.cho_solve((L, True), r), 0.0)
     x = x_u - jnp.matmul(bf.W[:, ic], lam, precision=_HI)
     Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
     y = jnp.zeros((m,), dtype).at[idx].set(lam, mode="drop")
@@ -200,6 +237,12 @@ def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int):
     new = jnp.where(act & ~dual_ok, 0, side)
     new = jnp.where(~act & (Ax > u + tol), 1, jnp.where(~act & (Ax < l - tol), -1, new))
     return x, Ax, y, ok, jnp.where(eq, 1, new).astype(side.dtype)
+
+
+def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int):
+    """:func:`_solve_guess` with the guess's factor computed afresh."""
+    idx, L = _factor(bf, side, rows)
+    return _solve_guess(bf, x_u, Ax_u, l, u, side, idx, L, rows)
 
 
 def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int):
@@ -261,6 +304,7 @@ def solve_batch(
     unroll: int = 1,
     active=None,
     active_rounds: int = ACTIVE_ROUNDS,
+    cache: FactorCache | None = None,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -283,6 +327,12 @@ def solve_batch(
             episodes whose unconstrained minimiser is infeasible, before ADMM; an
             accepted guess is the exact optimum (status SOLVED, iters 0) and that
             episode skips ADMM. 0: off (every such episode runs ADMM).
+        cache: optional :class:`FactorCache` of (B, ...) leaves (from :func:`empty_cache`
+            broadcast, or the previous call's ``BatchResult.cache``). Before the rounds,
+            the episodes whose first guess is their cached set are solved with its
+            factor (no Cholesky), compacted like the rounds; an accepted guess of a
+            round replaces the episode's cached set. The answers are those without the
+            cache (the factor of a set is the same however it was obtained).
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -304,22 +354,40 @@ def solve_batch(
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     warm = jax.tree.map(lambda a: jnp.asarray(a, dtype), warm)
     if active_rounds > 0:
-        rows = min(ACTIVE_ROWS, x_u.shape[-1], l.shape[-1])
+        rows = active_rows(x_u.shape[-1], l.shape[-1])
+        side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
+        none = jnp.zeros_like(need)
+        if cache is not None:
+            # a first guess equal to the episode's last accepted set reuses its factor
+            hit = need & jnp.all(side == cache.side, axis=-1)
 
-        def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
+            def cached(x_ub, Axb, lb, ub, sb, qb, ib, Lb, _valid):
+                xa, Axa, ya, acc, nxt = jax.vmap(
+                    lambda *a: _solve_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb, ib, Lb)
+                return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
+
+            sol, state, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, q, cache.idx, cache.L),
+                                               (sol, state, none, side))
+            acc = acc & hit
+            ok = ok | acc
+            need = need & ~acc
+
+        def exact(x_ub, Axb, lb, ub, sb, qb, cb, _valid):
+            ib, Lb = jax.vmap(lambda s_: _factor(bf, s_, rows))(sb)
             xa, Axa, ya, acc, nxt = jax.vmap(
-                lambda *a: _active_set_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb)
-            return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
+                lambda *a: _solve_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb, ib, Lb)
+            if cb is not None:  # an accepted set becomes the episode's cached one
+                cb = _where_rows(acc, FactorCache(sb.astype(jnp.int8), ib, Lb), cb)
+            return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt, cb)
 
         # each round on the rows still without an answer; an accepted row takes the exact
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess.
         # Unrolled: as one lax.while_loop over the rounds (one compiled round, none once
         # every row is answered) the 1-DOF ablation ran 1.39x slower on the CPU (8 s
         # episodes, 120 of them: 20.6 s vs 14.9 s) and compiled no faster (18.4 s vs 17.3 s).
-        side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
         for _ in range(int(active_rounds)):
-            sol, state, acc, side = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q),
-                                               (sol, state, jnp.zeros_like(need), side))
+            sol, state, acc, side, cache = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q, cache),
+                                                      (sol, state, none, side, cache))
             acc = acc & need
             ok = ok | acc
             need = need & ~acc
@@ -334,7 +402,8 @@ def solve_batch(
 
     sol, state, ok = _compacted(solve, need, cap, (q, l, u, warm), (sol, state, ok))
     state = _where_rows(ok, state, jax.tree.map(jnp.zeros_like, state))
-    return BatchResult(sol, state, ok, need)
+    return BatchResult(sol, state, ok, need, cache)
 
 
-__all__ = ["BatchFactors", "BatchResult", "batch_setup", "solve_batch", "unconstrained_batch"]
+__all__ = ["BatchFactors", "BatchResult", "FactorCache", "batch_setup", "empty_cache", "solve_batch",
+           "unconstrained_batch"]

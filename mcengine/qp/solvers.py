@@ -3,8 +3,9 @@
 * ``admm`` with the exact unconstrained shortcut (:func:`mcengine.qp.batch.solve_batch`,
   the default): ``x = -P^-1 q`` where that is feasible on every row (the QP's optimum),
   then the exact active-set tier (``active_rounds`` guesses of the active rows, accepted
-  only where the KKT conditions hold), and the warm-started fixed-iteration ADMM for the
-  rest, compacted into a buffer of ``capacity`` rows.
+  only where the KKT conditions hold; each episode keeps the factor of its last accepted
+  set, :class:`mcengine.qp.batch.FactorCache`), and the warm-started fixed-iteration ADMM
+  for the rest, compacted into a buffer of ``capacity`` rows.
 * ``admm`` without the shortcut (``controller.qp_shortcut: false``): every episode runs the
   ADMM (:func:`mcengine.qp.admm.admm_solve_usable`, vmapped).
 * ``unconstrained``: the closed form for every episode (ignores the constraints).
@@ -44,15 +45,27 @@ def setup(P, A, kind: str, rho: float):
     return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho))
 
 
+def initial_state(s: Settings, n: int, m: int):
+    """One episode's solver state before its first QP (``n`` variables, ``m`` rows): the
+    ADMM cold start, with the tier's empty factor cache when the tier runs."""
+    w = admm.admm_init_state(n, m)
+    return (w, batch.empty_cache(n, m)) if s.shortcut and s.active_rounds > 0 else w
+
+
 def solve(s: Settings, factors, qp, warm, active):
-    """Every episode's QP; ``active`` (B,) marks the episodes whose answer is applied."""
+    """Every episode's QP; ``active`` (B,) marks the episodes whose answer is applied;
+    ``warm``: the batched :func:`initial_state` or the previous call's."""
     if s.kind == "unconstrained":
         sol = jax.vmap(lambda q: admm.unconstrained_solve(factors, q))(qp.q)
         return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
     if s.shortcut:
+        cache = None
+        if s.active_rounds > 0:
+            warm, cache = warm
         r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, iters=s.iters, capacity=s.capacity,
-                              fail_res=s.fail_res, active=active, active_rounds=s.active_rounds)
-        return r.sol.x, r.warm, r.usable, r.used_admm
+                              fail_res=s.fail_res, active=active, active_rounds=s.active_rounds,
+                              cache=cache)
+        return r.sol.x, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
     sol, warm, ok = jax.vmap(lambda q, l, u, w, a: admm.admm_solve_usable(
         factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a))(qp.q, qp.l, qp.u, warm, active)
     return sol.x, warm, ok, active

@@ -36,7 +36,7 @@ from mcengine import metrics
 from mcengine.control import registry
 from mcengine.params import Params
 from mcengine.plant import fields, mjx_plant
-from mcengine.qp import admm, solvers
+from mcengine.qp import solvers
 from mcengine.rollout import devices as devices_mod
 from mcengine.rollout import tick
 from mcengine.rollout.precision import Precision, cast_args, float64
@@ -47,7 +47,7 @@ class Carry(NamedTuple):
     data: Any  # (B, ...) mjx.Data
     ts: tick.TickState
     acc: metrics.Acc
-    qp: admm.ADMMState | None
+    qp: Any  # solvers.initial_state's pytree; None: no QP
     n_admm: jnp.ndarray  # (B,) live ticks whose QP needed the ADMM (the shortcut did not apply)
 
 
@@ -171,7 +171,7 @@ def _stack(trees, sel):
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs])[sel], *trees)
 
 
-def _init_batch(S: tick.Structure, points, seeds, solver):
+def _init_batch(S: tick.Structure, points, seeds, settings):
     """Batched initial carry of a group: ``points`` is one (params, spec) per distinct
     (point, controller), ``seeds`` (point index, seed) per episode. The world constants
     (:func:`tick.point_consts`) and the family's constants are built per point on the
@@ -205,8 +205,8 @@ def _init_batch(S: tick.Structure, points, seeds, solver):
         ec, ts, tip0, s0, sdot0 = jax.tree.map(lambda *xs: jnp.concatenate(xs)[inv], *parts)
     acc = _broadcast(metrics.init(), n)
     qstate = None
-    if solver == "admm":
-        qstate = _broadcast(admm.admm_init_state(S.qp.P.shape[0], S.qp.A.shape[0]), n)
+    if settings is not None and settings.kind == "admm":
+        qstate = _broadcast(solvers.initial_state(settings, S.qp.P.shape[0], S.qp.A.shape[0]), n)
     return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32))
 
 
@@ -246,7 +246,14 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         seeds += [(j, specs[i].seed) for i in members]
         order += members
         plant_of += [row[specs[i].params.plant] for i in members]
-    ec, cc, carry = _init_batch(S, per_point, seeds, solver)
+    factors, settings = None, None
+    c = structure_params.controller
+    if solver != "none":
+        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
+        capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
+        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
+                                    c.qp_active_set_rounds)
+    ec, cc, carry = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     tip0, s0, sdot0 = carry.data
     data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
@@ -255,13 +262,6 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         sel = jnp.asarray(plant_of)
         model = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[sel], model, model_axes,
                              is_leaf=lambda x: x is None)
-    factors, settings = None, None
-    c = structure_params.controller
-    if solver != "none":
-        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
-        capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
-        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
-                                    c.qp_active_set_rounds)
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     mesh = devices_mod.mesh(devices)
     if mesh is not None:
