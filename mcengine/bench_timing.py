@@ -144,7 +144,7 @@ def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64
     """Amortised batched ADMM cost per QP: ``batch`` lanes x ``n_qp`` recorded QPs, through
     the batched path's own solver (:func:`mcengine.qp.solvers.solve`): every lane ADMM
     (``shortcut=False``) or the default exact unconstrained shortcut + ADMM for the rest."""
-    from mcengine.qp import admm, solvers
+    from mcengine.qp import solvers
     from mcengine.rollout.precision import cast_args, float64
 
     c = rec["params"].controller
