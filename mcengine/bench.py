@@ -2,7 +2,8 @@
 
 Workloads: ``ablation`` (the paper's 2x2, 4 variants x seeds, 1-DOF), ``noise``
 (3-DOF no_row / coupled_hard / coupled_soft x 5 noise levels x seeds) and
-``lab_pd`` (1-DOF lab-frame PD, no QP: the profiling baseline); the full
+``lab_pd`` / ``lab_pd3`` (1-DOF / 3-DOF lab-frame PD, no QP: the profiling baselines);
+each structure group's run time is reported too (``groups``); the full
 8 s episode unless ``--duration`` says otherwise. Both paths run in the same
 process on the same machine; compile time is measured separately (explicit
 ``lower().compile()``), and the CPU path's per-structure jit warm-up is excluded
@@ -39,14 +40,21 @@ WORKLOADS = {
               "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
     # Profiling baseline: the same plant, sensor, observers and metrics with no QP.
     "lab_pd": {"controllers": ("lab_pd",), "dof": 1, "noise_um": (5.0,)},
+    "lab_pd3": {"controllers": ("lab_pd_3axis",), "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
 }
+
+
+def has_qp(workload: str) -> bool:
+    return not WORKLOADS[workload]["controllers"][0].startswith("lab_pd")
 
 
 def workload_params(workload: str, duration_s: float, admm_iters: int | None,
                     dtype: str = "float64", shortcut: bool = True,
-                    active_rounds: int | None = None) -> list[Params]:
+                    active_rounds: int | None = None, solver: str | None = None) -> list[Params]:
     w = WORKLOADS[workload]
     ctrl = {"qp_shortcut": shortcut}
+    if solver is not None:
+        ctrl["solver"] = solver
     if admm_iters is not None:
         ctrl["admm_iters"] = admm_iters
     if active_rounds is not None:
@@ -99,11 +107,14 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
 
     specs = _specs(workload, n_episodes, points)
     setup_s = compile_s = run_s = 0.0
-    rows = []
+    rows, groups = [], []
     for members in batched.groups(specs).values():
         t = time_group([specs[i] for i in members])
         setup_s, compile_s, run_s = setup_s + t.setup_s, compile_s + t.compile_s, run_s + t.run_s
         rows += t.rows
+        share = [r["admm_fraction"] for r in t.rows if not math.isnan(r.get("admm_fraction", math.nan))]
+        groups.append({"controller": specs[members[0]].controller, "episodes": len(members), "run_s": t.run_s,
+                       "admm_fraction": float(np.mean(share)) if share else float("nan")})
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
     fractions = [r["admm_fraction"] for r in rows if not math.isnan(r.get("admm_fraction", math.nan))]
@@ -112,7 +123,8 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
             "devices": n_dev, "steps_per_s_per_device": steps / run_s / n_dev, "admm_fraction": admm,
-            "end_to_end_episodes_per_s": len(specs) / (setup_s + compile_s + run_s), "ok": ok}
+            "end_to_end_episodes_per_s": len(specs) / (setup_s + compile_s + run_s), "ok": ok,
+            "groups": groups}
 
 
 def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
@@ -165,15 +177,17 @@ def device_info() -> dict:
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
         workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
-        active_rounds: int | None = None) -> dict:
-    """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic."""
-    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut, active_rounds)
+        active_rounds: int | None = None, solver: str | None = None) -> dict:
+    """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic;
+    ``solver`` the JAX path's QP solver (default admm; ``unconstrained``: the closed form)."""
+    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut, active_rounds, solver)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     w = WORKLOADS[workload]
     out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
            "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
            "qp_shortcut": shortcut, "qp_active_set_rounds": points[0].controller.qp_active_set_rounds,
+           "solver": solver or "admm",
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
         out["results"].append(bench_cpu(workload, cpu_episodes,
@@ -188,9 +202,14 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
 
 def format_table(out: dict) -> str:
     d = out["device"]
+    qp = (f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
+          f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}")
+    if out.get("solver") == "unconstrained":
+        qp = "MPC closed form -H^-1 q, no constraints"
+    if not has_qp(out["workload"].split(" ")[0]):
+        qp = "no QP"
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
-             f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
-             f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
+             f"{qp}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
              f"(jax {d['jax']})",
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
@@ -200,6 +219,11 @@ def format_table(out: dict) -> str:
         lines.append(f"{r['backend']:8s} {r['episodes']:9d} {r['setup_s']:8.1f} {r['compile_s']:10.1f} "
                      f"{r['run_s']:9.2f} {r['episodes_per_s']:11.2f} {r['steps_per_s']:12.3g} {sp:>7s} "
                      f"{r['end_to_end_episodes_per_s']:16.2f} {r['ok']:>4d}/{r['episodes']}{dev}")
+    for r in out["results"]:
+        if len(r.get("groups", ())) > 1:
+            lines.append(f"  {r['episodes']} episodes, run s per structure group (ADMM share of ticks): " + ", ".join(
+                f"{g['controller']} {g['run_s']:.2f}" + ("" if math.isnan(g["admm_fraction"]) else f" ({g['admm_fraction']:.3f})")
+                for g in r["groups"]))
     cpu = next((r for r in out["results"] if r["backend"] == "cpu"), None)
     if cpu:
         lines.append(f"cpu path per tick: {cpu['tick_us']:.0f} us = OSQP {cpu['osqp_solve_mean_us']:.0f} us"
@@ -216,7 +240,11 @@ def format_ratios(outs: list[dict]) -> str:
     """Run times of several bench runs of one process, and their ratios to the last."""
     def label(o):
         w = o["workload"].split(" ")[0]
-        return f"{w} (active set x{o['qp_active_set_rounds']})" if WORKLOADS[w]["controllers"] != ("lab_pd",) else w
+        if not has_qp(w):
+            return w
+        if o.get("solver") == "unconstrained":
+            return f"{w} (closed form, no constraints)"
+        return f"{w} (active set x{o['qp_active_set_rounds']})"
 
     lines = ["run times in this process (JAX path, s), ratio to the last:"]
     sizes = [r["episodes"] for r in outs[-1]["results"] if r["backend"] == "jax"]
@@ -234,7 +262,7 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
          admm_iters: int | None = None, json_out: str | None = "default",
          workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
          reps: int = 20, qps: int = 200, prep_rows: int | None = None,
-         active_rounds: int | str | None = None) -> int:
+         active_rounds: int | str | None = None, solver: str | None = None) -> int:
     """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
     the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
     ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
@@ -242,7 +270,8 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
     Several ``workload``s (``ablation,lab_pd``) and/or ``active_rounds`` (``4,0``), comma-
     separated, run one after the other in this process (the CPU reference once, with the
     first), and their run times are compared (ratios to the last), so the ratios are of one
-    run on one machine state."""
+    run on one machine state. ``solver`` (``admm,unconstrained``) likewise: ``unconstrained``
+    runs the MPC's closed form ``-H^-1 q`` with no constraints (the MPC's cost without a QP)."""
     names = [w for w in workload.split(",") if w]
     if len(names) > 1 and any(w not in WORKLOADS for w in names):
         raise SystemExit(f"several workloads: choose among {', '.join(WORKLOADS)}")
@@ -255,7 +284,12 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
     except ValueError:
         raise SystemExit(f"--active-rounds: integers 0..25, comma-separated, got {active_rounds!r}") from None
     if active_rounds is not None and (names[0] not in WORKLOADS or not rounds or not all(0 <= r <= 25 for r in rounds)):
-        raise SystemExit("--active-rounds: 0..25, for the ablation, noise and lab_pd workloads")
+        raise SystemExit(f"--active-rounds: 0..25, for the {', '.join(WORKLOADS)} workloads")
+    solvers = [None] if solver is None else [v for v in str(solver).split(",") if v]
+    if solver is not None and (names[0] not in WORKLOADS or not solvers
+                               or not set(solvers) <= {"admm", "unconstrained"}):
+        raise SystemExit(f"--solver: admm and/or unconstrained, comma-separated, for the {', '.join(WORKLOADS)} "
+                         f"workloads, got {solver!r}")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
@@ -280,9 +314,10 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
         outs = []
-        variants = [(w, r) for w in names for r in (rounds if w != "lab_pd" else [None])]
-        for i, (w, r) in enumerate(variants):
-            outs.append(run(batch, cpu_episodes if i == 0 else 0, duration_s, admm_iters, w, dtype, shortcut, r))
+        variants = [(w, r, v) for w in names for r in (rounds if has_qp(w) else [None])
+                    for v in (solvers if has_qp(w) else [None])]
+        for i, (w, r, v) in enumerate(variants):
+            outs.append(run(batch, cpu_episodes if i == 0 else 0, duration_s, admm_iters, w, dtype, shortcut, r, v))
             print(format_table(outs[-1]), flush=True)
         out = outs[0] if len(outs) == 1 else {"runs": outs}
         if len(outs) > 1:

@@ -317,17 +317,18 @@ def bench(
     duration_s: Optional[float] = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
     admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
     json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
-    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF), lab_pd (no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process", show_default=False),
+    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process", show_default=False),
     reps: Optional[int] = typer.Option(None, "--reps", help="timing: OSQP repetitions of the recorded QP sequence", show_default=False),
     dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
     shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
     active_rounds: Optional[str] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared", show_default=False),
+    solver: Optional[str] = typer.Option(None, "--solver", help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, no constraints: what the MPC costs without a QP); comma-separated: several runs compared", show_default=False),
     prep_rows: Optional[int] = typer.Option(None, "--prep-rows", help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
              "json_out": json_out, "workload": workload, "dtype": dtype, "shortcut": None if shortcut else False,
-             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds}
+             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds, "solver": solver}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
     _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 

@@ -10,26 +10,22 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"; }
-# One call (<= 10 min): the stages in order of value; each has its own time limit.
-# PART=2 adds the no-QP baseline, plain ADMM and the CPU reference beside batch 120;
-# PART=3 is what PART=1 leaves after SHORT (float32, 3-DOF) followed by PART=2.
+# One call (<= 10 min) each; the stages in order of value, each with its own time limit.
+# PART=1: the curve (float64 at 100 000, float32, kernels per step at 120 .. 100 000, the
+# smaller batches, 3-DOF, and the no-QP baseline beside the 100 000 row).
+# PART=2: the comparisons (shortcut only, plain ADMM) and the CPU reference beside batch 120.
 PART=${PART:-1}
 if [ "$PART" = 1 ]; then
-stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
-stage ${T1:-80} --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
-timeout ${T3:-90} python3 sweeps/gpu_profile.py --sizes 120,100000 --duration-s 0.2 \
+stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
+stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
+timeout ${T3:-110} python3 sweeps/gpu_profile.py --sizes 120,1000,10000,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
-stage ${T2:-120} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
-[ -n "${SHORT:-}" ] && exit 0  # a call with little device time left stops here
-fi
-if [ "$PART" = 1 ] || [ "$PART" = 3 ]; then
-stage ${T1:-70} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
+stage ${T2:-100} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
 stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
+stage ${T4:-60} --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
 fi
-if [ "$PART" = 2 ] || [ "$PART" = 3 ]; then
+if [ "$PART" = 2 ]; then
+stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
 stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
-stage 60 --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
-timeout 120 python3 sweeps/gpu_profile.py --sizes 1000,10000 --duration-s 0.2 \
-    --json-out "$OUT/gpu_profile2.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
 stage 80 --sizes 120 --cpu-episodes 4 --duration-s 2 --json-out "$OUT/gpu_120_cpu.json"
 fi

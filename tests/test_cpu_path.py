@@ -10,6 +10,7 @@ its first tick, and an episode's row must not depend on the episodes it runs wit
 """
 
 import json
+import math
 
 import jax
 import numpy as np
@@ -196,3 +197,50 @@ def test_bench_compares_several_runs_in_one_process(monkeypatch, tmp_path, capsy
         bench.main(sizes="8", cpu_episodes=0, workload="ablation", active_rounds="4,x", json_out=None)
     with pytest.raises(SystemExit, match="several workloads"):
         bench.main(sizes="8", cpu_episodes=0, workload="ablation,timing", json_out=None)
+
+
+def test_bench_reports_each_structure_groups_run_time(monkeypatch, tmp_path, capsys):
+    """``--workload noise,lab_pd3``: the 3-DOF run's three structure groups each get their run
+    time and ADMM share (JSON and table); the no-QP 3-DOF baseline runs once, without rounds."""
+    times = {"no_row": 1.0, "coupled_hard": 5.0, "coupled_soft": 6.0, "lab_pd_3axis": 0.5}
+
+    def fake_group(group):
+        share = math.nan if group[0].controller == "lab_pd_3axis" else 0.125
+        return bench.GroupTiming(0.0, 0.0, times[group[0].controller],
+                                 [{"status": "ok", "admm_fraction": share}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+    path = tmp_path / "b.json"
+    assert bench.main(sizes="30", cpu_episodes=0, duration_s=0.1, workload="noise,lab_pd3",
+                      active_rounds="4", json_out=str(path)) == 0
+    noise, pd3 = json.loads(path.read_text())["runs"]
+    assert [(g["controller"], g["run_s"]) for g in noise["results"][0]["groups"]] == [
+        ("no_row", 1.0), ("coupled_hard", 5.0), ("coupled_soft", 6.0)]
+    assert noise["results"][0]["run_s"] == 12.0 and pd3["results"][0]["run_s"] == 0.5
+    out = capsys.readouterr().out
+    assert "no_row 1.00 (0.125), coupled_hard 5.00 (0.125), coupled_soft 6.00 (0.125)" in out
+    assert "noise (active set x4) 12.00 (24.00x), lab_pd3 0.50 (1.00x)" in out
+
+
+def test_bench_solver_runs_the_mpc_closed_form_beside_the_qp(monkeypatch, tmp_path, capsys):
+    """``--solver admm,unconstrained``: the ablation once with each JAX solver (the controller
+    setting reaches the groups), lab_pd once; a wrong name is refused before any run."""
+    seen = []
+
+    def fake_group(group):
+        c = group[0].params.controller
+        seen.append((group[0].controller, c.solver))
+        run_s = {"admm": 3.0, "unconstrained": 2.0, None: 1.0}[c.solver]
+        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+    path = tmp_path / "b.json"
+    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
+                      solver="admm,unconstrained", json_out=str(path)) == 0
+    assert [r["solver"] for r in json.loads(path.read_text())["runs"]] == ["admm", "unconstrained", "admm"]
+    assert {v for c, v in seen if c != "lab_pd"} == {"admm", "unconstrained"} and ("lab_pd", None) in seen
+    out = capsys.readouterr().out
+    assert "MPC closed form -H^-1 q, no constraints" in out
+    assert "ablation (active set x4) 3.00 (3.00x), ablation (closed form, no constraints) 2.00 (2.00x), lab_pd 1.00 (1.00x)" in out
+    with pytest.raises(SystemExit, match="--solver"):
+        bench.main(sizes="8", cpu_episodes=0, workload="ablation", solver="osqp", json_out=None)
