@@ -39,13 +39,19 @@ WORKLOADS = {
     "noise": {"controllers": ("no_row", "coupled_hard", "coupled_soft"),
               "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
     # Profiling baseline: the same plant, sensor, observers and metrics with no QP.
-    "lab_pd": {"controllers": ("lab_pd",), "dof": 1, "noise_um": (5.0,)},
-    "lab_pd3": {"controllers": ("lab_pd_3axis",), "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0)},
+    "lab_pd": {"controllers": ("lab_pd",), "dof": 1, "noise_um": (5.0,), "qp": False},
+    "lab_pd3": {"controllers": ("lab_pd_3axis",), "dof": 3, "noise_um": (5.0, 7.5, 10.0, 12.5, 15.0), "qp": False},
 }
 
 
 def has_qp(workload: str) -> bool:
-    return not WORKLOADS[workload]["controllers"][0].startswith("lab_pd")
+    return WORKLOADS[workload].get("qp", True)
+
+
+def _admm_share(rows) -> float:
+    """Mean ADMM share of ticks over the rows that have a QP (NaN: none has)."""
+    fractions = [r["admm_fraction"] for r in rows if not math.isnan(r.get("admm_fraction", math.nan))]
+    return float(np.mean(fractions)) if fractions else float("nan")
 
 
 def workload_params(workload: str, duration_s: float, admm_iters: int | None,
@@ -112,13 +118,11 @@ def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
         t = time_group([specs[i] for i in members])
         setup_s, compile_s, run_s = setup_s + t.setup_s, compile_s + t.compile_s, run_s + t.run_s
         rows += t.rows
-        share = [r["admm_fraction"] for r in t.rows if not math.isnan(r.get("admm_fraction", math.nan))]
         groups.append({"controller": specs[members[0]].controller, "episodes": len(members), "run_s": t.run_s,
-                       "admm_fraction": float(np.mean(share)) if share else float("nan")})
+                       "admm_fraction": _admm_share(t.rows)})
     steps = len(specs) * tick.n_steps(points[0])
     ok = sum(r["status"] == "ok" for r in rows)
-    fractions = [r["admm_fraction"] for r in rows if not math.isnan(r.get("admm_fraction", math.nan))]
-    admm = float(np.mean(fractions)) if fractions else float("nan")  # NaN: no QP
+    admm = _admm_share(rows)
     n_dev = jax.local_device_count()
     return {"backend": "jax", "episodes": len(specs), "setup_s": setup_s, "compile_s": compile_s,
             "run_s": run_s, "episodes_per_s": len(specs) / run_s, "steps_per_s": steps / run_s,
@@ -202,12 +206,13 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
 
 def format_table(out: dict) -> str:
     d = out["device"]
-    qp = (f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
-          f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}")
-    if out.get("solver") == "unconstrained":
-        qp = "MPC closed form -H^-1 q, no constraints"
     if not has_qp(out["workload"].split(" ")[0]):
         qp = "no QP"
+    elif out.get("solver") == "unconstrained":
+        qp = "MPC closed form -H^-1 q, no constraints"
+    else:
+        qp = (f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
+              f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}")
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
              f"{qp}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
              f"(jax {d['jax']})",

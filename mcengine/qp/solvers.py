@@ -45,11 +45,16 @@ def setup(P, A, kind: str, rho: float):
     return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho))
 
 
+def _has_cache(s: Settings) -> bool:
+    """The state carries the tier's factor cache (the tier runs)."""
+    return s.kind == "admm" and s.shortcut and s.active_rounds > 0
+
+
 def initial_state(s: Settings, n: int, m: int):
     """One episode's solver state before its first QP (``n`` variables, ``m`` rows): the
     ADMM cold start, with the tier's empty factor cache when the tier runs."""
     w = admm.admm_init_state(n, m)
-    return (w, batch.empty_cache(n, m)) if s.shortcut and s.active_rounds > 0 else w
+    return (w, batch.empty_cache(n, m)) if _has_cache(s) else w
 
 
 def solve(s: Settings, factors, qp, warm, active):
@@ -60,7 +65,7 @@ def solve(s: Settings, factors, qp, warm, active):
         return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
     if s.shortcut:
         cache = None
-        if s.active_rounds > 0:
+        if _has_cache(s):
             warm, cache = warm
         r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, iters=s.iters, capacity=s.capacity,
                               fail_res=s.fail_res, active=active, active_rounds=s.active_rounds,
