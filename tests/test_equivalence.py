@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from mcengine.plant.mjx_import import mjx
 
-from mcengine.control import mpc
+from mcengine.control import mpc, registry
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.plant.model import compile_model
@@ -149,6 +149,36 @@ def test_vmap_equals_loop_of_single_rollouts():
     assert len({round(r["rms_e_free_um"], 9) for r in batched}) == 3, "seeds must differ"
 
 
+def test_kf_covariance_runs_once_per_design_and_matches_single_runs():
+    """The exosystem KF's covariance is stepped once per distinct design in a batch
+    (``batched.Designs``): points that differ only where the covariance does not look
+    (the controller's assumed latency, the true sensor noise under the default fixed
+    ``kf_r_um``, the ablation switches, the seed) share a design, the others (process
+    and measurement variances, sample rate) get their own, and every episode's row
+    equals its run alone."""
+    base = Params.model_validate({**SHORT, "sensor": {"noise_um": 8.0}})
+
+    def at(section, **kw):
+        return base.model_copy(update={section: getattr(base, section).model_copy(update=kw)})
+
+    points = [base, at("controller", latency_ms=12.0), at("sensor", noise_um=3.0),
+              at("controller", kf_q_um=0.4), at("controller", kf_r_um=3.0), at("sensor", rate_hz=500.0)]
+    specs = [EpisodeSpec(len(points) * k + i, c, seed, p)
+             for k, (c, seed) in enumerate((("full", 0), ("neither", 5))) for i, p in enumerate(points)]
+    prep = prepare_group(specs, base)
+    designs = prep.args[5]
+    assert jax.tree.leaves(designs.consts)[0].shape[0] == 4
+    index = {(s.params, s.controller, s.seed): int(i) for s, i in zip(prep.specs, designs.index)}
+    assert len({index[(p, c, sd)] for p in points[:3] for c, sd in (("full", 0), ("neither", 5))}) == 1
+    assert len({index[(p, "full", 0)] for p in points[2:]}) == 4
+    together = run_batch(specs)
+    for s, a in zip(specs, together):
+        b = run_batch([s])[0]
+        assert a["status"] == b["status"] == "ok"
+        for m in METRICS:
+            assert a[m] == pytest.approx(b[m], rel=1e-12, abs=1e-12), (s.controller, m)
+
+
 def test_ablation_variants_in_one_batch_match_their_single_runs():
     """The 2x2 variants share one compiled rollout; each must keep its own switches."""
     params = Params.model_validate(SHORT)
@@ -185,7 +215,12 @@ def test_float32_runs_in_float32():
     floats = {x.dtype for x in jax.tree.leaves(prep.args) if jnp.issubdtype(x.dtype, jnp.floating)}
     assert floats == {jnp.dtype("float32")}
     final = prep.fn(*prep.args)
-    assert final.data.qpos.dtype == jnp.float32 and final.ts.cs.kf.S.dtype == jnp.float32
+    assert final.data.qpos.dtype == jnp.float32 and final.ts.cs.w.dtype == jnp.float32
+    # the KF's covariance (run once per design, not in the carry) steps in float32 too
+    S = tick.make_structure(p, registry.get("preview_mpc", 1))
+    dc = jax.tree.map(lambda x: x[0], prep.args[5].consts)
+    out = jax.eval_shape(lambda d: tick.design_step(S, d, tick.design_init(S, d), 0), dc)
+    assert {x.dtype for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.dtype("float32")}
     assert int(final.ts.status[0]) == tick.STATUS_OK
     with pytest.raises(ValueError, match="float64 only"):
         run_episode(p, "preview_mpc", 0)

@@ -85,9 +85,15 @@ def test_no_controller_reads_the_field_keys(name):
 def test_batched_plants_equal_one_plant_at_a_time():
     from mcengine.rollout.batched import run_batch
 
+    # Plain ADMM on every tick: a batch of 3 and a batch of 1 round differently (1e-17 N on
+    # the first command), and with the shortcut's exact tests such a difference can send a
+    # tick to the exact tier in one run and to the 50-iteration ADMM in the other (seen on
+    # the third plant, 89 % of whose ticks need ADMM: 1.7e-9 N apart from tick 38 on). This
+    # test is about the plant fields, so it keeps the solver free of such branches.
     base = Params.model_validate({"duration_s": 0.4, "task": {"approach_s": [0.0, 0.1],
                                   "free_window_s": [0.1, 0.2], "ramp_s": [0.2, 0.3],
-                                  "contact_window_s": [0.3, 0.4]}})
+                                  "contact_window_s": [0.3, 0.4]},
+                                  "controller": {"qp_shortcut": False}})
     plants = [base.plant.model_copy(update={"mass_ratio": m, "k_env_ratio": k})
               for m, k in ((0.8, 1.0), (1.2, 0.5), (1.0, 2.0))]
     specs = [EpisodeSpec(i, "preview_mpc", 0, base.model_copy(update={"plant": pl}))

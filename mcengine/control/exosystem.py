@@ -47,11 +47,6 @@ def omegas_from(f_c, f_r):
     return jnp.stack([two_pi * f_c, 2.0 * two_pi * f_c, two_pi * f_r])
 
 
-def kf_init(y0, p0_std) -> KFState:
-    w = jnp.zeros(NW).at[0].set(y0)
-    return KFState(w, jnp.eye(NW) * p0_std)
-
-
 def _tria(M):
     """Lower-triangular ``L`` with ``L L' = M M'`` (``M``: (7, k)), by unrolled Householder.
 
@@ -70,35 +65,54 @@ def _tria(M):
     return A[:NW].T
 
 
-def kf_predict(kf: KFState, Phi, q_var) -> KFState:
-    """``P <- Phi P Phi' + q I`` on the square root: ``S <- tria([Phi S, sqrt(q) I])``."""
-    M = jnp.concatenate([Phi @ kf.S, jnp.sqrt(q_var) * jnp.eye(NW, dtype=kf.S.dtype)], axis=1)
-    return KFState(Phi @ kf.w, _tria(M))
+def kf_root_init(p0_std) -> jnp.ndarray:
+    """The initial square root ``S = p0 I`` (in ``p0_std``'s dtype)."""
+    p0 = jnp.asarray(p0_std)
+    return jnp.eye(NW, dtype=p0.dtype) * p0
 
 
-def kf_update(kf: KFState, y, r_var) -> KFState:
-    """Scalar measurement ``y = h' w + v``: Potter's square-root update.
+def kf_init(y0, p0_std) -> KFState:
+    w = jnp.zeros(NW).at[0].set(y0)
+    return KFState(w, kf_root_init(p0_std))
+
+
+def kf_gain(S, Phi, new_sample, q_var, r_var):
+    """The covariance half of :func:`kf_step`, which reads no measurement: predict
+    ``P <- Phi P Phi' + q I`` on the square root (``S <- tria([Phi S, sqrt(q) I])``),
+    then, on a fresh sample, Potter's square-root update for the scalar measurement
+    ``y = h' w + v``. Returns ``(S, K)``; ``K`` is the gain of this tick's correction
+    (zero without a fresh sample).
 
     A square-root filter rather than ``P - K h' P``: the prior is ~1e4 times the
     posterior along the measured direction in the first ticks, and the covariance
     form's cancellation loses the small directions in float32 (``Params.dtype``); on
     the square root the dynamic range is halved. In float64 the two forms agree to
-    rounding.
+    rounding. As the covariance depends only on (``Phi``, ``q_var``, ``r_var``, the
+    initial ``S``, the sample times), the batched path runs it once per distinct filter
+    design, not per episode (:class:`mcengine.control.family.Shared`).
     """
-    h = jnp.asarray(H_VEC, kf.S.dtype)
-    phi = kf.S.T @ h
+    M = jnp.concatenate([Phi @ S, jnp.sqrt(q_var) * jnp.eye(NW, dtype=S.dtype)], axis=1)
+    S = _tria(M)
+    h = jnp.asarray(H_VEC, S.dtype)
+    phi = S.T @ h
     alpha = 1.0 / (phi @ phi + r_var)
     gamma = 1.0 / (1.0 + jnp.sqrt(alpha * r_var))
-    K = alpha * (kf.S @ phi)
-    w = kf.w + K * (y - h @ kf.w)
-    return KFState(w, kf.S - gamma * jnp.outer(K, phi))
+    K = alpha * (S @ phi)
+    return jnp.where(new_sample, S - gamma * jnp.outer(K, phi), S), jnp.where(new_sample, K, 0.0)
+
+
+def kf_mean(w, Phi, K, y, new_sample):
+    """The estimate half of :func:`kf_step`: predict ``w <- Phi w``; correct with the
+    gain ``K`` of :func:`kf_gain` only when a fresh (not held) sample arrived."""
+    w = Phi @ w
+    h = jnp.asarray(H_VEC, w.dtype)
+    return jnp.where(new_sample, w + K * (y - h @ w), w)
 
 
 def kf_step(kf: KFState, Phi, y, new_sample, q_var, r_var) -> KFState:
     """Predict one step; correct only when a fresh (not held) sample arrived."""
-    pred = kf_predict(kf, Phi, q_var)
-    upd = kf_update(pred, y, r_var)
-    return KFState(jnp.where(new_sample, upd.w, pred.w), jnp.where(new_sample, upd.S, pred.S))
+    S, K = kf_gain(kf.S, Phi, new_sample, q_var, r_var)
+    return KFState(kf_mean(kf.w, Phi, K, y, new_sample), S)
 
 
 def preview_rows(omegas, times):

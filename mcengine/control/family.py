@@ -24,6 +24,10 @@ solver (OSQP on the CPU reference, ADMM / closed form on the batched path) betwe
 ``pre`` and ``post``. ``QPSpec.on_infeasible`` says what an unusable solve means:
 ``"end"`` ends the episode with status ``qp_infeasible`` (1-DOF MPC), ``"fallback"``
 hands ``usable=False`` to ``post`` (hold-and-decay, :func:`hold_and_decay`).
+
+A family whose ``shared`` is a :class:`Shared` has a part that is the same for every
+episode of one design (the exosystem KF's covariance); ``pre`` reads its output as
+``obs.shared``.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ class Obs(NamedTuple):
     new: Any  # () bool: y is a fresh sample this tick
     f: Any = None  # contact-force reading: the tip's constraint force of the previous step plus
     #               N(0, sensor.force_noise_mN) (normal on z; force-sensor controllers only read it)
+    shared: Any = None  # this tick's output of the family's Shared recursion (None without one)
 
 
 class Aux(NamedTuple):
@@ -95,6 +100,24 @@ class StaticView(Mapping):
         return len(self._values)
 
 
+class Shared(NamedTuple):
+    """A recursion of a family that reads no measurement, only constants and the sensor's
+    sample times (a Kalman filter's covariance and gain): every episode with the same
+    constants computes the same numbers, so the driver runs it once per tick per
+    distinct design (the batched path: once per distinct ``consts(family consts)`` and
+    ``sensor.rate_hz`` in the batch; the CPU path: in the episode's own state) and hands
+    each episode its design's output as ``Obs.shared``::
+
+        dc           = shared.consts(consts)              # the part of consts it reads
+        dstate       = shared.init(static, dc)
+        dstate, out  = shared.step(static, dc, dstate, new)  # new: a fresh sample this tick
+    """
+
+    consts: Callable[[Any], Any]
+    init: Callable[[Any, Any], Any]
+    step: Callable[[Any, Any, Any, Any], tuple[Any, Any]]
+
+
 def _no_qp(static) -> None:
     return None
 
@@ -112,6 +135,7 @@ class Family(NamedTuple):
     post: Callable[[Any, Any, Any, Any, Any, Any], tuple[Any, Any, Aux]]
     qp: Callable[[Any], QPSpec | None] = _no_qp
     data_switches: tuple[str, ...] = ()
+    shared: Shared | None = None
 
 
 def param_at(params, path: str) -> Any:

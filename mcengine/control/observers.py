@@ -1,9 +1,10 @@
 """Observers shared by the controller families (pure jax.numpy on per-axis arrays).
 
 * :func:`luenberger`: the offset-free bias observer of §V, ``zeta = [p, v, a_hat]``.
-* :class:`ExoConsts`, :func:`exo_consts`, :func:`kf_bank_init`, :func:`kf_bank_step`:
-  one harmonic-exosystem Kalman filter per axis on the delayed sample (§III-B),
-  with the delay-compensated preview rows (:func:`preview`).
+* :class:`ExoConsts`, :func:`exo_consts`: one harmonic-exosystem Kalman filter per axis
+  on the delayed sample (§III-B), split into its covariance (:func:`kf_bank_gain`, the
+  same for every episode of one :class:`KFDesign`) and its estimate
+  (:func:`kf_bank_mean`), with the delay-compensated preview rows (:func:`preview`).
 * :func:`velocity_filter`: first-order filter of the delayed sample's finite difference
   (the impedance baseline's surface velocity).
 """
@@ -69,13 +70,38 @@ def _exo_tables(f_c, f_r, times, Ts):
     return exo.transition(omegas, Ts), rows_p, rows_v
 
 
-def kf_bank_init(y0, p0) -> exo.KFState:
-    """One filter per axis, started at the first reading (leaves with a leading axis)."""
-    return jax.vmap(exo.kf_init, in_axes=(0, None))(y0, p0)
+class KFDesign(NamedTuple):
+    """What a KF bank's covariance reads (:func:`kf_bank_gain`): the part of
+    :class:`ExoConsts` that episodes with one filter design share."""
+
+    phi: jnp.ndarray  # (7, 7)
+    q_var: jnp.ndarray  # (n_ax,)
+    r_var: jnp.ndarray  # ()
+    p0: jnp.ndarray  # ()
 
 
-def kf_bank_step(kf: exo.KFState, phi, y, new, q_var, r_var) -> exo.KFState:
-    return jax.vmap(exo.kf_step, in_axes=(0, None, 0, None, 0, None))(kf, phi, y, new, q_var, r_var)
+def kf_design(e: ExoConsts) -> KFDesign:
+    return KFDesign(e.phi, e.q_var, e.r_var, e.p0)
+
+
+def kf_bank_init(y0) -> jnp.ndarray:
+    """One filter estimate per axis, started at the first reading: (n_ax, 7)."""
+    return jnp.zeros((y0.shape[0], exo.NW), y0.dtype).at[:, 0].set(y0)
+
+
+def kf_bank_root_init(d: KFDesign) -> jnp.ndarray:
+    """The bank's initial square roots, (n_ax, 7, 7)."""
+    return jnp.broadcast_to(exo.kf_root_init(d.p0), d.q_var.shape + (exo.NW, exo.NW))
+
+
+def kf_bank_gain(d: KFDesign, S, new):
+    """Covariance step of every axis (:func:`exosystem.kf_gain`): ``(S, K)``, K (n_ax, 7)."""
+    return jax.vmap(exo.kf_gain, in_axes=(0, None, None, 0, None))(S, d.phi, new, d.q_var, d.r_var)
+
+
+def kf_bank_mean(w, phi, K, y, new):
+    """Estimate step of every axis (:func:`exosystem.kf_mean`) with the gains ``K``."""
+    return jax.vmap(exo.kf_mean, in_axes=(0, None, 0, 0, None))(w, phi, K, y, new)
 
 
 def preview(rows_p, rows_v, w, use_preview):

@@ -263,7 +263,7 @@ def _where_rows(mask, a, b):
     return jax.tree.map(lambda s, t: jnp.where(mask.reshape((-1,) + (1,) * (s.ndim - 1)), s, t), a, b)
 
 
-def _compacted(fn, mask, cap: int, inputs, outputs):
+def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
     """``fn`` on the rows where ``mask`` holds, ``cap`` rows per pass, scattered into ``outputs``.
 
     ``fn(*rows, valid)`` maps a batch of input rows (and a (b,) bool of the rows that are
@@ -272,20 +272,34 @@ def _compacted(fn, mask, cap: int, inputs, outputs):
     (``jnp.nonzero(size=cap)``); a ``lax.while_loop`` takes further passes while any is
     left, so the answer never depends on ``cap``, only the time does, and a tick with no
     masked row costs one test. ``cap >= B``: one pass over the whole batch with a select.
+
+    ``extra``: a second pytree of outputs, written only on the rows that ``fn`` flags:
+    ``fn`` then returns ``(res, (write, extra_rows))`` and the call ``(outputs, extra)``.
+    ``extra`` is never read back (the factor cache: not passing it as an input too lets the
+    loop update it in place; read and written, XLA copied all of it every pass).
     """
     B = mask.shape[0]
     if cap >= B:
-        return _where_rows(mask, fn(*inputs, mask), outputs)
+        res = fn(*inputs, mask)
+        if extra is None:
+            return _where_rows(mask, res, outputs)
+        res, (write, ex) = res
+        return _where_rows(mask, res, outputs), _where_rows(mask & write, ex, extra)
 
     def body(carry):
-        remaining, out = carry
+        remaining, out, ex = carry
         (idx,) = jnp.nonzero(remaining, size=cap, fill_value=B)  # B: an empty slot
         rows = jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
         res = fn(*rows, idx < B)
+        if extra is not None:
+            res, (write, ex_rows) = res
+            at = jnp.where(write, idx, B)
+            ex = jax.tree.map(lambda dst, src: dst.at[at].set(src, mode="drop"), ex, ex_rows)
         out = jax.tree.map(lambda dst, src: dst.at[idx].set(src, mode="drop"), out, res)
-        return remaining.at[idx].set(False, mode="drop"), out
+        return remaining.at[idx].set(False, mode="drop"), out, ex
 
-    return lax.while_loop(lambda c: jnp.any(c[0]), body, (mask, outputs))[1]
+    _, out, ex = lax.while_loop(lambda c: jnp.any(c[0]), body, (mask, outputs, extra))
+    return out if extra is None else (out, ex)
 
 
 def solve_batch(
@@ -372,13 +386,15 @@ def solve_batch(
             ok = ok | acc
             need = need & ~acc
 
-        def exact(x_ub, Axb, lb, ub, sb, qb, cb, _valid):
+        def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
             ib, Lb = jax.vmap(lambda s_: _factor(bf, s_, rows))(sb)
             xa, Axa, ya, acc, nxt = jax.vmap(
                 lambda *a: _solve_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb, ib, Lb)
-            if cb is not None:  # an accepted set becomes the episode's cached one
-                cb = _where_rows(acc, FactorCache(sb.astype(jnp.int8), ib, Lb), cb)
-            return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt, cb)
+            res = (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
+            if cache is None:
+                return res
+            # an accepted set becomes the episode's cached one
+            return res, (acc, FactorCache(sb.astype(jnp.int8), ib, Lb))
 
         # each round on the rows still without an answer; an accepted row takes the exact
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess.
@@ -386,8 +402,8 @@ def solve_batch(
         # every row is answered) the 1-DOF ablation ran 1.39x slower on the CPU (8 s
         # episodes, 120 of them: 20.6 s vs 14.9 s) and compiled no faster (18.4 s vs 17.3 s).
         for _ in range(int(active_rounds)):
-            sol, state, acc, side, cache = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q, cache),
-                                                      (sol, state, none, side, cache))
+            out = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q), (sol, state, none, side), cache)
+            (sol, state, acc, side), cache = out if cache is not None else (out, None)
             acc = acc & need
             ok = ok | acc
             need = need & ~acc

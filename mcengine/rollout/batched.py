@@ -43,6 +43,14 @@ from mcengine.rollout.precision import Precision, cast_args, float64
 from mcengine.scenario import surface as surf
 
 
+class Designs(NamedTuple):
+    """The distinct designs of a family's Shared recursion in a batch
+    (:func:`tick.design_consts`; the exosystem KF's covariance): run once per design."""
+
+    consts: Any  # (D, ...) each design's constants (replicated over devices)
+    index: Any  # (B,) int32: each episode's design
+
+
 class Carry(NamedTuple):
     data: Any  # (B, ...) mjx.Data
     ts: tick.TickState
@@ -82,10 +90,15 @@ class Static(NamedTuple):
     record: bool = False  # also return every tick's raw trace (``mcengine run``)
 
 
-def _tick(S: Static, model, model_axes, ec, cc, factors, c: Carry, k):
+def _tick(S: Static, model, model_axes, ec, cc, factors, designs, ds, c: Carry, k):
     st, idx = S.structure, S.idx
     rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d), mjx_plant.tip_force(idx, d)))(c.data)
-    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r: tick.pre(st, a, b, t_, r, k))(cc, ec, c.ts, rd)
+    shared = None
+    if designs is not None:  # the Shared recursion once per design, its output per episode
+        ds, out = jax.vmap(lambda dc, d: tick.design_step(st, dc, d, k))(designs.consts, ds)
+        shared = jax.tree.map(lambda x: x[designs.index], out)
+    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r, sh: tick.pre(st, a, b, t_, r, k, sh))(
+        cc, ec, c.ts, rd, shared)
     warm, x, usable, n_admm = c.qp, None, jnp.ones(rd.p.shape[0], bool), c.n_admm
     if st.qp is not None:
         active = ts.status == tick.STATUS_OK
@@ -105,7 +118,7 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, c: Carry, k):
     if S.record:  # the raw per-tick record, the same fields as the CPU path's trace
         ys = {"p": rd.p, "v": rd.v, "s": rd.s, "sdot": rd.sdot, "qfrc": force, "u": u_cmd,
               "d_hat": aux.d_hat, "f_hat": aux.f_hat, "slack": aux.slack, "fallback": aux.fallback}
-    return Carry(data, ts, acc, warm, n_admm), ys
+    return Carry(data, ts, acc, warm, n_admm), ds, ys
 
 
 @lru_cache(maxsize=32)
@@ -113,34 +126,40 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
     """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
     On several devices each runs the whole scan on its shard of the batch (shard_map)."""
 
-    def rollout(model, ec, cc, init: Carry, factors):
-        def body(c, k):
-            return _tick(S, model, model_axes.value, ec, cc, factors, c, k)
+    def rollout(model, ec, cc, init: Carry, factors, designs):
+        ds0 = None if designs is None else jax.vmap(lambda dc: tick.design_init(S.structure, dc))(designs.consts)
 
-        final, ys = jax.lax.scan(body, init, jnp.arange(S.n_steps))
+        def body(cd, k):
+            c, ds, ys = _tick(S, model, model_axes.value, ec, cc, factors, designs, cd[1], cd[0], k)
+            return (c, ds), ys
+
+        (final, _), ys = jax.lax.scan(body, (init, ds0), jnp.arange(S.n_steps))
         return (final, ys) if S.record else final
 
     if mesh.value is None:
         return jax.jit(rollout)
     b = PartitionSpec(devices_mod.AXIS)
     out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
-    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=_in_specs(model_axes.value),
+    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=_in_specs(model_axes.value, S.structure.family.shared is not None),
                                  out_specs=out, check_vma=False))
 
 
-def _in_specs(model_axes):
-    """(model, ec, cc, carry, factors): batch-sharded or replicated."""
+def _in_specs(model_axes, shared: bool):
+    """(model, ec, cc, carry, factors, designs): batch-sharded or replicated (a design's
+    constants are replicated, each episode's design index sharded with the batch)."""
     b, rep = PartitionSpec(devices_mod.AXIS), PartitionSpec()
     model_spec = rep if model_axes is None else jax.tree.map(
         lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
-    return (model_spec, b, b, b, rep)
+    return (model_spec, b, b, b, rep, Designs(rep, b) if shared else rep)
 
 
 def _place(args, model_axes, mesh):
     """Put each argument on the mesh as the rollout's shard_map expects it."""
     out = []
-    for a, spec in zip(args, _in_specs(model_axes)):
-        if isinstance(spec, PartitionSpec):
+    for a, spec in zip(args, _in_specs(model_axes, args[-1] is not None)):
+        if isinstance(spec, Designs):
+            out.append(Designs(*(jax.device_put(x, NamedSharding(mesh, sp)) for x, sp in zip(a, spec))))
+        elif isinstance(spec, PartitionSpec):
             out.append(jax.device_put(a, NamedSharding(mesh, spec)))
         else:  # the model: one spec per leaf
             out.append(jax.tree.map(lambda leaf, sp: jax.device_put(leaf, NamedSharding(mesh, sp)), a, spec,
@@ -186,8 +205,10 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     n = len(seeds)
     sel = np.asarray([i for i, _ in seeds], dtype=np.intp)
     seed = np.asarray([s for _, s in seeds])
-    pc = _stack([tick.point_consts(p) for p, _ in points], sel)
-    cc = jax.tree.map(jnp.asarray, _stack([spec.family.consts(p, S.static, spec.switches) for p, spec in points], sel))
+    pcs = [tick.point_consts(p) for p, _ in points]
+    ccs = [spec.family.consts(p, S.static, spec.switches) for p, spec in points]
+    pc = _stack(pcs, sel)
+    cc = jax.tree.map(jnp.asarray, _stack(ccs, sel))
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
         kinds[points[i][0].sensor.prehistory].append(e)
@@ -207,7 +228,28 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     qstate = None
     if settings is not None and settings.kind == "admm":
         qstate = _broadcast(solvers.initial_state(settings, S.qp.P.shape[0], S.qp.A.shape[0]), n)
-    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32))
+    designs = _designs(S, ccs, pcs, sel)
+    if designs is not None:  # the rollout steps the Shared state once per design, not per episode
+        ts = ts._replace(design=None)
+    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32)), designs
+
+
+def _designs(S: tick.Structure, ccs, pcs, sel) -> Designs | None:
+    """The distinct designs of the family's Shared recursion among the points (compared
+    bit for bit on the host) and each episode's design (None: no recursion)."""
+    if S.family.shared is None:
+        return None
+    table: dict[tuple, int] = {}
+    consts, of_point = [], []
+    for c, p in zip(ccs, pcs):
+        dc = tick.design_consts(S, c, p.sensor)
+        key = tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in jax.tree.leaves(dc))
+        if key not in table:
+            table[key] = len(consts)
+            consts.append(dc)
+        of_point.append(table[key])
+    stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *consts)
+    return Designs(stacked, jnp.asarray(np.asarray(of_point, dtype=np.int32)[sel]))
 
 
 class Prepared(NamedTuple):
@@ -253,7 +295,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         capacity = None if c.admm_buffer >= 1.0 else max(1, math.ceil(c.admm_buffer * len(order)))
         settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
                                     c.qp_active_set_rounds)
-    ec, cc, carry = _init_batch(S, per_point, seeds, settings)
+    ec, cc, carry, designs = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     tip0, s0, sdot0 = carry.data
     data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
@@ -267,13 +309,15 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     if mesh is not None:
         n = devices_mod.padded(len(order), mesh.size)
         ec, cc, carry = _pad((ec, cc, carry), n)
+        if designs is not None:
+            designs = designs._replace(index=_pad(designs.index, n))
         if model_axes is not None:
             model = jax.tree.map(lambda leaf, ax: leaf if ax is None else _pad(leaf, n), model, model_axes,
                                  is_leaf=lambda x: x is None)
     fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
                    tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
     dtype = structure_params.dtype
-    args = cast_args((model, ec, cc, carry, factors), dtype)
+    args = cast_args((model, ec, cc, carry, factors, designs), dtype)
     # Host (NumPy) leaves become device arrays here, under float64: a caller that runs an
     # AOT-compiled `fn.lower(*args).compile()` outside the float64 context (mcengine bench)
     # must not see them converted to float32 at the call.

@@ -257,6 +257,26 @@ class TickState(NamedTuple):
     ss: sens.SensorState
     status: jnp.ndarray
     t_fail: jnp.ndarray
+    design: Any = None  # the family's Shared state, when the episode carries its own (CPU path)
+
+
+# --------------------------------------------------------------------------- shared part
+
+def design_consts(S: Structure, cc, sensor: sens.SensorConsts):
+    """What the family's :class:`~mcengine.control.family.Shared` recursion reads: its
+    part of the family's constants and the sensor's sample period (None: no recursion).
+    Episodes with equal design constants compute equal numbers in it."""
+    sh = S.family.shared
+    return None if sh is None else (sh.consts(cc), sensor.period_steps)
+
+
+def design_init(S: Structure, dc):
+    return S.family.shared.init(S.static, dc[0])
+
+
+def design_step(S: Structure, dc, ds, k):
+    """The Shared recursion one tick: ``(state, out)``."""
+    return S.family.shared.step(S.static, dc[0], ds, sens.fresh(dc[1], k))
 
 
 def initial(S: Structure, params: Params, cc, seed):
@@ -283,14 +303,18 @@ def initial_from(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
         sdot0 = jnp.zeros_like(s0)
     z = jnp.zeros_like(tip0)
     cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
-    ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype))
+    dc = design_consts(S, cc, ec.sensor)
+    ds = None if dc is None else design_init(S, dc)
+    ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype), ds)
     return ec, ts, tip0, s0, sdot0
 
 
-def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k):
+def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k, shared=None):
     """Status, sensor and the family's ``pre`` for tick k. Returns
     ``(ts, qp, u_direct, reading)`` with the reading made finite (a diverged episode
-    keeps running, parked, on zeros)."""
+    keeps running, parked, on zeros). ``shared``: this tick's output of the family's
+    Shared recursion, computed by the caller once per design (the batched path); None
+    steps the episode's own ``ts.design``."""
     t = k * S.Ts
     diverged = (ts.status == STATUS_OK) & (bad_state(rd.p, rd.v, rd.s, rd.sdot) | rd.bad)
     status = jnp.where(diverged, STATUS_DIVERGED, ts.status)
@@ -300,9 +324,12 @@ def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k):
     ss, y, new = sens.sensor_step(ec.sensor, ts.ss, s, k, z_s)
     f = jnp.zeros_like(p) if rd.f is None else jnp.where(jnp.isfinite(rd.f), rd.f, 0.0)
     z_f = sens.noise(stream(ec.key, STREAM_FORCE), k, S.dof)
-    ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new, f + ec.force_noise_std * z_f)
+    ds = ts.design
+    if S.family.shared is not None and shared is None:
+        ds, shared = design_step(S, design_consts(S, cc, ec.sensor), ds, k)
+    ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new, f + ec.force_noise_std * z_f, shared)
     cs, qp, u_direct = S.family.pre(S.static, cc, ts.cs, ob)
-    return TickState(cs, ss, status, t_fail), qp, u_direct, Reading(p, v, s, sdot, f=f)
+    return TickState(cs, ss, status, t_fail, ds), qp, u_direct, Reading(p, v, s, sdot, f=f)
 
 
 def post(S: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable, k):
@@ -321,4 +348,4 @@ def post(S: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable
     gravity = jnp.zeros_like(u).at[0].set(S.m_nom * GRAVITY)
     u_cmd = jnp.where(status == STATUS_OK, u + gravity, gravity)
     servo = surf.surface(ec.surface, t, S.dof)
-    return TickState(cs, ts.ss, status, t_fail), u_cmd, servo, aux
+    return TickState(cs, ts.ss, status, t_fail, ts.design), u_cmd, servo, aux

@@ -36,12 +36,17 @@ def sensor_init(s0, history=None) -> SensorState:
     return SensorState(buf, s0 + 0.0)
 
 
+def fresh(period_steps, k):
+    """True on the ticks where the sensor reports a fresh sample."""
+    return (k % period_steps) == 0
+
+
 def sensor_step(sc: SensorConsts, st: SensorState, s_true, k, noise):
     """Record the true surface at tick k; return (state, reading, fresh-sample flag)."""
     buf = st.buf.at[:, k % BUFFER].set(s_true)
     delayed = buf[:, (k - sc.latency_steps) % BUFFER]
     # For k < latency the slot still holds the pre-history (d(0) held, or the true motion).
-    new = (k % sc.period_steps) == 0
+    new = fresh(sc.period_steps, k)
     y = jnp.where(new, delayed + sc.noise_std * noise, st.y_hold)
     return SensorState(buf, y), y, new
 

@@ -57,7 +57,7 @@ def post(static: Static, cc: Consts, st, u_direct, x, usable):
     u, u_hold, n_inf, n_fb = hold_and_decay(u, usable, st.u_hold, st.n_infeasible, st.n_fallback,
                                             cc.mpc.decay, jnp.ones(3, bool))
     st = st._replace(u_prev=u, u_hold=u_hold, n_infeasible=n_inf, n_fallback=n_fb)
-    d_now = current_estimate(cc.mpc.exo.rows_p, st.kf.w)
+    d_now = current_estimate(cc.mpc.exo.rows_p, st.w)
     return st, u, aux(3, u.dtype, slack=jnp.where(usable, slack, 0.0), fallback=jnp.logical_not(usable), d_hat=d_now)
 
 
@@ -66,4 +66,5 @@ def qp(static: Static) -> QPSpec:
 
 
 FAMILY = Family(name="coupled", dofs=(3,), static_fields=pm.MPC_FIELDS + ("controller.rho_s",),
-                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp)
+                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp,
+                shared=pm.kf_shared(lambda cc: cc.mpc))

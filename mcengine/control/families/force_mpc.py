@@ -72,7 +72,7 @@ def pre(static: Static, cc: Consts, st, ob):
     st, x0, a_hat, p_des, d_dot = pm.observe(b, cc.mpc, st, ob)
     r_fut, _ = reference(b.task, ob.t + b.Ts * jnp.arange(1, b.N + 1))
     s_hat = p_des[0] - r_fut  # the previewed surface over the horizon
-    gap = force_gap(cc, current_estimate(cc.mpc.exo.rows_p, st.kf.w)[0], ob.p[0], ob.f[0])
+    gap = force_gap(cc, current_estimate(cc.mpc.exo.rows_p, st.w)[0], ob.p[0], ob.f[0])
     cap = cc.f_max - cc.sensed * gap
     qp = mpc.force_vectors(static.qp, x0[0], a_hat[0], p_des[0], d_dot[0], cc.mpc.u_max,
                            cc.mpc.v_max, s_hat - cap / cc.k_env)
@@ -86,7 +86,7 @@ def post(static: Static, cc: Consts, st, u_direct, x, usable):
     u, u_hold, n_inf, n_fb = hold_and_decay(u, usable, st.u_hold, st.n_infeasible, st.n_fallback,
                                             cc.mpc.decay, jnp.ones(1, bool))
     st = st._replace(u_prev=u, u_hold=u_hold, n_infeasible=n_inf, n_fallback=n_fb)
-    d_now = current_estimate(cc.mpc.exo.rows_p, st.kf.w)
+    d_now = current_estimate(cc.mpc.exo.rows_p, st.w)
     return st, u, aux(1, u.dtype, slack=jnp.where(usable, slack, 0.0),
                       fallback=jnp.logical_not(usable), d_hat=d_now)
 
@@ -96,4 +96,5 @@ def qp(static: Static) -> QPSpec:
 
 
 FAMILY = Family(name="force_mpc", dofs=(1,), static_fields=pm.MPC_FIELDS + ("controller.rho_f",),
-                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp)
+                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp,
+                shared=pm.kf_shared(lambda cc: cc.mpc))

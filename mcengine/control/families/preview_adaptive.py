@@ -64,6 +64,7 @@ class Tracker(NamedTuple):
 
 class State(NamedTuple):
     base: pm.State
+    S: jnp.ndarray  # (n_ax, 7, 7) the KF's square roots: its own, as its transition follows f_hat
     tr: Tracker
 
 
@@ -99,7 +100,7 @@ def init(static, cc: Consts, ob) -> State:
     z = jnp.zeros((2, 2), y.dtype)
     tr = Tracker(z, jnp.zeros_like(y), jnp.zeros_like(y), jnp.asarray(False),
                  jnp.full_like(y, jnp.nan), cc.f_c0.astype(y.dtype))
-    return State(pm.init(static, cc.base, ob), tr)
+    return State(pm.init(static, cc.base, ob), obs.kf_bank_root_init(obs.kf_design(cc.base.exo)), tr)
 
 
 def _biquad(b, a, z, x):
@@ -135,13 +136,15 @@ def _base_consts(cc: Consts, f_hat) -> pm.Consts:
 
 def pre(static, cc: Consts, st: State, ob):
     tr = track(cc, st.tr, ob.y[0], ob.t, ob.new)
-    base, qp, u_direct = pm.pre(static, _base_consts(cc, tr.f_hat), st.base, ob)
-    return State(base, tr), qp, u_direct
+    base_cc = _base_consts(cc, tr.f_hat)
+    S, K = obs.kf_bank_gain(obs.kf_design(base_cc.exo), st.S, ob.new)  # per episode (f_hat is)
+    base, qp, u_direct = pm.pre(static, base_cc, st.base, ob._replace(shared=K))
+    return State(base, S, tr), qp, u_direct
 
 
 def post(static, cc: Consts, st: State, u_direct, x, usable):
     base, u, aux = pm.post(static, _base_consts(cc, st.tr.f_hat), st.base, u_direct, x, usable)
-    return State(base, st.tr), u, aux._replace(f_hat=st.tr.f_hat)
+    return State(base, st.S, st.tr), u, aux._replace(f_hat=st.tr.f_hat)
 
 
 FAMILY = Family(name="preview_adaptive", dofs=(1,), static_fields=pm.MPC_FIELDS,

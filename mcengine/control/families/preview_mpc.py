@@ -18,11 +18,10 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-from mcengine.control import exosystem as exo
 from mcengine.control import mpc
 from mcengine.control import observers as obs
 from mcengine.control.families.lab_pd import pd_command
-from mcengine.control.family import Family, QPSpec, aux, hold_and_decay
+from mcengine.control.family import Family, QPSpec, Shared, aux, hold_and_decay
 from mcengine.control.observers import f64
 from mcengine.scenario.task import make_task, reference
 
@@ -54,7 +53,7 @@ class Consts(NamedTuple):
 
 
 class State(NamedTuple):
-    kf: exo.KFState  # leaves with a leading (n_ax,) axis
+    w: jnp.ndarray  # (n_ax, 7) exosystem KF estimate per axis (its covariance: KF_SHARED)
     zeta: jnp.ndarray  # (n_ax, 3) observer [p, v, a_hat]
     u_prev: jnp.ndarray  # (n_ax,)
     u_hold: jnp.ndarray  # (n_ax,) last command of a usable solve (fallback)
@@ -85,20 +84,32 @@ def init(static, cc: Consts, ob) -> State:
     z = jnp.zeros_like(ob.p)
     zero = jnp.zeros((), jnp.int32)
     zeta = jnp.stack([ob.p, ob.v, z], axis=1)
-    return State(obs.kf_bank_init(ob.y, cc.exo.p0), zeta, z, z, zero, zero)
+    return State(obs.kf_bank_init(ob.y), zeta, z, z, zero, zero)
+
+
+def kf_shared(mpc_consts) -> Shared:
+    """The exosystem KF bank's covariance as the family's :class:`Shared` recursion
+    (output: the gains ``K``, (n_ax, 7)); ``mpc_consts(consts)`` is the family's
+    :class:`Consts` (the coupled and force families hold it as ``consts.mpc``)."""
+    return Shared(consts=lambda cc: obs.kf_design(mpc_consts(cc).exo),
+                  init=lambda static, d: obs.kf_bank_root_init(d),
+                  step=lambda static, d, S, new: obs.kf_bank_gain(d, S, new))
+
+
+KF_SHARED = kf_shared(lambda cc: cc)
 
 
 def observe(static, cc: Consts, st: State, ob):
-    """Both observers one step; the MPC's references over the horizon.
+    """Both observers one step (the KF's estimate with this tick's gains ``ob.shared``);
+    the MPC's references over the horizon.
 
     Returns ``(state, x0 (n_ax, 2), a_hat (n_ax,), p_des (n_ax, N), d_dot (n_ax, N))``:
     ride the estimated surface (the KF's bias state carries the offset a0) at the task's
     gap on the insertion axis.
     """
-    e = cc.exo
-    kf = obs.kf_bank_step(st.kf, e.phi, ob.y, ob.new, e.q_var, e.r_var)
-    zeta, x0, a_hat, p_des, d_dot = track(static, cc, st.zeta, st.u_prev, kf.w, ob)
-    return st._replace(kf=kf, zeta=zeta), x0, a_hat, p_des, d_dot
+    w = obs.kf_bank_mean(st.w, cc.exo.phi, ob.shared, ob.y, ob.new)
+    zeta, x0, a_hat, p_des, d_dot = track(static, cc, st.zeta, st.u_prev, w, ob)
+    return st._replace(w=w, zeta=zeta), x0, a_hat, p_des, d_dot
 
 
 def track(static, cc: Consts, zeta, u_prev, w, ob):
@@ -127,7 +138,7 @@ def pre(static: Static, cc: Consts, st: State, ob):
 
 
 def post(static: Static, cc: Consts, st: State, u_direct, x, usable):
-    d_now = obs.current_estimate(cc.exo.rows_p, st.kf.w)
+    d_now = obs.current_estimate(cc.exo.rows_p, st.w)
     if static.dof == 1:
         u = x[:1]
         return st._replace(u_prev=u), u, aux(1, u.dtype, d_hat=d_now)
@@ -144,4 +155,4 @@ def qp(static: Static) -> QPSpec:
 
 FAMILY = Family(name="preview_mpc", dofs=(1, 3), static_fields=MPC_FIELDS,
                 build=lambda view, switches: build_static(view), consts=consts, init=init,
-                pre=pre, post=post, qp=qp, data_switches=("preview", "offset_free"))
+                pre=pre, post=post, qp=qp, data_switches=("preview", "offset_free"), shared=KF_SHARED)

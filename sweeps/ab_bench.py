@@ -1,0 +1,97 @@
+"""Run times of two versions of mcengine in one process, interleaved (performance A/B).
+
+This VM's speed drifts by ±25 % between processes, so two `mcengine bench` runs of two
+commits cannot resolve a 20 % change. This script puts a git revision's `mcengine/`
+beside the working tree's as the package `mcengine_base`, prepares the same workload's
+structure groups with both, then times the compiled calls in turn (A, B, A, B, ...)
+and prints each group's best and median run time per version.
+
+    python sweeps/ab_bench.py --base HEAD~1 --workload ablation,lab_pd --duration-s 8 --reps 3
+    python sweeps/ab_bench.py --base HEAD~1 --workload ablation --solver unconstrained
+    python sweeps/ab_bench.py --base HEAD~1 --workload noise,lab_pd3 --episodes 150 --duration-s 2
+
+Run it from the repository root, with the package importable (``pip install -e .``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pathlib
+import re
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def export_base(rev: str, root: pathlib.Path) -> pathlib.Path:
+    """``git archive`` of ``rev``'s mcengine/ into a temporary folder, renamed mcengine_base."""
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="mcengine_ab_"))
+    tar = subprocess.run(["git", "-C", str(root), "archive", rev, "mcengine"], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
+    pkg = tmp / "mcengine"
+    for path in pkg.rglob("*.py"):
+        text = path.read_text()
+        text = re.sub(r"\bfrom mcengine(\.|\s)", r"from mcengine_base\1", text)
+        text = re.sub(r"\bimport mcengine\b", "import mcengine_base", text)
+        text = re.sub(r"\bmcengine\.(?=[a-z_])", "mcengine_base.", text)
+        path.write_text(text)
+    pkg.rename(tmp / "mcengine_base")
+    return tmp
+
+
+def prepare(pkg: str, workloads: list[str], episodes: int, duration_s: float, solver: str | None):
+    """Every structure group of the workloads, prepared, compiled and run once."""
+    bench = importlib.import_module(pkg + ".bench")
+    batched = importlib.import_module(pkg + ".rollout.batched")
+    import jax
+
+    out = {}
+    for workload in workloads:
+        points = bench.workload_params(workload, duration_s, None,
+                                       solver=solver if bench.has_qp(workload) else None)
+        specs = bench._specs(workload, episodes, points)
+        for members in batched.groups(specs).values():
+            group = [specs[i] for i in members]
+            prep = batched.prepare_group(group, group[0].params)
+            jax.block_until_ready(prep.fn(*prep.args))  # compile and warm up
+            out[group[0].controller] = prep
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", required=True, help="git revision to compare the working tree with")
+    ap.add_argument("--workload", default="ablation", help="comma list, e.g. ablation,lab_pd")
+    ap.add_argument("--solver", default=None, help="controller.solver (admm | unconstrained)")
+    ap.add_argument("--episodes", type=int, default=120)
+    ap.add_argument("--duration-s", type=float, default=8.0)
+    ap.add_argument("--reps", type=int, default=3)
+    a = ap.parse_args(argv)
+    root = pathlib.Path(__file__).resolve().parents[1]
+    sys.path.insert(0, str(export_base(a.base, root)))
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    versions = {name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
+                for name, pkg in ((a.base, "mcengine_base"), ("working tree", "mcengine"))}
+    times = {(v, g): [] for v, groups in versions.items() for g in groups}
+    for _ in range(a.reps):
+        for v, groups in versions.items():
+            for g, prep in groups.items():
+                t = time.perf_counter()
+                jax.block_until_ready(prep.fn(*prep.args))
+                times[(v, g)].append(time.perf_counter() - t)
+    print(f"{a.workload}, solver {a.solver or 'default'}, {a.episodes} episodes x {a.duration_s} s, "
+          f"{a.reps} interleaved reps, run s:")
+    for v in versions:
+        best = [min(times[(v, g)]) for g in versions[v]]
+        cells = ", ".join(f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})"
+                          for g in versions[v])
+        print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
