@@ -16,9 +16,11 @@ Run it from the repository root, with the package importable (``pip install -e .
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import pathlib
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -28,6 +30,7 @@ import time
 def export_base(rev: str, root: pathlib.Path) -> pathlib.Path:
     """``git archive`` of ``rev``'s mcengine/ into a temporary folder, renamed mcengine_base."""
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="mcengine_ab_"))
+    atexit.register(shutil.rmtree, tmp, True)
     tar = subprocess.run(["git", "-C", str(root), "archive", rev, "mcengine"], check=True, capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(tmp)], input=tar, check=True)
     pkg = tmp / "mcengine"

@@ -1,0 +1,32 @@
+"""``sweeps/ab_bench.py``: a git revision's mcengine is imported as its own package beside
+the working tree's, and both versions' compiled rollouts are timed (no timed assertion)."""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_ab_bench_times_a_revision_beside_the_working_tree():
+    probe = (
+        "import sys, runpy\n"
+        "sys.argv = ['ab_bench.py', '--base', 'HEAD', '--workload', 'lab_pd', '--episodes', '2',"
+        " '--duration-s', '0.02', '--reps', '1']\n"
+        "try:\n    runpy.run_path('sweeps/ab_bench.py', run_name='__main__')\n"
+        "except SystemExit:\n    pass\n"
+        "import mcengine, mcengine_base.rollout.batched as b\n"
+        "print('BASE', b.__file__)\nprint('TREE', mcengine.__file__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = out.stdout.splitlines()
+    assert any(line.startswith("  HEAD: lab_pd ") for line in lines), out.stdout
+    assert any(line.startswith("  working tree: lab_pd ") for line in lines), out.stdout
+    base = next(line for line in lines if line.startswith("BASE ")).split(" ", 1)[1]
+    tree = next(line for line in lines if line.startswith("TREE ")).split(" ", 1)[1]
+    # the revision's package is its own copy, not the working tree's modules under a new name
+    assert "mcengine_ab_" in base and not base.startswith(str(ROOT))
+    assert tree.startswith(str(ROOT))
