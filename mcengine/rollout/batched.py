@@ -13,8 +13,9 @@ nothing accumulates a float time. ``Params.dtype = "float32"`` runs a group in s
 precision (:class:`~mcengine.rollout.precision.Precision`).
 
 One compiled function per (structure, batch layout): a ``lax.scan`` over ticks whose
-body runs the tick driver's ``pre`` vmapped over the batch, then the QP solver on the
-whole batch, then ``post`` and the MJX step vmapped again. Failures (QP infeasible,
+body steps the family's Shared recursion once per distinct design (:class:`Designs`; the
+exosystem KF's covariance), runs the tick driver's ``pre`` vmapped over the batch, then
+the QP solver on the whole batch, then ``post`` and the MJX step vmapped again. Failures (QP infeasible,
 divergence) set a per-episode status and freeze that episode's metrics without
 stopping the batch.
 """
@@ -140,8 +141,8 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
         return jax.jit(rollout)
     b = PartitionSpec(devices_mod.AXIS)
     out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
-    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=_in_specs(model_axes.value, S.structure.family.shared is not None),
-                                 out_specs=out, check_vma=False))
+    specs = _in_specs(model_axes.value, S.structure.family.shared is not None)
+    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False))
 
 
 def _in_specs(model_axes, shared: bool):
