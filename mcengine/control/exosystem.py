@@ -71,9 +71,14 @@ def kf_root_init(p0_std) -> jnp.ndarray:
     return jnp.eye(NW, dtype=p0.dtype) * p0
 
 
+def kf_mean_init(y0) -> jnp.ndarray:
+    """The initial estimate: the bias state at the first reading ``y0``, (7,)."""
+    y0 = jnp.asarray(y0)
+    return jnp.zeros(NW, y0.dtype).at[0].set(y0)
+
+
 def kf_init(y0, p0_std) -> KFState:
-    w = jnp.zeros(NW).at[0].set(y0)
-    return KFState(w, kf_root_init(p0_std))
+    return KFState(kf_mean_init(y0), kf_root_init(p0_std))
 
 
 def kf_gain(S, Phi, new_sample, q_var, r_var):

@@ -86,7 +86,7 @@ def kf_design(e: ExoConsts) -> KFDesign:
 
 def kf_bank_init(y0) -> jnp.ndarray:
     """One filter estimate per axis, started at the first reading: (n_ax, 7)."""
-    return jnp.zeros((y0.shape[0], exo.NW), y0.dtype).at[:, 0].set(y0)
+    return jax.vmap(exo.kf_mean_init)(y0)
 
 
 def kf_bank_root_init(d: KFDesign) -> jnp.ndarray:
