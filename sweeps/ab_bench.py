@@ -80,11 +80,12 @@ def main(argv=None) -> int:
     versions = {name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
                 for name, pkg in ((a.base, "mcengine_base"), ("working tree", "mcengine"))}
     times = {(v, g): [] for v, groups in versions.items() for g in groups}
+    outputs = {}
     for _ in range(a.reps):
         for v, groups in versions.items():
             for g, prep in groups.items():
                 t = time.perf_counter()
-                jax.block_until_ready(prep.fn(*prep.args))
+                outputs[(v, g)] = jax.block_until_ready(prep.fn(*prep.args))
                 times[(v, g)].append(time.perf_counter() - t)
     print(f"{a.workload}, solver {a.solver or 'default'}, {a.episodes} episodes x {a.duration_s} s, "
           f"{a.reps} interleaved reps, run s:")
@@ -93,7 +94,27 @@ def main(argv=None) -> int:
         cells = ", ".join(f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})"
                           for g in versions[v])
         print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
+    for g in versions["working tree"]:
+        print(f"  outputs of {g}: {compare(outputs.get((a.base, g)), outputs[('working tree', g)])}")
     return 0
+
+
+def compare(base, tree) -> str:
+    """Whether two versions' rollout outputs are bit-identical (NaN equal to NaN), else the
+    largest absolute difference of a float leaf."""
+    import jax
+    import numpy as np
+
+    if base is None:
+        return "no such group in the base revision"
+    a, b = jax.tree.leaves(base), jax.tree.leaves(tree)
+    if len(a) != len(b) or any(np.shape(x) != np.shape(y) for x, y in zip(a, b)):
+        return "different output structure"
+    if all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True) for x, y in zip(a, b)):
+        return "bit-identical"
+    diff = max(float(np.nanmax(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
+               for x, y in zip(a, b) if np.size(x))
+    return f"differ, largest |difference| {diff:.3g}"
 
 
 if __name__ == "__main__":

@@ -194,8 +194,12 @@ def _factor(bf: BatchFactors, side, rows: int):
     (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
     valid = idx < m
     ic = jnp.minimum(idx, m - 1)
-    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic][:, ic], jnp.eye(rows, dtype=bf.S.dtype))
-    return idx.astype(jnp.int32), jnp.linalg.cholesky(M)
+    # one gather of the block's elements; S is exactly symmetric (batch_setup), so is M, and
+    # jnp.linalg.cholesky's symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
+    # (as S[ic][:, ic] with it, XLA:CPU fused two gathers and two transposes into ~6 µs a QP)
+    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]],
+                  jnp.eye(rows, dtype=bf.S.dtype))
+    return idx.astype(jnp.int32), lax.linalg.cholesky(M, symmetrize_input=False)
 
 
 def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, L, rows: int):

@@ -39,7 +39,7 @@ from mcengine.params import Params
 from mcengine.plant import fields, mjx_plant
 from mcengine.qp import solvers
 from mcengine.rollout import devices as devices_mod
-from mcengine.rollout import tick
+from mcengine.rollout import tick, xla_options
 from mcengine.rollout.precision import Precision, cast_args, float64
 from mcengine.scenario import surface as surf
 
@@ -138,11 +138,12 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
         return (final, ys) if S.record else final
 
     if mesh.value is None:
-        return jax.jit(rollout)
+        return jax.jit(rollout, compiler_options=xla_options.of_devices())
     b = PartitionSpec(devices_mod.AXIS)
     out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
     specs = _in_specs(model_axes.value, S.structure.family.shared is not None)
-    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False))
+    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False),
+                   compiler_options=xla_options.of_devices(list(mesh.value.devices.flat)))
 
 
 def _in_specs(model_axes, shared: bool):

@@ -40,7 +40,7 @@ from mcengine.control.mpc import QPVectors
 from mcengine.params import Params
 from mcengine.plant.model import CPlant
 from mcengine.qp.osqp_ref import OSQPSolver
-from mcengine.rollout import tick
+from mcengine.rollout import tick, xla_options
 from mcengine.rollout.precision import float64
 
 
@@ -159,7 +159,7 @@ def _slices(sizes):
 
 def _aot(fn, *args):
     """``fn`` compiled ahead of time for ``args``' shapes, its state argument donated."""
-    return jax.jit(fn, donate_argnums=1).lower(*args).compile()
+    return jax.jit(fn, donate_argnums=1, compiler_options=xla_options.for_platform("cpu")).lower(*args).compile()
 
 
 @lru_cache(maxsize=32)

@@ -1,0 +1,43 @@
+"""Compiler options of the rollouts' XLA programs, per platform.
+
+On XLA:CPU (jaxlib 0.10) the YNNPACK library fusions take not only dot products but
+also elementwise chains and reductions, and for this engine's small batched arrays
+several of those fusions are slow: in the 1-DOF rollout at 120 episodes, a sum of
+squares over a (120, 1, 12, 3) array in MJX's position stage took ~0.1 ms a tick,
+about a quarter of the no-QP tick. :data:`CPU` restricts YNNPACK to single dot
+products; the rest goes to XLA's own loop emitter. The arithmetic is bit for bit the
+same on the shipped workloads (``sweeps/ab_bench.py`` compares the outputs), only the
+run time changes (README, Performance).
+
+The option is experimental in XLA; where a jaxlib does not know it,
+:func:`for_platform` returns no options and compilation is XLA's default. GPU
+programs get no options.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import jax
+import numpy as np
+
+CPU = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
+
+
+@lru_cache(maxsize=None)
+def for_platform(platform: str) -> dict:
+    """The compiler options for ``platform`` ("cpu", "gpu", ...), checked once against
+    this jaxlib by compiling a tiny program with them (an unknown option is an error)."""
+    if platform != "cpu":
+        return {}
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=CPU).lower(np.float32(0)).compile()
+    except Exception:  # noqa: BLE001 - the option was renamed or removed: XLA's defaults
+        return {}
+    return dict(CPU)
+
+
+def of_devices(devices=None) -> dict:
+    """:func:`for_platform` of the devices a program runs on (default: JAX's default backend)."""
+    platform = devices[0].platform if devices else jax.default_backend()
+    return for_platform(platform)
