@@ -100,22 +100,24 @@ def main(argv=None) -> int:
 
 
 def compare(base, tree) -> str:
-    """Whether two versions' rollout outputs are bit-identical (NaN equal to NaN), else the
-    largest absolute difference of a float leaf."""
+    """Whether two versions' rollout outputs are bit-identical (NaN equal to NaN), else how
+    many leaves differ and the largest absolute difference, with its leaf."""
     import jax
     import numpy as np
 
     if base is None:
         return "no such group in the base revision"
-    a, b = jax.tree.leaves(base), jax.tree.leaves(tree)
-    if len(a) != len(b) or any(np.shape(x) != np.shape(y) for x, y in zip(a, b)):
+    a, b = jax.tree_util.tree_leaves_with_path(base), jax.tree.leaves(tree)
+    if len(a) != len(b) or any(np.shape(x) != np.shape(y) for (_, x), y in zip(a, b)):
         return "different output structure"
-    if all(np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True) for x, y in zip(a, b)):
+    differ = [(path, np.asarray(x, np.float64), np.asarray(y, np.float64)) for (path, x), y in zip(a, b)
+              if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)]
+    if not differ:
         return "bit-identical"
-    diff = max(float(np.nanmax(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
-               for x, y in zip(a, b) if np.size(x))
-    return f"differ, largest |difference| {diff:.3g}"
-
+    with np.errstate(invalid="ignore"):
+        size, path = max((float(np.nanmax(np.abs(x - y), initial=0.0)), jax.tree_util.keystr(path))
+                         for path, x, y in differ)
+    return f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
 
 if __name__ == "__main__":
     sys.exit(main())

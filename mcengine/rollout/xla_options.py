@@ -5,9 +5,9 @@ also elementwise chains and reductions, and for this engine's small batched arra
 several of those fusions are slow: in the 1-DOF rollout at 120 episodes, a sum of
 squares over a (120, 1, 12, 3) array in MJX's position stage took ~0.1 ms a tick,
 about a quarter of the no-QP tick. :data:`CPU` restricts YNNPACK to single dot
-products; the rest goes to XLA's own loop emitter. The arithmetic is bit for bit the
-same on the shipped workloads (``sweeps/ab_bench.py`` compares the outputs), only the
-run time changes (README, Performance).
+products; the rest goes to XLA's own loop emitter. On the 1-DOF ablation, the no-QP
+runs and the 3-DOF noise workload the outputs were bit for bit the same with and without
+it; only the run time changed (README, Performance).
 
 The option is experimental in XLA; where a jaxlib does not know it,
 :func:`for_platform` returns no options and compilation is XLA's default. GPU
