@@ -73,6 +73,7 @@ from mcengine.config.schema import LEAVES, ConfigError, GradientSpec, Issue, Stu
     _unknown_axis_message, describe_field, issues_from_validation_error
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
+from mcengine.rollout import xla_options
 
 __all__ = ["GRADIENT_FILE", "Problem", "check", "gradient_table", "main", "run_gradient", "step_of"]
 
@@ -286,9 +287,12 @@ def _diff_fns(rollout, metric_key, layout):
     """Jitted (values, statuses) and the forward / reverse derivative functions of one
     compiled rollout, metric list and argument layout (cached: one compile each)."""
     metric_fn = _metric_fn(*metric_key)
+    # the rollout's function inside these jits, not its own jit: a nested jit may not carry
+    # compiler options (these jits carry the batched rollout's, xla_options)
+    inner = getattr(rollout, "__wrapped__", rollout)
 
     def f(flt, ints):
-        return metric_fn(rollout(*_merge(flt, ints, layout)))
+        return metric_fn(inner(*_merge(flt, ints, layout)))
 
     def primal(flt, ints):
         return f(flt, ints)
@@ -305,7 +309,8 @@ def _diff_fns(rollout, metric_key, layout):
         (g,) = jax.vmap(lambda ct: pull((ct, zero_st)))(basis)
         return y, st, g  # g: list of (B*M, *leaf.shape)
 
-    return jax.jit(primal), jax.jit(forward), jax.jit(reverse)
+    opts = xla_options.of_devices()  # the batched rollout's XLA options
+    return tuple(jax.jit(fn, compiler_options=opts) for fn in (primal, forward, reverse))
 
 
 def _secant(a, b, width):
