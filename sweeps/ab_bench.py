@@ -119,5 +119,6 @@ def compare(base, tree) -> str:
                          for path, x, y in differ)
     return f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
 
+
 if __name__ == "__main__":
     sys.exit(main())
