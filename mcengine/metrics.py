@@ -20,6 +20,7 @@ Adding a metric: one entry below (and a signal in :class:`Signals` plus its line
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal, NamedTuple
 
 import jax
@@ -102,6 +103,7 @@ _STATS = {"rms": ("sumsq",), "mean": ("sum",), "peak_abs": ("maxabs",), "max": (
 _INIT = {"sumsq": 0.0, "sum": 0.0, "above": 0.0, "max": -np.inf, "maxabs": -np.inf, "min": np.inf}
 
 
+@lru_cache(maxsize=16)
 def select(dof: int, hover: bool = False) -> tuple[Metric, ...]:
     kind = "hover" if hover else "insert"
     return tuple(m for m in METRICS if dof in m.dofs and m.task in (kind, "any"))

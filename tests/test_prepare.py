@@ -6,9 +6,13 @@ of ``tick.initial_from`` over all episodes of a group.
   family; a 3-DOF pair) prepared together give the same world constants, controller
   constants and initial carry, leaf for leaf and bit for bit, as each point prepared
   alone.
-* ``tick.initial`` (``point_consts`` + ``initial_from``) equals the former formula (the
+* ``tick.initial_from`` of ``point_consts`` equals the former formula, op by op (the
   surface drawn with Python-float bounds, everything built eagerly from ``Params``), and
   ``observers.exo_consts`` (one jitted call for its tables) equals the former eager ops.
+* The compiled init both paths run (:func:`tick.initial_batch`; the CPU path's
+  ``tick.initial`` is a batch of one) equals that op-by-op evaluation up to XLA's
+  contraction of multiply-adds (≤ 1e-13 relative on the float leaves, every other leaf
+  bit for bit), and the CPU path's initial state is the batched path's row bit for bit.
 """
 
 from __future__ import annotations
@@ -130,7 +134,7 @@ def _old_initial(S, params, cc, seed):
     return ec, ts, tip0, s0, sdot0
 
 
-@pytest.mark.parametrize("controller, update", [
+CASES = [
     ("preview_mpc", {}),
     ("neither", {"surface": {"broadband_um": 20.0, "ectopic": True, "drift": True, "phase_c": 1.1, "a0_um": 40.0},
                  "sensor": {"noise_um": 2.0, "latency_ms": 13.0, "tip_noise_um": 0.5}}),
@@ -139,18 +143,59 @@ def _old_initial(S, params, cc, seed):
     ("preview_ekf", {"task": {"start_gap_mm": 1.5, "shear_budget_mm_s": 0.5}}),
     ("coupled_soft", {"plant": {"dof": 3}, "surface": {"slip_x_um": 80.0, "broadband_um": 4.0},
                       "sensor": {"prehistory": "true_motion"}}),
-])
-def test_initial_equals_former_formula(controller, update):
+]
+
+
+def _case(controller, update):
     params = Params.model_validate(update)
     spec = registry.get(controller, params.plant.dof)
     S = tick.make_structure(params, spec)
-    cc = spec.family.consts(params, S.static, spec.switches)
+    return params, spec, S, spec.family.consts(params, S.static, spec.switches)
+
+
+def _eager_initial(S, params, cc, seed):
+    return tick.initial_from(S, tick.point_consts(params), cc, jnp.asarray(seed), params.sensor.prehistory)
+
+
+@pytest.mark.parametrize("controller, update", CASES)
+def test_initial_equals_former_formula(controller, update):
+    params, _, S, cc = _case(controller, update)
     for seed in (0, 11):
-        new, old = tick.initial(S, params, cc, seed), _old_initial(S, params, cc, seed)
+        new, old = _eager_initial(S, params, cc, seed), _old_initial(S, params, cc, seed)
         assert jax.tree.structure(new) == jax.tree.structure(old)
         for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(old)):
             assert np.asarray(x).dtype == np.asarray(y).dtype
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("controller, update", CASES)
+def test_compiled_initial_equals_eager_to_rounding(controller, update):
+    params, _, S, cc = _case(controller, update)
+    for seed in (0, 11):
+        new, eager = tick.initial(S, params, cc, seed), _eager_initial(S, params, cc, seed)
+        assert jax.tree.structure(new) == jax.tree.structure(eager)
+        for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(eager)):
+            x, y = np.asarray(x), np.asarray(y)
+            assert x.dtype == y.dtype and x.shape == y.shape
+            if np.issubdtype(x.dtype, np.floating):
+                np.testing.assert_allclose(x, y, rtol=1e-13, atol=0)
+            else:
+                np.testing.assert_array_equal(x, y)
+
+
+@pytest.mark.parametrize("controller, update", CASES)
+def test_cpu_initial_is_the_batched_row(controller, update):
+    """The CPU path's initial state (``tick.initial``) is row j of a prepared batch, bit
+    for bit: world constants, the family's state and the sensor's buffer."""
+    params, _, S, cc = _case(controller, update)
+    specs = [EpisodeSpec(i, controller, seed, params) for i, seed in enumerate((4, 0, 11))]
+    prep = batched.prepare_group(specs, params)
+    ec_b, carry = prep.args[1], prep.args[3]
+    for j, s in enumerate(prep.specs):
+        ec, ts, *_ = tick.initial(S, params, cc, s.seed)
+        row = lambda t: [np.asarray(x)[j] for x in jax.tree.leaves(t)]  # noqa: E731
+        for x, y in zip(jax.tree.leaves((ec, ts.cs, ts.ss)), row((ec_b, carry.ts.cs, carry.ts.ss))):
+            np.testing.assert_array_equal(np.asarray(x), y)
 
 
 def test_uniform_array_bounds_equal_float_bounds():

@@ -240,11 +240,10 @@ def admm_setup(
     P0, A0 = Pw, Aw
     qw = jnp.zeros((n,), wdt) if q_ref is None else jnp.asarray(q_ref, wdt)
 
-    # Ruiz equilibration, OSQP src/scaling.c `scale_data`.
-    D = jnp.ones((n,), wdt)
-    E = jnp.ones((m,), wdt)
-    c = jnp.ones((), wdt)
-    for _ in range(settings.scaling_iters):
+    # Ruiz equilibration, OSQP src/scaling.c `scale_data`: one loop body (a rolled loop,
+    # so a compiled setup holds one pass, not ten).
+    def ruiz_pass(_, carry):
+        Pw, Aw, qw, D, E, c = carry
         # ∞-norms of the KKT columns [P Aᵀ; A 0] without forming it
         D_t = jnp.maximum(jnp.max(jnp.abs(Pw), axis=0), jnp.max(jnp.abs(Aw), axis=0, initial=0.0))
         E_t = jnp.max(jnp.abs(Aw), axis=1, initial=0.0)
@@ -259,9 +258,11 @@ def admm_setup(
         c_t = jnp.mean(jnp.max(jnp.abs(Pw), axis=0))
         c_t = jnp.maximum(c_t, _limit_scaling(jnp.max(jnp.abs(qw))))
         c_t = 1.0 / _limit_scaling(c_t)
-        Pw = c_t * Pw
-        qw = c_t * qw
-        c = c * c_t
+        return c_t * Pw, Aw, c_t * qw, D, E, c * c_t
+
+    ones = lambda k: jnp.ones(k, wdt)  # noqa: E731
+    Pw, Aw, qw, D, E, c = jax.lax.fori_loop(0, settings.scaling_iters, ruiz_pass,
+                                            (Pw, Aw, qw, ones((n,)), ones((m,)), ones(())))
 
     # Per-row rho, OSQP auxil.c `set_rho_vec` (row types fixed at setup here).
     is_eq, is_free = _row_types(m, l_pattern, u_pattern)

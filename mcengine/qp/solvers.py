@@ -17,6 +17,7 @@ written once; an unusable solve's warm start is reset. (The CPU reference's OSQP
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
@@ -42,7 +43,14 @@ def setup(P, A, kind: str, rho: float):
     """The factors a solver needs (once per structure)."""
     if kind == "unconstrained":
         return jnp.asarray(np.linalg.inv(P))
-    return batch.batch_setup(P, A, admm.ADMMSettings(rho=rho))
+    return _setup_program(admm.ADMMSettings(rho=rho))(jnp.asarray(P), jnp.asarray(A))
+
+
+@lru_cache(maxsize=16)
+def _setup_program(settings: admm.ADMMSettings):
+    """:func:`mcengine.qp.batch.batch_setup` as one compiled program (its op-by-op
+    evaluation compiles each of its ~100 small operations on first use)."""
+    return jax.jit(lambda P, A: batch.batch_setup(P, A, settings))
 
 
 def _has_cache(s: Settings) -> bool:

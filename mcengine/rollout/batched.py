@@ -173,13 +173,22 @@ def _pad(tree, n: int):
     """Append copies of the first episode so the leading (batch) axis has length ``n``."""
     def pad(x):
         extra = n - x.shape[0]
-        return x if extra == 0 else jnp.concatenate([x, jnp.broadcast_to(x[:1], (extra,) + x.shape[1:])])
+        xp = np if isinstance(x, np.ndarray) else jnp
+        return x if extra == 0 else xp.concatenate([x, xp.broadcast_to(x[:1], (extra,) + x.shape[1:])])
 
     return jax.tree.map(pad, tree)
 
 
-def _broadcast(tree, n: int):
-    return jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (n,) + jnp.shape(x)), tree)
+@lru_cache(maxsize=64)
+def _fresh_program(settings, qp_shape, n: int):
+    """``n`` episodes' metric accumulators and QP solver states before the first tick
+    (None: no QP state), built on the device by one compiled program."""
+    def fresh():
+        broadcast = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)  # noqa: E731
+        qstate = None if qp_shape is None else solvers.initial_state(settings, *qp_shape)
+        return broadcast(metrics.init()), broadcast(qstate)
+
+    return jax.jit(fresh)
 
 
 def _init_key(params: Params) -> Params:
@@ -196,21 +205,20 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     """Batched initial carry of a group: ``points`` is one (params, spec) per distinct
     (point, controller), ``seeds`` (point index, seed) per episode. The world constants
     (:func:`tick.point_consts`) and the family's constants are built per point on the
-    host and stacked per episode; one ``vmap`` of ``tick.initial_from`` over all episodes
-    (one per ``sensor.prehistory`` present) draws every episode's randomness and initial
-    state. That vmap runs op by op, not jitted: XLA's fusion of a jitted init contracts
-    multiply-adds (FMA) and rounds differently from the eager computation, and this way
-    every initial state stays bit-identical to the CPU path's (and to the former
-    per-point vmap); its cost is fixed per group (plus one compile of each op per new
-    batch size), whatever the number of points. The carry's ``data`` holds
-    (tip0, s0, sdot0) until the caller builds the MJX data."""
+    host and stacked per episode; one compiled ``vmap`` of ``tick.initial_from`` over all
+    episodes (:func:`tick.initial_batch`, one per ``sensor.prehistory`` present) draws
+    every episode's randomness and initial state. The CPU path runs the same program on
+    a batch of one, so every initial state is bit-identical to the CPU path's; its cost
+    is one compile per structure plus microseconds per episode, whatever the number of
+    points. The carry's ``data`` holds (tip0, s0, sdot0) until the caller builds the MJX
+    data; every leaf but the metric accumulators and the QP state is NumPy here."""
     n = len(seeds)
     sel = np.asarray([i for i, _ in seeds], dtype=np.intp)
     seed = np.asarray([s for _, s in seeds])
     pcs = [tick.point_consts(p) for p, _ in points]
     ccs = [spec.family.consts(p, S.static, spec.switches) for p, spec in points]
     pc = _stack(pcs, sel)
-    cc = jax.tree.map(jnp.asarray, _stack(ccs, sel))
+    cc = _stack(ccs, sel)
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
         kinds[points[i][0].sensor.prehistory].append(e)
@@ -218,22 +226,25 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     for kind, members in kinds.items():
         m = np.asarray(members, dtype=np.intp)
         take = (lambda t: t) if len(kinds) == 1 else (lambda t: jax.tree.map(lambda x: x[m], t))
-        parts.append(jax.vmap(lambda p, c, sd: tick.initial_from(S, p, c, sd, kind))(
-            take(pc), take(cc), jnp.asarray(take(seed))))
+        parts.append(tick.initial_batch(S, take(pc), take(cc), take(seed), kind))
         perm += members
     if len(parts) == 1:
         ec, ts, tip0, s0, sdot0 = parts[0]
     else:
         inv = np.argsort(np.asarray(perm))
-        ec, ts, tip0, s0, sdot0 = jax.tree.map(lambda *xs: jnp.concatenate(xs)[inv], *parts)
-    acc = _broadcast(metrics.init(), n)
-    qstate = None
-    if settings is not None and settings.kind == "admm":
-        qstate = _broadcast(solvers.initial_state(settings, S.qp.P.shape[0], S.qp.A.shape[0]), n)
+        ec, ts, tip0, s0, sdot0 = jax.tree.map(lambda *xs: np.concatenate(xs)[inv], *parts)
+    qp_shape = None if settings is None or settings.kind != "admm" else (S.qp.P.shape[0], S.qp.A.shape[0])
+    acc, qstate = _fresh_program(settings, qp_shape, n)()
     designs = _designs(S, ccs, pcs, sel)
     if designs is not None:  # the rollout steps the Shared state once per design, not per episode
         ts = ts._replace(design=None)
-    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, jnp.zeros(n, jnp.int32)), designs
+    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), designs
+
+
+@lru_cache(maxsize=64)
+def _reset_program(idx):
+    """Every episode's initial ``mjx.Data`` from one template, compiled (a pure scatter)."""
+    return jax.jit(jax.vmap(lambda d, a, b, c: mjx_plant.reset(d, idx, a, b, c), in_axes=(None, 0, 0, 0)))
 
 
 def _designs(S: tick.Structure, ccs, pcs, sel) -> Designs | None:
@@ -250,8 +261,8 @@ def _designs(S: tick.Structure, ccs, pcs, sel) -> Designs | None:
             table[key] = len(consts)
             consts.append(dc)
         of_point.append(table[key])
-    stacked = jax.tree.map(lambda *xs: jnp.asarray(np.stack([np.asarray(x) for x in xs])), *consts)
-    return Designs(stacked, jnp.asarray(np.asarray(of_point, dtype=np.int32)[sel]))
+    stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *consts)
+    return Designs(stacked, np.asarray(of_point, dtype=np.int32)[sel])
 
 
 class Prepared(NamedTuple):
@@ -276,20 +287,29 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     S = tick.make_structure(structure_params, registry.get(specs[0].controller, dof))
     solver = solver_kind(structure_params, S)
     key = structure_key(structure_params, specs[0].controller)
-    plants = list(dict.fromkeys(s.params.plant for s in specs))
+    # The episodes of one point usually share one Params object: hash and compare each
+    # distinct object once, not once per episode.
+    by_object: dict[tuple, list[int]] = defaultdict(list)
+    for i, s in enumerate(specs):
+        by_object[(id(s.params), s.controller)].append(i)
+    distinct = {id(specs[m[0]].params): specs[m[0]].params for m in by_object.values()}
+    plants = list(dict.fromkeys(p.plant for p in distinct.values()))
     model, model_axes, idx = mjx_plant.plant_batch(plants)
     row = {pl: i for i, pl in enumerate(plants)}
+    plant_row = {k: row[p.plant] for k, p in distinct.items()}
+    init_key = {k: _init_key(p) for k, p in distinct.items()}
     # Episodes whose points differ only in the true plant's numbers (fields.KEYS, which no
     # controller reads) share one initial-carry computation, vmapped over their seeds.
     points: dict[Any, list[int]] = defaultdict(list)
-    for i, s in enumerate(specs):
-        points[(_init_key(s.params), s.controller)].append(i)
+    for (pid, controller), members in by_object.items():
+        points[(init_key[pid], controller)] += members
     order, plant_of, per_point, seeds = [], [], [], []
     for j, ((params, controller), members) in enumerate(points.items()):
+        members.sort()  # spec order within a point
         per_point.append((params, registry.get(controller, dof)))
         seeds += [(j, specs[i].seed) for i in members]
         order += members
-        plant_of += [row[specs[i].params.plant] for i in members]
+        plant_of += [plant_row[id(specs[i].params)] for i in members]
     factors, settings = None, None
     c = structure_params.controller
     if solver != "none":
@@ -299,8 +319,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
                                     c.qp_active_set_rounds)
     ec, cc, carry, designs = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
-    tip0, s0, sdot0 = carry.data
-    data = jax.vmap(lambda a, b, c: mjx_plant.reset(data0, idx, a, b, c))(tip0, s0, sdot0)
+    data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
     if model_axes is not None:
         sel = jnp.asarray(plant_of)
@@ -322,8 +341,9 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     args = cast_args((model, ec, cc, carry, factors, designs), dtype)
     # Host (NumPy) leaves become device arrays here, under float64: a caller that runs an
     # AOT-compiled `fn.lower(*args).compile()` outside the float64 context (mcengine bench)
-    # must not see them converted to float32 at the call.
-    args = jax.tree.map(lambda x: jnp.asarray(x) if isinstance(x, np.ndarray) else x, args)
+    # must not see them converted to float32 at the call. (`device_put`, not `jnp.asarray`:
+    # the latter compiles a small program per shape for a NumPy array.)
+    args = jax.tree.map(lambda x: jax.device_put(x) if isinstance(x, np.ndarray) else x, args)
     if mesh is not None:
         args = _place(args, model_axes, mesh)
     return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
@@ -355,6 +375,7 @@ def _rows(final: Carry, specs) -> list[dict]:
     has_qp = final.qp is not None
     p0 = specs[0].params
     cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
+    cols = {k: v.tolist() for k, v in cols.items()}  # Python floats: one conversion per column
     n_steps = tick.n_steps(p0)
     rows = []
     for i in range(len(specs)):

@@ -47,18 +47,32 @@ class Precision(NamedTuple):
 
 
 def cast_args(tree, dtype: str):
-    """float64 -> float32 and int64 -> int32 leaves for a float32 run; unchanged otherwise."""
+    """float64 -> float32 and int64 -> int32 leaves for a float32 run; unchanged otherwise.
+    Host (NumPy) leaves are cast on the host, device leaves by one compiled program for
+    all of them (a cast per leaf would compile one small program per shape)."""
     if dtype == "float64":
         return tree
+    leaves, treedef = jax.tree.flatten(tree)
+    on_device = []
+    for i, x in enumerate(leaves):
+        if isinstance(x, np.ndarray) and _single(x.dtype) is not None:
+            leaves[i] = x.astype(_single(x.dtype))
+        elif isinstance(x, jax.Array) and _single(x.dtype) is not None:
+            on_device.append(i)
+    if on_device:
+        targets = tuple(np.dtype(_single(leaves[i].dtype)).name for i in on_device)
+        for i, y in zip(on_device, _cast_program(targets)([leaves[i] for i in on_device])):
+            leaves[i] = y
+    return jax.tree.unflatten(treedef, leaves)
 
-    def cast(x):
-        if isinstance(x, jax.Array | np.ndarray):
-            if jnp.issubdtype(x.dtype, jnp.floating):
-                return jnp.asarray(x, jnp.float32)
-            if x.dtype == np.int64:
-                return jnp.asarray(x, jnp.int32)
-            if x.dtype == np.uint64:
-                return jnp.asarray(x, jnp.uint32)
-        return x
 
-    return jax.tree.map(cast, tree)
+def _single(dtype):
+    """The single-precision counterpart of a 64-bit dtype (None: kept as it is)."""
+    if jnp.issubdtype(dtype, jnp.floating):
+        return None if dtype == np.float32 else np.float32
+    return {np.dtype(np.int64): np.int32, np.dtype(np.uint64): np.uint32}.get(np.dtype(dtype))
+
+
+@functools.lru_cache(maxsize=64)
+def _cast_program(targets: tuple[str, ...]):
+    return jax.jit(lambda xs: [x.astype(t) for x, t in zip(xs, targets)])

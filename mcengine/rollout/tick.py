@@ -227,8 +227,8 @@ def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps:
     metric name to its value (e.g. :func:`mcengine.metrics.finalize`)."""
     ok = status == STATUS_OK
     row = {"status": STATUS_NAMES[int(status)], "t_fail_s": float(t_fail)}
-    row.update({k: float(values[k]) if ok else float("nan") for k in metrics.metric_columns(dof, hover)})
-    st = np.asarray(solve_us if solve_us is not None else [], dtype=float)
+    row.update({m.name: float(values[m.name]) if ok else float("nan") for m in metrics.select(dof, hover)})
+    st = np.asarray(solve_us if solve_us is not None else (), dtype=float)
     row.update({
         "solve_mean_us": float(st.mean()) if st.size else float("nan"),
         "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
@@ -280,8 +280,43 @@ def design_step(S: Structure, dc, ds, k):
 
 
 def initial(S: Structure, params: Params, cc, seed):
-    """:func:`initial_from` of the point's :func:`point_consts`."""
-    return initial_from(S, point_consts(params), cc, seed, params.sensor.prehistory)
+    """One episode's :func:`initial_from` of the point's :func:`point_consts`, through the
+    same compiled program as a batch (:func:`initial_batch`, a batch of one)."""
+    one = lambda t: jax.tree.map(lambda x: np.asarray(x)[None], t)  # noqa: E731
+    out = initial_batch(S, one(point_consts(params)), one(cc), np.asarray([seed]), params.sensor.prehistory)
+    return jax.tree.map(lambda x: jax.device_put(x[0]), out)
+
+
+INIT_CHUNK = 1024  # episodes per call of the compiled init (one program shape for every batch)
+
+
+def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
+    """:func:`initial_from` vmapped over episodes (leading axis of ``pc``, ``cc`` and
+    ``seed``; host or device arrays), returned as NumPy arrays.
+
+    It runs as one compiled XLA program per structure and ``prehistory`` whose shape is
+    always :data:`INIT_CHUNK` episodes: the batch is cut into chunks (the last one padded
+    with copies of an episode). XLA's fusion depends on the shapes it compiles for, so
+    one shape for every batch makes an episode's numbers the same bits in any batch and
+    on the CPU path (a batch of one, :func:`initial`), with one compile per structure.
+    Against op-by-op (eager) evaluation they may differ by rounding (XLA contracts
+    multiply-adds into FMAs: ≲ 1e-14 relative)."""
+    n = int(np.shape(seed)[0])
+    n_pad = -(-n // INIT_CHUNK) * INIT_CHUNK
+    rows = np.minimum(np.arange(n_pad), n - 1)
+    pad = lambda t: jax.tree.map(lambda x: np.asarray(x)[rows], t)  # noqa: E731
+    pc, cc, seed = pad(pc), pad(cc), pad(seed)
+    program = _initial_program(S, prehistory)
+    parts = []
+    for a in range(0, n_pad, INIT_CHUNK):
+        part = lambda t: jax.tree.map(lambda x: x[a:a + INIT_CHUNK], t)  # noqa: E731
+        parts.append(jax.tree.map(np.asarray, program(part(pc), part(cc), part(seed))))
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
+
+
+@lru_cache(maxsize=256)
+def _initial_program(S: Structure, prehistory: str):
+    return jax.jit(jax.vmap(lambda pc, cc, seed: initial_from(S, pc, cc, seed, prehistory)))
 
 
 def initial_from(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
