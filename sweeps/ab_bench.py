@@ -114,10 +114,14 @@ def compare(base, tree) -> str:
               if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)]
     if not differ:
         return "bit-identical"
-    with np.errstate(invalid="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):
         size, path = max((float(np.nanmax(np.abs(x - y), initial=0.0)), jax.tree_util.keystr(path))
                          for path, x, y in differ)
-    return f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
+        # the metric accumulators (sums, extrema): the change relative to the base
+        rel = [float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300), initial=0.0))
+               for p, x, y in differ if getattr(p[0], "name", getattr(p[0], "key", None)) == "acc"]
+    out = f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
+    return out + (f"; metric accumulators: largest relative difference {max(rel):.3g}" if rel else "")
 
 
 if __name__ == "__main__":

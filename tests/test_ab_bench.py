@@ -30,3 +30,16 @@ def test_ab_bench_times_a_revision_beside_the_working_tree():
     # the revision's package is its own copy, not the working tree's modules under a new name
     assert "mcengine_ab_" in base and not base.startswith(str(ROOT))
     assert tree.startswith(str(ROOT))
+
+
+def test_compare_reports_identity_and_the_metric_change():
+    import runpy
+
+    import numpy as np
+
+    compare = runpy.run_path(str(ROOT / "sweeps" / "ab_bench.py"))["compare"]
+    base = {"acc": {"sum": np.array([2.0, 4.0])}, "n_admm": np.array([3, 0])}
+    assert compare(base, {"acc": {"sum": np.array([2.0, 4.0])}, "n_admm": np.array([3, 0])}) == "bit-identical"
+    out = compare(base, {"acc": {"sum": np.array([2.0, 4.004])}, "n_admm": np.array([5, 0])})
+    assert out.startswith("2 of 2 leaves differ, largest |difference| 2 (in ['n_admm'])"), out
+    assert out.endswith("metric accumulators: largest relative difference 0.001"), out
