@@ -369,9 +369,9 @@ def _axes_sig(model_axes):
 
 
 def _rows(final: Carry, specs) -> list[dict]:
-    status = np.asarray(final.ts.status)
-    t_fail = np.asarray(final.ts.t_fail)
-    n_admm = np.asarray(final.n_admm)
+    status = np.asarray(final.ts.status).tolist()  # Python numbers: no NumPy scalar per row
+    t_fail = np.asarray(final.ts.t_fail).tolist()
+    n_admm = np.asarray(final.n_admm).tolist()
     has_qp = final.qp is not None
     p0 = specs[0].params
     cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)

@@ -228,11 +228,14 @@ def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps:
     ok = status == STATUS_OK
     row = {"status": STATUS_NAMES[int(status)], "t_fail_s": float(t_fail)}
     row.update({m.name: float(values[m.name]) if ok else float("nan") for m in metrics.select(dof, hover)})
-    st = np.asarray(solve_us if solve_us is not None else (), dtype=float)
+    mean = p95 = top = float("nan")
+    if solve_us is not None and len(solve_us):
+        st = np.asarray(solve_us, dtype=float)
+        mean, p95, top = float(st.mean()), float(np.percentile(st, 95)), float(st.max())
     row.update({
-        "solve_mean_us": float(st.mean()) if st.size else float("nan"),
-        "solve_p95_us": float(np.percentile(st, 95)) if st.size else float("nan"),
-        "solve_max_us": float(st.max()) if st.size else float("nan"),
+        "solve_mean_us": mean,
+        "solve_p95_us": p95,
+        "solve_max_us": top,
         # share of the ticks whose QP neither exact tier could take (ADMM ran)
         "admm_fraction": float(admm_fraction),
         "steps": int(steps),  # ticks completed (a failed episode stops at its failure tick)
