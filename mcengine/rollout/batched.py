@@ -357,8 +357,12 @@ def execute(prep: Prepared) -> list[dict]:
 def groups(specs: Sequence) -> dict[Any, list[int]]:
     """Indices of ``specs`` grouped by compiled structure, in first-seen order."""
     out: dict[Any, list[int]] = defaultdict(list)
+    seen: dict[tuple, Any] = {}  # the key of each (Params object, controller): hashed once
     for i, s in enumerate(specs):
-        out[structure_key(s.params, s.controller)].append(i)
+        k = (id(s.params), s.controller)
+        if k not in seen:
+            seen[k] = structure_key(s.params, s.controller)
+        out[seen[k]].append(i)
     return out
 
 
