@@ -322,8 +322,8 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
     if model_axes is not None:
-        sel = jnp.asarray(plant_of)
-        model = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[sel], model, model_axes,
+        sel = np.asarray(plant_of)  # each episode's plant row, gathered on the host (no compile)
+        model = jax.tree.map(lambda leaf, ax: leaf if ax is None else np.asarray(leaf)[sel], model, model_axes,
                              is_leaf=lambda x: x is None)
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     mesh = devices_mod.mesh(devices)
