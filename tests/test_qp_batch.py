@@ -11,6 +11,7 @@ Measured values are printed (``pytest -s``).
 """
 
 import functools
+import re
 from pathlib import Path
 
 import jax
@@ -511,3 +512,46 @@ def test_active_set_guesses_rejected_when_not_optimal(synthetic):
     lo, hi = l[0].copy(), u[0].copy()
     xa, Axa, ya, ok = batch._active_set_one(bf, x_u[0], Ax[0], lo, hi, y, 1, 25)
     assert not bool(ok)
+
+
+def _lapack_calls(hlo: str):
+    """(target, operand shapes) of every LAPACK custom call in a compiled module's text."""
+    calls = []
+    for line in hlo.splitlines():
+        target = re.search(r'custom_call_target="(lapack_\w+)"', line)
+        if target:
+            operands = line.split("operand_layout_constraints=", 1)[1].split("output_to_operand_aliasing", 1)[0]
+            shapes = [tuple(int(d) for d in s.split(",") if d) for s in re.findall(r"f(?:32|64)\[([\d,]*)\]", operands)]
+            calls.append((target.group(1), shapes))
+    return calls
+
+
+@pytest.mark.parametrize("name, capacity", [("hard3", None), ("soft3", 13), ("mpc1", None)])
+def test_lapack_batches_stay_below_jaxlibs_thread_split(recorded, name, capacity):
+    """jaxlib 0.10 splits a LAPACK batch of >= 2e5 flop (its estimate) over the CPU thread
+    pool and blocks on it; two executions doing that at once (two CPU devices) deadlocked
+    the 3-DOF noise bench. Every factorisation and triangular solve of the tier must come
+    in batches below that, whatever the buffer, and the chunked factorisation must equal
+    one batched call bit for bit."""
+    bf = factors(name)
+    d = recorded[name]
+    B = 40
+    take = lambda a: jnp.asarray(np.resize(a, (B,) + a.shape[1:]))  # noqa: E731
+    args = (bf, take(d["q"]), take(d["l"]), take(d["u"]), jax.tree.map(take, d["warm"]))
+    fn = jax.jit(functools.partial(batch.solve_batch, capacity=capacity, active_rounds=batch.ACTIVE_ROUNDS))
+    calls = _lapack_calls(fn.lower(*args).compile().as_text())
+    assert any(t.endswith("potrf_ffi") for t, _ in calls) and any(t.endswith("trsm_ffi") for t, _ in calls)
+    for target, shapes in calls:
+        if target.endswith("potrf_ffi"):
+            (*lead, k, _), = shapes
+            cost = k ** 3 // 3
+        else:  # trsm: a (..., k, k) factor and a (..., k, c) right-hand side
+            (*lead, k, _), (*_, r, c) = shapes
+            cost = r * c * r
+        assert int(np.prod(lead)) * cost < batch._LAPACK_SPLIT_FLOP, (target, shapes)
+    rows = batch.active_rows(*bf.W.shape)
+    M = jax.random.normal(jax.random.PRNGKey(0), (B, rows, rows), jnp.float64)
+    M = M @ jnp.swapaxes(M, 1, 2) + rows * jnp.eye(rows)
+    chol = lambda m: jax.lax.linalg.cholesky(m, symmetrize_input=False)  # noqa: E731
+    chunked = jax.jit(lambda m: batch._vmap_lapack(chol, batch._potrf_flop(rows), m))(M)
+    np.testing.assert_array_equal(np.asarray(chunked), np.asarray(jax.jit(jax.vmap(chol))(M)))

@@ -172,6 +172,32 @@ def active_rows(n: int, m: int) -> int:
     return min(ACTIVE_ROWS, n, m)
 
 
+# jaxlib 0.10's CPU LAPACK kernels (potrf, trsm) split a batch whose flop estimate reaches
+# this over the CPU thread pool and block until it is done; two executions doing that at
+# once (one per CPU device, each holding a pool thread) wait for each other for ever
+# (jaxlib 0.11 runs every batch inline). So on the CPU a batch of factorisations or
+# triangular solves is cut into chunks below it; each matrix still goes through the same
+# LAPACK routine on its own, so the answers are those of one batched call, bit for bit.
+_LAPACK_SPLIT_FLOP = 200_000
+
+
+def _vmap_lapack(fn, flop: int, *args):
+    """``jax.vmap(fn)(*args)``, in chunks of fewer than ``_LAPACK_SPLIT_FLOP`` flop
+    (``flop``: jaxlib's estimate for one matrix) on the CPU, in one call elsewhere."""
+    chunk = max(1, (_LAPACK_SPLIT_FLOP - 1) // max(1, int(flop)))
+    if jax.default_backend() != "cpu" or args[0].shape[0] <= chunk:
+        return jax.vmap(fn)(*args)
+    return lax.map(lambda a: fn(*a), args, batch_size=chunk)
+
+
+def _potrf_flop(rows: int) -> int:  # jaxlib's estimate for one Cholesky factorisation
+    return rows ** 3 // 3
+
+
+def _trsm_flop(rows: int) -> int:  # ... and for one triangular solve with one right-hand side
+    return rows * rows
+
+
 def _first_guess(Ax_u, l, u, y_warm):
     """Rows' sides of the first active-set guess (+1 upper, −1 lower, 0 inactive): the
     previous answer's active rows (``|y_warm|`` above ``_WARM_ACTIVE`` of its largest:
@@ -380,8 +406,8 @@ def solve_batch(
             hit = need & jnp.all(side == cache.side, axis=-1)
 
             def cached(x_ub, Axb, lb, ub, sb, qb, ib, Lb, _valid):
-                xa, Axa, ya, acc, nxt = jax.vmap(
-                    lambda *a: _solve_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb, ib, Lb)
+                xa, Axa, ya, acc, nxt = _vmap_lapack(
+                    lambda *a: _solve_guess(bf, *a, rows), _trsm_flop(rows), x_ub, Axb, lb, ub, sb, ib, Lb)
                 return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
 
             sol, state, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, q, cache.idx, cache.L),
@@ -391,9 +417,9 @@ def solve_batch(
             need = need & ~acc
 
         def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
-            ib, Lb = jax.vmap(lambda s_: _factor(bf, s_, rows))(sb)
-            xa, Axa, ya, acc, nxt = jax.vmap(
-                lambda *a: _solve_guess(bf, *a, rows))(x_ub, Axb, lb, ub, sb, ib, Lb)
+            ib, Lb = _vmap_lapack(lambda s_: _factor(bf, s_, rows), _potrf_flop(rows), sb)
+            xa, Axa, ya, acc, nxt = _vmap_lapack(
+                lambda *a: _solve_guess(bf, *a, rows), _trsm_flop(rows), x_ub, Axb, lb, ub, sb, ib, Lb)
             res = (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
             if cache is None:
                 return res
