@@ -24,7 +24,6 @@ Two measurements, both solve-only on QPs recorded from real closed-loop episodes
 
 from __future__ import annotations
 
-import math
 import os
 import platform
 import time
@@ -145,11 +144,12 @@ def time_admm(rec: dict, batch: int, n_qp: int, reps: int, dtype: str = "float64
     the batched path's own solver (:func:`mcengine.qp.solvers.solve`): every lane ADMM
     (``shortcut=False``) or the default exact unconstrained shortcut + ADMM for the rest."""
     from mcengine.qp import solvers
+    from mcengine.rollout import batched
     from mcengine.rollout.precision import cast_args, float64
 
     c = rec["params"].controller
     dt = jnp.float64 if dtype == "float64" else jnp.float32
-    capacity = None if (not shortcut or c.admm_buffer >= 1.0) else max(1, math.ceil(c.admm_buffer * batch))
+    capacity = batched.admm_capacity(c.admm_buffer, batch) if shortcut else None
     settings = solvers.Settings("admm", c.admm_iters, c.admm_fail_res, shortcut, capacity)
 
     @float64

@@ -183,7 +183,8 @@ class ControllerParams(_Frozen):
         "accepted only where the KKT conditions hold) before ADMM; 0 = straight to ADMM")
     admm_buffer: float = Field(
         0.25, gt=0, le=1, description="with qp_shortcut: the ADMM buffer as a fraction of the batch "
-        "(more constrained episodes take further passes; 1 = one full pass)")
+        "(of each device's shard when sharded; more constrained episodes take further passes; "
+        "1 = one full pass)")
     osqp_eps: float = Field(1e-7, gt=0)
 
     # `f_max_mN` may legitimately be +inf (SPEC §3): allow inf on this field only.

@@ -232,3 +232,14 @@ def test_prepared_args_are_device_arrays_of_the_run_dtype(dtype):
     # the world, controller and carry leaves (MJX keeps its rendering fields in float32)
     ours = jax.tree.leaves(prep.args[1:])
     assert {str(x.dtype) for x in ours if jnp.issubdtype(x.dtype, jnp.floating)} == {dtype}
+
+
+def test_admm_buffer_is_a_fraction_of_each_shard():
+    """``controller.admm_buffer`` sizes the ADMM buffer of the batch one device runs: 50
+    episodes at 0.25 are 13 rows on one device, 7 per shard on two (25 each) and 4 on
+    four (13 each, the batch padded to 52); 1.0 is one full pass."""
+    assert batched.admm_capacity(0.25, 50) == 13
+    assert batched.admm_capacity(0.25, 50, 2) == 7
+    assert batched.admm_capacity(0.25, 50, 4) == 4
+    assert batched.admm_capacity(0.01, 3) == 1
+    assert batched.admm_capacity(1.0, 50, 2) is None
