@@ -175,7 +175,7 @@ def active_rows(n: int, m: int) -> int:
 # jaxlib 0.10's CPU LAPACK kernels (potrf, trsm) split a batch whose flop estimate reaches
 # this over the CPU thread pool and block until it is done; two executions doing that at
 # once (one per CPU device, each holding a pool thread) wait for each other for ever
-# (jaxlib 0.11 runs every batch inline). So on the CPU a batch of factorisations or
+# (later jaxlib releases run every batch inline). So on the CPU a batch of factorisations or
 # triangular solves is cut into chunks below it; each matrix still goes through the same
 # LAPACK routine on its own, so the answers are those of one batched call, bit for bit.
 _LAPACK_SPLIT_FLOP = 200_000
