@@ -176,8 +176,10 @@ def active_rows(n: int, m: int) -> int:
 # this over the CPU thread pool and block until it is done; two executions doing that at
 # once (one per CPU device, each holding a pool thread) wait for each other for ever
 # (later jaxlib releases run every batch inline). So on the CPU a batch of factorisations or
-# triangular solves is cut into chunks below it; each matrix still goes through the same
-# LAPACK routine on its own, so the answers are those of one batched call, bit for bit.
+# triangular solves is cut into chunks below it. Each matrix still goes through the same
+# LAPACK routine on its own, so a chunked factorisation is that of one batched call, bit for
+# bit; a chunked guess solve (more than 86 rows of a 48-row set, 319 of a 25-row one) also
+# runs its products per chunk, which XLA may round differently.
 _LAPACK_SPLIT_FLOP = 200_000
 
 
@@ -400,14 +402,17 @@ def solve_batch(
     if active_rounds > 0:
         rows = active_rows(x_u.shape[-1], l.shape[-1])
         side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
+
+        def guesses(*a):  # _solve_guess over a batch of rows, given their factors
+            return _vmap_lapack(lambda *b: _solve_guess(bf, *b, rows), _trsm_flop(rows), *a)
+
         none = jnp.zeros_like(need)
         if cache is not None:
             # a first guess equal to the episode's last accepted set reuses its factor
             hit = need & jnp.all(side == cache.side, axis=-1)
 
             def cached(x_ub, Axb, lb, ub, sb, qb, ib, Lb, _valid):
-                xa, Axa, ya, acc, nxt = _vmap_lapack(
-                    lambda *a: _solve_guess(bf, *a, rows), _trsm_flop(rows), x_ub, Axb, lb, ub, sb, ib, Lb)
+                xa, Axa, ya, acc, nxt = guesses(x_ub, Axb, lb, ub, sb, ib, Lb)
                 return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
 
             sol, state, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, q, cache.idx, cache.L),
@@ -418,8 +423,7 @@ def solve_batch(
 
         def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
             ib, Lb = _vmap_lapack(lambda s_: _factor(bf, s_, rows), _potrf_flop(rows), sb)
-            xa, Axa, ya, acc, nxt = _vmap_lapack(
-                lambda *a: _solve_guess(bf, *a, rows), _trsm_flop(rows), x_ub, Axb, lb, ub, sb, ib, Lb)
+            xa, Axa, ya, acc, nxt = guesses(x_ub, Axb, lb, ub, sb, ib, Lb)
             res = (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
             if cache is None:
                 return res
