@@ -56,9 +56,12 @@ def _admm_share(rows) -> float:
 
 def workload_params(workload: str, duration_s: float, admm_iters: int | None,
                     dtype: str = "float64", shortcut: bool = True,
-                    active_rounds: int | None = None, solver: str | None = None) -> list[Params]:
+                    active_rounds: int | None = None, solver: str | None = None,
+                    admm_buffer: float | None = None) -> list[Params]:
     w = WORKLOADS[workload]
     ctrl = {"qp_shortcut": shortcut}
+    if admm_buffer is not None:
+        ctrl["admm_buffer"] = admm_buffer
     if solver is not None:
         ctrl["solver"] = solver
     if admm_iters is not None:
@@ -181,16 +184,19 @@ def device_info() -> dict:
 
 def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int | None = None,
         workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
-        active_rounds: int | None = None, solver: str | None = None) -> dict:
+        active_rounds: int | None = None, solver: str | None = None,
+        admm_buffer: float | None = None) -> dict:
     """The CPU reference always runs in float64; ``dtype`` sets the JAX path's arithmetic;
     ``solver`` the JAX path's QP solver (default admm; ``unconstrained``: the closed form)."""
-    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut, active_rounds, solver)
+    points = workload_params(workload, duration_s, admm_iters, dtype, shortcut, active_rounds, solver,
+                             admm_buffer)
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     w = WORKLOADS[workload]
     out = {"workload": f"{workload} ({', '.join(w['controllers'])} x noise {list(w['noise_um'])} um x seeds)",
            "duration_s": duration_s, "admm_iters": points[0].controller.admm_iters, "dtype": dtype,
            "qp_shortcut": shortcut, "qp_active_set_rounds": points[0].controller.qp_active_set_rounds,
+           "admm_buffer": points[0].controller.admm_buffer,
            "solver": solver or "admm",
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
@@ -243,13 +249,16 @@ def format_table(out: dict) -> str:
 
 def format_ratios(outs: list[dict]) -> str:
     """Run times of several bench runs of one process, and their ratios to the last."""
+    buffers = len({o.get("admm_buffer") for o in outs if has_qp(o["workload"].split(" ")[0])}) > 1
+
     def label(o):
         w = o["workload"].split(" ")[0]
         if not has_qp(w):
             return w
         if o.get("solver") == "unconstrained":
             return f"{w} (closed form, no constraints)"
-        return f"{w} (active set x{o['qp_active_set_rounds']})"
+        return f"{w} (active set x{o['qp_active_set_rounds']}" + (
+            f", buffer {o['admm_buffer']:g})" if buffers else ")")
 
     lines = ["run times in this process (JAX path, s), ratio to the last:"]
     sizes = [r["episodes"] for r in outs[-1]["results"] if r["backend"] == "jax"]
@@ -267,7 +276,8 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
          admm_iters: int | None = None, json_out: str | None = "default",
          workload: str = "ablation", dtype: str = "float64", shortcut: bool = True,
          reps: int = 20, qps: int = 200, prep_rows: int | None = None,
-         active_rounds: int | str | None = None, solver: str | None = None) -> int:
+         active_rounds: int | str | None = None, solver: str | None = None,
+         admm_buffer: float | str | None = None) -> int:
     """``timing``: ``sizes`` are the ADMM batch sizes (default 1,120,10000), ``duration_s``
     the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
     ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
@@ -276,7 +286,9 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
     separated, run one after the other in this process (the CPU reference once, with the
     first), and their run times are compared (ratios to the last), so the ratios are of one
     run on one machine state. ``solver`` (``admm,unconstrained``) likewise: ``unconstrained``
-    runs the MPC's closed form ``-H^-1 q`` with no constraints (the MPC's cost without a QP)."""
+    runs the MPC's closed form ``-H^-1 q`` with no constraints (the MPC's cost without a QP);
+    and ``admm_buffer`` (``0.25,1``: controller.admm_buffer, the compacted QP buffer's share of
+    the batch; 1 = every row in one full pass, no loop of passes)."""
     names = [w for w in workload.split(",") if w]
     if len(names) > 1 and any(w not in WORKLOADS for w in names):
         raise SystemExit(f"several workloads: choose among {', '.join(WORKLOADS)}")
@@ -295,6 +307,13 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
                                or not set(solvers) <= {"admm", "unconstrained"}):
         raise SystemExit(f"--solver: admm and/or unconstrained, comma-separated, for the {', '.join(WORKLOADS)} "
                          f"workloads, got {solver!r}")
+    try:
+        buffers = [None] if admm_buffer is None else [float(b) for b in str(admm_buffer).split(",") if b]
+    except ValueError:
+        raise SystemExit(f"--admm-buffer: numbers in (0, 1], comma-separated, got {admm_buffer!r}") from None
+    if admm_buffer is not None and (names[0] not in WORKLOADS or not buffers
+                                    or not all(0 < b <= 1 for b in buffers)):
+        raise SystemExit(f"--admm-buffer: numbers in (0, 1], for the {', '.join(WORKLOADS)} workloads")
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
@@ -319,10 +338,11 @@ def main(sizes: str | None = None, cpu_episodes: int = 8, duration_s: float = 8.
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
         outs = []
-        variants = [(w, r, v) for w in names for r in (rounds if has_qp(w) else [None])
-                    for v in (solvers if has_qp(w) else [None])]
-        for i, (w, r, v) in enumerate(variants):
-            outs.append(run(batch, cpu_episodes if i == 0 else 0, duration_s, admm_iters, w, dtype, shortcut, r, v))
+        variants = [(w, r, v, b) for w in names for r in (rounds if has_qp(w) else [None])
+                    for v in (solvers if has_qp(w) else [None]) for b in (buffers if has_qp(w) else [None])]
+        for i, (w, r, v, b) in enumerate(variants):
+            outs.append(run(batch, cpu_episodes if i == 0 else 0, duration_s, admm_iters, w, dtype, shortcut, r, v,
+                            b))
             print(format_table(outs[-1]), flush=True)
         out = outs[0] if len(outs) == 1 else {"runs": outs}
         if len(outs) > 1:

@@ -323,12 +323,14 @@ def bench(
     shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
     active_rounds: Optional[str] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared", show_default=False),
     solver: Optional[str] = typer.Option(None, "--solver", help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, no constraints: what the MPC costs without a QP); comma-separated: several runs compared", show_default=False),
+    admm_buffer: Optional[str] = typer.Option(None, "--admm-buffer", help="the compacted QP buffer's share of each batch (controller.admm_buffer, default 0.25; 1 = one full pass); comma-separated: several runs compared", show_default=False),
     prep_rows: Optional[int] = typer.Option(None, "--prep-rows", help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)", show_default=False),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
     given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
              "json_out": json_out, "workload": workload, "dtype": dtype, "shortcut": None if shortcut else False,
-             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds, "solver": solver}
+             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds, "solver": solver,
+             "admm_buffer": admm_buffer}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
     _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
 

@@ -19,6 +19,7 @@ import glob
 import gzip
 import json
 import os
+import re
 import tempfile
 import time
 
@@ -47,12 +48,94 @@ def _trace_counts(log_dir: str) -> dict:
     return {f"{p} | {t}": {"events": count[(p, t)], "busy_us": busy[(p, t)]} for p, t in count}
 
 
-def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: bool) -> dict:
-    points = bench.workload_params(workload, duration_s, None, dtype, shortcut)
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
+_PARTS = (("plant", ("mujoco/mjx", "mcengine/plant", "mcengine/scenario")),
+          ("observers", ("control/observers", "control/exosystem")),
+          ("qp", ("mcengine/qp", "control/mpc")),
+          ("metrics", ("mcengine/metrics",)),
+          ("controller", ("mcengine/control",)),
+          ("rollout", ("mcengine/rollout",)))
+
+
+def _hlo_sources(hlo_text: str) -> dict:
+    """HLO instruction name -> (source file, line), from the metadata's stack frame and the
+    FileNames / FileLocations / StackFrames tables printed after the module."""
+    tables, section = {"FileNames": {}, "FileLocations": {}, "StackFrames": {}}, None
+    frame_of = {}
+    for line in hlo_text.splitlines():
+        if line.strip() in tables:
+            section = line.strip()
+            continue
+        if section:
+            m = re.match(r"^(\d+) (.*)$", line)
+            if m:
+                tables[section][int(m.group(1))] = m.group(2)
+            elif line.strip():
+                section = None
+            continue
+        m = _INSTR.match(line)
+        if m:
+            f = re.search(r"stack_frame_id=(\d+)", m.group(2))
+            if f:
+                frame_of[m.group(1)] = int(f.group(1))
+    files = {k: v.strip('"') for k, v in tables["FileNames"].items()}
+
+    def where(frame: int) -> tuple:
+        loc = re.search(r"file_location_id=(\d+)", tables["StackFrames"].get(frame, ""))
+        text = tables["FileLocations"].get(int(loc.group(1)), "") if loc else ""
+        fid, ln = re.search(r"file_name_id=(\d+)", text), re.search(r"line=(\d+)", text)
+        return (files.get(int(fid.group(1)), "") if fid else "", int(ln.group(1)) if ln else 0)
+
+    return {name: where(frame) for name, frame in frame_of.items()}
+
+
+def _part(source_file: str) -> str:
+    for name, keys in _PARTS:
+        if any(k in source_file for k in keys):
+            return name
+    return "other" if source_file else "unattributed"
+
+
+def _attribute(log_dir: str, sources: dict, device_only: bool) -> dict:
+    """Busy time of the device (or, on the CPU, thunk) events by source part and line."""
+    (path,) = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
+    data = json.load(gzip.open(path))
+    events = data["traceEvents"] if isinstance(data, dict) else data
+    proc = {e["pid"]: e["args"].get("name", "") for e in events
+            if e.get("ph") == "M" and e["name"] == "process_name"}
+    by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(),
+                                           collections.Counter(), [])
+    for e in events:
+        if e.get("ph") != "X" or (device_only and "/device:" not in proc.get(e["pid"], "")):
+            continue
+        args = e.get("args", {}) or {}
+        if len(sample) < 3:
+            sample.append({"name": e.get("name"), "args": {k: str(v)[:200] for k, v in args.items()}})
+        name = str(e.get("name", ""))
+        # a kernel of a CUDA graph (command buffer) carries its fusion's name with "_N" for ".N"
+        keys = [args.get("hlo_op"), name, re.sub(r"_(\d+)$", r".\1", name),
+                re.sub(r"_(\d+)(_impl)?$", r".\1", name)]
+        src = next((sources[k] for k in keys if isinstance(k, str) and k in sources), None)
+        if src is None and not device_only:
+            continue  # host events that are not thunks
+        dur = float(e.get("dur", 0.0))
+        f, n = src if src else ("", 0)
+        by_part[_part(f)] += dur
+        by_line[f"{re.sub(r'^.*?/(?=(mcengine|mujoco)/)', '', f)}:{n}"] += dur
+        by_kernel[name if src is None or device_only else str(keys[0])] += dur
+    return {"busy_us_by_part": dict(by_part.most_common()),
+            "busy_us_by_line": dict(by_line.most_common(25)),
+            "busy_us_by_kernel": dict(by_kernel.most_common(25)), "sample_events": sample}
+
+
+def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: bool,
+            admm_buffer: float | None = None) -> dict:
+    points = bench.workload_params(workload, duration_s, None, dtype, shortcut, admm_buffer=admm_buffer)
     specs = bench._specs(workload, size, points)
     group = [specs[i] for i in next(iter(batched.groups(specs).values()))]
     prep = batched.prepare_group(group, group[0].params)
     compiled = prep.fn.lower(*prep.args).compile()
+    sources = _hlo_sources(compiled.as_text())
     jax.block_until_ready(compiled(*prep.args))  # warm
     steps = tick.n_steps(points[0])
     with tempfile.TemporaryDirectory() as log_dir:
@@ -61,6 +144,7 @@ def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: b
             jax.block_until_ready(compiled(*prep.args))
         wall = time.perf_counter() - t0
         lines = _trace_counts(log_dir)
+        parts = _attribute(log_dir, sources, jax.default_backend() == "gpu")
     device = {k: v for k, v in lines.items() if "/device:" in k and "Stream" in k}
     kernels = sum(v["events"] for v in device.values())
     busy = sum(v["busy_us"] for v in device.values())
@@ -70,7 +154,7 @@ def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: b
             "device_kernels_per_step": kernels / steps,
             "device_busy_us_per_step": busy / steps,
             "device_busy_share": busy * 1e-6 / wall if wall else float("nan"),
-            "lines": lines}
+            "lines": lines, **parts}
 
 
 def main() -> None:
@@ -80,13 +164,14 @@ def main() -> None:
     ap.add_argument("--duration-s", type=float, default=0.2)
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--no-shortcut", action="store_true")
+    ap.add_argument("--admm-buffer", type=float, default=None)
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     out = {"device": bench.device_info(), "results": []}
     for n in (int(s) for s in a.sizes.split(",") if s):
-        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut)
+        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer)
         out["results"].append(r)
         print(f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
               f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "
@@ -95,6 +180,11 @@ def main() -> None:
         top = sorted(r["lines"].items(), key=lambda kv: -kv[1]["events"])[:6]
         for k, v in top:
             print(f"    {v['events']:8d} events {v['busy_us'] / 1e3:9.1f} ms  {k}")
+        total = sum(r["busy_us_by_part"].values()) or 1.0
+        print("    busy by part: " + ", ".join(
+            f"{k} {100 * v / total:.0f} %" for k, v in r["busy_us_by_part"].items()))
+        for k, v in list(r["busy_us_by_line"].items())[:10]:
+            print(f"    {100 * v / total:5.1f} %  {k}")
     if a.json_out:
         os.makedirs(os.path.dirname(a.json_out) or ".", exist_ok=True)
         with open(a.json_out, "w") as fh:

@@ -199,6 +199,27 @@ def test_bench_compares_several_runs_in_one_process(monkeypatch, tmp_path, capsy
         bench.main(sizes="8", cpu_episodes=0, workload="ablation,timing", json_out=None)
 
 
+def test_bench_compares_admm_buffers(monkeypatch, tmp_path, capsys):
+    """``--admm-buffer 0.25,1``: one run per buffer, each group prepared with it, labelled by it."""
+    seen = []
+
+    def fake_group(group):
+        seen.append(group[0].params.controller.admm_buffer)
+        run_s = 3.0 if seen[-1] < 1 else 1.5
+        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+    path = tmp_path / "b.json"
+    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation",
+                      admm_buffer="0.25,1", json_out=str(path)) == 0
+    runs = json.loads(path.read_text())["runs"]
+    assert [r["admm_buffer"] for r in runs] == [0.25, 1.0] and set(seen) == {0.25, 1.0}
+    assert "buffer 0.25) 3.00 (2.00x), ablation (active set x4, buffer 1) 1.50 (1.00x)" in capsys.readouterr().out
+    for bad in ("0", "1.5", "x"):
+        with pytest.raises(SystemExit, match="admm-buffer"):
+            bench.main(sizes="8", cpu_episodes=0, workload="ablation", admm_buffer=bad, json_out=None)
+
+
 def test_bench_reports_each_structure_groups_run_time(monkeypatch, tmp_path, capsys):
     """``--workload noise,lab_pd3``: the 3-DOF run's three structure groups each get their run
     time and ADMM share (JSON and table); the no-QP 3-DOF baseline runs once, without rounds."""

@@ -305,14 +305,13 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
     Against op-by-op (eager) evaluation they may differ by rounding (XLA contracts
     multiply-adds into FMAs: ≲ 1e-14 relative)."""
     n = int(np.shape(seed)[0])
-    n_pad = -(-n // INIT_CHUNK) * INIT_CHUNK
-    rows = np.minimum(np.arange(n_pad), n - 1)
-    pad = lambda t: jax.tree.map(lambda x: np.asarray(x)[rows], t)  # noqa: E731
-    pc, cc, seed = pad(pc), pad(cc), pad(seed)
     program = _initial_program(S, prehistory)
     parts = []
-    for a in range(0, n_pad, INIT_CHUNK):
-        part = lambda t: jax.tree.map(lambda x: x[a:a + INIT_CHUNK], t)  # noqa: E731
+    for a in range(0, n, INIT_CHUNK):
+        # a slice of each leaf; only a last, short chunk is copied (padded with its last row)
+        rows = None if a + INIT_CHUNK <= n else np.minimum(np.arange(a, a + INIT_CHUNK), n - 1)
+        part = lambda t: jax.tree.map(  # noqa: E731
+            lambda x: np.asarray(x)[a:a + INIT_CHUNK] if rows is None else np.asarray(x)[rows], t)
         parts.append(jax.tree.map(np.asarray, program(part(pc), part(cc), part(seed))))
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
