@@ -14,6 +14,7 @@ stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^W
 # PART=1: the curve (float64 at 100 000, float32, kernels per step at 120 .. 100 000, the
 # smaller batches, 3-DOF, and the no-QP baseline beside the 100 000 row).
 # PART=2: the comparisons (shortcut only, plain ADMM) and the CPU reference beside batch 120.
+# (The 3-DOF stage compiles three structures, 74 s on one H200: hence its longer limit.)
 PART=${PART:-1}
 if [ "$PART" = 1 ]; then
 stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
@@ -21,7 +22,7 @@ stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 -
 timeout ${T3:-110} python3 sweeps/gpu_profile.py --sizes 120,1000,10000,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
 stage ${T2:-100} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
-stage ${T2:-100} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
+stage ${T5:-240} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"
 stage ${T4:-60} --workload lab_pd --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_labpd.json"
 fi
 if [ "$PART" = 2 ]; then
