@@ -95,8 +95,22 @@ def main(argv=None) -> int:
                           for g in versions[v])
         print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
     for g in versions["working tree"]:
-        print(f"  outputs of {g}: {compare(outputs.get((a.base, g)), outputs[('working tree', g)])}")
+        base = versions[a.base].get(g)
+        print(f"  outputs of {g}: " + compare(
+            None if base is None else by_episode(outputs[(a.base, g)], base),
+            by_episode(outputs[("working tree", g)], versions["working tree"][g])))
     return 0
+
+
+def by_episode(out, prep):
+    """The rollout's outputs with every batched leaf's rows in episode order (``episode_id``),
+    padding dropped: two versions may order (or shard) a group's batch differently."""
+    import jax
+    import numpy as np
+
+    ids = [s.episode_id for s in prep.specs]
+    rows, n, batch = np.argsort(ids), len(ids), np.shape(out.ts.status)[0]  # batch: padded length
+    return jax.tree.map(lambda x: np.asarray(x)[:n][rows] if np.ndim(x) and np.shape(x)[0] == batch else x, out)
 
 
 def compare(base, tree) -> str:

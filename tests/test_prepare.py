@@ -243,3 +243,20 @@ def test_admm_buffer_is_a_fraction_of_each_shard():
     assert batched.admm_capacity(0.25, 50, 4) == 4
     assert batched.admm_capacity(0.01, 3) == 1
     assert batched.admm_capacity(1.0, 50, 2) is None
+
+
+@pytest.mark.parametrize("n, k", [(30, 2), (7, 4), (6, 4), (150, 2), (1, 2)])
+def test_sharded_batch_order_samples_every_point(n, k):
+    """On ``k`` devices the batch order is a permutation of the episodes whose contiguous
+    shards each take a strided sample: with the group's episodes in runs of points (five
+    noise levels, say), every full shard holds episodes of every point (within one)."""
+    perm = batched._interleaved(n, k)
+    assert sorted(perm) == list(range(n))
+    shard = -(-n // k)
+    points = 5 if n >= 5 * k else 1
+    point_of = [i * points // n for i in range(n)]  # runs of consecutive episodes
+    for d in range(k):
+        block = [point_of[i] for i in perm[d * shard:(d + 1) * shard]]
+        if len(block) == shard and shard >= points:
+            counts = [block.count(p) for p in range(points)]
+            assert max(counts) - min(counts) <= 1, (d, counts)

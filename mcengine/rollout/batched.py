@@ -169,6 +169,15 @@ def _place(args, model_axes, mesh):
     return tuple(out)
 
 
+def _interleaved(n: int, n_devices: int) -> list[int]:
+    """Batch order for ``n`` episodes on ``n_devices``: episodes ``d, d + n_devices, …``
+    side by side, so that each device's contiguous shard samples every point of the group.
+    Points in a group differ (noise level, plant, ...) and so does their work per tick (the
+    share of ticks needing the QP's tiers and ADMM); a shard of consecutive points could
+    carry the heavy ones, and the slowest device sets the run time."""
+    return [i for d in range(n_devices) for i in range(d, n, n_devices)]
+
+
 def _pad(tree, n: int):
     """Append copies of the first episode so the leading (batch) axis has length ``n``."""
     def pad(x):
@@ -289,8 +298,8 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     """Models, initial carries and solver factors for episodes sharing one structure.
 
     The episodes are reordered point by point (``Prepared.specs`` is that order). On
-    several devices the batch is padded to a multiple of their count (rows beyond
-    ``len(Prepared.specs)`` are padding).
+    several devices that order is interleaved (:func:`_interleaved`) and the batch is padded
+    to a multiple of their count (rows beyond ``len(Prepared.specs)`` are padding).
     """
     dof = structure_params.plant.dof
     S = tick.make_structure(structure_params, registry.get(specs[0].controller, dof))
@@ -322,6 +331,9 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     factors, settings = None, None
     c = structure_params.controller
     mesh = devices_mod.mesh(devices)
+    if mesh is not None:  # each device's shard a strided sample of the points, not a run of them
+        perm = _interleaved(len(order), mesh.size)
+        order, plant_of, seeds = ([x[i] for i in perm] for x in (order, plant_of, seeds))
     if solver != "none":
         factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
         capacity = admm_capacity(c.admm_buffer, len(order), 1 if mesh is None else mesh.size)
