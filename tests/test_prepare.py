@@ -260,3 +260,23 @@ def test_sharded_batch_order_samples_every_point(n, k):
         if len(block) == shard and shard >= points:
             counts = [block.count(p) for p in range(points)]
             assert max(counts) - min(counts) <= 1, (d, counts)
+
+
+def test_initial_batch_over_several_chunks_equals_each_episode_alone(monkeypatch):
+    """A batch of full chunks and a short last one (``tick.INIT_CHUNK`` set to 4, 10
+    episodes): every episode's initial state is its batch-of-one state, bit for bit."""
+    monkeypatch.setattr(tick, "INIT_CHUNK", 4)
+    tick._initial_program.cache_clear()
+    params, _, S, cc = _case(*CASES[0])
+    pc = tick.point_consts(params)
+    n = 10
+    stack = lambda t: jax.tree.map(lambda x: np.stack([np.asarray(x)] * n), t)  # noqa: E731
+    seeds = np.arange(100, 100 + n)
+    batch = tick.initial_batch(S, stack(pc), stack(cc), seeds, params.sensor.prehistory)
+    one = lambda t: jax.tree.map(lambda x: np.asarray(x)[None], t)  # noqa: E731
+    for j in range(n):
+        alone = tick.initial_batch(S, one(pc), one(cc), seeds[j:j + 1], params.sensor.prehistory)
+        for x, y in zip(jax.tree.leaves(batch), jax.tree.leaves(alone)):
+            assert x.shape[0] == n
+            np.testing.assert_array_equal(x[j], y[0])
+    tick._initial_program.cache_clear()
