@@ -7,6 +7,14 @@ their summed duration, and both per control step. On a GPU the stream threads ho
 one event per kernel launch; on the CPU the trace has host threads only, so the count
 is of XLA:CPU thunks and is printed for reference.
 
+Each event's time is also summed by where its HLO op came from (the compiled module's
+stack-frame metadata: source file and line), into parts: plant, observers, qp, metrics,
+controller, rollout. Caveats: a fusion counts for the line of its root op only; on the CPU
+the tracer's cost per thunk inflates tiny thunks (the per-tick RNG came out at 18 % of a
+1-DOF trace, against 1-2 % timed on its own); on the GPU, kernels inside CUDA graphs are
+matched by name (``fusion_3`` for ``fusion.3``), a mapping not yet checked on a GPU run
+(the version before it left 45-60 % of the kernel time unattributed there).
+
     python sweeps/gpu_profile.py --workload ablation --sizes 120,1000 --duration-s 0.2 \
         --json-out results/bench/profile.json
 """
@@ -29,10 +37,13 @@ from mcengine import bench
 from mcengine.rollout import batched, tick
 
 
-def _trace_counts(log_dir: str) -> dict:
+def _events(log_dir: str) -> list:
     (path,) = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
     data = json.load(gzip.open(path))
-    events = data["traceEvents"] if isinstance(data, dict) else data
+    return data["traceEvents"] if isinstance(data, dict) else data
+
+
+def _trace_counts(events: list) -> dict:
     proc, thread = {}, {}
     for e in events:
         if e.get("ph") == "M" and e["name"] == "process_name":
@@ -96,11 +107,8 @@ def _part(source_file: str) -> str:
     return "other" if source_file else "unattributed"
 
 
-def _attribute(log_dir: str, sources: dict, device_only: bool) -> dict:
+def _attribute(events: list, sources: dict, device_only: bool) -> dict:
     """Busy time of the device (or, on the CPU, thunk) events by source part and line."""
-    (path,) = glob.glob(os.path.join(log_dir, "**", "perfetto_trace.json.gz"), recursive=True)
-    data = json.load(gzip.open(path))
-    events = data["traceEvents"] if isinstance(data, dict) else data
     proc = {e["pid"]: e["args"].get("name", "") for e in events
             if e.get("ph") == "M" and e["name"] == "process_name"}
     by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(),
@@ -143,8 +151,9 @@ def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: b
         with jax.profiler.trace(log_dir, create_perfetto_trace=True):
             jax.block_until_ready(compiled(*prep.args))
         wall = time.perf_counter() - t0
-        lines = _trace_counts(log_dir)
-        parts = _attribute(log_dir, sources, jax.default_backend() == "gpu")
+        events = _events(log_dir)
+    lines = _trace_counts(events)
+    parts = _attribute(events, sources, jax.default_backend() == "gpu")
     device = {k: v for k, v in lines.items() if "/device:" in k and "Stream" in k}
     kernels = sum(v["events"] for v in device.values())
     busy = sum(v["busy_us"] for v in device.values())
