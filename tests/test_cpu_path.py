@@ -172,18 +172,27 @@ def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
     assert "devices" not in bench.format_table(out).splitlines()[-1]
 
 
+def _fake_groups(monkeypatch, run_s, share=lambda group: 0.0):
+    """Replace ``bench.time_group``: a group "runs" ``run_s(group)`` seconds (no set-up or
+    compile) and gives ok rows with the ADMM share ``share(group)``."""
+    def fake_group(group):
+        return bench.GroupTiming(0.0, 0.0, run_s(group),
+                                 [{"status": "ok", "admm_fraction": share(group)}] * len(group))
+
+    monkeypatch.setattr(bench, "time_group", fake_group)
+
+
 def test_bench_compares_several_runs_in_one_process(monkeypatch, tmp_path, capsys):
     """``--workload ablation,lab_pd --active-rounds 4,0``: three runs in this process (lab_pd
     once), each with its own settings, and their run-time ratios to the last."""
     seen = []
 
-    def fake_group(group):
+    def run_s(group):
         c = group[0].params.controller
         seen.append((group[0].controller, c.qp_active_set_rounds))
-        run_s = 1.0 if group[0].controller == "lab_pd" else (2.0 if c.qp_active_set_rounds else 4.0)
-        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+        return 1.0 if group[0].controller == "lab_pd" else (2.0 if c.qp_active_set_rounds else 4.0)
 
-    monkeypatch.setattr(bench, "time_group", fake_group)
+    _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
     assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
                       active_rounds="4,0", json_out=str(path)) == 0
@@ -203,12 +212,11 @@ def test_bench_compares_admm_buffers(monkeypatch, tmp_path, capsys):
     """``--admm-buffer 0.25,1``: one run per buffer, each group prepared with it, labelled by it."""
     seen = []
 
-    def fake_group(group):
+    def run_s(group):
         seen.append(group[0].params.controller.admm_buffer)
-        run_s = 3.0 if seen[-1] < 1 else 1.5
-        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+        return 3.0 if seen[-1] < 1 else 1.5
 
-    monkeypatch.setattr(bench, "time_group", fake_group)
+    _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
     assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation",
                       admm_buffer="0.25,1", json_out=str(path)) == 0
@@ -225,12 +233,8 @@ def test_bench_reports_each_structure_groups_run_time(monkeypatch, tmp_path, cap
     time and ADMM share (JSON and table); the no-QP 3-DOF baseline runs once, without rounds."""
     times = {"no_row": 1.0, "coupled_hard": 5.0, "coupled_soft": 6.0, "lab_pd_3axis": 0.5}
 
-    def fake_group(group):
-        share = math.nan if group[0].controller == "lab_pd_3axis" else 0.125
-        return bench.GroupTiming(0.0, 0.0, times[group[0].controller],
-                                 [{"status": "ok", "admm_fraction": share}] * len(group))
-
-    monkeypatch.setattr(bench, "time_group", fake_group)
+    _fake_groups(monkeypatch, lambda group: times[group[0].controller],
+                 lambda group: math.nan if group[0].controller == "lab_pd_3axis" else 0.125)
     path = tmp_path / "b.json"
     assert bench.main(sizes="30", cpu_episodes=0, duration_s=0.1, workload="noise,lab_pd3",
                       active_rounds="4", json_out=str(path)) == 0
@@ -248,13 +252,12 @@ def test_bench_solver_runs_the_mpc_closed_form_beside_the_qp(monkeypatch, tmp_pa
     setting reaches the groups), lab_pd once; a wrong name is refused before any run."""
     seen = []
 
-    def fake_group(group):
+    def run_s(group):
         c = group[0].params.controller
         seen.append((group[0].controller, c.solver))
-        run_s = {"admm": 3.0, "unconstrained": 2.0, None: 1.0}[c.solver]
-        return bench.GroupTiming(0.0, 0.0, run_s, [{"status": "ok", "admm_fraction": 0.0}] * len(group))
+        return {"admm": 3.0, "unconstrained": 2.0, None: 1.0}[c.solver]
 
-    monkeypatch.setattr(bench, "time_group", fake_group)
+    _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
     assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
                       solver="admm,unconstrained", json_out=str(path)) == 0
