@@ -130,7 +130,7 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
         f, n = src if src else ("", 0)
         by_part[_part(f)] += dur
         by_line[f"{re.sub(r'^.*?/(?=(mcengine|mujoco)/)', '', f)}:{n}"] += dur
-        by_kernel[name if src is None or device_only else str(keys[0])] += dur
+        by_kernel[name] += dur
     return {"busy_us_by_part": dict(by_part.most_common()),
             "busy_us_by_line": dict(by_line.most_common(25)),
             "busy_us_by_kernel": dict(by_kernel.most_common(25)), "sample_events": sample}
