@@ -280,3 +280,33 @@ def test_initial_batch_over_several_chunks_equals_each_episode_alone(monkeypatch
             assert x.shape[0] == n
             np.testing.assert_array_equal(x[j], y[0])
     tick._initial_program.cache_clear()
+
+
+def test_batched_rows_of_ok_and_failed_episodes():
+    """Rows from a final carry: a failed episode has its status, its failure time, the ticks
+    it completed and NaN metrics; an ok one its metrics; ADMM share = ADMM ticks / ticks;
+    rows past the specs (device padding) are not read."""
+    p = Params.model_validate({"duration_s": 0.01})
+    specs = [EpisodeSpec(i, "full", i, p) for i in range(3)]
+    prep = batched.prepare_group(specs, p)
+    final = prep.fn(*prep.args)
+    names = metrics.metric_columns(1)
+    ok = batched._rows(final, prep.specs)
+    n = tick.n_steps(p)
+    status = np.asarray([tick.STATUS_OK, tick.STATUS_DIVERGED, tick.STATUS_QP_INFEASIBLE, tick.STATUS_OK])
+    t_fail = np.asarray([np.nan, 4 * p.plant.timestep_s, 7 * p.plant.timestep_s, np.nan])
+    n_admm = np.asarray([3, 2, 1, 5], np.int32)
+    pad = lambda x: np.concatenate([np.asarray(x), np.asarray(x)[:1]])  # noqa: E731 - a fourth row, padding
+    faked = final._replace(ts=final.ts._replace(status=status, t_fail=t_fail), n_admm=n_admm,
+                           acc=jax.tree.map(pad, final.acc))
+    rows = batched._rows(faked, prep.specs)
+    assert len(rows) == 3 and all(list(r) == list(ok[0]) for r in rows)
+    assert [r["status"] for r in rows] == ["ok", "diverged", "qp_infeasible"]
+    assert [r["steps"] for r in rows] == [n, 4, 7]
+    assert [r["admm_fraction"] for r in rows] == [3 / n, 2 / 4, 1 / 7]
+    assert rows[0]["t_fail_s"] != rows[0]["t_fail_s"] and rows[1]["t_fail_s"] == 4 * p.plant.timestep_s
+    assert all(rows[0][k] == ok[0][k] or np.isnan(rows[0][k]) and np.isnan(ok[0][k]) for k in names)
+    assert rows[0]["fallback_count"] == 0.0  # a 10-tick episode: the windowed metrics are NaN even when ok
+    assert all(np.isnan(r[k]) for r in rows[1:] for k in names)
+    assert all(np.isnan(r["solve_mean_us"]) for r in rows)
+    assert all(type(r[k]) is float for r in rows for k in names) and all(type(r["steps"]) is int for r in rows)

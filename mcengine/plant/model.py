@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import mujoco
+import numpy as np
 
 from mcengine.params import PlantParams
 from mcengine.plant.mjcf import build_mjcf
@@ -72,6 +73,12 @@ class CPlant:
         self.data = mujoco.MjData(self.model)
         self.tq, self.tv, self.sq, self.sv, self.tc, self.sc = (
             list(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v, idx.tip_ctrl, idx.servo_ctrl))
+        # Index arrays of the packed per-tick reading and command (one gather per array)
+        n = len(self.tq)
+        self._pos, self._row_pos = np.array(self.tq + self.sq), np.r_[0:n, 2 * n:3 * n]
+        self._vel, self._row_vel = np.array(self.tv + self.sv), np.r_[n:2 * n, 3 * n:4 * n]
+        self._tip_v, self._ctrl = np.array(self.tv), np.array(self.tc + self.sc)
+        self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
     def reset(self, tip0, s0, sdot0) -> None:
         self.data.qpos[self.tq] = tip0
@@ -98,16 +105,14 @@ class CPlant:
         """:meth:`read` and :meth:`tip_force` packed into ``row`` in place (the CPU rollout's
         per-tick reading, no allocation): ``[p, v, s, sdot, bad, force]``, dof each but bad."""
         d, n = self.data, len(self.tq)
-        row[0:n], row[2 * n:3 * n] = d.qpos[self.tq], d.qpos[self.sq]
-        row[n:2 * n], row[3 * n:4 * n] = d.qvel[self.tv], d.qvel[self.sv]
-        row[4 * n] = d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0
-        row[4 * n + 1:] = d.qfrc_constraint[self.tv]
+        row[self._row_pos] = d.qpos[self._pos]
+        row[self._row_vel] = d.qvel[self._vel]
+        row[4 * n] = d.warning[self._badqacc].number > 0
+        row[4 * n + 1:] = d.qfrc_constraint[self._tip_v]
 
     def step_packed(self, cmd) -> None:
         """:meth:`step` with ``[u_cmd, servo]`` as one vector."""
-        n = len(self.tc)
-        self.data.ctrl[self.tc] = cmd[:n]
-        self.data.ctrl[self.sc] = cmd[n:]
+        self.data.ctrl[self._ctrl] = cmd
         mujoco.mj_step(self.model, self.data)
 
 

@@ -11,6 +11,7 @@ from mcengine.qp.types import QPSolution, QPStatus, is_usable
 _INFEASIBLE = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE}
 _OK = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
        osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
+_MAX_ITER = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
 
 
 class OSQPSolver:
@@ -21,6 +22,12 @@ class OSQPSolver:
     solver-independent (SPEC §4). Polishing is off: OSQP 1.x prints an
     unsilenceable line whenever polish finds no active set, and eps=1e-7 is
     already far below what the closed loop can feel. OSQP keeps its own warm start.
+
+    Each call goes to the extension's solver object (``osqp.OSQP()._solver``, osqp 1.x)
+    directly: the same two C calls as ``OSQP.update`` + ``OSQP.solve``, without their
+    per-call Python (the wrapper's constant lookups, derivative cache, and a copy of
+    every info field and certificate), which cost ~50 µs a solve next to OSQP's own
+    ~100 µs on the 1-DOF QP. Bounds are clipped to ±OSQP_INFTY as ``OSQP.update`` does.
     """
 
     def __init__(self, P: np.ndarray, A: np.ndarray, eps: float = 1e-7, max_iter: int = 20000):
@@ -34,22 +41,27 @@ class OSQPSolver:
             eps_prim_inf=1e-9, eps_dual_inf=1e-9, polishing=False, warm_starting=True,
             max_iter=max_iter,
         )
+        self._ext = self._solver._solver
+        self._infty = float(self._solver.constant("OSQP_INFTY"))
 
     def solve(self, q, l, u) -> tuple[QPSolution, bool]:
         """One QP: ``(solution, usable)``; ``x`` is zeros where the solve is not usable.
         Usable = SOLVED or MAX_ITER with a finite x (:func:`~mcengine.qp.types.is_usable`)."""
-        self._solver.update(q=np.asarray(q, dtype=float), l=np.asarray(l, dtype=float),
-                            u=np.asarray(u, dtype=float))
-        res = self._solver.solve(raise_error=False)
-        self.solve_time = res.info.solve_time
-        sv = res.info.status_val
+        ext = self._ext
+        ext.update_data_vec(q=np.asarray(q, dtype=float), l=np.maximum(np.asarray(l, dtype=float), -self._infty),
+                            u=np.minimum(np.asarray(u, dtype=float), self._infty))
+        ext.solve()
+        info, sol = ext.info, ext.solution
+        self.solve_time = info.solve_time
+        sv, x = info.status_val, sol.x
         if sv in _INFEASIBLE:
             status = QPStatus.PRIMAL_INFEASIBLE
-        elif sv in _OK and res.x is not None and np.all(np.isfinite(res.x)):
-            status = QPStatus.SOLVED if sv != osqp.SolverStatus.OSQP_MAX_ITER_REACHED else QPStatus.MAX_ITER
+        elif sv in _OK and x is not None and np.all(np.isfinite(x)):
+            status = QPStatus.SOLVED if sv != _MAX_ITER else QPStatus.MAX_ITER
         else:
             status = QPStatus.NON_FINITE
         usable = bool(is_usable(status))
-        x = res.x if usable else np.zeros(self.n)
-        y = res.y if res.y is not None else np.full(self.m, np.nan)
-        return QPSolution(x, y, status, res.info.prim_res, res.info.dual_res, res.info.iter), usable
+        x = x if usable else np.zeros(self.n)
+        y = sol.y
+        y = y if y is not None else np.full(self.m, np.nan)
+        return QPSolution(x, y, status, info.prim_res, info.dual_res, info.iter), usable

@@ -394,22 +394,18 @@ def _axes_sig(model_axes):
 
 
 def _rows(final: Carry, specs) -> list[dict]:
-    status = np.asarray(final.ts.status).tolist()  # Python numbers: no NumPy scalar per row
-    t_fail = np.asarray(final.ts.t_fail).tolist()
-    n_admm = np.asarray(final.n_admm).tolist()
-    has_qp = final.qp is not None
+    status = np.asarray(final.ts.status)[:len(specs)]
+    t_fail = np.asarray(final.ts.t_fail)[:len(specs)]
     p0 = specs[0].params
     cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
-    cols = {k: v.tolist() for k, v in cols.items()}  # Python floats: one conversion per column
-    n_steps = tick.n_steps(p0)
-    rows = []
-    for i in range(len(specs)):
-        ok = status[i] == tick.STATUS_OK
-        steps = n_steps if ok else int(round(t_fail[i] / p0.plant.timestep_s))
-        rows.append(tick.result_row(int(status[i]), float(t_fail[i]), {k: v[i] for k, v in cols.items()},
-                                    p0.plant.dof, p0.task.hover_only, steps,
-                                    admm_fraction=float(n_admm[i]) / max(steps, 1) if has_qp else float("nan")))
-    return rows
+    cols = {k: v[:len(specs)].tolist() for k, v in cols.items()}  # Python floats: one conversion per column
+    ok = status == tick.STATUS_OK
+    steps = np.where(ok, tick.n_steps(p0), np.rint(np.where(ok, 0.0, t_fail) / p0.plant.timestep_s)).astype(int)
+    admm = None
+    if final.qp is not None:
+        admm = (np.asarray(final.n_admm)[:len(specs)] / np.maximum(steps, 1)).tolist()
+    return tick.result_rows(status.tolist(), t_fail.tolist(), cols, p0.plant.dof, p0.task.hover_only,
+                            steps.tolist(), admm_fraction=admm)
 
 
 def run_batch(specs: Sequence, record: bool = False, devices: Any = "all") -> list[dict]:

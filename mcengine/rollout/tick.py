@@ -225,22 +225,36 @@ def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps:
     solve-time statistics (µs; the CPU reference's OSQP only, NaN without), the share of
     ticks that ran ADMM (batched path only) and the ticks completed. ``values`` maps each
     metric name to its value (e.g. :func:`mcengine.metrics.finalize`)."""
-    ok = status == STATUS_OK
-    row = {"status": STATUS_NAMES[int(status)], "t_fail_s": float(t_fail)}
-    row.update({m.name: float(values[m.name]) if ok else float("nan") for m in metrics.select(dof, hover)})
-    mean = p95 = top = float("nan")
+    solve = None
     if solve_us is not None and len(solve_us):
         st = np.asarray(solve_us, dtype=float)
-        mean, p95, top = float(st.mean()), float(np.percentile(st, 95)), float(st.max())
-    row.update({
-        "solve_mean_us": mean,
-        "solve_p95_us": p95,
-        "solve_max_us": top,
-        # share of the ticks whose QP neither exact tier could take (ADMM ran)
-        "admm_fraction": float(admm_fraction),
-        "steps": int(steps),  # ticks completed (a failed episode stops at its failure tick)
-    })
-    return row
+        solve = [(float(st.mean()), float(np.percentile(st, 95)), float(st.max()))]
+    return result_rows([status], [t_fail], {k: [v] for k, v in values.items()}, dof, hover, [steps],
+                       solve, [admm_fraction])[0]
+
+
+def result_rows(status, t_fail, values, dof: int, hover: bool, steps, solve=None, admm_fraction=None) -> list[dict]:
+    """:func:`result_row` of many episodes from columns: ``status``, ``t_fail``, ``steps``
+    and ``admm_fraction`` (None: NaN) one entry per episode, ``values`` one sequence per
+    metric name, ``solve`` (None: NaN) one (mean, p95, max) µs per episode. Built column
+    by column (100 000 rows of the batched path in well under a second)."""
+    nan = float("nan")
+    n = len(status)
+    names = [m.name for m in metrics.select(dof, hover)]
+    keys = ("status", "t_fail_s", *names, "solve_mean_us", "solve_p95_us", "solve_max_us",
+            "admm_fraction", "steps")
+    missing = [nan] * n  # a metric a failed episode has no value for
+    by_episode = zip(*([float(v) for v in values.get(name, missing)] for name in names)) if names else \
+        iter([()] * n)
+    no_values = (nan,) * len(names)
+    solve = solve if solve is not None else [(nan, nan, nan)] * n
+    admm = [nan] * n if admm_fraction is None else admm_fraction
+    rows = []
+    for st, tf, vals, sv, af, k in zip(status, t_fail, by_episode, solve, admm, steps):
+        st = int(st)
+        rows.append(dict(zip(keys, (STATUS_NAMES[st], float(tf), *(vals if st == STATUS_OK else no_values),
+                                    *sv, float(af), int(k)))))
+    return rows
 
 
 class Reading(NamedTuple):
