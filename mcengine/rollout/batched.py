@@ -214,7 +214,9 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     """Batched initial carry of a group: ``points`` is one (params, spec) per distinct
     (point, controller), ``seeds`` (point index, seed) per episode. The world constants
     (:func:`tick.point_consts`) and the family's constants are built per point on the
-    host and stacked per episode; one compiled ``vmap`` of ``tick.initial_from`` over all
+    host; the family's constants come back per point with each episode's point (``(cc,
+    sel)``, gathered per episode on the device by the caller); one compiled ``vmap`` of
+    ``tick.initial_from`` over all
     episodes (:func:`tick.initial_batch`, one per ``sensor.prehistory`` present) draws
     every episode's randomness and initial state. The CPU path runs the same program on
     a batch of one, so every initial state is bit-identical to the CPU path's; its cost
@@ -226,16 +228,15 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     seed = np.asarray([s for _, s in seeds])
     pcs = [tick.point_consts(p) for p, _ in points]
     ccs = [spec.family.consts(p, S.static, spec.switches) for p, spec in points]
-    pc = _stack(pcs, sel)
-    cc = _stack(ccs, sel)
+    pc = _stack(pcs, slice(None))  # one row per point; each episode reads row sel[e]
+    cc = _stack(ccs, slice(None))
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
         kinds[points[i][0].sensor.prehistory].append(e)
     parts, perm = [], []
     for kind, members in kinds.items():
-        m = np.asarray(members, dtype=np.intp)
-        take = (lambda t: t) if len(kinds) == 1 else (lambda t: jax.tree.map(lambda x: x[m], t))
-        parts.append(tick.initial_batch(S, take(pc), take(cc), take(seed), kind))
+        m = slice(None) if len(kinds) == 1 else np.asarray(members, dtype=np.intp)
+        parts.append(tick.initial_batch(S, pc, cc, seed[m], kind, rows=sel[m]))
         perm += members
     if len(parts) == 1:
         ec, ts, tip0, s0, sdot0 = parts[0]
@@ -247,7 +248,13 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     designs = _designs(S, ccs, pcs, sel)
     if designs is not None:  # the rollout steps the Shared state once per design, not per episode
         ts = ts._replace(design=None)
-    return ec, cc, Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), designs
+    return ec, (cc, sel), Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), designs
+
+
+@jax.jit
+def _gather(tree, index):
+    """Rows ``index`` of every leaf of a pytree of per-point arrays, on the device."""
+    return jax.tree.map(lambda x: x[index], tree)
 
 
 @lru_cache(maxsize=64)
@@ -339,7 +346,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         capacity = admm_capacity(c.admm_buffer, len(order), 1 if mesh is None else mesh.size)
         settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
                                     c.qp_active_set_rounds)
-    ec, cc, carry, designs = _init_batch(S, per_point, seeds, settings)
+    ec, (cc_points, cc_of), carry, designs = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
@@ -350,7 +357,7 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     if mesh is not None:
         n = devices_mod.padded(len(order), mesh.size)
-        ec, cc, carry = _pad((ec, cc, carry), n)
+        ec, cc_of, carry = _pad((ec, cc_of, carry), n)
         if designs is not None:
             designs = designs._replace(index=_pad(designs.index, n))
         if model_axes is not None:
@@ -359,6 +366,9 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
                    tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
     dtype = structure_params.dtype
+    # Each episode's family constants (3.4 KB an episode in the 1-DOF ablation, the same for
+    # every episode of a point): gathered from the points' rows on the device, not on the host.
+    cc = _gather(jax.device_put(cast_args(cc_points, dtype)), jax.device_put(np.asarray(cc_of, np.int32)))
     args = cast_args((model, ec, cc, carry, factors, designs), dtype)
     # Host (NumPy) leaves become device arrays here, under float64: a caller that runs an
     # AOT-compiled `fn.lower(*args).compile()` outside the float64 context (mcengine bench)

@@ -307,9 +307,11 @@ def initial(S: Structure, params: Params, cc, seed):
 INIT_CHUNK = 1024  # episodes per call of the compiled init (one program shape for every batch)
 
 
-def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
+def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows=None):
     """:func:`initial_from` vmapped over episodes (leading axis of ``pc``, ``cc`` and
-    ``seed``; host or device arrays), returned as NumPy arrays.
+    ``seed``; host or device arrays), returned as NumPy arrays. With ``rows`` (one index per
+    episode), ``pc`` and ``cc`` have one row per point instead and episode i reads row
+    ``rows[i]``.
 
     It runs as one compiled XLA program per structure and ``prehistory`` whose shape is
     always :data:`INIT_CHUNK` episodes: the batch is cut into chunks (the last one padded
@@ -322,11 +324,13 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
     program = _initial_program(S, prehistory)
     parts = []
     for a in range(0, n, INIT_CHUNK):
-        # a slice of each leaf; only a last, short chunk is copied (padded with its last row)
-        rows = None if a + INIT_CHUNK <= n else np.minimum(np.arange(a, a + INIT_CHUNK), n - 1)
-        part = lambda t: jax.tree.map(  # noqa: E731
-            lambda x: np.asarray(x)[a:a + INIT_CHUNK] if rows is None else np.asarray(x)[rows], t)
-        parts.append(jax.tree.map(np.asarray, program(part(pc), part(cc), part(seed))))
+        # a slice of each episode leaf; only a last, short chunk is copied (padded with its
+        # last row). With ``rows``, pc and cc are per point and each chunk gathers its rows.
+        last = None if a + INIT_CHUNK <= n else np.minimum(np.arange(a, a + INIT_CHUNK), n - 1)
+        ep = slice(a, a + INIT_CHUNK) if last is None else last
+        of_points = ep if rows is None else np.asarray(rows)[ep]
+        part = lambda t, i: jax.tree.map(lambda x: np.asarray(x)[i], t)  # noqa: E731
+        parts.append(jax.tree.map(np.asarray, program(part(pc, of_points), part(cc, of_points), part(seed, ep))))
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
 
