@@ -205,9 +205,9 @@ def _init_key(params: Params) -> Params:
     return params.model_copy(update={"plant": fields.layout(params.plant)})
 
 
-def _stack(trees, sel):
-    """Leaf-wise NumPy stack of per-point pytrees, rows picked by ``sel`` (one per episode)."""
-    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs])[sel], *trees)
+def _stack(trees):
+    """Leaf-wise NumPy stack of per-point pytrees (one row per point)."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
 def _init_batch(S: tick.Structure, points, seeds, settings):
@@ -215,9 +215,9 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     (point, controller), ``seeds`` (point index, seed) per episode. The world constants
     (:func:`tick.point_consts`) and the family's constants are built per point on the
     host; the family's constants come back per point with each episode's point (``(cc,
-    sel)``, gathered per episode on the device by the caller); one compiled ``vmap`` of
-    ``tick.initial_from`` over all
-    episodes (:func:`tick.initial_batch`, one per ``sensor.prehistory`` present) draws
+    sel)``, gathered per episode on the device by the caller). One compiled ``vmap`` of
+    ``tick.initial_from`` over all episodes (:func:`tick.initial_batch`, one per
+    ``sensor.prehistory`` present, reading the points' rows chunk by chunk) draws
     every episode's randomness and initial state. The CPU path runs the same program on
     a batch of one, so every initial state is bit-identical to the CPU path's; its cost
     is one compile per structure plus microseconds per episode, whatever the number of
@@ -228,8 +228,7 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     seed = np.asarray([s for _, s in seeds])
     pcs = [tick.point_consts(p) for p, _ in points]
     ccs = [spec.family.consts(p, S.static, spec.switches) for p, spec in points]
-    pc = _stack(pcs, slice(None))  # one row per point; each episode reads row sel[e]
-    cc = _stack(ccs, slice(None))
+    pc, cc = _stack(pcs), _stack(ccs)  # one row per point; episode e reads row sel[e]
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
         kinds[points[i][0].sensor.prehistory].append(e)
