@@ -43,13 +43,19 @@ def _events(log_dir: str) -> list:
     return data["traceEvents"] if isinstance(data, dict) else data
 
 
-def _trace_counts(events: list) -> dict:
+def _names(events: list) -> tuple[dict, dict]:
+    """The trace's process names by pid and thread names by (pid, tid)."""
     proc, thread = {}, {}
     for e in events:
         if e.get("ph") == "M" and e["name"] == "process_name":
             proc[e["pid"]] = e["args"].get("name", "")
         if e.get("ph") == "M" and e["name"] == "thread_name":
             thread[(e["pid"], e["tid"])] = e["args"].get("name", "")
+    return proc, thread
+
+
+def _trace_counts(events: list) -> dict:
+    proc, thread = _names(events)
     count, busy = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") == "X":
@@ -109,8 +115,7 @@ def _part(source_file: str) -> str:
 
 def _attribute(events: list, sources: dict, device_only: bool) -> dict:
     """Busy time of the device (or, on the CPU, thunk) events by source part and line."""
-    proc = {e["pid"]: e["args"].get("name", "") for e in events
-            if e.get("ph") == "M" and e["name"] == "process_name"}
+    proc, _ = _names(events)
     by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(),
                                            collections.Counter(), [])
     for e in events:
