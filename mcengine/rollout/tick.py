@@ -322,6 +322,7 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows
     multiply-adds into FMAs: ≲ 1e-14 relative)."""
     n = int(np.shape(seed)[0])
     program = _initial_program(S, prehistory)
+    part = lambda t, i: jax.tree.map(lambda x: np.asarray(x)[i], t)  # noqa: E731 - rows i of every leaf
     parts = []
     for a in range(0, n, INIT_CHUNK):
         # a slice of each episode leaf; only a last, short chunk is copied (padded with its
@@ -329,7 +330,6 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows
         last = None if a + INIT_CHUNK <= n else np.minimum(np.arange(a, a + INIT_CHUNK), n - 1)
         ep = slice(a, a + INIT_CHUNK) if last is None else last
         of_points = ep if rows is None else np.asarray(rows)[ep]
-        part = lambda t, i: jax.tree.map(lambda x: np.asarray(x)[i], t)  # noqa: E731
         parts.append(jax.tree.map(np.asarray, program(part(pc, of_points), part(cc, of_points), part(seed, ep))))
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
