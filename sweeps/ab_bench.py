@@ -123,6 +123,10 @@ def compare(base, tree) -> str:
         return "no such group in the base revision"
     a, b = jax.tree_util.tree_leaves_with_path(base), jax.tree.leaves(tree)
     if len(a) != len(b) or any(np.shape(x) != np.shape(y) for (_, x), y in zip(a, b)):
+        if hasattr(base, "_replace") and hasattr(tree, "_replace") and "qp" in base._fields:
+            # e.g. a new QP solver state: compare the rest (plant, tick state, metrics)
+            return "QP solver state differs in structure; the rest: " + compare(
+                base._replace(qp=None), tree._replace(qp=None))
         return "different output structure"
     differ = [(path, np.asarray(x, np.float64), np.asarray(y, np.float64)) for (path, x), y in zip(a, b)
               if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)]
@@ -132,10 +136,12 @@ def compare(base, tree) -> str:
         size, path = max((float(np.nanmax(np.abs(x - y), initial=0.0)), jax.tree_util.keystr(path))
                          for path, x, y in differ)
         # the metric accumulators (sums, extrema): the change relative to the base
-        rel = [float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300), initial=0.0))
+        rel = [(float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300), initial=0.0)),
+                jax.tree_util.keystr(p))
                for p, x, y in differ if getattr(p[0], "name", getattr(p[0], "key", None)) == "acc"]
     out = f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
-    return out + (f"; metric accumulators: largest relative difference {max(rel):.3g}" if rel else "")
+    return out + ("; metric accumulators: largest relative difference {:.3g} (in {})".format(*max(rel))
+                  if rel else "")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Kernels per control step and device-busy share of the batched rollout (issue 14, 1b).
 
-Runs one structure group of a bench workload (``mcengine.bench``), compiled once, then
-once more under ``jax.profiler.trace`` and counts the device events of that run from
+Runs one structure group of a bench workload (``mcengine.bench``; ``--group``, the first by
+default), compiled once, then once more under ``jax.profiler.trace`` and counts the device
+events of that run from
 the Perfetto trace JSON: events on each device stream thread (kernels and copies),
 their summed duration, and both per control step. On a GPU the stream threads hold
 one event per kernel launch; on the CPU the trace has host threads only, so the count
@@ -12,11 +13,13 @@ stack-frame metadata: source file and line), into parts: plant, observers, qp, m
 controller, rollout. Caveats: a fusion counts for the line of its root op only; on the CPU
 the tracer's cost per thunk inflates tiny thunks (the per-tick RNG came out at 18 % of a
 1-DOF trace, against 1-2 % timed on its own); on the GPU, kernels inside CUDA graphs are
-matched by name (``fusion_3`` for ``fusion.3``), a mapping not yet checked on a GPU run
-(the version before it left 45-60 % of the kernel time unattributed there).
+matched by name (``fusion_3`` for ``fusion.3``): on one H200 that left 8-12 % of the 1-DOF
+kernel time unattributed and 24 % of the 3-DOF ``coupled_hard`` group's (the version before
+the mapping left 45-60 %).
 
     python sweeps/gpu_profile.py --workload ablation --sizes 120,1000 --duration-s 0.2 \
         --json-out results/bench/profile.json
+    python sweeps/gpu_profile.py --workload noise --sizes 15000 --group 1   # coupled_hard
 """
 
 from __future__ import annotations
@@ -142,10 +145,10 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
 
 
 def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: bool,
-            admm_buffer: float | None = None) -> dict:
+            admm_buffer: float | None = None, group_index: int = 0) -> dict:
     points = bench.workload_params(workload, duration_s, None, dtype, shortcut, admm_buffer=admm_buffer)
     specs = bench._specs(workload, size, points)
-    group = [specs[i] for i in next(iter(batched.groups(specs).values()))]
+    group = [specs[i] for i in list(batched.groups(specs).values())[group_index]]
     prep = batched.prepare_group(group, group[0].params)
     compiled = prep.fn.lower(*prep.args).compile()
     sources = _hlo_sources(compiled.as_text())
@@ -179,13 +182,15 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--no-shortcut", action="store_true")
     ap.add_argument("--admm-buffer", type=float, default=None)
+    ap.add_argument("--group", type=int, default=0,
+                    help="which structure group of the workload to profile (0: the first)")
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     out = {"device": bench.device_info(), "results": []}
     for n in (int(s) for s in a.sizes.split(",") if s):
-        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer)
+        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer, a.group)
         out["results"].append(r)
         print(f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
               f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "

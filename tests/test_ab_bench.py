@@ -42,4 +42,10 @@ def test_compare_reports_identity_and_the_metric_change():
     assert compare(base, {"acc": {"sum": np.array([2.0, 4.0])}, "n_admm": np.array([3, 0])}) == "bit-identical"
     out = compare(base, {"acc": {"sum": np.array([2.0, 4.004])}, "n_admm": np.array([5, 0])})
     assert out.startswith("2 of 2 leaves differ, largest |difference| 2 (in ['n_admm'])"), out
-    assert out.endswith("metric accumulators: largest relative difference 0.001"), out
+    assert out.endswith("metric accumulators: largest relative difference 0.001 (in ['acc']['sum'])"), out
+    # a QP solver state of another structure (e.g. one factor cache per QP block): the rest is compared
+    from collections import namedtuple
+
+    C = namedtuple("C", "qp acc")
+    out = compare(C((np.zeros(2), np.ones(3)), {"s": np.array([2.0])}), C(np.zeros(2), {"s": np.array([2.0])}))
+    assert out == "QP solver state differs in structure; the rest: bit-identical", out

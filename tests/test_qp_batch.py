@@ -29,6 +29,7 @@ from mcengine.qp import admm, batch  # noqa: E402
 from mcengine.qp.admm import ADMMSettings, ADMMState  # noqa: E402
 from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
 from mcengine.qp.types import QPStatus  # noqa: E402
+from qp_kkt import kkt_violation  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 RHO, ITERS, FAIL_RES = 0.03, 50, 1e-4
@@ -437,20 +438,6 @@ def test_non_finite_episode_is_isolated(synthetic, rounds):
 # --- the exact active-set tier ---------------------------------------------------------
 
 
-def _kkt_violation(P, A, q, l, u, x, y):
-    """Independent NumPy check of the QP's KKT conditions at (x, y), OSQP's convention
-    (y > 0 on an upper bound): stationarity, primal feasibility, complementarity and
-    dual signs, each relative to the scale of its terms."""
-    Ax = A @ x
-    scale_x = np.abs(A).sum(1) * np.abs(x).max() + np.abs(np.where(np.isfinite(u), u, 0))
-    stat = np.abs(P @ x + q + A.T @ y).max() / (np.abs(P @ x).max() + np.abs(q).max() + np.abs(A.T @ y).max())
-    prim = np.max(np.maximum(l - Ax, Ax - u) / scale_x)
-    upper, lower = y > 0, y < 0
-    comp = max(np.max(np.abs(Ax - u)[upper] / scale_x[upper], initial=0.0),
-               np.max(np.abs(Ax - l)[lower] / scale_x[lower], initial=0.0))
-    return max(stat, prim, comp)
-
-
 @pytest.mark.parametrize("name", list(WORKLOADS))
 def test_active_set_tier_is_exact(recorded, synthetic, name):
     """Where the unconstrained minimiser is infeasible, an accepted active-set guess is
@@ -475,7 +462,7 @@ def test_active_set_tier_is_exact(recorded, synthetic, name):
         assert not np.any(np.asarray(tier.used_admm) & ~cons)  # the tier never adds ADMM work
         x, y = np.asarray(tier.sol.x), np.asarray(tier.sol.y)
         for i in np.nonzero(exact)[0]:
-            assert _kkt_violation(P, A, q[i], l[i], u[i], x[i], y[i]) <= 1e-11
+            assert kkt_violation(P, A, q[i], l[i], u[i], x[i], y[i]) <= 1e-11
             x_ref = ref.solve(q[i], l[i], u[i])[0].x
             e_tier = np.abs(x[i, fm] - x_ref[fm]).max()
             e_admm = np.abs(np.asarray(plain.sol.x)[i, fm] - x_ref[fm]).max()

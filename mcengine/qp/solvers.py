@@ -5,7 +5,10 @@
   then the exact active-set tier (``active_rounds`` guesses of the active rows, accepted
   only where the KKT conditions hold; each episode keeps the factor of its last accepted
   set, :class:`mcengine.qp.batch.FactorCache`), and the warm-started fixed-iteration ADMM
-  for the rest, compacted into a buffer of ``capacity`` rows.
+  for the rest, compacted into a buffer of ``capacity`` rows. A QP that separates into
+  independent blocks (the 3-DOF coupled MPC: axial and lateral) is solved block by block
+  on the CPU (:mod:`mcengine.qp.blocks`, :data:`SPLIT_PLATFORMS`), so each block takes the
+  cheapest tier that answers it.
 * ``admm`` without the shortcut (``controller.qp_shortcut: false``): every episode runs the
   ADMM (:func:`mcengine.qp.admm.admm_solve_usable`, vmapped).
 * ``unconstrained``: the closed form for every episode (ignores the constraints).
@@ -24,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcengine.qp import admm, batch
+from mcengine.qp import admm, batch, blocks as blocks_mod
 from mcengine.qp.types import is_usable
 
 
@@ -37,13 +40,34 @@ class Settings(NamedTuple):
     shortcut: bool
     capacity: int | None  # ADMM buffer rows per pass (None: the whole batch)
     active_rounds: int = batch.ACTIVE_ROUNDS  # active-set guesses before ADMM (0: none)
+    blocks: tuple | None = None  # the QP's independent blocks (blocks.separable_blocks), or None
 
 
-def setup(P, A, kind: str, rho: float):
-    """The factors a solver needs (once per structure)."""
+# Where a separable QP is solved block by block. On the 2-core CPU the 3-DOF noise workload's
+# QP groups ran 1.25x faster split (sweeps/ab_bench.py, 150 x 2 s episodes); on one H200 at
+# 15 000 episodes the split ran 5 % slower (30.75 vs 29.16 s: the two blocks' pipelines are
+# twice the small kernels) and compiled 26 % longer, so GPUs solve the QP whole.
+SPLIT_PLATFORMS = ("cpu",)
+
+
+def qp_blocks(P, A, kind: str, shortcut: bool, platform: str = "cpu") -> tuple | None:
+    """The independent blocks the solver takes one by one (:func:`blocks.separable_blocks`)
+    on a device of ``platform``: only with the shortcut (plain ADMM stays the unsplit
+    reference) and on :data:`SPLIT_PLATFORMS`; None: the QP is solved whole."""
+    if kind != "admm" or not shortcut or platform not in SPLIT_PLATFORMS:
+        return None
+    found = blocks_mod.separable_blocks(P, A)
+    return found if len(found) > 1 else None
+
+
+def setup(P, A, kind: str, rho: float, blocks: tuple | None = None):
+    """The factors a solver needs (once per structure); with ``blocks``, one set per block."""
     if kind == "unconstrained":
         return jnp.asarray(np.linalg.inv(P))
-    return _setup_program(admm.ADMMSettings(rho=rho))(jnp.asarray(P), jnp.asarray(A))
+    program = _setup_program(admm.ADMMSettings(rho=rho))
+    if blocks is not None:
+        return tuple(program(jnp.asarray(Pb), jnp.asarray(Ab)) for Pb, Ab in blocks_mod.block_matrices(P, A, blocks))
+    return program(jnp.asarray(P), jnp.asarray(A))
 
 
 @lru_cache(maxsize=16)
@@ -62,7 +86,9 @@ def initial_state(s: Settings, n: int, m: int):
     """One episode's solver state before its first QP (``n`` variables, ``m`` rows): the
     ADMM cold start, with the tier's empty factor cache when the tier runs."""
     w = admm.admm_init_state(n, m)
-    return (w, batch.empty_cache(n, m)) if _has_cache(s) else w
+    if not _has_cache(s):
+        return w
+    return w, (batch.empty_cache(n, m) if s.blocks is None else blocks_mod.empty_caches(s.blocks))
 
 
 def solve(s: Settings, factors, qp, warm, active):
@@ -75,9 +101,12 @@ def solve(s: Settings, factors, qp, warm, active):
         cache = None
         if _has_cache(s):
             warm, cache = warm
-        r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, iters=s.iters, capacity=s.capacity,
-                              fail_res=s.fail_res, active=active, active_rounds=s.active_rounds,
-                              cache=cache)
+        kw = dict(iters=s.iters, capacity=s.capacity, fail_res=s.fail_res, active=active,
+                  active_rounds=s.active_rounds, cache=cache)
+        if s.blocks is None:
+            r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, **kw)
+        else:
+            r = blocks_mod.solve_blocks(factors, s.blocks, qp.q, qp.l, qp.u, warm, **kw)
         return r.sol.x, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
     sol, warm, ok = jax.vmap(lambda q, l, u, w, a: admm.admm_solve_usable(
         factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a))(qp.q, qp.l, qp.u, warm, active)

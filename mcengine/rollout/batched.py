@@ -341,10 +341,12 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         perm = _interleaved(len(order), mesh.size)
         order, plant_of, seeds = ([x[i] for i in perm] for x in (order, plant_of, seeds))
     if solver != "none":
-        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho)
+        platform = devices_mod.local_devices(devices)[0].platform
+        blocks = solvers.qp_blocks(S.qp.P, S.qp.A, solver, c.qp_shortcut, platform)
+        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho, blocks)
         capacity = admm_capacity(c.admm_buffer, len(order), 1 if mesh is None else mesh.size)
         settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
-                                    c.qp_active_set_rounds)
+                                    c.qp_active_set_rounds, blocks)
     ec, (cc_points, cc_of), carry, designs = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     data = _reset_program(idx)(data0, *carry.data)
