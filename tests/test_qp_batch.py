@@ -29,7 +29,7 @@ from mcengine.qp import admm, batch  # noqa: E402
 from mcengine.qp.admm import ADMMSettings, ADMMState  # noqa: E402
 from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
 from mcengine.qp.types import QPStatus  # noqa: E402
-from qp_kkt import kkt_violation  # noqa: E402
+from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 RHO, ITERS, FAIL_RES = 0.03, 50, 1e-4
@@ -369,19 +369,10 @@ def test_soft_qp_false_fallbacks_are_fixed():
 
 def _lateral_qp(rows, v_mm_s, axis_index):
     """3-DOF QP at rest with a velocity error of v_mm_s on one axis (0 = axial)."""
-    c = ControllerParams()
     name = {"hard": "hard3", "soft": "soft3"}[rows]
-    P, A = matrices(name)
-    pl = Params().plant
-    ax = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
-    cm = mpc.build_coupled(ax, rows, c.rho_s)
-    np.testing.assert_array_equal(cm.A, A)
-    x0 = np.zeros((3, 2))
-    x0[axis_index, 1] = v_mm_s * 1e-3
-    z = jnp.zeros((3, N))
-    vf = mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)
-    v = mpc.coupled_vectors(cm, jnp.asarray(x0), jnp.zeros(3), z, z, c.u_max_N, c.v_max_mm_s * 1e-3, vf)
-    return name, tuple(np.asarray(a) for a in v)
+    A, v = qp_at_rest(rows, v_mm_s, axis_index)
+    np.testing.assert_array_equal(A, matrices(name)[1])
+    return name, v
 
 
 @pytest.mark.parametrize("rounds", [0, batch.ACTIVE_ROUNDS])

@@ -12,20 +12,21 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from mcengine.control import mpc, registry  # noqa: E402
+from mcengine.control import registry  # noqa: E402
 from mcengine.params import ControllerParams, Params  # noqa: E402
 from mcengine.qp import batch, blocks, solvers  # noqa: E402
-from mcengine.qp.admm import ADMMSettings, ADMMState  # noqa: E402
+from mcengine.qp.admm import ADMMState  # noqa: E402
 from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
 from mcengine.qp.types import QPStatus  # noqa: E402
-from qp_kkt import kkt_violation  # noqa: E402
 from mcengine.rollout import tick  # noqa: E402
+from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 N = ControllerParams().horizon
 FIRST_MOVE_TOL = 1e-6  # N: the ADMM-vs-OSQP tolerance of the equivalence tests
 CONTROLLERS = {"hard3": "coupled_hard", "soft3": "coupled_soft"}
 FIRST_MOVES = [0, N, 2 * N]
+RHO = 0.03  # controller.admm_rho
 
 
 @functools.lru_cache(maxsize=None)
@@ -36,12 +37,10 @@ def matrices(name):
 
 @functools.lru_cache(maxsize=None)
 def setups(name):
+    """The QP's blocks and their factors, as the batched path builds them on the CPU."""
     P, A = matrices(name)
-    bl = blocks.separable_blocks(P, A)
-    settings = ADMMSettings(rho=0.03)
-    split = tuple(batch.batch_setup(jnp.asarray(Pb), jnp.asarray(Ab), settings)
-                  for Pb, Ab in blocks.block_matrices(P, A, bl))
-    return bl, split
+    bl = solvers.qp_blocks(P, A, "admm", True)
+    return bl, solvers.setup(P, A, "admm", RHO, bl)
 
 
 CAPACITY = 5  # every call below has the recorded batch's shape (48 QPs), with factor caches
@@ -58,18 +57,22 @@ def run_split(split, bl, q, l, u, warm, cache=None):
                                fail_res=1e-4, active_rounds=batch.ACTIVE_ROUNDS)
 
 
+@functools.lru_cache(maxsize=None)
+def _recorded(name):
+    d = np.load(DATA / "recorded_qps.npz")
+    return tuple(d[f"{name}/{f}"] for f in ("q", "l", "u", "wx", "wz", "wy"))
+
+
 @pytest.fixture(scope="module")
 def recorded():
-    d = np.load(DATA / "recorded_qps.npz")
-    return {name: tuple(d[f"{name}/{f}"] for f in ("q", "l", "u", "wx", "wz", "wy")) for name in CONTROLLERS}
+    return {name: _recorded(name) for name in CONTROLLERS}
 
 
 @functools.lru_cache(maxsize=None)
 def _two_ticks(name):
     """The recorded QPs solved from their recorded warm starts with empty factor caches
     (and what a second solve needs)."""
-    d = np.load(DATA / "recorded_qps.npz")
-    q, l, u, wx, wz, wy = (d[f"{name}/{f}"] for f in ("q", "l", "u", "wx", "wz", "wy"))
+    q, l, u, wx, wz, wy = _recorded(name)
     bl, split = setups(name)
     first = run_split(split, bl, q, l, u, ADMMState(wx, wz, wy), cache=_empty(bl, len(q)))
     return first, split, bl, (q, l, u)
@@ -143,20 +146,6 @@ def test_block_factor_caches_change_no_answer(name):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
-def _qp_at_rest(rows, v_mm_s, axis_index):
-    """3-DOF QP at rest with a velocity error of v_mm_s on one axis (0 = axial)."""
-    c = ControllerParams()
-    pl = Params().plant
-    ax = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
-    cm = mpc.build_coupled(ax, rows, c.rho_s)
-    x0 = np.zeros((3, 2))
-    x0[axis_index, 1] = v_mm_s * 1e-3
-    z = jnp.zeros((3, N))
-    vf = mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)
-    return tuple(np.asarray(a) for a in mpc.coupled_vectors(cm, jnp.asarray(x0), jnp.zeros(3), z, z,
-                                                            c.u_max_N, c.v_max_mm_s * 1e-3, vf))
-
-
 @pytest.mark.parametrize("rows, axis_index", [("hard", 1), ("soft", 0)])
 def test_an_infeasible_block_flags_the_episode(rows, axis_index):
     """The hard octagon at 60 mm/s lateral (its lateral block is infeasible) and the soft
@@ -165,7 +154,7 @@ def test_an_infeasible_block_flags_the_episode(rows, axis_index):
     feasible QP in the same batch is unaffected."""
     name = rows + "3"
     P, A = matrices(name)
-    bad, good = _qp_at_rest(rows, 60.0, axis_index), _qp_at_rest(rows, 0.3, 1)
+    bad, good = qp_at_rest(rows, 60.0, axis_index)[1], qp_at_rest(rows, 0.3, 1)[1]
     assert OSQPSolver(P, A, 1e-9).solve(*bad)[0].status == QPStatus.PRIMAL_INFEASIBLE
     B = 48  # the recorded batch's shape (the compile of the tests above)
     q, l, u = (np.stack([b] + [g] * (B - 1)) for b, g in zip(bad, good))
