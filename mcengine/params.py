@@ -179,7 +179,7 @@ class ControllerParams(_Frozen):
         True, description="batched ADMM: take the unconstrained minimiser -H^-1 q wherever it is "
         "feasible on every row (then it is the exact QP optimum); ADMM only for the rest")
     qp_active_set_rounds: int = Field(
-        4, ge=0, le=25, description="with qp_shortcut: guesses of the active rows (solved exactly, "
+        6, ge=0, le=25, description="with qp_shortcut: guesses of the active rows (solved exactly, "
         "accepted only where the KKT conditions hold) before ADMM; 0 = straight to ADMM")
     admm_buffer: float = Field(
         0.25, gt=0, le=1, description="with qp_shortcut: the ADMM buffer as a fraction of the batch "

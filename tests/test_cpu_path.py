@@ -222,7 +222,8 @@ def test_bench_compares_admm_buffers(monkeypatch, tmp_path, capsys):
                       admm_buffer="0.25,1", json_out=str(path)) == 0
     runs = json.loads(path.read_text())["runs"]
     assert [r["admm_buffer"] for r in runs] == [0.25, 1.0] and set(seen) == {0.25, 1.0}
-    assert "buffer 0.25) 3.00 (2.00x), ablation (active set x4, buffer 1) 1.50 (1.00x)" in capsys.readouterr().out
+    rounds = ControllerParams().qp_active_set_rounds
+    assert f"buffer 0.25) 3.00 (2.00x), ablation (active set x{rounds}, buffer 1) 1.50 (1.00x)" in capsys.readouterr().out
     for bad in ("0", "1.5", "x"):
         with pytest.raises(SystemExit, match="admm-buffer"):
             bench.main(sizes="8", cpu_episodes=0, workload="ablation", admm_buffer=bad, json_out=None)
@@ -265,6 +266,8 @@ def test_bench_solver_runs_the_mpc_closed_form_beside_the_qp(monkeypatch, tmp_pa
     assert {v for c, v in seen if c != "lab_pd"} == {"admm", "unconstrained"} and ("lab_pd", None) in seen
     out = capsys.readouterr().out
     assert "MPC closed form -H^-1 q, no constraints" in out
-    assert "ablation (active set x4) 3.00 (3.00x), ablation (closed form, no constraints) 2.00 (2.00x), lab_pd 1.00 (1.00x)" in out
+    rounds = ControllerParams().qp_active_set_rounds
+    assert (f"ablation (active set x{rounds}) 3.00 (3.00x), ablation (closed form, no constraints) 2.00 (2.00x), "
+            "lab_pd 1.00 (1.00x)") in out
     with pytest.raises(SystemExit, match="--solver"):
         bench.main(sizes="8", cpu_episodes=0, workload="ablation", solver="osqp", json_out=None)

@@ -132,6 +132,40 @@ def test_block_answers_are_the_optimum_or_admm_within_tolerance(recorded, name):
     np.testing.assert_array_equal(np.asarray(r.warm.y)[~used], y[~used])
 
 
+@pytest.mark.parametrize("name", list(CONTROLLERS))
+def test_dependent_guesses_do_not_stall_the_tier(recorded, name):
+    """Three facet rows of one predicted step are dependent (eight rows of rank two; with the
+    soft form's slack four, of rank three). Their guess's factor is finite (the shifted factor of batch._factor; unshifted it was NaN,
+    and the rounds alternated between that guess and none), and on the recorded QPs'
+    lateral block the tier's rounds (batch.ACTIVE_ROUNDS = 6), from the recorded warm starts,
+    find the optimum of at least 3/4 of the QPs the unconstrained minimiser violates (23 of
+    28; before the shift 8 in hard3 and 12 in soft3); each is the optimum by an
+    independent KKT check."""
+    bl, split = setups(name)
+    (_, rows_lat), bf = bl[1], split[1]
+    P, A = matrices(name)
+    vi = list(bl[1][0])
+    Pb, Ab = P[np.ix_(vi, vi)], A[np.ix_(list(rows_lat), vi)]
+    facet0 = 2 * N  # the lateral block's rows: the U_x, U_y box, then 8 facet rows a step
+    rank = np.linalg.matrix_rank(Ab[facet0:facet0 + 8])  # 2 (hard), 3 (soft: the step's slack)
+    side = np.zeros(len(rows_lat), np.int32)
+    side[facet0:facet0 + rank + 1] = 1  # a dependent guess
+    assert rank == (2 if name == "hard3" else 3)
+    k = batch.active_rows(*bf.W.shape)
+    _, L = batch._factor(bf, jnp.asarray(side), k)
+    assert np.all(np.isfinite(np.asarray(L)))
+    rec, cols = recorded[name], list(rows_lat)
+    q, l, u, wy = rec[0][:, vi], rec[1][:, cols], rec[2][:, cols], rec[5][:, cols]
+    x_u, Ax, feasible = batch.unconstrained_batch(bf, q, l, u)
+    one = jax.jit(jax.vmap(lambda *a: batch._active_set_one(bf, *a, batch.ACTIVE_ROUNDS, k)))
+    x, _, y, ok = (np.asarray(a) for a in one(x_u, Ax, jnp.asarray(l), jnp.asarray(u), jnp.asarray(wy)))
+    hard = ~np.asarray(feasible)
+    print(f"\n{name}: the tier answered {np.sum(ok & hard)} of {hard.sum()} infeasible lateral QPs")
+    assert hard.sum() >= 20 and np.sum(ok & hard) >= 0.75 * hard.sum()
+    for i in np.nonzero(ok)[0]:
+        assert kkt_violation(Pb, Ab, q[i], l[i], u[i], x[i], y[i]) <= 1e-11
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", list(CONTROLLERS))
 def test_block_factor_caches_change_no_answer(name):

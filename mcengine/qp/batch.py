@@ -161,10 +161,12 @@ def _shortcut(bf: BatchFactors, q, x, Ax, y=None):
     return sol, ADMMState(x, Ax, y)
 
 
-ACTIVE_ROUNDS = 4  # default guesses of the active-set tier (= ControllerParams.qp_active_set_rounds)
+ACTIVE_ROUNDS = 6  # default guesses of the active-set tier (= ControllerParams.qp_active_set_rounds)
 ACTIVE_ROWS = 48  # most active rows a guess may hold (fewer when n is smaller)
 _WARM_ACTIVE = 1e-3  # a warm multiplier above this share of the largest marks its row active
 _ROUND_TOL = 1e3  # rounding allowance of the KKT test, in units of eps times the row's scale
+_SHIFT = 1e-10  # diagonal shift of a guess's factor, relative to S's largest diagonal (_factor)
+_REFINE = 1  # iterative-refinement steps of a guess's solve with the shifted factor
 
 
 def active_rows(n: int, m: int) -> int:
@@ -216,8 +218,17 @@ def _factor(bf: BatchFactors, side, rows: int):
     ``(idx, L)``. ``idx`` holds the active rows' indices in order, padded with ``m``
     (no row); the padding's block is the identity. ``L`` depends on the set alone
     (``S`` is shared), so it can be kept and reused (:class:`FactorCache`); a set with
-    more than ``rows`` rows keeps its first ``rows`` (the guess is then rejected), a
-    dependent set gives a non-finite ``L`` (rejected too)."""
+    more than ``rows`` rows keeps its first ``rows`` (the guess is then rejected).
+
+    ``L`` is the factor of the block with its diagonal raised by ``δ``
+    (:func:`_shift`); :func:`_solve_guess` removes the shift's error by iterative
+    refinement. Unshifted, a dependent guess (three facet rows of one predicted step in
+    the 3-DOF MPC: eight rows of rank two) gave a non-finite factor, every multiplier
+    failed its sign test, the correction dropped every row, the next one added them all
+    again, and the rounds alternated between the two until ADMM took over. Shifted, the
+    multipliers stay finite and the correction drops the wrong-sign rows. (A shift within
+    rounding, ``rows·eps·max diag S`` without refinement, kept the factor finite too but
+    moved the answers of ill-conditioned axial sets past the KKT test's tolerance.)"""
     m = side.shape[0]
     (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
     valid = idx < m
@@ -227,7 +238,15 @@ def _factor(bf: BatchFactors, side, rows: int):
     # (as S[ic][:, ic] with it, XLA:CPU fused two gathers and two transposes into ~6 µs a QP)
     M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]],
                   jnp.eye(rows, dtype=bf.S.dtype))
+    M = M + _shift(bf) * jnp.eye(rows, dtype=M.dtype)
     return idx.astype(jnp.int32), lax.linalg.cholesky(M, symmetrize_input=False)
+
+
+def _shift(bf: BatchFactors):
+    """The diagonal shift of a guess's factor (:func:`_factor`): ``_SHIFT`` times ``S``'s
+    largest diagonal. (In float32, whose eps is 1.2e-7, the shift is below the rounding
+    of the larger diagonal entries, so there a dependent guess can still stall the rounds.)"""
+    return _SHIFT * jnp.max(jnp.diagonal(bf.S))
 
 
 def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, L, rows: int):
@@ -236,15 +255,18 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, L, rows: int):
 
     A guess gives each row a side (+1 upper, −1 lower, 0 inactive); the rows on a side
     hold as equalities, ``A_K x = b_K``, so ``x = x_u − W_K λ`` with
-    ``S_KK λ = A_K x_u − b_K`` (``W = P⁻¹Aᵀ``, ``S = A P⁻¹ Aᵀ``, one K×K Cholesky solve;
-    ``S_KK`` is positive definite exactly when the active rows are independent). The
+    ``S_KK λ = A_K x_u − b_K`` (``W = P⁻¹Aᵀ``, ``S = A P⁻¹ Aᵀ``; ``S_KK`` is positive
+    definite exactly when the active rows are independent), solved with the shifted
+    factor and ``_REFINE`` steps of iterative refinement (the residual
+    ``A_K x_u − b_K − S_KK λ`` is ``A_K x − b_K`` at the candidate ``x``). The
     pair ``(x, y)``, ``y_K = λ``, satisfies the KKT conditions of the QP, and is
     therefore its unique optimum, when every row holds, every active row holds with
     equality and every multiplier has its side's sign (OSQP's convention: ``y > 0`` on
     an upper bound), each up to rounding (``_ROUND_TOL``·eps·scale): then it is
-    accepted. A guess with more than ``rows`` active rows, a singular (dependent) set
-    or a non-finite value is not. ``next_side`` is the primal–dual active-set
-    correction of a rejected guess (drop wrong-sign rows, add violated ones).
+    accepted. A guess with more than ``rows`` active rows, a dependent set (whose
+    multipliers are not unique) or a non-finite value is not. ``next_side`` is the
+    primal–dual active-set correction of a rejected guess (drop wrong-sign rows, add
+    violated ones).
     """
     m = l.shape[0]
     dtype = x_u.dtype
@@ -254,10 +276,14 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, L, rows: int):
     b = jnp.where(side > 0, u, l)
     valid = idx < m
     ic = jnp.minimum(idx, m - 1)
-    r = jnp.where(valid, Ax_u[ic] - b[ic], 0.0)
-    lam = jnp.where(valid, jax.scipy.linalg.cho_solve((L, True), r), 0.0)
-    x = x_u - jnp.matmul(bf.W[:, ic], lam, precision=_HI)
-    Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
+    Wk = bf.W[:, ic]
+    lam = jnp.zeros((rows,), dtype)
+    x, Ax = x_u, Ax_u
+    for _ in range(1 + _REFINE):  # λ and its refinements: S_KK d = A_K x − b_K at the current x
+        d = jnp.where(valid, jax.scipy.linalg.cho_solve((L, True), jnp.where(valid, Ax[ic] - b[ic], 0.0)), 0.0)
+        lam = lam + d
+        x = x - jnp.matmul(Wk, d, precision=_HI)
+        Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
     y = jnp.zeros((m,), dtype).at[idx].set(lam, mode="drop")
     tol = _ROUND_TOL * eps * (bf.row_norm * jnp.max(jnp.abs(x)) + jnp.abs(jnp.where(act, b, 0.0)))
     tol_y = _ROUND_TOL * eps * jnp.max(jnp.abs(y), initial=1.0)
