@@ -143,9 +143,8 @@ def test_dependent_guesses_do_not_stall_the_tier(recorded, name):
     independent KKT check."""
     bl, split = setups(name)
     (_, rows_lat), bf = bl[1], split[1]
-    P, A = matrices(name)
     vi = list(bl[1][0])
-    Pb, Ab = P[np.ix_(vi, vi)], A[np.ix_(list(rows_lat), vi)]
+    Pb, Ab = blocks.block_matrices(*matrices(name), bl)[1]
     facet0 = 2 * N  # the lateral block's rows: the U_x, U_y box, then 8 facet rows a step
     rank = np.linalg.matrix_rank(Ab[facet0:facet0 + 8])  # 2 (hard), 3 (soft: the step's slack)
     side = np.zeros(len(rows_lat), np.int32)
