@@ -32,8 +32,9 @@ a branch does not skip work, so each tier's episodes are compacted instead
 (:func:`_compacted`): their indices are gathered into a buffer of ``capacity`` rows
 (``jnp.nonzero(size=capacity)``), solved vmapped and scattered back; if more than
 ``capacity`` episodes are left, a ``lax.while_loop`` takes further passes of
-``capacity`` rows until none is left (so the answer never depends on ``capacity``,
-only the time does), and a tier with no episode left costs one test.
+``capacity`` rows while more than an eighth of it is left, and a second one passes of
+that eighth until none is left (so the answer never depends on ``capacity``, only the
+time does), and a tier with no episode left costs two tests.
 ``capacity >= B`` solves the full batch in one vmapped pass with a select (no gather).
 
 Warm start: a shortcut or active-set episode's new state is the exact primal-dual pair in
@@ -321,15 +322,20 @@ def _where_rows(mask, a, b):
     return jax.tree.map(lambda s, t: jnp.where(mask.reshape((-1,) + (1,) * (s.ndim - 1)), s, t), a, b)
 
 
+_SMALL_PASS = 8  # the last passes of a tier take a buffer of cap // _SMALL_PASS rows (_compacted)
+
+
 def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
     """``fn`` on the rows where ``mask`` holds, ``cap`` rows per pass, scattered into ``outputs``.
 
     ``fn(*rows, valid)`` maps a batch of input rows (and a (b,) bool of the rows that are
     real) to a pytree shaped like ``outputs`` with that batch. Under ``vmap`` a branch
     does not skip work, so the masked rows are gathered into a buffer of ``cap`` rows
-    (``jnp.nonzero(size=cap)``); a ``lax.while_loop`` takes further passes while any is
-    left, so the answer never depends on ``cap``, only the time does, and a tick with no
-    masked row costs one test. ``cap >= B``: one pass over the whole batch with a select.
+    (``jnp.nonzero(size=cap)``); a ``lax.while_loop`` takes further passes while more
+    than ``cap // _SMALL_PASS`` are left and a second one passes of that size while any
+    is left (the last rows do not pay for a full buffer), so the answer never depends on
+    ``cap``, only the time does, and a tick with no masked row costs two tests.
+    ``cap >= B``: one pass over the whole batch with a select.
 
     ``extra``: a second pytree of outputs, written only on the rows that ``fn`` flags:
     ``fn`` then returns ``(res, (write, extra_rows))`` and the call ``(outputs, extra)``.
@@ -344,19 +350,26 @@ def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
         res, (write, ex) = res
         return _where_rows(mask, res, outputs), _where_rows(mask & write, ex, extra)
 
-    def body(carry):
-        remaining, out, ex = carry
-        (idx,) = jnp.nonzero(remaining, size=cap, fill_value=B)  # B: an empty slot
-        rows = jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
-        res = fn(*rows, idx < B)
-        if extra is not None:
-            res, (write, ex_rows) = res
-            at = jnp.where(write, idx, B)
-            ex = jax.tree.map(lambda dst, src: dst.at[at].set(src, mode="drop"), ex, ex_rows)
-        out = jax.tree.map(lambda dst, src: dst.at[idx].set(src, mode="drop"), out, res)
-        return remaining.at[idx].set(False, mode="drop"), out, ex
+    def body(size):
+        def one_pass(carry):
+            remaining, out, ex = carry
+            (idx,) = jnp.nonzero(remaining, size=size, fill_value=B)  # B: an empty slot
+            rows = jax.tree.map(lambda a: jnp.take(a, idx, axis=0, mode="clip"), inputs)
+            res = fn(*rows, idx < B)
+            if extra is not None:
+                res, (write, ex_rows) = res
+                at = jnp.where(write, idx, B)
+                ex = jax.tree.map(lambda dst, src: dst.at[at].set(src, mode="drop"), ex, ex_rows)
+            out = jax.tree.map(lambda dst, src: dst.at[idx].set(src, mode="drop"), out, res)
+            return remaining.at[idx].set(False, mode="drop"), out, ex
+        return one_pass
 
-    _, out, ex = lax.while_loop(lambda c: jnp.any(c[0]), body, (mask, outputs, extra))
+    # full passes while more than a small pass's rows are left, then small passes
+    small = max(1, cap // _SMALL_PASS)
+    carry = (mask, outputs, extra)
+    if small < cap:
+        carry = lax.while_loop(lambda c: jnp.sum(c[0]) > small, body(cap), carry)
+    _, out, ex = lax.while_loop(lambda c: jnp.any(c[0]), body(small), carry)
     return out if extra is None else (out, ex)
 
 
@@ -415,7 +428,6 @@ def solve_batch(
     B = q.shape[0]
     cap = B if capacity is None else max(1, min(int(capacity), B))
     x_u, Ax, feasible = unconstrained_batch(bf, q, l, u)
-    sol, state = _shortcut(bf, q, x_u, Ax)
     ok = jnp.all(jnp.isfinite(x_u), axis=-1)  # equal to True on every shortcut row
     need = ~feasible
     if active is not None:
@@ -433,24 +445,24 @@ def solve_batch(
             return _vmap_lapack(lambda *b: _solve_guess(bf, *b, rows), _trsm_flop(rows), *a)
 
         none = jnp.zeros_like(need)
+        xs, Axs, ys = x_u, Ax, jnp.zeros_like(Ax)  # each row's exact pair so far (y = 0: x_u's)
         if cache is not None:
             # a first guess equal to the episode's last accepted set reuses its factor
             hit = need & jnp.all(side == cache.side, axis=-1)
 
-            def cached(x_ub, Axb, lb, ub, sb, qb, ib, Lb, _valid):
-                xa, Axa, ya, acc, nxt = guesses(x_ub, Axb, lb, ub, sb, ib, Lb)
-                return (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
+            def cached(x_ub, Axb, lb, ub, sb, ib, Lb, _valid):
+                return guesses(x_ub, Axb, lb, ub, sb, ib, Lb)
 
-            sol, state, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, q, cache.idx, cache.L),
-                                               (sol, state, none, side))
+            xs, Axs, ys, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, cache.idx, cache.L),
+                                                (xs, Axs, ys, none, side))
             acc = acc & hit
             ok = ok | acc
             need = need & ~acc
 
-        def exact(x_ub, Axb, lb, ub, sb, qb, _valid):
+        def exact(x_ub, Axb, lb, ub, sb, _valid):
             ib, Lb = _vmap_lapack(lambda s_: _factor(bf, s_, rows), _potrf_flop(rows), sb)
             xa, Axa, ya, acc, nxt = guesses(x_ub, Axb, lb, ub, sb, ib, Lb)
-            res = (*_shortcut(bf, qb, xa, Axa, ya), acc, nxt)
+            res = (xa, Axa, ya, acc, nxt)
             if cache is None:
                 return res
             # an accepted set becomes the episode's cached one
@@ -462,11 +474,15 @@ def solve_batch(
         # every row is answered) the 1-DOF ablation ran 1.39x slower on the CPU (8 s
         # episodes, 120 of them: 20.6 s vs 14.9 s) and compiled no faster (18.4 s vs 17.3 s).
         for _ in range(int(active_rounds)):
-            out = _compacted(exact, need, cap, (x_u, Ax, l, u, side, q), (sol, state, none, side), cache)
-            (sol, state, acc, side), cache = out if cache is not None else (out, None)
+            out = _compacted(exact, need, cap, (x_u, Ax, l, u, side), (xs, Axs, ys, none, side), cache)
+            (xs, Axs, ys, acc, side), cache = out if cache is not None else (out, None)
             acc = acc & need
             ok = ok | acc
             need = need & ~acc
+        # the residuals and warm states of every exact pair at once, on the full batch
+        sol, state = _shortcut(bf, q, xs, Axs, ys)
+    else:
+        sol, state = _shortcut(bf, q, x_u, Ax)
 
     def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
