@@ -34,7 +34,7 @@ a branch does not skip work, so each tier's episodes are compacted instead
 ``capacity`` episodes are left, a ``lax.while_loop`` takes further passes of
 ``capacity`` rows while more than an eighth of it is left, and a second one passes of
 that eighth until none is left (so the answer never depends on ``capacity``, only the
-time does), and a tier with no episode left costs two tests.
+time does), and a tier with no episode left costs two tests (one for a buffer under 8 rows).
 ``capacity >= B`` solves the full batch in one vmapped pass with a select (no gather).
 
 Warm start: a shortcut or active-set episode's new state is the exact primal-dual pair in
@@ -334,7 +334,8 @@ def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
     (``jnp.nonzero(size=cap)``); a ``lax.while_loop`` takes further passes while more
     than ``cap // _SMALL_PASS`` are left and a second one passes of that size while any
     is left (the last rows do not pay for a full buffer), so the answer never depends on
-    ``cap``, only the time does, and a tick with no masked row costs two tests.
+    ``cap``, only the time does, and a tick with no masked row costs two tests (one when
+    ``cap < _SMALL_PASS``).
     ``cap >= B``: one pass over the whole batch with a select.
 
     ``extra``: a second pytree of outputs, written only on the rows that ``fn`` flags:
@@ -437,6 +438,7 @@ def solve_batch(
     dtype = f.G.dtype
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     warm = jax.tree.map(lambda a: jnp.asarray(a, dtype), warm)
+    xs, Axs, ys = x_u, Ax, jnp.zeros_like(Ax)  # each row's exact pair so far (y = 0: x_u's)
     if active_rounds > 0:
         rows = active_rows(x_u.shape[-1], l.shape[-1])
         side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
@@ -445,7 +447,6 @@ def solve_batch(
             return _vmap_lapack(lambda *b: _solve_guess(bf, *b, rows), _trsm_flop(rows), *a)
 
         none = jnp.zeros_like(need)
-        xs, Axs, ys = x_u, Ax, jnp.zeros_like(Ax)  # each row's exact pair so far (y = 0: x_u's)
         if cache is not None:
             # a first guess equal to the episode's last accepted set reuses its factor
             hit = need & jnp.all(side == cache.side, axis=-1)
@@ -479,10 +480,8 @@ def solve_batch(
             acc = acc & need
             ok = ok | acc
             need = need & ~acc
-        # the residuals and warm states of every exact pair at once, on the full batch
-        sol, state = _shortcut(bf, q, xs, Axs, ys)
-    else:
-        sol, state = _shortcut(bf, q, x_u, Ax)
+    # the residuals and warm states of every exact pair at once, on the full batch
+    sol, state = _shortcut(bf, q, xs, Axs, ys)
 
     def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
