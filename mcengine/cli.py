@@ -79,6 +79,17 @@ def _exit_with(rc: Any) -> None:
         raise typer.Exit(rc)
 
 
+@app.callback()
+def _before_command(ctx: typer.Context) -> None:
+    # Every command but `bench` (whose compile times are cold compiles) keeps its compiled
+    # programs in the persistent compilation cache (mcengine.compile_cache): set before JAX
+    # is imported, which no command has done yet.
+    if ctx.invoked_subcommand != "bench":
+        from mcengine import compile_cache
+
+        compile_cache.enable()
+
+
 OVERRIDE_HELP = (
     "Overrides KEY=VALUE: KEY is a dotted config path, VALUE is read as YAML. "
     "E.g. seeds.count=30 backend=cpu chunk_size=64 plant.mass_ratio=1.5 "

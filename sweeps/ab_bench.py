@@ -45,12 +45,13 @@ def export_base(rev: str, root: pathlib.Path) -> pathlib.Path:
 
 
 def prepare(pkg: str, workloads: list[str], episodes: int, duration_s: float, solver: str | None):
-    """Every structure group of the workloads, prepared, compiled and run once."""
+    """Every structure group of the workloads, prepared, compiled and run once; with each
+    group's first call (compile and one run) in seconds."""
     bench = importlib.import_module(pkg + ".bench")
     batched = importlib.import_module(pkg + ".rollout.batched")
     import jax
 
-    out = {}
+    out, first = {}, {}
     for workload in workloads:
         points = bench.workload_params(workload, duration_s, None,
                                        solver=solver if bench.has_qp(workload) else None)
@@ -58,9 +59,11 @@ def prepare(pkg: str, workloads: list[str], episodes: int, duration_s: float, so
         for members in batched.groups(specs).values():
             group = [specs[i] for i in members]
             prep = batched.prepare_group(group, group[0].params)
+            t = time.perf_counter()
             jax.block_until_ready(prep.fn(*prep.args))  # compile and warm up
+            first[group[0].controller] = time.perf_counter() - t
             out[group[0].controller] = prep
-    return out
+    return out, first
 
 
 def main(argv=None) -> int:
@@ -77,8 +80,9 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    versions = {name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
+    prepared = {name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
                 for name, pkg in ((a.base, "mcengine_base"), ("working tree", "mcengine"))}
+    versions = {v: groups for v, (groups, _) in prepared.items()}
     times = {(v, g): [] for v, groups in versions.items() for g in groups}
     outputs = {}
     for _ in range(a.reps):
@@ -94,6 +98,9 @@ def main(argv=None) -> int:
         cells = ", ".join(f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})"
                           for g in versions[v])
         print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
+    for v, (_, first) in prepared.items():
+        print(f"  {v}, first call (compile and one run) s: "
+              + ", ".join(f"{g} {s:.1f}" for g, s in first.items()))
     for g in versions["working tree"]:
         base = versions[a.base].get(g)
         print(f"  outputs of {g}: " + compare(

@@ -40,6 +40,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from mcengine import compile_cache
 from mcengine.config.schema import RAY_INSTALL_HINT, ConfigError, Issue, RaySettings
 from mcengine.results import provenance
 
@@ -141,6 +142,7 @@ def actor_layout(settings: RaySettings, resources: Mapping[str, float]) -> tuple
         raise ConfigError([Issue(where, f"{max(n, 0)} actors x ({cpa:g} CPU, {gpa:g} GPU) do not fit the Ray cluster "
                                  f"({cpus:g} CPUs, {gpus:g} GPUs); lower ray.actors or the per-actor resources")])
     env = {"PYTHONPATH": os.pathsep.join(p for p in (PACKAGE_PARENT, os.environ.get("PYTHONPATH", "")) if p)}
+    env.update(compile_cache.for_workers())  # the driver's persistent compilation cache, if any
     if gpa == 0:
         env["JAX_PLATFORMS"] = "cpu"
     elif gpa < 1:  # several actors on one GPU: no actor may take 75 % of its memory up front

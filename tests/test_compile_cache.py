@@ -1,0 +1,100 @@
+"""The persistent compilation cache of the command line (mcengine/compile_cache.py).
+
+Where the cache lives for a given environment, that every command but ``bench`` turns it
+on, that the Ray actors get the driver's, and, in subprocesses, that a second sweep loads
+its programs from the cache and writes the same rows as a cold one.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from typer.testing import CliRunner
+
+from mcengine import compile_cache
+from mcengine.cli import app
+
+REPO = Path(__file__).resolve().parents[1]
+CACHE_VARS = (compile_cache.ENV, compile_cache.JAX_DIR, compile_cache.JAX_MIN_S, compile_cache.JAX_ENABLE)
+
+
+def test_directory_precedence():
+    d = compile_cache.directory
+    assert d({"HOME": "/h"}) == Path("~/.cache").expanduser() / "mcengine" / "xla"
+    assert d({"XDG_CACHE_HOME": "/x"}) == Path("/x/mcengine/xla")
+    assert d({compile_cache.JAX_DIR: "/j", "XDG_CACHE_HOME": "/x"}) == Path("/j")
+    assert d({compile_cache.ENV: "/m", compile_cache.JAX_DIR: "/j"}) == Path("/m")
+    for off in ("off", "OFF", "0", "false", "none", ""):
+        assert d({compile_cache.ENV: off, compile_cache.JAX_DIR: "/j"}) is None
+
+
+def test_jax_environment():
+    env = compile_cache.jax_environment({compile_cache.ENV: "/m"})
+    assert env == {compile_cache.JAX_DIR: "/m", compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
+    # a threshold the user set stays; "off" turns JAX's cache off even where a directory is set
+    assert compile_cache.jax_environment({compile_cache.ENV: "/m", compile_cache.JAX_MIN_S: "2"})[
+        compile_cache.JAX_MIN_S] == "2"
+    assert compile_cache.jax_environment({compile_cache.ENV: "off", compile_cache.JAX_DIR: "/j"}) == {
+        compile_cache.JAX_ENABLE: "false"}
+
+
+def test_enable_and_workers(tmp_path):
+    environ = {compile_cache.ENV: str(tmp_path / "m"), "OTHER": "1"}
+    assert compile_cache.enable(environ) == tmp_path / "m" and (tmp_path / "m").is_dir()
+    assert environ[compile_cache.JAX_DIR] == str(tmp_path / "m")
+    assert compile_cache.for_workers(environ) == {compile_cache.JAX_DIR: str(tmp_path / "m"),
+                                                  compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
+
+
+def test_an_unwritable_directory_turns_the_cache_off(tmp_path, capsys):
+    (tmp_path / "file").write_text("")
+    environ = {compile_cache.ENV: str(tmp_path / "file" / "cache")}  # below a file: cannot be made
+    assert compile_cache.enable(environ) is None
+    assert environ[compile_cache.JAX_ENABLE] == "false" and compile_cache.JAX_DIR not in environ
+    assert "cannot be written" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("command, enabled", [("sweep", True), ("reproduce", True), ("bench", False)])
+def test_cli_turns_the_cache_on_except_for_bench(monkeypatch, tmp_path, command, enabled):
+    for k in CACHE_VARS:
+        monkeypatch.delenv(k, raising=False)  # restored after the test (the session's own cache)
+    monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "c"))
+    r = CliRunner().invoke(app, [command, "--help"])
+    assert r.exit_code == 0, r.output
+    assert os.environ.get(compile_cache.JAX_DIR) == (str(tmp_path / "c") if enabled else None)
+
+
+def test_ray_actors_get_the_drivers_cache(monkeypatch):
+    from mcengine.backends.ray_backend import actor_layout
+    from mcengine.config.schema import RaySettings
+
+    monkeypatch.setenv(compile_cache.JAX_DIR, "/some/cache")
+    monkeypatch.setenv(compile_cache.JAX_MIN_S, "0.1")
+    _, options = actor_layout(RaySettings(actors=1), {"CPU": 2})
+    env = options["runtime_env"]["env_vars"]
+    assert env[compile_cache.JAX_DIR] == "/some/cache" and env[compile_cache.JAX_MIN_S] == "0.1"
+
+
+def _sweep(tmp_path: Path, out: str):
+    env = {k: v for k, v in os.environ.items() if k not in CACHE_VARS}
+    env.update({compile_cache.ENV: str(tmp_path / "cache"), "JAX_LOG_COMPILES": "1",
+                "PYTHONPATH": str(REPO) + os.pathsep + env.get("PYTHONPATH", "")})
+    cmd = [sys.executable, "-m", "mcengine.cli", "sweep", str(REPO / "configs" / "table1.yaml"),
+           "controllers=[preview_mpc]", "duration_s=0.3", "--out", str(tmp_path / out), "-q"]
+    r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    return r.stderr, pd.read_parquet(tmp_path / out)
+
+
+def test_second_sweep_loads_the_rollout_and_writes_the_same_rows(tmp_path):
+    cold_log, cold = _sweep(tmp_path, "cold")
+    assert "Persistent compilation cache hit for 'jit_rollout'" not in cold_log
+    assert any((tmp_path / "cache").iterdir())
+    warm_log, warm = _sweep(tmp_path, "warm")
+    assert "Persistent compilation cache hit for 'jit_rollout'" in warm_log
+    pd.testing.assert_frame_equal(cold, warm, check_exact=True)
