@@ -198,6 +198,9 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
            "qp_shortcut": shortcut, "qp_active_set_rounds": points[0].controller.qp_active_set_rounds,
            "admm_buffer": points[0].controller.admm_buffer,
            "solver": solver or "admm",
+           # compile and set-up times are cold unless the user set JAX's persistent cache
+           "compilation_cache": (jax.config.jax_compilation_cache_dir
+                                 if jax.config.jax_enable_compilation_cache else None),
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
         out["results"].append(bench_cpu(workload, cpu_episodes,
@@ -221,7 +224,9 @@ def format_table(out: dict) -> str:
               f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}")
     lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "
              f"{qp}, {out['dtype']}, device {d['jax_backend']}:{d['device_kind']} "
-             f"(jax {d['jax']})",
+             f"(jax {d['jax']})" + (f"; persistent compilation cache {out['compilation_cache']}: compile and "
+                                    f"set-up are loads where it holds the programs"
+                                    if out.get("compilation_cache") else ""),
              f"{'backend':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} "
              f"{'episodes/s':>11s} {'steps/s':>12s} {'x cpu':>7s} {'end-to-end ep/s':>16s} {'ok':>9s}"]
     for r in out["results"]:

@@ -36,8 +36,16 @@ def _err(msg: str) -> None:
     typer.echo(f"mcengine: error: {msg}", err=True)
 
 
-def _guarded(fn: Callable[[], Any]) -> Any:
-    """Run a command body, mapping exceptions to exit codes and one-paragraph messages."""
+def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
+    """Run a command body, mapping exceptions to exit codes and one-paragraph messages.
+
+    ``compiles``: the command compiles rollouts and keeps them in the persistent compilation
+    cache (:mod:`mcengine.compile_cache`), turned on here, before the body imports JAX. Not
+    for ``bench``, whose compile times are cold compiles."""
+    if compiles:  # first: the imports below may import JAX
+        from mcengine import compile_cache
+
+        compile_cache.enable()
     from mcengine.config.schema import ConfigError
     from mcengine.results.store import ResultsDirError
 
@@ -79,17 +87,6 @@ def _exit_with(rc: Any) -> None:
         raise typer.Exit(rc)
 
 
-@app.callback()
-def _before_command(ctx: typer.Context) -> None:
-    # Every command but `bench` (whose compile times are cold compiles) keeps its compiled
-    # programs in the persistent compilation cache (mcengine.compile_cache): set before JAX
-    # is imported, which no command has done yet.
-    if ctx.invoked_subcommand != "bench":
-        from mcengine import compile_cache
-
-        compile_cache.enable()
-
-
 OVERRIDE_HELP = (
     "Overrides KEY=VALUE: KEY is a dotted config path, VALUE is read as YAML. "
     "E.g. seeds.count=30 backend=cpu chunk_size=64 plant.mass_ratio=1.5 "
@@ -126,7 +123,7 @@ def sweep(
                                      "(or remove the `boundary:` section to sweep the grid)")], source=str(config))
         run_sweep(cfg, out, force=force, quiet=quiet)
 
-    _guarded(body)
+    _guarded(body, compiles=True)
 
 
 @app.command(epilog=OVERRIDE_HELP)
@@ -157,7 +154,7 @@ def boundary(
         except ConfigError as e:
             raise e.with_source(e.source or str(config)) from None
 
-    _guarded(body)
+    _guarded(body, compiles=True)
 
 
 @app.command(epilog=OVERRIDE_HELP)
@@ -188,7 +185,7 @@ def gradient(
         except ConfigError as e:
             raise e.with_source(e.source or str(config)) from None
 
-    _guarded(body)
+    _guarded(body, compiles=True)
 
 
 @app.command()
@@ -296,7 +293,7 @@ def run(
         cfg = load_config(config, overrides or [])
         _exit_with(_entry("mcengine.run", "run")(config=cfg, out_dir=out, seed=seed))
 
-    _guarded(body)
+    _guarded(body, compiles=True)
 
 
 @app.command()
@@ -310,7 +307,7 @@ def reproduce(
         studies = [s.strip() for s in only.split(",") if s.strip()] if only else None
         _exit_with(_entry("mcengine.reproduce", "reproduce")(only=studies, out_dir=out))
 
-    _guarded(body)
+    _guarded(body, compiles=True)
 
 
 @app.command()

@@ -14,6 +14,8 @@ stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^W
 # PART=1: the curve (float64 at 100 000, float32, kernels per step at 120 .. 100 000, the
 # smaller batches, 3-DOF, and the no-QP baseline beside the 100 000 row).
 # PART=2: the comparisons (shortcut only, plain ADMM) and the CPU reference beside batch 120.
+# PART=3: set-up and compile with the persistent compilation cache (mcengine/compile_cache.py;
+# the bench itself leaves it off), each size twice: an empty cache, then the one it left.
 # (The 3-DOF stage compiles three structures, 74 s on one H200: hence its longer limit.)
 PART=${PART:-1}
 if [ "$PART" = 1 ]; then
@@ -29,4 +31,13 @@ if [ "$PART" = 2 ]; then
 stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --active-rounds 0 --json-out "$OUT/gpu_100k_2s_noactive.json"
 stage 80 --sizes 100000 --cpu-episodes 0 --duration-s 2 --no-shortcut --json-out "$OUT/gpu_100k_2s_noshort.json"
 stage 80 --sizes 120 --cpu-episodes 4 --duration-s 2 --json-out "$OUT/gpu_120_cpu.json"
+fi
+if [ "$PART" = 3 ]; then
+rm -rf /tmp/mcengine-xla
+for run in cold warm; do
+JAX_COMPILATION_CACHE_DIR=/tmp/mcengine-xla JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.1 \
+    stage 130 --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s_cache_$run.json"
+JAX_COMPILATION_CACHE_DIR=/tmp/mcengine-xla JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0.1 \
+    stage 90 --sizes 120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_120_2s_cache_$run.json"
+done
 fi

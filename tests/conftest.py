@@ -6,7 +6,8 @@ together exceed Linux's default ``vm.max_map_count`` in one process, where the n
 compile aborts the interpreter.
 
 The session shares one persistent compilation cache (a fresh temporary directory, also
-seen by the xdist workers and the subprocesses the tests start): a program that a later module builds again
+seen by the xdist workers, the subprocesses the tests start and the commands they run,
+whatever ``MCENGINE_COMPILE_CACHE`` the developer has set): a program that a later module builds again
 after that release is loaded instead of compiled again. Each program is still compiled
 once per session; the cache only changes how long the suite takes.
 """
@@ -24,6 +25,7 @@ _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ  # xdist workers inhe
 _CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-")
                                if _OWN_CACHE else "")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+os.environ["MCENGINE_COMPILE_CACHE"] = _CACHE or "off"  # the commands' cache (mcengine.compile_cache): this one
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs",
                   float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))

@@ -23,19 +23,26 @@ REPO = Path(__file__).resolve().parents[1]
 CACHE_VARS = (compile_cache.ENV, compile_cache.JAX_DIR, compile_cache.JAX_MIN_S, compile_cache.JAX_ENABLE)
 
 
-def test_directory_precedence():
+def test_directory_precedence(tmp_path):
     d = compile_cache.directory
-    assert d({"HOME": "/h"}) == Path("~/.cache").expanduser() / "mcengine" / "xla"
-    assert d({"XDG_CACHE_HOME": "/x"}) == Path("/x/mcengine/xla")
-    assert d({compile_cache.JAX_DIR: "/j", "XDG_CACHE_HOME": "/x"}) == Path("/j")
-    assert d({compile_cache.ENV: "/m", compile_cache.JAX_DIR: "/j"}) == Path("/m")
-    for off in ("off", "OFF", "0", "false", "none", ""):
+    home = str(Path("~/.cache").expanduser() / "mcengine" / "xla")
+    assert d({}) == home
+    assert d({"XDG_CACHE_HOME": "/x"}) == "/x/mcengine/xla"
+    assert d({"XDG_CACHE_HOME": "relative"}) == home  # the XDG specification: ignore a relative one
+    assert d({compile_cache.JAX_DIR: "/j", "XDG_CACHE_HOME": "/x"}) == "/j"
+    assert d({compile_cache.JAX_DIR: "gs://bucket/c"}) == "gs://bucket/c"  # a URL JAX accepts, as given
+    assert d({compile_cache.JAX_DIR: "/j", compile_cache.JAX_ENABLE: "false"}) is None
+    assert d({compile_cache.ENV: "/m", compile_cache.JAX_DIR: "/j", compile_cache.JAX_ENABLE: "false"}) == "/m"
+    assert d({compile_cache.ENV: "", compile_cache.JAX_DIR: "/j"}) == "/j"  # empty: unset
+    assert d({compile_cache.ENV: "rel/c"}) == str(Path.cwd() / "rel" / "c")  # absolute for other processes
+    for off in ("off", "OFF", "0", "false", "none"):
         assert d({compile_cache.ENV: off, compile_cache.JAX_DIR: "/j"}) is None
 
 
 def test_jax_environment():
     env = compile_cache.jax_environment({compile_cache.ENV: "/m"})
-    assert env == {compile_cache.JAX_DIR: "/m", compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
+    assert env == {compile_cache.JAX_ENABLE: "true", compile_cache.JAX_DIR: "/m",
+                   compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
     # a threshold the user set stays; "off" turns JAX's cache off even where a directory is set
     assert compile_cache.jax_environment({compile_cache.ENV: "/m", compile_cache.JAX_MIN_S: "2"})[
         compile_cache.JAX_MIN_S] == "2"
@@ -44,11 +51,12 @@ def test_jax_environment():
 
 
 def test_enable_and_workers(tmp_path):
-    environ = {compile_cache.ENV: str(tmp_path / "m"), "OTHER": "1"}
-    assert compile_cache.enable(environ) == tmp_path / "m" and (tmp_path / "m").is_dir()
+    environ = {compile_cache.ENV: str(tmp_path / "m"), "OTHER": "1", "JAX_COMPILATION_CACHE_MAX_SIZE": "99"}
+    assert compile_cache.enable(environ) == str(tmp_path / "m") and (tmp_path / "m").is_dir()
     assert environ[compile_cache.JAX_DIR] == str(tmp_path / "m")
-    assert compile_cache.for_workers(environ) == {compile_cache.JAX_DIR: str(tmp_path / "m"),
-                                                  compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
+    assert compile_cache.for_workers(environ) == {
+        compile_cache.JAX_ENABLE: "true", compile_cache.JAX_DIR: str(tmp_path / "m"),
+        compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S), "JAX_COMPILATION_CACHE_MAX_SIZE": "99"}
 
 
 def test_an_unwritable_directory_turns_the_cache_off(tmp_path, capsys):
@@ -59,14 +67,29 @@ def test_an_unwritable_directory_turns_the_cache_off(tmp_path, capsys):
     assert "cannot be written" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("command, enabled", [("sweep", True), ("reproduce", True), ("bench", False)])
-def test_cli_turns_the_cache_on_except_for_bench(monkeypatch, tmp_path, command, enabled):
+@pytest.fixture
+def cache_env(monkeypatch, tmp_path):
     for k in CACHE_VARS:
         monkeypatch.delenv(k, raising=False)  # restored after the test (the session's own cache)
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "c"))
-    r = CliRunner().invoke(app, [command, "--help"])
-    assert r.exit_code == 0, r.output
-    assert os.environ.get(compile_cache.JAX_DIR) == (str(tmp_path / "c") if enabled else None)
+    return str(tmp_path / "c")
+
+
+def test_a_compiling_command_turns_the_cache_on(cache_env, tmp_path):
+    r = CliRunner().invoke(app, ["sweep", str(tmp_path / "missing.yaml")])  # a bad config: exit 2
+    assert r.exit_code == 2, r.output
+    assert os.environ.get(compile_cache.JAX_DIR) == cache_env
+
+
+def test_help_and_bench_leave_it_alone(cache_env, monkeypatch):
+    import mcengine.cli as cli
+
+    assert CliRunner().invoke(app, ["sweep", "--help"]).exit_code == 0
+    seen = []
+    monkeypatch.setattr(cli, "_entry", lambda *a: lambda **kw: seen.append(os.environ.get(compile_cache.JAX_DIR)))
+    assert CliRunner().invoke(app, ["bench", "--sizes", "8"]).exit_code == 0
+    assert seen == [None] and compile_cache.JAX_DIR not in os.environ
+    assert not os.path.exists(cache_env)
 
 
 def test_ray_actors_get_the_drivers_cache(monkeypatch):
