@@ -16,7 +16,9 @@ stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^W
 # PART=2: the comparisons (shortcut only, plain ADMM) and the CPU reference beside batch 120.
 # PART=3: set-up and compile with the persistent compilation cache (mcengine/compile_cache.py;
 # the bench itself leaves it off), each size twice: an empty cache, then the one it left.
-# (The 3-DOF stage compiles three structures, 74 s on one H200: hence its longer limit.)
+# (The 3-DOF stage compiles three structures, 74 s on one H200: hence its longer limit. On a
+# slow host, e.g. the 2026-12-21 H200 with 40 s a 1-DOF compile and 163 s for the 3-DOF three,
+# the defaults are too short: T1=130 T2=200 T5=330, over two calls, fitted.)
 PART=${PART:-1}
 if [ "$PART" = 1 ]; then
 stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
