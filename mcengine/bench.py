@@ -29,6 +29,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mcengine import compile_cache
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.rollout import tick
@@ -199,8 +200,7 @@ def run(sizes: list[int], cpu_episodes: int, duration_s: float, admm_iters: int 
            "admm_buffer": points[0].controller.admm_buffer,
            "solver": solver or "admm",
            # compile and set-up times are cold unless the user set JAX's persistent cache
-           "compilation_cache": (jax.config.jax_compilation_cache_dir
-                                 if jax.config.jax_enable_compilation_cache else None),
+           "compilation_cache": compile_cache.active(),
            "device": device_info(), "results": []}
     if cpu_episodes > 0:
         out["results"].append(bench_cpu(workload, cpu_episodes,

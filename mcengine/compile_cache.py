@@ -89,3 +89,11 @@ def enable(environ: MutableMapping[str, str] = os.environ) -> str | None:
 def for_workers(environ: Mapping[str, str] = os.environ) -> dict[str, str]:
     """JAX's cache variables set in ``environ``, for processes started elsewhere (Ray)."""
     return {k: v for k, v in environ.items() if k.startswith(WORKER_PREFIXES)}
+
+
+def active() -> str | None:
+    """The persistent cache this process's JAX uses (its directory), None when off: what the
+    bench reports beside its compile times, which are loads where the cache holds them."""
+    import jax
+
+    return jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None

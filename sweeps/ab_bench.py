@@ -98,7 +98,9 @@ def main(argv=None) -> int:
         cells = ", ".join(f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})"
                           for g in versions[v])
         print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
-    cache = jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+    from mcengine import compile_cache
+
+    cache = compile_cache.active()
     note = f"; the persistent compilation cache {cache} is on: a hit is a load" if cache else ""
     for v, (_, first) in prepared.items():
         print(f"  {v}, first call (compile and one run{note}) s: "
