@@ -194,7 +194,11 @@ _LAPACK_SPLIT_FLOP = 200_000
 # H200 the 1-DOF ablation's outputs were bit for bit the same). On one H100 the batched
 # single-column triangular solves were 22 % of the 1-DOF kernel time at 100 000 episodes, and
 # the inverse made one H200's run 7-10 % faster; on a 2-core CPU it made the 3-DOF coupled
-# groups 1.7x slower (a solve with 48 columns is one matrix per LAPACK chunk, above).
+# groups 1.7x slower (a solve with 48 columns is one matrix per LAPACK chunk, above). Its
+# L⁻ᵀL⁻¹ form (:func:`_inverse`) on the CPU for blocks of up to 32 rows ran the 1-DOF
+# ablation within this VM's noise of the factor (best of 8 interleaved runs 11.80 -> 9.98 s,
+# medians 12.80 -> 12.57 s) and the 3-DOF groups as fast, but compiled 7-40 % longer (the
+# unrolled products), so CPUs keep the factor.
 INVERSE_PLATFORMS = ("gpu",)
 
 
@@ -262,11 +266,14 @@ def _factor(bf: BatchFactors, side, rows: int):
 
 def _inverse(L):
     """The inverse of the shifted block whose Cholesky factor is ``L`` (:func:`_factor`),
-    by one solve with the identity's ``rows`` columns (:data:`INVERSE_PLATFORMS`). A
-    guess's solves (:func:`_solve_guess`) are then products with it, and a cached set's
-    guess needs no library call at all."""
+    as ``L⁻ᵀ L⁻¹``: one triangular solve with the identity's ``rows`` columns and one
+    product (:data:`INVERSE_PLATFORMS`; a ``cho_solve`` with the identity made two such
+    solves, 19 % of one H200's kernel time at 100 000 1-DOF episodes). A guess's solves
+    (:func:`_solve_guess`) are then products with it, and a cached set's guess needs no
+    library call at all. The product runs at full precision (no TF32 for float32)."""
     eye = jnp.eye(L.shape[-1], dtype=L.dtype)
-    return jax.scipy.linalg.cho_solve((L, True), eye)
+    Li = lax.linalg.triangular_solve(L, eye, left_side=True, lower=True)
+    return jnp.matmul(Li.mT, Li, precision=lax.Precision.HIGHEST)
 
 
 def _product(M, v):
