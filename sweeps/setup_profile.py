@@ -1,8 +1,8 @@
 """Where the batched path's set-up goes (issue 14: set-up <= 3 s for 100 000 episodes).
 
-Runs the bench's set-up of one workload's structure groups (``batched.prepare_group`` until
-its arguments are ready, then the rows from a short run's result: what ``mcengine bench``
-reports as "set-up s") under cProfile, and counts the XLA compilations it makes and their
+Times one workload's structure groups as ``mcengine bench`` does (``bench.time_group``:
+set-up = ``batched.prepare_group`` until its arguments are ready, plus the rows from a short
+run's result) under cProfile, and counts the XLA compilations it makes and their
 time (``jax.monitoring``'s backend-compile events). Each size runs twice: first (its
 programs compiled for that batch shape) and again (compiled).
 
@@ -18,7 +18,6 @@ import io
 import logging
 import pstats
 import re
-import time
 
 import jax
 
@@ -44,20 +43,10 @@ class _Names(logging.Handler):
             _names.append(f"{m.group(1)} {float(m.group(2)):.2f} s")
 
 
-def set_up(groups) -> tuple[float, float]:
-    """Set-up seconds of every group (prepare + rows) and the run's, summed."""
-    setup = run = 0.0
-    for group in groups:
-        t0 = time.perf_counter()
-        prep = batched.prepare_group(group, group[0].params)
-        jax.block_until_ready(prep.args)
-        t1 = time.perf_counter()
-        final = jax.block_until_ready(prep.fn(*prep.args))
-        t2 = time.perf_counter()
-        batched._rows(final, prep.specs)
-        setup += (t1 - t0) + (time.perf_counter() - t2)
-        run += t2 - t1
-    return setup, run
+def set_up(groups) -> tuple[float, float, float]:
+    """Set-up, compile and run seconds of every group (``bench.time_group``), summed."""
+    timings = [bench.time_group(group) for group in groups]
+    return tuple(sum(getattr(t, f) for t in timings) for f in ("setup_s", "compile_s", "run_s"))
 
 
 def main():
@@ -85,12 +74,12 @@ def main():
             _names.clear()
             prof = cProfile.Profile()
             prof.enable()
-            setup, run = set_up(groups)
+            setup, compile_s, run = set_up(groups)
             prof.disable()
-            # the run's own compile (first time only) is in _compiles too: reported apart
+            # the rollout's own compile (first time only) is in _compiles too: reported apart
             print(f"\n{a.workload} {len(specs)} episodes, {len(groups)} group(s), {label}: set-up {setup:.2f} s "
-                  f"(run + its compile {run:.2f} s); {len(_compiles)} XLA compiles, {sum(_compiles):.2f} s, "
-                  f"largest {max(_compiles, default=0.0):.2f} s")
+                  f"(the rollout's compile {compile_s:.2f} s, run {run:.2f} s); {len(_compiles)} XLA compiles, "
+                  f"{sum(_compiles):.2f} s, largest {max(_compiles, default=0.0):.2f} s")
             for name in _names:
                 print("  compiled", name)
             out = io.StringIO()
