@@ -18,7 +18,8 @@ stage() { timeout "$1" python3 -m mcengine.cli bench "${@:2}" 2>&1 | grep -v '^W
 # the bench itself leaves it off), each size twice: an empty cache, then the one it left.
 # (The 3-DOF stage compiles three structures, 74 s on one H200: hence its longer limit. On a
 # slow host, e.g. the 2026-12-21 H200 with 40 s a 1-DOF compile and 163 s for the 3-DOF three,
-# the defaults are too short: T1=130 T2=200 T5=330, over two calls, fitted.)
+# the defaults are too short: T1=130 T2=200 T5=330, over two calls, fitted. On the 2026-12-22
+# H100, T2=90 T3=100 T4=50 T5=180 fitted one call, 413 s, but gpu_profile's 100 000 case.)
 PART=${PART:-1}
 if [ "$PART" = 1 ]; then
 stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"

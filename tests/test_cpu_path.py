@@ -120,6 +120,29 @@ def test_an_episode_row_does_not_depend_on_its_lockstep_group(controller):
     assert len({r["rms_e_free_um"] for r in together if r["status"] == "ok"}) == len(items) - 1
 
 
+def test_repack_writes_the_changed_leaves_and_equals_a_fresh_ravel():
+    from jax.flatten_util import ravel_pytree
+    state = {"a": np.arange(3.0), "b": np.array([True, False]), "c": np.array(7, np.int32), "d": np.ones((2, 2))}
+    flat, unravel = ravel_pytree(state)
+
+    def step(flat):
+        ts = unravel(flat)
+        new = dict(ts, a=ts["a"] * 2.0, c=ts["c"] + 1)  # b and d pass through
+        return cpu._repack(flat, ts, new), ravel_pytree(new)[0]
+
+    lowered = jax.jit(step).lower(flat)
+    repacked, fresh = lowered.compile()(flat)
+    np.testing.assert_array_equal(repacked, fresh)
+    np.testing.assert_array_equal(unravel(repacked)["a"], [0.0, 2.0, 4.0])
+    assert lowered.as_text().count("dynamic_update_slice") == 2  # a and c only
+
+    def reshaped(flat):  # a leaf that changes shape: a fresh ravel, not a write in place
+        ts = unravel(flat)
+        return cpu._repack(flat, ts, dict(ts, a=ts["a"][:2]))
+
+    assert jax.jit(reshaped)(flat).shape == (flat.shape[0] - 1,)
+
+
 def test_unrolled_threefry_draws_are_bit_identical_and_scoped():
     def draws(key, k):
         return jax.random.normal(jax.random.fold_in(key, k), (3,))

@@ -6,12 +6,15 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from mcengine.qp.types import QPSolution, QPStatus, is_usable
+from mcengine.qp.types import QPSolution, QPStatus
 
-_INFEASIBLE = {osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE}
-_OK = {osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-       osqp.SolverStatus.OSQP_MAX_ITER_REACHED}
-_MAX_ITER = osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+# OSQP's status -> ours; any other (dual infeasible, non-convex, time limit, ...) is NON_FINITE,
+# as is an answer with a nan or an inf in x.
+_STATUS = {**dict.fromkeys((osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
+                            osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE), QPStatus.PRIMAL_INFEASIBLE),
+           **dict.fromkeys((osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE),
+                           QPStatus.SOLVED),
+           osqp.SolverStatus.OSQP_MAX_ITER_REACHED: QPStatus.MAX_ITER}
 
 
 class OSQPSolver:
@@ -43,24 +46,23 @@ class OSQPSolver:
         )
         self._ext = self._solver._solver
         self._infty = float(self._solver.constant("OSQP_INFTY"))
+        self._l, self._u = np.empty(m), np.empty(m)  # the clipped bounds, reused every call
+        self._zeros = np.zeros(n)  # x @ 0 is nan exactly where x holds a nan or an inf
 
     def solve(self, q, l, u) -> tuple[QPSolution, bool]:
         """One QP: ``(solution, usable)``; ``x`` is zeros where the solve is not usable.
         Usable = SOLVED or MAX_ITER with a finite x (:func:`~mcengine.qp.types.is_usable`)."""
-        ext = self._ext
-        ext.update_data_vec(q=np.asarray(q, dtype=float), l=np.maximum(np.asarray(l, dtype=float), -self._infty),
-                            u=np.minimum(np.asarray(u, dtype=float), self._infty))
+        ext, lo, hi = self._ext, self._l, self._u
+        np.maximum(l, -self._infty, out=lo)
+        np.minimum(u, self._infty, out=hi)
+        ext.update_data_vec(q=np.asarray(q, dtype=float), l=lo, u=hi)
         ext.solve()
         info, sol = ext.info, ext.solution
         self.solve_time = info.solve_time
-        sv, x = info.status_val, sol.x
-        if sv in _INFEASIBLE:
-            status = QPStatus.PRIMAL_INFEASIBLE
-        elif sv in _OK and x is not None and np.all(np.isfinite(x)):
-            status = QPStatus.SOLVED if sv != _MAX_ITER else QPStatus.MAX_ITER
-        else:
+        status, x = _STATUS.get(info.status_val, QPStatus.NON_FINITE), sol.x
+        if status != QPStatus.PRIMAL_INFEASIBLE and (x is None or np.isnan(x @ self._zeros)):
             status = QPStatus.NON_FINITE
-        usable = bool(is_usable(status))
+        usable = status == QPStatus.SOLVED or status == QPStatus.MAX_ITER
         x = x if usable else np.zeros(self.n)
         y = sol.y
         y = y if y is not None else np.full(self.m, np.nan)

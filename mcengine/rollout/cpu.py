@@ -10,7 +10,8 @@ few hundred tiny XLA:CPU ops, ~1 µs each whatever their size): episodes of one
 structure run in lockstep, ``WIDTH`` at a time, so one call of each compiled half tick
 serves all of them (:func:`run_episodes`); each half of the tick is an ahead-of-time
 compiled executable called directly, the constants and the tick state cross the call as
-flat vectors (the state stays a device array from one call to the next), the plant
+flat vectors (the state stays a device array from one call to the next, and each call
+writes back only the parts of it the tick changed: :func:`_repack`), the plant
 readings go in as one array and everything the host needs comes out as one array (QP
 vectors; command, servo target and diagnostics), recorded into preallocated arrays.
 A structure without a QP runs its whole tick as one call. JAX's threefry hash is
@@ -91,16 +92,15 @@ class _Tick:
             return tick.Reading(rd[:d], rd[d:2 * d], rd[2 * d:3 * d], rd[3 * d:4 * d], rd[4 * d] != 0,
                                 rd[4 * d + 1:5 * d + 1])
 
-        def pre(cflat, sflat, rd, k):
+        def pre(cflat, ts, rd, k):
             cc, ec = unravel_c(cflat)
-            ts, qp, u_direct, _ = tick.pre(S, cc, ec, unravel_s(sflat), reading(rd), k)
+            ts, qp, u_direct, _ = tick.pre(S, cc, ec, ts, reading(rd), k)
             return ts, qp, u_direct
 
         def post(cflat, ts, u_direct, x, usable, k):
             cc, ec = unravel_c(cflat)
             ts, u_cmd, servo, aux = tick.post(S, cc, ec, ts, u_direct, x, usable, k)
-            out = (ts.status, u_cmd, servo, aux.slack, aux.fallback, aux.f_hat, aux.d_hat)
-            return ravel_pytree(ts)[0], out
+            return ts, (ts.status, u_cmd, servo, aux.slack, aux.fallback, aux.f_hat, aux.d_hat)
 
         def lockstep(fn, n_args):
             """``fn`` over a leading episode axis of its first ``n_args`` arguments."""
@@ -114,12 +114,14 @@ class _Tick:
             nx = S.qp.P.shape[0]
 
             def pre_call(cflat, sflat, rd, k):
-                ts, qp, u_direct = pre(cflat, sflat, rd, k)
-                return ravel_pytree(ts)[0], u_direct, _pack(ts.status, qp.q, qp.l, qp.u)
+                ts_in = unravel_s(sflat)
+                ts, qp, u_direct = pre(cflat, ts_in, rd, k)
+                return _repack(sflat, ts_in, ts), u_direct, _pack(ts.status, qp.q, qp.l, qp.u)
 
             def post_call(cflat, sflat, u_direct, xu, k):
-                sf, out = post(cflat, unravel_s(sflat), u_direct, xu[:nx], xu[nx] != 0, k)
-                return sf, _pack(*out)
+                ts_in = unravel_s(sflat)
+                ts, out = post(cflat, ts_in, u_direct, xu[:nx], xu[nx] != 0, k)
+                return _repack(sflat, ts_in, ts), _pack(*out)
 
             u_direct0 = jax.tree.map(lambda a: np.zeros(a.shape),
                                      jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1])
@@ -133,15 +135,16 @@ class _Tick:
             nx = None
 
             def whole(cflat, sflat, rd, k):
-                ts, _, u_direct = pre(cflat, sflat, rd, k)
-                sf, out = post(cflat, ts, u_direct, None, True, k)
-                return sf, _pack(ts.status, *out)
+                ts_in = unravel_s(sflat)
+                ts, _, u_direct = pre(cflat, ts_in, rd, k)
+                ts_post, out = post(cflat, ts, u_direct, None, True, k)
+                return _repack(sflat, ts_in, ts_post), _pack(ts.status, *out)
 
             with _unrolled_threefry():
                 self.whole = _aot(lockstep(whole, 3), batch(cflat), batch(sflat), batch(rd0), 0)
 
         def out_of(cflat, sflat, rd):
-            ts, _, u_direct = pre(cflat, sflat, rd, 0)
+            ts, _, u_direct = pre(cflat, unravel_s(sflat), rd, 0)
             return post(cflat, ts, u_direct, None if nx is None else jnp.zeros(nx), True, 0)[1]
 
         out_shapes = jax.eval_shape(out_of, cflat, sflat, rd0)
@@ -150,6 +153,23 @@ class _Tick:
                                    _slices(sizes)))
         self.out_size = sum(sizes)
         self.unravel_state = unravel_s
+
+
+def _repack(sflat, ts_in, ts):
+    """``ravel_pytree(ts)[0]``, written into ``sflat`` (the flat form of ``ts_in``): the
+    leaves ``ts`` passes through from ``ts_in`` (the same traced value) are left where they
+    are and only the others are written, in place of the donated state. The same
+    numbers as a fresh concatenation, in fewer and cheaper XLA:CPU ops."""
+    leaves_in, tree_in = jax.tree.flatten(ts_in)
+    leaves, tree = jax.tree.flatten(ts)
+    if tree != tree_in or any(np.shape(a) != np.shape(b) for a, b in zip(leaves_in, leaves)):
+        return ravel_pytree(ts)[0]
+    offset = 0
+    for a, b in zip(leaves_in, leaves):
+        if b is not a:
+            sflat = jax.lax.dynamic_update_slice(sflat, jnp.ravel(b).astype(sflat.dtype), (offset,))
+        offset += int(np.size(a))
+    return sflat
 
 
 def _slices(sizes):

@@ -330,7 +330,11 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows
         last = None if a + INIT_CHUNK <= n else np.minimum(np.arange(a, a + INIT_CHUNK), n - 1)
         ep = slice(a, a + INIT_CHUNK) if last is None else last
         of_points = ep if rows is None else np.asarray(rows)[ep]
-        parts.append(jax.tree.map(np.asarray, program(part(pc, of_points), part(cc, of_points), part(seed, ep))))
+        parts.append(program(part(pc, of_points), part(cc, of_points), part(seed, ep)))
+    # Every chunk is dispatched before any is read back, and then one device_get starts all
+    # their copies at once (on a GPU, reading each leaf of each chunk in turn cost ~0.15 ms
+    # a leaf: 0.7 s for 100 000 episodes).
+    parts = jax.device_get(parts)
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
 
