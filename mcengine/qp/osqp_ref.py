@@ -6,7 +6,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from mcengine.qp.types import QPSolution, QPStatus
+from mcengine.qp.types import QPSolution, QPStatus, is_usable
 
 # OSQP's status -> ours; any other (dual infeasible, non-convex, time limit, ...) is NON_FINITE,
 # as is an answer with a nan or an inf in x.
@@ -62,7 +62,7 @@ class OSQPSolver:
         status, x = _STATUS.get(info.status_val, QPStatus.NON_FINITE), sol.x
         if status != QPStatus.PRIMAL_INFEASIBLE and (x is None or np.isnan(x @ self._zeros)):
             status = QPStatus.NON_FINITE
-        usable = status == QPStatus.SOLVED or status == QPStatus.MAX_ITER
+        usable = bool(is_usable(status))
         x = x if usable else np.zeros(self.n)
         y = sol.y
         y = y if y is not None else np.full(self.m, np.nan)
