@@ -33,7 +33,7 @@ def _config(duration_s: float, dtype: str, n: int | None = None, grid: list[floa
            "dtype": dtype, "seeds": {"start": 0, "count": 1}}
     if n is not None:
         raw["design"] = {"method": "sobol", "n": n, "seed": 7, "parameters": PARAMETERS,
-                         "outputs": ["rms_e_free_um"]}
+                         "outputs": ["fallback_rate"]}  # an all-episode window: valid at any duration_s
     else:
         raw["grid"] = {"plant.mass_ratio": grid}
     return validate_config(raw)

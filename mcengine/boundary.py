@@ -43,6 +43,7 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -230,24 +231,28 @@ def _spec(config: StudyConfig) -> BoundarySpec:
 
 
 def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
-    """``out`` argument > ``out:`` config key > ``results/<study>/``."""
-    if out is not None:
-        return Path(out)
-    return Path(config.out) if config.out is not None else Path("results") / config.study
+    """``out`` argument > ``out:`` config key > ``results/<study>/`` (an empty one is refused)."""
+    return out_target(config, out).path
 
 
-def _check_out_dir(out: Path) -> None:
-    if out.exists() and not out.is_dir():
-        raise ConfigError([Issue("out", f"{out} exists and is not a directory")])
-    if out.is_dir() and any(out.glob("part-*.parquet")):
-        raise ConfigError([Issue("out", f"{out} holds a sweep dataset (part-*.parquet); {BOUNDARY_FILE} there would be "
-                                 "read with it by pandas.read_parquet(DIR): use another --out DIR")])
+def out_target(config: StudyConfig, out: str | Path | None = None):
+    """The output directory and how it was named (:func:`mcengine.results.outdir.choose`)."""
+    from mcengine.results import outdir
+
+    return outdir.choose(out, config.out, Path("results") / config.study)
 
 
-def _default_runner(specs: Sequence[EpisodeSpec], backend: str) -> Sequence[Mapping[str, Any]]:
+def _check_runner(config: StudyConfig, runner: Runner | None) -> None:
+    if config.backend == "ray" and runner is None:
+        raise ConfigError([Issue("backend", "backend 'ray' is not implemented for `mcengine boundary` yet; "
+                                 "use backend=jax (batched) or backend=cpu")])
+
+
+def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
     from mcengine import episode  # looked up per call, so tests can monkeypatch it
 
-    return episode.run_episodes(specs, backend)
+    # two arguments unless devices are chosen, as the sweep's runner
+    return episode.run_episodes(specs, backend) if devices == "all" else episode.run_episodes(specs, backend, devices)
 
 
 def _note(msg: str, quiet: bool) -> None:
@@ -274,10 +279,8 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
     b = _spec(config)
     cond = b.parsed
     tgts = targets(config)
-    if config.backend == "ray" and runner is None:
-        raise ConfigError([Issue("backend", "backend 'ray' is not implemented for `mcengine boundary` yet; "
-                                 "use backend=jax (batched) or backend=cpu")])
-    run = runner or _default_runner
+    _check_runner(config, runner)
+    run = runner or partial(_default_runner, devices=config.devices)
     seeds = list(config.seeds.values)
     state = start(len(tgts), b.bracket)
     # jax compiles one rollout per batch size: pad every round to one size (repeats of its
@@ -397,7 +400,11 @@ def provenance_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
 
     cfg = json.loads(provenance.config_json(config))  # inf stays inf (controller.f_max_mN)
     cfg["boundary"] = _spec(config).model_dump(mode="python")
-    return {"mcengine.config": cfg, "mcengine.provenance": {**provenance.collect(config.backend),
+    from mcengine.results import outdir
+
+    return {"mcengine.config": cfg, "mcengine.config_hash": provenance.config_hash(config),
+            outdir.RESULT_HASH_KEY: outdir.result_hash(config, "boundary"),
+            "mcengine.provenance": {**provenance.collect(config.backend, config),
                                                             "finished_at": provenance.now(), "wall_s": wall_s}}
 
 
@@ -425,25 +432,83 @@ def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
     return head + "\n" + shown.to_string(index=False)
 
 
+def dry_run_text(config: StudyConfig, out_dir: str | Path | None = None, force: bool = False) -> str:
+    """``mcengine boundary --dry-run``: every check of :func:`run_boundary` (config, targets
+    at both bracket ends, devices, the output directory and its files' owner), nothing
+    created or run; the plan as text."""
+    from mcengine import preflight
+
+    b = _spec(config)
+    tgts = targets(config)
+    _check_runner(config, None)
+    target = out_target(config, out_dir)
+    preflight.preflight(config, target, dry_run=True)
+    _check_owners(config, target.path, force)
+    seeds = config.seeds.count
+    width = b.bracket[1] - b.bracket[0]
+    rounds = _rounds_to_tol(width, b.tol, b.k, b.max_rounds)
+    per_round = len(tgts) * b.k * seeds
+    return "\n".join([
+        f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in [{b.bracket[0]:g}, {b.bracket[1]:g}]"
+        f" (dry run: nothing computed or written)",
+        f"  controllers {len(config.controllers)} ({', '.join(config.controllers)}) x grid points "
+        f"{len(tgts) // max(1, len(config.controllers))} = {len(tgts)} targets; seeds {seeds} ({b.seeds_rule})",
+        f"  round 0: {len(tgts) * 2 * seeds} episodes; then at most {rounds} rounds of {per_round} episodes "
+        f"(k {b.k}, tol {b.tol:g}, max_rounds {b.max_rounds}): at most {len(tgts) * 2 * seeds + rounds * per_round} episodes",
+        f"  backend {config.backend}; output {target.path} ({target.origin}): {BOUNDARY_FILE}, {EPISODES_FILE}",
+    ])
+
+
+def _rounds_to_tol(width: float, tol: float, k: int, max_rounds: int) -> int:
+    """The smallest r with width / (k+1)^r < tol, capped at max_rounds."""
+    r = 0
+    while width / (k + 1) ** r >= tol and r < max_rounds:
+        r += 1
+    return r
+
+
+def _check_owners(config: StudyConfig, out: Path, force: bool) -> None:
+    """Another config's boundary files in ``out`` are kept unless ``force`` (the same config overwrites)."""
+    from mcengine.results import outdir
+
+    h = outdir.result_hash(config, "boundary")
+    for name in (BOUNDARY_FILE, EPISODES_FILE):
+        outdir.check_owner(out / name, h, force)
+
+
 def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner: Runner | None = None,
-                 quiet: bool = False, print_summary: bool = True, pad: bool | None = None) -> pd.DataFrame:
+                 quiet: bool = False, print_summary: bool = True, pad: bool | None = None,
+                 force: bool = False) -> pd.DataFrame:
     """Search, then write ``<out>/boundary.parquet`` (one row per target) and
     ``<out>/boundary_episodes.parquet`` (every evaluated episode, with its round);
-    return the boundary frame. ConfigError before any compute on bad input."""
-    out = default_out_dir(config, out_dir)
+    return the boundary frame.
+
+    Before any compute: ConfigError on bad input (config, targets, ``devices``);
+    ResultsDirError on an output that cannot be written (created and probe-written
+    now) or that holds another config's boundary files (unless ``force``). A failed
+    search removes the directories it created."""
+    from mcengine import preflight
+    from mcengine.results import outdir
+
     _spec(config)
-    _check_out_dir(out)
-    t0 = time.perf_counter()
-    tgts, state, log = search(config, runner, quiet, pad)
-    wall = time.perf_counter() - t0
-    df = result_frame(config, tgts, state, log)
-    df["wall_s"] = wall
-    df.attrs = provenance_attrs(config, wall)
-    eps = pd.DataFrame(log)
-    eps.attrs = df.attrs
-    out.mkdir(parents=True, exist_ok=True)
-    _atomic_parquet(eps, out / EPISODES_FILE)
-    _atomic_parquet(df, out / BOUNDARY_FILE)
+    targets(config)
+    _check_runner(config, runner)
+    target = out_target(config, out_dir)
+    preflight.check_runtime(config)
+    outdir.check(target)
+    _check_owners(config, target.path, force)
+    with preflight.writing(config, target) as o:
+        out = o.path
+        t0 = time.perf_counter()
+        tgts, state, log = search(config, runner, quiet, pad)
+        wall = time.perf_counter() - t0
+        df = result_frame(config, tgts, state, log)
+        df["wall_s"] = wall
+        df.attrs = provenance_attrs(config, wall)
+        eps = pd.DataFrame(log)
+        eps.attrs = df.attrs
+        _atomic_parquet(eps, out / EPISODES_FILE)
+        _atomic_parquet(df, out / BOUNDARY_FILE)
     if print_summary:
         print(summary_text(df, config), flush=True)
         _note(f"{int(df['episodes'].sum())} episodes in {wall:.1f} s; wrote {out / BOUNDARY_FILE}", quiet)

@@ -6,7 +6,6 @@ failure; 130 interrupted (completed chunks are kept; rerun to resume).
 
 from __future__ import annotations
 
-import importlib
 import sys
 import traceback
 from collections.abc import Callable
@@ -26,10 +25,6 @@ app = typer.Typer(
 )
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-
-
-class NotAvailable(RuntimeError):
-    """A command whose implementation module does not exist yet."""
 
 
 def _err(msg: str) -> None:
@@ -54,9 +49,6 @@ def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
     except (ConfigError, ResultsDirError) as e:
         _err(str(e))
         raise typer.Exit(EXIT_USAGE) from None
-    except NotAvailable as e:
-        _err(str(e))
-        raise typer.Exit(EXIT_RUNTIME) from None
     except KeyboardInterrupt:
         _err("interrupted; completed chunks are kept, rerun the same command to resume")
         raise typer.Exit(EXIT_INTERRUPTED) from None
@@ -68,23 +60,11 @@ def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
         raise typer.Exit(EXIT_RUNTIME) from None
 
 
-def _entry(module: str, command: str, attr: str = "main") -> Callable[..., Any]:
-    """``module.attr``, imported only now, or NotAvailable if the module does not exist yet."""
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as e:
-        if e.name and (module == e.name or module.startswith(e.name + ".")):
-            raise NotAvailable(f"`mcengine {command}` is not available yet ({module} does not exist)") from None
-        raise
-    fn = getattr(mod, attr, None)
-    if fn is None:
-        raise NotAvailable(f"`mcengine {command}` is not available yet ({module}.{attr} does not exist)")
-    return fn
-
-
 def _exit_with(rc: Any) -> None:
     if isinstance(rc, int) and not isinstance(rc, bool) and rc != 0:
         raise typer.Exit(rc)
+
+
 
 
 OVERRIDE_HELP = (
@@ -98,9 +78,10 @@ OVERRIDE_HELP = (
 def sweep(
     config: Path = typer.Argument(..., help="study config YAML, e.g. configs/table1.yaml", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, see below", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False),
     force: bool = typer.Option(False, "--force", help="delete results of a different config (or a partial sweep with another chunk_size) in the output directory"),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or notes on stderr (the summary table still goes to stdout)"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="check everything (config, plan, devices, output directory) and print the plan; compute and write nothing"),
 ) -> None:
     """Run a Monte Carlo sweep: controllers x grid points x seeds -> a Parquet dataset.
 
@@ -109,29 +90,44 @@ def sweep(
     written chunk by chunk, atomically; rerunning the same command resumes an interrupted
     sweep by skipping completed chunks. Prints grouped means per controller and grid point.
 
+    With --dry-run: the same checks, then the plan (episodes, chunks, controllers, grid
+    points, what the output directory already holds); exit 0, nothing computed or written.
+
     Example: mcengine sweep configs/table1.yaml backend=cpu seeds.count=3 --out results/t1
     """
 
     def body() -> None:
+        from mcengine import preflight
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError, Issue
-        from mcengine.sweep import run_sweep
+        from mcengine.results import outdir
 
         cfg = load_config(config, overrides or [])
         if cfg.boundary is not None:
             raise ConfigError([Issue("boundary", f"this is a boundary search; run it with `mcengine boundary {config}` "
                                      "(or remove the `boundary:` section to sweep the grid)")], source=str(config))
-        run_sweep(cfg, out, force=force, quiet=quiet)
+        target = outdir.choose(out, cfg.out, Path("results") / cfg.study)
+        if dry_run:
+            typer.echo(preflight.sweep_dry_run(cfg, target, force=force))
+            return
+        from mcengine.sweep import run_sweep
 
-    _guarded(body, compiles=True)
+        # the output policy's read-only checks here (the store locks, creates and probes)
+        preflight.check_runtime(cfg)
+        outdir.check(target, allow_dataset=True)
+        run_sweep(cfg, target.path, force=force, quiet=quiet)
+
+    _guarded(body, compiles=not dry_run)
 
 
 @app.command(epilog=OVERRIDE_HELP)
 def boundary(
     config: Path = typer.Argument(..., help="config YAML with a `boundary:` section, e.g. configs/mass_boundary.yaml", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. boundary.tol=1e-3)", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory for boundary.parquet [default: out: key, else results/STUDY/]", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory for boundary.parquet [default: out: key, else results/STUDY/]", show_default=False),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no per-round notes on stderr (the table still goes to stdout)"),
+    force: bool = typer.Option(False, "--force", help="overwrite boundary files that another config wrote in the output directory (the same config's are overwritten anyway)"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="check everything and print the search plan; compute and write nothing"),
 ) -> None:
     """Find where a condition flips along one parameter, per grid point, by batched k-section.
 
@@ -139,30 +135,36 @@ def boundary(
     every open bracket in one batched call. Writes DIR/boundary.parquet (one row per
     controller x grid point: boundary, lo, hi, found, rounds, episodes, condition) and
     DIR/boundary_episodes.parquet (every episode evaluated), atomically, at the end; no resume.
+    The output directory is created and probe-written before round 0; boundary files of
+    another config in it are kept (exit 2) unless --force.
 
     Example: mcengine boundary configs/mass_boundary.yaml boundary.tol=1e-3 --out results/mb
     """
 
     def body() -> None:
-        from mcengine.boundary import run_boundary
+        from mcengine import boundary as bnd
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError
 
         cfg = load_config(config, overrides or [])
         try:
-            run_boundary(cfg, out, quiet=quiet)
+            if dry_run:
+                typer.echo(bnd.dry_run_text(cfg, out, force=force))
+            else:
+                bnd.run_boundary(cfg, out, quiet=quiet, force=force)
         except ConfigError as e:
             raise e.with_source(e.source or str(config)) from None
 
-    _guarded(body, compiles=True)
+    _guarded(body, compiles=not dry_run)
 
 
 @app.command(epilog=OVERRIDE_HELP)
 def gradient(
     config: Path = typer.Argument(..., help="config YAML with a `gradient:` section, e.g. configs/gradient_demo.yaml", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. gradient.fd_step=1e-4)", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory for gradient.parquet [default: out: key, else results/STUDY/]", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory for gradient.parquet [default: out: key, else results/STUDY/]", show_default=False),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="no timing notes on stderr (the table still goes to stdout)"),
+    force: bool = typer.Option(False, "--force", help="overwrite a gradient.parquet that another config wrote in the output directory"),
 ) -> None:
     """d(metric)/d(parameter) at the config's point (first grid point) by automatic differentiation.
 
@@ -180,8 +182,10 @@ def gradient(
         from mcengine.config.schema import ConfigError
 
         cfg = load_config(config, overrides or [])
+        from mcengine import gradient as grad  # imports JAX: after the config loaded
+
         try:
-            _exit_with(_entry("mcengine.gradient", "gradient")(cfg, out_dir=out, quiet=quiet))
+            _exit_with(grad.main(cfg, out_dir=out, quiet=quiet, force=force))
         except ConfigError as e:
             raise e.with_source(e.source or str(config)) from None
 
@@ -195,7 +199,7 @@ def report(
     metrics: Optional[str] = typer.Option(None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False),
     plot: Optional[str] = typer.Option(None, "--plot", "-p", help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead", metavar="METRIC", show_default=False),
     x_axis: Optional[str] = typer.Option(None, "--x", help="with --plot: the grid axis [default: the first]", metavar="AXIS", show_default=False),
-    png: Optional[Path] = typer.Option(None, "--out", "-o", help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]", show_default=False),
+    png: Optional[str] = typer.Option(None, "--out", "-o", help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]", show_default=False),
 ) -> None:
     """Mean ± std over seeds per controller and grid point, with n and non-ok status counts.
 
@@ -204,7 +208,7 @@ def report(
     """
 
     def body() -> None:
-        from mcengine.analysis.report import FORMATS, report_text
+        from mcengine.analysis.report import FORMATS, UnknownMetricError, report_text
         from mcengine.config.schema import ConfigError
 
         if plot is None and (x_axis is not None or png is not None):
@@ -212,14 +216,16 @@ def report(
         if plot is not None and (metrics is not None or fmt != "table"):
             raise ConfigError("--plot draws one metric: drop --metrics/--format")
         if plot is not None:
-            typer.echo(_plot_metric(results_dir, plot, x_axis, png))
+            from mcengine.results import outdir
+
+            typer.echo(_plot_metric(results_dir, plot, x_axis, outdir.non_empty(png, "--out")))
             return
         if fmt not in FORMATS:
             raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, given {fmt!r}")
         chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
         try:
             text = report_text(results_dir, fmt, chosen)
-        except ValueError as e:
+        except UnknownMetricError as e:  # only the metric check: a corrupt part is the store's error
             raise ConfigError(f"--metrics: {e}") from None
         typer.echo(text, nl=not text.endswith("\n"))
 
@@ -245,13 +251,30 @@ def _plot_metric(results_dir: Path, metric: str, x_axis: Optional[str], png: Opt
         png = rd.parent / f"{rd.name}_{metric}_vs_{x}.png"
     if png.suffix.lower() != ".png":
         raise ConfigError(f"--out: {png} is not a .png path")
+    _check_png(png)
     return figures.metric_plot(df, metric, png, x, axes)
+
+
+def _check_png(png: Path) -> None:
+    """Before drawing: the PNG must not land where a dataset's reader would pick it up (a
+    visible file inside a sweep dataset), and its directory must be creatable."""
+    from mcengine.results import outdir
+    from mcengine.results.store import ResultsDirError
+
+    if png.is_dir():
+        raise ResultsDirError(f"--out {png} is a directory; give a .png file path")
+    ds = outdir.dataset_containing(png, include_self=False)
+    if ds is not None:
+        raise ResultsDirError(f"--out {png} is inside the sweep dataset {ds}; a file there would be read with it "
+                              "by pandas.read_parquet: put the PNG elsewhere (or name it starting with _)")
+    if not png.parent.is_dir():  # drawn into a new directory: it must be creatable
+        outdir.check(png.parent)
 
 
 @app.command()
 def sensitivity(
     results_dir: Path = typer.Argument(..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]; not the dataset or a visible directory inside it", show_default=False),
     bootstrap: int = typer.Option(100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"),
     seed: int = typer.Option(1, "--seed", help="seed of the bootstrap resampling (>= 1)"),
 ) -> None:
@@ -262,14 +285,13 @@ def sensitivity(
     """
 
     def body() -> None:
-        from mcengine.analysis.sensitivity import SensitivityError
+        from mcengine.analysis import sensitivity as sens
 
         try:
-            _exit_with(_entry("mcengine.analysis.sensitivity", "sensitivity", "main")(
-                results_dir, out_dir=out, bootstrap=bootstrap, seed=seed))
-        except SensitivityError as e:
+            _exit_with(sens.main(results_dir, out_dir=out, bootstrap=bootstrap, seed=seed))
+        except sens.SensitivityError as e:  # an unfinished dataset, NaN outputs, on_fail: error: the user's to fix
             _err(str(e))
-            raise typer.Exit(EXIT_RUNTIME) from None
+            raise typer.Exit(EXIT_USAGE) from None
 
     _guarded(body)
 
@@ -278,8 +300,9 @@ def sensitivity(
 def run(
     config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
     overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False),
     seed: Optional[int] = typer.Option(None, "--seed", help="episode seed [default: the config's first seed]", show_default=False),
+    force: bool = typer.Option(False, "--force", help="overwrite a traces.parquet that another config wrote in the output directory"),
 ) -> None:
     """One episode per controller (first grid point, first seed) with per-step traces and figures.
 
@@ -289,9 +312,10 @@ def run(
 
     def body() -> None:
         from mcengine.config.load import load_config
+        from mcengine.run import main as run_main
 
         cfg = load_config(config, overrides or [])
-        _exit_with(_entry("mcengine.run", "run")(config=cfg, out_dir=out, seed=seed))
+        _exit_with(run_main(config=cfg, out_dir=out, seed=seed, force=force))
 
     _guarded(body, compiles=True)
 
@@ -299,15 +323,35 @@ def run(
 @app.command()
 def reproduce(
     only: Optional[str] = typer.Option(None, "--only", help="comma-separated studies [default: all]", show_default=False),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output directory", show_default=False),
+    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: results/]", show_default=False),
 ) -> None:
     """Every study -> tables, figures and a markdown report with our numbers beside the paper's."""
 
     def body() -> None:
+        from mcengine.reproduce import main as reproduce_main
+
         studies = [s.strip() for s in only.split(",") if s.strip()] if only else None
-        _exit_with(_entry("mcengine.reproduce", "reproduce")(only=studies, out_dir=out))
+        _exit_with(reproduce_main(only=studies, out_dir=out))
 
     _guarded(body, compiles=True)
+
+
+@app.command()
+def verify(
+    results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
+) -> None:
+    """Check a sweep dataset on demand: every committed part against the manifest.
+
+    Prints a one-paragraph summary and exits 0 if the dataset is whole; exits 2 listing
+    the problems (a part missing, truncated, duplicated or edited; no manifest) otherwise.
+    """
+
+    def body() -> None:
+        from mcengine.results.store import verify_dataset
+
+        typer.echo(verify_dataset(results_dir))
+
+    _guarded(body)
 
 
 @app.command()
@@ -315,7 +359,12 @@ def certificate(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """The two-vertex LMI robustness certificate (K_N, common P, spectral radii, ...)."""
-    _guarded(lambda: _exit_with(_entry("mcengine.analysis.certificate", "certificate")(json=as_json)))
+    def body() -> None:
+        from mcengine.analysis.certificate import main as run_certificate
+
+        _exit_with(run_certificate(json=as_json))
+
+    _guarded(body)
 
 
 @app.command()
@@ -340,7 +389,13 @@ def bench(
              "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds, "solver": solver,
              "admm_buffer": admm_buffer}
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
-    _guarded(lambda: _exit_with(_entry("mcengine.bench", "bench")(**kwargs)))
+
+    def body() -> None:
+        from mcengine.bench import main as run_bench
+
+        _exit_with(run_bench(**kwargs))
+
+    _guarded(body)
 
 
 def main() -> None:

@@ -447,35 +447,66 @@ def problems(config: StudyConfig) -> list[Problem]:
 
 
 def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
-    if out is not None:
-        return Path(out)
-    return Path(config.out) if config.out is not None else Path("results") / config.study
+    """``out`` argument > ``out:`` config key > ``results/<study>/`` (an empty one is refused)."""
+    return out_target(config, out).path
 
 
-def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool = False) -> pd.DataFrame:
-    """Check (exit-2 errors before any compute), differentiate, print, write gradient.parquet."""
+def out_target(config: StudyConfig, out: str | Path | None = None):
+    from mcengine.results import outdir
+
+    return outdir.choose(out, config.out, Path("results") / config.study)
+
+
+def result_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
+    """What gradient.parquet carries (``pd.read_parquet(f).attrs``): the resolved config with
+    its ``gradient`` section, the result hash (so a rerun of another config into the
+    directory is refused, :func:`mcengine.results.outdir.check_owner`), provenance."""
+    import json
+
+    from mcengine.results import outdir, provenance
+
+    cfg = json.loads(provenance.config_json(config))
+    cfg["gradient"] = _spec(config).model_dump(mode="python")  # left out of the dump (and the hash) of a sweep
+    return {"mcengine.config": cfg,
+            "mcengine.config_hash": provenance.config_hash(config),
+            outdir.RESULT_HASH_KEY: outdir.result_hash(config, "gradient"),
+            "mcengine.provenance": {**provenance.collect(config.backend, config), "finished_at": provenance.now(),
+                                    "wall_s": wall_s}}
+
+
+def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool = False,
+                 force: bool = False) -> pd.DataFrame:
+    """Check (exit-2 errors before any compute: the ``gradient:`` section, ``devices``, the
+    output directory, created and probe-written now, and another config's gradient.parquet
+    in it unless ``force``), differentiate, print, write gradient.parquet."""
+    from mcengine import preflight
+    from mcengine.results import outdir
+
     _spec(config)
     issues = check(config)
     if issues:
         raise ConfigError(issues)
-    out_dir = default_out_dir(config, out)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise ConfigError([Issue("out", f"{out_dir} exists and is not a directory")])
-    if out_dir.is_dir() and any(out_dir.glob("part-*.parquet")):
-        raise ConfigError([Issue("out", f"{out_dir} holds a sweep dataset (part-*.parquet); {GRADIENT_FILE} there "
-                                 "would be read with it by pandas.read_parquet(DIR): use another --out DIR")])
-    frames = []
-    for pb in problems(config):
-        _note(f"{pb.controller}: d({', '.join(pb.outputs)}) / d({', '.join(pb.parameters)}) over "
-              f"{len(pb.seeds)} seeds", quiet)
-        frames.append(gradient_table(pb, differentiate(pb, quiet)))
-    df = pd.concat(frames, ignore_index=True)
-    df.insert(0, "study", config.study)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path = out_dir / GRADIENT_FILE
-    tmp = out_dir / f".{GRADIENT_FILE}.tmp-{os.getpid()}"
-    df.to_parquet(tmp, index=False)
-    os.replace(tmp, path)
+    target = out_target(config, out)
+    preflight.check_runtime(config)
+    outdir.check(target)
+    outdir.check_owner(target.path / GRADIENT_FILE, outdir.result_hash(config, "gradient"), force)
+    with preflight.writing(config, target) as o:
+        t0 = time.perf_counter()
+        frames = []
+        for pb in problems(config):
+            _note(f"{pb.controller}: d({', '.join(pb.outputs)}) / d({', '.join(pb.parameters)}) over "
+                  f"{len(pb.seeds)} seeds", quiet)
+            frames.append(gradient_table(pb, differentiate(pb, quiet)))
+        df = pd.concat(frames, ignore_index=True)
+        df.insert(0, "study", config.study)
+        df.attrs = result_attrs(config, time.perf_counter() - t0)
+        path = o.path / GRADIENT_FILE
+        tmp = o.path / f".{GRADIENT_FILE}.tmp-{os.getpid()}"
+        try:
+            df.to_parquet(tmp, index=False)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
     print(summary_text(df))
     print(f"wrote {path}")
     return df
@@ -488,6 +519,6 @@ def summary_text(df: pd.DataFrame) -> str:
     return show.to_string(index=False, float_format=lambda v: f"{v:.6g}")
 
 
-def main(config: StudyConfig, out_dir: str | Path | None = None, quiet: bool = False) -> int:
-    run_gradient(config, out_dir, quiet)
+def main(config: StudyConfig, out_dir: str | Path | None = None, quiet: bool = False, force: bool = False) -> int:
+    run_gradient(config, out_dir, quiet, force)
     return 0

@@ -10,6 +10,7 @@ the numerical code converts once, in :func:`mcengine.plant.mjcf` /
 from __future__ import annotations
 
 import math
+import os
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -111,6 +112,11 @@ class SurfaceParams(_Frozen):
                 raise ValueError("a trace is only read with surface.kind: recorded")
             from mcengine.scenario.recorded import load_trace  # I/O at the edge: checked here, once
 
+            # Absolute, so the resolved config names one file wherever it is read back (a
+            # manifest, another working directory). A relative path here is relative to the
+            # working directory; mcengine.config.load resolves the ones written in a config
+            # file against the file's directory before they get here.
+            v = os.path.abspath(v)
             load_trace(v)
         return v
 
@@ -221,7 +227,7 @@ class TaskParams(_Frozen):
         0.80, gt=0, description="lateral shear budget of the violation metric (the controllers' "
         "own v_shear_mm_s is a tuning, not the metric)")
 
-    @field_validator("approach_s", "ramp_s", "free_window_s", "contact_window_s")
+    @field_validator("approach_s", "ramp_s", "free_window_s", "contact_window_s", "drift_window_s")
     @classmethod
     def _increasing(cls, v: tuple[float, float]) -> tuple[float, float]:
         # A zero-length blend divides by zero: the reference would be NaN.
@@ -257,12 +263,19 @@ class Params(_Frozen):
         """Latencies and the sample period must be whole ticks that the sensor's ring
         buffer can hold (``sensor.latency_ms``, ``controller.latency_ms``, ``sensor.rate_hz``)."""
         Ts_ms = self.plant.timestep_s * 1e3
-        for name, ms in (("sensor.latency_ms", self.sensor.latency_ms),
-                         ("controller.latency_ms", self.controller.latency_ms),
-                         ("sensor.rate_hz", 1000.0 / self.sensor.rate_hz)):
+        period_ms = 1000.0 / self.sensor.rate_hz
+        for name, given, ms in (("sensor.latency_ms", f"{self.sensor.latency_ms:g} ms", self.sensor.latency_ms),
+                                ("controller.latency_ms", f"{self.controller.latency_ms:g} ms", self.controller.latency_ms),
+                                ("sensor.rate_hz", f"{self.sensor.rate_hz:g} Hz (a sample period of {period_ms:g} ms)",
+                                 period_ms)):
             ticks = ms / Ts_ms
             if abs(ticks - round(ticks)) > 1e-9:
-                raise ValueError(f"{name}: {ms:g} ms is not a whole number of {Ts_ms:g} ms ticks")
+                raise ValueError(f"{name}: {given} is not a whole number of {Ts_ms:g} ms ticks (plant.timestep_s)")
         if round(self.sensor.latency_ms / Ts_ms) >= SENSOR_BUFFER_TICKS:
             raise ValueError(f"sensor.latency_ms: at most {SENSOR_BUFFER_TICKS - 1} ticks of latency are supported")
+        # The rollout runs round(duration_s / timestep_s) ticks (mcengine.rollout.tick.n_steps):
+        # zero ticks would be an episode that measures nothing yet reports `ok`.
+        if round(self.duration_s / self.plant.timestep_s) < 1:
+            raise ValueError(f"duration_s: {self.duration_s:g} s is shorter than one {Ts_ms:g} ms tick "
+                             "(plant.timestep_s), so the episode would have no steps")
         return self

@@ -19,6 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from mcengine.analysis.paper import ORDERINGS, PAPER, STUDIES, study_table
+from mcengine.results.store import read_results
 
 __all__ = ["STUDIES", "PAPER", "STUDY_FIGURES", "study_table", "study_figures", "report", "main"]
 
@@ -128,7 +129,7 @@ def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
         figs: list[tuple[str, Path]] = []
         notes: list[str] = []
         if d.is_dir():
-            df = pd.read_parquet(d)
+            df = read_results(d)[0]  # the committed parts, each checked against the manifest
             backend = ", ".join(sorted(df["backend"].unique()))
             parts += ["", f"## {study} (backend {backend}, {len(df)} episodes)", "", study_table(study, df)]
             if study in ORDERINGS:
@@ -167,14 +168,22 @@ def main(only: list[str] | None = None, out_dir: Path | None = None,
     from mcengine.rollout.compiled import release_compiled
     from mcengine.sweep import run_sweep
 
-    out = Path(out_dir) if out_dir else Path("results")
+    from mcengine import preflight
+    from mcengine.results import outdir
+
+    target = outdir.choose(out_dir, None, Path("results"))
     studies = [s for s in STUDIES if not only or s in only]
     unknown = sorted(set(only or []) - set(STUDIES))
     if unknown:  # before any compute: exit 2 through the CLI
         raise ConfigError(f"--only: unknown studies {', '.join(unknown)}; choose from {', '.join(STUDIES)}")
+    # every study's config and runtime keys, and the output directory, before the first sweep
+    configs = {study: load_config(Path("configs") / f"{study}.yaml") for study in studies}
+    for cfg in configs.values():
+        preflight.check_runtime(cfg)
+    out = outdir.prepare(target).path
     extra = {s: list(f) for s, f in (extra_figures or {}).items()}
     for study in studies:
-        cfg = load_config(Path("configs") / f"{study}.yaml")
+        cfg = configs[study]
         run_sweep(cfg, out / study, quiet=False)
         if study in TRACE_STUDIES:  # one episode per controller, as `mcengine run` draws it
             extra.setdefault(study, []).append((f"{study} traces (`mcengine run configs/{study}.yaml`)",

@@ -20,6 +20,7 @@ import pandas as pd
 from mcengine.params import GRAVITY, Params
 
 UM, MM_S, MN = 1e6, 1e3, 1e3
+TRACES_FILE = "traces.parquet"
 
 
 def window_labels(params: Params, t: np.ndarray) -> np.ndarray:
@@ -112,22 +113,47 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
     return rows, table
 
 
-def main(config, out_dir: str | Path | None = None, seed: int | None = None) -> int:
-    """`mcengine run`: write the trace table and figure, print the metrics and the paths."""
+def out_target(config, out_dir: str | Path | None = None):
+    """``--out`` > ``results/<study>_run/`` (the config's ``out:`` key is the sweep's dataset, not used here)."""
+    from mcengine.results import outdir
+
+    return outdir.choose(out_dir, None, Path("results") / f"{config.study}_run")
+
+
+def main(config, out_dir: str | Path | None = None, seed: int | None = None, force: bool = False) -> int:
+    """`mcengine run`: write the trace table and figure, print the metrics and the paths.
+
+    Before any rollout: the seed, the plan, ``devices`` and the output directory (created
+    and probe-written; another config's traces.parquet in it kept unless ``force``, while
+    a rerun of the same config, with any ``--seed``, overwrites it)."""
+    from mcengine import preflight
     from mcengine.analysis import figures
+    from mcengine.config.schema import check_seed
+    from mcengine.results import outdir, provenance
     from mcengine.results.store import write_table
 
-    out = Path(out_dir) if out_dir else Path("results") / f"{config.study}_run"
-    rows, table = run_traces(config, seed)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = [write_table(table, out / "traces.parquet")]
-    dof, hover = config.plant.dof, config.task.hover_only
-    draw = figures.traces_drift if hover else (figures.traces_3dof if dof == 3 else figures.traces_1dof)
-    paths.append(draw(table, out / "traces.png"))
+    if seed is not None:
+        check_seed(seed, "--seed")  # the rule of `seeds:` (0 .. 2**32 - 1), so run and sweep accept the same seeds
+    specs = _episodes(config, seed)
+    target = out_target(config, out_dir)
+    h = outdir.result_hash(config)
+    preflight.check_runtime(config)
+    outdir.check(target)
+    outdir.check_owner(target.path / TRACES_FILE, h, force)
+    with preflight.writing(config, target) as o:
+        out = o.path
+        rows, table = run_traces(config, seed)
+        meta = {outdir.RESULT_HASH_KEY: h, "mcengine.config_hash": provenance.config_hash(config),
+                "mcengine.config": provenance.config_json(config),
+                "mcengine.seed": str(specs[0].seed)}
+        paths = [write_table(table, out / TRACES_FILE, metadata=meta)]
+        dof, hover = config.plant.dof, config.task.hover_only
+        draw = figures.traces_drift if hover else (figures.traces_3dof if dof == 3 else figures.traces_1dof)
+        paths.append(draw(table, out / "traces.png"))
     summary = pd.DataFrame([{"controller": s.controller, **dict(s.point),
                              **{k: r[k] for k in ("status", "t_fail_s")},
                              **{k: v for k, v in r.items() if k.endswith(("_um", "_mm_s", "_mN"))}}
-                            for s, r in zip(_episodes(config, seed), rows)])
+                            for s, r in zip(specs, rows)])
     print(summary.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     for p in paths:
         print(p)

@@ -24,27 +24,18 @@ from typing import Any
 import pandas as pd
 
 from mcengine.config.plan import make_plan
-from mcengine.config.schema import Issue, StudyConfig
+from mcengine.config.schema import StudyConfig
 from mcengine.episode import EpisodeSpec
 from mcengine.results import provenance
 from mcengine.results.store import SweepStore
 
-__all__ = ["SweepError", "default_out_dir", "run_sweep", "summary_text"]
+__all__ = ["SweepError", "run_sweep", "summary_text"]
 
 Runner = Callable[[Sequence[EpisodeSpec], str], Sequence[Mapping[str, Any]]]
 
 
 class SweepError(RuntimeError):
     """A runtime failure of a sweep (CLI exit 1); completed chunks stay on disk."""
-
-
-def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
-    """``out`` argument > ``out:`` config key > ``results/<study>/`` (relative to the CWD)."""
-    if out is not None:
-        return Path(out)
-    if config.out is not None:
-        return Path(config.out)
-    return Path("results") / config.study
 
 
 def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
@@ -78,19 +69,19 @@ def run_sweep(
 ) -> pd.DataFrame:
     """Run (or resume) a sweep into ``out_dir`` and return every row, read back from disk.
 
-    Raises ConfigError (bad grid point) or ResultsDirError (directory conflict) before
-    anything is written; SweepError for runtime failures.
+    Raises ConfigError (bad grid point) before anything is written, ResultsDirError
+    (directory conflict, a sweep already writing there, a path that cannot be created,
+    locked or written) before any compute; SweepError for runtime failures. From the
+    store's construction on, the directory exists, is locked and (once ``start`` ran)
+    holds the manifest, so a failure in the first chunk leaves only the manifest.
     """
-    plan = make_plan(config)
-    out = default_out_dir(config, out_dir)
-    if config.backend == "jax" and config.devices != "all":
-        from mcengine.config.schema import ConfigError
-        from mcengine.rollout.devices import local_devices
+    from mcengine import preflight
+    from mcengine.results import outdir
 
-        try:
-            local_devices(config.devices)
-        except ValueError as e:
-            raise ConfigError([Issue("devices", str(e))]) from None
+    plan = make_plan(config)
+    out = outdir.choose(out_dir, config.out, Path("results") / config.study).path  # refuses "" and `out: ""`
+    preflight.check_runtime(config)
+    outdir.check(out, allow_dataset=True)  # not a file, not inside another dataset; the store creates, locks, probes
     with SweepStore(out, plan, force=force) as store:
         plan = store.plan  # a complete sweep is read back with its stored chunk size
         stored_commit = (store.manifest or {}).get("git_commit")
@@ -147,6 +138,6 @@ def _run_chunks(store: SweepStore, pending: Sequence[int], runner: Runner, quiet
                     f"chunk {index} (episodes {r.start}..{r.stop - 1}) failed: {type(err).__name__}: {err}"
                 ) from err
             if prov is None:  # after the runner ran, so jax's device and x64 flag are final
-                prov = {**provenance.collect(backend), "sweep_started_at": provenance.now()}
+                prov = {**provenance.collect(backend, plan.config), "sweep_started_at": provenance.now()}
             store.write_chunk(index, rows, prov)
             bar.update(len(specs))

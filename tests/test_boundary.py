@@ -309,7 +309,7 @@ def test_sweep_refuses_boundary_config_and_boundary_needs_section(tmp_path, no_c
     f = tmp_path / "afile"
     f.write_text("x")
     r = CliRunner().invoke(app, ["boundary", str(p), "--out", str(f)])
-    assert r.exit_code == 2 and "`out`" in r.stderr and "not a directory" in r.stderr
+    assert r.exit_code == 2 and "--out" in r.stderr and "not a directory" in r.stderr
     assert not out.exists()
 
 

@@ -82,11 +82,11 @@ def test_a_compiling_command_turns_the_cache_on(cache_env, tmp_path):
 
 
 def test_help_and_bench_leave_it_alone(cache_env, monkeypatch):
-    import mcengine.cli as cli
-
     assert CliRunner().invoke(app, ["sweep", "--help"]).exit_code == 0
     seen = []
-    monkeypatch.setattr(cli, "_entry", lambda *a: lambda **kw: seen.append(os.environ.get(compile_cache.JAX_DIR)))
+    import mcengine.bench
+
+    monkeypatch.setattr(mcengine.bench, "main", lambda **kw: seen.append(os.environ.get(compile_cache.JAX_DIR)))
     assert CliRunner().invoke(app, ["bench", "--sizes", "8"]).exit_code == 0
     assert seen == [None] and compile_cache.JAX_DIR not in os.environ
     assert not os.path.exists(cache_env)

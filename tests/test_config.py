@@ -280,10 +280,6 @@ def test_delegating_commands(tmp_path, monkeypatch):
     import types
 
     runner = CliRunner()
-    monkeypatch.setitem(sys.modules, "mcengine.bench", None)  # as if the module did not exist
-    r = runner.invoke(app, ["bench", "--cpu-episodes", "3"])
-    assert r.exit_code == 1 and "not available yet" in r.stderr and "Traceback" not in r.output
-
     calls = {}
     fake = types.ModuleType("fake")
     fake.main = lambda *a, **k: calls.setdefault(len(calls), (a, k)) and 0

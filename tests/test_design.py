@@ -24,6 +24,7 @@ GOOD = """\
 study: d
 controllers: [lab_pd]
 duration_s: 0.3
+task: {free_window_s: [0.1, 0.2], contact_window_s: [0.2, 0.3]}  # inside the short episode: outputs are not NaN
 backend: cpu
 design:
   method: sobol

@@ -244,13 +244,14 @@ def test_reproduce_unknown_study_exits_2(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-def test_reproduce_report_notes_a_figure_it_cannot_draw(studies, tmp_path):
+def test_reproduce_report_notes_a_figure_it_cannot_draw(studies, tmp_path, monkeypatch):
     from mcengine import reproduce
     from mcengine.results.store import read_results
 
-    df, _ = read_results(studies / "noise")
+    df, meta = read_results(studies / "noise")
     (tmp_path / "noise").mkdir()
-    df.drop(columns="shear_violation_contact_ms").to_parquet(tmp_path / "noise" / "part-00000.parquet")
+    # a dataset that lacks a column the figure needs (reproduce reads it through read_results)
+    monkeypatch.setattr(reproduce, "read_results", lambda d: (df.drop(columns="shear_violation_contact_ms"), meta))
     text = reproduce.report(tmp_path, ("noise",))
     assert "_noise_envelope.png not drawn: noise_envelope: the table has no column(s) shear_violation_contact_ms" in text
     assert "![" not in text and not list(tmp_path.glob("*.png"))

@@ -155,9 +155,10 @@ def failing_dirs(tmp_path_factory):
     return out
 
 
-def test_on_fail_error_refuses_with_exit_1(failing_dirs, tmp_path):
+def test_on_fail_error_refuses_with_exit_2(failing_dirs, tmp_path):
+    """A dataset the analysis cannot use as configured is the user's to fix (exit 2), not a crash."""
     r = CliRunner().invoke(app, ["sensitivity", str(failing_dirs["error"]), "--out", str(tmp_path / "o")])
-    assert r.exit_code == 1, r.output
+    assert r.exit_code == 2, r.output
     assert "status != ok" in r.stderr and "on_fail" in r.stderr and "Traceback" not in r.output
     assert not (tmp_path / "o").exists()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -88,6 +89,10 @@ def test_layout_columns_and_pandas_reads_dir(tmp_path):
     m = json.loads((out / MANIFEST_NAME).read_text())
     assert m["completed_chunks"] == list(range(6)) and m["complete"] and m["total_episodes"] == N
     assert m["chunk_size"] == 3 and m["config_hash"] == config_hash(cfg())
+    assert m["format"] == "mcengine-results/2" and list(m["parts"]) == [f"part-{i:05d}.parquet" for i in range(6)]
+    for name, entry in m["parts"].items():  # each committed part: its rows and the sha256 of its bytes
+        assert entry == {"rows": pq.ParquetFile(out / name).metadata.num_rows,
+                         "sha256": hashlib.sha256((out / name).read_bytes()).hexdigest()}
 
 
 def test_metadata_config_hash_and_provenance(tmp_path):
@@ -135,13 +140,16 @@ def test_part_not_in_manifest_is_verified_not_duplicated(tmp_path):
     out = tmp_path / "o"
     run(cfg(), out)
     m = json.loads((out / MANIFEST_NAME).read_text())
+    full = dict(m["parts"])
     m["completed_chunks"] = [0, 1]  # crash between rename of parts 2.. and the manifest update
+    m["parts"] = {k: v for k, v in m["parts"].items() if k < "part-00002"}
     m["complete"] = False
     (out / MANIFEST_NAME).write_text(json.dumps(m))
     again = FakeRunner()
     df = run(cfg(), out, again)
     assert again.calls == 0 and df.episode_id.is_unique and len(df) == N
-    assert json.loads((out / MANIFEST_NAME).read_text())["completed_chunks"] == list(range(6))
+    m = json.loads((out / MANIFEST_NAME).read_text())
+    assert m["completed_chunks"] == list(range(6)) and m["parts"] == full  # verified, then recorded with checksums
 
 
 def test_corrupt_or_foreign_part_is_recomputed_and_temp_files_removed(tmp_path):
@@ -215,11 +223,19 @@ def test_foreign_files_and_lock_refused(tmp_path):
             SweepStore(out, plan)
 
 
-def test_runner_failure_before_first_chunk_writes_nothing(tmp_path):
+def test_runner_failure_in_first_chunk_leaves_only_the_manifest(tmp_path):
     out = tmp_path / "new" / "o"
     with pytest.raises(SweepError, match="chunk 0"):
         run(cfg(), out, FakeRunner(fail_at_call=1))
-    assert not out.exists()
+    assert os.listdir(out) == [MANIFEST_NAME]  # the lock and config hash came before the first chunk
+    m = json.loads((out / MANIFEST_NAME).read_text())
+    assert m["config_hash"] == config_hash(cfg()) and m["parts"] == {} and not m["complete"]
+    with pytest.raises(ResultsDirError, match="no committed parts yet"):
+        read_results(out)
+    other = FakeRunner()  # nothing committed, nothing to mix: another config takes the directory over
+    df = run(cfg(seeds={"start": 0, "count": 1}), out, other)
+    assert len(df) == 8 and other.episodes == list(range(8))
+    assert json.loads((out / MANIFEST_NAME).read_text())["config_hash"] == config_hash(cfg(seeds={"start": 0, "count": 1}))
 
 
 def test_cli_runtime_failures_exit_1(tmp_path, monkeypatch):
@@ -228,7 +244,7 @@ def test_cli_runtime_failures_exit_1(tmp_path, monkeypatch):
     monkeypatch.setattr(mcengine.episode, "run_episodes", lambda specs, backend: [{"status": "ok"}])  # 1 row for 2
     r = CliRunner().invoke(app, ["sweep", str(c), "--out", str(tmp_path / "o"), "-q"])
     assert r.exit_code == 1 and "1 rows for 2 episodes" in r.stderr
-    assert not (tmp_path / "o").exists()  # backend=ray without Ray (exit 2): tests/test_ray.py
+    assert os.listdir(tmp_path / "o") == [MANIFEST_NAME]  # backend=ray without Ray (exit 2): tests/test_ray.py
 
 
 def test_keyboard_interrupt_keeps_whole_chunks(tmp_path):

@@ -24,10 +24,16 @@ import pandas as pd
 from mcengine.metrics import MAIN_METRICS  # the declared list (metrics.Metric.main)
 from mcengine.results.store import fixed_columns, read_results
 
-__all__ = ["MAIN_METRICS", "metric_columns", "summarize", "fmt_num", "fmt_mean_std", "markdown_table", "render",
+__all__ = ["MAIN_METRICS", "UnknownMetricError", "metric_columns", "summarize", "fmt_num", "fmt_mean_std", "markdown_table", "render",
            "report_text"]
 
 FORMATS = ("table", "markdown", "csv")
+
+
+class UnknownMetricError(ValueError):
+    """``--metrics`` names a column the dataset does not have (CLI exit 2, "--metrics: ...").
+
+    Its own type, so a ValueError from reading a corrupt part is never blamed on ``--metrics``."""
 
 
 def axes_of(df: pd.DataFrame, meta: dict[str, Any] | None = None) -> list[str]:
@@ -130,7 +136,7 @@ def report_text(results_dir: str | Path, fmt: str = "table", metrics: Sequence[s
     if metrics:
         unknown = [m for m in metrics if m not in available]
         if unknown:
-            raise ValueError(f"unknown metric(s) {', '.join(unknown)}; available: {', '.join(available)}")
+            raise UnknownMetricError(f"unknown metric(s) {', '.join(unknown)}; available: {', '.join(available)}")
         available = list(metrics)
     text = render(summarize(df, axes, available), available, fmt)
     return text if fmt == "csv" else f"{header(df, std=True)}\n\n{text}\n"

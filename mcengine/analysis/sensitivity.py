@@ -30,7 +30,9 @@ sequence are themselves Saltelli designs (SALib writes the rows of one base samp
 together). Prefixes below 2 are skipped.
 
 Output (``--out DIR``, default ``RESULTS_DIR/_sensitivity/``: a name starting with
-``_``, so ``pandas.read_parquet(RESULTS_DIR)`` and sweep resume ignore it):
+``_``, so ``pandas.read_parquet(RESULTS_DIR)`` and sweep resume ignore it; the dataset
+itself, a visible directory inside it or an existing file is refused before the
+analysis, :mod:`mcengine.results.outdir`):
 ``indices.parquet``, ``indices_s2.parquet`` (second order only) and ``indices.png``.
 """
 
@@ -66,7 +68,7 @@ INDEX_COLUMNS = {
 
 
 class SensitivityError(RuntimeError):
-    """The dataset cannot be analysed as declared (CLI exit 1): failures under on_fail: error, NaN metrics, missing rows."""
+    """The dataset cannot be analysed as declared (CLI exit 2: the user fixes the dataset or the design): failures under on_fail: error, NaN metrics, missing rows."""
 
 
 # --------------------------------------------------------------------------- input
@@ -352,14 +354,20 @@ def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, boot
     if seed < 1:
         raise ConfigError(f"--seed: given {seed}; must be >= 1 (SALib's sobol.analyze treats seed 0 as "
                           "'unseeded', so its confidence half-widths would not be reproducible)")
+    from mcengine.results import outdir
+
+    # the output first (not a file, not the dataset or inside it, creatable), then the
+    # dataset, then created and probe-written: nothing is analysed that cannot be written
+    target = outdir.choose(out_dir, None, Path(results_dir) / "_sensitivity")
+    outdir.check(target)
     df, design, _ = load_design(results_dir)
-    ind, s2 = compute_indices(df, design, bootstrap=bootstrap, seed=seed)
-    out = Path(out_dir) if out_dir is not None else Path(results_dir) / "_sensitivity"
-    out.mkdir(parents=True, exist_ok=True)
-    ind.to_parquet(out / "indices.parquet", index=False)
-    if len(s2):
-        s2.to_parquet(out / "indices_s2.parquet", index=False)
-    plot(ind, design, out / "indices.png", bootstrap)
+    with outdir.writing(target) as o:
+        out = o.path
+        ind, s2 = compute_indices(df, design, bootstrap=bootstrap, seed=seed)
+        ind.to_parquet(out / "indices.parquet", index=False)
+        if len(s2):
+            s2.to_parquet(out / "indices_s2.parquet", index=False)
+        plot(ind, design, out / "indices.png", bootstrap)
     print(table_text(ind, design, bootstrap), flush=True)
     if len(s2):
         full = s2[s2.n_base == s2.n_base.max()]

@@ -245,7 +245,7 @@ def run_chunks(store, pending: Sequence[int], bar, runner: Runner | None = None,
                     f"are spent: {err}"
                 ) from err
             if base is None:
-                base = {**provenance.collect("ray"), "sweep_started_at": provenance.now()}
+                base = {**provenance.collect("ray", store.plan.config), "sweep_started_at": provenance.now()}
             worker = {**out["worker"], "submit_to_result_seconds": time.perf_counter() - t_submit}
             prov = {**base, **{k: worker.get(k) for k in ("device", "jax_backend", "jax_device_count")},
                     "ray": info, "worker": worker}

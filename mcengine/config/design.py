@@ -49,7 +49,8 @@ from mcengine.config.schema import (
 if TYPE_CHECKING:
     from mcengine.config.schema import StudyConfig
 
-__all__ = ["DesignPoint", "design_issues", "design_points", "salib_problem", "unit_samples", "block_labels", "rows_per_group"]
+__all__ = ["DesignPoint", "design_issues", "design_points", "salib_problem", "unit_samples", "block_labels", "rows_per_group",
+           "n_rows"]
 
 DESIGN_COLUMNS = ("design_row", "design_block")
 
@@ -81,6 +82,13 @@ def rows_per_group(design: DesignConfig) -> int:
     if design.method == "morris":
         return d + 1
     return 1
+
+
+def n_rows(design: DesignConfig) -> int:
+    """The number of rows SALib's sampler returns, without sampling: ``n`` groups of
+    :func:`rows_per_group` rows (latin: ``n`` rows). Lets the plan's size be checked
+    before a huge ``design.n`` allocates its matrix."""
+    return design.n * rows_per_group(design)
 
 
 def unit_samples(design: DesignConfig) -> np.ndarray:
@@ -263,4 +271,26 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             issues.append(Issue(f"design.outputs[{i}]", f"{name!r} is not a metric of the {'/'.join(map(str, sorted(dofs)))}-DOF "
                                 f"controllers{hint}; metrics: {', '.join(allowed)}"))
+        else:
+            issues += _window_issues(config, i, name)
     return issues
+
+
+def _window_issues(config: "StudyConfig", i: int, name: str) -> list[Issue]:
+    """An output measured in a window that starts at or after the episode's end is NaN on
+    every row (no tick in the window), so the analysis would have nothing to analyse; the
+    boundary and gradient commands refuse such a metric the same way. With ``duration_s``
+    sampled, its lower bound is the shortest episode."""
+    from mcengine.metrics import METRICS
+
+    windows = {m.window for m in METRICS if m.name == name} - {"all"}
+    sampled = config.design.parameters.get("duration_s")
+    shortest, which = (sampled.bounds[0], "the lower bound of design.parameters.duration_s") if sampled is not None \
+        else (config.duration_s, "duration_s")
+    for w in sorted(windows):
+        start = getattr(config.task, f"{w}_window_s")[0]
+        if shortest <= start:
+            return [Issue(f"design.outputs[{i}]", f"{name!r} is measured in the {w} window, which starts at "
+                          f"task.{w}_window_s[0] = {start:g} s, but {which} = {shortest:g} s ends the episode "
+                          "before it (the output would be NaN on every row); lengthen duration_s or move the window")]
+    return []

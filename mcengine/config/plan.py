@@ -12,6 +12,10 @@ With a ``design:`` the points are the design's rows in SALib's order (each carry
 ``design_row`` and ``design_block``, which become result columns with the sampled
 values); ``noise: per_row`` gives row i the one seed ``seeds.start + i``.
 
+Episodes are not stored: :class:`Plan` computes episode ``i`` from ``i`` (only the points
+and their Params are held), and the config's ``max_points`` / ``max_episodes`` bound the
+plan before any of it is built (:meth:`StudyConfig.plan_counts`).
+
 Everything random derives from ``seed`` alone (the numerics guarantee it): results
 are paired across controllers and grid points and do not depend on chunking.
 """
@@ -59,10 +63,16 @@ def params_at(base: dict[str, Any], point: Mapping[str, Any]) -> Params:
 
 @dataclass(frozen=True)
 class Plan:
+    """The episodes of a study, built on demand.
+
+    Only the points and their validated :class:`Params` are held (one per point); an
+    episode is ``(controller, point, seed)`` computed from its id, so a chunk costs its
+    own size and a 10^8-episode seed sweep (with ``max_episodes`` raised) needs no
+    10^8-row list. ``episodes`` still gives the whole tuple for small plans."""
+
     config: StudyConfig
     points: tuple[Mapping[str, Any], ...]
     params: tuple[Params, ...]  # one per point
-    episodes: tuple[EpisodeSpec, ...]
     chunk_size: int
 
     @property
@@ -70,21 +80,44 @@ class Plan:
         return self.config.axes
 
     @property
+    def per_row(self) -> bool:
+        """``design.noise: per_row``: point i runs the one seed ``seeds.start + i``."""
+        return self.config.design is not None and self.config.design.noise == "per_row"
+
+    @property
+    def _seeds_per_point(self) -> int:
+        return 1 if self.per_row else self.config.seeds.count
+
+    @property
     def n_episodes(self) -> int:
-        return len(self.episodes)
+        return len(self.config.controllers) * len(self.points) * self._seeds_per_point
 
     @property
     def n_chunks(self) -> int:
-        return -(-len(self.episodes) // self.chunk_size)
+        return -(-self.n_episodes // self.chunk_size)
+
+    def episode(self, episode_id: int) -> EpisodeSpec:
+        """Episode ``episode_id`` in plan order: controllers x points x seeds, seeds innermost."""
+        if not 0 <= episode_id < self.n_episodes:
+            raise IndexError(f"episode {episode_id} out of range 0..{self.n_episodes - 1}")
+        s = self._seeds_per_point
+        controller, rest = divmod(episode_id, len(self.points) * s)
+        j, k = divmod(rest, s)
+        seed = self.config.seeds.start + (j if self.per_row else k)
+        return EpisodeSpec(episode_id, self.config.controllers[controller], seed, self.params[j], self.points[j])
+
+    @property
+    def episodes(self) -> tuple[EpisodeSpec, ...]:
+        """Every episode (built now: prefer :meth:`chunk` for large plans)."""
+        return tuple(self.episode(i) for i in range(self.n_episodes))
 
     def chunk_range(self, index: int) -> range:
         if not 0 <= index < self.n_chunks:
             raise IndexError(f"chunk {index} out of range 0..{self.n_chunks - 1}")
-        return range(index * self.chunk_size, min((index + 1) * self.chunk_size, len(self.episodes)))
+        return range(index * self.chunk_size, min((index + 1) * self.chunk_size, self.n_episodes))
 
     def chunk(self, index: int) -> tuple[EpisodeSpec, ...]:
-        r = self.chunk_range(index)
-        return self.episodes[r.start : r.stop]
+        return tuple(self.episode(i) for i in self.chunk_range(index))
 
     def chunks(self) -> Iterator[tuple[int, tuple[EpisodeSpec, ...]]]:
         for i in range(self.n_chunks):
@@ -92,7 +125,7 @@ class Plan:
 
     def rechunk(self, chunk_size: int) -> "Plan":
         """The same episodes cut into chunks of another size."""
-        return Plan(self.config, self.points, self.params, self.episodes, chunk_size)
+        return Plan(self.config, self.points, self.params, chunk_size)
 
 
 def design_plan_points(config: StudyConfig) -> list[dict[str, Any]]:
@@ -109,6 +142,9 @@ def make_plan(config: StudyConfig) -> Plan:
     ``noise: common`` gives controllers x rows x seeds, ``noise: per_row`` controllers x
     rows with row i on seed ``seeds.start + i``.
     """
+    size_issues = config._check_seeds_and_size()  # again: a config may be built without validation
+    if size_issues:
+        raise ConfigError(size_issues)
     base = config.base_params().model_dump()
     design = config.design
     points = design_plan_points(config) if design is not None else grid_points(config)
@@ -125,11 +161,4 @@ def make_plan(config: StudyConfig) -> Plan:
     if issues:
         raise ConfigError(issues[:10] + ([Issue(kind, f"... and {len(issues) - 10} more")] if len(issues) > 10 else []))
     frozen_points = tuple(MappingProxyType(dict(p)) for p in points)
-    episodes: list[EpisodeSpec] = []
-    per_row = design is not None and design.noise == "per_row"
-    for controller in config.controllers:
-        for i, (point, p) in enumerate(zip(frozen_points, params)):
-            seeds = [config.seeds.start + i] if per_row else config.seeds.values
-            for seed in seeds:
-                episodes.append(EpisodeSpec(len(episodes), controller, seed, p, point))
-    return Plan(config, frozen_points, tuple(params), tuple(episodes), config.chunk_size)
+    return Plan(config, frozen_points, tuple(params), config.chunk_size)

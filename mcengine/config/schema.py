@@ -54,13 +54,61 @@ __all__ = [
     "DesignParameter",
     "GradientSpec",
     "RaySettings",
+    "SEED_MAX",
     "SeedRange",
+    "check_seed",
     "StudyConfig",
     "LEAVES",
+    "LeafContext",
+    "key_text",
+    "quote_text",
+    "shorten",
     "issues_from_validation_error",
 ]
 
 # --------------------------------------------------------------------------- errors
+
+
+MAX_LISTED = 10
+"""At most this many problems are listed in a :class:`ConfigError`'s message ("... and N more")."""
+
+ISSUE_LIMIT = 1000
+"""Characters of one problem's sentence in a message (a longer one is cut with "...")."""
+
+PATH_LIMIT = 120
+"""Characters of a key path in a message (a user's key may be any length)."""
+
+MESSAGE_BUDGET = 3500
+"""Characters of the listed problems together; past it the rest are counted, not listed."""
+
+
+def shorten(text: str, limit: int) -> str:
+    """``text`` cut to at most ``limit`` characters, ending in "..." where it was cut."""
+    return text if len(text) <= limit else text[: max(limit - 3, 0)] + "..."
+
+
+def quote_text(text: str, limit: int = 80) -> str:
+    """``text`` quoted (as ``repr``) for a message, at most about ``limit`` characters of it:
+    an override of a thousand values is named by its start and its length."""
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
+
+
+def key_text(key: Any) -> str:
+    """One key of a path as a message shows it: as written, or quoted (``''``, ``'count '``)
+    where it is empty, has surrounding spaces, a backtick or characters that do not print."""
+    s = str(key)
+    if not s or s != s.strip() or "`" in s or not s.isprintable():
+        return repr(s).replace("`", "\\x60")
+    return s
+
+
+def _path_text(path: str) -> str:
+    """A whole key path for a message: never empty, never with a backtick, bounded."""
+    if not path or path[:1].isspace() or "`" in path or not path.isprintable():
+        path = key_text(path)
+    return shorten(path, PATH_LIMIT)
 
 
 @dataclass(frozen=True)
@@ -71,7 +119,8 @@ class Issue:
     message: str
 
     def __str__(self) -> str:
-        return f"`{self.path}`: {self.message}" if self.path else self.message
+        message = shorten(self.message, ISSUE_LIMIT)
+        return f"`{_path_text(self.path)}`: {message}" if self.path else message
 
 
 class ConfigError(Exception):
@@ -79,6 +128,10 @@ class ConfigError(Exception):
 
     Deliberately not a ``ValueError``: raised inside a pydantic validator it passes
     through unchanged, keeping its key paths.
+
+    ``issues`` holds every problem found; the message lists the first :data:`MAX_LISTED`
+    (within :data:`MESSAGE_BUDGET` characters) and counts the rest, so a list of a
+    thousand bad values gives a message of a few lines, not megabytes.
     """
 
     def __init__(self, issues: Sequence[Issue] | str, source: str | None = None):
@@ -94,18 +147,76 @@ class ConfigError(Exception):
         if len(self.issues) == 1:
             return f"{head}invalid config: {self.issues[0]}"
         lines = [f"{head}invalid config ({len(self.issues)} problems):"]
-        lines += [f"  - {i}" for i in self.issues]
+        size = 0
+        for n, issue in enumerate(self.issues):
+            line = f"  - {issue}"
+            if n and (n >= MAX_LISTED or size + len(line) > MESSAGE_BUDGET):
+                lines.append(f"  ... and {len(self.issues) - n} more")
+                break
+            lines.append(line)
+            size += len(line)
         return "\n".join(lines)
 
 
-def fmt_value(v: Any, limit: int = 60) -> str:
-    """A given value as the user would have typed it (YAML/JSON-ish), shortened."""
+class _Full(Exception):
+    """Raised inside :func:`fmt_value` once enough text was written."""
+
+
+def _scalar_text(x: Any) -> str:
     try:
-        s = json.dumps(v, allow_nan=True, default=repr)
+        return json.dumps(x, allow_nan=True)
     except (TypeError, ValueError):
-        s = repr(v)
-    s = s.replace("Infinity", "inf").replace("NaN", "nan")
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+        return json.dumps(repr(x))
+
+
+def fmt_value(v: Any, limit: int = 60) -> str:
+    """A given value as the user would have typed it (YAML/JSON-ish), shortened.
+
+    Written piece by piece and abandoned once past the limit: a YAML alias bomb (a few
+    lines of ``&a [*b, *b, ...]`` that expand to billions of items) or a cyclic
+    value must still give a short message promptly, so this never serialises the
+    whole value first (``json.dumps`` would)."""
+    budget = 3 * limit + 16  # "Infinity" -> "inf" shortens afterwards
+    parts: list[str] = []
+    size = 0
+
+    def emit(text: str) -> None:
+        nonlocal size
+        parts.append(text)
+        size += len(text)
+        if size > budget:
+            raise _Full
+
+    def walk(x: Any, depth: int) -> None:
+        if depth > 32:
+            emit("...")
+        elif isinstance(x, Mapping):
+            emit("{")
+            for i, (k, item) in enumerate(x.items()):
+                emit(", " if i else "")
+                key = _scalar_text(k)
+                emit(key if key.startswith('"') else json.dumps(key))
+                emit(": ")
+                walk(item, depth + 1)
+            emit("}")
+        elif isinstance(x, (list, tuple)):
+            emit("[")
+            for i, item in enumerate(x):
+                emit(", " if i else "")
+                walk(item, depth + 1)
+            emit("]")
+        else:
+            emit(_scalar_text(x))
+
+    cut = False
+    try:
+        walk(v, 0)
+    except _Full:
+        cut = True
+    s = "".join(parts).replace("Infinity", "inf").replace("NaN", "nan")
+    if cut or len(s) > limit:
+        return s[: limit - 3] + "..."
+    return s
 
 
 # --------------------------------------------------------------------------- leaves of Params
@@ -152,9 +263,18 @@ LEAVES: dict[str, Leaf] = _leaves()
 """Every dotted path that may be a grid/zip axis (and an override)."""
 
 
+def _list_of(item: str) -> str:
+    return f"a list of {item}s" if " " not in item else f"a list, each {item}"
+
+
 def describe_type(ann: Any) -> str:
     origin = typing.get_origin(ann)
     args = typing.get_args(ann)
+    if origin is Annotated:  # e.g. Annotated[int, Field(ge=1)]: the type and its bounds
+        bounds = [f"{op} {fmt_value(getattr(m, attr))}" for fi in args[1:]
+                  for m in (fi.metadata if isinstance(fi, FieldInfo) else [fi])
+                  for cls, attr, op in _BOUNDS if isinstance(m, cls)]
+        return describe_type(args[0]) + (" " + " and ".join(bounds) if bounds else "")
     if origin is Literal:
         return "one of " + ", ".join(fmt_value(a) for a in args)
     if origin in (typing.Union, types.UnionType):
@@ -162,12 +282,12 @@ def describe_type(ann: Any) -> str:
         return " or ".join(parts) + (", or null" if type(None) in args else "")
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis:
-            return f"a list of {describe_type(args[0])}s"
+            return _list_of(describe_type(args[0]))
         if args and all(a is args[0] for a in args):
             return f"a list of {len(args)} {describe_type(args[0])}s"
         return f"a list of {len(args)} items"
     if origin is list:
-        return f"a list of {describe_type(args[0])}s" if args else "a list"
+        return _list_of(describe_type(args[0])) if args else "a list"
     if origin is dict:
         return "a mapping"
     if ann is bool:
@@ -223,11 +343,52 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-class SeedRange(_Frozen):
-    """Seeds ``start, start+1, ..., start+count-1``; each one fixes every random stream."""
+SEED_MAX = 2**32 - 1
+"""The largest seed an episode can use. The episode key is ``jax.random.fold_in(PRNGKey(ROOT),
+seed)`` (:func:`mcengine.rollout.tick.episode_key`), which keeps the seed's low 32 bits:
+seed ``2**32`` would repeat seed 0's noise bit for bit, so larger seeds are refused."""
 
-    start: StrictInt = Field(0, ge=0, description="first seed")
-    count: StrictInt = Field(1, ge=1, description="number of seeds")
+
+def _seed_problem(value: Any, what: str) -> str | None:
+    """Why ``value`` cannot be a seed (None: it can). Integers only: a float such as
+    1e9 is refused rather than rounded, and true/false are not numbers."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        return f"given {fmt_value(value)}: {what} must be a whole number (an integer, not {type(value).__name__})"
+    if value < 0:
+        return f"given {fmt_value(value)}: {what} must be >= 0"
+    if value > SEED_MAX:
+        return (f"given {value}: {what} must be <= {SEED_MAX} (2**32 - 1): episode noise is keyed by the seed's "
+                f"32 bits, so seed {value} would repeat seed {value % 2**32}")
+    return None
+
+
+def check_seed(value: Any, key: str = "seed") -> int:
+    """``value`` as a seed an episode can use, or :class:`ConfigError` naming ``key``.
+
+    For command-line seeds (``mcengine run --seed``) that bypass :class:`SeedRange`:
+    the same rule, so ``run`` and ``sweep`` accept the same seeds (0 .. 2**32 - 1)."""
+    why = _seed_problem(value, "a seed")
+    if why is not None:
+        raise ConfigError([Issue(key, why)])
+    return value
+
+
+class SeedRange(_Frozen):
+    """Seeds ``start, start+1, ..., start+count-1``; each one fixes every random stream.
+
+    Every seed used must lie in 0 .. :data:`SEED_MAX` (2**32 - 1): beyond it the noise
+    would alias a smaller seed's (see :data:`SEED_MAX`)."""
+
+    start: StrictInt = Field(0, ge=0, description="first seed (0 .. 2**32 - 1)")
+    count: StrictInt = Field(1, ge=1, description="number of seeds (the last, start + count - 1, at most 2**32 - 1)")
+
+    @field_validator("start", mode="after")
+    @classmethod
+    def _start_fits(cls, v: int) -> int:
+        why = _seed_problem(v, "a seed")
+        if why is not None:
+            raise ValueError(why.split(": ", 1)[1])
+        return v
 
     @property
     def values(self) -> range:
@@ -267,7 +428,8 @@ class DesignConfig(_Frozen):
     )
     n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
     second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
-    seed: StrictInt = Field(0, ge=0, description="sampler seed (Sobol' scramble / morris / LHS): bit-reproducible design")
+    seed: StrictInt = Field(0, ge=0, le=SEED_MAX, description="sampler seed (Sobol' scramble / morris / LHS): "
+                            "bit-reproducible design (0 .. 2**32 - 1, NumPy's seed range)")
     levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
     noise: Literal["common", "per_row"] = Field(
         "common",
@@ -423,8 +585,19 @@ def _loc_path(loc: Iterable[Any]) -> str:
         elif part == "[key]":
             continue
         else:
-            out += f".{part}" if out else str(part)
+            out += f".{key_text(part)}" if out else key_text(part)
     return out
+
+
+MAX_EPISODES = 1_000_000
+"""Default ``max_episodes``. Episodes are built per chunk on demand, so the plan itself is small;
+the bound is against a typo (``seeds.count: 1000000000``) running for months and growing the
+results without end. The shipped configs plan at most about a thousand."""
+
+MAX_POINTS = 100_000
+"""Default ``max_points``: every grid/design point is validated as one :class:`Params` and kept
+(about 12 kB and 0.3 ms each), so 10^5 points is about 1.2 GB and half a minute of planning,
+which a 2-core machine still holds; a 10^7-point grid would not."""
 
 
 class StudyConfig(Params):
@@ -456,6 +629,12 @@ class StudyConfig(Params):
     gradient: GradientSpec | None = Field(
         None, exclude=True, description="local derivatives at the point (`mcengine gradient`), not a sweep")
     ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
+    max_episodes: StrictInt = Field(
+        MAX_EPISODES, ge=1, description="refuse a plan of more episodes (controllers x points x seeds) than this; "
+        "raise it deliberately for a larger study (execution only)")
+    max_points: StrictInt = Field(
+        MAX_POINTS, ge=1, description="refuse more grid/design points than this (each point's parameters are "
+        "validated and held in memory, about 12 kB each); raise it deliberately (execution only)")
 
     @field_validator("grid", "zip", "ray", mode="before")
     @classmethod
@@ -464,6 +643,9 @@ class StudyConfig(Params):
 
     @model_validator(mode="after")
     def _check(self) -> "StudyConfig":
+        oversize = self._check_axis_lengths()
+        if oversize:  # before validating each value of an axis (10^5 values take seconds)
+            raise ConfigError(oversize)
         issues: list[Issue] = []
         base = self.base_params().model_dump()
         grid = self._check_axes("grid", self.grid, base, issues)
@@ -485,6 +667,8 @@ class StudyConfig(Params):
 
         if self.boundary is not None:
             issues += self._check_boundary(base, grid, zipped)
+        if not issues:  # the counts need valid axes and a valid design
+            issues += self._check_seeds_and_size()
         if issues:
             raise ConfigError(issues)
         # Store each axis value as its leaf validated it (5 -> 5.0, [1, 2] -> (1.0, 2.0)).
@@ -494,11 +678,25 @@ class StudyConfig(Params):
 
     # -- helpers used by _check
 
+    def _check_axis_lengths(self) -> list[Issue]:
+        """The plan-size limits, from the axes' lengths alone: an axis longer than
+        ``max_points``, or (without a design) a grid/zip whose count is over ``max_points`` or
+        ``max_episodes``, is refused before any of its values is validated, naming the key
+        and the count."""
+        issues = [Issue(f"{kind}.{key_text(path)}", f"{len(values)} values, more than max_points = {self.max_points}: "
+                        "make the axis shorter, or raise max_points deliberately")
+                  for kind, axes in (("grid", self.grid), ("zip", self.zip)) for path, values in axes.items()
+                  if len(values) > self.max_points]
+        if issues or self.design is not None:
+            return issues
+        return self._check_seeds_and_size()
+
     @staticmethod
     def _check_axes(kind: str, axes: Mapping[str, list[Any]], base: dict, issues: list[Issue]) -> dict[str, list[Any]]:
         validated: dict[str, list[Any]] = {}
+        context = LeafContext(base)
         for path, values in axes.items():
-            where = f"{kind}.{path}"
+            where = f"{kind}.{key_text(path)}"
             leaf = LEAVES.get(path)
             if leaf is None:
                 issues.append(Issue(where, _unknown_axis_message(path)))
@@ -507,18 +705,22 @@ class StudyConfig(Params):
                 issues.append(Issue(where, f"empty list; give at least one value ({describe_field(leaf.info, path)})"))
                 continue
             out = []
+            bad: set[int] = set()
             for i, v in enumerate(values):
                 try:
-                    out.append(validate_leaf(base, leaf, v))
+                    out.append(validate_leaf(context, leaf, v))
                 except ValidationError as e:
                     why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
                     issues.append(
                         Issue(f"{where}[{i}]", f"given {fmt_value(v)}: {why} (allowed: {describe_field(leaf.info, path)})")
                     )
                     out.append(v)
+                    bad.add(i)
             if kind == "grid":  # a repeated grid value would only duplicate episodes
                 seen: dict[str, int] = {}
                 for i, v in enumerate(out):
+                    if i in bad:  # only validated values: they are small (a rejected one may be an alias bomb)
+                        continue
                     key = fmt_value(v, limit=10**6)
                     if key in seen:
                         issues.append(Issue(f"{where}[{i}]", f"duplicate value {fmt_value(v)} (same as [{seen[key]}])"))
@@ -562,6 +764,63 @@ class StudyConfig(Params):
         issues += self._check_solver()
         issues += self._check_dtype()
         issues += self._check_ray()
+        return issues
+
+    def plan_counts(self) -> tuple[int, int]:
+        """``(points, episodes)`` of this config's plan, counted without building it: the
+        grid's product (zip as one more axis) or the design's rows (SALib's count: sobol
+        ``n (D + 2)`` or ``n (2 D + 2)``, morris ``n (D + 1)``, latin ``n``), times the
+        controllers and the seeds (``noise: per_row``: one seed per row)."""
+        if self.design is not None:
+            from mcengine.config.design import n_rows
+
+            points = n_rows(self.design)
+        else:
+            points = math.prod(len(v) for v in self.grid.values())
+            if self.zip:
+                points *= len(next(iter(self.zip.values())))
+        per_row = self.design is not None and self.design.noise == "per_row"
+        return points, len(self.controllers) * points * (1 if per_row else self.seeds.count)
+
+    def _check_seeds_and_size(self) -> list[Issue]:
+        """Every seed an episode would use fits the 32-bit key, and the plan is not larger than
+        ``max_points`` / ``max_episodes`` (checked before anything is built: a typo must not
+        grow memory until the machine kills the process)."""
+        points, episodes = self.plan_counts()
+        per_row = self.design is not None and self.design.noise == "per_row"
+        issues: list[Issue] = []
+        last = self.seeds.start + (points if per_row else self.seeds.count) - 1
+        if last > SEED_MAX:
+            if per_row:
+                issues.append(Issue("seeds.start", f"given {self.seeds.start}: with design.noise: per_row row i runs "
+                                    f"seed seeds.start + i, and the last of the design's {points} rows would run seed "
+                                    f"{last} > {SEED_MAX} (2**32 - 1), which repeats seed {last % 2**32}'s noise; "
+                                    f"lower seeds.start to at most {SEED_MAX - points + 1}"))
+            else:
+                issues.append(Issue("seeds.count", f"given {self.seeds.count} with seeds.start = {self.seeds.start}: "
+                                    f"the last seed {last} exceeds {SEED_MAX} (2**32 - 1), where the noise would "
+                                    f"repeat seed {last % 2**32}'s; lower seeds.count or seeds.start"))
+        if self.design is not None:
+            where, what = "design.n", f"design.n = {self.design.n} gives {points} design rows"
+        else:
+            sizes = [(f"grid.{p}", len(v)) for p, v in self.grid.items()]
+            sizes += [("zip", len(next(iter(self.zip.values()))))] if self.zip else []
+            where = max(sizes, key=lambda x: x[1])[0] if sizes else "grid"
+            if where.startswith("grid."):
+                where = "grid"
+            what = f"{points} grid points (" + " x ".join(f"{k}: {n}" for k, n in sizes) + ")" if sizes else ""
+        if points > self.max_points:
+            issues.append(Issue(where, f"{what}, more than max_points = {self.max_points}; each point is validated and "
+                                "held in memory (about 12 kB): make the study smaller, or raise max_points "
+                                "deliberately (e.g. max_points=1000000 needs about 12 GB)"))
+        elif episodes > self.max_episodes:
+            seeds = 1 if per_row else self.seeds.count
+            factors = {"controllers": len(self.controllers), where: points, "seeds.count": seeds}
+            key = max(factors, key=lambda k: factors[k])
+            issues.append(Issue(key, f"the plan has {len(self.controllers)} controller(s) x {points} point(s) x "
+                                f"{seeds} seed(s) = {episodes} episodes, more than max_episodes = {self.max_episodes}; "
+                                "make the study smaller, or raise max_episodes deliberately (a key of the config "
+                                "or an override, e.g. max_episodes=100000000)"))
         return issues
 
     @property
@@ -692,8 +951,48 @@ _TICK_KEYS = ("sensor.latency_ms", "controller.latency_ms", "sensor.rate_hz")
 """Keys that :class:`Params` requires to be whole ticks (no continuum to bisect)."""
 
 
-def validate_leaf(base: dict, leaf: Leaf, value: Any) -> Any:
-    """Validate ``value`` as ``leaf`` in the context of ``base`` (a Params dump); return it typed."""
+class LeafContext:
+    """A valid base point (a Params dump) for validating many leaf values against it quickly.
+
+    :func:`validate_leaf` with a dict validates the whole :class:`Params` again for each
+    value; with a context only the leaf's section is validated again and the other sections
+    are the base's validated instances (pydantic does not validate those again), with
+    ``Params``' own validator (the cross-section checks) run as always. Same result, same
+    errors, about a quarter of the time: what an axis of 10^5 values needs."""
+
+    def __init__(self, base: dict):
+        self.base = base
+        params = Params.model_validate(base)
+        self.sections = {k: getattr(params, k) for k in Params.model_fields}
+
+    def params(self, point: Mapping[str, Any]) -> Params:
+        """``Params`` of the base with ``point``'s leaves ({dotted path: value}) set, as
+        ``Params.model_validate(base <- point)`` would give (keys that are not leaves are
+        ignored); only the sections ``point`` touches are validated again."""
+        data: dict[str, Any] = dict(self.sections)
+        changed: dict[str, dict[str, Any]] = {}
+        for path, value in point.items():
+            leaf = LEAVES.get(path)
+            if leaf is None:
+                continue
+            if leaf.section is None:
+                data[leaf.name] = value
+            else:
+                changed.setdefault(leaf.section, dict(self.base[leaf.section]))[leaf.name] = value
+        for section, values in changed.items():
+            data[section] = type(self.sections[section]).model_validate(values)
+        return Params.model_validate(data)
+
+    def validate(self, leaf: Leaf, value: Any) -> Any:
+        params = self.params({leaf.path: value})
+        return getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name)
+
+
+def validate_leaf(base: dict | LeafContext, leaf: Leaf, value: Any) -> Any:
+    """Validate ``value`` as ``leaf`` in the context of ``base`` (a Params dump, or a
+    :class:`LeafContext` of one for many values); return it typed."""
+    if isinstance(base, LeafContext):
+        return base.validate(leaf, value)
     data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
     if leaf.section is None:
         data[leaf.name] = value
@@ -707,7 +1006,8 @@ def _strip_value_error(msg: str) -> str:
 
 
 def _unknown_axis_message(path: str) -> str:
-    close = difflib.get_close_matches(path, LEAVES, n=3, cutoff=0.6)
+    close = difflib.get_close_matches(path, LEAVES, n=3, cutoff=0.6) if len(path) <= PATH_LIMIT else []
+    shown = shorten(key_text(path), PATH_LIMIT)
     hint = f"; did you mean {', '.join(close)}?" if close else "."
     head, _, _ = path.partition(".")
     model = Params.model_fields.get(head)
@@ -715,70 +1015,186 @@ def _unknown_axis_message(path: str) -> str:
         if path == head:
             return f"`{path}` is a section, not a value; use one of its keys, e.g. {head}.{next(iter(model.annotation.model_fields))}"
         valid = ", ".join(f"{head}.{k}" for k in model.annotation.model_fields)
-        return f"unknown grid axis `{path}`{hint} Valid axes in `{head}`: {valid}"
+        return f"unknown grid axis `{shown}`{hint} Valid axes in `{head}`: {valid}"
     sections = ", ".join(k for k, f in Params.model_fields.items() if _is_model(f.annotation))
     tops = ", ".join(k for k, f in Params.model_fields.items() if not _is_model(f.annotation))
-    return f"unknown grid axis `{path}`{hint} An axis is `<section>.<key>` with section one of {sections}, or one of: {tops}"
+    return f"unknown grid axis `{shown}`{hint} An axis is `<section>.<key>` with section one of {sections}, or one of: {tops}"
 
 
 # --------------------------------------------------------------------------- pydantic -> Issue
 
 
+@dataclass(frozen=True)
+class _Where:
+    """Where a pydantic error points, in the user's terms (see :func:`_resolve`)."""
+
+    loc: tuple[Any, ...]  # the user's key path: no union-member tags, no "[key]"
+    info: FieldInfo | None  # the field the path ends at (or indexes into), if any
+    container: type[BaseModel] | None  # the model the last part is a key of
+    model: type[BaseModel] | None  # the section model the path ends at, if any
+    union_at: int | None  # len(loc) where pydantic tried the members of a union
+    key_error: bool  # the error is about a mapping key itself (e.g. not a string)
+
+
+def _unwrap(ann: Any) -> Any:
+    while typing.get_origin(ann) is Annotated:
+        ann = typing.get_args(ann)[0]
+    return ann
+
+
+def _members(ann: Any) -> list[Any] | None:
+    """The non-None members of a union annotation, or None if it is not one."""
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        return [a for a in typing.get_args(ann) if a is not type(None)]
+    return None
+
+
+def _resolve(loc: Sequence[Any]) -> _Where:
+    """Follow a pydantic ``loc`` through StudyConfig's annotations.
+
+    Pydantic inserts the tag of the member it tried into the loc of a union
+    (``devices.literal['all']``, ``devices.list[constrained-int]``); those are dropped,
+    since a user never wrote them. ``X | None`` adds no tag. Mapping values (``grid``'s
+    lists, ``design.parameters``' entries) are followed so the model of a
+    ``design.parameters.<path>`` entry is known."""
+    ann: Any = StudyConfig
+    info: FieldInfo | None = None
+    container: type[BaseModel] | None = None
+    clean: list[Any] = []
+    union_at: int | None = None
+    key_error = False
+    for part in loc:
+        if part == "[key]":
+            key_error = True
+            continue
+        ann = _unwrap(ann)
+        members = _members(ann)
+        if members is not None and len(members) >= 2 and isinstance(part, str):
+            union_at = len(clean) if union_at is None else union_at
+            ann = Any  # which member it was is not followed further
+            continue
+        if members is not None:
+            ann = _unwrap(members[0]) if members else Any
+        container = None
+        if _is_model(ann) and isinstance(part, str):
+            container = ann
+            info = ann.model_fields.get(part)
+            ann = info.annotation if info is not None else Any
+        elif typing.get_origin(ann) is dict and isinstance(part, str):
+            args = typing.get_args(ann)
+            ann = args[1] if args else Any
+            info = None  # a user's key (a grid axis, a sampled path), not a field
+        elif typing.get_origin(ann) in (list, tuple) and isinstance(part, int):
+            args = typing.get_args(ann)
+            if typing.get_origin(ann) is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+                ann = args[part] if part < len(args) else Any
+            else:
+                ann = args[0] if args else Any
+        else:
+            ann = Any
+            if not isinstance(part, int):
+                info = None
+        clean.append(part)
+    return _Where(tuple(clean), info, container, _section_model(_unwrap(ann)), union_at, key_error)
+
+
 def _field_at(loc: Sequence[Any]) -> tuple[FieldInfo | None, type[BaseModel] | None]:
     """The FieldInfo at ``loc`` inside StudyConfig and the model that holds it."""
-    model: type[BaseModel] | None = StudyConfig
-    info: FieldInfo | None = None
-    parent = None
-    for part in loc:
-        if not isinstance(part, str) or model is None:
-            return (info, parent) if isinstance(part, int) else (None, None)
-        info = model.model_fields.get(part)
-        if info is None:
-            return None, model
-        parent = model
-        model = _section_model(info.annotation)
-    return info, parent
+    w = _resolve(loc)
+    return w.info, w.container
 
 
 def _model_at(loc: Sequence[Any]) -> type[BaseModel] | None:
     """The section model at ``loc`` (StudyConfig itself for the top level)."""
-    if not loc:
-        return StudyConfig
-    info, _ = _field_at(loc)
-    return _section_model(info.annotation) if info is not None else None
+    return _resolve(loc).model if loc else StudyConfig
+
+
+_MISMATCH = ("literal_error", "is_instance_of", "enum", "none_required", "union_tag_invalid")
+
+
+def _is_mismatch(typ: str) -> bool:
+    """A union member that did not even have the right type (as opposed to a member of the
+    right type whose value is out of range, which is the informative error)."""
+    return typ in _MISMATCH or typ.endswith(("_type", "_parsing"))
+
+
+_PATH_PREFIX = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*)*): (.+)$", re.S)
+
+
+def _top_level_issue(msg: str) -> Issue:
+    """A model validator's error (loc ``()``): its message names the key (``sensor.rate_hz: ...``)
+    by convention; the input is the whole config, so it is never dumped."""
+    m = _PATH_PREFIX.match(msg)
+    if m and (m.group(1) in LEAVES or m.group(1) in StudyConfig.model_fields):
+        return Issue(m.group(1), m.group(2))
+    return Issue("", msg)
 
 
 def issues_from_validation_error(err: ValidationError) -> list[Issue]:
-    """Turn pydantic's errors into one sentence per offending key path."""
+    """Turn pydantic's errors into one sentence per offending key path.
+
+    Union members are judged together: where one member had the right type (``devices: 0``
+    is an integer, just too small) only its error is reported; where none did, one sentence
+    lists what each would have needed. Given values are shortened (:func:`fmt_value`)."""
+    resolved = [(e, _resolve(e["loc"])) for e in err.errors()]
+    groups: dict[tuple[Any, ...], list[tuple[dict, _Where]]] = {}
+    for e, w in resolved:
+        if w.union_at is not None:
+            groups.setdefault(w.loc[: w.union_at], []).append((e, w))
     issues: list[Issue] = []
-    for e in err.errors():
-        loc = tuple(p for p in e["loc"] if p != "[key]")
-        path = _loc_path(loc)
-        typ = e["type"]
-        given = e.get("input")
-        if typ == "extra_forbidden":
-            parent = _model_at(loc[:-1])
-            name = str(loc[-1])
-            valid = list(parent.model_fields) if parent is not None else []
-            close = difflib.get_close_matches(name, valid, n=1)
-            hint = f" (did you mean `{_loc_path(loc[:-1] + (close[0],))}`?)" if close else ""
-            where = f"`{_loc_path(loc[:-1])}`" if loc[:-1] else "the top level"
-            issues.append(Issue(path, f"unknown key{hint}; valid keys at {where}: {', '.join(valid)}"))
+    done: set[tuple[Any, ...]] = set()
+    for e, w in resolved:
+        if w.union_at is not None:
+            root = w.loc[: w.union_at]
+            group = groups[root]
+            telling = [(x, y) for x, y in group if len(y.loc) > y.union_at or not _is_mismatch(x["type"])]
+            if telling:
+                if (e, w) in telling:
+                    issues.append(_issue(e, w))
+                continue
+            if root in done:
+                continue
+            done.add(root)
+            rw = _resolve(root)
+            allowed = f" (allowed: {describe_field(rw.info, _loc_path(root))})" if rw.info is not None else ""
+            wanted = "; or ".join(dict.fromkeys(_strip_value_error(x["msg"]) for x, _ in group))
+            issues.append(Issue(_loc_path(root), f"given {fmt_value(e.get('input'))}: {wanted}{allowed}"))
             continue
-        info, _ = _field_at(loc)
-        leaf_path = _loc_path(l for l in loc if isinstance(l, str))
-        allowed = f" (allowed: {describe_field(info, leaf_path)})" if info is not None else ""
-        if typ == "missing":
-            if loc and isinstance(loc[-1], int):
-                issues.append(Issue(_loc_path(loc[:-1]), f"too few items, item [{loc[-1]}] is missing{allowed}"))
-            else:
-                issues.append(Issue(path, f"required key is missing{allowed}"))
-            continue
-        if typ == "model_type" or typ == "model_attributes_type":
-            model = _model_at(loc)
-            keys = ", ".join(model.model_fields) if model is not None else ""
-            issues.append(Issue(path, f"given {fmt_value(given)}: must be a mapping (section) with keys: {keys}"))
-            continue
-        issues.append(Issue(path, f"given {fmt_value(given)}: {_strip_value_error(e['msg'])}{allowed}"))
+        issues.append(_issue(e, w))
     return issues
 
+
+def _issue(e: dict, w: _Where) -> Issue:
+    """One pydantic error (not a union's) as an Issue."""
+    loc = w.loc
+    path = _loc_path(loc)
+    typ = e["type"]
+    given = e.get("input")
+    if not loc:
+        return _top_level_issue(_strip_value_error(e["msg"]))
+    if w.key_error or typ == "invalid_key":
+        where = _loc_path(loc[:-1])
+        key = str(loc[-1])
+        return Issue(f"{where}.{key}" if where else key, f"the key {fmt_value(loc[-1])} must be a string "
+                     f"({_strip_value_error(e['msg'])}); quote it in the YAML")
+    if typ == "extra_forbidden":
+        parent = _model_at(loc[:-1])
+        name = str(loc[-1])
+        valid = list(parent.model_fields) if parent is not None else []
+        close = difflib.get_close_matches(name, valid, n=1)
+        hint = f" (did you mean `{_loc_path(loc[:-1] + (close[0],))}`?)" if close else ""
+        where = f"`{_loc_path(loc[:-1])}`" if loc[:-1] else "the top level"
+        what = "unknown key" + (" (an empty key)" if name == "" else "")
+        if not valid:
+            return Issue(path, f"{what}: {where} takes no keys")
+        return Issue(path, f"{what}{hint}; valid keys at {where}: {', '.join(valid)}")
+    leaf_path = _loc_path(x for x in loc if isinstance(x, str))
+    allowed = f" (allowed: {describe_field(w.info, leaf_path)})" if w.info is not None else ""
+    if typ == "missing":
+        if isinstance(loc[-1], int):
+            return Issue(_loc_path(loc[:-1]), f"too few items, item [{loc[-1]}] is missing{allowed}")
+        return Issue(path, f"required key is missing{allowed}")
+    if typ in ("model_type", "model_attributes_type") and w.model is not None:
+        keys = ", ".join(w.model.model_fields)
+        return Issue(path, f"given {fmt_value(given)}: must be a mapping (section) with keys: {keys}")
+    return Issue(path, f"given {fmt_value(given)}: {_strip_value_error(e['msg'])}{allowed}")

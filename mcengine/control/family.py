@@ -35,6 +35,7 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from typing import Any, Literal, NamedTuple
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -173,3 +174,117 @@ def hold_and_decay(u_qp, usable, u_hold, n_infeasible, n_fallback, decay, from_q
     held = u_hold * decay ** n_inf
     u = jnp.where(usable | ~from_qp, u_qp, held)
     return u, jnp.where(usable, u, u_hold), n_inf, n_fallback + (~usable)
+
+
+# --------------------------------------------------------------------------- build-time check
+
+class FamilyShapeError(Exception):
+    """A family's function fails on, or returns the wrong structure for, the documented
+    inputs (:func:`check_shapes`). ``str()`` says which function and which output."""
+
+
+def _describe(tree) -> str:
+    if tree is None:
+        return "None"
+    leaves = jax.tree.leaves(tree)
+    if len(leaves) == 1 and not isinstance(tree, (tuple, list, dict)):
+        return f"{np.dtype(leaves[0].dtype).name}{list(np.shape(leaves[0]))}"
+    text = str(jax.tree.map(lambda x: f"{np.dtype(x.dtype).name}{list(np.shape(x))}", tree))
+    return text if len(text) <= 200 else text[:197] + "..."
+
+
+def _one_line(e: BaseException) -> str:
+    lines = str(e).strip().splitlines()
+    text = lines[0] if lines else ""
+    text = text if len(text) <= 300 else text[:297] + "..."
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def _same_state(fn: str, got, want) -> None:
+    """A family's state is the carry of the tick loop: ``pre`` and ``post`` must return
+    the structure, shapes and dtypes ``init`` made."""
+    s_got, s_want = jax.tree.structure(got), jax.tree.structure(want)
+    if s_got != s_want:
+        raise FamilyShapeError(f"{fn} returned a state {_describe(got)}, expected the structure init "
+                               f"returned: {_describe(want)}")
+    for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(got)[0], jax.tree.leaves(want)):
+        if np.shape(a) != np.shape(b) or np.dtype(a.dtype) != np.dtype(b.dtype):
+            raise FamilyShapeError(f"{fn} returned state{jax.tree_util.keystr(path)} as {_describe(a)}, "
+                                   f"expected {_describe(b)} (as init returned it)")
+
+
+def _shape_of(name: str, x, shape: tuple, what: str) -> None:
+    leaves = jax.tree.leaves(x)
+    if x is None or len(leaves) != 1 or np.shape(leaves[0]) != shape or isinstance(x, (tuple, list, dict)):
+        raise FamilyShapeError(f"{name} is {_describe(x)}, expected shape {list(shape)} ({what})")
+
+
+def check_shapes(family: Family, static, consts, n_ax: int, dtype=None) -> None:
+    """Trace ``init``, the :class:`Shared` recursion, ``pre`` and ``post`` once on the
+    documented inputs (``jax.eval_shape``: abstract values, nothing compiled or run) and
+    check what they return: ``pre`` -> ``(state, qp, u_direct)`` with the state ``init``
+    made and, when ``family.qp(static)`` is a :class:`QPSpec`, ``qp.q`` (n,), ``qp.l`` and
+    ``qp.u`` (m,) for its ``P`` (n x n) and ``A`` (m x n); ``post`` -> ``(state, u, aux)``
+    with the same state, ``u`` of shape (n_ax,) and ``aux`` an :class:`Aux` (``slack`` (),
+    ``fallback`` (), ``d_hat`` (n_ax,), ``f_hat`` ()). Raises :class:`FamilyShapeError`
+    naming the function and the output (expected vs got), or the exception a function
+    raised on these inputs."""
+    dtype = jnp.result_type(float) if dtype is None else dtype
+    sds = jax.ShapeDtypeStruct
+    vec, scalar = sds((n_ax,), dtype), sds((), dtype)
+    k, new = sds((), jnp.result_type(int)), sds((), jnp.bool_)
+
+    def call(fn: str, f, *args):
+        try:
+            return jax.eval_shape(f, *args)
+        except FamilyShapeError:
+            raise
+        except Exception as e:  # noqa: BLE001 - any failure of the user's function is reported
+            raise FamilyShapeError(f"{fn} raised {_one_line(e)} on the documented inputs "
+                                   f"(vectors of shape [{n_ax}], {np.dtype(dtype).name})") from None
+
+    obs0 = Obs(k, scalar, vec, vec, vec, new, vec)
+    state0 = call("init", lambda ob: family.init(static, consts, ob), obs0)
+    shared = None
+    if family.shared is not None:
+        sh = family.shared
+
+        def shared_out(nw):
+            dc = sh.consts(consts)
+            return sh.step(static, dc, sh.init(static, dc), nw)
+
+        out = call("shared.step", shared_out, new)
+        if not isinstance(out, tuple) or len(out) != 2:
+            raise FamilyShapeError(f"shared.step returned {_describe(out)}, expected a pair (state, out)")
+        shared = out[1]
+    obs = Obs(k, scalar, vec, vec, vec, new, vec, shared)
+
+    out = call("pre", lambda st, ob: family.pre(static, consts, st, ob), state0, obs)
+    if not isinstance(out, tuple) or len(out) != 3:
+        raise FamilyShapeError(f"pre returned {_describe(out)}, expected a triple (state, qp, u_direct)")
+    state1, qp, u_direct = out
+    _same_state("pre", state1, state0)
+    spec = family.qp(static)
+    x = None
+    if spec is not None:
+        n, m = np.shape(spec.P)[0], np.shape(spec.A)[0]
+        for field, size in (("q", n), ("l", m), ("u", m)):
+            if not hasattr(qp, field):
+                raise FamilyShapeError(f"pre returned qp {_describe(qp)}, expected an object with q, l, u "
+                                       f"(the family's qp(static) is a QPSpec)")
+            _shape_of(f"pre's qp.{field}", getattr(qp, field), (size,),
+                      f"QPSpec.P is {n}x{n}, QPSpec.A is {m}x{n}")
+        x = sds((n,), dtype)
+
+    out = call("post", lambda st, ud, xx, us: family.post(static, consts, st, ud, xx, us),
+               state1, u_direct, x, new)
+    if not isinstance(out, tuple) or len(out) != 3:
+        raise FamilyShapeError(f"post returned {_describe(out)}, expected a triple (state, u, aux)")
+    state2, u, ax = out
+    _same_state("post", state2, state0)
+    _shape_of("post's u", u, (n_ax,), f"the actuator force per axis, plant.dof = {n_ax}")
+    if not all(hasattr(ax, f) for f in Aux._fields):
+        raise FamilyShapeError(f"post returned aux {_describe(ax)}, expected an Aux "
+                               f"(mcengine.control.family.aux builds one)")
+    for field, shape in (("slack", ()), ("fallback", ()), ("d_hat", (n_ax,)), ("f_hat", ())):
+        _shape_of(f"post's aux.{field}", getattr(ax, field), shape, "see mcengine.control.family.Aux")

@@ -4,6 +4,14 @@ Names are public: do not rename. The table is data, listed once. Besides these n
 config may name a user's controller by import path, ``package.module:Name`` (the
 attribute is a :class:`~mcengine.control.family.Family` or a :class:`ControllerSpec`),
 or by the name of an installed entry point in the group ``mcengine.controllers``.
+
+Naming a plug-in (or installing a package that declares one under the entry-point group
+and naming it) imports its module, which runs its code. A plug-in that cannot be used
+is a :class:`PluginError` (the config's ``controllers[i]`` names it): its module fails
+to import (any exception, a ``SyntaxError`` included), the name is not
+``package.module:Name``, or its family's ``init``/``pre``/``post`` raise on, or return
+the wrong structure for, the documented inputs (checked once when it is resolved,
+:func:`mcengine.control.family.check_shapes`: traced, nothing compiled or run).
 """
 
 from __future__ import annotations
@@ -15,8 +23,24 @@ from importlib.metadata import entry_points
 from types import MappingProxyType
 from typing import Any
 
-from mcengine.control.families import coupled, force_mpc, impedance, lab_pd, preview_adaptive, preview_ekf, preview_mpc
-from mcengine.control.family import Family
+import jax
+
+from mcengine.control.families import (
+    coupled,
+    force_mpc,
+    impedance,
+    lab_pd,
+    preview_adaptive,
+    preview_ekf,
+    preview_mpc,
+)
+from mcengine.control.family import (
+    Family,
+    FamilyShapeError,
+    _one_line,
+    check_shapes,
+    static_view,
+)
 
 ENTRY_POINT_GROUP = "mcengine.controllers"
 
@@ -65,13 +89,20 @@ class UnknownController(KeyError):
         return str(self.args[0])
 
 
+class PluginError(UnknownController):
+    """A plug-in controller that is named but cannot be used: its module does not import,
+    its attribute is not a family, or the family returns the wrong structure."""
+
+
 def _from_object(name: str, obj: Any, dof: int | None) -> ControllerSpec:
     if isinstance(obj, ControllerSpec):
         return ControllerSpec(name, obj.dof, obj.family, obj.switches)
     if isinstance(obj, Family):
+        if not obj.dofs:
+            raise PluginError(f"controller {name!r}: family {obj.name!r} declares no dofs (give e.g. dofs=(1,))")
         d = dof if dof in obj.dofs else obj.dofs[0]
         return ControllerSpec(name, d, obj)
-    raise UnknownController(f"{name!r} names a {type(obj).__name__}, not an mcengine Family or ControllerSpec")
+    raise PluginError(f"{name!r} names a {type(obj).__name__}, not an mcengine Family or ControllerSpec")
 
 
 @lru_cache(maxsize=None)
@@ -83,20 +114,72 @@ def _plugin(name: str, dof: int | None) -> ControllerSpec:
             raise UnknownController(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}"
                                     f" (or package.module:Name, or an entry point in {ENTRY_POINT_GROUP})")
         target = eps[name].value
-    module, _, attr = target.partition(":")
+    module, _, attr = (s.strip() for s in target.partition(":"))
+    via = "" if target == name else f" (entry point {name!r} of {ENTRY_POINT_GROUP})"
+    if not module or not attr or any(not p.isidentifier() for p in attr.split(".")):
+        what = "no module" if not module else "no attribute" if not attr else f"attribute {attr!r} is not a dotted name"
+        raise PluginError(f"controller {name!r}{via}: {what} in {target!r}; expected package.module:Name "
+                          f"(a module to import and the Family or ControllerSpec in it)")
     try:
         obj = importlib.import_module(module)
+    except ModuleNotFoundError as e:
+        raise PluginError(f"controller {name!r}{via}: cannot import module {module!r} ({_one_line(e)})") from None
+    except (Exception, SystemExit) as e:  # noqa: BLE001 - the plug-in's own code raised on import
+        raise PluginError(f"controller {name!r}{via}: importing module {module!r} raised {_one_line(e)}") from None
+    try:
         for part in attr.split("."):
             obj = getattr(obj, part)
-    except (ImportError, AttributeError) as e:
-        raise UnknownController(f"controller {name!r}: cannot import {target!r} ({type(e).__name__}: {e})") from None
+    except AttributeError as e:
+        raise PluginError(f"controller {name!r}{via}: cannot import {target!r} ({_one_line(e)})") from None
     return _from_object(name, obj, dof)
 
 
-def get(name: str, dof: int | None = None) -> ControllerSpec:
+def _params_at(params, dof: int):
+    """``params`` (default: the defaults) with ``plant.dof = dof``."""
+    from mcengine.params import Params, PlantParams
+
+    if params is None:
+        return Params(plant=PlantParams(dof=dof))
+    if params.plant.dof == dof:
+        return params
+    return params.model_copy(update={"plant": params.plant.model_copy(update={"dof": dof})})
+
+
+@lru_cache(maxsize=256)
+def _checked(spec: ControllerSpec, dof: int, params) -> None:
+    """Build the family's static part and constants from ``params`` at ``plant.dof = dof``
+    and trace its functions on the documented inputs
+    (:func:`~mcengine.control.family.check_shapes`)."""
+    fam = spec.family
+    p = _params_at(params, dof)
+    where = f"controller {spec.name!r}: family {fam.name!r}" + (f" at plant.dof = {dof}" if len(fam.dofs) > 1 else "")
+    stage = "build"
+    try:
+        with jax.enable_x64(True):
+            static = fam.build(static_view(fam, p), spec.switches)
+            stage = "consts"
+            cc = fam.consts(p, static, spec.switches)
+            stage = "qp"
+            fam.qp(static)
+            check_shapes(fam, static, cc, dof)
+    except FamilyShapeError as e:
+        raise PluginError(f"{where}: {e}") from None
+    except Exception as e:  # noqa: BLE001 - the plug-in's own code raised
+        raise PluginError(f"{where}: {stage} raised {_one_line(e)}") from None
+
+
+def get(name: str, dof: int | None = None, params=None) -> ControllerSpec:
     """The spec of a public name, an import path ``pkg.mod:Name`` or an entry point name.
 
     ``dof`` picks the DOF of a plug-in family that supports several (default: its first).
+    A plug-in's family is checked once, at each DOF it declares, with
+    :func:`~mcengine.control.family.check_shapes` on ``params`` (default: the defaults);
+    :class:`PluginError` says what is wrong.
     """
     spec = CONTROLLERS.get(name)
-    return spec if spec is not None else _plugin(name, dof)
+    if spec is not None:
+        return spec
+    spec = _plugin(name, dof)
+    for d in sorted({*spec.family.dofs, spec.dof}):
+        _checked(spec, d, params)
+    return spec

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -15,6 +16,31 @@ import numpy as np
 
 from mcengine.params import PlantParams
 from mcengine.plant.mjcf import build_mjcf
+
+
+class MujocoWarning(RuntimeWarning):
+    """A warning of MuJoCo C (e.g. "Nan, Inf or huge value in QACC"), as a Python warning.
+
+    The episode's row records the consequence (a reset state is status ``diverged``);
+    this only says what MuJoCo said."""
+
+
+def _mujoco_warning(message: str) -> None:
+    try:
+        warnings.warn(f"MuJoCo: {message.strip()}", MujocoWarning, stacklevel=2)
+    except Exception:  # noqa: BLE001 - never raise into MuJoCo's C stack (e.g. under -W error)
+        pass
+
+
+def route_mujoco_warnings() -> None:
+    """Send MuJoCo C's warnings to :func:`warnings.warn` instead of its default handler,
+    which prints them and appends them to ``MUJOCO_LOG.TXT`` in the current directory
+    (a file no command asked for). Idempotent; a handler someone else set is kept."""
+    if mujoco.get_mju_user_warning() is None:
+        mujoco.set_mju_user_warning(_mujoco_warning)
+
+
+route_mujoco_warnings()  # every MuJoCo model of mcengine (CPU and MJX) is compiled through this module
 
 
 @dataclass(frozen=True)

@@ -11,6 +11,13 @@ config have the same hash and rows, and either can resume the other. Canonical J
 sorted keys, no whitespace, floats by ``repr`` (exact), ``inf`` as ``Infinity``; ``grid``/``zip`` are written as
 ordered ``[path, values]`` pairs because their order fixes the episode order.
 Code changes do not change the hash (the git commit is recorded beside it).
+
+A recorded trace (``surface.trace``, or a ``grid``/``zip`` axis of it) is hashed by its
+**contents**: each trace path is replaced by ``sha256:<hex of the file's bytes>`` before
+hashing, so an edited trace is another config (its rows can never join the old
+dataset) while the same file read from another checkout or directory is the same
+config. A config without a trace hashes exactly as before this rule existed.
+:func:`trace_files` gives ``{absolute path: sha256}`` for the record.
 """
 
 from __future__ import annotations
@@ -24,9 +31,9 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-from mcengine.config.schema import StudyConfig
+from mcengine.config.schema import ConfigError, Issue, StudyConfig
 
-EXECUTION_KEYS = ("chunk_size", "out", "ray", "devices")
+EXECUTION_KEYS = ("chunk_size", "out", "ray", "devices", "max_episodes", "max_points")
 """Config keys that change how a sweep runs but not what it computes."""
 
 PACKAGES = ("jax", "jaxlib", "mujoco", "mujoco-mjx", "osqp", "numpy", "pyarrow", "pandas", "pydantic")
@@ -37,10 +44,42 @@ def config_json(config: StudyConfig) -> str:
     return json.dumps(config.model_dump(mode="python"), allow_nan=True)
 
 
+TRACE_KEY = "surface.trace"
+
+
+def _trace_digest(path: str) -> str:
+    """``sha256:<hex>`` of a trace file; ConfigError naming ``surface.trace`` if it is gone."""
+    from mcengine.scenario.recorded import trace_sha256
+
+    try:
+        return "sha256:" + trace_sha256(path)
+    except ValueError as err:
+        raise ConfigError([Issue(TRACE_KEY, f"cannot hash the trace: {err}")]) from None
+
+
+def trace_paths(config: StudyConfig) -> list[str]:
+    """Every trace file the config reads: ``surface.trace`` and the values of a ``grid``/``zip``
+    axis ``surface.trace``, in that order, without repeats."""
+    paths = [config.surface.trace] if config.surface.trace is not None else []
+    for axes in (config.grid, config.zip):
+        paths += [v for v in axes.get(TRACE_KEY, []) if v is not None]
+    return list(dict.fromkeys(paths))
+
+
+def trace_files(config: StudyConfig) -> dict[str, str]:
+    """``{absolute trace path: sha256 hex}`` of every trace the config reads ({} for most
+    configs): what a manifest or a part's provenance records about the traces."""
+    return {p: _trace_digest(p).removeprefix("sha256:") for p in trace_paths(config)}
+
+
 def canonical_config(config: StudyConfig) -> dict[str, Any]:
     data = config.model_dump(mode="python", exclude=set(EXECUTION_KEYS))
     data["backend"] = config.numerics_backend
+    if data["surface"]["trace"] is not None:
+        data["surface"]["trace"] = _trace_digest(data["surface"]["trace"])
     for key in ("grid", "zip"):
+        if TRACE_KEY in data[key]:
+            data[key][TRACE_KEY] = [v if v is None else _trace_digest(v) for v in data[key][TRACE_KEY]]
         data[key] = [[path, list(values)] for path, values in data[key].items()]
     return data
 
@@ -93,11 +132,16 @@ def _jax_state(backend: str) -> dict[str, Any]:
     }
 
 
-def collect(backend: str) -> dict[str, Any]:
-    """Software, code and device facts for a sweep (call after the first chunk ran)."""
+def collect(backend: str, config: StudyConfig | None = None) -> dict[str, Any]:
+    """Software, code and device facts for a sweep (call after the first chunk ran).
+
+    With ``config``, also ``traces``: :func:`trace_files` (``{path: sha256}``) where the
+    config reads recorded traces, so a result names the exact trace contents it came from."""
     import mcengine
 
+    traces = trace_files(config) if config is not None else {}
     return {
+        **({"traces": traces} if traces else {}),
         "mcengine_version": getattr(mcengine, "__version__", None),
         "git_commit": git_commit(),
         "git_dirty": git_dirty(),

@@ -1,36 +1,71 @@
-"""The Parquet dataset of a sweep: atomic chunk files, manifest, resume (the only pyarrow import).
+"""The Parquet dataset of a sweep: atomic chunk files, manifest, checks, resume (the only pyarrow import).
 
-Layout of an output directory (``pandas.read_parquet(DIR)`` reads it as is)::
+Layout of an output directory::
 
     part-00000.parquet   one per chunk of ``chunk_size`` consecutive episodes
     part-00001.parquet
-    _manifest.json       config hash, config, totals, completed chunk ids
+    _manifest.json       format, config hash, config, totals, and every committed part
+                         with its row count and the sha256 of its bytes
     .tmp-*               only while a file is being written
 
 pyarrow's dataset reader ignores names starting with ``_`` or ``.``, so the manifest
-and temp files never reach ``read_parquet``. Anything else in the directory would,
-so a directory holding other visible files is refused.
+and temp files never reach ``pandas.read_parquet(DIR)``. Anything else in the directory
+would: ``read_parquet(DIR)`` reads whatever is there (a copied part doubles its rows),
+so a sweep refuses a directory holding other visible files, and :func:`read_results`
+(``report``, ``sensitivity``) reads only the parts the manifest lists. To read only
+committed parts with plain pandas, list them from the manifest (:func:`committed_parts`).
+
+The manifest is the record of what was committed (format ``mcengine-results/2``)::
+
+    "parts": {"part-00000.parquet": {"rows": 3, "sha256": "..."}, ...}
+
+A part is committed when the manifest lists it. Format ``mcengine-results/1`` (no
+``parts``; ``completed_chunks`` only) is still read, with structural checks only
+(readable, row count, config hash, episode ids); a resume that writes rewrites its
+manifest in format 2.
 
 Writes are atomic: a part (and the manifest) is written to ``.tmp-<name>.<pid>`` in
-the same directory, fsynced, renamed with ``os.replace`` and the directory fsynced.
-A crash therefore leaves whole part files only (plus maybe a stale temp file).
+the same directory, fsynced, renamed with ``os.replace`` and the directory fsynced;
+a part is renamed before the manifest lists it. A crash therefore leaves whole part
+files only (plus maybe a stale temp file, or one part not yet listed).
+
+Lock: :class:`SweepStore` creates the directory (parents too) and takes an exclusive
+``flock`` on it before it looks inside, and holds it until closed; :meth:`SweepStore.start`
+writes the manifest (config hash first) before any compute. Two sweeps started into one
+new directory at once therefore cannot both pass the checks: the second gets "another
+mcengine sweep is writing to it right now", or, once the first is done, the
+different-config refusal. A path that cannot be created, locked or written (a parent that
+is a file, no permission) is refused the same way, before any compute; so are ``""`` and
+``"."`` (``Path("")`` is ``Path(".")``: a dataset never lands in the current directory as such).
+A sweep that fails in its first chunk leaves a directory holding only the manifest; any
+config may take such a directory over (there is nothing in it to mix).
 
 Resume: when ``DIR/_manifest.json`` has the same config hash, every chunk whose part
-file is present *and* verifies (readable footer, same config hash in its metadata,
-the expected episode ids) is skipped, whether or not the manifest lists it (a crash
-between rename and manifest update leaves such a part); a part that does not verify
-is deleted and recomputed; stale temp files are deleted. A different config hash is
-refused unless ``force`` (which deletes the parts, manifest and temp files, and
-nothing else). ``chunk_size`` is not part of the hash: a *complete* sweep is read back
-whatever ``chunk_size`` is given now; resuming a *partial* sweep with another
-``chunk_size`` is refused (the part boundaries would not line up) -- rerun with the
-stored chunk size, or ``force``. A sweep holds an exclusive ``flock`` on the directory,
-so two sweeps cannot write into one directory at once.
+file is present *and* verifies (readable, same config hash in its metadata, the expected
+episode ids, and, if the manifest lists it, the recorded sha256) is skipped. A listed part
+that is readable and whole but whose bytes differ from the recorded sha256 was changed by
+hand: the sweep is refused naming it (delete it to recompute it, or ``force``). A part
+that does not verify otherwise (truncated, unreadable, another config's) is deleted and
+recomputed; a part present but not listed (a crash between its rename and the manifest
+update) is verified as above and then recorded with its checksum; stale temp files are
+deleted. A different config hash is refused unless ``force`` (which deletes the parts,
+manifest and temp files, and nothing else). ``chunk_size`` is not part of the hash: a
+*complete* sweep is read back whatever ``chunk_size`` is given now; resuming a *partial*
+sweep with another ``chunk_size`` is refused (the part boundaries would not line up) --
+rerun with the stored chunk size, or ``force``.
+
+Readers (:func:`read_results`, :func:`verify_dataset`) take no lock (they only probe it, to
+tell a part a running sweep is committing from a stray one). They refuse, naming
+the file: a listed part that is missing, truncated, or differs from its manifest entry
+(sha256, rows, config hash, episode ids); a visible file or part the manifest does not
+list; parts without a manifest. A partial sweep (interrupted, or still running) reads as
+its committed parts; :func:`verify_dataset` also requires it to be complete.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import math
 import os
@@ -39,28 +74,33 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.dataset as ds
 import pyarrow.parquet as pq
 
 from mcengine.config.plan import Plan
 from mcengine.results import provenance
 
 __all__ = [
+    "FORMAT",
     "MANIFEST_NAME",
     "ResultsDirError",
     "RunnerOutputError",
     "SweepStore",
+    "committed_parts",
     "read_results",
     "part_name",
+    "verify_dataset",
     "write_table",
 ]
 
 MANIFEST_NAME = "_manifest.json"
 TMP_PREFIX = ".tmp-"
 PART_RE = re.compile(r"^part-(\d{5,})\.parquet$")
-FORMAT = "mcengine-results/1"
+FORMAT = "mcengine-results/2"
+FORMAT_1 = "mcengine-results/1"  # no per-part rows and checksums: read with structural checks only
+HIDDEN = (".", "_")  # pyarrow's dataset discovery skips names starting with these
 
 META_CONFIG = b"mcengine.config"
 META_HASH = b"mcengine.config_hash"
@@ -68,7 +108,10 @@ META_PROVENANCE = b"mcengine.provenance"
 
 
 class ResultsDirError(Exception):
-    """The output directory cannot take this sweep (CLI exit 2; nothing was written)."""
+    """A directory cannot take this sweep, or cannot be read as a dataset (CLI exit 2).
+
+    The message names the directory and, for a dataset problem, each offending file.
+    A sweep refused with it has computed nothing."""
 
 
 class RunnerOutputError(RuntimeError):
@@ -187,13 +230,70 @@ def axis_types(plan: Plan) -> dict[str, pa.DataType]:
 # --------------------------------------------------------------------------- reading
 
 
-def _part_files(directory: Path) -> list[Path]:
-    return sorted(p for p in directory.iterdir() if PART_RE.match(p.name))
+def _os_reason(err: OSError) -> str:
+    where = f": {err.filename}" if err.filename else ""
+    return f"{err.strerror or err}{where}"
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+def _parquet_bytes(table: pa.Table) -> bytes:
+    """A table as the bytes of one Parquet file, so the checksum is of exactly what is written."""
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    return sink.getvalue().to_pybytes()
+
+
+class _Unreadable(Exception):
+    """A part file that is not a whole Parquet file (truncated, or not Parquet at all)."""
+
+
+def _open_part(path: Path) -> tuple[pa.Table, str]:
+    """A part's table, decoded from the very bytes whose sha256 is returned with it.
+
+    Raises FileNotFoundError if it is absent and _Unreadable if pyarrow cannot decode it:
+    a truncated part must never escape as a pyarrow error."""
+    data = path.read_bytes()
+    try:
+        table = pq.read_table(pa.BufferReader(data))
+    except Exception as err:  # noqa: BLE001 - ArrowInvalid, OSError, ...: all mean "not a whole part"
+        raise _Unreadable(f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}") from None
+    return table, _sha256(data)
+
+
+def _part_issues(table: pa.Table, ids: range, config_hash: str) -> list[str]:
+    """Why a readable table is not chunk ``ids`` of the config ``config_hash`` (empty: it is)."""
+    issues = []
+    got = (table.schema.metadata or {}).get(META_HASH, b"").decode()
+    if got != config_hash:
+        issues.append(f"written by another config (hash {got[:12] or 'none'}, the dataset's {config_hash[:12]})")
+    if table.num_rows != len(ids):
+        issues.append(f"{table.num_rows} rows, its chunk has {len(ids)}")
+    elif "episode_id" not in table.column_names or not np.array_equal(
+        table.column("episode_id").to_numpy(), np.arange(ids.start, ids.stop)
+    ):
+        issues.append(f"its episode ids are not {ids.start}..{ids.stop - 1}")
+    return issues
+
+
+def _concat(tables: Sequence[pa.Table]) -> pd.DataFrame:
+    """Parts -> one frame sorted by episode_id; schemas unified (a column one part lacks is null there)."""
+    table = pa.concat_tables([t.replace_schema_metadata(None) for t in tables], promote_options="permissive")
+    return table.to_pandas().sort_values("episode_id", kind="stable").reset_index(drop=True)
+
+
+def _read_parts(files: Sequence[Path]) -> pd.DataFrame:
+    return _concat([pq.read_table(f) for f in files])
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """mcengine metadata of one part: {'config': dict, 'config_hash': str, 'provenance': dict}."""
-    meta = pq.read_schema(path).metadata or {}
+    return _metadata(pq.read_schema(path).metadata or {})
+
+
+def _metadata(meta: Mapping[bytes, bytes]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if META_CONFIG in meta:
         out["config"] = json.loads(meta[META_CONFIG])
@@ -204,30 +304,221 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
     return out
 
 
-def _read_parts(files: Sequence[Path]) -> pd.DataFrame:
-    schemas = [pq.read_schema(f) for f in files]
-    schema = pa.unify_schemas([s.remove_metadata() for s in schemas], promote_options="permissive")
-    table = ds.dataset([str(f) for f in files], format="parquet", schema=schema).to_table()
-    df = table.to_pandas()
-    return df.sort_values("episode_id", kind="stable").reset_index(drop=True)
+def _chunk_range(manifest: Mapping[str, Any], index: int) -> range:
+    size, total = manifest["chunk_size"], manifest["total_episodes"]
+    return range(index * size, min((index + 1) * size, total))
+
+
+def _manifest_problem(m: Any) -> str | None:
+    """Why a parsed manifest cannot be used (None: it can). Readers and the store share this."""
+    if not isinstance(m, dict):
+        return "is not a JSON object"
+    if m.get("format", FORMAT_1) not in (FORMAT_1, FORMAT):
+        return (f"has format {m.get('format')!r}, which this mcengine does not read ({FORMAT_1}, {FORMAT}): "
+                "written by a newer one?")
+    for key in ("config_hash", "chunk_size", "total_episodes", "n_chunks"):
+        if key not in m:
+            return f"has no {key!r}"
+    if not isinstance(m["config_hash"], str) or not all(
+        isinstance(m[k], int) and not isinstance(m[k], bool) for k in ("chunk_size", "total_episodes", "n_chunks")
+    ) or m["chunk_size"] < 1 or m["n_chunks"] != -(-m["total_episodes"] // m["chunk_size"]):
+        return "has malformed config_hash, chunk_size, total_episodes or n_chunks"
+    parts = m.get("parts")
+    if parts is None:
+        if m.get("format", FORMAT_1) == FORMAT:
+            return "has no 'parts'"
+        done = m.get("completed_chunks")
+        if not isinstance(done, list) or not all(isinstance(i, int) and 0 <= i < m["n_chunks"] for i in done):
+            return "has malformed completed_chunks"
+        return None
+    if not isinstance(parts, dict):
+        return "has malformed 'parts'"
+    for name, entry in parts.items():
+        match = PART_RE.match(name)
+        if not match or int(match.group(1)) >= m["n_chunks"]:
+            return f"lists {name!r}, which is no part of a sweep of {m['n_chunks']} chunks"
+        if not (isinstance(entry, dict) and isinstance(entry.get("rows"), int) and isinstance(entry.get("sha256"), str)):
+            return f"has a malformed entry for {name}"
+    return None
+
+
+def _read_manifest(path: Path) -> dict[str, Any]:
+    """The parsed manifest; ValueError (a predicate: "is unreadable (...)", "has no ...") if it cannot be used."""
+    try:
+        m = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"is unreadable ({type(err).__name__}: {err})") from None
+    why = _manifest_problem(m)
+    if why:
+        raise ValueError(why)
+    return m
+
+
+def _listed(m: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """name -> {"rows", "sha256"} of each committed part, in chunk order (format 1: sha256 None)."""
+    if "parts" in m:
+        entries = dict(m["parts"])
+    else:
+        entries = {part_name(i): {"rows": len(_chunk_range(m, i)), "sha256": None} for i in m["completed_chunks"]}
+    return dict(sorted(entries.items(), key=lambda kv: int(PART_RE.match(kv[0]).group(1))))
+
+
+def _dataset_manifest(d: Path) -> dict[str, Any]:
+    """The manifest of dataset ``d``; ResultsDirError naming what is wrong if there is none to use."""
+    if not d.is_dir():
+        raise ResultsDirError(f"{d}: no such results directory")
+    mpath = d / MANIFEST_NAME
+    if not mpath.exists():
+        n = sum(1 for name in os.listdir(d) if PART_RE.match(name))
+        if n:
+            raise ResultsDirError(
+                f"{d}: holds {n} part files but no {MANIFEST_NAME} (removed?), so which of them a sweep committed "
+                "is unknown; rerun the sweep with --force to recompute them"
+            )
+        raise ResultsDirError(f"{d}: no {MANIFEST_NAME} and no part-*.parquet files (is it an mcengine results directory?)")
+    try:
+        return _read_manifest(mpath)
+    except ValueError as err:
+        raise ResultsDirError(f"{mpath} {err}") from None
+
+
+def _writer_active(d: Path) -> bool:
+    """Whether a sweep holds ``d``'s lock right now (probed without waiting; released at once)."""
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:  # no flock here: nothing to learn
+        return False
+    finally:
+        os.close(fd)
+    return False
+
+
+def committed_parts(directory: str | Path) -> list[Path]:
+    """The part files the manifest lists as committed, in chunk order (their contents unchecked).
+
+    For reading with other tools, e.g. ``pd.read_parquet(committed_parts(d))``:
+    ``pd.read_parquet(d)`` reads every visible file in ``d`` instead. :func:`read_results`
+    reads the same parts and checks them."""
+    d = Path(directory)
+    return [d / name for name in _listed(_dataset_manifest(d))]
+
+
+def _problems_error(d: Path, problems: Sequence[str]) -> ResultsDirError:
+    if len(problems) == 1:
+        return ResultsDirError(f"{d}: {problems[0]}")
+    return ResultsDirError(f"{d}: {len(problems)} problems:\n  " + "\n  ".join(problems))
+
+
+def _scan(d: Path, keep: bool) -> tuple[dict[str, Any], list[tuple[str, pa.Table]], list[str]]:
+    """Check every committed part of dataset ``d``: (manifest, [(name, table)] if ``keep``, problems).
+
+    The directory is listed *before* the manifest is read: a part is renamed into place
+    before the manifest lists it, so a part in the listing that the manifest does not list
+    is either being committed by a running sweep (it holds the lock; then it is ignored)
+    or not ours."""
+    try:
+        names = sorted(os.listdir(d)) if d.is_dir() else []
+    except OSError as err:
+        raise ResultsDirError(f"{d}: cannot list it ({_os_reason(err)})") from None
+    m = _dataset_manifest(d)
+    unlisted = [n for n in names if not n.startswith(HIDDEN) and n not in _listed(m)]
+    if unlisted and not _writer_active(d):
+        m = _dataset_manifest(d)  # a sweep that just finished wrote its last manifest before unlocking
+        listed = _listed(m)
+        unlisted = [n for n in unlisted if n not in listed]
+    elif unlisted:
+        unlisted = [n for n in unlisted if not (PART_RE.match(n) and int(PART_RE.match(n).group(1)) < m["n_chunks"])]
+    problems = [
+        f"{n}: a part file {MANIFEST_NAME} does not list (a copy? left by a crash before the manifest update?), and "
+        "pandas.read_parquet(DIR) would read it; delete it, or rerun the sweep, which verifies and records it"
+        if PART_RE.match(n) else
+        f"{n}: not part of the dataset, and pandas.read_parquet(DIR) would read it; move it out of the directory"
+        for n in unlisted
+    ]
+    tables = []
+    for name, entry in _listed(m).items():
+        try:
+            table, sha = _open_part(d / name)
+        except FileNotFoundError:
+            problems.append(f"{name}: listed in {MANIFEST_NAME} but missing; rerun the sweep to recompute it")
+            continue
+        except _Unreadable as err:
+            problems.append(f"{name}: truncated or not a Parquet file ({err}); rerun the sweep to recompute it")
+            continue
+        except OSError as err:
+            problems.append(f"{name}: cannot be read ({_os_reason(err)})")
+            continue
+        ids = _chunk_range(m, int(PART_RE.match(name).group(1)))
+        issues = []
+        if entry["sha256"] is not None and sha != entry["sha256"]:
+            issues.append(f"its bytes differ from those the sweep wrote (sha256 {sha[:12]}, {MANIFEST_NAME} "
+                          f"{entry['sha256'][:12]}): changed by hand?")
+        if entry["rows"] != len(ids):
+            issues.append(f"{MANIFEST_NAME} records {entry['rows']} rows for a chunk of {len(ids)}")
+        issues += _part_issues(table, ids, m["config_hash"])
+        if issues:
+            problems.append(f"{name}: {'; '.join(issues)}; delete it and rerun the sweep to recompute it")
+        elif keep:
+            tables.append((name, table))
+    return m, tables, problems
 
 
 def read_results(directory: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """All rows of a results directory (sorted by episode_id) and the first part's metadata."""
+    """The committed rows of a results directory (sorted by episode_id) and the first part's metadata.
+
+    Only the parts the manifest lists are read, each checked against its entry (sha256,
+    rows) and its chunk (config hash, episode ids); any problem is a ResultsDirError naming
+    the files (see the module docstring). A partial sweep reads as its committed parts:
+    ``meta["dataset"]`` says how many of how many (``{"parts", "n_chunks", "complete"}``).
+    """
     d = Path(directory)
-    if not d.is_dir():
-        raise ResultsDirError(f"{d}: no such results directory")
-    files = _part_files(d)
-    if not files:
-        raise ResultsDirError(f"{d}: no part-*.parquet files (is it an mcengine results directory?)")
-    return _read_parts(files), read_metadata(files[0])
+    m, tables, problems = _scan(d, keep=True)
+    if problems:
+        raise _problems_error(d, problems)
+    if not tables:
+        raise ResultsDirError(f"{d}: no committed parts yet ({MANIFEST_NAME} lists none; did the sweep fail in its first chunk?)")
+    meta = _metadata(tables[0][1].schema.metadata or {})
+    meta["dataset"] = {"parts": len(tables), "n_chunks": m["n_chunks"], "complete": len(tables) == m["n_chunks"]}
+    try:
+        return _concat([t for _, t in tables]), meta
+    except (pa.ArrowInvalid, pa.ArrowTypeError) as err:  # a column of one type in one part, another elsewhere
+        raise ResultsDirError(f"{d}: its parts do not share column types ({err})") from None
+
+
+def verify_dataset(directory: str | Path) -> str:
+    """Check a dataset on demand; a one-line summary if it is whole and complete.
+
+    Everything :func:`read_results` checks, and also that every chunk is committed and the
+    manifest says so. Raises ResultsDirError listing every problem found."""
+    d = Path(directory)
+    m, _, problems = _scan(d, keep=False)
+    listed = _listed(m)
+    if len(listed) < m["n_chunks"]:
+        problems.append(f"incomplete: {len(listed)}/{m['n_chunks']} parts committed; rerun the sweep to finish it")
+    elif "complete" in m and not m["complete"]:
+        problems.append(f"{MANIFEST_NAME} lists every part but says complete: false")
+    if problems:
+        raise _problems_error(d, problems)
+    rows = sum(e["rows"] for e in listed.values())
+    checks = "no checksums (format 1)" if "parts" not in m else "checksums match"
+    return f"{d}: complete, {len(listed)}/{m['n_chunks']} parts, {rows} rows, config hash {m['config_hash'][:12]}…, {checks}"
 
 
 # --------------------------------------------------------------------------- the store
 
 
 class SweepStore:
-    """Output directory of one sweep. The constructor only reads; writing starts in :meth:`start`."""
+    """Output directory of one sweep, locked from construction until :meth:`close`.
+
+    The constructor creates the directory, takes its lock and checks what is in it (so
+    two sweeps cannot both pass the checks); :meth:`start` writes the manifest before any
+    compute. Every OS error on the way is a ResultsDirError naming the path."""
 
     def __init__(self, out_dir: str | Path, plan: Plan, force: bool = False):
         self.dir = Path(out_dir)
@@ -237,17 +528,36 @@ class SweepStore:
         self.axis_types = axis_types(plan)
         self.manifest: dict[str, Any] | None = None
         self.done: set[int] = set()
+        self.parts: dict[str, dict[str, Any]] = {}  # committed (or verified) parts: name -> {"rows", "sha256"}
         self._bad_parts: list[Path] = []
         self._clear = False
+        self._created = False
         self._dir_fd: int | None = None
         self._ref_schema: pa.Schema | None = None
         try:
+            self._open()
             self._check()
         except BaseException:
             self.close()
             raise
 
-    # -- checks (no writes) --------------------------------------------------
+    # -- opening and checks (under the lock; no writes) -----------------------
+
+    def _open(self) -> None:
+        """Create the directory (parents too) and take its lock, before looking inside."""
+        if str(self.dir) == ".":  # Path("") is Path("."): `--out ""` must not mean the CWD
+            raise ResultsDirError(
+                "the results directory is '' or '.' (the current directory, where the dataset would mix with "
+                f"whatever else is there); name one, e.g. --out results/{self.plan.config.study}"
+            )
+        if os.path.lexists(self.dir) and not self.dir.is_dir():
+            raise ResultsDirError(f"{self.dir} exists and is not a directory")
+        self._created = not os.path.lexists(self.dir)
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)  # exist_ok: another sweep may create it first
+        except OSError as err:
+            raise ResultsDirError(f"{self.dir}: cannot create the results directory ({_os_reason(err)})") from None
+        self._lock()
 
     def _fail(self, why: str, fix: str = "use another --out DIR, or --force to delete its results") -> None:
         if self.force:
@@ -256,13 +566,11 @@ class SweepStore:
             raise ResultsDirError(f"{self.dir}: {why}; {fix}")
 
     def _check(self) -> None:
-        if not self.dir.exists():
-            return
-        if not self.dir.is_dir():
-            raise ResultsDirError(f"{self.dir} exists and is not a directory")
-        self._lock()
-        names = [p.name for p in self.dir.iterdir()]
-        foreign = [n for n in names if not (PART_RE.match(n) or n == MANIFEST_NAME or n.startswith((".", "_")))]
+        try:
+            names = [p.name for p in self.dir.iterdir()]
+        except OSError as err:
+            raise ResultsDirError(f"{self.dir}: cannot list it ({_os_reason(err)})") from None
+        foreign = [n for n in names if not (PART_RE.match(n) or n == MANIFEST_NAME or n.startswith(HIDDEN))]
         if foreign:
             raise ResultsDirError(
                 f"{self.dir} holds files that are not part of an mcengine results dataset ({', '.join(sorted(foreign)[:5])}); "
@@ -275,24 +583,28 @@ class SweepStore:
                 self._fail(f"holds {len(parts)} part files but no {MANIFEST_NAME}")
             return
         try:
-            manifest = json.loads(mpath.read_text())
-            stored_hash, stored_chunk = manifest["config_hash"], int(manifest["chunk_size"])
-        except (OSError, ValueError, KeyError, TypeError) as err:
-            self._fail(f"{MANIFEST_NAME} is unreadable ({err})")
+            manifest = _read_manifest(mpath)
+        except ValueError as err:
+            self._fail(f"{MANIFEST_NAME} {err}")
             return
+        if not parts and not _listed(manifest):
+            return  # only the manifest of a sweep that committed nothing: any config may take it over
+        stored_hash, stored_chunk = manifest["config_hash"], manifest["chunk_size"]
         if stored_hash != self.config_hash:
             self._fail(
                 f"holds results of a different config (study {manifest.get('study')!r}, hash {stored_hash[:12]}, "
                 f"this config {self.config_hash[:12]})"
             )
             return
-        if int(manifest.get("total_episodes", -1)) != self.plan.n_episodes:
-            self._fail(f"{MANIFEST_NAME} says {manifest.get('total_episodes')} episodes, this config plans {self.plan.n_episodes}")
+        if manifest["total_episodes"] != self.plan.n_episodes:
+            self._fail(f"{MANIFEST_NAME} says {manifest['total_episodes']} episodes, this config plans {self.plan.n_episodes}")
             return
         self.manifest = manifest
         if stored_chunk != self.plan.chunk_size:
             stored_plan = self.plan.rechunk(stored_chunk)
             done = self._verify_parts(stored_plan, record=False)
+            if self._clear:
+                return
             if len(done) == stored_plan.n_chunks:  # complete: just read it back
                 self.plan = stored_plan
             else:
@@ -304,34 +616,50 @@ class SweepStore:
                 )
                 return
         self.done = self._verify_parts(self.plan, record=True)
+        if self._clear:
+            self.done, self.parts = set(), {}
 
     def _verify_parts(self, plan: Plan, record: bool) -> set[int]:
+        """The chunks whose part verifies; with ``record``, remember their checksums and the parts to delete.
+
+        A listed part that reads whole but whose bytes are not the recorded ones is refused
+        (not deleted): someone changed it, and deleting their edit silently would be wrong."""
+        listed = _listed(self.manifest) if self.manifest is not None else {}
         done: set[int] = set()
+        edited: list[str] = []
         for i in range(plan.n_chunks):
             path = self.dir / part_name(i)
-            if not path.exists():
+            try:
+                table, sha = _open_part(path)
+            except FileNotFoundError:
                 continue
-            if self._part_ok(path, plan.chunk_range(i)):
-                done.add(i)
-            elif record:
-                self._bad_parts.append(path)
+            except (_Unreadable, OSError):  # truncated or unreadable: recomputed
+                if record:
+                    self._bad_parts.append(path)
+                continue
+            if _part_issues(table, plan.chunk_range(i), self.config_hash):  # not this chunk: recomputed
+                if record:
+                    self._bad_parts.append(path)
+                continue
+            recorded = listed.get(path.name, {}).get("sha256")
+            if recorded is not None and recorded != sha:
+                edited.append(path.name)
+                continue
+            done.add(i)
+            if record:
+                self.parts[path.name] = {"rows": table.num_rows, "sha256": sha}
+        if edited:
+            self._fail(
+                f"{', '.join(edited)} changed since this sweep wrote {'it' if len(edited) == 1 else 'them'} "
+                f"(whole Parquet, but the sha256 differs from {MANIFEST_NAME}: edited by hand?)",
+                f"delete {'it' if len(edited) == 1 else 'them'} to recompute, or --force to start over",
+            )
         if record:  # parts past the plan's end cannot be ours
             extra = {self.dir / n for n in os.listdir(self.dir) if PART_RE.match(n)} - {
                 self.dir / part_name(i) for i in range(plan.n_chunks)
             }
             self._bad_parts += sorted(extra)
         return done
-
-    def _part_ok(self, path: Path, ids: range) -> bool:
-        try:
-            pf = pq.ParquetFile(path)
-            meta = pf.schema_arrow.metadata or {}
-            if meta.get(META_HASH, b"").decode() != self.config_hash or pf.metadata.num_rows != len(ids):
-                return False
-            got = pf.read(columns=["episode_id"]).column("episode_id").to_pylist()
-        except Exception:  # noqa: BLE001 - any unreadable part is simply recomputed
-            return False
-        return got == list(ids)
 
     # -- state ---------------------------------------------------------------
 
@@ -356,7 +684,10 @@ class SweepStore:
     def _lock(self) -> None:
         if self._dir_fd is not None:
             return
-        fd = os.open(self.dir, os.O_RDONLY)
+        try:
+            fd = os.open(self.dir, os.O_RDONLY)
+        except OSError as err:
+            raise ResultsDirError(f"{self.dir}: cannot open it to lock it ({_os_reason(err)})") from None
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -378,27 +709,40 @@ class SweepStore:
         self.close()
 
     def start(self) -> None:
-        """Make the directory ready: --force clearing, stale temp files, bad parts, manifest repair.
+        """Make the directory ready, before any compute: --force clearing, stale temp files,
+        bad parts, and the manifest written whenever chunks are pending (so the config hash
+        is on disk before the first chunk, and an unwritable directory fails now).
 
-        A directory that does not exist yet is only created by the first :meth:`write_chunk`,
-        so a sweep that fails before finishing one chunk writes nothing.
-        """
-        if not self.dir.exists():
-            return
+        A complete sweep read back writes nothing (it may live on read-only storage)."""
+        try:
+            self._start()
+        except OSError as err:
+            if self._created:  # leave no empty directory behind
+                try:
+                    self.dir.rmdir()
+                except OSError:
+                    pass
+            raise ResultsDirError(f"{self.dir}: cannot write to it ({_os_reason(err)})") from None
+
+    def _start(self) -> None:
         for p in list(self.dir.iterdir()):
             ours = PART_RE.match(p.name) or p.name == MANIFEST_NAME
             if p.name.startswith(TMP_PREFIX) or (self._clear and ours):
                 p.unlink(missing_ok=True)
         if self._clear:
-            self.done, self.manifest, self._bad_parts = set(), None, []
-            return
+            self.done, self.parts, self.manifest, self._bad_parts = set(), {}, None, []
         for p in self._bad_parts:
             p.unlink(missing_ok=True)
         self._bad_parts = []
-        if self.manifest is not None and sorted(self.done) != self.manifest.get("completed_chunks"):
+        m = self.manifest
+        if m is None or self.pending or sorted(self.done) != m.get("completed_chunks") or (
+            "parts" in m and self.parts != m["parts"]
+        ):
             self._write_manifest()
 
     def _new_manifest(self) -> dict[str, Any]:
+        import mcengine
+
         return {
             "format": FORMAT,
             "study": self.plan.config.study,
@@ -409,14 +753,17 @@ class SweepStore:
             "n_chunks": self.plan.n_chunks,
             "completed_chunks": [],
             "complete": False,
+            "parts": {},
+            "git_commit": provenance.git_commit(),
+            "mcengine_version": getattr(mcengine, "__version__", None),
             "created_at": provenance.now(),
         }
 
-    def _atomic_write(self, name: str, write) -> None:
+    def _atomic_write(self, name: str, data: bytes) -> None:
         tmp = self.dir / f"{TMP_PREFIX}{name}.{os.getpid()}"
         try:
             with open(tmp, "wb") as f:
-                write(f)
+                f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, self.dir / name)
@@ -427,15 +774,16 @@ class SweepStore:
     def _write_manifest(self, extra: Mapping[str, Any] | None = None) -> None:
         m = self.manifest if self.manifest is not None else self._new_manifest()
         m.update(extra or {})
+        m["format"] = FORMAT  # a format-1 manifest is upgraded: every part it lists now has its checksum
         m["completed_chunks"] = sorted(self.done)
+        m["parts"] = {part_name(i): self.parts[part_name(i)] for i in sorted(self.done)}
         m["complete"] = self.complete
         m["updated_at"] = provenance.now()
         self.manifest = m
-        text = json.dumps(m, indent=1, allow_nan=True).encode()
-        self._atomic_write(MANIFEST_NAME, lambda f: f.write(text))
+        self._atomic_write(MANIFEST_NAME, json.dumps(m, indent=1, allow_nan=True).encode())
 
     def write_chunk(self, index: int, rows: Sequence[Mapping[str, Any]], prov: Mapping[str, Any]) -> None:
-        """Write chunk ``index`` (its runner rows) as one part file, then record it in the manifest."""
+        """Write chunk ``index`` (its runner rows) as one part file, then record it (rows, sha256) in the manifest."""
         table = self._conform(chunk_table(self.plan, index, rows, self.axis_types))
         r = self.plan.chunk_range(index)
         meta = {
@@ -446,14 +794,12 @@ class SweepStore:
                 allow_nan=True,
             ).encode(),
         }
-        table = table.replace_schema_metadata(meta)
-        if not self.dir.exists():
-            self.dir.mkdir(parents=True)
-        self._lock()
-        if self.manifest is None:
-            self._write_manifest({"git_commit": prov.get("git_commit"), "mcengine_version": prov.get("mcengine_version")})
-        self._atomic_write(part_name(index), lambda f: pq.write_table(table, f))
+        data = _parquet_bytes(table.replace_schema_metadata(meta))
+        if self.manifest is None:  # start() was not called: the config hash goes first all the same
+            self._write_manifest()
+        self._atomic_write(part_name(index), data)  # renamed before the manifest lists it
         self.done.add(index)
+        self.parts[part_name(index)] = {"rows": table.num_rows, "sha256": _sha256(data)}
         self._write_manifest({"columns": table.schema.names})
 
     def _conform(self, table: pa.Table) -> pa.Table:

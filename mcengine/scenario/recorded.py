@@ -13,10 +13,13 @@ surface is a linear interpolation of that table at ``t mod T``
 
 This module is I/O at the edge: :func:`load_trace` raises ``ValueError`` with a
 message the config layer reports under ``surface.trace`` (exit 2, before compute).
+:func:`trace_sha256` is the file's content hash, part of the config hash.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
 from functools import lru_cache
 
@@ -29,17 +32,27 @@ MAX_UM = 1e4  # |displacement| above 10 mm is not cortical motion in µm
 MIN_PTP_UM = 1e-2  # a trace whose motion is under 10 nm peak to peak was likely given in m or mm
 
 
-def _read(path: str):
-    import pandas as pd
-
+def _read_bytes(path: str) -> bytes:
     if not os.path.isfile(path):
         raise ValueError(f"{path!r}: no such file")
+    try:
+        with open(path, "rb") as f:
+            return f.read()
+    except OSError as e:
+        raise ValueError(f"{path!r}: could not be read: {e.strerror or e}") from None
+
+
+def _read(path: str, data: bytes):
+    """The table parsed from ``data``, the bytes read once from ``path`` (so the table
+    and its :func:`trace_sha256` describe the same contents)."""
+    import pandas as pd
+
     ext = os.path.splitext(path)[1].lower()
     try:
         if ext == ".parquet":
-            return pd.read_parquet(path)
+            return pd.read_parquet(io.BytesIO(data))
         if ext == ".csv":
-            return pd.read_csv(path, comment="#")
+            return pd.read_csv(io.BytesIO(data), comment="#")
     except Exception as e:  # unreadable: say why, don't crash the config check
         raise ValueError(f"{path!r}: could not be read as {ext[1:]}: {e}") from None
     raise ValueError(f"{path!r}: give a .csv or .parquet file")
@@ -85,16 +98,30 @@ def _check(path: str, df) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
 
 @lru_cache(maxsize=64)
 def _load(path: str, mtime_ns: int, size: int):
-    return _check(path, _read(path))
+    """``(checked columns, sha256 hex)`` of the file as it is at (mtime, size)."""
+    data = _read_bytes(path)
+    return _check(path, _read(path, data)), hashlib.sha256(data).hexdigest()
 
 
-def load_trace(path: str):
-    """``(t, z_um, xy_um | None)`` of a checked trace; ``ValueError`` with the reason otherwise."""
+def _cached(path: str):
     try:
         st = os.stat(path)
     except OSError:
         raise ValueError(f"{path!r}: no such file") from None
     return _load(path, st.st_mtime_ns, st.st_size)
+
+
+def load_trace(path: str):
+    """``(t, z_um, xy_um | None)`` of a checked trace; ``ValueError`` with the reason otherwise."""
+    return _cached(path)[0]
+
+
+def trace_sha256(path: str) -> str:
+    """sha256 (hex) of the trace file's bytes: the trace's identity in the config hash
+    (:func:`mcengine.results.provenance.config_hash`), so an edited trace is another
+    config. Computed from the same read as :func:`load_trace`'s table, and checked like
+    it (``ValueError`` for a missing or invalid file)."""
+    return _cached(path)[1]
 
 
 def period_s(t: np.ndarray) -> float:
