@@ -10,7 +10,7 @@ import sys
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import typer
 
@@ -35,10 +35,10 @@ def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
     """Run a command body, mapping exceptions to exit codes and one-paragraph messages.
 
     ``compiles``: the command compiles rollouts and keeps them in the persistent compilation
-    cache (:mod:`mcengine.compile_cache`), turned on here, before the body imports JAX. Not
+    cache (:mod:`mcengine.rollout.compile_cache`), turned on here, before the body imports JAX. Not
     for ``bench``, whose compile times are cold compiles."""
     if compiles:  # first: the imports below may import JAX
-        from mcengine import compile_cache
+        from mcengine.rollout import compile_cache
 
         compile_cache.enable()
     from mcengine.config.schema import ConfigError
@@ -65,8 +65,6 @@ def _exit_with(rc: Any) -> None:
         raise typer.Exit(rc)
 
 
-
-
 OVERRIDE_HELP = (
     "Overrides KEY=VALUE: KEY is a dotted config path, VALUE is read as YAML. "
     "E.g. seeds.count=30 backend=cpu chunk_size=64 plant.mass_ratio=1.5 "
@@ -76,12 +74,28 @@ OVERRIDE_HELP = (
 
 @app.command(epilog=OVERRIDE_HELP)
 def sweep(
-    config: Path = typer.Argument(..., help="study config YAML, e.g. configs/table1.yaml", metavar="CONFIG", show_default=False),
-    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, see below", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False),
-    force: bool = typer.Option(False, "--force", help="delete results of a different config (or a partial sweep with another chunk_size) in the output directory"),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar or notes on stderr (the summary table still goes to stdout)"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="check everything (config, plan, devices, output directory) and print the plan; compute and write nothing"),
+    config: Path = typer.Argument(
+        ..., help="study config YAML, e.g. configs/table1.yaml", metavar="CONFIG", show_default=False
+    ),
+    overrides: list[str] | None = typer.Argument(
+        None, metavar="KEY=VALUE", help="config overrides, see below", show_default=False
+    ),
+    out: str | None = typer.Option(
+        None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False
+    ),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="delete results of a different config (or a partial sweep with another chunk_size) in the output directory",
+    ),
+    quiet: bool = typer.Option(
+        False, "--quiet", "-q", help="no progress bar or notes on stderr (the summary table still goes to stdout)"
+    ),
+    dry_run: bool = typer.Option(
+        False,
+        "--dry-run",
+        help="check everything (config, plan, devices, output directory) and print the plan; compute and write nothing",
+    ),
 ) -> None:
     """Run a Monte Carlo sweep: controllers x grid points x seeds -> a Parquet dataset.
 
@@ -97,20 +111,28 @@ def sweep(
     """
 
     def body() -> None:
-        from mcengine import preflight
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError, Issue
         from mcengine.results import outdir
+        from mcengine.studies import preflight
 
         cfg = load_config(config, overrides or [])
         if cfg.boundary is not None:
-            raise ConfigError([Issue("boundary", f"this is a boundary search; run it with `mcengine boundary {config}` "
-                                     "(or remove the `boundary:` section to sweep the grid)")], source=str(config))
+            raise ConfigError(
+                [
+                    Issue(
+                        "boundary",
+                        f"this is a boundary search; run it with `mcengine boundary {config}` "
+                        "(or remove the `boundary:` section to sweep the grid)",
+                    )
+                ],
+                source=str(config),
+            )
         target = outdir.choose(out, cfg.out, Path("results") / cfg.study)
         if dry_run:
             typer.echo(preflight.sweep_dry_run(cfg, target, force=force))
             return
-        from mcengine.sweep import run_sweep
+        from mcengine.studies.sweep import run_sweep
 
         # the output policy's read-only checks here (the store locks, creates and probes)
         preflight.check_runtime(cfg)
@@ -122,12 +144,33 @@ def sweep(
 
 @app.command(epilog=OVERRIDE_HELP)
 def boundary(
-    config: Path = typer.Argument(..., help="config YAML with a `boundary:` section, e.g. configs/mass_boundary.yaml", metavar="CONFIG", show_default=False),
-    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. boundary.tol=1e-3)", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory for boundary.parquet [default: out: key, else results/STUDY/]", show_default=False),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="no per-round notes on stderr (the table still goes to stdout)"),
-    force: bool = typer.Option(False, "--force", help="overwrite boundary files that another config wrote in the output directory (the same config's are overwritten anyway)"),
-    dry_run: bool = typer.Option(False, "--dry-run", help="check everything and print the search plan; compute and write nothing"),
+    config: Path = typer.Argument(
+        ...,
+        help="config YAML with a `boundary:` section, e.g. configs/mass_boundary.yaml",
+        metavar="CONFIG",
+        show_default=False,
+    ),
+    overrides: list[str] | None = typer.Argument(
+        None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. boundary.tol=1e-3)", show_default=False
+    ),
+    out: str | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="output directory for boundary.parquet [default: out: key, else results/STUDY/]",
+        show_default=False,
+    ),
+    quiet: bool = typer.Option(
+        False, "--quiet", "-q", help="no per-round notes on stderr (the table still goes to stdout)"
+    ),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="overwrite boundary files that another config wrote in the output directory (the same config's are overwritten anyway)",
+    ),
+    dry_run: bool = typer.Option(
+        False, "--dry-run", help="check everything and print the search plan; compute and write nothing"
+    ),
 ) -> None:
     """Find where a condition flips along one parameter, per grid point, by batched k-section.
 
@@ -142,9 +185,9 @@ def boundary(
     """
 
     def body() -> None:
-        from mcengine import boundary as bnd
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError
+        from mcengine.studies import boundary as bnd
 
         cfg = load_config(config, overrides or [])
         try:
@@ -160,11 +203,31 @@ def boundary(
 
 @app.command(epilog=OVERRIDE_HELP)
 def gradient(
-    config: Path = typer.Argument(..., help="config YAML with a `gradient:` section, e.g. configs/gradient_demo.yaml", metavar="CONFIG", show_default=False),
-    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep (e.g. gradient.fd_step=1e-4)", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory for gradient.parquet [default: out: key, else results/STUDY/]", show_default=False),
-    quiet: bool = typer.Option(False, "--quiet", "-q", help="no timing notes on stderr (the table still goes to stdout)"),
-    force: bool = typer.Option(False, "--force", help="overwrite a gradient.parquet that another config wrote in the output directory"),
+    config: Path = typer.Argument(
+        ...,
+        help="config YAML with a `gradient:` section, e.g. configs/gradient_demo.yaml",
+        metavar="CONFIG",
+        show_default=False,
+    ),
+    overrides: list[str] | None = typer.Argument(
+        None,
+        metavar="KEY=VALUE",
+        help="config overrides, as for sweep (e.g. gradient.fd_step=1e-4)",
+        show_default=False,
+    ),
+    out: str | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="output directory for gradient.parquet [default: out: key, else results/STUDY/]",
+        show_default=False,
+    ),
+    quiet: bool = typer.Option(
+        False, "--quiet", "-q", help="no timing notes on stderr (the table still goes to stdout)"
+    ),
+    force: bool = typer.Option(
+        False, "--force", help="overwrite a gradient.parquet that another config wrote in the output directory"
+    ),
 ) -> None:
     """d(metric)/d(parameter) at the config's point (first grid point) by automatic differentiation.
 
@@ -182,7 +245,7 @@ def gradient(
         from mcengine.config.schema import ConfigError
 
         cfg = load_config(config, overrides or [])
-        from mcengine import gradient as grad  # imports JAX: after the config loaded
+        from mcengine.studies import gradient as grad  # imports JAX: after the config loaded
 
         try:
             _exit_with(grad.main(cfg, out_dir=out, quiet=quiet, force=force))
@@ -194,12 +257,31 @@ def gradient(
 
 @app.command()
 def report(
-    results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
+    results_dir: Path = typer.Argument(
+        ..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False
+    ),
     fmt: str = typer.Option("table", "--format", "-f", help="table | markdown | csv"),
-    metrics: Optional[str] = typer.Option(None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False),
-    plot: Optional[str] = typer.Option(None, "--plot", "-p", help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead", metavar="METRIC", show_default=False),
-    x_axis: Optional[str] = typer.Option(None, "--x", help="with --plot: the grid axis [default: the first]", metavar="AXIS", show_default=False),
-    png: Optional[str] = typer.Option(None, "--out", "-o", help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]", show_default=False),
+    metrics: str | None = typer.Option(
+        None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False
+    ),
+    plot: str | None = typer.Option(
+        None,
+        "--plot",
+        "-p",
+        help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead",
+        metavar="METRIC",
+        show_default=False,
+    ),
+    x_axis: str | None = typer.Option(
+        None, "--x", help="with --plot: the grid axis [default: the first]", metavar="AXIS", show_default=False
+    ),
+    png: str | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]",
+        show_default=False,
+    ),
 ) -> None:
     """Mean ± std over seeds per controller and grid point, with n and non-ok status counts.
 
@@ -232,7 +314,7 @@ def report(
     _guarded(body)
 
 
-def _plot_metric(results_dir: Path, metric: str, x_axis: Optional[str], png: Optional[Path]) -> Path:
+def _plot_metric(results_dir: Path, metric: str, x_axis: str | None, png: Path | None) -> Path:
     """``report --plot``: validate the metric and axis against the dataset, then draw."""
     from mcengine.analysis import figures
     from mcengine.analysis.report import axes_of
@@ -265,17 +347,29 @@ def _check_png(png: Path) -> None:
         raise ResultsDirError(f"--out {png} is a directory; give a .png file path")
     ds = outdir.dataset_containing(png, include_self=False)
     if ds is not None:
-        raise ResultsDirError(f"--out {png} is inside the sweep dataset {ds}; a file there would be read with it "
-                              "by pandas.read_parquet: put the PNG elsewhere (or name it starting with _)")
+        raise ResultsDirError(
+            f"--out {png} is inside the sweep dataset {ds}; a file there would be read with it "
+            "by pandas.read_parquet: put the PNG elsewhere (or name it starting with _)"
+        )
     if not png.parent.is_dir():  # drawn into a new directory: it must be creatable
         outdir.check(png.parent)
 
 
 @app.command()
 def sensitivity(
-    results_dir: Path = typer.Argument(..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]; not the dataset or a visible directory inside it", show_default=False),
-    bootstrap: int = typer.Option(100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"),
+    results_dir: Path = typer.Argument(
+        ..., help="output directory of a design sweep", metavar="RESULTS_DIR", show_default=False
+    ),
+    out: str | None = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]; not the dataset or a visible directory inside it",
+        show_default=False,
+    ),
+    bootstrap: int = typer.Option(
+        100, "--bootstrap", help="bootstrap resamples of SALib's confidence half-widths (num_resamples)"
+    ),
     seed: int = typer.Option(1, "--seed", help="seed of the bootstrap resampling (>= 1)"),
 ) -> None:
     """Sobol (S1, ST, S2) or Morris (mu*, sigma) indices of a design sweep, with CIs and N/4, N/2, N convergence.
@@ -299,10 +393,18 @@ def sensitivity(
 @app.command()
 def run(
     config: Path = typer.Argument(..., help="study config YAML", metavar="CONFIG", show_default=False),
-    overrides: Optional[list[str]] = typer.Argument(None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False),
-    seed: Optional[int] = typer.Option(None, "--seed", help="episode seed [default: the config's first seed]", show_default=False),
-    force: bool = typer.Option(False, "--force", help="overwrite a traces.parquet that another config wrote in the output directory"),
+    overrides: list[str] | None = typer.Argument(
+        None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False
+    ),
+    out: str | None = typer.Option(
+        None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False
+    ),
+    seed: int | None = typer.Option(
+        None, "--seed", help="episode seed [default: the config's first seed]", show_default=False
+    ),
+    force: bool = typer.Option(
+        False, "--force", help="overwrite a traces.parquet that another config wrote in the output directory"
+    ),
 ) -> None:
     """One episode per controller (first grid point, first seed) with per-step traces and figures.
 
@@ -312,7 +414,7 @@ def run(
 
     def body() -> None:
         from mcengine.config.load import load_config
-        from mcengine.run import main as run_main
+        from mcengine.studies.run import main as run_main
 
         cfg = load_config(config, overrides or [])
         _exit_with(run_main(config=cfg, out_dir=out, seed=seed, force=force))
@@ -322,13 +424,17 @@ def run(
 
 @app.command()
 def reproduce(
-    only: Optional[str] = typer.Option(None, "--only", help="comma-separated studies [default: all]", show_default=False),
-    out: Optional[str] = typer.Option(None, "--out", "-o", help="output directory [default: results/]", show_default=False),
+    only: str | None = typer.Option(
+        None, "--only", help="comma-separated studies [default: all]", show_default=False
+    ),
+    out: str | None = typer.Option(
+        None, "--out", "-o", help="output directory [default: results/]", show_default=False
+    ),
 ) -> None:
     """Every study -> tables, figures and a markdown report with our numbers beside the paper's."""
 
     def body() -> None:
-        from mcengine.reproduce import main as reproduce_main
+        from mcengine.studies.reproduce import main as reproduce_main
 
         studies = [s.strip() for s in only.split(",") if s.strip()] if only else None
         _exit_with(reproduce_main(only=studies, out_dir=out))
@@ -338,7 +444,9 @@ def reproduce(
 
 @app.command()
 def verify(
-    results_dir: Path = typer.Argument(..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False),
+    results_dir: Path = typer.Argument(
+        ..., help="a sweep's output directory", metavar="RESULTS_DIR", show_default=False
+    ),
 ) -> None:
     """Check a sweep dataset on demand: every committed part against the manifest.
 
@@ -359,6 +467,7 @@ def certificate(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """The two-vertex LMI robustness certificate (K_N, common P, spectral radii, ...)."""
+
     def body() -> None:
         from mcengine.analysis.certificate import main as run_certificate
 
@@ -369,29 +478,79 @@ def certificate(
 
 @app.command()
 def bench(
-    sizes: Optional[str] = typer.Option(None, "--sizes", help="comma-separated batch sizes, e.g. 120,480", show_default=False),
-    cpu_episodes: Optional[int] = typer.Option(None, "--cpu-episodes", help="episodes timed on the CPU reference path", show_default=False),
-    duration_s: Optional[float] = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
-    admm_iters: Optional[int] = typer.Option(None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False),
-    json_out: Optional[str] = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
-    workload: Optional[str] = typer.Option(None, "--workload", help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process", show_default=False),
-    reps: Optional[int] = typer.Option(None, "--reps", help="timing: OSQP repetitions of the recorded QP sequence", show_default=False),
-    dtype: Optional[str] = typer.Option(None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False),
-    shortcut: bool = typer.Option(True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"),
-    active_rounds: Optional[str] = typer.Option(None, "--active-rounds", help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared", show_default=False),
-    solver: Optional[str] = typer.Option(None, "--solver", help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, no constraints: what the MPC costs without a QP); comma-separated: several runs compared", show_default=False),
-    admm_buffer: Optional[str] = typer.Option(None, "--admm-buffer", help="the compacted QP buffer's share of each batch (controller.admm_buffer, default 0.25; 1 = one full pass); comma-separated: several runs compared", show_default=False),
-    prep_rows: Optional[int] = typer.Option(None, "--prep-rows", help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)", show_default=False),
+    sizes: str | None = typer.Option(
+        None, "--sizes", help="comma-separated batch sizes, e.g. 120,480", show_default=False
+    ),
+    cpu_episodes: int | None = typer.Option(
+        None, "--cpu-episodes", help="episodes timed on the CPU reference path", show_default=False
+    ),
+    duration_s: float | None = typer.Option(None, "--duration-s", help="episode length, s", show_default=False),
+    admm_iters: int | None = typer.Option(
+        None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False
+    ),
+    json_out: str | None = typer.Option(
+        None, "--json-out", help="where to write the JSON result", show_default=False
+    ),
+    workload: str | None = typer.Option(
+        None,
+        "--workload",
+        help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process",
+        show_default=False,
+    ),
+    reps: int | None = typer.Option(
+        None, "--reps", help="timing: OSQP repetitions of the recorded QP sequence", show_default=False
+    ),
+    dtype: str | None = typer.Option(
+        None, "--dtype", help="float64 (default) or float32, the JAX path's arithmetic", show_default=False
+    ),
+    shortcut: bool = typer.Option(
+        True, "--shortcut/--no-shortcut", help="the exact unconstrained QP shortcut (controller.qp_shortcut)"
+    ),
+    active_rounds: str | None = typer.Option(
+        None,
+        "--active-rounds",
+        help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared",
+        show_default=False,
+    ),
+    solver: str | None = typer.Option(
+        None,
+        "--solver",
+        help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, no constraints: what the MPC costs without a QP); comma-separated: several runs compared",
+        show_default=False,
+    ),
+    admm_buffer: str | None = typer.Option(
+        None,
+        "--admm-buffer",
+        help="the compacted QP buffer's share of each batch (controller.admm_buffer, default 0.25; 1 = one full pass); comma-separated: several runs compared",
+        show_default=False,
+    ),
+    prep_rows: int | None = typer.Option(
+        None,
+        "--prep-rows",
+        help="sobol: rows of the design whose preparation is timed (default 100000; 0 skips)",
+        show_default=False,
+    ),
 ) -> None:
     """Episodes/s and control-steps/s, JAX-batched vs the CPU reference, on this machine."""
-    given = {"sizes": sizes, "cpu_episodes": cpu_episodes, "duration_s": duration_s, "admm_iters": admm_iters,
-             "json_out": json_out, "workload": workload, "dtype": dtype, "shortcut": None if shortcut else False,
-             "reps": reps, "prep_rows": prep_rows, "active_rounds": active_rounds, "solver": solver,
-             "admm_buffer": admm_buffer}
+    given = {
+        "sizes": sizes,
+        "cpu_episodes": cpu_episodes,
+        "duration_s": duration_s,
+        "admm_iters": admm_iters,
+        "json_out": json_out,
+        "workload": workload,
+        "dtype": dtype,
+        "shortcut": None if shortcut else False,
+        "reps": reps,
+        "prep_rows": prep_rows,
+        "active_rounds": active_rounds,
+        "solver": solver,
+        "admm_buffer": admm_buffer,
+    }
     kwargs = {k: v for k, v in given.items() if v is not None}  # the rest: mcengine.bench.main's defaults
 
     def body() -> None:
-        from mcengine.bench import main as run_bench
+        from mcengine.bench.throughput import main as run_bench
 
         _exit_with(run_bench(**kwargs))
 

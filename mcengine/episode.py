@@ -16,7 +16,6 @@ from typing import Any
 
 from mcengine.params import Params
 
-
 STATUSES = ("ok", "qp_infeasible", "diverged")  # a row's `status`; codes are their indices
 
 

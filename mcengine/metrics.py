@@ -98,8 +98,16 @@ METRICS: tuple[Metric, ...] = (
 )
 
 # The accumulator statistics each reduction needs (besides the window tick count "n").
-_STATS = {"rms": ("sumsq",), "mean": ("sum",), "peak_abs": ("maxabs",), "max": ("max",), "ripple": ("max", "min"),
-          "time_above_budget": ("above",), "count": ("sum",), "rate": ("sum",)}
+_STATS = {
+    "rms": ("sumsq",),
+    "mean": ("sum",),
+    "peak_abs": ("maxabs",),
+    "max": ("max",),
+    "ripple": ("max", "min"),
+    "time_above_budget": ("above",),
+    "count": ("sum",),
+    "rate": ("sum",),
+}
 _INIT = {"sumsq": 0.0, "sum": 0.0, "above": 0.0, "max": -np.inf, "maxabs": -np.inf, "min": np.inf}
 
 
@@ -117,16 +125,21 @@ def metric_columns(dof: int, hover: bool = False) -> list[str]:
 MAIN_METRICS: tuple[str, ...] = tuple(dict.fromkeys(m.name for m in METRICS if m.main))
 """Metrics the sweep summary shows when present (the report shows every metric)."""
 
-_STAT_KEYS: tuple[tuple[str, str], ...] = tuple(dict.fromkeys(
-    (stat, m.signal) for m in METRICS for stat in _STATS[m.reduce]))
+_STAT_KEYS: tuple[tuple[str, str], ...] = tuple(
+    dict.fromkeys((stat, m.signal) for m in METRICS for stat in _STATS[m.reduce])
+)
 
 Acc = dict  # {"n": (W,), "<stat>/<signal>": (W,)}: a pytree of window vectors
 
 
 def windows(task: TaskParams) -> np.ndarray:
     """(W, 2) [start, end) times of :data:`WINDOWS`, s."""
-    spans = {"free": task.free_window_s, "contact": task.contact_window_s,
-             "drift": task.drift_window_s, "all": (0.0, np.inf)}
+    spans = {
+        "free": task.free_window_s,
+        "contact": task.contact_window_s,
+        "drift": task.drift_window_s,
+        "all": (0.0, np.inf),
+    }
     return np.array([spans[w] for w in WINDOWS], dtype=float)
 
 

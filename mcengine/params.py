@@ -40,9 +40,7 @@ class PlantParams(_Frozen):
     tissue_mass_kg: float = Field(0.5, gt=0)
     servo_kp: float = Field(8000.0, gt=0, description="tissue servo stiffness, N/m")
     servo_kv: float = Field(120.0, ge=0, description="tissue servo damping, N s/m")
-    phantom: Literal["stiff", "soft"] = Field(
-        "stiff", description="'soft' = realism preset servo (3000 N/m, 78 N s/m)"
-    )
+    phantom: Literal["stiff", "soft"] = Field("stiff", description="'soft' = realism preset servo (3000 N/m, 78 N s/m)")
     contact: Literal["default", "stiff_contact"] = Field(
         "default", description="'default': d=0.9, 11.4 N/m; 'stiff_contact': d=0.01, 16 N/m"
     )
@@ -73,11 +71,16 @@ class SurfaceParams(_Frozen):
     """SPEC §2 surface motion. Amplitudes in µm, frequencies in Hz, phases in rad."""
 
     kind: Literal["harmonic", "recorded"] = Field(
-        "harmonic", description="'harmonic' = the cardiac/respiratory lines below; 'recorded' = "
-        "surface.trace replaces them (a0, broadband and ectopic still add)")
+        "harmonic",
+        description="'harmonic' = the cardiac/respiratory lines below; 'recorded' = "
+        "surface.trace replaces them (a0, broadband and ectopic still add)",
+    )
     trace: str | None = Field(
-        None, validate_default=True, description="recorded kind: CSV or Parquet with time_s (s) and "
-        "z_um (µm) [, x_um, y_um], periodically extended (mcengine/scenario/recorded.py)")
+        None,
+        validate_default=True,
+        description="recorded kind: CSV or Parquet with time_s (s) and "
+        "z_um (µm) [, x_um, y_um], periodically extended (mcengine/scenario/recorded.py)",
+    )
     a0_um: float = 0.0
     f_c_hz: float = Field(1.2, gt=0, description="cardiac frequency the controller assumes")
     detune: float = Field(0.0, gt=-1, description="true f_c = (1 + detune) * f_c_hz")
@@ -105,8 +108,9 @@ class SurfaceParams(_Frozen):
     def _trace_readable(cls, v: str | None, info) -> str | None:
         kind = info.data.get("kind")
         if kind == "recorded" and v is None:
-            raise ValueError("surface.kind is 'recorded': give surface.trace, a CSV or Parquet file "
-                             "with columns time_s and z_um")
+            raise ValueError(
+                "surface.kind is 'recorded': give surface.trace, a CSV or Parquet file with columns time_s and z_um"
+            )
         if v is not None:
             if kind != "recorded":
                 raise ValueError("a trace is only read with surface.kind: recorded")
@@ -136,11 +140,14 @@ class SensorParams(_Frozen):
     rate_hz: float = Field(1000.0, gt=0, le=1000, description="surface sample-and-hold rate")
     tip_noise_um: float = Field(0.0, ge=0, description="tip encoder noise σ")
     force_noise_mN: float = Field(
-        0.02, ge=0, description="force-sensor noise σ of the contact-force reading (force_soft_sensed)")
+        0.02, ge=0, description="force-sensor noise σ of the contact-force reading (force_soft_sensed)"
+    )
     prehistory: Literal["hold", "true_motion"] = Field(
-        "hold", description="start-up: 'hold' = the sensor's buffer holds d(0) before t = 0 and the "
+        "hold",
+        description="start-up: 'hold' = the sensor's buffer holds d(0) before t = 0 and the "
         "tissue starts at rest; 'true_motion' = the buffer holds the surface's motion before t = 0 "
-        "and the tissue starts with its velocity d'(0)")
+        "and the tissue starts with its velocity d'(0)",
+    )
 
 
 class ControllerParams(_Frozen):
@@ -157,7 +164,9 @@ class ControllerParams(_Frozen):
     kf_q_um: float = Field(0.1, ge=0, description="exosystem KF process noise σ per step (axial)")
     kf_q_lat_um: float = Field(1.0, ge=0, description="exosystem KF process noise σ per step (lateral)")
     kf_r_um: float | None = Field(
-        5.0, gt=0, description="KF measurement σ the controller is designed for (nominal sensor); "
+        5.0,
+        gt=0,
+        description="KF measurement σ the controller is designed for (nominal sensor); "
         "None = the sensor's true noise_um. Fixed by default, so a noise sweep degrades the "
         "sensor under an unchanged controller, as in the mismatch studies",
     )
@@ -166,8 +175,10 @@ class ControllerParams(_Frozen):
     vel_filter_hz: float = Field(10.0, gt=0, description="impedance baseline velocity filter cutoff")
     f_max_mN: float = Field(math.inf, gt=0, description="force cap (force studies); inf = none")
     force_sensor: bool = Field(
-        False, description="force_hard/force_soft: correct the force row's bound by the sensed-minus-"
-        "predicted contact force gap (realism study)")
+        False,
+        description="force_hard/force_soft: correct the force row's bound by the sensed-minus-"
+        "predicted contact force gap (realism study)",
+    )
     v_shear_mm_s: float = Field(0.8, gt=0)
     facet_backoff: float = Field(0.70, gt=0, le=1)
     rho_s: float = Field(1e8, gt=0, description="soft shear slack weight (SI)")
@@ -179,18 +190,31 @@ class ControllerParams(_Frozen):
     admm_iters: int = Field(50, ge=1, le=10000)
     admm_rho: float = Field(0.03, gt=0)
     admm_fail_res: float = Field(
-        1e-4, gt=0, description="ADMM primal residual above which a solve counts as infeasible "
-        "(after iterating on up to 4 x admm_iters while above it)")
+        1e-4,
+        gt=0,
+        description="ADMM primal residual above which a solve counts as infeasible "
+        "(after iterating on up to 4 x admm_iters while above it)",
+    )
     qp_shortcut: bool = Field(
-        True, description="batched ADMM: take the unconstrained minimiser -H^-1 q wherever it is "
-        "feasible on every row (then it is the exact QP optimum); ADMM only for the rest")
+        True,
+        description="batched ADMM: take the unconstrained minimiser -H^-1 q wherever it is "
+        "feasible on every row (then it is the exact QP optimum); ADMM only for the rest",
+    )
     qp_active_set_rounds: int = Field(
-        6, ge=0, le=25, description="with qp_shortcut: guesses of the active rows (solved exactly, "
-        "accepted only where the KKT conditions hold) before ADMM; 0 = straight to ADMM")
+        6,
+        ge=0,
+        le=25,
+        description="with qp_shortcut: guesses of the active rows (solved exactly, "
+        "accepted only where the KKT conditions hold) before ADMM; 0 = straight to ADMM",
+    )
     admm_buffer: float = Field(
-        0.25, gt=0, le=1, description="with qp_shortcut: the ADMM buffer as a fraction of the batch "
+        0.25,
+        gt=0,
+        le=1,
+        description="with qp_shortcut: the ADMM buffer as a fraction of the batch "
         "(of each device's shard when sharded; more constrained episodes take further passes; "
-        "1 = one full pass)")
+        "1 = one full pass)",
+    )
     osqp_eps: float = Field(1e-7, gt=0)
 
     # `f_max_mN` may legitimately be +inf (SPEC §3): allow inf on this field only.
@@ -224,8 +248,11 @@ class TaskParams(_Frozen):
     hover_only: bool = Field(False, description="drift study: hover to the end, no penetration")
     drift_window_s: tuple[float, float] = Field((5.5, 8.0), description="drifted window of the drift study")
     shear_budget_mm_s: float = Field(
-        0.80, gt=0, description="lateral shear budget of the violation metric (the controllers' "
-        "own v_shear_mm_s is a tuning, not the metric)")
+        0.80,
+        gt=0,
+        description="lateral shear budget of the violation metric (the controllers' "
+        "own v_shear_mm_s is a tuning, not the metric)",
+    )
 
     @field_validator("approach_s", "ramp_s", "free_window_s", "contact_window_s", "drift_window_s")
     @classmethod
@@ -240,8 +267,9 @@ class TaskParams(_Frozen):
     def _ramp_after_approach(cls, v: tuple[float, float], info) -> tuple[float, float]:
         a = info.data.get("approach_s")  # absent when approach_s itself is invalid
         if a is not None and a[1] > v[0]:
-            raise ValueError(f"the ramp must start no earlier than the approach ends "
-                             f"(task.approach_s ends at {a[1]:g} s)")
+            raise ValueError(
+                f"the ramp must start no earlier than the approach ends (task.approach_s ends at {a[1]:g} s)"
+            )
         return v
 
 
@@ -259,15 +287,16 @@ class Params(_Frozen):
     )
 
     @model_validator(mode="after")
-    def _ticks(self) -> "Params":
+    def _ticks(self) -> Params:
         """Latencies and the sample period must be whole ticks that the sensor's ring
         buffer can hold (``sensor.latency_ms``, ``controller.latency_ms``, ``sensor.rate_hz``)."""
         Ts_ms = self.plant.timestep_s * 1e3
         period_ms = 1000.0 / self.sensor.rate_hz
-        for name, given, ms in (("sensor.latency_ms", f"{self.sensor.latency_ms:g} ms", self.sensor.latency_ms),
-                                ("controller.latency_ms", f"{self.controller.latency_ms:g} ms", self.controller.latency_ms),
-                                ("sensor.rate_hz", f"{self.sensor.rate_hz:g} Hz (a sample period of {period_ms:g} ms)",
-                                 period_ms)):
+        for name, given, ms in (
+            ("sensor.latency_ms", f"{self.sensor.latency_ms:g} ms", self.sensor.latency_ms),
+            ("controller.latency_ms", f"{self.controller.latency_ms:g} ms", self.controller.latency_ms),
+            ("sensor.rate_hz", f"{self.sensor.rate_hz:g} Hz (a sample period of {period_ms:g} ms)", period_ms),
+        ):
             ticks = ms / Ts_ms
             if abs(ticks - round(ticks)) > 1e-9:
                 raise ValueError(f"{name}: {given} is not a whole number of {Ts_ms:g} ms ticks (plant.timestep_s)")
@@ -276,6 +305,8 @@ class Params(_Frozen):
         # The rollout runs round(duration_s / timestep_s) ticks (mcengine.rollout.tick.n_steps):
         # zero ticks would be an episode that measures nothing yet reports `ok`.
         if round(self.duration_s / self.plant.timestep_s) < 1:
-            raise ValueError(f"duration_s: {self.duration_s:g} s is shorter than one {Ts_ms:g} ms tick "
-                             "(plant.timestep_s), so the episode would have no steps")
+            raise ValueError(
+                f"duration_s: {self.duration_s:g} s is shorter than one {Ts_ms:g} ms tick "
+                "(plant.timestep_s), so the episode would have no steps"
+            )
         return self

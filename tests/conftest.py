@@ -22,13 +22,15 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ  # xdist workers inherit the controller's
-_CACHE = os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-")
-                               if _OWN_CACHE else "")
+_CACHE = os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", tempfile.mkdtemp(prefix="mcengine-jax-cache-") if _OWN_CACHE else ""
+)
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-os.environ["MCENGINE_COMPILE_CACHE"] = _CACHE or "off"  # the commands' cache (mcengine.compile_cache): this one
+os.environ["MCENGINE_COMPILE_CACHE"] = _CACHE or "off"  # the commands' cache (mcengine.rollout.compile_cache): this one
 jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs",
-                  float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"])
+)
 
 
 def pytest_unconfigure(config):

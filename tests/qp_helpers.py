@@ -17,8 +17,10 @@ def kkt_violation(P, A, q, l, u, x, y):
     stat = np.abs(P @ x + q + A.T @ y).max() / (np.abs(P @ x).max() + np.abs(q).max() + np.abs(A.T @ y).max())
     prim = np.max(np.maximum(l - Ax, Ax - u) / scale_x)
     upper, lower = y > 0, y < 0
-    comp = max(np.max(np.abs(Ax - u)[upper] / scale_x[upper], initial=0.0),
-               np.max(np.abs(Ax - l)[lower] / scale_x[lower], initial=0.0))
+    comp = max(
+        np.max(np.abs(Ax - u)[upper] / scale_x[upper], initial=0.0),
+        np.max(np.abs(Ax - l)[lower] / scale_x[lower], initial=0.0),
+    )
     return max(stat, prim, comp)
 
 

@@ -57,8 +57,8 @@ def test_soft_slack_zero_when_hard_is_feasible(axis):
     (xs, _, ss, *_), _ = OSQPSolver(cm_s.H, cm_s.A, 1e-9).solve(*qp_s)
     assert sh == ss == QPStatus.SOLVED
     N = axis.H.shape[0]
-    assert np.max(xs[3 * N:]) < 1e-9
-    np.testing.assert_allclose(xs[:3 * N], xh, atol=1e-7)
+    assert np.max(xs[3 * N :]) < 1e-9
+    np.testing.assert_allclose(xs[: 3 * N], xh, atol=1e-7)
 
 
 def test_soft_slack_positive_and_feasible_when_hard_is_not(axis):
@@ -71,19 +71,24 @@ def test_soft_slack_positive_and_feasible_when_hard_is_not(axis):
     assert sh == QPStatus.PRIMAL_INFEASIBLE
     assert ss == QPStatus.SOLVED
     N = axis.H.shape[0]
-    assert np.max(xs[3 * N:]) > 1e-3  # > 1 mm/s of slack on the first steps
-    assert np.min(xs[3 * N:]) >= -1e-9
+    assert np.max(xs[3 * N :]) > 1e-3  # > 1 mm/s of slack on the first steps
+    assert np.min(xs[3 * N :]) >= -1e-9
 
 
 @pytest.fixture(scope="module")
 def recorded3():
-    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.5, "sensor": {"noise_um": 10.0},
-                                    "task": {"contact_window_s": (3.0, 3.5)}})
+    params = Params.model_validate(
+        {"plant": {"dof": 3}, "duration_s": 3.5, "sensor": {"noise_um": 10.0}, "task": {"contact_window_s": (3.0, 3.5)}}
+    )
     out = {}
     for ctrl in ("coupled_hard", "coupled_soft"):
         qps = []
-        run_episode(params, ctrl, 2, on_qp=lambda k, qp, x: qps.append(([np.asarray(v) for v in qp], x))
-                    if k % 157 == 0 else None)
+        run_episode(
+            params,
+            ctrl,
+            2,
+            on_qp=lambda k, qp, x: qps.append(([np.asarray(v) for v in qp], x)) if k % 157 == 0 else None,
+        )
         out[ctrl] = qps
     return out
 
@@ -130,8 +135,14 @@ def _jax_equals_cpu_3dof(ctrls):
     for c, a in zip(ctrls, jx):
         b = run_episode(params, c, 0)
         assert a["status"] == b["status"] == "ok"
-        for m in ["rms_lat_contact_um", "rms_ax_contact_um", "peak_shear_free_mm_s",
-                  "peak_shear_contact_mm_s", "peak_force_contact_mN", "peak_friction_contact_mN"]:
+        for m in [
+            "rms_lat_contact_um",
+            "rms_ax_contact_um",
+            "peak_shear_free_mm_s",
+            "peak_shear_contact_mm_s",
+            "peak_force_contact_mN",
+            "peak_friction_contact_mN",
+        ]:
             assert a[m] == pytest.approx(b[m], rel=0.05, abs=0.02), (c, m, a[m], b[m])
         assert a["fallback_count"] == b["fallback_count"]
     return jx
@@ -160,13 +171,12 @@ def test_mjx_matches_mujoco_c_3dof_with_friction():
     import mujoco
 
     from mcengine.plant.mjx_import import mjx
-    from mcengine.plant.model import compile_model
     from mcengine.plant.mjx_plant import mjx_model
+    from mcengine.plant.model import compile_model
     from mcengine.rollout.tick import episode_consts
     from mcengine.scenario import surface as surf
 
-    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.0,
-                                    "task": {"contact_window_s": (2.5, 3.0)}})
+    params = Params.model_validate({"plant": {"dof": 3}, "duration_s": 3.0, "task": {"contact_window_s": (2.5, 3.0)}})
     tr = run_episode(params, "coupled_soft", 0, record=True)["trace"]
     model, idx = compile_model(params.plant)
     mx, _ = mjx_model(params.plant)

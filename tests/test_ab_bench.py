@@ -1,4 +1,4 @@
-"""``sweeps/ab_bench.py``: a git revision's mcengine is imported as its own package beside
+"""``benchmarks/ab_bench.py``: a git revision's mcengine is imported as its own package beside
 the working tree's, and both versions' compiled rollouts are timed (no timed assertion)."""
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ def test_ab_bench_times_a_revision_beside_the_working_tree():
         "import sys, runpy\n"
         "sys.argv = ['ab_bench.py', '--base', 'HEAD', '--workload', 'lab_pd', '--episodes', '2',"
         " '--duration-s', '0.02', '--reps', '1']\n"
-        "try:\n    runpy.run_path('sweeps/ab_bench.py', run_name='__main__')\n"
+        "try:\n    runpy.run_path('benchmarks/ab_bench.py', run_name='__main__')\n"
         "except SystemExit:\n    pass\n"
         "import mcengine, mcengine_base.rollout.batched as b\n"
         "print('BASE', b.__file__)\nprint('TREE', mcengine.__file__)\n"

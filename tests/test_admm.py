@@ -284,9 +284,7 @@ def test_reported_residuals_are_osqps(factors, qp_set):
     eps_d = 1e-5 + 1e-5 * np.max([np.abs(v).max(axis=1) for v in (Px, Aty, q)], axis=0)
     solved = (prim <= eps_p) & (dual <= eps_d)
     assert not solved.all()  # both outcomes occur at 10 iterations ...
-    np.testing.assert_array_equal(
-        np.asarray(sol.status), np.where(solved, QPStatus.SOLVED, QPStatus.MAX_ITER)
-    )
+    np.testing.assert_array_equal(np.asarray(sol.status), np.where(solved, QPStatus.SOLVED, QPStatus.MAX_ITER))
 
 
 def test_warm_start_converges_faster(factors):
@@ -572,6 +570,7 @@ def test_unroll_gives_the_same_answer(factors, qp_set):
     """admm_solve(unroll=k) is the same iteration: equal answers up to XLA's
     reassociation of the fused loop body."""
     b = qp_set["q"].shape[0]
+
     @functools.partial(jax.jit, static_argnums=4)
     def f(q, l, u, w, k):
         return jax.vmap(lambda *a: admm_solve(factors, *a, 50, unroll=k))(q, l, u, w)
@@ -590,6 +589,7 @@ def test_usable_rule_and_extension(factors, qp_set):
     whose residual is still above fail_res after a short budget is iterated on until
     SOLVED (not declared infeasible); an infeasible one stays unusable, warm reset."""
     b = qp_set["q"].shape[0]
+
     @functools.partial(jax.jit, static_argnums=(4, 5))
     def usable_solve(q, l, u, w, it, mi):
         return jax.vmap(lambda *a: admm_solve_usable(factors, *a, it, 1e-4, max_iters=mi))(q, l, u, w)
@@ -606,8 +606,10 @@ def test_usable_rule_and_extension(factors, qp_set):
     assert stuck.sum() >= 5
     sol, _, ok = usable_solve(*args, 5, 200)
     it = np.asarray(sol.iters)
-    print(f"\n5 cold iterations: {stuck.sum()}/{b} fail the residual rule; extended to {it[stuck].min()}.."
-          f"{it[stuck].max()} iterations, all usable: {bool(np.all(ok))}")
+    print(
+        f"\n5 cold iterations: {stuck.sum()}/{b} fail the residual rule; extended to {it[stuck].min()}.."
+        f"{it[stuck].max()} iterations, all usable: {bool(np.all(ok))}"
+    )
     assert np.all(np.asarray(ok))
     assert np.all(np.asarray(sol.status)[stuck] == QPStatus.SOLVED) and np.all(it[~stuck] == 5)
     assert np.all((it[stuck] > 5) & (it[stuck] <= 200) & ((it[stuck] - 5) % 10 == 0))

@@ -11,11 +11,11 @@ import pytest
 from typer.testing import CliRunner
 
 import mcengine.episode
-from mcengine import boundary as bnd
-from mcengine.boundary import Bracket, advance, points, run_boundary, start
 from mcengine.cli import app
 from mcengine.config.load import load_config
 from mcengine.config.schema import ConfigError, parse_condition
+from mcengine.studies import boundary as bnd
+from mcengine.studies.boundary import Bracket, advance, points, run_boundary, start
 
 BASE = """\
 study: bt
@@ -53,8 +53,14 @@ class FakeRunner:
             x = s.params.plant.mass_ratio
             assert s.point["plant.mass_ratio"] == x
             bad = x < self.edge(s.point, s.seed)
-            rows.append({"status": "qp_infeasible" if bad else "ok", "t_fail_s": 0.1 if bad else math.nan,
-                         "rms_e_contact_um": math.nan if bad else 100.0 * x, "steps": 1})
+            rows.append(
+                {
+                    "status": "qp_infeasible" if bad else "ok",
+                    "t_fail_s": 0.1 if bad else math.nan,
+                    "rms_e_contact_um": math.nan if bad else 100.0 * x,
+                    "steps": 1,
+                }
+            )
         return rows
 
 
@@ -153,16 +159,15 @@ def test_no_flip_reports_and_stops(tmp_path):
 def test_metric_threshold_condition(tmp_path):
     # rms = 100 x on ok episodes (x >= 0.5123), so `rms_e_contact_um > 60` flips at x = 0.6 when
     # failed episodes (x < 0.5123) count as not holding (on_fail: false) ...
-    cfg = _cfg(tmp_path, overrides=["boundary.condition=rms_e_contact_um > 60", "boundary.tol=1e-6",
-                                    "boundary.on_fail=false"])
-    (row,) = run_boundary(cfg, tmp_path / "o", runner=FakeRunner(), quiet=True,
-                          print_summary=False).to_dict("records")
+    cfg = _cfg(
+        tmp_path, overrides=["boundary.condition=rms_e_contact_um > 60", "boundary.tol=1e-6", "boundary.on_fail=false"]
+    )
+    (row,) = run_boundary(cfg, tmp_path / "o", runner=FakeRunner(), quiet=True, print_summary=False).to_dict("records")
     assert row["found"] and row["lo"] <= 0.6 <= row["hi"] and row["hi"] - row["lo"] < 1e-6
     assert row["holds_lo"] is False and row["holds_hi"] is True and row["condition"] == "rms_e_contact_um > 60"
     # ... and `<= 60` flips there too when they count as holding (the default)
     cfg = _cfg(tmp_path, overrides=["boundary.condition=rms_e_contact_um <= 60"])
-    (row,) = run_boundary(cfg, tmp_path / "o2", runner=FakeRunner(), quiet=True,
-                          print_summary=False).to_dict("records")
+    (row,) = run_boundary(cfg, tmp_path / "o2", runner=FakeRunner(), quiet=True, print_summary=False).to_dict("records")
     assert row["found"] and row["lo"] <= 0.6 <= row["hi"] and row["holds_lo"] is True
     # `> 60` with failures holding is true at both ends: no flip, nothing bisected.
     cfg = _cfg(tmp_path, overrides=["boundary.condition=rms_e_contact_um > 60"])
@@ -211,8 +216,9 @@ def test_jax_rounds_padded_to_one_batch_size(tmp_path):
     r = _rounds(0.5, 1e-4, 8)
     assert fake.calls == [2 * 8] * (r + 1)  # one compiled batch size for the whole search
     unpadded = FakeRunner(edge)
-    ref = run_boundary(_cfg(tmp_path, text), tmp_path / "o2", runner=unpadded, quiet=True, print_summary=False,
-                       pad=False)
+    ref = run_boundary(
+        _cfg(tmp_path, text), tmp_path / "o2", runner=unpadded, quiet=True, print_summary=False, pad=False
+    )
     assert unpadded.calls == [4] + [8] * r
     pd.testing.assert_frame_equal(df.drop(columns="wall_s"), ref.drop(columns="wall_s"))
     assert list(df["episodes"]) == [2, 2 + 8 * r]
@@ -252,26 +258,45 @@ BAD = [
     ("unknown-parameter", ["boundary.parameter=plant.mass_ration"], ["`boundary.parameter`", "plant.mass_ratio"]),
     ("non-numeric", ["boundary.parameter=plant.tip"], ["`boundary.parameter`", "must be a number"]),
     ("integer-key", ["boundary.parameter=controller.horizon"], ["`boundary.parameter`", "integer"]),
-    ("tick-key", ["boundary.parameter=sensor.latency_ms", "boundary.bracket=[10, 20]"], ["`boundary.parameter`", "ticks"]),
-    ("timestep-key", ["boundary.parameter=plant.timestep_s", "boundary.bracket=[0.001, 0.005]"],
-     ["`boundary.parameter`", "ticks"]),
+    (
+        "tick-key",
+        ["boundary.parameter=sensor.latency_ms", "boundary.bracket=[10, 20]"],
+        ["`boundary.parameter`", "ticks"],
+    ),
+    (
+        "timestep-key",
+        ["boundary.parameter=plant.timestep_s", "boundary.bracket=[0.001, 0.005]"],
+        ["`boundary.parameter`", "ticks"],
+    ),
     ("bracket-decreasing", ["boundary.bracket=[0.8, 0.3]"], ["`boundary.bracket`", "increasing"]),
     ("bracket-equal", ["boundary.bracket=[0.5, 0.5]"], ["`boundary.bracket`", "increasing"]),
     ("bracket-out-of-range", ["boundary.bracket=[-0.1, 0.8]"], ["`boundary.bracket[0]`", "-0.1", "> 0"]),
-    ("bracket-hi-out-of-range", ["boundary.parameter=controller.facet_backoff", "boundary.bracket=[0.5, 1.5]"],
-     ["`boundary.bracket[1]`", "<= 1"]),
+    (
+        "bracket-hi-out-of-range",
+        ["boundary.parameter=controller.facet_backoff", "boundary.bracket=[0.5, 1.5]"],
+        ["`boundary.bracket[1]`", "<= 1"],
+    ),
     ("bracket-one-item", ["boundary.bracket=[0.5]"], ["`boundary.bracket`", "missing"]),
     ("also-grid-axis", ["grid.plant.mass_ratio=[0.5, 0.6]"], ["`grid.plant.mass_ratio`", "boundary parameter"]),
     ("also-zip-axis", ["zip.plant.mass_ratio=[0.5, 0.6]"], ["`zip.plant.mass_ratio`", "boundary parameter"]),
     ("unparsable-condition", ["boundary.condition=status is bad"], ["`boundary.condition`", "cannot parse"]),
     ("status-op", ["boundary.condition=status > ok"], ["`boundary.condition`", "== or !="]),
     ("unknown-status", ["boundary.condition=status != fine"], ["`boundary.condition`", "qp_infeasible"]),
-    ("unknown-metric", ["boundary.condition=rms_e_contactt_um > 20"],
-     ["`boundary.condition`", "not a metric of the 1-DOF", "rms_e_contact_um"]),
-    ("other-dof-metric", ["boundary.condition=peak_shear_contact_mm_s > 0.8"],
-     ["`boundary.condition`", "1-DOF", "peak_edot_contact_mm_s"]),
-    ("metric-window-after-end", ["boundary.condition=rms_e_contact_um > 20", "duration_s=1"],
-     ["`boundary.condition`", "contact window", "duration_s"]),
+    (
+        "unknown-metric",
+        ["boundary.condition=rms_e_contactt_um > 20"],
+        ["`boundary.condition`", "not a metric of the 1-DOF", "rms_e_contact_um"],
+    ),
+    (
+        "other-dof-metric",
+        ["boundary.condition=peak_shear_contact_mm_s > 0.8"],
+        ["`boundary.condition`", "1-DOF", "peak_edot_contact_mm_s"],
+    ),
+    (
+        "metric-window-after-end",
+        ["boundary.condition=rms_e_contact_um > 20", "duration_s=1"],
+        ["`boundary.condition`", "contact window", "duration_s"],
+    ),
     ("tol-zero", ["boundary.tol=0"], ["`boundary.tol`", "> 0"]),
     ("tol-negative", ["boundary.tol=-1e-3"], ["`boundary.tol`", "> 0"]),
     ("tol-wider-than-bracket", ["boundary.tol=1"], ["`boundary.tol`", "bracket width"]),
@@ -339,8 +364,12 @@ def test_config_error_is_before_runner(tmp_path):
 def test_real_cpu_boundary_of_mass_ratio(tmp_path):
     """Real episodes (CPU reference path, 0.3 s): the preview MPC's QP fails early below a
     mass ratio of about 0.51 (0.45: within 0.03 s) and tracks above (0.6)."""
-    text = BASE.replace("bracket: [0.3, 0.8]", "bracket: [0.45, 0.6]").replace("tol: 1.0e-4", "tol: 0.04") \
-        .replace("k: 8", "k: 3") + "duration_s: 0.3\n"
+    text = (
+        BASE.replace("bracket: [0.3, 0.8]", "bracket: [0.45, 0.6]")
+        .replace("tol: 1.0e-4", "tol: 0.04")
+        .replace("k: 8", "k: 3")
+        + "duration_s: 0.3\n"
+    )
     cfg = _cfg(tmp_path, text)
     (row,) = run_boundary(cfg, tmp_path / "o", quiet=True, print_summary=False).to_dict("records")
     assert row["found"] and row["converged"] and row["rounds"] == 1 and row["episodes"] == 5

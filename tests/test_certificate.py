@@ -32,8 +32,15 @@ PAPER_P = np.array([[1.25932674e4, 97.660664], [97.660664, 1.75741763]])
 PAPER_RHO = (0.9374, 0.9333)
 PAPER_RES = (-0.01000, -0.19546)
 RES_TOL = 5e-5
-SPEC_KEYS = {"K_N", "mass_box", "P", "spectral_radii", "residual_max_eig",
-             "symmetric_box_feasible", "linear_stability_boundary"}
+SPEC_KEYS = {
+    "K_N",
+    "mass_box",
+    "P",
+    "spectral_radii",
+    "residual_max_eig",
+    "symmetric_box_feasible",
+    "linear_stability_boundary",
+}
 
 
 @pytest.fixture(scope="module", params=["CLARABEL", "SCS"])
@@ -109,8 +116,7 @@ def test_lmi_holds_on_dense_interior_grid(result):
     # scalar form below the chord in theta, for random directions
     rng = np.random.default_rng(0)
     th_lo, th_hi = 1.0 / (m * lo), 1.0 / (m * hi)
-    Mv = [cert.closed_loop(K, r, Ts, m).T @ P @ cert.closed_loop(K, r, Ts, m) - P
-          for r in (lo, hi)]
+    Mv = [cert.closed_loop(K, r, Ts, m).T @ P @ cert.closed_loop(K, r, Ts, m) - P for r in (lo, hi)]
     for r in ratios[::50]:
         A = cert.closed_loop(K, r, Ts, m)
         lam = (1.0 / (m * r) - th_lo) / (th_hi - th_lo)

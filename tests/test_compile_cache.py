@@ -16,8 +16,8 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from mcengine import compile_cache
 from mcengine.cli import app
+from mcengine.rollout import compile_cache
 
 REPO = Path(__file__).resolve().parents[1]
 CACHE_VARS = (compile_cache.ENV, compile_cache.JAX_DIR, compile_cache.JAX_MIN_S, compile_cache.JAX_ENABLE)
@@ -41,13 +41,19 @@ def test_directory_precedence(tmp_path):
 
 def test_jax_environment():
     env = compile_cache.jax_environment({compile_cache.ENV: "/m"})
-    assert env == {compile_cache.JAX_ENABLE: "true", compile_cache.JAX_DIR: "/m",
-                   compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S)}
+    assert env == {
+        compile_cache.JAX_ENABLE: "true",
+        compile_cache.JAX_DIR: "/m",
+        compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S),
+    }
     # a threshold the user set stays; "off" turns JAX's cache off even where a directory is set
-    assert compile_cache.jax_environment({compile_cache.ENV: "/m", compile_cache.JAX_MIN_S: "2"})[
-        compile_cache.JAX_MIN_S] == "2"
+    assert (
+        compile_cache.jax_environment({compile_cache.ENV: "/m", compile_cache.JAX_MIN_S: "2"})[compile_cache.JAX_MIN_S]
+        == "2"
+    )
     assert compile_cache.jax_environment({compile_cache.ENV: "off", compile_cache.JAX_DIR: "/j"}) == {
-        compile_cache.JAX_ENABLE: "false"}
+        compile_cache.JAX_ENABLE: "false"
+    }
 
 
 def test_enable_and_workers(tmp_path):
@@ -55,8 +61,11 @@ def test_enable_and_workers(tmp_path):
     assert compile_cache.enable(environ) == str(tmp_path / "m") and (tmp_path / "m").is_dir()
     assert environ[compile_cache.JAX_DIR] == str(tmp_path / "m")
     assert compile_cache.for_workers(environ) == {
-        compile_cache.JAX_ENABLE: "true", compile_cache.JAX_DIR: str(tmp_path / "m"),
-        compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S), "JAX_COMPILATION_CACHE_MAX_SIZE": "99"}
+        compile_cache.JAX_ENABLE: "true",
+        compile_cache.JAX_DIR: str(tmp_path / "m"),
+        compile_cache.JAX_MIN_S: str(compile_cache.MIN_COMPILE_S),
+        "JAX_COMPILATION_CACHE_MAX_SIZE": "99",
+    }
 
 
 def test_an_unwritable_directory_turns_the_cache_off(tmp_path, capsys):
@@ -84,9 +93,11 @@ def test_a_compiling_command_turns_the_cache_on(cache_env, tmp_path):
 def test_help_and_bench_leave_it_alone(cache_env, monkeypatch):
     assert CliRunner().invoke(app, ["sweep", "--help"]).exit_code == 0
     seen = []
-    import mcengine.bench
+    import mcengine.bench.throughput
 
-    monkeypatch.setattr(mcengine.bench, "main", lambda **kw: seen.append(os.environ.get(compile_cache.JAX_DIR)))
+    monkeypatch.setattr(
+        mcengine.bench.throughput, "main", lambda **kw: seen.append(os.environ.get(compile_cache.JAX_DIR))
+    )
     assert CliRunner().invoke(app, ["bench", "--sizes", "8"]).exit_code == 0
     assert seen == [None] and compile_cache.JAX_DIR not in os.environ
     assert not os.path.exists(cache_env)
@@ -105,10 +116,25 @@ def test_ray_actors_get_the_drivers_cache(monkeypatch):
 
 def _sweep(tmp_path: Path, out: str):
     env = {k: v for k, v in os.environ.items() if k not in CACHE_VARS}
-    env.update({compile_cache.ENV: str(tmp_path / "cache"), "JAX_LOG_COMPILES": "1",
-                "PYTHONPATH": str(REPO) + os.pathsep + env.get("PYTHONPATH", "")})
-    cmd = [sys.executable, "-m", "mcengine.cli", "sweep", str(REPO / "configs" / "table1.yaml"),
-           "controllers=[preview_mpc]", "duration_s=0.3", "--out", str(tmp_path / out), "-q"]
+    env.update(
+        {
+            compile_cache.ENV: str(tmp_path / "cache"),
+            "JAX_LOG_COMPILES": "1",
+            "PYTHONPATH": str(REPO) + os.pathsep + env.get("PYTHONPATH", ""),
+        }
+    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "mcengine.cli",
+        "sweep",
+        str(REPO / "configs" / "table1.yaml"),
+        "controllers=[preview_mpc]",
+        "duration_s=0.3",
+        "--out",
+        str(tmp_path / out),
+        "-q",
+    ]
     r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     return r.stderr, pd.read_parquet(tmp_path / out)

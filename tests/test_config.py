@@ -42,10 +42,25 @@ def no_compute(monkeypatch):
 # (id, yaml text, overrides, substrings that must appear in the message)
 BAD = [
     ("unknown-top-key", GOOD + "studdy: x\n", [], ["`studdy`", "unknown key", "controllers"]),
-    ("unknown-nested-key", GOOD + "sensor: {nosie_um: 5}\n", [], ["`sensor.nosie_um`", "did you mean `sensor.noise_um`", "latency_ms"]),
+    (
+        "unknown-nested-key",
+        GOOD + "sensor: {nosie_um: 5}\n",
+        [],
+        ["`sensor.nosie_um`", "did you mean `sensor.noise_um`", "latency_ms"],
+    ),
     ("unknown-seeds-key", GOOD.replace("count: 2", "count: 2, stop: 9"), [], ["`seeds.stop`", "start, count"]),
-    ("unknown-grid-axis", GOOD + "grid: {plant.mass_kg: [1.0]}\n", [], ["`grid.plant.mass_kg`", "plant.mass_ratio", "plant.tip_mass_kg"]),
-    ("grid-axis-unknown-section", GOOD + "grid: {sensr.noise_um: [1.0]}\n", [], ["`grid.sensr.noise_um`", "sensor.noise_um"]),
+    (
+        "unknown-grid-axis",
+        GOOD + "grid: {plant.mass_kg: [1.0]}\n",
+        [],
+        ["`grid.plant.mass_kg`", "plant.mass_ratio", "plant.tip_mass_kg"],
+    ),
+    (
+        "grid-axis-unknown-section",
+        GOOD + "grid: {sensr.noise_um: [1.0]}\n",
+        [],
+        ["`grid.sensr.noise_um`", "sensor.noise_um"],
+    ),
     ("grid-axis-is-section", GOOD + "grid: {plant: [1]}\n", [], ["`grid.plant`", "is a section"]),
     ("wrong-type-number", GOOD + "sensor: {noise_um: abc}\n", [], ["`sensor.noise_um`", '"abc"', ">= 0"]),
     ("wrong-type-int", GOOD.replace("count: 2", "count: 2.5"), [], ["`seeds.count`", "2.5", "integer"]),
@@ -67,24 +82,69 @@ BAD = [
     ("empty-grid-axis", GOOD + "grid: {sensor.noise_um: []}\n", [], ["`grid.sensor.noise_um`", "empty"]),
     ("bad-grid-value", GOOD + "grid: {sensor.noise_um: [5, -1]}\n", [], ["`grid.sensor.noise_um[1]`", "-1", ">= 0"]),
     ("first-grid-value-bad", GOOD + "grid: {sensor.noise_um: [-1]}\n", [], ["`grid.sensor.noise_um[0]`"]),
-    ("duplicate-grid-value", GOOD + "grid: {sensor.noise_um: [5, 5.0]}\n", [], ["`grid.sensor.noise_um[1]`", "duplicate"]),
+    (
+        "duplicate-grid-value",
+        GOOD + "grid: {sensor.noise_um: [5, 5.0]}\n",
+        [],
+        ["`grid.sensor.noise_um[1]`", "duplicate"],
+    ),
     ("seed-count-zero", GOOD.replace("count: 2", "count: 0"), [], ["`seeds.count`", ">= 1"]),
     ("seed-count-negative", GOOD.replace("count: 2", "count: -3"), [], ["`seeds.count`", "-3"]),
     ("seed-start-negative", GOOD.replace("start: 0", "start: -1"), [], ["`seeds.start`", ">= 0"]),
-    ("3dof-controller-on-1dof-plant", GOOD.replace("[lab_pd, impedance]", "[lab_pd, coupled_hard]"), [], ["`controllers[1]`", "3-DOF", "plant.dof = 1", "lab_pd"]),
-    ("1dof-controller-on-3dof-plant", GOOD + "plant: {dof: 3}\n", [], ["`controllers[0]`", "1-DOF controller", "plant.dof = 3"]),
-    ("unknown-controller", GOOD.replace("impedance]", "impedence]"), [], ["`controllers[1]`", "'impedence'", "did you mean 'impedance'", "preview_mpc"]),
-    ("duplicate-controller", GOOD.replace("[lab_pd, impedance]", "[lab_pd, lab_pd]"), [], ["`controllers[1]`", "twice"]),
+    (
+        "3dof-controller-on-1dof-plant",
+        GOOD.replace("[lab_pd, impedance]", "[lab_pd, coupled_hard]"),
+        [],
+        ["`controllers[1]`", "3-DOF", "plant.dof = 1", "lab_pd"],
+    ),
+    (
+        "1dof-controller-on-3dof-plant",
+        GOOD + "plant: {dof: 3}\n",
+        [],
+        ["`controllers[0]`", "1-DOF controller", "plant.dof = 3"],
+    ),
+    (
+        "unknown-controller",
+        GOOD.replace("impedance]", "impedence]"),
+        [],
+        ["`controllers[1]`", "'impedence'", "did you mean 'impedance'", "preview_mpc"],
+    ),
+    (
+        "duplicate-controller",
+        GOOD.replace("[lab_pd, impedance]", "[lab_pd, lab_pd]"),
+        [],
+        ["`controllers[1]`", "twice"],
+    ),
     ("empty-controllers", GOOD.replace("[lab_pd, impedance]", "[]"), [], ["`controllers`", "at least 1"]),
     ("missing-study", GOOD.replace("study: t\n", ""), [], ["`study`", "required"]),
     ("study-name-unsafe", GOOD.replace("study: t", "study: ../x"), [], ["`study`", "pattern"]),
-    ("yaml-syntax", GOOD + "grid:\n  sensor.noise_um: [5, 10\n", [], ["YAML syntax error", "line 8", "flow sequence started at line 7"]),
+    (
+        "yaml-syntax",
+        GOOD + "grid:\n  sensor.noise_um: [5, 10\n",
+        [],
+        ["YAML syntax error", "line 8", "flow sequence started at line 7"],
+    ),
     ("yaml-duplicate-key", GOOD + "backend: jax\n", [], ["duplicate key 'backend'", "line 6", "line 5"]),
     ("yaml-not-mapping", "- a\n- b\n", [], ["top level must be a mapping"]),
     ("yaml-empty", "", [], ["empty"]),
-    ("zip-unequal", GOOD + "zip: {surface.slip_x_um: [50, 100], surface.slip_y_um: [33]}\n", [], ["`zip`", "same length", "surface.slip_x_um: 2", "surface.slip_y_um: 1"]),
-    ("zip-and-grid-same-key", GOOD + "grid: {surface.slip_x_um: [50]}\nzip: {surface.slip_x_um: [50], surface.slip_y_um: [33]}\n", [], ["`zip.surface.slip_x_um`", "both a grid axis and a zip axis"]),
-    ("zip-bad-value", GOOD + "zip: {surface.slip_x_um: [50, -1], surface.slip_y_um: [33, 66]}\n", [], ["`zip.surface.slip_x_um[1]`"]),
+    (
+        "zip-unequal",
+        GOOD + "zip: {surface.slip_x_um: [50, 100], surface.slip_y_um: [33]}\n",
+        [],
+        ["`zip`", "same length", "surface.slip_x_um: 2", "surface.slip_y_um: 1"],
+    ),
+    (
+        "zip-and-grid-same-key",
+        GOOD + "grid: {surface.slip_x_um: [50]}\nzip: {surface.slip_x_um: [50], surface.slip_y_um: [33]}\n",
+        [],
+        ["`zip.surface.slip_x_um`", "both a grid axis and a zip axis"],
+    ),
+    (
+        "zip-bad-value",
+        GOOD + "zip: {surface.slip_x_um: [50, -1], surface.slip_y_um: [33, 66]}\n",
+        [],
+        ["`zip.surface.slip_x_um[1]`"],
+    ),
     ("override-unknown-key", GOOD, ["sensor.nosie_um=3"], ["`sensor.nosie_um`", "override 'sensor.nosie_um=3'"]),
     ("override-bad-value", GOOD, ["seeds.count=0"], ["`seeds.count`", "override 'seeds.count=0'"]),
     ("override-bad-grid", GOOD, ["grid.sensor.noise_um=[5,-2]"], ["`grid.sensor.noise_um[1]`", "override"]),
@@ -92,15 +152,40 @@ BAD = [
     ("override-syntax", GOOD, ["seeds.count"], ["'seeds.count'", "KEY=VALUE"]),
     ("override-into-value", GOOD, ["backend.x=1"], ["`backend.x`", "`backend` is a value"]),
     ("override-yaml-syntax", GOOD, ["grid.sensor.noise_um=[5,"], ["YAML syntax error", "override"]),
-    ("solver-not-of-backend", GOOD, ["controller.solver=osqp", "backend=jax"], ["`controller.solver`", "admm, unconstrained"]),
+    (
+        "solver-not-of-backend",
+        GOOD,
+        ["controller.solver=osqp", "backend=jax"],
+        ["`controller.solver`", "admm, unconstrained"],
+    ),
     ("float32-on-cpu", GOOD + "dtype: float32\n", [], ["`dtype`", "backend=jax", "float64 only"]),
     ("float32-grid-on-cpu", GOOD + "grid: {dtype: [float64, float32]}\n", [], ["`grid.dtype`", "float64 only"]),
     ("bad-dtype", GOOD + "dtype: float16\n", [], ["`dtype`", "float64", "float32"]),
     ("latency-not-whole-ticks", GOOD + "sensor: {latency_ms: 15.5}\n", [], ["latency_ms", "whole number"]),
-    ("devices-zero", GOOD.replace("backend: cpu", "backend: jax") + "devices: 0\n", [], ["`devices", "greater than or equal to 1"]),
-    ("devices-too-many", GOOD.replace("backend: cpu", "backend: jax") + "devices: 64\n", [], ["`devices`", "64 devices asked for"]),
-    ("devices-unknown-id", GOOD.replace("backend: cpu", "backend: jax"), ["devices=[7]"], ["`devices`", "[7] not among the local ones"]),
-    ("force-cap-not-positive", GOOD + "controller: {f_max_mN: -1.0}\n", [], ["`controller.f_max_mN`", "greater than 0"]),
+    (
+        "devices-zero",
+        GOOD.replace("backend: cpu", "backend: jax") + "devices: 0\n",
+        [],
+        ["`devices", "greater than or equal to 1"],
+    ),
+    (
+        "devices-too-many",
+        GOOD.replace("backend: cpu", "backend: jax") + "devices: 64\n",
+        [],
+        ["`devices`", "64 devices asked for"],
+    ),
+    (
+        "devices-unknown-id",
+        GOOD.replace("backend: cpu", "backend: jax"),
+        ["devices=[7]"],
+        ["`devices`", "[7] not among the local ones"],
+    ),
+    (
+        "force-cap-not-positive",
+        GOOD + "controller: {f_max_mN: -1.0}\n",
+        [],
+        ["`controller.f_max_mN`", "greater than 0"],
+    ),
 ]
 
 
@@ -174,8 +259,14 @@ def test_override_equal_to_file_value_gives_same_config_and_hash(tmp_path):
     a = load_config(_write(tmp_path, base, "a.yaml"))
     b = load_config(
         _write(tmp_path, base, "b.yaml"),
-        ["seeds.count=2", "backend=cpu", "plant.mass_ratio=1.5", "grid.sensor.noise_um=[5,10]",
-         "controllers=[lab_pd, impedance]", "duration_s=0.3"],
+        [
+            "seeds.count=2",
+            "backend=cpu",
+            "plant.mass_ratio=1.5",
+            "grid.sensor.noise_um=[5,10]",
+            "controllers=[lab_pd, impedance]",
+            "duration_s=0.3",
+        ],
     )
     assert a == b and config_hash(a) == config_hash(b)
     # 1 and 1.0 are the same value once validated
@@ -183,7 +274,9 @@ def test_override_equal_to_file_value_gives_same_config_and_hash(tmp_path):
     d = load_config(_write(tmp_path, base, "d.yaml"), ["plant.mass_ratio=1"])
     assert config_hash(c) == config_hash(d)
     # execution keys do not change the hash; result-changing keys do
-    assert config_hash(load_config(_write(tmp_path, base, "e.yaml"), ["chunk_size=7", "out=elsewhere"])) == config_hash(a)
+    assert config_hash(load_config(_write(tmp_path, base, "e.yaml"), ["chunk_size=7", "out=elsewhere"])) == config_hash(
+        a
+    )
     for ov in ("backend=jax", "seeds.start=1", "sensor.noise_um=6", "study=u"):
         assert config_hash(load_config(_write(tmp_path, base, "f.yaml"), [ov])) != config_hash(a), ov
     # grid order fixes episode order, so it is part of the identity
@@ -195,7 +288,12 @@ def test_override_equal_to_file_value_gives_same_config_and_hash(tmp_path):
 def test_override_adds_grid_and_zip_axes(tmp_path):
     c = load_config(
         _write(tmp_path, GOOD),
-        ["grid.sensor.noise_um=[5,10]", "zip.surface.slip_x_um=[50,100]", "zip.surface.slip_y_um=[33,66]", "chunk_size=3"],
+        [
+            "grid.sensor.noise_um=[5,10]",
+            "zip.surface.slip_x_um=[50,100]",
+            "zip.surface.slip_y_um=[33,66]",
+            "chunk_size=3",
+        ],
     )
     assert c.grid == {"sensor.noise_um": [5.0, 10.0]}
     assert c.zip == {"surface.slip_x_um": [50.0, 100.0], "surface.slip_y_um": [33.0, 66.0]}
@@ -205,16 +303,24 @@ def test_override_adds_grid_and_zip_axes(tmp_path):
 
 def test_plan_order_and_resolution(tmp_path):
     c = load_config(
-        _write(tmp_path, GOOD + "sensor: {latency_ms: 20}\n"
-               "grid: {sensor.noise_um: [5, 10], plant.mass_ratio: [1, 1.5]}\n"
-               "zip: {surface.slip_x_um: [50, 100], surface.slip_y_um: [33, 66]}\n")
+        _write(
+            tmp_path,
+            GOOD + "sensor: {latency_ms: 20}\n"
+            "grid: {sensor.noise_um: [5, 10], plant.mass_ratio: [1, 1.5]}\n"
+            "zip: {surface.slip_x_um: [50, 100], surface.slip_y_um: [33, 66]}\n",
+        )
     )
     plan = make_plan(c)
     assert plan.n_episodes == 2 * (2 * 2 * 2) * 2
     assert [e.episode_id for e in plan.episodes] == list(range(plan.n_episodes))
     first, second = plan.episodes[0], plan.episodes[1]
     assert (first.controller, first.seed, second.seed) == ("lab_pd", 0, 1)  # seeds innermost
-    assert dict(first.point) == {"sensor.noise_um": 5.0, "plant.mass_ratio": 1.0, "surface.slip_x_um": 50.0, "surface.slip_y_um": 33.0}
+    assert dict(first.point) == {
+        "sensor.noise_um": 5.0,
+        "plant.mass_ratio": 1.0,
+        "surface.slip_x_um": 50.0,
+        "surface.slip_y_um": 33.0,
+    }
     assert dict(plan.episodes[2].point)["surface.slip_x_um"] == 100.0  # zip is the innermost axis, x and y together
     assert dict(plan.episodes[2].point)["surface.slip_y_um"] == 66.0
     assert dict(plan.episodes[4].point)["plant.mass_ratio"] == 1.5
@@ -283,7 +389,12 @@ def test_delegating_commands(tmp_path, monkeypatch):
     calls = {}
     fake = types.ModuleType("fake")
     fake.main = lambda *a, **k: calls.setdefault(len(calls), (a, k)) and 0
-    for mod in ("mcengine.bench", "mcengine.analysis.certificate", "mcengine.reproduce", "mcengine.run"):
+    for mod in (
+        "mcengine.bench.throughput",
+        "mcengine.analysis.certificate",
+        "mcengine.studies.reproduce",
+        "mcengine.studies.run",
+    ):
         monkeypatch.setitem(sys.modules, mod, fake)
     assert runner.invoke(app, ["certificate", "--json"]).exit_code == 0
     assert runner.invoke(app, ["bench", "--cpu-episodes", "3", "--sizes", "8,16"]).exit_code == 0
@@ -306,10 +417,18 @@ BAD_TASK = [
     ("task-ramp-reversed", GOOD + "task: {ramp_s: [2.5, 2.0]}\n", [], ["`task.ramp_s`", "increasing"]),
     ("task-approach-negative", GOOD, ["task.approach_s=[-0.5,1]"], ["`task.approach_s`", "non-negative"]),
     ("task-approach-zero-length", GOOD + "task: {approach_s: [0, 0]}\n", [], ["`task.approach_s`", "increasing"]),
-    ("task-ramp-before-approach-ends", GOOD + "task: {ramp_s: [0.5, 1.5]}\n", [],
-     ["`task.ramp_s`", "no earlier than the approach ends", "task.approach_s ends at 1 s"]),
-    ("task-approach-past-default-ramp", GOOD, ["task.approach_s=[0,3]"],
-     ["`task.ramp_s`", "task.approach_s ends at 3 s"]),
+    (
+        "task-ramp-before-approach-ends",
+        GOOD + "task: {ramp_s: [0.5, 1.5]}\n",
+        [],
+        ["`task.ramp_s`", "no earlier than the approach ends", "task.approach_s ends at 1 s"],
+    ),
+    (
+        "task-approach-past-default-ramp",
+        GOOD,
+        ["task.approach_s=[0,3]"],
+        ["`task.ramp_s`", "task.approach_s ends at 3 s"],
+    ),
     ("task-free-window-reversed", GOOD + "task: {free_window_s: [2, 1]}\n", [], ["`task.free_window_s`"]),
     ("task-contact-window-empty", GOOD, ["task.contact_window_s=[3,3]"], ["`task.contact_window_s`"]),
     ("task-grid-ramp", GOOD + "grid: {task.ramp_s: [[2, 2.5], [2, 2]]}\n", [], ["`grid.task.ramp_s[1]`", "increasing"]),

@@ -92,8 +92,12 @@ def test_relative_trace_in_a_file_resolves_against_the_files_directory(tmp_path,
     c = load_config(cfg)
     assert c.surface.trace == str(tmp_path / "study" / "tr.csv")  # absolute in the resolved config
     # a grid axis of traces, written in the file, resolves the same way
-    g = load_config(_write(tmp_path / "study" / "g.yaml",
-                           GOOD + "surface: {kind: recorded, trace: tr.csv}\ngrid: {surface.trace: [tr.csv]}\n"))
+    g = load_config(
+        _write(
+            tmp_path / "study" / "g.yaml",
+            GOOD + "surface: {kind: recorded, trace: tr.csv}\ngrid: {surface.trace: [tr.csv]}\n",
+        )
+    )
     assert g.grid["surface.trace"] == [str(tmp_path / "study" / "tr.csv")]
 
 
@@ -175,8 +179,10 @@ def test_trace_free_shipped_configs_keep_their_hash(name):
     c = load_config(ROOT / "configs" / f"{name}.yaml")
     assert config_hash(c) == FROZEN_HASHES[name]
     # the new execution keys do not change it either
-    assert config_hash(load_config(ROOT / "configs" / f"{name}.yaml", ["max_episodes=5000000",
-                                                                       "max_points=200000"])) == FROZEN_HASHES[name]
+    assert (
+        config_hash(load_config(ROOT / "configs" / f"{name}.yaml", ["max_episodes=5000000", "max_points=200000"]))
+        == FROZEN_HASHES[name]
+    )
 
 
 def test_every_shipped_config_validates_far_under_the_plan_limits():
@@ -188,12 +194,15 @@ def test_every_shipped_config_validates_far_under_the_plan_limits():
 # --------------------------------------------------------------------------- 2. seeds
 
 
-@pytest.mark.parametrize("start,count,key", [
-    (2**32, 1, "seeds.start"),  # would repeat seed 0
-    (2**64, 1, "seeds.start"),  # was a traceback (OverflowError)
-    (2**32 - 1, 2, "seeds.count"),  # the last seed, 2**32, would repeat seed 0
-    (0, 2**32 + 1, "seeds.count"),
-])
+@pytest.mark.parametrize(
+    "start,count,key",
+    [
+        (2**32, 1, "seeds.start"),  # would repeat seed 0
+        (2**64, 1, "seeds.start"),  # was a traceback (OverflowError)
+        (2**32 - 1, 2, "seeds.count"),  # the last seed, 2**32, would repeat seed 0
+        (0, 2**32 + 1, "seeds.count"),
+    ],
+)
 def test_seeds_past_32_bits_exit_2_naming_the_key(tmp_path, monkeypatch, no_compute, start, count, key):
     msg = _sweep_exits_2(tmp_path, monkeypatch, GOOD.replace("start: 0, count: 2", f"start: {start}, count: {count}"))
     assert f"`{key}`" in msg and str(SEED_MAX) in msg, msg
@@ -211,8 +220,10 @@ def test_a_seed_that_is_not_an_integer_is_refused(tmp_path, value):
 
 
 def test_per_row_design_seeds_must_fit(tmp_path):
-    design = ("design: {method: latin, n: 8, noise: per_row, parameters: {plant.mass_ratio: [0.5, 1.5]}, "
-              "outputs: [fallback_rate]}\n")
+    design = (
+        "design: {method: latin, n: 8, noise: per_row, parameters: {plant.mass_ratio: [0.5, 1.5]}, "
+        "outputs: [fallback_rate]}\n"
+    )
     text = GOOD.replace("start: 0, count: 2", f"start: {SEED_MAX - 5}, count: 1") + design
     msg = _message(text, tmp_path=tmp_path)
     assert "`seeds.start`" in msg and "per_row" in msg and str(SEED_MAX - 7) in msg
@@ -246,14 +257,29 @@ def test_distinct_accepted_seeds_give_distinct_episode_keys(x64):
 # --------------------------------------------------------------------------- 3. plan size
 
 
-@pytest.mark.parametrize("text,overrides,key,count", [
-    (GOOD, ["seeds.count=1000000000"], "seeds.count", "2000000000 episodes"),
-    (GOOD, ["grid.sensor.noise_um=[%s]" % ",".join(str(i) for i in range(5000)),
-            "grid.plant.mass_ratio=[%s]" % ",".join(str(1 + i / 1e4) for i in range(2000))], "grid", "10000000 grid points"),
-    (GOOD.replace("duration_s: 0.3", "duration_s: 2.0") + "design: {method: sobol, n: 134217728, parameters: "
-     "{plant.mass_ratio: [0.5, 1.5]}, outputs: [rms_e_free_um]}\n", [], "design.n", "402653184 design rows"),
-    (GOOD, ["seeds.count=400000", "controllers=[lab_pd,impedance,preview_mpc]"], "seeds.count", "1200000 episodes"),
-])
+@pytest.mark.parametrize(
+    "text,overrides,key,count",
+    [
+        (GOOD, ["seeds.count=1000000000"], "seeds.count", "2000000000 episodes"),
+        (
+            GOOD,
+            [
+                "grid.sensor.noise_um=[%s]" % ",".join(str(i) for i in range(5000)),
+                "grid.plant.mass_ratio=[%s]" % ",".join(str(1 + i / 1e4) for i in range(2000)),
+            ],
+            "grid",
+            "10000000 grid points",
+        ),
+        (
+            GOOD.replace("duration_s: 0.3", "duration_s: 2.0") + "design: {method: sobol, n: 134217728, parameters: "
+            "{plant.mass_ratio: [0.5, 1.5]}, outputs: [rms_e_free_um]}\n",
+            [],
+            "design.n",
+            "402653184 design rows",
+        ),
+        (GOOD, ["seeds.count=400000", "controllers=[lab_pd,impedance,preview_mpc]"], "seeds.count", "1200000 episodes"),
+    ],
+)
 def test_a_plan_too_large_is_refused_before_it_is_built(tmp_path, text, overrides, key, count):
     t0 = time.perf_counter()
     msg = _message(text, overrides, tmp_path=tmp_path)
@@ -320,21 +346,39 @@ def test_fmt_value_is_bounded_and_as_before():
 
 # --------------------------------------------------------------------------- 4. accepted, then useless
 
-DESIGN = ("design: {method: latin, n: 4, parameters: {plant.mass_ratio: [0.5, 1.5]}, outputs: [%s]}\n")
+DESIGN = "design: {method: latin, n: 4, parameters: {plant.mass_ratio: [0.5, 1.5]}, outputs: [%s]}\n"
 
 
-@pytest.mark.parametrize("text,overrides,expected", [
-    (GOOD + "task: {drift_window_s: [8, 5]}\n", [], ["`task.drift_window_s`", "increasing"]),
-    (GOOD, ["task.drift_window_s=[6,6]"], ["`task.drift_window_s`"]),
-    (GOOD.replace("duration_s: 0.3", "duration_s: 0.0004"), [], ["`duration_s`", "no steps", "1 ms tick"]),
-    (GOOD, ["plant.timestep_s=0.002", "duration_s=0.0009", "sensor.latency_ms=16", "controller.latency_ms=16",
-            "sensor.rate_hz=500"],
-     ["`duration_s`", "no steps"]),
-    (GOOD + DESIGN % "rms_e_contact_um", [], ["`design.outputs[0]`", "contact window", "task.contact_window_s[0] = 3 s",
-                                             "duration_s = 0.3 s"]),
-    (GOOD.replace("duration_s: 0.3", "duration_s: 4.0") + DESIGN.replace("plant.mass_ratio: [0.5, 1.5]",
-     "duration_s: [2.5, 4.0]") % "rms_e_contact_um", [], ["`design.outputs[0]`", "lower bound of design.parameters.duration_s"]),
-])
+@pytest.mark.parametrize(
+    "text,overrides,expected",
+    [
+        (GOOD + "task: {drift_window_s: [8, 5]}\n", [], ["`task.drift_window_s`", "increasing"]),
+        (GOOD, ["task.drift_window_s=[6,6]"], ["`task.drift_window_s`"]),
+        (GOOD.replace("duration_s: 0.3", "duration_s: 0.0004"), [], ["`duration_s`", "no steps", "1 ms tick"]),
+        (
+            GOOD,
+            [
+                "plant.timestep_s=0.002",
+                "duration_s=0.0009",
+                "sensor.latency_ms=16",
+                "controller.latency_ms=16",
+                "sensor.rate_hz=500",
+            ],
+            ["`duration_s`", "no steps"],
+        ),
+        (
+            GOOD + DESIGN % "rms_e_contact_um",
+            [],
+            ["`design.outputs[0]`", "contact window", "task.contact_window_s[0] = 3 s", "duration_s = 0.3 s"],
+        ),
+        (
+            GOOD.replace("duration_s: 0.3", "duration_s: 4.0")
+            + DESIGN.replace("plant.mass_ratio: [0.5, 1.5]", "duration_s: [2.5, 4.0]") % "rms_e_contact_um",
+            [],
+            ["`design.outputs[0]`", "lower bound of design.parameters.duration_s"],
+        ),
+    ],
+)
 def test_useless_configs_exit_2(tmp_path, monkeypatch, no_compute, text, overrides, expected):
     msg = _sweep_exits_2(tmp_path, monkeypatch, text, overrides)
     for s in expected:
@@ -344,33 +388,63 @@ def test_useless_configs_exit_2(tmp_path, monkeypatch, no_compute, text, overrid
 def test_design_outputs_inside_the_episode_and_the_all_window_are_accepted(tmp_path):
     c = load_config(_write(tmp_path / "c.yaml", GOOD + DESIGN % "fallback_rate"))
     assert c.design.outputs == ["fallback_rate"]
-    c = load_config(_write(tmp_path / "d.yaml", GOOD.replace("duration_s: 0.3", "duration_s: 3.5")
-                           + DESIGN % "rms_e_contact_um"))
+    c = load_config(
+        _write(tmp_path / "d.yaml", GOOD.replace("duration_s: 0.3", "duration_s: 3.5") + DESIGN % "rms_e_contact_um")
+    )
     assert c.design.outputs == ["rms_e_contact_um"]
 
 
 # --------------------------------------------------------------------------- 5. messages
 
 
-@pytest.mark.parametrize("text,overrides,expected,absent", [
-    (GOOD + "devices: foo\n", [], ["`devices`", '"foo"', "'all'", "integer"], ["literal[", "constrained-int", "list["]),
-    (GOOD + "devices: 0\n", [], ["`devices`", "greater than or equal to 1"], ["literal[", "constrained-int", "2 problems"]),
-    (GOOD + "devices: [-1]\n", [], ["`devices[0]`", "greater than or equal to 0"], ["literal[", "list["]),
-    (GOOD + "sensor: {rate_hz: 300}\n", [], ["`sensor.rate_hz`", "300 Hz", "3.33333 ms", "1 ms ticks"],
-     ["given {", "3.33333 ms is not"]),
-    (GOOD + "controller: {latency_ms: 15.5}\n", [], ["`controller.latency_ms`", "15.5 ms"], ["given {"]),
-    (GOOD + "plant: 5\n", [], ["`plant`", "mass_ratio"], []),
-    (GOOD + "grid: [1, 2]\n", [], ["`grid`", "given [1, 2]"], []),
-    (GOOD + "x: !!python/object:os.system {}\n", [], ["unsupported YAML tag '!!python/object:os.system'", "line 6"],
-     ["syntax error"]),
-    (GOOD + "backend: jax\n", [], ["duplicate key 'backend'", "line 6", "line 5"], ["syntax error"]),
-    (GOOD + "design: {method: latin, n: 4, parameters: {plant.mass_ratio: {bounds: [0.5, 1.5], stp: 1}}, "
-     "outputs: [fallback_rate]}\n", [], ["`design.parameters.plant.mass_ratio.stp`", "bounds, step", "did you mean"],
-     ["valid keys at `design.parameters.plant.mass_ratio`: \n", "keys: \n"]),
-    (GOOD + "design: {method: latin, n: 4, parameters: {plant.mass_ratio: 5}, outputs: [fallback_rate]}\n", [],
-     ["`design.parameters.plant.mass_ratio`", "bounds, step"], []),
-    (GOOD + "1: 2\n", [], ["`1`", "string"], ["`[1]`"]),
-])
+@pytest.mark.parametrize(
+    "text,overrides,expected,absent",
+    [
+        (
+            GOOD + "devices: foo\n",
+            [],
+            ["`devices`", '"foo"', "'all'", "integer"],
+            ["literal[", "constrained-int", "list["],
+        ),
+        (
+            GOOD + "devices: 0\n",
+            [],
+            ["`devices`", "greater than or equal to 1"],
+            ["literal[", "constrained-int", "2 problems"],
+        ),
+        (GOOD + "devices: [-1]\n", [], ["`devices[0]`", "greater than or equal to 0"], ["literal[", "list["]),
+        (
+            GOOD + "sensor: {rate_hz: 300}\n",
+            [],
+            ["`sensor.rate_hz`", "300 Hz", "3.33333 ms", "1 ms ticks"],
+            ["given {", "3.33333 ms is not"],
+        ),
+        (GOOD + "controller: {latency_ms: 15.5}\n", [], ["`controller.latency_ms`", "15.5 ms"], ["given {"]),
+        (GOOD + "plant: 5\n", [], ["`plant`", "mass_ratio"], []),
+        (GOOD + "grid: [1, 2]\n", [], ["`grid`", "given [1, 2]"], []),
+        (
+            GOOD + "x: !!python/object:os.system {}\n",
+            [],
+            ["unsupported YAML tag '!!python/object:os.system'", "line 6"],
+            ["syntax error"],
+        ),
+        (GOOD + "backend: jax\n", [], ["duplicate key 'backend'", "line 6", "line 5"], ["syntax error"]),
+        (
+            GOOD + "design: {method: latin, n: 4, parameters: {plant.mass_ratio: {bounds: [0.5, 1.5], stp: 1}}, "
+            "outputs: [fallback_rate]}\n",
+            [],
+            ["`design.parameters.plant.mass_ratio.stp`", "bounds, step", "did you mean"],
+            ["valid keys at `design.parameters.plant.mass_ratio`: \n", "keys: \n"],
+        ),
+        (
+            GOOD + "design: {method: latin, n: 4, parameters: {plant.mass_ratio: 5}, outputs: [fallback_rate]}\n",
+            [],
+            ["`design.parameters.plant.mass_ratio`", "bounds, step"],
+            [],
+        ),
+        (GOOD + "1: 2\n", [], ["`1`", "string"], ["`[1]`"]),
+    ],
+)
 def test_messages_name_the_users_key(tmp_path, text, overrides, expected, absent):
     msg = _message(text, overrides, tmp_path=tmp_path)
     for s in expected:
@@ -384,9 +458,16 @@ def test_messages_name_the_users_key(tmp_path, text, overrides, expected, absent
 def test_a_combination_error_of_a_grid_point_names_the_key():
     """A model-level rule (whole ticks) broken only by a grid point: the point and the key,
     no dump of the config."""
-    c = validate_config({"study": "t", "controllers": ["lab_pd"], "backend": "cpu", "sensor": {"latency_ms": 16,
-                         "rate_hz": 500}, "controller": {"latency_ms": 16},
-                         "grid": {"sensor.latency_ms": [14, 15], "plant.timestep_s": [0.001, 0.002]}})
+    c = validate_config(
+        {
+            "study": "t",
+            "controllers": ["lab_pd"],
+            "backend": "cpu",
+            "sensor": {"latency_ms": 16, "rate_hz": 500},
+            "controller": {"latency_ms": 16},
+            "grid": {"sensor.latency_ms": [14, 15], "plant.timestep_s": [0.001, 0.002]},
+        }
+    )
     with pytest.raises(ConfigError) as e:
         make_plan(c)
     msg = str(e.value)
@@ -397,11 +478,14 @@ def test_a_combination_error_of_a_grid_point_names_the_key():
 # --------------------------------------------------------------------------- bounded messages, fast refusals
 
 
-@pytest.mark.parametrize("overrides,key", [
-    ([f"grid.plant.mass_ratio=[{', '.join(str(-i) for i in range(1, 201))}]"], "`grid.plant.mass_ratio[0]`"),
-    ([f"controllers=[{', '.join(['0'] * 1000)}]"], "`controllers[0]`"),
-    ([f"grid.plant.mass_ratio=[{', '.join(['0.0'] * 1000)}]"], "`grid.plant.mass_ratio[0]`"),
-])
+@pytest.mark.parametrize(
+    "overrides,key",
+    [
+        ([f"grid.plant.mass_ratio=[{', '.join(str(-i) for i in range(1, 201))}]"], "`grid.plant.mass_ratio[0]`"),
+        ([f"controllers=[{', '.join(['0'] * 1000)}]"], "`controllers[0]`"),
+        ([f"grid.plant.mass_ratio=[{', '.join(['0.0'] * 1000)}]"], "`grid.plant.mass_ratio[0]`"),
+    ],
+)
 def test_a_thousand_problems_give_a_bounded_message(tmp_path, overrides, key):
     """Every problem is kept in ``issues``, but the message lists the first few and counts
     the rest, and the override is quoted by its start and length, not whole each time."""
@@ -436,12 +520,15 @@ def test_a_long_malformed_override_is_quoted_short(tmp_path):
         assert f"({len(bad)} characters)" in str(e.value)
 
 
-@pytest.mark.parametrize("extra,path", [
-    ("'': 1\n", "`''`"),
-    ("plant: {'': 1}\n", "`plant.''`"),
-    ("plant: {' dof': 1}\n", "`plant.' dof'`"),
-    ("grid: {'': [1]}\n", "`grid.''`"),
-])
+@pytest.mark.parametrize(
+    "extra,path",
+    [
+        ("'': 1\n", "`''`"),
+        ("plant: {'': 1}\n", "`plant.''`"),
+        ("plant: {' dof': 1}\n", "`plant.' dof'`"),
+        ("grid: {'': [1]}\n", "`grid.''`"),
+    ],
+)
 def test_an_empty_or_blank_key_is_named(tmp_path, extra, path):
     msg = _message(GOOD + extra, tmp_path=tmp_path)
     assert path in msg, msg
@@ -452,8 +539,12 @@ def test_an_oversize_axis_is_refused_before_its_values_are_validated(tmp_path):
     """A zip of 2 x 200 001 values: refused from the lengths, naming the axis and the count,
     in well under the seconds that validating each value would take."""
     n = MAX_POINTS + 1
-    raw = {"study": "t", "controllers": ["lab_pd"], "backend": "cpu",
-           "zip": {"plant.mass_ratio": [1.0 + i / n for i in range(n)], "sensor.noise_um": [0.1] * n}}
+    raw = {
+        "study": "t",
+        "controllers": ["lab_pd"],
+        "backend": "cpu",
+        "zip": {"plant.mass_ratio": [1.0 + i / n for i in range(n)], "sensor.noise_um": [0.1] * n},
+    }
     t = time.perf_counter()
     with pytest.raises(ConfigError) as e:
         validate_config(raw)
@@ -461,9 +552,15 @@ def test_an_oversize_axis_is_refused_before_its_values_are_validated(tmp_path):
     msg = str(e.value)
     assert "`zip.plant.mass_ratio`" in msg and f"{n} values" in msg and "max_points" in msg
     # a product of short axes over the limit: the count, before any value is validated
-    raw = {"study": "t", "controllers": ["lab_pd"], "backend": "cpu",
-           "grid": {"plant.mass_ratio": [1.0 + i / 1000 for i in range(1000)],
-                    "sensor.noise_um": [i / 10 for i in range(1000)]}}
+    raw = {
+        "study": "t",
+        "controllers": ["lab_pd"],
+        "backend": "cpu",
+        "grid": {
+            "plant.mass_ratio": [1.0 + i / 1000 for i in range(1000)],
+            "sensor.noise_um": [i / 10 for i in range(1000)],
+        },
+    }
     t = time.perf_counter()
     with pytest.raises(ConfigError) as e:
         validate_config(raw)
@@ -484,8 +581,13 @@ def test_leaf_context_validates_as_the_whole_params_would():
     assert ctx.params(point) == params_at(base, point)
     for path, value in [("sensor.latency_ms", 2), ("duration_s", 3), ("plant.dof", 3), ("task.ramp_s", [1.5, 2.5])]:
         assert validate_leaf(ctx, LEAVES[path], value) == validate_leaf(base, LEAVES[path], value)
-    for path, value in [("sensor.latency_ms", 1.5), ("duration_s", 1e-4), ("plant.mass_ratio", -1),
-                        ("task.ramp_s", [0, 1]), ("dtype", "float16")]:
+    for path, value in [
+        ("sensor.latency_ms", 1.5),
+        ("duration_s", 1e-4),
+        ("plant.mass_ratio", -1),
+        ("task.ramp_s", [0, 1]),
+        ("dtype", "float16"),
+    ]:
         msgs = []
         for b in (base, ctx):
             with pytest.raises(ValidationError) as e:
@@ -503,11 +605,13 @@ def test_the_fast_yaml_loader_keeps_the_strict_rules():
 
     if hasattr(yaml, "CSafeLoader"):
         assert issubclass(_StrictLoader, yaml.CSafeLoader)
-    for text, words in [("a: 1\nb: 2\na: 3\n", "duplicate key 'a' (first given on line 1) at line 3"),
-                        ("a: {b: 1, b: 2}\n", "duplicate key 'b'"),
-                        ("a: !!python/object/apply:os.system ['true']\n", "unsupported YAML tag '!!python/object"),
-                        ("\ta: 1\n", "found character '\\t' that cannot start any token"),
-                        ("a: *x\n", "found undefined alias 'x'")]:
+    for text, words in [
+        ("a: 1\nb: 2\na: 3\n", "duplicate key 'a' (first given on line 1) at line 3"),
+        ("a: {b: 1, b: 2}\n", "duplicate key 'b'"),
+        ("a: !!python/object/apply:os.system ['true']\n", "unsupported YAML tag '!!python/object"),
+        ("\ta: 1\n", "found character '\\t' that cannot start any token"),
+        ("a: *x\n", "found undefined alias 'x'"),
+    ]:
         with pytest.raises(yaml.YAMLError) as e:
             _parse_yaml(text)
         assert words in _yaml_error_text(e.value), _yaml_error_text(e.value)

@@ -16,7 +16,7 @@ import jax
 import numpy as np
 import pytest
 
-from mcengine import bench
+from mcengine.bench import throughput as bench
 from mcengine.params import ControllerParams, Params
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.rollout import cpu, tick
@@ -35,10 +35,13 @@ def _plain_episode(params, controller, seed):
     def first(tree):
         return jax.tree.map(lambda a: np.asarray(a)[0], tree)
 
-    pre = jax.jit(jax.vmap(lambda cc, ec, ts, rd, k: tick.pre(S, cc, ec, ts, rd, k)[:3],
-                           in_axes=(0, 0, 0, 0, None)))
-    post = jax.jit(jax.vmap(lambda cc, ec, ts, ud, x, usable, k: tick.post(S, cc, ec, ts, ud, x, usable, k),
-                            in_axes=(0, 0, 0, 0, 0, 0, None)))
+    pre = jax.jit(jax.vmap(lambda cc, ec, ts, rd, k: tick.pre(S, cc, ec, ts, rd, k)[:3], in_axes=(0, 0, 0, 0, None)))
+    post = jax.jit(
+        jax.vmap(
+            lambda cc, ec, ts, ud, x, usable, k: tick.post(S, cc, ec, ts, ud, x, usable, k),
+            in_axes=(0, 0, 0, 0, 0, 0, None),
+        )
+    )
     cc, ec, ts = wide(cc), wide(ec), wide(ts)
     solver = OSQPSolver(S.qp.P, S.qp.A, params.controller.osqp_eps) if S.qp is not None else None
     tr = {f: [] for f in FIELDS}
@@ -57,8 +60,9 @@ def _plain_episode(params, controller, seed):
             break
         ts = wide(ts)
         plant.step(u_cmd, servo)
-        for f, val in zip(FIELDS, (p, v, s, sdot, plant.tip_force(), u_cmd, aux.d_hat, aux.slack,
-                                   aux.fallback, aux.f_hat)):
+        for f, val in zip(
+            FIELDS, (p, v, s, sdot, plant.tip_force(), u_cmd, aux.d_hat, aux.slack, aux.fallback, aux.f_hat)
+        ):
             tr[f].append(np.asarray(val))
     ts = first(ts)
     return tick.STATUS_NAMES[int(ts.status)], float(ts.t_fail), {f: np.array(v) for f, v in tr.items()}
@@ -78,8 +82,11 @@ def _assert_same(params, controller, seed=0, on_qp=None):
 
 def test_qp_structure_bit_identical_to_plain_loop():
     seen = []
-    row = _assert_same(Params.model_validate({"duration_s": 0.4}), "full",
-                       on_qp=lambda k, qp, x: seen.append((k, [np.array(v) for v in qp], np.array(x))))
+    row = _assert_same(
+        Params.model_validate({"duration_s": 0.4}),
+        "full",
+        on_qp=lambda k, qp, x: seen.append((k, [np.array(v) for v in qp], np.array(x))),
+    )
     assert row["status"] == "ok" and row["steps"] == 400 and row["solve_mean_us"] > 0
     assert [k for k, _, _ in seen] == list(range(400))
     (_, (q, lo, hi), x), n = seen[-1], 25  # 1-DOF MPC: n = 25 moves, 2n rows
@@ -108,8 +115,9 @@ def test_an_episode_row_does_not_depend_on_its_lockstep_group(controller):
     p = Params.model_validate({"duration_s": 0.3})
     heavy = p.model_copy(update={"plant": p.plant.model_copy(update={"mass_ratio": 1.5})})
     far = Params.model_validate({"duration_s": 0.3, "task": {"start_gap_mm": 60.0}})
-    items = [(p, controller, 0), (heavy, controller, 1), (far, controller, 2)] + \
-        [(p, controller, s) for s in range(3, 3 + cpu.WIDTH)]
+    items = [(p, controller, 0), (heavy, controller, 1), (far, controller, 2)] + [
+        (p, controller, s) for s in range(3, 3 + cpu.WIDTH)
+    ]
     together = cpu.run_episodes(items, record=True)
     alone = [cpu.run_episode(*it, record=True) for it in (items[0], items[1], items[2], items[-1])]
     for a, b in zip([together[0], together[1], together[2], together[-1]], alone):
@@ -122,6 +130,7 @@ def test_an_episode_row_does_not_depend_on_its_lockstep_group(controller):
 
 def test_repack_writes_the_changed_leaves_and_equals_a_fresh_ravel():
     from jax.flatten_util import ravel_pytree
+
     state = {"a": np.arange(3.0), "b": np.array([True, False]), "c": np.array(7, np.int32), "d": np.ones((2, 2))}
     flat, unravel = ravel_pytree(state)
 
@@ -162,9 +171,21 @@ def test_unrolled_threefry_draws_are_bit_identical_and_scoped():
 
 def test_bench_sizes_zero_runs_the_cpu_path_only(monkeypatch, tmp_path):
     monkeypatch.setattr(bench, "bench_jax", lambda *a: pytest.fail("JAX path ran for --sizes 0"))
-    fake = {"backend": "cpu", "episodes": 1, "compile_s": 1.0, "run_s": 1.0, "episodes_per_s": 1.0,
-            "steps_per_s": 1e3, "ok": 1, "osqp_solve_mean_us": 50.0, "mj_step_us": 3.0, "tick_us": 120.0, "tick_us_alone": 400.0,
-            "setup_s": 0.0, "end_to_end_episodes_per_s": 0.5}
+    fake = {
+        "backend": "cpu",
+        "episodes": 1,
+        "compile_s": 1.0,
+        "run_s": 1.0,
+        "episodes_per_s": 1.0,
+        "steps_per_s": 1e3,
+        "ok": 1,
+        "osqp_solve_mean_us": 50.0,
+        "mj_step_us": 3.0,
+        "tick_us": 120.0,
+        "tick_us_alone": 400.0,
+        "setup_s": 0.0,
+        "end_to_end_episodes_per_s": 0.5,
+    }
     monkeypatch.setattr(bench, "bench_cpu", lambda *a: dict(fake))
     assert bench.main(sizes="0", cpu_episodes=1, duration_s=0.1, json_out=str(tmp_path / "b.json")) == 0
     assert [r["backend"] for r in bench.run([], 1, 0.1)["results"]] == ["cpu"]
@@ -188,8 +209,15 @@ def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
     r = bench.bench_jax("lab_pd", 8, pts)
     assert r["devices"] == 4 and r["steps_per_s"] == pytest.approx(8 * 100 / 2.0)
     assert r["steps_per_s_per_device"] == pytest.approx(r["steps_per_s"] / 4)
-    out = {"workload": "lab_pd", "duration_s": 0.1, "admm_iters": 50, "dtype": "float64", "qp_shortcut": True,
-           "device": bench.device_info(), "results": [{**r, "speedup_vs_cpu": None}]}
+    out = {
+        "workload": "lab_pd",
+        "duration_s": 0.1,
+        "admm_iters": 50,
+        "dtype": "float64",
+        "qp_shortcut": True,
+        "device": bench.device_info(),
+        "results": [{**r, "speedup_vs_cpu": None}],
+    }
     assert "(4 devices, 100 steps/s each)" in bench.format_table(out)
     out["results"][0]["devices"] = 1
     assert "devices" not in bench.format_table(out).splitlines()[-1]
@@ -198,9 +226,9 @@ def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
 def _fake_groups(monkeypatch, run_s, share=lambda group: 0.0):
     """Replace ``bench.time_group``: a group "runs" ``run_s(group)`` seconds (no set-up or
     compile) and gives ok rows with the ADMM share ``share(group)``."""
+
     def fake_group(group):
-        return bench.GroupTiming(0.0, 0.0, run_s(group),
-                                 [{"status": "ok", "admm_fraction": share(group)}] * len(group))
+        return bench.GroupTiming(0.0, 0.0, run_s(group), [{"status": "ok", "admm_fraction": share(group)}] * len(group))
 
     monkeypatch.setattr(bench, "time_group", fake_group)
 
@@ -217,8 +245,17 @@ def test_bench_compares_several_runs_in_one_process(monkeypatch, tmp_path, capsy
 
     _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
-    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
-                      active_rounds="4,0", json_out=str(path)) == 0
+    assert (
+        bench.main(
+            sizes="8",
+            cpu_episodes=0,
+            duration_s=0.1,
+            workload="ablation,lab_pd",
+            active_rounds="4,0",
+            json_out=str(path),
+        )
+        == 0
+    )
     runs = json.loads(path.read_text())["runs"]
     assert [r["qp_active_set_rounds"] for r in runs] == [4, 0, ControllerParams().qp_active_set_rounds]
     assert runs[2]["workload"].startswith("lab_pd")
@@ -241,12 +278,18 @@ def test_bench_compares_admm_buffers(monkeypatch, tmp_path, capsys):
 
     _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
-    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation",
-                      admm_buffer="0.25,1", json_out=str(path)) == 0
+    assert (
+        bench.main(
+            sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation", admm_buffer="0.25,1", json_out=str(path)
+        )
+        == 0
+    )
     runs = json.loads(path.read_text())["runs"]
     assert [r["admm_buffer"] for r in runs] == [0.25, 1.0] and set(seen) == {0.25, 1.0}
     rounds = ControllerParams().qp_active_set_rounds
-    assert f"buffer 0.25) 3.00 (2.00x), ablation (active set x{rounds}, buffer 1) 1.50 (1.00x)" in capsys.readouterr().out
+    assert (
+        f"buffer 0.25) 3.00 (2.00x), ablation (active set x{rounds}, buffer 1) 1.50 (1.00x)" in capsys.readouterr().out
+    )
     for bad in ("0", "1.5", "x"):
         with pytest.raises(SystemExit, match="admm-buffer"):
             bench.main(sizes="8", cpu_episodes=0, workload="ablation", admm_buffer=bad, json_out=None)
@@ -257,14 +300,24 @@ def test_bench_reports_each_structure_groups_run_time(monkeypatch, tmp_path, cap
     time and ADMM share (JSON and table); the no-QP 3-DOF baseline runs once, without rounds."""
     times = {"no_row": 1.0, "coupled_hard": 5.0, "coupled_soft": 6.0, "lab_pd_3axis": 0.5}
 
-    _fake_groups(monkeypatch, lambda group: times[group[0].controller],
-                 lambda group: math.nan if group[0].controller == "lab_pd_3axis" else 0.125)
+    _fake_groups(
+        monkeypatch,
+        lambda group: times[group[0].controller],
+        lambda group: math.nan if group[0].controller == "lab_pd_3axis" else 0.125,
+    )
     path = tmp_path / "b.json"
-    assert bench.main(sizes="30", cpu_episodes=0, duration_s=0.1, workload="noise,lab_pd3",
-                      active_rounds="4", json_out=str(path)) == 0
+    assert (
+        bench.main(
+            sizes="30", cpu_episodes=0, duration_s=0.1, workload="noise,lab_pd3", active_rounds="4", json_out=str(path)
+        )
+        == 0
+    )
     noise, pd3 = json.loads(path.read_text())["runs"]
     assert [(g["controller"], g["run_s"]) for g in noise["results"][0]["groups"]] == [
-        ("no_row", 1.0), ("coupled_hard", 5.0), ("coupled_soft", 6.0)]
+        ("no_row", 1.0),
+        ("coupled_hard", 5.0),
+        ("coupled_soft", 6.0),
+    ]
     assert noise["results"][0]["run_s"] == 12.0 and pd3["results"][0]["run_s"] == 0.5
     out = capsys.readouterr().out
     assert "no_row 1.00 (0.125), coupled_hard 5.00 (0.125), coupled_soft 6.00 (0.125)" in out
@@ -283,14 +336,25 @@ def test_bench_solver_runs_the_mpc_closed_form_beside_the_qp(monkeypatch, tmp_pa
 
     _fake_groups(monkeypatch, run_s)
     path = tmp_path / "b.json"
-    assert bench.main(sizes="8", cpu_episodes=0, duration_s=0.1, workload="ablation,lab_pd",
-                      solver="admm,unconstrained", json_out=str(path)) == 0
+    assert (
+        bench.main(
+            sizes="8",
+            cpu_episodes=0,
+            duration_s=0.1,
+            workload="ablation,lab_pd",
+            solver="admm,unconstrained",
+            json_out=str(path),
+        )
+        == 0
+    )
     assert [r["solver"] for r in json.loads(path.read_text())["runs"]] == ["admm", "unconstrained", "admm"]
     assert {v for c, v in seen if c != "lab_pd"} == {"admm", "unconstrained"} and ("lab_pd", None) in seen
     out = capsys.readouterr().out
     assert "MPC closed form -H^-1 q, no constraints" in out
     rounds = ControllerParams().qp_active_set_rounds
-    assert (f"ablation (active set x{rounds}) 3.00 (3.00x), ablation (closed form, no constraints) 2.00 (2.00x), "
-            "lab_pd 1.00 (1.00x)") in out
+    assert (
+        f"ablation (active set x{rounds}) 3.00 (3.00x), ablation (closed form, no constraints) 2.00 (2.00x), "
+        "lab_pd 1.00 (1.00x)"
+    ) in out
     with pytest.raises(SystemExit, match="--solver"):
         bench.main(sizes="8", cpu_episodes=0, workload="ablation", solver="osqp", json_out=None)

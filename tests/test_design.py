@@ -18,7 +18,7 @@ from mcengine.config.design import block_labels, design_points, salib_problem
 from mcengine.config.load import ConfigError, load_config, validate_config
 from mcengine.config.plan import make_plan
 from mcengine.results.store import read_metadata
-from mcengine.sweep import run_sweep
+from mcengine.studies.sweep import run_sweep
 
 GOOD = """\
 study: d
@@ -59,50 +59,143 @@ def no_compute(monkeypatch):
 
 MASS = "plant.mass_ratio: [0.7, 1.4]"
 BAD = [
-    ("design-and-grid", GOOD + "grid: {sensor.noise_um: [5, 10]}\n", ["`design`", "replaces grid", "grid.sensor.noise_um"]),
-    ("design-and-zip", GOOD + "zip: {surface.slip_x_um: [50], surface.slip_y_um: [33]}\n", ["`design`", "zip.surface.slip_x_um"]),
-    ("unknown-path", _sub(MASS, "plant.mass_kg: [0.7, 1.4]"), ["`design.parameters.plant.mass_kg`", "unknown design parameter", "plant.mass_ratio"]),
-    ("unknown-section", _sub(MASS, "plnt.mass_ratio: [0.7, 1.4]"), ["`design.parameters.plnt.mass_ratio`", "plant.mass_ratio"]),
-    ("empty-bounds", _sub(MASS, "plant.mass_ratio: [1.0, 1.0]"), ["`design.parameters.plant.mass_ratio`", "empty or inverted"]),
-    ("inverted-bounds", _sub(MASS, "plant.mass_ratio: [1.4, 0.7]"), ["`design.parameters.plant.mass_ratio`", "[1.4, 0.7]", "lo < hi"]),
-    ("lo-outside-range", _sub(MASS, "plant.mass_ratio: [-0.5, 1.4]"), ["`design.parameters.plant.mass_ratio`", "lo = -0.5", "> 0"]),
-    ("hi-outside-range", _sub("bounds: [10, 25]", "bounds: [10, 150]"), ["`design.parameters.sensor.latency_ms`", "hi = 150", "<= 100"]),
-    ("hi-violates-leaf-rule", _sub(MASS, "sensor.rate_hz: [500, 2000]"), ["`design.parameters.sensor.rate_hz`", "hi = 2000"]),
+    (
+        "design-and-grid",
+        GOOD + "grid: {sensor.noise_um: [5, 10]}\n",
+        ["`design`", "replaces grid", "grid.sensor.noise_um"],
+    ),
+    (
+        "design-and-zip",
+        GOOD + "zip: {surface.slip_x_um: [50], surface.slip_y_um: [33]}\n",
+        ["`design`", "zip.surface.slip_x_um"],
+    ),
+    (
+        "unknown-path",
+        _sub(MASS, "plant.mass_kg: [0.7, 1.4]"),
+        ["`design.parameters.plant.mass_kg`", "unknown design parameter", "plant.mass_ratio"],
+    ),
+    (
+        "unknown-section",
+        _sub(MASS, "plnt.mass_ratio: [0.7, 1.4]"),
+        ["`design.parameters.plnt.mass_ratio`", "plant.mass_ratio"],
+    ),
+    (
+        "empty-bounds",
+        _sub(MASS, "plant.mass_ratio: [1.0, 1.0]"),
+        ["`design.parameters.plant.mass_ratio`", "empty or inverted"],
+    ),
+    (
+        "inverted-bounds",
+        _sub(MASS, "plant.mass_ratio: [1.4, 0.7]"),
+        ["`design.parameters.plant.mass_ratio`", "[1.4, 0.7]", "lo < hi"],
+    ),
+    (
+        "lo-outside-range",
+        _sub(MASS, "plant.mass_ratio: [-0.5, 1.4]"),
+        ["`design.parameters.plant.mass_ratio`", "lo = -0.5", "> 0"],
+    ),
+    (
+        "hi-outside-range",
+        _sub("bounds: [10, 25]", "bounds: [10, 150]"),
+        ["`design.parameters.sensor.latency_ms`", "hi = 150", "<= 100"],
+    ),
+    (
+        "hi-violates-leaf-rule",
+        _sub(MASS, "sensor.rate_hz: [500, 2000]"),
+        ["`design.parameters.sensor.rate_hz`", "hi = 2000"],
+    ),
     ("one-bound", _sub(MASS, "plant.mass_ratio: [0.7]"), ["design.parameters.plant.mass_ratio", "bounds"]),
-    ("bounds-not-numbers", _sub(MASS, "plant.mass_ratio: [low, high]"), ["design.parameters.plant.mass_ratio.bounds", "low"]),
+    (
+        "bounds-not-numbers",
+        _sub(MASS, "plant.mass_ratio: [low, high]"),
+        ["design.parameters.plant.mass_ratio.bounds", "low"],
+    ),
     ("nan-bound", _sub(MASS, "plant.mass_ratio: [.nan, 1.4]"), ["design.parameters.plant.mass_ratio.bounds", "finite"]),
     ("literal-key", _sub(MASS, "plant.tip: [0, 1]"), ["`design.parameters.plant.tip`", "not a numeric key", "capsule"]),
     ("literal-int-key", _sub(MASS, "plant.dof: [1, 3]"), ["`design.parameters.plant.dof`", "not a numeric key"]),
     ("bool-key", _sub(MASS, "task.hover_only: [0, 1]"), ["`design.parameters.task.hover_only`", "not a numeric key"]),
-    ("tuple-key", _sub(MASS, "task.free_window_s: [0, 1]"), ["`design.parameters.task.free_window_s`", "not a numeric key"]),
+    (
+        "tuple-key",
+        _sub(MASS, "task.free_window_s: [0, 1]"),
+        ["`design.parameters.task.free_window_s`", "not a numeric key"],
+    ),
     ("section-key", _sub(MASS, "plant: [0, 1]"), ["`design.parameters.plant`", "is a section"]),
-    ("structural-horizon", _sub(MASS, "controller.horizon: {bounds: [10, 30], step: 1}").replace("[lab_pd]", "[preview_mpc]"),
-     ["`design.parameters.controller.horizon`", "structural for preview_mpc", "one compile per design row"]),
-    ("structural-duration", _sub(MASS, "duration_s: [0.3, 0.6]"), ["`design.parameters.duration_s`", "structural for lab_pd"]),
-    ("structural-timestep", _sub(MASS, "plant.timestep_s: [0.0005, 0.001]"), ["`design.parameters.plant.timestep_s`", "structural"]),
-    ("int-key-without-step", _sub(MASS, "controller.admm_iters: [20, 60]"), ["`design.parameters.controller.admm_iters`", "integer key", "step: 1"]),
+    (
+        "structural-horizon",
+        _sub(MASS, "controller.horizon: {bounds: [10, 30], step: 1}").replace("[lab_pd]", "[preview_mpc]"),
+        ["`design.parameters.controller.horizon`", "structural for preview_mpc", "one compile per design row"],
+    ),
+    (
+        "structural-duration",
+        _sub(MASS, "duration_s: [0.3, 0.6]"),
+        ["`design.parameters.duration_s`", "structural for lab_pd"],
+    ),
+    (
+        "structural-timestep",
+        _sub(MASS, "plant.timestep_s: [0.0005, 0.001]"),
+        ["`design.parameters.plant.timestep_s`", "structural"],
+    ),
+    (
+        "int-key-without-step",
+        _sub(MASS, "controller.admm_iters: [20, 60]"),
+        ["`design.parameters.controller.admm_iters`", "integer key", "step: 1"],
+    ),
     ("step-too-large", _sub("step: 1", "step: 20"), ["`design.parameters.sensor.latency_ms.step`", "larger than"]),
-    ("morris-step-too-coarse", _sub("method: sobol", "method: morris").replace("step: 1", "step: 6"),
-     ["`design.parameters.sensor.latency_ms.step`", "3 levels", "design.levels = 4"]),
+    (
+        "morris-step-too-coarse",
+        _sub("method: sobol", "method: morris").replace("step: 1", "step: 6"),
+        ["`design.parameters.sensor.latency_ms.step`", "3 levels", "design.levels = 4"],
+    ),
     ("step-not-positive", _sub("step: 1", "step: 0"), ["design.parameters.sensor.latency_ms.step", "greater than 0"]),
     ("step-not-whole-ticks", _sub("step: 1", "step: 0.5"), ["`design`", "design point", "latency_ms", "whole number"]),
-    ("output-other-dof", _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_free_um, rms_lat_contact_um]"),
-     ["`design.outputs[1]`", "'rms_lat_contact_um'", "1-DOF", "rms_e_contact_um"]),
-    ("output-typo", _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_fre_um]"), ["`design.outputs[0]`", "did you mean 'rms_e_free_um'"]),
-    ("output-failed-listed", _sub("[rms_e_free_um, rms_e_contact_um]", "[failed]"), ["`design.outputs[0]`", "always analysed"]),
-    ("output-twice", _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_free_um, rms_e_free_um]"), ["`design.outputs[1]`", "twice"]),
+    (
+        "output-other-dof",
+        _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_free_um, rms_lat_contact_um]"),
+        ["`design.outputs[1]`", "'rms_lat_contact_um'", "1-DOF", "rms_e_contact_um"],
+    ),
+    (
+        "output-typo",
+        _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_fre_um]"),
+        ["`design.outputs[0]`", "did you mean 'rms_e_free_um'"],
+    ),
+    (
+        "output-failed-listed",
+        _sub("[rms_e_free_um, rms_e_contact_um]", "[failed]"),
+        ["`design.outputs[0]`", "always analysed"],
+    ),
+    (
+        "output-twice",
+        _sub("[rms_e_free_um, rms_e_contact_um]", "[rms_e_free_um, rms_e_free_um]"),
+        ["`design.outputs[1]`", "twice"],
+    ),
     ("outputs-empty", _sub("[rms_e_free_um, rms_e_contact_um]", "[]"), ["`design.outputs`", "at least 1"]),
-    ("parameters-empty", GOOD.split("  parameters:")[0] + "  parameters: {}\n  outputs: [rms_e_free_um]\n", ["`design.parameters`", "at least 1"]),
+    (
+        "parameters-empty",
+        GOOD.split("  parameters:")[0] + "  parameters: {}\n  outputs: [rms_e_free_um]\n",
+        ["`design.parameters`", "at least 1"],
+    ),
     ("n-not-power-of-two", _sub("n: 8", "n: 100"), ["`design.n`", "given 100", "power of two", "128"]),
     ("n-zero", _sub("n: 8", "n: 0"), ["`design.n`", ">= 1"]),
     ("n-float", _sub("n: 8", "n: 8.5"), ["`design.n`", "8.5"]),
-    ("morris-one-trajectory", _sub("method: sobol", "method: morris").replace("n: 8", "n: 1"), ["`design.n`", "at least 2 trajectories"]),
-    ("second-order-morris", _sub("method: sobol", "method: morris").replace("seed: 7", "seed: 7\n  second_order: true"), ["`design.second_order`", "sobol option"]),
+    (
+        "morris-one-trajectory",
+        _sub("method: sobol", "method: morris").replace("n: 8", "n: 1"),
+        ["`design.n`", "at least 2 trajectories"],
+    ),
+    (
+        "second-order-morris",
+        _sub("method: sobol", "method: morris").replace("seed: 7", "seed: 7\n  second_order: true"),
+        ["`design.second_order`", "sobol option"],
+    ),
     ("unknown-method", _sub("method: sobol", "method: saltelli"), ["`design.method`", "'sobol', 'morris' or 'latin'"]),
     ("on-fail-word", _sub("seed: 7", "seed: 7\n  on_fail: drop"), ["`design.on_fail`", "drop"]),
     ("on-fail-inf", _sub("seed: 7", "seed: 7\n  on_fail: .inf"), ["`design.on_fail`", "finite"]),
     ("noise-unknown", _sub("seed: 7", "seed: 7\n  noise: fresh"), ["`design.noise`", "'common' or 'per_row'"]),
-    ("per-row-with-seed-count", _sub("seed: 7", "seed: 7\n  noise: per_row") + "seeds: {count: 3}\n", ["`seeds.count`", "per_row", "must be 1"]),
+    (
+        "per-row-with-seed-count",
+        _sub("seed: 7", "seed: 7\n  noise: per_row") + "seeds: {count: 3}\n",
+        ["`seeds.count`", "per_row", "must be 1"],
+    ),
     ("unknown-design-key", _sub("seed: 7", "seed: 7\n  level: 4"), ["`design.level`", "unknown key", "levels"]),
     ("design-not-mapping", GOOD.split("design:")[0] + "design: sobol\n", ["`design`", "sobol"]),
 ]
@@ -136,7 +229,9 @@ def test_good_design_is_valid_and_typed(tmp_path):
 def _salib_matrix(design):
     from SALib.sample import sobol
 
-    return sobol.sample(salib_problem(design), design.n, calc_second_order=design.second_order, scramble=True, seed=design.seed)
+    return sobol.sample(
+        salib_problem(design), design.n, calc_second_order=design.second_order, scramble=True, seed=design.seed
+    )
 
 
 def test_design_points_are_salib_rows_in_order_with_blocks(tmp_path):
@@ -167,7 +262,7 @@ def test_second_order_and_morris_and_latin_blocks(tmp_path):
     pts = design_points(m.design)
     assert len(pts) == 5 * 4 and pts[3].block == "traj_0" and pts[4].block == "traj_1"
     for t in range(5):  # one factor changes per step of a trajectory
-        rows = np.array([[p.values[k] for k in m.design.parameters] for p in pts[4 * t: 4 * t + 4]])
+        rows = np.array([[p.values[k] for k in m.design.parameters] for p in pts[4 * t : 4 * t + 4]])
         assert all((np.diff(rows, axis=0) != 0).sum(axis=1) == 1)
     lhs = load_config(_write(tmp_path, _sub("method: sobol", "method: latin").replace("n: 8", "n: 10"), "l.yaml"))
     pts = design_points(lhs.design)
@@ -182,11 +277,19 @@ def test_plan_order_common_and_per_row_noise(tmp_path):
     R = 40
     assert p.n_episodes == 2 * R * 2
     e = p.episodes
-    assert [(s.controller, s.point["design_row"], s.seed) for s in e[:4]] == [("lab_pd", 0, 3), ("lab_pd", 0, 4), ("lab_pd", 1, 3), ("lab_pd", 1, 4)]
+    assert [(s.controller, s.point["design_row"], s.seed) for s in e[:4]] == [
+        ("lab_pd", 0, 3),
+        ("lab_pd", 0, 4),
+        ("lab_pd", 1, 3),
+        ("lab_pd", 1, 4),
+    ]
     assert e[2 * R].controller == "impedance" and e[2 * R].point["design_row"] == 0
     assert e[1].params.plant.mass_ratio == e[1].point["plant.mass_ratio"]
     assert e[5].params.sensor.latency_ms == e[5].point["sensor.latency_ms"]
-    per_row = GOOD.replace("[lab_pd]", "[lab_pd, impedance]").replace("seed: 7", "seed: 7\n  noise: per_row") + "seeds: {start: 3}\n"
+    per_row = (
+        GOOD.replace("[lab_pd]", "[lab_pd, impedance]").replace("seed: 7", "seed: 7\n  noise: per_row")
+        + "seeds: {start: 3}\n"
+    )
     q = make_plan(load_config(_write(tmp_path, per_row, "p.yaml")))
     assert q.n_episodes == 2 * R
     assert [s.seed for s in q.episodes[:R]] == list(range(3, 3 + R)) == [s.seed for s in q.episodes[R:]]
@@ -195,14 +298,23 @@ def test_plan_order_common_and_per_row_noise(tmp_path):
 def _fake_runner(calls):
     def run(specs, backend):
         calls.append([s.episode_id for s in specs])
-        return [{"status": "ok", "t_fail_s": None, "rms_e_free_um": s.point["plant.mass_ratio"] * 10 + s.seed,
-                 "rms_e_contact_um": s.params.surface.detune} for s in specs]
+        return [
+            {
+                "status": "ok",
+                "t_fail_s": None,
+                "rms_e_free_um": s.point["plant.mass_ratio"] * 10 + s.seed,
+                "rms_e_contact_um": s.params.surface.detune,
+            }
+            for s in specs
+        ]
 
     return run
 
 
 def test_parquet_rows_reproduce_salib_matrix_and_resume(tmp_path):
-    cfg = load_config(_write(tmp_path, GOOD.replace("[lab_pd]", "[lab_pd, impedance]") + "chunk_size: 7\nseeds: {count: 2}\n"))
+    cfg = load_config(
+        _write(tmp_path, GOOD.replace("[lab_pd]", "[lab_pd, impedance]") + "chunk_size: 7\nseeds: {count: 2}\n")
+    )
     calls: list = []
     ref = run_sweep(cfg, tmp_path / "ref", quiet=True, runner=_fake_runner(calls), print_summary=False)
     df = pd.read_parquet(tmp_path / "ref")
@@ -216,7 +328,10 @@ def test_parquet_rows_reproduce_salib_matrix_and_resume(tmp_path):
             np.testing.assert_array_equal(gs[["plant.mass_ratio", "surface.detune"]].to_numpy(), X[:, [0, 2]])
             assert list(gs.design_block[:5]) == ["A", "AB_1", "AB_2", "AB_3", "B"]
     meta = read_metadata(next((tmp_path / "ref").glob("part-*.parquet")))
-    assert meta["config"]["design"]["n"] == 8 and meta["config"]["design"]["parameters"]["sensor.latency_ms"]["step"] == 1.0
+    assert (
+        meta["config"]["design"]["n"] == 8
+        and meta["config"]["design"]["parameters"]["sensor.latency_ms"]["step"] == 1.0
+    )
 
     # interrupted after 3 chunks, then resumed: same rows, only the missing chunks run
     out = tmp_path / "res"
@@ -248,8 +363,16 @@ def test_design_changes_the_config_hash(tmp_path):
 
 
 def test_schema_usable_without_yaml():
-    raw = {"study": "x", "controllers": ["lab_pd"], "design": {"method": "latin", "n": 4, "parameters": {
-        "sensor.noise_um": {"bounds": [1, 15]}}, "outputs": ["rms_e_free_um"]}}
+    raw = {
+        "study": "x",
+        "controllers": ["lab_pd"],
+        "design": {
+            "method": "latin",
+            "n": 4,
+            "parameters": {"sensor.noise_um": {"bounds": [1, 15]}},
+            "outputs": ["rms_e_free_um"],
+        },
+    }
     c = validate_config(raw)
     assert c.design.parameters["sensor.noise_um"].bounds == (1.0, 15.0)
     with pytest.raises(ConfigError) as e:
@@ -260,7 +383,10 @@ def test_schema_usable_without_yaml():
 
 def test_override_of_a_sampled_parameter_and_bad_override(tmp_path, no_compute):
     cfg = _write(tmp_path, GOOD)
-    c = load_config(cfg, ["design.parameters.plant.mass_ratio=[0.8, 1.2]", "design.parameters.sensor.noise_um=[1, 10]", "design.n=16"])
+    c = load_config(
+        cfg,
+        ["design.parameters.plant.mass_ratio=[0.8, 1.2]", "design.parameters.sensor.noise_um=[1, 10]", "design.n=16"],
+    )
     assert c.design.parameters["plant.mass_ratio"].bounds == (0.8, 1.2) and "sensor.noise_um" in c.design.parameters
     assert c.design.n == 16 and make_plan(c).n_episodes == 16 * (4 + 2)
     with pytest.raises(ConfigError) as e:

@@ -21,23 +21,29 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mcengine.plant.mjx_import import mjx
 
 from mcengine.control import mpc, registry
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
+from mcengine.plant.mjx_import import mjx
+from mcengine.plant.mjx_plant import mjx_model
 from mcengine.plant.model import compile_model
 from mcengine.qp import admm
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.qp.types import QPStatus
-from mcengine.plant.mjx_plant import mjx_model
-from mcengine.rollout.batched import prepare_group, run_batch
 from mcengine.rollout import tick
+from mcengine.rollout.batched import prepare_group, run_batch
 from mcengine.rollout.cpu import run_episode
 
 SHORT = {"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)}}
-METRICS = ["rms_e_free_um", "rms_e_contact_um", "peak_edot_free_mm_s", "peak_edot_contact_mm_s",
-           "peak_force_contact_mN", "force_ripple_contact_mN"]
+METRICS = [
+    "rms_e_free_um",
+    "rms_e_contact_um",
+    "peak_edot_free_mm_s",
+    "peak_edot_contact_mm_s",
+    "peak_force_contact_mN",
+    "force_ripple_contact_mN",
+]
 ABS_TOL = {"um": 0.2, "mm_s": 0.05, "mN": 0.05}
 
 
@@ -51,8 +57,13 @@ def recorded():
     """A CPU preview-MPC episode through contact, with its commands and QPs."""
     params = Params.model_validate(SHORT)
     qps = []
-    row = run_episode(params, "preview_mpc", 0, record=True,
-                      on_qp=lambda k, qp, x: qps.append((k, [np.asarray(v) for v in qp], x)) if k % 97 == 0 else None)
+    row = run_episode(
+        params,
+        "preview_mpc",
+        0,
+        record=True,
+        on_qp=lambda k, qp, x: qps.append((k, [np.asarray(v) for v in qp], x)) if k % 97 == 0 else None,
+    )
     return params, row, qps
 
 
@@ -161,10 +172,19 @@ def test_kf_covariance_runs_once_per_design_and_matches_single_runs():
     def at(section, **kw):
         return base.model_copy(update={section: getattr(base, section).model_copy(update=kw)})
 
-    points = [base, at("controller", latency_ms=12.0), at("sensor", noise_um=3.0),
-              at("controller", kf_q_um=0.4), at("controller", kf_r_um=3.0), at("sensor", rate_hz=500.0)]
-    specs = [EpisodeSpec(len(points) * k + i, c, seed, p)
-             for k, (c, seed) in enumerate((("full", 0), ("neither", 5))) for i, p in enumerate(points)]
+    points = [
+        base,
+        at("controller", latency_ms=12.0),
+        at("sensor", noise_um=3.0),
+        at("controller", kf_q_um=0.4),
+        at("controller", kf_r_um=3.0),
+        at("sensor", rate_hz=500.0),
+    ]
+    specs = [
+        EpisodeSpec(len(points) * k + i, c, seed, p)
+        for k, (c, seed) in enumerate((("full", 0), ("neither", 5)))
+        for i, p in enumerate(points)
+    ]
     prep = prepare_group(specs, base)
     designs = prep.args[5]
     assert jax.tree.leaves(designs.consts)[0].shape[0] == 4
@@ -194,15 +214,26 @@ def test_ablation_variants_in_one_batch_match_their_single_runs():
     assert contact[2] < contact[0] and contact[3] < contact[1]  # offset-free helps in contact
 
 
-@pytest.mark.parametrize("dof,ctrls", [(1, ["lab_pd", "impedance", "preview_mpc"]),
-                                       pytest.param(3, ["coupled_hard"], marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "dof,ctrls",
+    [(1, ["lab_pd", "impedance", "preview_mpc"]), pytest.param(3, ["coupled_hard"], marks=pytest.mark.slow)],
+)
 def test_float32_matches_float64_without_sensor_noise(dof, ctrls):
     p64 = Params.model_validate({**SHORT, "plant": {"dof": dof}, "sensor": {"noise_um": 0.0}})
     p32 = p64.model_copy(update={"dtype": "float32"})
     a = run_batch([EpisodeSpec(i, c, 0, p64) for i, c in enumerate(ctrls)])
     b = run_batch([EpisodeSpec(i, c, 0, p32) for i, c in enumerate(ctrls)])
-    metrics = METRICS if dof == 1 else ["rms_ax_free_um", "rms_ax_contact_um", "rms_lat_contact_um",
-                                        "peak_shear_contact_mm_s", "peak_force_contact_mN"]
+    metrics = (
+        METRICS
+        if dof == 1
+        else [
+            "rms_ax_free_um",
+            "rms_ax_contact_um",
+            "rms_lat_contact_um",
+            "peak_shear_contact_mm_s",
+            "peak_force_contact_mN",
+        ]
+    )
     for c, r64, r32 in zip(ctrls, a, b):
         assert r64["status"] == r32["status"] == "ok", c
         for m in metrics:

@@ -21,8 +21,9 @@ def _windows_drift(t):
     return np.select([t < 1.0, t < 2.0, t < 5.5], ["other", "pre", "other"], "drift")
 
 
-def synthetic_traces(controllers, dof=1, duration_s=4.0, seeds=(0,), drift=False, rate_hz=1000.0,
-                     fail=None) -> pd.DataFrame:
+def synthetic_traces(
+    controllers, dof=1, duration_s=4.0, seeds=(0,), drift=False, rate_hz=1000.0, fail=None
+) -> pd.DataFrame:
     """A trace table with the recorder's schema: one row per tick per controller and seed.
 
     Controller k tracks with an error amplitude 300/(k+1)^2 µm around a pulsating surface;
@@ -34,7 +35,9 @@ def synthetic_traces(controllers, dof=1, duration_s=4.0, seeds=(0,), drift=False
         for seed in seeds:
             rng = np.random.default_rng(1000 * k + seed)
             amp = 300.0 / (k + 1) ** 2
-            f_true = np.where(t < 2.0, 1.2, np.minimum(1.6, 1.2 + 0.4 * (t - 2.0) / 3.0)) if drift else np.full_like(t, 1.2)
+            f_true = (
+                np.where(t < 2.0, 1.2, np.minimum(1.6, 1.2 + 0.4 * (t - 2.0) / 3.0)) if drift else np.full_like(t, 1.2)
+            )
             phase = 2 * np.pi * np.cumsum(f_true) * TS
             d = 150.0 * np.sin(phase)
             r_ref = np.where(t < 2.0, 500.0, np.maximum(-300.0, 500.0 - 1600.0 * (t - 2.0)))
@@ -43,20 +46,42 @@ def synthetic_traces(controllers, dof=1, duration_s=4.0, seeds=(0,), drift=False
             edot = np.gradient(e, t) * 1e-3
             force = np.where(r < 0, 16.0 * -r * 1e-3, 0.0)
             row = {
-                "controller": c, "seed": seed, "tick": np.arange(t.size), "t_s": t,
+                "controller": c,
+                "seed": seed,
+                "tick": np.arange(t.size),
+                "t_s": t,
                 "window": _windows_drift(t) if drift else _windows_insertion(t),
-                "r_ref_um": r_ref, "r_um": r, "e_um": e, "edot_mm_s": edot, "p_um": d + r,
-                "v_mm_s": np.gradient(d + r, t) * 1e-3, "d_um": d, "d_hat_um": np.nan if k == 0 else d + 1.0,
-                "u_mN": 10.0 * np.sin(phase), "force_mN": force, "status": "ok",
+                "r_ref_um": r_ref,
+                "r_um": r,
+                "e_um": e,
+                "edot_mm_s": edot,
+                "p_um": d + r,
+                "v_mm_s": np.gradient(d + r, t) * 1e-3,
+                "d_um": d,
+                "d_hat_um": np.nan if k == 0 else d + 1.0,
+                "u_mN": 10.0 * np.sin(phase),
+                "force_mN": force,
+                "status": "ok",
             }
             if dof == 3:
                 e_x, e_y = 0.7 * amp * np.cos(phase), 0.5 * amp * np.sin(phase)
-                row.update(e_x_um=e_x, e_y_um=e_y, e_lat_um=np.hypot(e_x, e_y),
-                           shear_mm_s=np.abs(np.gradient(np.hypot(e_x, e_y), t)) * 1e-3 + 0.1,
-                           friction_mN=0.3 * force, slack_mm_s=0.0, fallback=False)
+                row.update(
+                    e_x_um=e_x,
+                    e_y_um=e_y,
+                    e_lat_um=np.hypot(e_x, e_y),
+                    shear_mm_s=np.abs(np.gradient(np.hypot(e_x, e_y), t)) * 1e-3 + 0.1,
+                    friction_mN=0.3 * force,
+                    slack_mm_s=0.0,
+                    fallback=False,
+                )
             if drift:
-                row.update({"f_hat_hz": np.nan if k == 0 else f_true + 0.05 * np.exp(-t) * k,
-                            "f_true_hz": f_true, "sensor.rate_hz": rate_hz})
+                row.update(
+                    {
+                        "f_hat_hz": np.nan if k == 0 else f_true + 0.05 * np.exp(-t) * k,
+                        "f_true_hz": f_true,
+                        "sensor.rate_hz": rate_hz,
+                    }
+                )
             df = pd.DataFrame(row)
             if c == fail:
                 df = df.iloc[: len(df) // 2].assign(status="qp_infeasible")
@@ -96,8 +121,13 @@ def test_trace_figures_write_pngs_with_public_colours(tmp_path, monkeypatch):
     one = synthetic_traces(["lab_pd", "impedance", "preview_mpc"], seeds=(0, 1), fail="impedance")
     three = synthetic_traces(["lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"], dof=3)
     three.loc[(three.controller == "coupled_hard") & three.t_s.between(3.0, 3.1), "fallback"] = True
-    drift = pd.concat([synthetic_traces(["impedance", "preview_fixed", "preview_adaptive"], drift=True, rate_hz=r,
-                                        duration_s=6.0) for r in (25.0, 1000.0)], ignore_index=True)
+    drift = pd.concat(
+        [
+            synthetic_traces(["impedance", "preview_fixed", "preview_adaptive"], drift=True, rate_hz=r, duration_s=6.0)
+            for r in (25.0, 1000.0)
+        ],
+        ignore_index=True,
+    )
     for fn, df in ((figures.traces_1dof, one), (figures.traces_3dof, three), (figures.traces_drift, drift)):
         out = fn(df, tmp_path / f"{fn.__name__}.png")
         assert out == tmp_path / f"{fn.__name__}.png"
@@ -110,9 +140,13 @@ def test_trace_figures_write_pngs_with_public_colours(tmp_path, monkeypatch):
 
 
 def test_public_colours_distinct_within_each_figure():
-    groups = (("lab_pd", "impedance", "preview_mpc"), figures.ABLATION_VARIANTS,
-              ("lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"), ("no_row", "coupled_hard", "coupled_soft"),
-              ("impedance", "preview_fixed", "preview_adaptive", "preview_ekf"))
+    groups = (
+        ("lab_pd", "impedance", "preview_mpc"),
+        figures.ABLATION_VARIANTS,
+        ("lab_pd_3axis", "axial_only", "coupled_hard", "coupled_soft"),
+        ("no_row", "coupled_hard", "coupled_soft"),
+        ("impedance", "preview_fixed", "preview_adaptive", "preview_ekf"),
+    )
     for g in groups:
         assert len({COLORS[c] for c in g}) == len(g), g
     assert figures.color_of("my_ctrl", ["lab_pd", "my_ctrl"]) not in {COLORS["lab_pd"]}
@@ -159,22 +193,47 @@ def results_table(kind: str) -> pd.DataFrame:
             for noise in (5.0, 7.5, 10.0, 12.5, 15.0):
                 for seed in range(10):
                     shear = 0.25 + slope * noise + 0.01 * (seed - 4.5)
-                    rows.append(dict(controller=c, seed=seed, **{"sensor.noise_um": noise}, status="ok",
-                                     peak_shear_contact_mm_s=shear,
-                                     shear_violation_contact_ms=5.0 if shear > 0.8 else 0.0))
+                    rows.append(
+                        dict(
+                            controller=c,
+                            seed=seed,
+                            **{"sensor.noise_um": noise},
+                            status="ok",
+                            peak_shear_contact_mm_s=shear,
+                            shear_violation_contact_ms=5.0 if shear > 0.8 else 0.0,
+                        )
+                    )
     elif kind == "ablation":
-        for c, free, contact in (("neither", 21.0, 147.0), ("preview_only", 7.0, 125.0),
-                                 ("offset_free_only", 21.0, 32.0), ("full", 7.0, 1.0)):
+        for c, free, contact in (
+            ("neither", 21.0, 147.0),
+            ("preview_only", 7.0, 125.0),
+            ("offset_free_only", 21.0, 32.0),
+            ("full", 7.0, 1.0),
+        ):
             for seed in range(30):
-                rows.append(dict(controller=c, seed=seed, status="ok", rms_e_free_um=free + 0.01 * seed,
-                                 rms_e_contact_um=contact * (1 + 0.002 * seed)))
+                rows.append(
+                    dict(
+                        controller=c,
+                        seed=seed,
+                        status="ok",
+                        rms_e_free_um=free + 0.01 * seed,
+                        rms_e_contact_um=contact * (1 + 0.002 * seed),
+                    )
+                )
     elif kind == "slip":
         for c in ("axial_only", "coupled_hard"):
             for x, y in zip((50.0, 100.0, 150.0), (33.0, 67.0, 100.0)):
                 for seed in range(2):
-                    rows.append(dict(controller=c, seed=seed, **{"surface.slip_x_um": x, "surface.slip_y_um": y},
-                                     status="ok", peak_shear_contact_mm_s=(x / 110 if c == "axial_only" else 0.26)
-                                     + 0.01 * seed, rms_lat_contact_um=1.0))
+                    rows.append(
+                        dict(
+                            controller=c,
+                            seed=seed,
+                            **{"surface.slip_x_um": x, "surface.slip_y_um": y},
+                            status="ok",
+                            peak_shear_contact_mm_s=(x / 110 if c == "axial_only" else 0.26) + 0.01 * seed,
+                            rms_lat_contact_um=1.0,
+                        )
+                    )
     df = pd.DataFrame(rows)
     df.insert(0, "episode_id", range(len(df)))
     return df
@@ -185,8 +244,9 @@ def test_noise_envelope_annotates_violating_seeds(tmp_path, monkeypatch):
 
     notes = []
     orig = matplotlib.axes.Axes.annotate
-    monkeypatch.setattr(matplotlib.axes.Axes, "annotate",
-                        lambda self, text, *a, **k: notes.append(text) or orig(self, text, *a, **k))
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "annotate", lambda self, text, *a, **k: notes.append(text) or orig(self, text, *a, **k)
+    )
     df = results_table("noise")
     failed = (df.controller == "no_row") & (df["sensor.noise_um"] == 15.0) & (df.seed == 3)
     df.loc[failed, ["status", "peak_shear_contact_mm_s"]] = ["qp_infeasible", np.nan]
@@ -203,11 +263,19 @@ def test_noise_envelope_needs_violation_column(tmp_path):
 
 
 def test_ablation_bars_and_metric_plot(tmp_path):
-    _png(figures.ablation_bars(results_table("ablation"), tmp_path / "abl.png",
-                               paper={"full": {"rms_e_contact_um": 2.0}}))
+    _png(
+        figures.ablation_bars(
+            results_table("ablation"), tmp_path / "abl.png", paper={"full": {"rms_e_contact_um": 2.0}}
+        )
+    )
     df = results_table("slip")
-    out = figures.metric_plot(df, "peak_shear_contact_mm_s", tmp_path / "slip.png",
-                              axes=["surface.slip_x_um", "surface.slip_y_um"], hline=(0.8, "budget"))
+    out = figures.metric_plot(
+        df,
+        "peak_shear_contact_mm_s",
+        tmp_path / "slip.png",
+        axes=["surface.slip_x_um", "surface.slip_y_um"],
+        hline=(0.8, "budget"),
+    )
     _png(out)
 
 
@@ -230,13 +298,29 @@ def test_metric_plot_bad_metric_or_axis_lists_choices(tmp_path):
 
 def test_metric_plot_splits_lines_by_independent_axes(tmp_path, monkeypatch):
     seen = _line_colors(monkeypatch)
-    rows = [dict(episode_id=i, controller=c, seed=0, status="ok", **{"sensor.noise_um": n, "plant.mass_ratio": m},
-                 rms_e_free_um=n * m)
-            for i, (c, n, m) in enumerate((c, n, m) for c in ("lab_pd", "preview_mpc") for n in (5.0, 10.0) for m in (1.0, 1.5))]
-    figures.metric_plot(pd.DataFrame(rows), "rms_e_free_um", tmp_path / "m.png", axes=["sensor.noise_um", "plant.mass_ratio"])
+    rows = [
+        dict(
+            episode_id=i,
+            controller=c,
+            seed=0,
+            status="ok",
+            **{"sensor.noise_um": n, "plant.mass_ratio": m},
+            rms_e_free_um=n * m,
+        )
+        for i, (c, n, m) in enumerate(
+            (c, n, m) for c in ("lab_pd", "preview_mpc") for n in (5.0, 10.0) for m in (1.0, 1.5)
+        )
+    ]
+    figures.metric_plot(
+        pd.DataFrame(rows), "rms_e_free_um", tmp_path / "m.png", axes=["sensor.noise_um", "plant.mass_ratio"]
+    )
     labels = [l for l, _ in seen]
-    assert labels == ["lab_pd, plant.mass_ratio=1.0", "lab_pd, plant.mass_ratio=1.5",
-                      "preview_mpc, plant.mass_ratio=1.0", "preview_mpc, plant.mass_ratio=1.5"]
+    assert labels == [
+        "lab_pd, plant.mass_ratio=1.0",
+        "lab_pd, plant.mass_ratio=1.5",
+        "preview_mpc, plant.mass_ratio=1.0",
+        "preview_mpc, plant.mass_ratio=1.5",
+    ]
 
 
 def test_focus_ylim_clips_only_a_tall_approach_transient():
@@ -267,19 +351,25 @@ def test_case_bars_every_study_with_a_figure_draws_from_its_rows(tmp_path, monke
     sys.path.insert(0, str(Path(__file__).parent))
     from test_force import _paper_frames
 
-    from mcengine.reproduce import STUDY_FIGURES
+    from mcengine.studies.reproduce import STUDY_FIGURES
 
     force, realism = _paper_frames()
     realism.loc[1, "status"] = "diverged"
     calls = []
     real = figures.case_bars
-    monkeypatch.setattr(figures, "case_bars", lambda df, labels, *a, **k: calls.append(list(labels)) or real(df, labels, *a, **k))
+    monkeypatch.setattr(
+        figures, "case_bars", lambda df, labels, *a, **k: calls.append(list(labels)) or real(df, labels, *a, **k)
+    )
     for study, df in (("force", force), ("realism", realism)):
-        (_, name, draw), = STUDY_FIGURES[study]
+        ((_, name, draw),) = STUDY_FIGURES[study]
         out = draw(df, tmp_path / name)
         assert Image.open(out).size[0] > 600
     assert calls[1][1] == "needle geometry"
     with pytest.raises(FigureInputError, match="rms_e_free_um"):
-        figures.case_bars(force.drop(columns=["status"]).assign(status="ok"), force["controller"],
-                          ["rms_e_free_um"], tmp_path / "x.png")
+        figures.case_bars(
+            force.drop(columns=["status"]).assign(status="ok"),
+            force["controller"],
+            ["rms_e_free_um"],
+            tmp_path / "x.png",
+        )
     assert not (tmp_path / "x.png").exists() and math.isfinite(force["rms_e_contact_um"].sum())

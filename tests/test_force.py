@@ -42,8 +42,9 @@ def _mats(N=6):
 
 
 def test_params_accept_force_keys():
-    p = Params.model_validate({"controller": {"f_max_mN": 2.0, "rho_f": 5e5, "force_sensor": True},
-                               "sensor": {"force_noise_mN": 0.05}})
+    p = Params.model_validate(
+        {"controller": {"f_max_mN": 2.0, "rho_f": 5e5, "force_sensor": True}, "sensor": {"force_noise_mN": 0.05}}
+    )
     assert p.controller.f_max_mN == 2.0 and p.controller.rho_f == 5e5
     assert math.isinf(Params.model_validate({"controller": {"f_max_mN": "inf"}}).controller.f_max_mN)
     for bad in ({"f_max_mN": float("nan")}, {"f_max_mN": -1.0}, {"rho_f": 0.0}):
@@ -74,7 +75,7 @@ def test_force_rows_enforce_the_cap(soft):
         assert np.max(s) > 1e-6  # weight 5e7 against q_p 5e8: the slack takes most of the conflict
     no_cap = mpc.force_vectors(fq, x0, a_hat, p_des, v_des, 10.0, 10.0, jnp.full(N, -jnp.inf))
     base = mpc.qp_vectors(mats, x0, a_hat, p_des, v_des, 10.0, 10.0)
-    assert np.all(np.isneginf(np.asarray(no_cap.l[2 * N:3 * N])))
+    assert np.all(np.isneginf(np.asarray(no_cap.l[2 * N : 3 * N])))
     x_inf, ok = OSQPSolver(fq.H, fq.A, 1e-9).solve(*(np.asarray(v) for v in no_cap))
     x_ref, ok_ref = OSQPSolver(mats.H, mats.A, 1e-9).solve(*(np.asarray(v) for v in base))
     assert ok and ok_ref
@@ -98,8 +99,13 @@ def test_force_soft_jax_equals_cpu(soft_both):
     _, jx, cp = soft_both
     for a, b in zip(jx, cp):
         assert a["status"] == b["status"] == "ok"
-        for m in ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN", "max_slack_f_contact_um",
-                  "mean_slack_f_contact_um"):
+        for m in (
+            "rms_e_free_um",
+            "rms_e_contact_um",
+            "peak_force_contact_mN",
+            "max_slack_f_contact_um",
+            "mean_slack_f_contact_um",
+        ):
             assert _close(m, a[m], b[m]), (m, a[m], b[m])
         assert a["fallback_count"] == b["fallback_count"] == 0
 
@@ -119,8 +125,12 @@ def test_force_sensor_row_changes_the_episode(soft_both):
 def hard_recorded():
     params = _params(f_max_mN=2.0)
     qps = []
-    row = run_episode(params, "force_hard", 0, on_qp=lambda k, qp, x: qps.append(
-        ([np.asarray(v) for v in qp], x is not None)) if k >= 2000 else None)
+    row = run_episode(
+        params,
+        "force_hard",
+        0,
+        on_qp=lambda k, qp, x: qps.append(([np.asarray(v) for v in qp], x is not None)) if k >= 2000 else None,
+    )
     return params, row, qps
 
 
@@ -151,17 +161,34 @@ def test_paper_tables_label_force_and_realism_rows():
 
     from mcengine.analysis.paper import PAPER, row_labels, study_table
 
-    force = pd.DataFrame({"controller": ["force_hard", "force_soft"], "controller.f_max_mN": [math.inf, 2.0],
-                          "status": "ok", "t_fail_s": math.nan, "seed": 0, "rms_e_contact_um": [1.0, 2.0],
-                          "peak_force_contact_mN": [4.8, 4.6], "fallback_rate": [0.0, 0.0]})
+    force = pd.DataFrame(
+        {
+            "controller": ["force_hard", "force_soft"],
+            "controller.f_max_mN": [math.inf, 2.0],
+            "status": "ok",
+            "t_fail_s": math.nan,
+            "seed": 0,
+            "rms_e_contact_um": [1.0, 2.0],
+            "peak_force_contact_mN": [4.8, 4.6],
+            "fallback_rate": [0.0, 0.0],
+        }
+    )
     assert list(row_labels("force", force)) == ["force_hard inf", "force_soft 2"]
     assert set(row_labels("force", force)) <= set(PAPER["force"])
-    realism = pd.DataFrame({"controller": "force_soft", "status": "ok", "t_fail_s": math.nan, "seed": 0,
-                            "episode_id": range(5),
-                            "plant.tip": ["capsule", "probe_box", "capsule", "capsule", "probe_box"],
-                            "plant.phantom": ["stiff", "stiff", "soft", "stiff", "soft"],
-                            "controller.force_sensor": [False, False, False, True, True],
-                            "rms_e_contact_um": 1.0, "peak_force_contact_mN": [4.0, 4.1, 4.2, 3.5, 3.6]})
+    realism = pd.DataFrame(
+        {
+            "controller": "force_soft",
+            "status": "ok",
+            "t_fail_s": math.nan,
+            "seed": 0,
+            "episode_id": range(5),
+            "plant.tip": ["capsule", "probe_box", "capsule", "capsule", "probe_box"],
+            "plant.phantom": ["stiff", "stiff", "soft", "stiff", "soft"],
+            "controller.force_sensor": [False, False, False, True, True],
+            "rms_e_contact_um": 1.0,
+            "peak_force_contact_mN": [4.0, 4.1, 4.2, 3.5, 3.6],
+        }
+    )
     assert list(row_labels("realism", realism)) == list(PAPER["realism"])
     table = study_table("realism", realism)
     assert "| force sensor | 1 | ok 1 | 1 (330.7) | 3.5 (3.78) | 1.5 (1.78) |" in table
@@ -172,15 +199,41 @@ def _paper_frames():
 
     from mcengine.analysis.paper import PAPER, REALISM_CASES
 
-    force = pd.DataFrame([{"controller": lab.split()[0], "controller.f_max_mN": float(lab.split()[1]),
-                           "status": "ok", "t_fail_s": math.nan, "seed": 0, **vals}
-                          for lab, vals in PAPER["force"].items()])
-    zips = {"baseline": ("capsule", "stiff", False), "needle geometry": ("probe_box", "stiff", False),
-            "phantom compliance": ("capsule", "soft", False), "force sensor": ("capsule", "stiff", True),
-            "all three": ("probe_box", "soft", True)}
-    realism = pd.DataFrame([{"controller": "force_soft", "status": "ok", "t_fail_s": math.nan, "seed": 0,
-                             "plant.tip": zips[c][0], "plant.phantom": zips[c][1],
-                             "controller.force_sensor": zips[c][2], **PAPER["realism"][c]} for c in REALISM_CASES])
+    force = pd.DataFrame(
+        [
+            {
+                "controller": lab.split()[0],
+                "controller.f_max_mN": float(lab.split()[1]),
+                "status": "ok",
+                "t_fail_s": math.nan,
+                "seed": 0,
+                **vals,
+            }
+            for lab, vals in PAPER["force"].items()
+        ]
+    )
+    zips = {
+        "baseline": ("capsule", "stiff", False),
+        "needle geometry": ("probe_box", "stiff", False),
+        "phantom compliance": ("capsule", "soft", False),
+        "force sensor": ("capsule", "stiff", True),
+        "all three": ("probe_box", "soft", True),
+    }
+    realism = pd.DataFrame(
+        [
+            {
+                "controller": "force_soft",
+                "status": "ok",
+                "t_fail_s": math.nan,
+                "seed": 0,
+                "plant.tip": zips[c][0],
+                "plant.phantom": zips[c][1],
+                "controller.force_sensor": zips[c][2],
+                **PAPER["realism"][c],
+            }
+            for c in REALISM_CASES
+        ]
+    )
     return force, realism
 
 

@@ -24,8 +24,11 @@ from mcengine.params import Params
 from mcengine.rollout.batched import run_batch
 from mcengine.rollout.cpu import run_episode
 
-SHORT = {"duration_s": 3.0, "surface": {"drift": True, "drift_window_s": (1.0, 2.5)},
-         "task": {"hover_only": True, "free_window_s": (1.0, 1.5), "drift_window_s": (2.5, 3.0)}}
+SHORT = {
+    "duration_s": 3.0,
+    "surface": {"drift": True, "drift_window_s": (1.0, 2.5)},
+    "task": {"hover_only": True, "free_window_s": (1.0, 1.5), "drift_window_s": (2.5, 3.0)},
+}
 METRICS = ["rms_e_pre_um", "rms_e_drift_um", "peak_e_drift_um", "peak_edot_drift_mm_s"]
 ABS_TOL = {"um": 0.2, "mm_s": 0.05}
 CASES = [(c, r) for r in (25, 1000) for c in ("preview_adaptive", "preview_ekf")]
@@ -64,8 +67,9 @@ def test_rate_estimates_follow_the_ramp(both_paths):
     lag this shortened ramp (1.2 -> 1.6 Hz over 1.5 s, twice the study's slope): at 3 s,
     25 Hz sensing, the EKF read 1.43 Hz and the tracker 1.29 Hz."""
     specs, _, cp = both_paths
-    last = {(s.controller, s.params.sensor.rate_hz): float(np.asarray(b["trace"]["f_hat"])[-1])
-            for s, b in zip(specs, cp)}
+    last = {
+        (s.controller, s.params.sensor.rate_hz): float(np.asarray(b["trace"]["f_hat"])[-1]) for s, b in zip(specs, cp)
+    }
     for s, b in zip(specs, cp):
         assert float(np.asarray(b["trace"]["f_hat"])[0]) == pytest.approx(1.2)
     assert all(1.22 < f < 1.65 for f in last.values()), last
@@ -97,8 +101,14 @@ def test_zero_crossing_tracker_on_a_clean_sine():
     fs, f = 25.0, 1.5
     b, a = pa.bandpass(1.2, fs)
     cc = pa.Consts(None, None, 1e-3, jnp.asarray(1.2), jnp.asarray(0.25), jnp.asarray(b), jnp.asarray(a))
-    tr = pa.Tracker(jnp.zeros((2, 2)), jnp.asarray(0.0), jnp.asarray(0.0), jnp.asarray(False),
-                    jnp.asarray(jnp.nan), jnp.asarray(1.2))
+    tr = pa.Tracker(
+        jnp.zeros((2, 2)),
+        jnp.asarray(0.0),
+        jnp.asarray(0.0),
+        jnp.asarray(False),
+        jnp.asarray(jnp.nan),
+        jnp.asarray(1.2),
+    )
     step = jax.jit(lambda tr, y, t: pa.track(cc, tr, y, t, True))
     for k in range(int(12 * fs)):
         t = k / fs
@@ -124,8 +134,16 @@ def _paper_frame():
     rows = []
     for label, vals in paper.PAPER["freqdrift"].items():
         c, rate, unit = label.split()
-        rows.append({"controller": c, "sensor.rate_hz": float(rate) * (1000 if unit == "kHz" else 1),
-                     "status": "ok", "t_fail_s": float("nan"), "episode_id": len(rows), **vals})
+        rows.append(
+            {
+                "controller": c,
+                "sensor.rate_hz": float(rate) * (1000 if unit == "kHz" else 1),
+                "status": "ok",
+                "t_fail_s": float("nan"),
+                "episode_id": len(rows),
+                **vals,
+            }
+        )
     return pd.DataFrame(rows)
 
 

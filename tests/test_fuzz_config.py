@@ -52,6 +52,7 @@ MESSAGE_LIMIT = 5000
 
 # --------------------------------------------------------------------------- the schema
 
+
 def _model_of(ann: Any) -> type[BaseModel] | None:
     if isinstance(ann, type) and issubclass(ann, BaseModel):
         return ann
@@ -105,30 +106,114 @@ BASE_NAMES = sorted(BASES)
 
 # --------------------------------------------------------------------------- values
 
-NAMED_NUMBERS = [0, 1, -1, 2, 2**31 - 1, 2**31, 2**32 - 1, 2**32, 2**53 + 1, 2**63 - 1, 2**63, 2**64, -2**63,
-                 10**7, 10**9, 10**12, 10**18, 10**30, 0.5, -0.0, 1e-300, 5e-324, 1e308, -1e308, 1e9, 1e7,
-                 math.inf, -math.inf, math.nan]
-NAMED_TEXT = ["", " ", "nan", "NaN", ".nan", "inf", ".inf", "-.inf", "1e309", "1e3", "1e9", "0x10", "0o7", "1_000",
-              "yes", "no", "on", "~", "null", "[]", "{}", "all", "none", "True", "\t", "\x00", "é", "../..", "/",
-              "a" * 300, "grid", "controllers", "seeds", "-1", "+5", "1,2", "[1, 2]"]
-KEY_WORDS = ["start", "count", "bounds", "step", "method", "n", "parameters", "outputs", "dof", "x", "", "zz",
-             *SECTIONS]
+NAMED_NUMBERS = [
+    0,
+    1,
+    -1,
+    2,
+    2**31 - 1,
+    2**31,
+    2**32 - 1,
+    2**32,
+    2**53 + 1,
+    2**63 - 1,
+    2**63,
+    2**64,
+    -(2**63),
+    10**7,
+    10**9,
+    10**12,
+    10**18,
+    10**30,
+    0.5,
+    -0.0,
+    1e-300,
+    5e-324,
+    1e308,
+    -1e308,
+    1e9,
+    1e7,
+    math.inf,
+    -math.inf,
+    math.nan,
+]
+NAMED_TEXT = [
+    "",
+    " ",
+    "nan",
+    "NaN",
+    ".nan",
+    "inf",
+    ".inf",
+    "-.inf",
+    "1e309",
+    "1e3",
+    "1e9",
+    "0x10",
+    "0o7",
+    "1_000",
+    "yes",
+    "no",
+    "on",
+    "~",
+    "null",
+    "[]",
+    "{}",
+    "all",
+    "none",
+    "True",
+    "\t",
+    "\x00",
+    "é",
+    "../..",
+    "/",
+    "a" * 300,
+    "grid",
+    "controllers",
+    "seeds",
+    "-1",
+    "+5",
+    "1,2",
+    "[1, 2]",
+]
+KEY_WORDS = [
+    "start",
+    "count",
+    "bounds",
+    "step",
+    "method",
+    "n",
+    "parameters",
+    "outputs",
+    "dof",
+    "x",
+    "",
+    "zz",
+    *SECTIONS,
+]
 
 scalars = st.one_of(
-    st.none(), st.booleans(), st.integers(-2**70, 2**70), st.sampled_from(NAMED_NUMBERS),
-    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=12), st.sampled_from(NAMED_TEXT),
+    st.none(),
+    st.booleans(),
+    st.integers(-(2**70), 2**70),
+    st.sampled_from(NAMED_NUMBERS),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=12),
+    st.sampled_from(NAMED_TEXT),
 )
 garbage = st.recursive(
     scalars,
-    lambda inner: st.lists(inner, max_size=4)
-    | st.dictionaries(st.one_of(st.sampled_from(KEY_WORDS), st.text(max_size=6)), inner, max_size=3),
+    lambda inner: (
+        st.lists(inner, max_size=4)
+        | st.dictionaries(st.one_of(st.sampled_from(KEY_WORDS), st.text(max_size=6)), inner, max_size=3)
+    ),
     max_leaves=8,
 )
 
 
 def _bounds(info) -> tuple[float | None, float | None]:
     lo = hi = None
-    for m in (info.metadata if info is not None else []):
+    for m in info.metadata if info is not None else []:
         if isinstance(m, (annotated_types.Gt, annotated_types.Ge)):
             lo = getattr(m, "gt", getattr(m, "ge", None))
         if isinstance(m, (annotated_types.Lt, annotated_types.Le)):
@@ -188,21 +273,35 @@ def _typed(ann: Any, info) -> st.SearchStrategy:
 def _value_for(path: str) -> st.SearchStrategy:
     info = LEAVES[path].info if path in LEAVES else STUDY_LEAVES[path]
     special = SPECIAL.get(path)
-    typed = st.one_of(_typed(info.annotation, info), *( [special] if special is not None else []))
+    typed = st.one_of(_typed(info.annotation, info), *([special] if special is not None else []))
     return st.one_of(typed, typed, garbage)
 
 
 controller_names = st.one_of(
     st.sampled_from(sorted(CONTROLLERS)),
-    st.sampled_from([":FAMILY", "predictive_pd:FAMILY", "no_such_module_zz:FAMILY", "mcengine.params:Params",
-                     "mcengine.control.registry:CONTROLLERS", "lab-pd", "LAB_PD", "", " ", "preview mpc",
-                     "mcengine.control.families.lab_pd:FAMILY", "mcengine.control.families.lab_pd:", "a:b:c"]),
+    st.sampled_from(
+        [
+            ":FAMILY",
+            "predictive_pd:FAMILY",
+            "no_such_module_zz:FAMILY",
+            "mcengine.params:Params",
+            "mcengine.control.registry:CONTROLLERS",
+            "lab-pd",
+            "LAB_PD",
+            "",
+            " ",
+            "preview mpc",
+            "mcengine.control.families.lab_pd:FAMILY",
+            "mcengine.control.families.lab_pd:",
+            "a:b:c",
+        ]
+    ),
     st.text(alphabet="xyz_:.", max_size=8),
 )
 SPECIAL = {
     "controllers": st.one_of(st.lists(controller_names, max_size=4), controller_names),
     "seeds.count": st.sampled_from([0, -1, 10**7, 10**9, 10**12, 2**63, 2**64, 1e9, "1e9", 1.0, True]),
-    "seeds.start": st.sampled_from([-1, 2**31, 2**32 - 1, 2**32, 2**63, 2**64, 10**30, -2**63, 1.5, "0"]),
+    "seeds.start": st.sampled_from([-1, 2**31, 2**32 - 1, 2**32, 2**63, 2**64, 10**30, -(2**63), 1.5, "0"]),
     "chunk_size": st.sampled_from([0, -1, 1, 10**12, 2**63, 1.5, "64"]),
     "devices": st.sampled_from(["all", 0, 1, -1, 10**6, [], [0], [0, 0], [-1], [10**6], "ALL", True, [True]]),
     "design.n": st.sampled_from([0, 1, 3, 64, 10**8, 2**40, 2**63, -8]),
@@ -216,18 +315,22 @@ def _dump(v: Any) -> str:
 
 # --------------------------------------------------------------------------- overrides
 
+
 def _axis(kind: str) -> st.SearchStrategy:
     """``grid.<leaf>=[...]`` / ``zip.<leaf>=[...]``: valid, invalid, duplicate or no values."""
     return st.sampled_from(sorted(LEAVES)).flatmap(
-        lambda p: st.one_of(st.lists(_typed(LEAVES[p].info.annotation, LEAVES[p].info), max_size=5), garbage)
-        .map(lambda v, p=p: f"{kind}.{p}={_dump(v)}"))
+        lambda p: st.one_of(st.lists(_typed(LEAVES[p].info.annotation, LEAVES[p].info), max_size=5), garbage).map(
+            lambda v, p=p: f"{kind}.{p}={_dump(v)}"
+        )
+    )
 
 
 def _design_parameter() -> st.SearchStrategy:
     pair = st.lists(st.floats(-5, 5, allow_nan=False) | st.sampled_from(NAMED_NUMBERS), min_size=2, max_size=2)
     value = st.one_of(pair, st.fixed_dictionaries({"bounds": pair}, optional={"step": scalars}), garbage)
     return st.tuples(st.sampled_from(sorted(LEAVES) + ["nope.x", "seeds.count"]), value).map(
-        lambda t: f"design.parameters.{t[0]}={_dump(t[1])}")
+        lambda t: f"design.parameters.{t[0]}={_dump(t[1])}"
+    )
 
 
 def _unknown_key() -> st.SearchStrategy:
@@ -238,49 +341,111 @@ def _unknown_key() -> st.SearchStrategy:
         st.tuples(typo, garbage).map(lambda t: f"{t[0]}={_dump(t[1])}"),
         st.tuples(st.sampled_from(SECTIONS), typo, garbage).map(lambda t: f"{t[0]}.{t[1]}={_dump(t[2])}"),
         st.tuples(st.sampled_from(ALL_KEYS), typo, garbage).map(lambda t: f"{t[0]}.{t[1]}={_dump(t[2])}"),
-        st.tuples(st.sampled_from(["grid", "zip"]), typo, st.lists(scalars, max_size=3))
-        .map(lambda t: f"{t[0]}.{t[1]}={_dump(t[2])}"),
+        st.tuples(st.sampled_from(["grid", "zip"]), typo, st.lists(scalars, max_size=3)).map(
+            lambda t: f"{t[0]}.{t[1]}={_dump(t[2])}"
+        ),
         st.tuples(st.sampled_from(SECTIONS + ["grid", "zip"]), scalars).map(lambda t: f"{t[0]}={_dump(t[1])}"),
     )
 
 
-MALFORMED = ["", "=", "=1", "noequals", "plant..dof=1", ".plant=1", "plant.=1", "seeds.count=[", "seeds.count={",
-             "a=b=c", "seeds.count= ", "seeds.count=&a [*a]", "controllers=*x",
-             "seeds.count=!!python/object/apply:os.system ['true']", "plant=!!binary AAAA", "seeds.count=1\n2",
-             "seeds.count=\t1", "seeds={start: 1, start: 2}", "grid.=[1]", "grid=[1]", "zip.plant.dof=[1, 3]",
-             "design.parameters.=[0, 1]", "study=", "controllers=[]", "controllers=", "controllers=null"]
+MALFORMED = [
+    "",
+    "=",
+    "=1",
+    "noequals",
+    "plant..dof=1",
+    ".plant=1",
+    "plant.=1",
+    "seeds.count=[",
+    "seeds.count={",
+    "a=b=c",
+    "seeds.count= ",
+    "seeds.count=&a [*a]",
+    "controllers=*x",
+    "seeds.count=!!python/object/apply:os.system ['true']",
+    "plant=!!binary AAAA",
+    "seeds.count=1\n2",
+    "seeds.count=\t1",
+    "seeds={start: 1, start: 2}",
+    "grid.=[1]",
+    "grid=[1]",
+    "zip.plant.dof=[1, 3]",
+    "design.parameters.=[0, 1]",
+    "study=",
+    "controllers=[]",
+    "controllers=",
+    "controllers=null",
+]
 
-BIG_GRID_KEYS = ["plant.mass_ratio", "plant.k_env_ratio", "sensor.noise_um", "plant.friction", "surface.a_c_um",
-                 "surface.a_r_um", "controller.k_m", "controller.q_v", "plant.servo_kv"]
+BIG_GRID_KEYS = [
+    "plant.mass_ratio",
+    "plant.k_env_ratio",
+    "sensor.noise_um",
+    "plant.friction",
+    "surface.a_c_um",
+    "surface.a_r_um",
+    "controller.k_m",
+    "controller.q_v",
+    "plant.servo_kv",
+]
 
 
 def _big_grid() -> st.SearchStrategy:
     """A grid of ~10^4 .. 10^9 points from axes that are each valid."""
     return st.tuples(st.integers(4, len(BIG_GRID_KEYS)), st.sampled_from([10, 20])).map(
-        lambda t: [f"grid.{k}=[{', '.join(str(1.0 + i) for i in range(t[1]))}]" for k in BIG_GRID_KEYS[:t[0]]])
+        lambda t: [f"grid.{k}=[{', '.join(str(1.0 + i) for i in range(t[1]))}]" for k in BIG_GRID_KEYS[: t[0]]]
+    )
 
 
 def _long_zip(sizes) -> st.SearchStrategy:
     return st.sampled_from(sizes).map(
-        lambda n: [f"zip.plant.mass_ratio=[{', '.join(str(1 + i / n) for i in range(n))}]",
-                   f"zip.sensor.noise_um=[{', '.join(str(i / 10) for i in range(n))}]"])
+        lambda n: [
+            f"zip.plant.mass_ratio=[{', '.join(str(1 + i / n) for i in range(n))}]",
+            f"zip.sensor.noise_um=[{', '.join(str(i / 10) for i in range(n))}]",
+        ]
+    )
 
 
 def _huge(zip_sizes=(10**3, 10**4)) -> st.SearchStrategy:
-    limit = st.sampled_from(["", "max_episodes=1000000000000", "max_points=1000000000000",
-                             "max_episodes=1000000000000 max_points=1000000000000"])
+    limit = st.sampled_from(
+        [
+            "",
+            "max_episodes=1000000000000",
+            "max_points=1000000000000",
+            "max_episodes=1000000000000 max_points=1000000000000",
+        ]
+    )
     sizes = st.one_of(
-        st.sampled_from([["seeds.count=1000000000"], ["seeds.count=10000000"], ["seeds.count=1000000000000"],
-                         ["design.n=100000000"], ["design.n=1073741824"], ["chunk_size=1000000000000"],
-                         ["seeds.start=4294967295", "seeds.count=2"], ["seeds.start=4294967296"],
-                         ["seeds.start=18446744073709551616"]]),
-        _big_grid(), _long_zip(zip_sizes))
+        st.sampled_from(
+            [
+                ["seeds.count=1000000000"],
+                ["seeds.count=10000000"],
+                ["seeds.count=1000000000000"],
+                ["design.n=100000000"],
+                ["design.n=1073741824"],
+                ["chunk_size=1000000000000"],
+                ["seeds.start=4294967295", "seeds.count=2"],
+                ["seeds.start=4294967296"],
+                ["seeds.start=18446744073709551616"],
+            ]
+        ),
+        _big_grid(),
+        _long_zip(zip_sizes),
+    )
     return st.tuples(sizes, limit).map(lambda t: [*t[0], *t[1].split()])
 
 
 leaf_override = st.sampled_from(ALL_KEYS).flatmap(lambda p: _value_for(p).map(lambda v, p=p: f"{p}={_dump(v)}"))
-override = st.one_of(leaf_override, leaf_override, leaf_override, _axis("grid"), _axis("zip"), _design_parameter(),
-                     _unknown_key(), st.sampled_from(MALFORMED))
+override = st.one_of(
+    leaf_override,
+    leaf_override,
+    leaf_override,
+    _axis("grid"),
+    _axis("zip"),
+    _design_parameter(),
+    _unknown_key(),
+    st.sampled_from(MALFORMED),
+)
 
 
 @st.composite
@@ -294,6 +459,7 @@ def schema_case(draw, huge=None) -> tuple[str, str, list[str]]:
 
 
 # --------------------------------------------------------------------------- mutations of the shipped configs
+
 
 def _paths(node: Any, prefix: tuple = ()) -> list[tuple]:
     """Every path into a raw config (keys of mappings, indices of lists), the root included."""
@@ -354,7 +520,7 @@ def mutation_case(draw) -> tuple[str, str, list[str]]:
         elif kind == "wrap" and path:
             parent[path[-1]] = draw(st.sampled_from([[target], {"x": target}, [target, target]]))
         elif kind == "huge" and path:
-            parent[path[-1]] = draw(st.sampled_from([10**9, 2**63, 10**30, -10**9, 1e300, [0.0] * 1000]))
+            parent[path[-1]] = draw(st.sampled_from([10**9, 2**63, 10**30, -(10**9), 1e300, [0.0] * 1000]))
         else:
             continue
         done.append((kind, path))
@@ -385,17 +551,40 @@ def text_case(draw) -> tuple[str, str, list[str]]:
     elif kind == "duplicate":
         lines = text.splitlines()
         i = draw(st.integers(0, len(lines) - 1))
-        text = "\n".join([*lines[: i + 1], lines[i], *lines[i + 1:]]) + "\n"
+        text = "\n".join([*lines[: i + 1], lines[i], *lines[i + 1 :]]) + "\n"
     elif kind == "tag":
-        tag = draw(st.sampled_from(["!!python/object/apply:os.system ['true']", "!!python/name:os.system",
-                                    "!custom 1", "!!binary AAAA", "!!set {a, b}", "!!timestamp 2020-01-01",
-                                    "!!omap [a: 1]", "!!float 1"]))
+        tag = draw(
+            st.sampled_from(
+                [
+                    "!!python/object/apply:os.system ['true']",
+                    "!!python/name:os.system",
+                    "!custom 1",
+                    "!!binary AAAA",
+                    "!!set {a, b}",
+                    "!!timestamp 2020-01-01",
+                    "!!omap [a: 1]",
+                    "!!float 1",
+                ]
+            )
+        )
         key = draw(st.sampled_from(["seeds:\n  count:", "plant:\n  dof:", "study:", "zz:"]))
         text += f"{key} {tag}\n"
     elif kind == "bomb":  # the section given once, holding the bomb in a typed key
-        section, key = draw(st.sampled_from([("seeds", "start"), ("seeds", "count"), ("plant", "dof"),
-                                             ("controllers", None), ("duration_s", None), ("study", None),
-                                             ("grid", "plant.mass_ratio"), ("design", "n"), ("zz", None)]))
+        section, key = draw(
+            st.sampled_from(
+                [
+                    ("seeds", "start"),
+                    ("seeds", "count"),
+                    ("plant", "dof"),
+                    ("controllers", None),
+                    ("duration_s", None),
+                    ("study", None),
+                    ("grid", "plant.mass_ratio"),
+                    ("design", "n"),
+                    ("zz", None),
+                ]
+            )
+        )
         raw = {k: v for k, v in BASES[base].items() if k != section}
         text = yaml.safe_dump(raw, sort_keys=False, allow_unicode=True) + section + ":"
         text += f"\n  {key}:" if key else ""
@@ -415,11 +604,13 @@ def text_case(draw) -> tuple[str, str, list[str]]:
 
 cases = st.one_of(schema_case(), schema_case(), mutation_case(), mutation_case(), text_case())
 # -m slow: also zip axes of 10^5 values (each is validated: seconds a case)
-many_cases = st.one_of(schema_case(), schema_case(_huge((10**3, 10**4, 10**5))), mutation_case(), mutation_case(),
-                       text_case())
+many_cases = st.one_of(
+    schema_case(), schema_case(_huge((10**3, 10**4, 10**5))), mutation_case(), mutation_case(), text_case()
+)
 
 
 # --------------------------------------------------------------------------- the property
+
 
 class CaseTimeout(BaseException):
     """A case past CASE_LIMIT_S (a BaseException: the CLI's handler must not turn it into exit 1)."""
@@ -478,13 +669,23 @@ def check_case(root: Path, base: str, text: str, overrides: list[str]) -> None:
     assert message, f"exit 2 with no message; {seen}"
     assert len(message) < MESSAGE_LIMIT, f"message too long; {seen}"
     assert message.count("mcengine: error:") == 1, f"not one error block; {seen}"
-    assert KEY_PATH.search(message) or WHERE_IN_FILE.search(message) or any(w in message for w in WHOLE_FILE), \
+    assert KEY_PATH.search(message) or WHERE_IN_FILE.search(message) or any(w in message for w in WHOLE_FILE), (
         f"names no key path; {seen}"
+    )
 
 
-FUZZ = settings(max_examples=250, deadline=None, database=None, print_blob=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large,
-                                       HealthCheck.filter_too_much, HealthCheck.large_base_example])
+FUZZ = settings(
+    max_examples=250,
+    deadline=None,
+    database=None,
+    print_blob=True,
+    suppress_health_check=[
+        HealthCheck.too_slow,
+        HealthCheck.data_too_large,
+        HealthCheck.filter_too_much,
+        HealthCheck.large_base_example,
+    ],
+)
 
 
 @pytest.fixture(scope="module")

@@ -18,15 +18,20 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from mcengine import gradient as G
 from mcengine.cli import app
 from mcengine.config.load import load_config
 from mcengine.config.schema import ConfigError
+from mcengine.studies import gradient as G
 
 DEMO = "configs/gradient_demo.yaml"
-SHORT = ["duration_s=0.8", "task.free_window_s=[0.4,0.8]", "seeds.count=2",
-         "gradient.outputs=[rms_e_free_um]", "gradient.mode=forward",
-         "gradient.parameters=[sensor.noise_um,controller.kf_q_um,plant.k_env_ratio]"]
+SHORT = [
+    "duration_s=0.8",
+    "task.free_window_s=[0.4,0.8]",
+    "seeds.count=2",
+    "gradient.outputs=[rms_e_free_um]",
+    "gradient.mode=forward",
+    "gradient.parameters=[sensor.noise_um,controller.kf_q_um,plant.k_env_ratio]",
+]
 REL_TOL = 0.02
 
 
@@ -67,25 +72,27 @@ def test_contact_stiffness_cannot_move_the_free_window(result):
     assert abs(r.derivative) < 1e-12
 
 
-
 def _cli(*args):
     return CliRunner().invoke(app, ["gradient", *args])
 
 
-@pytest.mark.parametrize("override, key, words", [
-    ("gradient.outputs=[peak_force_contact_mN]", "gradient.outputs[0]", "not differentiable"),
-    ("gradient.outputs=[fallback_rate]", "gradient.outputs[0]", "not differentiable"),
-    ("gradient.outputs=[status]", "gradient.outputs[0]", "discrete"),
-    ("gradient.outputs=[rms_lat_contact_um]", "gradient.outputs[0]", "not a metric of the 1-DOF"),
-    ("gradient.parameters=[sensor.nois_um]", "gradient.parameters[0]", "unknown parameter"),
-    ("gradient.parameters=[plant.contact]", "gradient.parameters[0]", "not a number"),
-    ("gradient.parameters=[controller.horizon]", "gradient.parameters[0]", "integer key"),
-    ("gradient.parameters=[sensor.latency_ms]", "gradient.parameters[0]", "quantised"),
-    ("gradient.parameters=[plant.tip_mass_kg]", "gradient.parameters[0]", "structural"),
-    ("gradient.parameters=[sensor.tip_noise_um]", "gradient.parameters[0]", "both sides"),
-    ("gradient.fd_step=0.5", "gradient.fd_step", ""),
-    ("dtype=float32", "dtype", "float64"),
-])
+@pytest.mark.parametrize(
+    "override, key, words",
+    [
+        ("gradient.outputs=[peak_force_contact_mN]", "gradient.outputs[0]", "not differentiable"),
+        ("gradient.outputs=[fallback_rate]", "gradient.outputs[0]", "not differentiable"),
+        ("gradient.outputs=[status]", "gradient.outputs[0]", "discrete"),
+        ("gradient.outputs=[rms_lat_contact_um]", "gradient.outputs[0]", "not a metric of the 1-DOF"),
+        ("gradient.parameters=[sensor.nois_um]", "gradient.parameters[0]", "unknown parameter"),
+        ("gradient.parameters=[plant.contact]", "gradient.parameters[0]", "not a number"),
+        ("gradient.parameters=[controller.horizon]", "gradient.parameters[0]", "integer key"),
+        ("gradient.parameters=[sensor.latency_ms]", "gradient.parameters[0]", "quantised"),
+        ("gradient.parameters=[plant.tip_mass_kg]", "gradient.parameters[0]", "structural"),
+        ("gradient.parameters=[sensor.tip_noise_um]", "gradient.parameters[0]", "both sides"),
+        ("gradient.fd_step=0.5", "gradient.fd_step", ""),
+        ("dtype=float32", "dtype", "float64"),
+    ],
+)
 def test_bad_input_exits_2_naming_the_key(tmp_path, override, key, words):
     res = _cli(DEMO, override, "--out", str(tmp_path / "o"))
     assert res.exit_code == 2, res.output
@@ -114,8 +121,18 @@ def test_check_refuses_before_any_rollout(monkeypatch):
 
 def test_table_columns(result):
     _, _, df = result
-    for c in ("parameter", "output", "derivative", "fd", "fd_2h", "fd_err", "rel_diff", "seed_mean", "seed_std",
-              "per_seed"):
+    for c in (
+        "parameter",
+        "output",
+        "derivative",
+        "fd",
+        "fd_2h",
+        "fd_err",
+        "rel_diff",
+        "seed_mean",
+        "seed_std",
+        "per_seed",
+    ):
         assert c in df.columns
     assert isinstance(df, pd.DataFrame) and len(df) == 3
 
@@ -124,9 +141,17 @@ def test_table_columns(result):
 def test_reverse_mode_equals_forward_mode():
     """Reverse mode (vjp of every seed x output, contracted with the tangents) gives the
     forward-mode derivatives; a 0.1 s episode keeps its compile short."""
-    cfg = load_config(DEMO, ["duration_s=0.1", "task.free_window_s=[0.05,0.1]", "seeds.count=1",
-                             "gradient.outputs=[rms_e_free_um]", "gradient.mode=reverse",
-                             "gradient.parameters=[sensor.noise_um,controller.kf_q_um]"])
+    cfg = load_config(
+        DEMO,
+        [
+            "duration_s=0.1",
+            "task.free_window_s=[0.05,0.1]",
+            "seeds.count=1",
+            "gradient.outputs=[rms_e_free_um]",
+            "gradient.mode=reverse",
+            "gradient.parameters=[sensor.noise_um,controller.kf_q_um]",
+        ],
+    )
     pb = G.problems(cfg)[0]
     rev = G.differentiate(pb)
     assert rev["mode"] == "reverse"

@@ -33,6 +33,7 @@ CONTACT = (3.0, 8.0)  # default contact window (the ectopic beat falls inside it
 
 # --------------------------------------------------------------------------- surface
 
+
 def _draw(p: SurfaceParams, seed: int = 0, contact=CONTACT) -> surf.SurfaceTrue:
     k_bb, k_ect = jax.random.split(jax.random.PRNGKey(seed))
     return surf.draw_surface(p, k_bb, k_ect, contact)
@@ -62,8 +63,12 @@ def ref_surface(p: SurfaceParams, bb_freq, bb_phase, ect_t, t):
     f0 = p.f_c_hz * (1.0 + p.detune)
     f1 = p.drift_to_hz if p.drift else f0
     phi = 2 * np.pi * ref_cardiac_cycles(t, f0, f1, *p.drift_window_s)
-    z = (p.a0_um + p.a_c_um * np.sin(phi + p.phase_c) + p.a_2c_um * np.sin(2 * phi + p.phase_2c)
-         + p.a_r_um * np.sin(2 * np.pi * p.f_r_hz * t + p.phase_r)) * UM
+    z = (
+        p.a0_um
+        + p.a_c_um * np.sin(phi + p.phase_c)
+        + p.a_2c_um * np.sin(2 * phi + p.phase_2c)
+        + p.a_r_um * np.sin(2 * np.pi * p.f_r_hz * t + p.phase_r)
+    ) * UM
     # Broadband: 24 equal sinusoids whose total RMS is broadband_um (README's claim).
     amp = p.broadband_um * UM * np.sqrt(2.0 / 24)
     z = z + amp * np.sin(2 * np.pi * np.outer(t, bb_freq) + bb_phase).sum(axis=1)
@@ -75,8 +80,7 @@ def ref_surface(p: SurfaceParams, bb_freq, bb_phase, ect_t, t):
 
 
 # Non-default phases and offsets so that a swapped or dropped term shows.
-ODD = dict(a0_um=12.0, phase_c=0.3, phase_2c=-1.1, phase_r=2.0, slip_phase=0.7,
-           broadband_um=40.0, ectopic=True)
+ODD = dict(a0_um=12.0, phase_c=0.3, phase_2c=-1.1, phase_r=2.0, slip_phase=0.7, broadband_um=40.0, ectopic=True)
 SURFACE_CASES = {
     "nominal": SurfaceParams(),
     "detuned-odd-phases": SurfaceParams(detune=0.05, **ODD),
@@ -220,8 +224,10 @@ def test_float32_surface_over_600s_within_1um_of_float64(drift):
 
 # --------------------------------------------------------------------------- task
 
+
 def ref_task(t, p: TaskParams):
     """SPEC §2 r_ref(t) and its derivative in numpy: half-cosine blends in mm -> m."""
+
     def blend(t, a, b, y0, y1):
         x = np.clip((t - a) / (b - a), 0, 1)
         val = y0 + (y1 - y0) * (1 - np.cos(np.pi * x)) / 2
@@ -237,8 +243,7 @@ def ref_task(t, p: TaskParams):
 TASKS = {
     "default": TaskParams(),
     "hover_only": TaskParams(hover_only=True),
-    "odd": TaskParams(start_gap_mm=3.0, hover_gap_mm=0.2, depth_mm=-0.5, approach_s=(0.2, 1.4),
-                      ramp_s=(1.4, 3.1)),
+    "odd": TaskParams(start_gap_mm=3.0, hover_gap_mm=0.2, depth_mm=-0.5, approach_s=(0.2, 1.4), ramp_s=(1.4, 3.1)),
 }
 
 
@@ -272,6 +277,7 @@ def test_task_reference_and_derivative(name):
 
 # --------------------------------------------------------------------------- sensor
 
+
 @jax.jit
 def _run_sensor(sc, truth, z):
     """Feed ``truth`` (T, n_ax) through the sensor with standard-normal draws ``z``."""
@@ -297,8 +303,7 @@ def test_sensor_latency_and_hold_through_the_ring_buffer(latency, period):
     the ring buffer wraps several times."""
     T = 4 * sens.BUFFER + 9
     truth = np.cumsum(np.random.default_rng(1).normal(size=(T, 3)), axis=0)
-    y, new = (np.asarray(a) for a in _run_sensor(_consts(latency, period), jnp.asarray(truth),
-                                                 jnp.zeros((T, 3))))
+    y, new = (np.asarray(a) for a in _run_sensor(_consts(latency, period), jnp.asarray(truth), jnp.zeros((T, 3))))
     k = np.arange(T)
     k0 = k - k % period
     np.testing.assert_array_equal(new, k % period == 0)
@@ -341,6 +346,7 @@ def test_sensor_params_become_whole_tick_consts():
 
 # --------------------------------------------------------------------------- exosystem
 
+
 def _S(omegas):
     """blkdiag(0, S_w1, S_w2, S_w3), S_w = [[0, w], [-w, 0]] (SPEC §3)."""
     blocks = [np.zeros((1, 1))] + [np.array([[0.0, w], [-w, 0.0]]) for w in omegas]
@@ -352,8 +358,9 @@ H = np.array([1.0, 1, 0, 1, 0, 1, 0])  # d = h' w picks the first row of each bl
 
 def test_omegas_transition_and_preview_rows_match_expm():
     rng = np.random.default_rng(0)
-    np.testing.assert_allclose(np.asarray(exo.omegas_from(1.2, 0.25)),
-                               [2 * np.pi * 1.2, 4 * np.pi * 1.2, 2 * np.pi * 0.25], rtol=1e-15)
+    np.testing.assert_allclose(
+        np.asarray(exo.omegas_from(1.2, 0.25)), [2 * np.pi * 1.2, 4 * np.pi * 1.2, 2 * np.pi * 0.25], rtol=1e-15
+    )
     np.testing.assert_array_equal(np.asarray(exo.H_VEC), H)
     for _ in range(5):
         om = rng.uniform(0.5, 40.0, size=3)

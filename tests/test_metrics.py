@@ -29,13 +29,23 @@ def case():
 
 
 def _reference(m: metrics.Metric, t, sig, task, budget):
-    span = {"free": task.free_window_s, "contact": task.contact_window_s, "drift": task.drift_window_s,
-            "all": (0.0, np.inf)}[m.window]
+    span = {
+        "free": task.free_window_s,
+        "contact": task.contact_window_s,
+        "drift": task.drift_window_s,
+        "all": (0.0, np.inf),
+    }[m.window]
     x = sig[m.signal][(t >= span[0]) & (t < span[1])]
-    v = {"rms": lambda: np.sqrt(np.mean(x ** 2)), "mean": lambda: np.mean(x), "peak_abs": lambda: np.max(np.abs(x)),
-         "max": lambda: np.max(x), "ripple": lambda: np.max(x) - np.min(x),
-         "time_above_budget": lambda: np.sum(x > budget) * Ts, "count": lambda: np.sum(x),
-         "rate": lambda: np.mean(x)}[m.reduce]()
+    v = {
+        "rms": lambda: np.sqrt(np.mean(x**2)),
+        "mean": lambda: np.mean(x),
+        "peak_abs": lambda: np.max(np.abs(x)),
+        "max": lambda: np.max(x),
+        "ripple": lambda: np.max(x) - np.min(x),
+        "time_above_budget": lambda: np.sum(x > budget) * Ts,
+        "count": lambda: np.sum(x),
+        "rate": lambda: np.mean(x),
+    }[m.reduce]()
     v = v * m.scale
     return max(v, m.floor) if m.floor is not None else v
 
@@ -53,9 +63,17 @@ def test_every_metric_equals_its_numpy_reduction(case, dof, hover):
 def test_a_window_without_ticks_gives_nan_and_masked_ticks_do_not_count():
     acc = metrics.init()
     win = jnp.asarray(metrics.windows(TaskParams()))
-    s = metrics.Signals(t=jnp.asarray(1.5), e=jnp.asarray(1e-3), edot=jnp.asarray(0.0), e_lat=jnp.asarray(0.0),
-                        shear=jnp.asarray(0.0), force=jnp.asarray(2e-3), friction=jnp.asarray(0.0),
-                        slack=jnp.asarray(0.0), fallback=jnp.asarray(False))
+    s = metrics.Signals(
+        t=jnp.asarray(1.5),
+        e=jnp.asarray(1e-3),
+        edot=jnp.asarray(0.0),
+        e_lat=jnp.asarray(0.0),
+        shear=jnp.asarray(0.0),
+        force=jnp.asarray(2e-3),
+        friction=jnp.asarray(0.0),
+        slack=jnp.asarray(0.0),
+        fallback=jnp.asarray(False),
+    )
     acc = metrics.update(acc, win, 1.0, s, valid=True)
     acc = metrics.update(acc, win, 1.0, s._replace(e=jnp.asarray(5.0)), valid=False)  # a failed tick
     row = metrics.finalize(acc, 1, Ts)
@@ -72,15 +90,22 @@ def test_shear_metric_budget_is_the_task_key_not_the_controller_tuning():
 
     base = Params.model_validate({"plant": {"dof": 3}})
     assert base.task.shear_budget_mm_s == 0.80
-    budgets = {v: float(tick.point_consts(base.model_copy(update={"controller": base.controller.model_copy(
-        update={"v_shear_mm_s": v})})).v_budget) for v in (0.3, 0.8, 2.0)}
+    budgets = {
+        v: float(
+            tick.point_consts(
+                base.model_copy(update={"controller": base.controller.model_copy(update={"v_shear_mm_s": v})})
+            ).v_budget
+        )
+        for v in (0.3, 0.8, 2.0)
+    }
     assert set(budgets.values()) == {0.8e-3}
     tighter = Params.model_validate({"plant": {"dof": 3}, "task": {"shear_budget_mm_s": 0.5}})
     assert float(tick.point_consts(tighter).v_budget) == 0.5e-3
     t = np.arange(9000) * Ts
     z = jnp.zeros_like(jnp.asarray(t))
-    s = metrics.Signals(t=jnp.asarray(t), e=z, edot=z, e_lat=z, shear=z + 0.7e-3, force=z, friction=z,
-                        slack=z, fallback=z)
+    s = metrics.Signals(
+        t=jnp.asarray(t), e=z, edot=z, e_lat=z, shear=z + 0.7e-3, force=z, friction=z, slack=z, fallback=z
+    )
     win = jnp.asarray(metrics.windows(base.task))
     with jax.enable_x64(True):
         for p, want in ((base, 0.0), (tighter, 5000.0)):

@@ -15,9 +15,21 @@ def _public(P, A, eps):
     """``osqp.OSQP`` set up as :class:`OSQPSolver` sets up its own."""
     n, m = P.shape[0], A.shape[0]
     s = osqp.OSQP()
-    s.setup(sp.triu(sp.csc_matrix(P), format="csc"), np.zeros(n), sp.csc_matrix(A), -np.ones(m), np.ones(m),
-            verbose=False, eps_abs=eps, eps_rel=eps, eps_prim_inf=1e-9, eps_dual_inf=1e-9, polishing=False,
-            warm_starting=True, max_iter=20000)
+    s.setup(
+        sp.triu(sp.csc_matrix(P), format="csc"),
+        np.zeros(n),
+        sp.csc_matrix(A),
+        -np.ones(m),
+        np.ones(m),
+        verbose=False,
+        eps_abs=eps,
+        eps_rel=eps,
+        eps_prim_inf=1e-9,
+        eps_dual_inf=1e-9,
+        polishing=False,
+        warm_starting=True,
+        max_iter=20000,
+    )
     return s
 
 
@@ -34,7 +46,7 @@ def test_direct_calls_answer_as_the_public_interface():
         q = rng.normal(0.0, 1e-3, n)
         l, u = -rng.uniform(0.5, 2.0, m), rng.uniform(0.5, 2.0, m)
         if k % 7 == 3:  # one-sided rows: OSQP clips ±inf to ±OSQP_INFTY
-            l[: m // 2], u[m // 2:] = -np.inf, np.inf
+            l[: m // 2], u[m // 2 :] = -np.inf, np.inf
         if k == 20:  # infeasible (row 0 in [1, 2] and in [-2, -1]), then feasible again
             l[0], u[0], l[-1], u[-1] = 1.0, 2.0, -2.0, -1.0
         sol, usable = ours.solve(q, l, u)

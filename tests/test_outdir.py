@@ -1,5 +1,5 @@
 """Issue 35 §2, "nothing computed that cannot be written": one output-directory policy
-(mcengine.results.outdir) and one runtime check (mcengine.preflight) for every command.
+(mcengine.results.outdir) and one runtime check (mcengine.studies.preflight) for every command.
 
 Every refusal here exits 2 *before any compute*: the compute entry point of each command
 is replaced by one that fails the test if called. No real rollout runs in this file.
@@ -59,8 +59,13 @@ def _fake_boundary_runner(specs, backend="cpu", devices="all"):
     rows = []
     for s in specs:
         bad = s.params.plant.mass_ratio < 0.5123
-        rows.append({"status": "qp_infeasible" if bad else "ok", "t_fail_s": 0.1 if bad else math.nan,
-                     "rms_e_contact_um": math.nan if bad else 1.0})
+        rows.append(
+            {
+                "status": "qp_infeasible" if bad else "ok",
+                "t_fail_s": 0.1 if bad else math.nan,
+                "rms_e_contact_um": math.nan if bad else 1.0,
+            }
+        )
     return rows
 
 
@@ -119,8 +124,12 @@ def test_dataset_and_its_visible_subdirectories_refused(fake_dataset):
     for bad in (fake_dataset, fake_dataset / "sub", fake_dataset / "sub" / "deeper", fake_dataset / "sub" / ".."):
         with pytest.raises(ResultsDirError, match="sweep dataset"):
             outdir.check(bad)
-    for ok in (fake_dataset / "_sensitivity", fake_dataset / ".hidden" / "x", fake_dataset / "_a" / "b",
-               fake_dataset.parent / "elsewhere"):
+    for ok in (
+        fake_dataset / "_sensitivity",
+        fake_dataset / ".hidden" / "x",
+        fake_dataset / "_a" / "b",
+        fake_dataset.parent / "elsewhere",
+    ):
         outdir.check(ok)
     outdir.check(fake_dataset, allow_dataset=True)  # the sweep resuming its own dataset
     with pytest.raises(ResultsDirError):
@@ -150,7 +159,7 @@ def test_check_writes_nothing(tmp_path):
 
 
 def test_run_unwritable_out_exits_2_before_compute(tmp_path, file_parent, monkeypatch):
-    monkeypatch.setattr("mcengine.run.run_traces", _never)
+    monkeypatch.setattr("mcengine.studies.run.run_traces", _never)
     r = _cli("run", _write(tmp_path, PLAIN), "--out", file_parent)
     assert r.exit_code == 2, r.output
     assert str(file_parent) in r.stderr
@@ -164,7 +173,7 @@ def test_boundary_unwritable_out_exits_2_before_compute(tmp_path, file_parent, m
 
 
 def test_gradient_unwritable_out_exits_2_before_compute(file_parent, monkeypatch):
-    from mcengine import gradient as G
+    from mcengine.studies import gradient as G
 
     monkeypatch.setattr(G, "differentiate", _never)
     r = _cli("gradient", REPO / "configs/gradient_demo.yaml", "--out", file_parent)
@@ -187,7 +196,7 @@ def test_sensitivity_unwritable_out_or_file_exits_2_before_analysis(tmp_path, fi
 
 def test_reproduce_unwritable_out_exits_2_before_compute(file_parent, monkeypatch):
     monkeypatch.chdir(REPO)  # reproduce reads configs/<study>.yaml
-    monkeypatch.setattr("mcengine.sweep.run_sweep", _never)
+    monkeypatch.setattr("mcengine.studies.sweep.run_sweep", _never)
     r = _cli("reproduce", "--only", "table1", "--out", file_parent)
     assert r.exit_code == 2, r.output
     assert str(file_parent) in r.stderr
@@ -205,17 +214,22 @@ def test_sweep_unwritable_out_exits_2_before_compute(tmp_path, file_parent, monk
 
 @pytest.mark.parametrize("command", ["sweep", "run", "boundary", "gradient", "sensitivity", "reproduce"])
 def test_empty_out_refused(tmp_path, monkeypatch, command):
-    from mcengine import gradient as G
     from mcengine.analysis import sensitivity as sens
+    from mcengine.studies import gradient as G
 
     monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
-    monkeypatch.setattr("mcengine.run.run_traces", _never)
+    monkeypatch.setattr("mcengine.studies.run.run_traces", _never)
     monkeypatch.setattr(G, "differentiate", _never)
     monkeypatch.setattr(sens, "load_design", _never)
-    monkeypatch.setattr("mcengine.sweep.run_sweep", _never)
-    first = {"sweep": [_write(tmp_path, PLAIN)], "run": [_write(tmp_path, PLAIN)],
-             "boundary": [_write(tmp_path, BOUNDARY, "b.yaml")],
-             "gradient": [REPO / "configs/gradient_demo.yaml"], "sensitivity": [tmp_path], "reproduce": []}[command]
+    monkeypatch.setattr("mcengine.studies.sweep.run_sweep", _never)
+    first = {
+        "sweep": [_write(tmp_path, PLAIN)],
+        "run": [_write(tmp_path, PLAIN)],
+        "boundary": [_write(tmp_path, BOUNDARY, "b.yaml")],
+        "gradient": [REPO / "configs/gradient_demo.yaml"],
+        "sensitivity": [tmp_path],
+        "reproduce": [],
+    }[command]
     work = tmp_path / "cwd"
     work.mkdir()
     monkeypatch.chdir(REPO if command == "reproduce" else work)
@@ -277,13 +291,28 @@ def test_boundary_keeps_another_configs_results_without_force(tmp_path, monkeypa
 
 
 def test_gradient_keeps_another_configs_results_without_force(tmp_path, monkeypatch):
-    from mcengine import gradient as G
+    from mcengine.studies import gradient as G
 
     monkeypatch.setattr(G, "differentiate", lambda pb, quiet=True: {})
-    monkeypatch.setattr(G, "gradient_table", lambda pb, res: pd.DataFrame(
-        {"controller": [pb.controller], "parameter": ["p"], "output": ["o"], "p": [1.0], "value": [1.0],
-         "derivative": [1.0], "fd": [1.0], "fd_err": [0.0], "rel_diff": [0.0], "seed_mean": [1.0],
-         "seed_std": [0.0]}))
+    monkeypatch.setattr(
+        G,
+        "gradient_table",
+        lambda pb, res: pd.DataFrame(
+            {
+                "controller": [pb.controller],
+                "parameter": ["p"],
+                "output": ["o"],
+                "p": [1.0],
+                "value": [1.0],
+                "derivative": [1.0],
+                "fd": [1.0],
+                "fd_err": [0.0],
+                "rel_diff": [0.0],
+                "seed_mean": [1.0],
+                "seed_std": [0.0],
+            }
+        ),
+    )
     demo = REPO / "configs/gradient_demo.yaml"
     out = tmp_path / "o"
     assert _cli("gradient", demo, "--out", out).exit_code == 0
@@ -303,7 +332,7 @@ def test_run_keeps_another_configs_traces_without_force(tmp_path, monkeypatch):
         calls.append(config.study)
         return [{"status": "ok", "t_fail_s": math.nan}], pd.DataFrame({"tick": [0], "seed": [0]})
 
-    monkeypatch.setattr("mcengine.run.run_traces", fake_traces)
+    monkeypatch.setattr("mcengine.studies.run.run_traces", fake_traces)
     monkeypatch.setattr("mcengine.analysis.figures.traces_1dof", lambda table, path: Path(path))
     cfg = _write(tmp_path, PLAIN)
     out = tmp_path / "o"
@@ -331,7 +360,7 @@ def test_boundary_bad_devices_exit_2_as_sweep(tmp_path, monkeypatch):
 
 
 def test_run_negative_seed_exit_2(tmp_path, monkeypatch):
-    monkeypatch.setattr("mcengine.run.run_traces", _never)
+    monkeypatch.setattr("mcengine.studies.run.run_traces", _never)
     r = _cli("run", _write(tmp_path, PLAIN), "--seed", "-1", "--out", tmp_path / "o")
     assert r.exit_code == 2 and "--seed" in r.stderr, r.output
     assert not (tmp_path / "o").exists()
@@ -362,14 +391,19 @@ def test_sweep_dry_run_bad_input_exit_2(tmp_path, file_parent):
 
 
 def test_sweep_dry_run_reads_an_existing_dataset_without_writing(tmp_path):
-    from mcengine.sweep import run_sweep
+    from mcengine.studies.sweep import run_sweep
 
     cfg = _write(tmp_path, PLAIN)
     out = tmp_path / "o"
-    run_sweep(StudyConfig.model_validate({"study": "plain", "controllers": ["preview_mpc"], "backend": "cpu",
-                                          "seeds": {"start": 0, "count": 2}}), out,
-              runner=lambda specs, b: [{"status": "ok", "t_fail_s": math.nan, "m": 1.0} for _ in specs],
-              quiet=True, print_summary=False)
+    run_sweep(
+        StudyConfig.model_validate(
+            {"study": "plain", "controllers": ["preview_mpc"], "backend": "cpu", "seeds": {"start": 0, "count": 2}}
+        ),
+        out,
+        runner=lambda specs, b: [{"status": "ok", "t_fail_s": math.nan, "m": 1.0} for _ in specs],
+        quiet=True,
+        print_summary=False,
+    )
     stamp = {p: (p.stat().st_mtime_ns, p.read_bytes()) for p in out.iterdir()}
     r = _cli("sweep", cfg, "--dry-run", "--out", out)
     assert r.exit_code == 0, r.output
@@ -384,8 +418,7 @@ def test_sweep_dry_run_reads_an_existing_dataset_without_writing(tmp_path):
 def test_verify_prints_summary_or_exits_2(tmp_path, monkeypatch):
     from mcengine.results import store
 
-    monkeypatch.setattr(store, "verify_dataset", lambda d: f"{d}: 2 parts, 10 rows, all as committed",
-                        raising=False)
+    monkeypatch.setattr(store, "verify_dataset", lambda d: f"{d}: 2 parts, 10 rows, all as committed", raising=False)
     r = _cli("verify", tmp_path)
     assert r.exit_code == 0 and "all as committed" in r.stdout, r.output
 
@@ -421,22 +454,35 @@ def test_mujoco_warning_is_a_python_warning_not_a_log_file(tmp_path, monkeypatch
 @pytest.fixture
 def truncated(tmp_path):
     """A grid dataset of 2 parts whose second part is cut in half."""
-    from mcengine.sweep import run_sweep
+    from mcengine.studies.sweep import run_sweep
 
     out = tmp_path / "ds"
-    cfg = StudyConfig.model_validate({"study": "tr", "controllers": ["preview_mpc"], "backend": "cpu",
-                                      "grid": {"sensor.noise_um": [5, 10]}, "seeds": {"start": 0, "count": 2},
-                                      "chunk_size": 2})
-    run_sweep(cfg, out, runner=lambda specs, b: [{"status": "ok", "t_fail_s": math.nan, "rms_e_free_um": 1.0}
-                                                 for _ in specs], quiet=True, print_summary=False)
+    cfg = StudyConfig.model_validate(
+        {
+            "study": "tr",
+            "controllers": ["preview_mpc"],
+            "backend": "cpu",
+            "grid": {"sensor.noise_um": [5, 10]},
+            "seeds": {"start": 0, "count": 2},
+            "chunk_size": 2,
+        }
+    )
+    run_sweep(
+        cfg,
+        out,
+        runner=lambda specs, b: [{"status": "ok", "t_fail_s": math.nan, "rms_e_free_um": 1.0} for _ in specs],
+        quiet=True,
+        print_summary=False,
+    )
     part = out / "part-00001.parquet"
     data = part.read_bytes()
     part.write_bytes(data[: len(data) // 2])
     return out, part.name
 
 
-@pytest.mark.parametrize("extra", [[], ["--metrics", "rms_e_free_um"], ["--plot", "rms_e_free_um"]],
-                         ids=["table", "metrics", "plot"])
+@pytest.mark.parametrize(
+    "extra", [[], ["--metrics", "rms_e_free_um"], ["--plot", "rms_e_free_um"]], ids=["table", "metrics", "plot"]
+)
 def test_report_on_a_truncated_part_exits_2_naming_it(truncated, extra):
     out, part = truncated
     r = _cli("report", out, *extra)

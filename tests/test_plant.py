@@ -14,9 +14,7 @@ def test_invweight_formula_matches_compiled_model(dof):
     assert body_invweight_sum(p) == pytest.approx(inv_weight_sum(p), rel=1e-12)
 
 
-@pytest.mark.parametrize(
-    "contact, k_expected", [("default", 11.4), ("stiff_contact", 16.0)]
-)
+@pytest.mark.parametrize("contact, k_expected", [("default", 11.4), ("stiff_contact", 16.0)])
 def test_force_penetration_curve_is_linear_at_calibrated_stiffness(contact, k_expected):
     p = PlantParams(contact=contact)
     forces = np.array([0.5e-3, 1.0e-3, 2.0e-3, 3.42e-3, 5.0e-3])

@@ -18,11 +18,19 @@ rng = np.random.default_rng(3)
 
 
 def _random_plant(dof, tip, contact):
-    return PlantParams(dof=dof, tip=tip, contact=contact, mass_ratio=rng.uniform(0.5, 1.5),
-                       tissue_mass_kg=rng.uniform(0.2, 1.0), servo_kp=rng.uniform(2e3, 1e4),
-                       servo_kv=rng.uniform(20, 200), phantom=rng.choice(["stiff", "soft"]),
-                       k_env_ratio=rng.uniform(0.3, 3.0), contact_damping_ratio=rng.uniform(0, 2),
-                       friction=rng.uniform(0, 1))
+    return PlantParams(
+        dof=dof,
+        tip=tip,
+        contact=contact,
+        mass_ratio=rng.uniform(0.5, 1.5),
+        tissue_mass_kg=rng.uniform(0.2, 1.0),
+        servo_kp=rng.uniform(2e3, 1e4),
+        servo_kv=rng.uniform(20, 200),
+        phantom=rng.choice(["stiff", "soft"]),
+        k_env_ratio=rng.uniform(0.3, 3.0),
+        contact_damping_ratio=rng.uniform(0, 2),
+        friction=rng.uniform(0, 1),
+    )
 
 
 def _assert_same_model(a, b, rtol=1e-12):
@@ -38,8 +46,15 @@ def _assert_same_model(a, b, rtol=1e-12):
             np.testing.assert_array_equal(x, y, err_msg=jax.tree_util.keystr(path))
 
 
-@pytest.mark.parametrize("dof, tip, contact", [(1, "capsule", "default"), (3, "capsule", "default"),
-                                               (1, "probe_box", "stiff_contact"), (3, "probe_box", "default")])
+@pytest.mark.parametrize(
+    "dof, tip, contact",
+    [
+        (1, "capsule", "default"),
+        (3, "capsule", "default"),
+        (1, "probe_box", "stiff_contact"),
+        (3, "probe_box", "default"),
+    ],
+)
 def test_fields_equal_the_compiled_model_on_every_leaf(dof, tip, contact):
     for _ in range(3):
         p = _random_plant(dof, tip, contact)
@@ -49,21 +64,30 @@ def test_fields_equal_the_compiled_model_on_every_leaf(dof, tip, contact):
 def test_a_batch_of_plants_is_one_layout_with_stacked_fields():
     plants = [_random_plant(1, "capsule", "default") for _ in range(4)]
     model, axes, _ = mjx_plant.plant_batch(plants)
-    batched = [k for k, ax in zip(jax.tree_util.tree_flatten_with_path(model)[0],
-                                  jax.tree.leaves(axes, is_leaf=lambda x: x is None)) if ax == 0]
+    batched = [
+        k
+        for k, ax in zip(
+            jax.tree_util.tree_flatten_with_path(model)[0], jax.tree.leaves(axes, is_leaf=lambda x: x is None)
+        )
+        if ax == 0
+    ]
     names = {jax.tree_util.keystr(path) for path, _ in batched}
     assert names and names <= {f".{f}" for f in fields.FIELDS} | {f".stat.{s}" for s in fields.STAT}
     for i, p in enumerate(plants):
-        row = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[i], model, axes,
-                           is_leaf=lambda x: x is None)
+        row = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[i], model, axes, is_leaf=lambda x: x is None)
         _assert_same_model(row, mjx_plant.mjx_model(p)[0])
 
 
 def test_layout_keeps_what_is_not_a_field():
     p = _random_plant(3, "probe_box", "stiff_contact")
     lay = fields.layout(p)
-    assert (lay.dof, lay.tip, lay.contact, lay.timestep_s, lay.tip_mass_kg) == (3, "probe_box", "stiff_contact",
-                                                                              p.timestep_s, p.tip_mass_kg)
+    assert (lay.dof, lay.tip, lay.contact, lay.timestep_s, lay.tip_mass_kg) == (
+        3,
+        "probe_box",
+        "stiff_contact",
+        p.timestep_s,
+        p.tip_mass_kg,
+    )
     assert all(getattr(lay, k) == PlantParams.model_fields[k].default for k in fields.KEYS)
 
 
@@ -90,14 +114,23 @@ def test_batched_plants_equal_one_plant_at_a_time():
     # tick to the exact tier in one run and to the 50-iteration ADMM in the other (seen on
     # the third plant, 89 % of whose ticks need ADMM: 1.7e-9 N apart from tick 38 on). This
     # test is about the plant fields, so it keeps the solver free of such branches.
-    base = Params.model_validate({"duration_s": 0.4, "task": {"approach_s": [0.0, 0.1],
-                                  "free_window_s": [0.1, 0.2], "ramp_s": [0.2, 0.3],
-                                  "contact_window_s": [0.3, 0.4]},
-                                  "controller": {"qp_shortcut": False}})
-    plants = [base.plant.model_copy(update={"mass_ratio": m, "k_env_ratio": k})
-              for m, k in ((0.8, 1.0), (1.2, 0.5), (1.0, 2.0))]
-    specs = [EpisodeSpec(i, "preview_mpc", 0, base.model_copy(update={"plant": pl}))
-             for i, pl in enumerate(plants)]
+    base = Params.model_validate(
+        {
+            "duration_s": 0.4,
+            "task": {
+                "approach_s": [0.0, 0.1],
+                "free_window_s": [0.1, 0.2],
+                "ramp_s": [0.2, 0.3],
+                "contact_window_s": [0.3, 0.4],
+            },
+            "controller": {"qp_shortcut": False},
+        }
+    )
+    plants = [
+        base.plant.model_copy(update={"mass_ratio": m, "k_env_ratio": k})
+        for m, k in ((0.8, 1.0), (1.2, 0.5), (1.0, 2.0))
+    ]
+    specs = [EpisodeSpec(i, "preview_mpc", 0, base.model_copy(update={"plant": pl})) for i, pl in enumerate(plants)]
     together = run_batch(specs)
     for s, row in zip(specs, together):
         alone = run_batch([s])[0]
@@ -114,7 +147,8 @@ def test_bench_sobol_prepares_a_plant_design_as_one_structure(tmp_path, capsys):
     one layout, the row counts follow the Saltelli scheme."""
     import json
 
-    from mcengine import bench, bench_design
+    from mcengine.bench import sampling as bench_design
+    from mcengine.bench import throughput as bench
 
     assert bench_design._sobol_n(100_000) == 16384 and bench_design._sobol_n(120, at_least=True) == 32
     out_json = tmp_path / "sobol.json"

@@ -21,9 +21,21 @@ def on_path(monkeypatch):
 
 def _sweep(tmp_path, backend, *extra):
     out = tmp_path / backend
-    res = CliRunner().invoke(app, ["sweep", str(EXAMPLE / "table1_plugin.yaml"), f"backend={backend}",
-                                   "duration_s=2.2", "task.contact_window_s=[2.0,2.2]",
-                                   f"controllers=[impedance,'{PLUGIN}']", *extra, "--out", str(out), "--quiet"])
+    res = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            str(EXAMPLE / "table1_plugin.yaml"),
+            f"backend={backend}",
+            "duration_s=2.2",
+            "task.contact_window_s=[2.0,2.2]",
+            f"controllers=[impedance,'{PLUGIN}']",
+            *extra,
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+    )
     assert res.exit_code == 0, res.output
     return pd.read_parquet(out).set_index("controller")
 
@@ -40,8 +52,16 @@ def test_plugin_runs_on_both_backends_and_they_agree(tmp_path, on_path):
 
 
 def test_unknown_plugin_is_a_config_error(tmp_path, on_path):
-    res = CliRunner().invoke(app, ["sweep", str(EXAMPLE / "table1_plugin.yaml"),
-                                   "controllers=['predictive_pd:NOPE']", "--out", str(tmp_path / "x")])
+    res = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            str(EXAMPLE / "table1_plugin.yaml"),
+            "controllers=['predictive_pd:NOPE']",
+            "--out",
+            str(tmp_path / "x"),
+        ],
+    )
     assert res.exit_code == 2
     assert "controllers[0]" in res.output and "NOPE" in res.output
     assert not (tmp_path / "x").exists()

@@ -63,7 +63,10 @@ IMPORT_ERRORS = {
     "runtime": ('raise RuntimeError("boom\\nsecond line of the message")\n', "RuntimeError: boom"),
     "syntax": ("def f(:\n    pass\n", "SyntaxError: "),
     "value": ("import json\njson.loads('{')\n", "JSONDecodeError: "),
-    "dependency": ("import a_dependency_that_is_not_installed\n", "No module named 'a_dependency_that_is_not_installed'"),
+    "dependency": (
+        "import a_dependency_that_is_not_installed\n",
+        "No module named 'a_dependency_that_is_not_installed'",
+    ),
     "exit": ("import sys\nsys.exit(3)\n", "SystemExit: 3"),
     "zero_division": ("x = 1 / 0\n", "ZeroDivisionError: "),
 }
@@ -86,8 +89,15 @@ def test_plugin_module_that_raises_is_a_plugin_error_from_the_registry(plugins):
         registry.get(f"{mod}:FAMILY")
 
 
-@pytest.mark.parametrize("name, expected", [(":FAMILY", "no module"), ("predictive_pd:", "no attribute"),
-                                            (" :FAMILY", "no module"), ("predictive_pd:FA-MILY", "not a dotted name")])
+@pytest.mark.parametrize(
+    "name, expected",
+    [
+        (":FAMILY", "no module"),
+        ("predictive_pd:", "no attribute"),
+        (" :FAMILY", "no module"),
+        ("predictive_pd:FA-MILY", "not a dotted name"),
+    ],
+)
 def test_malformed_import_path_names_the_key(tmp_path, plugins, name, expected):
     out = _sweep(tmp_path, f"['{name}']")
     assert "`controllers[0]`" in out and expected in out and "package.module:Name" in out, out
@@ -96,7 +106,9 @@ def test_malformed_import_path_names_the_key(tmp_path, plugins, name, expected):
 def test_entry_point_whose_module_raises(monkeypatch, plugins):
     mod = plugins("raises_ep", "raise ImportError('half-installed')\n")
     ep = EntryPoint(name="broken_pd", value=f"{mod}:FAMILY", group=registry.ENTRY_POINT_GROUP)
-    monkeypatch.setattr(registry, "entry_points", lambda group=None: [ep] if group == registry.ENTRY_POINT_GROUP else [])
+    monkeypatch.setattr(
+        registry, "entry_points", lambda group=None: [ep] if group == registry.ENTRY_POINT_GROUP else []
+    )
     with pytest.raises(registry.PluginError) as info:
         registry.get("broken_pd")
     msg = str(info.value)
@@ -113,46 +125,74 @@ from mcengine.control.family import Aux, aux
 
 SHAPE_ERRORS = {
     # post's u: two axes on a 1-DOF plant
-    "wide_u": ("""
+    "wide_u": (
+        """
 def post(static, cc, st, u_direct, x, usable):
     st, u, a = base.post(static, cc, st, u_direct, x, usable)
     return st, jnp.concatenate([u, u]), a
-""", "post", ["post's u", "float64[2]", "expected shape [1]"]),
+""",
+        "post",
+        ["post's u", "float64[2]", "expected shape [1]"],
+    ),
     # pre changes the state's shape (the tick loop's carry)
-    "grown_state": ("""
+    "grown_state": (
+        """
 def pre(static, cc, st, ob):
     st, qp, u = base.pre(static, cc, st, ob)
     return st._replace(v_filt=jnp.concatenate([st.v_filt, st.v_filt])), qp, u
-""", "pre", ["pre returned state", "v_filt", "float64[2]", "expected float64[1]"]),
+""",
+        "pre",
+        ["pre returned state", "v_filt", "float64[2]", "expected float64[1]"],
+    ),
     # pre returns a pair
-    "pair": ("""
+    "pair": (
+        """
 def pre(static, cc, st, ob):
     st, qp, u = base.pre(static, cc, st, ob)
     return st, u
-""", "pre", ["pre returned", "expected a triple (state, qp, u_direct)"]),
+""",
+        "pre",
+        ["pre returned", "expected a triple (state, qp, u_direct)"],
+    ),
     # post's aux is not an Aux
-    "no_aux": ("""
+    "no_aux": (
+        """
 def post(static, cc, st, u_direct, x, usable):
     st, u, a = base.post(static, cc, st, u_direct, x, usable)
     return st, u, (a.slack, a.fallback)
-""", "post", ["post returned aux", "expected an Aux"]),
+""",
+        "post",
+        ["post returned aux", "expected an Aux"],
+    ),
     # aux.d_hat of the wrong shape
-    "bad_d_hat": ("""
+    "bad_d_hat": (
+        """
 def post(static, cc, st, u_direct, x, usable):
     st, u, a = base.post(static, cc, st, u_direct, x, usable)
     return st, u, a._replace(d_hat=jnp.zeros((3,), u.dtype))
-""", "post", ["post's aux.d_hat", "float64[3]", "expected shape [1]"]),
+""",
+        "post",
+        ["post's aux.d_hat", "float64[3]", "expected shape [1]"],
+    ),
     # post's u a scalar
-    "scalar_u": ("""
+    "scalar_u": (
+        """
 def post(static, cc, st, u_direct, x, usable):
     st, u, a = base.post(static, cc, st, u_direct, x, usable)
     return st, u[0], a
-""", "post", ["post's u", "float64[]", "expected shape [1]"]),
+""",
+        "post",
+        ["post's u", "float64[]", "expected shape [1]"],
+    ),
     # pre fails on the documented inputs
-    "pre_raises": ("""
+    "pre_raises": (
+        """
 def pre(static, cc, st, ob):
     return st, None, ob.p @ jnp.ones((4, 4))
-""", "pre", ["pre raised TypeError"]),
+""",
+        "pre",
+        ["pre raised TypeError"],
+    ),
 }
 
 
@@ -167,13 +207,21 @@ def test_family_with_wrong_shapes_is_a_config_error_at_build(tmp_path, plugins, 
 
 
 def test_family_whose_build_raises(tmp_path, plugins):
-    mod = plugins("build_raises", HEADER + """
+    mod = plugins(
+        "build_raises",
+        HEADER
+        + """
 def build(view, switches):
     raise ValueError("needs a calibration file\\nmore")
 FAMILY = base.FAMILY._replace(name="fam_build", build=build)
-""")
+""",
+    )
     out = _sweep(tmp_path, f"['{mod}:FAMILY']")
-    assert "`controllers[0]`" in out and "family 'fam_build'" in out and "build raised ValueError: needs a calibration file" in out
+    assert (
+        "`controllers[0]`" in out
+        and "family 'fam_build'" in out
+        and "build raised ValueError: needs a calibration file" in out
+    )
     assert "more" not in out
 
 
@@ -229,12 +277,16 @@ def test_example_plugin_passes_and_is_checked_once(plugins, monkeypatch):
 def test_family_is_checked_at_every_dof_it_declares(tmp_path, plugins):
     """A family declaring dofs (1, 3) whose post drops the lateral axes fails at plant.dof = 3,
     even in a 1-DOF study (a grid over plant.dof would reach it mid-sweep)."""
-    mod = plugins("two_dofs", HEADER + """
+    mod = plugins(
+        "two_dofs",
+        HEADER
+        + """
 def post(static, cc, st, u_direct, x, usable):
     st, u, a = base.post(static, cc, st, u_direct, x, usable)
     return st, u[:1], a._replace(d_hat=a.d_hat[:1] * jnp.ones_like(u))
 FAMILY = base.FAMILY._replace(name="fam_two", dofs=(1, 3), post=post)
-""")
+""",
+    )
     out = _sweep(tmp_path, f"['{mod}:FAMILY']")
     assert "`controllers[0]`" in out and "family 'fam_two' at plant.dof = 3" in out, out
     assert "post's u is float64[1], expected shape [3]" in out, out

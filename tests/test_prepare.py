@@ -58,29 +58,41 @@ def _check_together_equals_alone(specs):
 
 def test_distinct_points_together_equal_alone_1dof():
     base = Params()
-    points = [base,
-              base.model_copy(update={"sensor": base.sensor.model_copy(update={"noise_um": 2.0})}),
-              base.model_copy(update={"surface": base.surface.model_copy(update={"phase_c": 1.3})}),
-              base.model_copy(update={"controller": base.controller.model_copy(update={"kf_q_um": 0.4})}),
-              base.model_copy(update={"sensor": base.sensor.model_copy(update={"latency_ms": 12.0})}),
-              base.model_copy(update={"surface": base.surface.model_copy(update={"broadband_um": 10.0,
-                                                                                  "ectopic": True})}),
-              base.model_copy(update={"sensor": base.sensor.model_copy(update={"prehistory": "true_motion"})})]
-    specs = [EpisodeSpec(len(points) * 2 * k + 2 * i + j, c, seed, p)
-             for k, seed in enumerate((0, 3)) for i, p in enumerate(points) for j, c in enumerate(("full", "neither"))]
+    points = [
+        base,
+        base.model_copy(update={"sensor": base.sensor.model_copy(update={"noise_um": 2.0})}),
+        base.model_copy(update={"surface": base.surface.model_copy(update={"phase_c": 1.3})}),
+        base.model_copy(update={"controller": base.controller.model_copy(update={"kf_q_um": 0.4})}),
+        base.model_copy(update={"sensor": base.sensor.model_copy(update={"latency_ms": 12.0})}),
+        base.model_copy(update={"surface": base.surface.model_copy(update={"broadband_um": 10.0, "ectopic": True})}),
+        base.model_copy(update={"sensor": base.sensor.model_copy(update={"prehistory": "true_motion"})}),
+    ]
+    specs = [
+        EpisodeSpec(len(points) * 2 * k + 2 * i + j, c, seed, p)
+        for k, seed in enumerate((0, 3))
+        for i, p in enumerate(points)
+        for j, c in enumerate(("full", "neither"))
+    ]
     assert len(batched.groups(specs)) == 1
     _check_together_equals_alone(specs)
 
 
 def test_distinct_points_together_equal_alone_3dof():
     base = Params.model_validate({"plant": {"dof": 3}})
-    other = Params.model_validate({"plant": {"dof": 3}, "surface": {"slip_x_um": 80.0, "phase_c": 0.4},
-                                   "sensor": {"noise_um": 3.0}, "controller": {"kf_q_lat_um": 0.5}})
+    other = Params.model_validate(
+        {
+            "plant": {"dof": 3},
+            "surface": {"slip_x_um": 80.0, "phase_c": 0.4},
+            "sensor": {"noise_um": 3.0},
+            "controller": {"kf_q_lat_um": 0.5},
+        }
+    )
     specs = [EpisodeSpec(i, "coupled_soft", s, p) for i, (p, s) in enumerate(((base, 0), (other, 0), (other, 5)))]
     _check_together_equals_alone(specs)
 
 
 # --------------------------------------------------------------------------- the former formulas
+
 
 def _old_draw_surface(p, key_bb, key_ect, contact_window, Ts):
     f0 = p.f_c_hz * (1.0 + p.detune)
@@ -95,28 +107,56 @@ def _old_draw_surface(p, key_bb, key_ect, contact_window, Ts):
     f = jnp.asarray
     assert p.kind == "harmonic"
     return surf.SurfaceTrue(
-        a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
-        t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
-        a_c=f(p.a_c_um * UM), a_2c=f(p.a_2c_um * UM), f_r=f(p.f_r_hz), a_r=f(p.a_r_um * UM),
-        psi_c=f(p.phase_c), psi_2c=f(p.phase_2c), psi_r=f(p.phase_r),
-        slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
-        bb_amp=bb_amp, bb_freq=bb_freq, bb_phase=bb_phase,
-        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0), ect_t=ect_t,
-        ect_width=f(p.ectopic_width_s), rec=jnp.zeros((3, 0)), rec_period=f(1.0))
+        a0=f(p.a0_um * UM),
+        f_c0=f(f0),
+        f_c1=f(f1),
+        t_drift0=f(p.drift_window_s[0]),
+        t_drift1=f(p.drift_window_s[1]),
+        a_c=f(p.a_c_um * UM),
+        a_2c=f(p.a_2c_um * UM),
+        f_r=f(p.f_r_hz),
+        a_r=f(p.a_r_um * UM),
+        psi_c=f(p.phase_c),
+        psi_2c=f(p.phase_2c),
+        psi_r=f(p.phase_r),
+        slip_x=f(p.slip_x_um * UM),
+        slip_y=f(p.slip_y_um * UM),
+        slip_phase=f(p.slip_phase),
+        bb_amp=bb_amp,
+        bb_freq=bb_freq,
+        bb_phase=bb_phase,
+        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0),
+        ect_t=ect_t,
+        ect_width=f(p.ectopic_width_s),
+        rec=jnp.zeros((3, 0)),
+        rec_period=f(1.0),
+    )
 
 
 def _old_initial(S, params, cc, seed):
     key = tick.episode_key(seed)
-    s = _old_draw_surface(params.surface, tick.stream(key, tick.STREAM_BROADBAND),
-                          tick.stream(key, tick.STREAM_ECTOPIC), params.task.contact_window_s, params.plant.timestep_s)
+    s = _old_draw_surface(
+        params.surface,
+        tick.stream(key, tick.STREAM_BROADBAND),
+        tick.stream(key, tick.STREAM_ECTOPIC),
+        params.task.contact_window_s,
+        params.plant.timestep_s,
+    )
     Ts_ms = params.plant.timestep_s * 1e3
-    sc = sens.SensorConsts(jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
-                           jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
-                           jnp.asarray(params.sensor.noise_um * 1e-6))
-    ec = tick.EpisodeConsts(s, sc, jnp.asarray(params.sensor.tip_noise_um * 1e-6), key,
-                            jnp.asarray(metrics.windows(params.task)),
-                            jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
-                            jnp.asarray(params.sensor.force_noise_mN * 1e-3))
+    sc = sens.SensorConsts(
+        jnp.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
+        jnp.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
+        jnp.asarray(params.sensor.noise_um * 1e-6),
+    )
+    ec = tick.EpisodeConsts(
+        s,
+        sc,
+        jnp.asarray(params.sensor.tip_noise_um * 1e-6),
+        key,
+        jnp.asarray(metrics.windows(params.task)),
+        jnp.asarray(params.task.shear_budget_mm_s * 1e-3),
+        jnp.asarray(params.sensor.force_noise_mN * 1e-3),
+    )
     s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
     tip0 = s0.at[0].add(params.task.start_gap_mm * 1e-3)
     if params.sensor.prehistory == "true_motion":
@@ -136,13 +176,29 @@ def _old_initial(S, params, cc, seed):
 
 CASES = [
     ("preview_mpc", {}),
-    ("neither", {"surface": {"broadband_um": 20.0, "ectopic": True, "drift": True, "phase_c": 1.1, "a0_um": 40.0},
-                 "sensor": {"noise_um": 2.0, "latency_ms": 13.0, "tip_noise_um": 0.5}}),
-    ("preview_only", {"sensor": {"prehistory": "true_motion", "rate_hz": 500.0},
-                      "surface": {"broadband_um": 5.0, "ectopic": True, "detune": 0.1}}),
+    (
+        "neither",
+        {
+            "surface": {"broadband_um": 20.0, "ectopic": True, "drift": True, "phase_c": 1.1, "a0_um": 40.0},
+            "sensor": {"noise_um": 2.0, "latency_ms": 13.0, "tip_noise_um": 0.5},
+        },
+    ),
+    (
+        "preview_only",
+        {
+            "sensor": {"prehistory": "true_motion", "rate_hz": 500.0},
+            "surface": {"broadband_um": 5.0, "ectopic": True, "detune": 0.1},
+        },
+    ),
     ("preview_ekf", {"task": {"start_gap_mm": 1.5, "shear_budget_mm_s": 0.5}}),
-    ("coupled_soft", {"plant": {"dof": 3}, "surface": {"slip_x_um": 80.0, "broadband_um": 4.0},
-                      "sensor": {"prehistory": "true_motion"}}),
+    (
+        "coupled_soft",
+        {
+            "plant": {"dof": 3},
+            "surface": {"slip_x_um": 80.0, "broadband_um": 4.0},
+            "sensor": {"prehistory": "true_motion"},
+        },
+    ),
 ]
 
 
@@ -204,7 +260,8 @@ def test_uniform_array_bounds_equal_float_bounds():
     for lo, hi in ((0.5, 6.0), (3.5, 7.5), (0.1, 0.1 + 1e-9)):
         a = jax.vmap(lambda k: jax.random.uniform(k, (24,), minval=lo, maxval=hi))(keys)
         b = jax.vmap(lambda k, x, y: jax.random.uniform(k, (24,), minval=x, maxval=y))(
-            keys, np.full(8, lo), np.full(8, hi))
+            keys, np.full(8, lo), np.full(8, hi)
+        )
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -256,7 +313,7 @@ def test_sharded_batch_order_samples_every_point(n, k):
     points = 5 if n >= 5 * k else 1
     point_of = [i * points // n for i in range(n)]  # runs of consecutive episodes
     for d in range(k):
-        block = [point_of[i] for i in perm[d * shard:(d + 1) * shard]]
+        block = [point_of[i] for i in perm[d * shard : (d + 1) * shard]]
         if len(block) == shard and shard >= points:
             counts = [block.count(p) for p in range(points)]
             assert max(counts) - min(counts) <= 1, (d, counts)
@@ -275,7 +332,7 @@ def test_initial_batch_over_several_chunks_equals_each_episode_alone(monkeypatch
     batch = tick.initial_batch(S, stack(pc), stack(cc), seeds, params.sensor.prehistory)
     one = lambda t: jax.tree.map(lambda x: np.asarray(x)[None], t)  # noqa: E731
     for j in range(n):
-        alone = tick.initial_batch(S, one(pc), one(cc), seeds[j:j + 1], params.sensor.prehistory)
+        alone = tick.initial_batch(S, one(pc), one(cc), seeds[j : j + 1], params.sensor.prehistory)
         for x, y in zip(jax.tree.leaves(batch), jax.tree.leaves(alone)):
             assert x.shape[0] == n
             np.testing.assert_array_equal(x[j], y[0])
@@ -297,8 +354,9 @@ def test_batched_rows_of_ok_and_failed_episodes():
     t_fail = np.asarray([np.nan, 4 * p.plant.timestep_s, 7 * p.plant.timestep_s, np.nan])
     n_admm = np.asarray([3, 2, 1, 5], np.int32)
     pad = lambda x: np.concatenate([np.asarray(x), np.asarray(x)[:1]])  # noqa: E731 - a fourth row, padding
-    faked = final._replace(ts=final.ts._replace(status=status, t_fail=t_fail), n_admm=n_admm,
-                           acc=jax.tree.map(pad, final.acc))
+    faked = final._replace(
+        ts=final.ts._replace(status=status, t_fail=t_fail), n_admm=n_admm, acc=jax.tree.map(pad, final.acc)
+    )
     rows = batched._rows(faked, prep.specs)
     assert len(rows) == 3 and all(list(r) == list(ok[0]) for r in rows)
     assert [r["status"] for r in rows] == ["ok", "diverged", "qp_infeasible"]

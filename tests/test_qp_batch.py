@@ -21,15 +21,15 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
 
-from mcengine.rollout import tick  # noqa: E402
 from mcengine.control import mpc, registry  # noqa: E402
 from mcengine.params import ControllerParams, Params  # noqa: E402
 from mcengine.qp import admm, batch  # noqa: E402
 from mcengine.qp.admm import ADMMSettings, ADMMState  # noqa: E402
 from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
 from mcengine.qp.types import QPStatus  # noqa: E402
-from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
+from mcengine.rollout import tick  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 RHO, ITERS, FAIL_RES = 0.03, 50, 1e-4
@@ -42,13 +42,13 @@ WORKLOADS = {  # recorded workload: (params, controller, first-move indices)
 }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def matrices(name):
     p, controller, _ = WORKLOADS[name]
     return tuple(tick.make_structure(Params.model_validate(p), registry.get(controller)).qp[:2])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def factors(name, dtype=jnp.float64):
     P, A = matrices(name)
     return batch.batch_setup(jnp.asarray(P, dtype), jnp.asarray(A, dtype), ADMMSettings(rho=RHO))
@@ -79,21 +79,38 @@ def synthetic():
         ph = rng.uniform(0, 2 * np.pi)
         e = np.array([rng.choice([-1, 1]) * rng.uniform(10e-6, 300e-6), rng.normal(0, 1e-3)])
         x0 = 200e-6 * np.array([np.sin(ph), w * np.cos(ph)]) + e
-        v = mpc.qp_vectors(mats, jnp.asarray(x0), 0.0, 200e-6 * np.sin(w * t + ph),
-                           200e-6 * w * np.cos(w * t + ph), c.u_max_N, c.v_max_mm_s * 1e-3)
+        v = mpc.qp_vectors(
+            mats,
+            jnp.asarray(x0),
+            0.0,
+            200e-6 * np.sin(w * t + ph),
+            200e-6 * w * np.cos(w * t + ph),
+            c.u_max_N,
+            c.v_max_mm_s * 1e-3,
+        )
         qs.append(np.asarray(v.q)), ls.append(np.asarray(v.l)), us.append(np.asarray(v.u))
     cold = ADMMState(np.zeros((40, P.shape[0])), np.zeros((40, A.shape[0])), np.zeros((40, A.shape[0])))
     return dict(q=np.stack(qs), l=np.stack(ls), u=np.stack(us), warm=cold)
 
 
 @functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters", "rounds", "inverse"))
-def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None, active=None, rounds=0,
-              inverse=None):
+def run_batch(bf, q, l, u, warm, capacity=None, iters=ITERS, max_iters=None, active=None, rounds=0, inverse=None):
     """The batch solver; ``rounds=0`` (default here): shortcut + ADMM, the active-set tier
     off, so the ADMM tier is what these tests compare; the tier has its own tests."""
-    return batch.solve_batch(bf, q, l, u, warm, iters=iters, capacity=capacity,
-                             fail_res=FAIL_RES, max_iters=max_iters, active=active, active_rounds=rounds,
-                             inverse=inverse)
+    return batch.solve_batch(
+        bf,
+        q,
+        l,
+        u,
+        warm,
+        iters=iters,
+        capacity=capacity,
+        fail_res=FAIL_RES,
+        max_iters=max_iters,
+        active=active,
+        active_rounds=rounds,
+        inverse=inverse,
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("iters", "max_iters"))
@@ -135,9 +152,11 @@ def test_batch_equals_plain_admm_and_shortcut_is_exact(recorded, name):
     fm = WORKLOADS[name][2]
     x, xp = np.asarray(res.sol.x), np.asarray(sol_p.x)
     d_first = np.abs(x[:, fm] - xp[:, fm]).max()
-    print(f"\n{name}: {short.sum()}/{len(short)} recorded ticks take the shortcut; "
-          f"max |first move - plain ADMM| {d_first:.1e} N (shortcut rows "
-          f"{np.abs(x[short][:, fm] - xp[short][:, fm]).max():.1e})")
+    print(
+        f"\n{name}: {short.sum()}/{len(short)} recorded ticks take the shortcut; "
+        f"max |first move - plain ADMM| {d_first:.1e} N (shortcut rows "
+        f"{np.abs(x[short][:, fm] - xp[short][:, fm]).max():.1e})"
+    )
     # both regimes are exercised (the 3-DOF start-up transient keeps rows active)
     assert short.sum() >= (10 if name == "mpc1" else 3) and used.sum() >= 10
     # the shortcut is exactly the unconstrained minimiser, feasible as computed
@@ -226,8 +245,9 @@ def _cache_chains(bf, step_qp, x0, T: int, B: int, active, inverse=None):
         def step(carry, k):
             st, w, c = carry
             q, l, u, advance = step_qp(st, k)
-            r = batch.solve_batch(bf, q, l, u, w, iters=ITERS, fail_res=FAIL_RES, capacity=1,
-                                  active=active, cache=c, inverse=inverse)
+            r = batch.solve_batch(
+                bf, q, l, u, w, iters=ITERS, fail_res=FAIL_RES, capacity=1, active=active, cache=c, inverse=inverse
+            )
             hit = jnp.zeros(B, bool)
             if c is not None:
                 _, Ax, feas = batch.unconstrained_batch(bf, q, l, u)
@@ -273,11 +293,17 @@ def test_factor_cache_changes_no_answer_on_a_saturated_approach(inverse):
     x0 = jnp.array([[0.4e-3, 0.0], [1e-3, 0.0], [-0.7e-3, 0.5e-3]])
     r_c, r_0, hits = _cache_chains(bf, step_qp, x0, 60, 3, active, inverse)
     _assert_identical(r_c, r_0)
-    constrained = np.asarray(r_0.used_admm) | (np.asarray(r_0.sol.iters) == 0) & (np.abs(np.asarray(r_0.sol.y)).max(-1) > 0)
-    print(f"\nsaturated approach: the cached factor served {hits[:, 0].sum()} and {hits[:, 2].sum()} "
-          f"of {constrained[:, 0].sum()} and {constrained[:, 2].sum()} constrained ticks")
+    constrained = np.asarray(r_0.used_admm) | (np.asarray(r_0.sol.iters) == 0) & (
+        np.abs(np.asarray(r_0.sol.y)).max(-1) > 0
+    )
+    print(
+        f"\nsaturated approach: the cached factor served {hits[:, 0].sum()} and {hits[:, 2].sum()} "
+        f"of {constrained[:, 0].sum()} and {constrained[:, 2].sum()} constrained ticks"
+    )
     assert not hits[:, 1].any()
-    assert hits[:, 0].sum() >= 0.5 * constrained[:, 0].sum() > 0 and hits[:, 2].sum() >= 0.5 * constrained[:, 2].sum() > 0
+    assert (
+        hits[:, 0].sum() >= 0.5 * constrained[:, 0].sum() > 0 and hits[:, 2].sum() >= 0.5 * constrained[:, 2].sum() > 0
+    )
     assert not np.asarray(r_0.used_admm).any()  # every constrained tick was exact
 
 
@@ -289,8 +315,9 @@ def test_factor_cache_changes_no_answer_on_recorded_start_up(recorded, name):
     d = recorded[name]
     sel = np.nonzero(d["k"] < 24)[0]
     q, l, u = (jnp.asarray(np.repeat(d[k][sel][:, None], 3, axis=1)) for k in ("q", "l", "u"))
-    r_c, r_0, hits = _cache_chains(bf, lambda st, k: (q[k], l[k], u[k], lambda x: st), jnp.zeros(3), 24, 3,
-                                   jnp.array([True, False, True]))
+    r_c, r_0, hits = _cache_chains(
+        bf, lambda st, k: (q[k], l[k], u[k], lambda x: st), jnp.zeros(3), 24, 3, jnp.array([True, False, True])
+    )
     _assert_identical(r_c, r_0)
     assert not hits[:, 1].any()
 
@@ -317,7 +344,7 @@ def test_synthetic_active_constraints_and_overflow(synthetic):
     # only shortcut rows (the while loop takes no pass) and a batch of 8 with 3 constrained
     short = np.nonzero(~np.asarray(full.used_admm))[0]
     cons = np.nonzero(np.asarray(full.used_admm))[0]
-    pick = np.concatenate([short, cons[:8 - len(short)]]) if len(short) < 8 else short[:8]
+    pick = np.concatenate([short, cons[: 8 - len(short)]]) if len(short) < 8 else short[:8]
     for rows in (short, pick):
         sub = jax.tree.map(lambda a: a[rows], (q, l, u, warm))
         assert_same(run_batch(bf, *sub, capacity=2), jax.tree.map(lambda a: a[rows], full))
@@ -359,9 +386,11 @@ def test_soft_qp_false_fallbacks_are_fixed():
         (x_ref, _, st, *_), _ = ref.solve(q[i], l[i], u[i])
         assert st == QPStatus.SOLVED
         errs.append(np.abs(np.asarray(sol.x)[i, fm] - x_ref[fm]).max())
-    print(f"\nsoft trips (seed, tick) {list(zip(d['seed'], d['k']))}: old prim_res {d['prim']}; now "
-          f"iterations {np.asarray(sol.iters)}, prim_res {np.asarray(sol.prim_res).max():.1e}, "
-          f"max |first move - OSQP| {max(errs):.1e} N")
+    print(
+        f"\nsoft trips (seed, tick) {list(zip(d['seed'], d['k']))}: old prim_res {d['prim']}; now "
+        f"iterations {np.asarray(sol.iters)}, prim_res {np.asarray(sol.prim_res).max():.1e}, "
+        f"max |first move - OSQP| {max(errs):.1e} N"
+    )
     assert np.all(np.asarray(ok)) and np.all(np.asarray(res.usable))
     assert np.all(np.asarray(sol.status) == QPStatus.SOLVED)
     assert max(errs) <= FIRST_MOVE_TOL
@@ -394,24 +423,30 @@ def test_infeasible_qps_still_flagged(rows, axis_index, rounds):
     assert OSQPSolver(P, A, 1e-9).solve(*good)[0].status == QPStatus.SOLVED
     q, l, u = (np.stack([b, g]) for b, g in zip(bad, good))
     rng = np.random.default_rng(1)
-    warm = ADMMState(rng.normal(0, 1e-3, (2, P.shape[0])), rng.normal(0, 1e-3, (2, A.shape[0])),
-                     rng.normal(0, 1.0, (2, A.shape[0])))
+    warm = ADMMState(
+        rng.normal(0, 1e-3, (2, P.shape[0])), rng.normal(0, 1e-3, (2, A.shape[0])), rng.normal(0, 1.0, (2, A.shape[0]))
+    )
     bf = factors(name)
-    for r in (run_batch(bf, q, l, u, warm, capacity=1, rounds=rounds),
-              batch.BatchResult(*run_plain(bf.admm, q, l, u, warm), used_admm=None)):
+    for r in (
+        run_batch(bf, q, l, u, warm, capacity=1, rounds=rounds),
+        batch.BatchResult(*run_plain(bf.admm, q, l, u, warm), used_admm=None),
+    ):
         ok = np.asarray(r.usable)
         assert not ok[0] and ok[1]
         assert all(np.all(np.asarray(a)[0] == 0) for a in r.warm)  # cold restart after a failure
         assert np.any(np.asarray(r.warm.x)[1] != 0)
-    print(f"\n{rows}: infeasible QP status {int(r.sol.status[0])} after {int(r.sol.iters[0])} iterations, "
-          f"prim_res {float(r.sol.prim_res[0]):.1e}")
+    print(
+        f"\n{rows}: infeasible QP status {int(r.sol.status[0])} after {int(r.sol.iters[0])} iterations, "
+        f"prim_res {float(r.sol.prim_res[0]):.1e}"
+    )
     # an inactive (parked) episode costs nothing and is not usable; the rest is unchanged
     r = run_batch(bf, q, l, u, warm, capacity=1, active=np.array([False, True]), rounds=rounds)
     assert not r.used_admm[0] and list(np.asarray(r.usable)) == [False, True]
     assert int(r.sol.iters[0]) == 0 and all(np.all(np.asarray(a)[0] == 0) for a in r.warm)
     # extend=False: the fixed budget only (the old rule's verdict, from 50 iterations)
-    sol, _, ok = admm.admm_solve_usable(bf.admm, q[0], l[0], u[0], jax.tree.map(lambda a: a[0], warm),
-                                        ITERS, FAIL_RES, extend=False)
+    sol, _, ok = admm.admm_solve_usable(
+        bf.admm, q[0], l[0], u[0], jax.tree.map(lambda a: a[0], warm), ITERS, FAIL_RES, extend=False
+    )
     assert int(sol.iters) == ITERS and not bool(ok)
 
 
@@ -511,8 +546,10 @@ def _lapack_calls(hlo: str):
     return calls
 
 
-@pytest.mark.parametrize("name, capacity, inverse", [("hard3", None, False), ("soft3", 13, False),
-                                                     ("mpc1", None, False), ("hard3", None, True)])
+@pytest.mark.parametrize(
+    "name, capacity, inverse",
+    [("hard3", None, False), ("soft3", 13, False), ("mpc1", None, False), ("hard3", None, True)],
+)
 def test_lapack_batches_stay_below_jaxlibs_thread_split(recorded, name, capacity, inverse):
     """jaxlib 0.10 splits a LAPACK batch of >= 2e5 flop (its estimate) over the CPU thread
     pool and blocks on it; two executions doing that at once (two CPU devices) deadlocked
@@ -525,14 +562,15 @@ def test_lapack_batches_stay_below_jaxlibs_thread_split(recorded, name, capacity
     B = 40
     take = lambda a: jnp.asarray(np.resize(a, (B,) + a.shape[1:]))  # noqa: E731
     args = (bf, take(d["q"]), take(d["l"]), take(d["u"]), jax.tree.map(take, d["warm"]))
-    fn = jax.jit(functools.partial(batch.solve_batch, capacity=capacity, active_rounds=batch.ACTIVE_ROUNDS,
-                                   inverse=inverse))
+    fn = jax.jit(
+        functools.partial(batch.solve_batch, capacity=capacity, active_rounds=batch.ACTIVE_ROUNDS, inverse=inverse)
+    )
     calls = _lapack_calls(fn.lower(*args).compile().as_text())
     assert any(t.endswith("potrf_ffi") for t, _ in calls) and any(t.endswith("trsm_ffi") for t, _ in calls)
     for target, shapes in calls:
         if target.endswith("potrf_ffi"):
-            (*lead, k, _), = shapes
-            cost = k ** 3 // 3
+            ((*lead, k, _),) = shapes
+            cost = k**3 // 3
         else:  # trsm: a (..., k, k) factor and a (..., k, c) right-hand side
             (*lead, k, _), (*_, r, c) = shapes
             cost = r * c * r

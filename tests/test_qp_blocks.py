@@ -11,6 +11,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
 
 from mcengine.control import registry  # noqa: E402
 from mcengine.params import ControllerParams, Params  # noqa: E402
@@ -19,7 +20,6 @@ from mcengine.qp.admm import ADMMState  # noqa: E402
 from mcengine.qp.osqp_ref import OSQPSolver  # noqa: E402
 from mcengine.qp.types import QPStatus  # noqa: E402
 from mcengine.rollout import tick  # noqa: E402
-from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
 
 DATA = Path(__file__).parent / "data"
 N = ControllerParams().horizon
@@ -29,13 +29,13 @@ FIRST_MOVES = [0, N, 2 * N]
 RHO = 0.03  # controller.admm_rho
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def matrices(name):
     p = Params.model_validate({"plant": {"dof": 3}})
     return tuple(tick.make_structure(p, registry.get(CONTROLLERS[name])).qp[:2])
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def setups(name):
     """The QP's blocks and their factors, as the batched path builds them on the CPU."""
     P, A = matrices(name)
@@ -53,11 +53,12 @@ def _empty(bl, B):
 
 @functools.partial(jax.jit, static_argnames=("bl",))
 def run_split(split, bl, q, l, u, warm, cache=None):
-    return blocks.solve_blocks(split, bl, q, l, u, warm, cache=cache, capacity=CAPACITY,
-                               fail_res=1e-4, active_rounds=batch.ACTIVE_ROUNDS)
+    return blocks.solve_blocks(
+        split, bl, q, l, u, warm, cache=cache, capacity=CAPACITY, fail_res=1e-4, active_rounds=batch.ACTIVE_ROUNDS
+    )
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _recorded(name):
     d = np.load(DATA / "recorded_qps.npz")
     return tuple(d[f"{name}/{f}"] for f in ("q", "l", "u", "wx", "wz", "wy"))
@@ -68,7 +69,7 @@ def recorded():
     return {name: _recorded(name) for name in CONTROLLERS}
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _two_ticks(name):
     """The recorded QPs solved from their recorded warm starts with empty factor caches
     (and what a second solve needs)."""
@@ -117,11 +118,9 @@ def test_block_answers_are_the_optimum_or_admm_within_tolerance(recorded, name):
     assert np.all(np.asarray(r.usable))
     assert set(np.unique(np.asarray(r.sol.status))) <= {QPStatus.SOLVED, QPStatus.MAX_ITER}
     ref = OSQPSolver(P, A, 1e-10)
-    err = max(np.abs(x[i, FIRST_MOVES] - ref.solve(q[i], l[i], u[i])[0].x[FIRST_MOVES]).max()
-              for i in range(len(q)))
+    err = max(np.abs(x[i, FIRST_MOVES] - ref.solve(q[i], l[i], u[i])[0].x[FIRST_MOVES]).max() for i in range(len(q)))
     used = np.asarray(r.used_admm)
-    print(f"\n{name}: {used.sum()} of {len(q)} QPs reached ADMM in a block; "
-          f"worst first move vs OSQP {err:.1e} N")
+    print(f"\n{name}: {used.sum()} of {len(q)} QPs reached ADMM in a block; worst first move vs OSQP {err:.1e} N")
     assert err <= FIRST_MOVE_TOL
     assert 10 <= (~used).sum() and used.sum() >= 3  # both regimes are exercised
     for i in np.nonzero(~used)[0]:
@@ -147,9 +146,9 @@ def test_dependent_guesses_do_not_stall_the_tier(recorded, name, inverse):
     vi = list(bl[1][0])
     Pb, Ab = blocks.block_matrices(*matrices(name), bl)[1]
     facet0 = 2 * N  # the lateral block's rows: the U_x, U_y box, then 8 facet rows a step
-    rank = np.linalg.matrix_rank(Ab[facet0:facet0 + 8])  # 2 (hard), 3 (soft: the step's slack)
+    rank = np.linalg.matrix_rank(Ab[facet0 : facet0 + 8])  # 2 (hard), 3 (soft: the step's slack)
     side = np.zeros(len(rows_lat), np.int32)
-    side[facet0:facet0 + rank + 1] = 1  # a dependent guess
+    side[facet0 : facet0 + rank + 1] = 1  # a dependent guess
     assert rank == (2 if name == "hard3" else 3)
     k = batch.active_rows(*bf.W.shape)
     _, L = batch._factor(bf, jnp.asarray(side), k)
@@ -175,8 +174,10 @@ def test_block_factor_caches_change_no_answer(name):
     first, split, bl, (q, l, u) = _two_ticks(name)
     cached = run_split(split, bl, q, l, u, first.warm, cache=first.cache)
     plain = run_split(split, bl, q, l, u, first.warm)
-    for a, b in zip(jax.tree.leaves((cached.sol, cached.warm, cached.usable, cached.used_admm)),
-                    jax.tree.leaves((plain.sol, plain.warm, plain.usable, plain.used_admm))):
+    for a, b in zip(
+        jax.tree.leaves((cached.sol, cached.warm, cached.usable, cached.used_admm)),
+        jax.tree.leaves((plain.sol, plain.warm, plain.usable, plain.used_admm)),
+    ):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
@@ -193,8 +194,9 @@ def test_an_infeasible_block_flags_the_episode(rows, axis_index):
     B = 48  # the recorded batch's shape (the compile of the tests above)
     q, l, u = (np.stack([b] + [g] * (B - 1)) for b, g in zip(bad, good))
     rng = np.random.default_rng(1)
-    warm = ADMMState(rng.normal(0, 1e-3, (B, P.shape[0])), rng.normal(0, 1e-3, (B, A.shape[0])),
-                     rng.normal(0, 1.0, (B, A.shape[0])))
+    warm = ADMMState(
+        rng.normal(0, 1e-3, (B, P.shape[0])), rng.normal(0, 1e-3, (B, A.shape[0])), rng.normal(0, 1.0, (B, A.shape[0]))
+    )
     bl, split = setups(name)
     r = run_split(split, bl, q, l, u, warm, cache=_empty(bl, B))
     ok = np.asarray(r.usable)
@@ -212,8 +214,14 @@ def test_split_and_whole_rollouts_agree(monkeypatch):
     from mcengine.episode import EpisodeSpec
     from mcengine.rollout import batched
 
-    p = Params.model_validate({"plant": {"dof": 3}, "sensor": {"noise_um": 15.0}, "duration_s": 1.0,
-                               "task": {"free_window_s": [0.2, 0.6], "contact_window_s": [0.6, 1.0]}})
+    p = Params.model_validate(
+        {
+            "plant": {"dof": 3},
+            "sensor": {"noise_um": 15.0},
+            "duration_s": 1.0,
+            "task": {"free_window_s": [0.2, 0.6], "contact_window_s": [0.6, 1.0]},
+        }
+    )
     for controller in CONTROLLERS.values():
         specs = [EpisodeSpec(seed, controller, seed, p) for seed in range(3)]
         split = batched.prepare_group(specs, p)
@@ -226,6 +234,5 @@ def test_split_and_whole_rollouts_agree(monkeypatch):
         monkeypatch.undo()
         for a, b in zip(rows_split, rows_whole):
             assert a["status"] == b["status"] == "ok"
-            for k in ("rms_lat_contact_um", "rms_ax_contact_um", "peak_shear_contact_mm_s",
-                      "peak_force_contact_mN"):
+            for k in ("rms_lat_contact_um", "rms_ax_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"):
                 assert a[k] == pytest.approx(b[k], rel=0.05, abs=0.02), (controller, k, a[k], b[k])

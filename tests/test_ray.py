@@ -23,17 +23,16 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-
 import pytest
 from typer.testing import CliRunner
 
+from mcengine.backends.ray_backend import actor_layout  # imports no Ray
 from mcengine.cli import app
 from mcengine.config.plan import make_plan
 from mcengine.config.schema import ConfigError, RaySettings, StudyConfig
 from mcengine.results.provenance import config_hash
 from mcengine.results.store import MANIFEST_NAME, SweepStore, read_metadata
-from mcengine.backends.ray_backend import actor_layout  # imports no Ray
-from mcengine.sweep import SweepError, run_sweep
+from mcengine.studies.sweep import SweepError, run_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray not installed (the [ray] extra)")
@@ -159,7 +158,9 @@ def test_actor_layout():
     assert n == 4 and o["runtime_env"]["env_vars"]["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false"
     n, o = actor_layout(RaySettings(cpus_per_actor=2), {"CPU": 7})
     assert n == 3 and o["num_gpus"] == 0 and o["runtime_env"]["env_vars"]["JAX_PLATFORMS"] == "cpu"
-    n, o = actor_layout(RaySettings(gpus_per_actor=0, actors=2, max_restarts=5, max_task_retries=-1), {"CPU": 2, "GPU": 1})
+    n, o = actor_layout(
+        RaySettings(gpus_per_actor=0, actors=2, max_restarts=5, max_task_retries=-1), {"CPU": 2, "GPU": 1}
+    )
     assert n == 2 and o["runtime_env"]["env_vars"]["JAX_PLATFORMS"] == "cpu"
     assert (o["max_restarts"], o["max_task_retries"]) == (5, -1)
     with pytest.raises(ConfigError, match="`ray.actors`.*do not fit"):
@@ -211,7 +212,9 @@ def test_ray_sweep_equals_jax_sweep_real_numerics(cluster, tmp_path, capsys):
         assert w["pid"] != os.getpid() and w["hostname"] and w["chunk_seconds"] > 0
         assert prov["device"] == w["device"] == "cpu:cpu"
     # a jax sweep resumes a ray sweep's directory (same hash): nothing left to run
-    again = run_sweep(cfg(backend="jax", seeds={"start": 0, "count": 4}), tmp_path / "ray", quiet=True, print_summary=False)
+    again = run_sweep(
+        cfg(backend="jax", seeds={"start": 0, "count": 4}), tmp_path / "ray", quiet=True, print_summary=False
+    )
     pd.testing.assert_frame_equal(again, jax_df, check_exact=True)
 
 
@@ -268,7 +271,7 @@ def test_failing_chunk_stops_the_sweep_and_a_rerun_resumes(cluster, tmp_path):
 DRIVER = """\
 import sys, atexit
 from mcengine.config.schema import StudyConfig
-from mcengine.sweep import run_sweep
+from mcengine.studies.sweep import run_sweep
 sys.path.insert(0, {tests!r})
 import ray, test_ray
 ray.cloudpickle.register_pickle_by_value(test_ray)  # Ray itself is started by run_sweep
@@ -295,8 +298,13 @@ def test_killed_driver_resumes(cluster, tmp_path):
     marks.mkdir()
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
     # the first driver finds the module's cluster through RAY_ADDRESS, the second through ray.address
-    proc = subprocess.Popen([sys.executable, str(script), str(out), str(marks), "0.5"], env={**env, "RAY_ADDRESS": cluster},
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, str(script), str(out), str(marks), "0.5"],
+        env={**env, "RAY_ADDRESS": cluster},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     try:
         while _parts(out) < 2:
@@ -311,8 +319,13 @@ def test_killed_driver_resumes(cluster, tmp_path):
     before = _parts(out)
     assert 2 <= before < 6
     env.pop("RAY_ADDRESS", None)
-    r = subprocess.run([sys.executable, str(script), str(out), str(marks), "0", cluster], env=env,
-                       capture_output=True, text=True, timeout=180)
+    r = subprocess.run(
+        [sys.executable, str(script), str(out), str(marks), "0", cluster],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
     assert r.returncode == 0, r.stderr
     assert "driver jax initialised: False" in r.stdout  # Ray came first and the driver never started JAX
     df = frame(out)

@@ -72,9 +72,23 @@ def no_compute(monkeypatch):
     monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
 
 
-@pytest.mark.parametrize("case", ["missing-file", "unreadable", "wrong-extension", "missing-column", "one-sample",
-                                  "non-monotone", "nan", "time-in-ms", "metres", "one-lateral", "no-trace",
-                                  "trace-without-kind"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "missing-file",
+        "unreadable",
+        "wrong-extension",
+        "missing-column",
+        "one-sample",
+        "non-monotone",
+        "nan",
+        "time-in-ms",
+        "metres",
+        "one-lateral",
+        "no-trace",
+        "trace-without-kind",
+    ],
+)
 def test_bad_trace_exits_2_naming_surface_trace(tmp_path, monkeypatch, no_compute, case):
     if case == "no-trace":
         surface, why = "{kind: recorded}", "give surface.trace"
@@ -99,8 +113,11 @@ def _harmonic_trace(tmp_path, fs=1000.0, T=20.0):
     p = SurfaceParams()
     t = np.arange(int(round(T * fs))) / fs
     phi = 2 * np.pi * p.f_c_hz * t
-    z = (p.a_c_um * np.sin(phi + p.phase_c) + p.a_2c_um * np.sin(2 * phi + p.phase_2c)
-         + p.a_r_um * np.sin(2 * np.pi * p.f_r_hz * t + p.phase_r))
+    z = (
+        p.a_c_um * np.sin(phi + p.phase_c)
+        + p.a_2c_um * np.sin(2 * phi + p.phase_2c)
+        + p.a_r_um * np.sin(2 * np.pi * p.f_r_hz * t + p.phase_r)
+    )
     slip = np.sin(phi + p.slip_phase)
     return _csv(tmp_path / "harm.csv", t, z, x_um=p.slip_x_um * slip, y_um=p.slip_y_um * slip), p
 
@@ -120,7 +137,9 @@ def test_recorded_harmonic_reproduces_harmonic_surface(tmp_path):
         gh, gr = np.asarray(ev(h, on_grid)), np.asarray(ev(r, on_grid))
     # |d''| <= sum A (2 pi f)^2; linear interpolation error <= h^2 / 8 * max|d''| (h = 1 ms)
     w = 2 * np.pi * p.f_c_hz
-    bound_z = (1e-3) ** 2 / 8 * UM * (p.a_c_um * w**2 + p.a_2c_um * (2 * w) ** 2 + p.a_r_um * (2 * np.pi * p.f_r_hz) ** 2)
+    bound_z = (
+        (1e-3) ** 2 / 8 * UM * (p.a_c_um * w**2 + p.a_2c_um * (2 * w) ** 2 + p.a_r_um * (2 * np.pi * p.f_r_hz) ** 2)
+    )
     bound_x = (1e-3) ** 2 / 8 * UM * p.slip_x_um * w**2
     err = np.abs(dh - dr).max(axis=0)
     assert err[0] <= bound_z * 1.01 and err[1] <= bound_x * 1.01, (err, bound_z, bound_x)
@@ -154,10 +173,10 @@ def recorded_both():
 
     # A compressed task (approach 0-0.3 s, free window 0.3-0.6 s, ramp 0.6-0.8 s, contact
     # 1.0-1.5 s): both metric windows in 1.5 s; the QP controller only (one compile per path).
-    task = {"approach_s": (0.0, 0.3), "free_window_s": (0.3, 0.6), "ramp_s": (0.6, 0.8),
-            "contact_window_s": (1.0, 1.5)}
-    params = Params.model_validate({"duration_s": 1.5, "task": task,
-                                    "surface": {"kind": "recorded", "trace": str(SHIPPED)}})
+    task = {"approach_s": (0.0, 0.3), "free_window_s": (0.3, 0.6), "ramp_s": (0.6, 0.8), "contact_window_s": (1.0, 1.5)}
+    params = Params.model_validate(
+        {"duration_s": 1.5, "task": task, "surface": {"kind": "recorded", "trace": str(SHIPPED)}}
+    )
     ctrls = ["preview_mpc"]
     specs = [EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)]
     return specs, run_batch(specs), [run_episode(params, c, 0) for c in ctrls]

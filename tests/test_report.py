@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from mcengine.analysis.report import fmt_num
 from mcengine.cli import app
 from mcengine.config.schema import StudyConfig
-from mcengine.sweep import run_sweep
+from mcengine.studies.sweep import run_sweep
 
 CONFIG = {
     "study": "rep",
@@ -31,12 +31,14 @@ def fake_runner(specs, backend):
     for s in specs:
         base = 100.0 if s.controller == "lab_pd" else 2.0
         bad = s.controller == "preview_mpc" and s.seed == 2 and s.point["sensor.noise_um"] == 10.0
-        rows.append({
-            "status": "qp_infeasible" if bad else "ok",
-            "t_fail_s": 0.14 if bad else math.nan,
-            "rms_e_free_um": math.nan if bad else base + s.point["sensor.noise_um"] + s.seed,
-            "peak_force_contact_mN": math.nan if bad else 3.0 + 0.1 * s.seed,
-        })
+        rows.append(
+            {
+                "status": "qp_infeasible" if bad else "ok",
+                "t_fail_s": 0.14 if bad else math.nan,
+                "rms_e_free_um": math.nan if bad else base + s.point["sensor.noise_um"] + s.seed,
+                "peak_force_contact_mN": math.nan if bad else 3.0 + 0.1 * s.seed,
+            }
+        )
     return rows
 
 
@@ -73,9 +75,7 @@ def test_markdown_and_csv(results):
     csv = CliRunner().invoke(app, ["report", str(out), "--format", "csv"])
     assert csv.exit_code == 0
     got = pd.read_csv(io.StringIO(csv.stdout))
-    want = (
-        df[df.status == "ok"].groupby(["controller", "sensor.noise_um"], sort=False)["peak_force_contact_mN"].mean()
-    )
+    want = df[df.status == "ok"].groupby(["controller", "sensor.noise_um"], sort=False)["peak_force_contact_mN"].mean()
     for (ctrl, noise), v in want.items():
         row = got[(got.controller == ctrl) & (got["sensor.noise_um"] == noise)]
         assert row["peak_force_contact_mN_mean"].item() == pytest.approx(v)
@@ -112,8 +112,9 @@ def test_report_plot_writes_png_and_prints_path(results, tmp_path):
     png = out.parent / f"{out.name}_rms_e_free_um_vs_sensor.noise_um.png"
     assert r.stdout.strip() == str(png) and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     target = tmp_path / "f" / "force.png"
-    r = CliRunner().invoke(app, ["report", str(out), "--plot", "peak_force_contact_mN", "--x", "sensor.noise_um",
-                                 "--out", str(target)])
+    r = CliRunner().invoke(
+        app, ["report", str(out), "--plot", "peak_force_contact_mN", "--x", "sensor.noise_um", "--out", str(target)]
+    )
     assert r.exit_code == 0 and r.stdout.strip() == str(target) and target.is_file()
     assert not [p for p in out.iterdir() if p.suffix == ".png"]  # nothing inside the dataset directory
 
@@ -152,24 +153,44 @@ def _study_runner(specs, backend):
         else:
             shear = 0.25 + 0.01 * noise + 0.01 * s.seed
         bad = s.controller == "coupled_hard" and noise == 10.0 and s.seed == 1
-        rows.append({
-            "status": "qp_infeasible" if bad else "ok", "t_fail_s": 0.5 if bad else math.nan,
-            "peak_shear_contact_mm_s": math.nan if bad else shear,
-            "shear_violation_contact_ms": math.nan if bad else (3.0 if shear > 0.8 else 0.0),
-            "rms_lat_contact_um": 1.5, "rms_e_free_um": 21.0 - 14.0 * ("preview" in s.controller or s.controller == "full") + 0.1 * s.seed,
-            "rms_e_contact_um": {"neither": 146.0, "preview_only": 125.0, "offset_free_only": 32.0}.get(s.controller, 1.0),
-            "peak_edot_contact_mm_s": 0.1, "peak_force_contact_mN": 3.6,
-        })
+        rows.append(
+            {
+                "status": "qp_infeasible" if bad else "ok",
+                "t_fail_s": 0.5 if bad else math.nan,
+                "peak_shear_contact_mm_s": math.nan if bad else shear,
+                "shear_violation_contact_ms": math.nan if bad else (3.0 if shear > 0.8 else 0.0),
+                "rms_lat_contact_um": 1.5,
+                "rms_e_free_um": 21.0 - 14.0 * ("preview" in s.controller or s.controller == "full") + 0.1 * s.seed,
+                "rms_e_contact_um": {"neither": 146.0, "preview_only": 125.0, "offset_free_only": 32.0}.get(
+                    s.controller, 1.0
+                ),
+                "peak_edot_contact_mm_s": 0.1,
+                "peak_force_contact_mN": 3.6,
+            }
+        )
     return rows
 
 
 STUDY_CONFIGS = {
-    "noise": {"study": "noise", "plant": {"dof": 3}, "controllers": ["no_row", "coupled_hard", "coupled_soft"],
-              "grid": {"sensor.noise_um": [5.0, 10.0]}, "seeds": {"start": 0, "count": 3}},
-    "slip": {"study": "slip", "plant": {"dof": 3}, "controllers": ["axial_only", "coupled_hard"],
-             "zip": {"surface.slip_x_um": [50.0, 150.0], "surface.slip_y_um": [33.0, 100.0]}, "seeds": {"start": 0, "count": 1}},
-    "ablation": {"study": "ablation", "controllers": ["neither", "preview_only", "offset_free_only", "full"],
-                 "seeds": {"start": 0, "count": 3}},
+    "noise": {
+        "study": "noise",
+        "plant": {"dof": 3},
+        "controllers": ["no_row", "coupled_hard", "coupled_soft"],
+        "grid": {"sensor.noise_um": [5.0, 10.0]},
+        "seeds": {"start": 0, "count": 3},
+    },
+    "slip": {
+        "study": "slip",
+        "plant": {"dof": 3},
+        "controllers": ["axial_only", "coupled_hard"],
+        "zip": {"surface.slip_x_um": [50.0, 150.0], "surface.slip_y_um": [33.0, 100.0]},
+        "seeds": {"start": 0, "count": 1},
+    },
+    "ablation": {
+        "study": "ablation",
+        "controllers": ["neither", "preview_only", "offset_free_only", "full"],
+        "seeds": {"start": 0, "count": 3},
+    },
 }
 
 
@@ -177,26 +198,37 @@ STUDY_CONFIGS = {
 def studies(tmp_path_factory):
     root = tmp_path_factory.mktemp("repro")
     for name, cfg in STUDY_CONFIGS.items():
-        run_sweep(StudyConfig.model_validate({**cfg, "backend": "cpu"}), root / name, runner=_study_runner,
-                  quiet=True, print_summary=False)
+        run_sweep(
+            StudyConfig.model_validate({**cfg, "backend": "cpu"}),
+            root / name,
+            runner=_study_runner,
+            quiet=True,
+            print_summary=False,
+        )
     return root
 
 
 def _section(text: str, study: str) -> str:
     start = text.index(f"## {study} ")
     nxt = text.find("\n## ", start + 1)
-    return text[start: nxt if nxt >= 0 else len(text)]
+    return text[start : nxt if nxt >= 0 else len(text)]
 
 
 def test_reproduce_report_embeds_figures_under_their_tables(studies, tmp_path):
-    from mcengine import reproduce
+    from mcengine.studies import reproduce
 
     trace = tmp_path / "traces_1dof.png"  # a figure made elsewhere (mcengine run), outside the results
     trace.write_bytes(b"\x89PNG\r\n\x1a\n")
-    text = reproduce.report(studies, ("ablation", "slip", "noise", "table1"),
-                            extra_figures={"noise": [("extra noise fig", studies / "x.png")],
-                                           "table1": [("1-DOF traces", trace)]})
-    for study, png in (("noise", "noise_envelope.png"), ("ablation", "ablation_bars.png"), ("slip", "slip_peak_shear.png")):
+    text = reproduce.report(
+        studies,
+        ("ablation", "slip", "noise", "table1"),
+        extra_figures={"noise": [("extra noise fig", studies / "x.png")], "table1": [("1-DOF traces", trace)]},
+    )
+    for study, png in (
+        ("noise", "noise_envelope.png"),
+        ("ablation", "ablation_bars.png"),
+        ("slip", "slip_peak_shear.png"),
+    ):
         sec = _section(text, study)
         table_end = sec.rindex("|")
         assert sec.index(f"]({png})") > table_end, study  # embedded below its table, path relative to REPORT.md
@@ -208,7 +240,7 @@ def test_reproduce_report_embeds_figures_under_their_tables(studies, tmp_path):
 
 
 def test_reproduce_noise_table_cells(studies):
-    from mcengine import reproduce
+    from mcengine.studies import reproduce
 
     text = reproduce.report(studies, ("noise",), draw=False)
     assert "![" not in text
@@ -231,11 +263,14 @@ def test_study_table_shares_the_report_formatter(studies):
     table = study_table("ablation", df)
     full = df[df.controller == "full"].rms_e_free_um
     assert f"| full | 3 | ok 3 | {fmt_num(full.mean())} ± {fmt_num(full.std())} (11.4) |" in table
-    assert table.splitlines()[0] == ("| row | n | status | rms_e_free_um | rms_e_contact_um | "
-                                     "peak_edot_contact_mm_s | peak_force_contact_mN |")
+    assert table.splitlines()[0] == (
+        "| row | n | status | rms_e_free_um | rms_e_contact_um | peak_edot_contact_mm_s | peak_force_contact_mN |"
+    )
     # a study the paper has no numbers for: the main metrics present, no paper cells
     other = study_table("mystudy", df)
-    assert other.splitlines()[0].startswith("| row | n | status | rms_e_free_um | rms_e_contact_um |") and "(" not in other
+    assert (
+        other.splitlines()[0].startswith("| row | n | status | rms_e_free_um | rms_e_contact_um |") and "(" not in other
+    )
 
 
 def test_reproduce_unknown_study_exits_2(tmp_path):
@@ -245,15 +280,17 @@ def test_reproduce_unknown_study_exits_2(tmp_path):
 
 
 def test_reproduce_report_notes_a_figure_it_cannot_draw(studies, tmp_path, monkeypatch):
-    from mcengine import reproduce
     from mcengine.results.store import read_results
+    from mcengine.studies import reproduce
 
     df, meta = read_results(studies / "noise")
     (tmp_path / "noise").mkdir()
     # a dataset that lacks a column the figure needs (reproduce reads it through read_results)
     monkeypatch.setattr(reproduce, "read_results", lambda d: (df.drop(columns="shear_violation_contact_ms"), meta))
     text = reproduce.report(tmp_path, ("noise",))
-    assert "_noise_envelope.png not drawn: noise_envelope: the table has no column(s) shear_violation_contact_ms" in text
+    assert (
+        "_noise_envelope.png not drawn: noise_envelope: the table has no column(s) shear_violation_contact_ms" in text
+    )
     assert "![" not in text and not list(tmp_path.glob("*.png"))
     assert "| no_row 10 um | 3 | ok 3 |" in text and "n/a (10/10)" in text  # the table still comes
 
@@ -262,13 +299,13 @@ def test_reproduce_main_writes_report_and_figures(studies, tmp_path, monkeypatch
     import json
     import shutil
 
-    from mcengine import reproduce
+    from mcengine.studies import reproduce
 
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # main reads configs/<study>.yaml
     out = tmp_path / "results"
     shutil.copytree(studies / "noise", out / "noise")
     swept = []
-    monkeypatch.setattr("mcengine.sweep.run_sweep", lambda cfg, d, **k: swept.append((cfg.study, d)))
+    monkeypatch.setattr("mcengine.studies.sweep.run_sweep", lambda cfg, d, **k: swept.append((cfg.study, d)))
     assert reproduce.main(only=["noise"], out_dir=out) == 0
     assert swept == [("noise", out / "noise")]
     report_md = (out / "REPORT.md").read_text()

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from mcengine.analysis.sensitivity import SensitivityError, compute_indices, load_design, responses, sensitivity
 from mcengine.cli import app
 from mcengine.config.load import validate_config
-from mcengine.sweep import run_sweep
+from mcengine.studies.sweep import run_sweep
 
 # Ishigami (a=7, b=0.1) on x_i in [-pi, pi], each mapped affinely from a real Params key
 # (affine maps leave Sobol indices unchanged); surface.detune is a dummy the model ignores.
@@ -30,22 +30,43 @@ def ishigami(point) -> float:
 
 
 def ishigami_runner(specs, backend):
-    return [{"status": "ok", "t_fail_s": None, "rms_e_free_um": ishigami(s.point), "rms_e_contact_um": 1.0 + 0 * s.seed}
-            for s in specs]
+    return [
+        {"status": "ok", "t_fail_s": None, "rms_e_free_um": ishigami(s.point), "rms_e_contact_um": 1.0 + 0 * s.seed}
+        for s in specs
+    ]
 
 
 def _config(method="sobol", n=1024, second_order=False, extra=None, design_extra=None, outputs=("rms_e_free_um",)):
     params = {**{k: list(v) for k, v in ISHIGAMI_BOUNDS.items()}, DUMMY: [-0.1, 0.1]}
-    raw = {"study": "ish", "controllers": ["lab_pd"], "backend": "cpu", "chunk_size": 100_000,
-           "design": {"method": method, "n": n, "seed": 3, "second_order": second_order, "parameters": params,
-                      "outputs": list(outputs), **(design_extra or {})}, **(extra or {})}
+    raw = {
+        "study": "ish",
+        "controllers": ["lab_pd"],
+        "backend": "cpu",
+        "chunk_size": 100_000,
+        "design": {
+            "method": method,
+            "n": n,
+            "seed": 3,
+            "second_order": second_order,
+            "parameters": params,
+            "outputs": list(outputs),
+            **(design_extra or {}),
+        },
+        **(extra or {}),
+    }
     return validate_config(raw)
 
 
 @pytest.fixture(scope="module")
 def ishigami_run(tmp_path_factory):
     d = tmp_path_factory.mktemp("ish") / "res"
-    run_sweep(_config(outputs=("rms_e_free_um", "rms_e_contact_um")), d, quiet=True, runner=ishigami_runner, print_summary=False)
+    run_sweep(
+        _config(outputs=("rms_e_free_um", "rms_e_contact_um")),
+        d,
+        quiet=True,
+        runner=ishigami_runner,
+        print_summary=False,
+    )
     ind, s2, out = sensitivity(d, bootstrap=100, seed=1, quiet=True)
     return d, ind, out
 
@@ -60,7 +81,17 @@ def test_ishigami_matches_analytic_within_ci_and_dummy_is_zero(ishigami_run):
     # the dummy: zero within its CI (exactly 0 here: its AB rows equal A for this model)
     assert abs(full.S1[DUMMY]) <= full.S1_conf[DUMMY] + 1e-12 and abs(full.ST[DUMMY]) <= full.ST_conf[DUMMY] + 1e-12
     assert full.ST["sensor.noise_um"] > 5 * full.ST_conf["sensor.noise_um"]  # x3 acts only through interaction
-    assert set(ind.columns) >= {"controller", "output", "parameter", "n_base", "S1", "S1_conf", "ST", "ST_conf", "fail_rate"}
+    assert set(ind.columns) >= {
+        "controller",
+        "output",
+        "parameter",
+        "n_base",
+        "S1",
+        "S1_conf",
+        "ST",
+        "ST_conf",
+        "fail_rate",
+    }
 
 
 def test_written_indices_equal_plain_salib_on_the_parquet(ishigami_run):
@@ -73,8 +104,14 @@ def test_written_indices_equal_plain_salib_on_the_parquet(ishigami_run):
     y = df.sort_values(["controller", "design_row"])["rms_e_free_um"].to_numpy()
     problem = {"num_vars": 4, "names": list(S1_TRUE), "bounds": [[0, 1]] * 4}
     for n_base in (256, 512, 1024):
-        ref = sobol.analyze(problem, y[: n_base * 6], calc_second_order=False, num_resamples=100, conf_level=0.95, seed=1)
-        got = written[(written.output == "rms_e_free_um") & (written.n_base == n_base)].set_index("parameter").loc[list(S1_TRUE)]
+        ref = sobol.analyze(
+            problem, y[: n_base * 6], calc_second_order=False, num_resamples=100, conf_level=0.95, seed=1
+        )
+        got = (
+            written[(written.output == "rms_e_free_um") & (written.n_base == n_base)]
+            .set_index("parameter")
+            .loc[list(S1_TRUE)]
+        )
         for col in ("S1", "S1_conf", "ST", "ST_conf"):
             np.testing.assert_allclose(got[col].to_numpy(), ref[col], rtol=1e-12, atol=0, err_msg=f"{col} at {n_base}")
     assert sorted(written.n_base.unique()) == [256, 512, 1024]
@@ -91,7 +128,9 @@ def test_constant_output_and_no_failures_give_nan_not_noise(ishigami_run):
 
 def test_cli_prints_table_and_writes_under_out(ishigami_run, tmp_path):
     d, _, _ = ishigami_run
-    r = CliRunner().invoke(app, ["sensitivity", str(d), "--out", str(tmp_path / "o"), "--bootstrap", "50", "--seed", "2"])
+    r = CliRunner().invoke(
+        app, ["sensitivity", str(d), "--out", str(tmp_path / "o"), "--bootstrap", "50", "--seed", "2"]
+    )
     assert r.exit_code == 0, r.output
     assert "lab_pd / rms_e_free_um" in r.stdout and "plant.mass_ratio" in r.stdout and "ST@256" in r.stdout
     assert "bootstrap normal-approximation" in r.stdout and "50 resamples" in r.stdout
@@ -102,7 +141,12 @@ def test_second_order_s13_matches_analytic(tmp_path):
     d = tmp_path / "res"
     run_sweep(_config(n=512, second_order=True), d, quiet=True, runner=ishigami_runner, print_summary=False)
     df, design, _ = load_design(d)
-    assert set(df.design_block.unique()) == {"A", "B", *(f"AB_{i}" for i in range(1, 5)), *(f"BA_{i}" for i in range(1, 5))}
+    assert set(df.design_block.unique()) == {
+        "A",
+        "B",
+        *(f"AB_{i}" for i in range(1, 5)),
+        *(f"BA_{i}" for i in range(1, 5)),
+    }
     ind, s2 = compute_indices(df, design, bootstrap=100, seed=1)
     full = s2[(s2.output == "rms_e_free_um") & (s2.n_base == 512)].set_index(["parameter", "parameter_2"])
     s13 = full.loc[("plant.mass_ratio", "sensor.noise_um")]
@@ -113,8 +157,14 @@ def test_second_order_s13_matches_analytic(tmp_path):
 
 
 def _linear_runner(specs, backend):
-    return [{"status": "ok", "t_fail_s": None, "rms_e_free_um": 3.0 * s.point["plant.mass_ratio"] - 2.0 * s.point["sensor.noise_um"]}
-            for s in specs]
+    return [
+        {
+            "status": "ok",
+            "t_fail_s": None,
+            "rms_e_free_um": 3.0 * s.point["plant.mass_ratio"] - 2.0 * s.point["sensor.noise_um"],
+        }
+        for s in specs
+    ]
 
 
 def test_morris_on_linear_model(tmp_path):
@@ -139,8 +189,13 @@ def _failing_runner(specs, backend):
     for s in specs:
         x1 = -math.pi + 2 * math.pi * (s.point["plant.mass_ratio"] - 0.5)
         bad = x1 > 2.0
-        rows.append({"status": "qp_infeasible" if bad else "ok", "t_fail_s": 0.1 if bad else None,
-                     "rms_e_free_um": math.nan if bad else ishigami(s.point)})
+        rows.append(
+            {
+                "status": "qp_infeasible" if bad else "ok",
+                "t_fail_s": 0.1 if bad else None,
+                "rms_e_free_um": math.nan if bad else ishigami(s.point),
+            }
+        )
     return rows
 
 
@@ -150,7 +205,9 @@ def failing_dirs(tmp_path_factory):
     out = {}
     for name, policy in (("error", "error"), ("worst", "worst"), ("number", 100.0)):
         d = base / name
-        run_sweep(_config(n=64, design_extra={"on_fail": policy}), d, quiet=True, runner=_failing_runner, print_summary=False)
+        run_sweep(
+            _config(n=64, design_extra={"on_fail": policy}), d, quiet=True, runner=_failing_runner, print_summary=False
+        )
         out[name] = d
     return out
 
@@ -197,7 +254,9 @@ def test_common_noise_averages_seeds_per_row(tmp_path):
 
 
 def test_dataset_without_design_exits_2(tmp_path):
-    cfg = validate_config({"study": "g", "controllers": ["lab_pd"], "backend": "cpu", "grid": {"sensor.noise_um": [1, 5]}})
+    cfg = validate_config(
+        {"study": "g", "controllers": ["lab_pd"], "backend": "cpu", "grid": {"sensor.noise_um": [1, 5]}}
+    )
     run_sweep(cfg, tmp_path / "g", quiet=True, runner=ishigami_runner_grid, print_summary=False)
     r = CliRunner().invoke(app, ["sensitivity", str(tmp_path / "g")])
     assert r.exit_code == 2 and "no design: section" in r.stderr and "Traceback" not in r.output
@@ -248,4 +307,6 @@ def test_per_row_noise_one_seed_per_row(tmp_path):
     assert list(df.seed) == [5 + r for r in df.design_row] and len(df) == 16 * 6
     _, design, _ = load_design(d)
     Y, _, _ = responses(df, design, "lab_pd")
-    np.testing.assert_allclose(Y["rms_e_free_um"].to_numpy(), df.sort_values("design_row").rms_e_free_um.to_numpy(), rtol=0)
+    np.testing.assert_allclose(
+        Y["rms_e_free_um"].to_numpy(), df.sort_values("design_row").rms_e_free_um.to_numpy(), rtol=0
+    )

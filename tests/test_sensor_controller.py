@@ -18,7 +18,7 @@ def _run_sensor(latency, period, T=40):
     st = sens.sensor_init(truth[:1])
     ys, news = [], []
     for k in range(T):
-        st, y, new = sens.sensor_step(sc, st, truth[k:k + 1], k, jnp.zeros(1))
+        st, y, new = sens.sensor_step(sc, st, truth[k : k + 1], k, jnp.zeros(1))
         ys.append(float(y[0]))
         news.append(bool(new))
     return np.asarray(truth), np.asarray(ys), np.asarray(news)

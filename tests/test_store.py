@@ -20,7 +20,7 @@ from mcengine.config.plan import make_plan
 from mcengine.config.schema import StudyConfig
 from mcengine.results.provenance import config_hash
 from mcengine.results.store import MANIFEST_NAME, ResultsDirError, SweepStore, read_metadata, read_results
-from mcengine.sweep import SweepError, run_sweep
+from mcengine.studies.sweep import SweepError, run_sweep
 
 RAW = {
     "study": "st",
@@ -56,13 +56,15 @@ class FakeRunner:
             key = zlib.crc32(repr((s.controller, s.seed, sorted(s.point.items()))).encode())
             rng = np.random.default_rng(key)
             diverged = s.controller == "impedance" and s.seed == 4 and s.point["surface.ectopic"]
-            rows.append({
-                "status": "diverged" if diverged else "ok",
-                "t_fail_s": 0.125 if diverged else math.nan,
-                "rms_e_free_um": math.nan if diverged else float(rng.uniform(1, 300)),
-                "peak_force_contact_mN": np.float64(rng.uniform(0, 4)),
-                "steps": np.int64(125 if diverged else 300),
-            })
+            rows.append(
+                {
+                    "status": "diverged" if diverged else "ok",
+                    "t_fail_s": 0.125 if diverged else math.nan,
+                    "rms_e_free_um": math.nan if diverged else float(rng.uniform(1, 300)),
+                    "peak_force_contact_mN": np.float64(rng.uniform(0, 4)),
+                    "steps": np.int64(125 if diverged else 300),
+                }
+            )
         return rows
 
 
@@ -78,8 +80,18 @@ def test_layout_columns_and_pandas_reads_dir(tmp_path):
     back = pd.read_parquet(out).sort_values("episode_id").reset_index(drop=True)
     pd.testing.assert_frame_equal(back, df)
     assert list(df.columns) == [
-        "study", "episode_id", "controller", "seed", "sensor.noise_um", "surface.ectopic",
-        "backend", "status", "t_fail_s", "rms_e_free_um", "peak_force_contact_mN", "steps",
+        "study",
+        "episode_id",
+        "controller",
+        "seed",
+        "sensor.noise_um",
+        "surface.ectopic",
+        "backend",
+        "status",
+        "t_fail_s",
+        "rms_e_free_um",
+        "peak_force_contact_mN",
+        "steps",
     ]
     assert list(df.episode_id) == list(range(N)) and df.episode_id.is_unique
     assert set(df.seed) == {3, 4} and set(df.backend) == {"cpu"} and set(df.study) == {"st"}
@@ -91,8 +103,10 @@ def test_layout_columns_and_pandas_reads_dir(tmp_path):
     assert m["chunk_size"] == 3 and m["config_hash"] == config_hash(cfg())
     assert m["format"] == "mcengine-results/2" and list(m["parts"]) == [f"part-{i:05d}.parquet" for i in range(6)]
     for name, entry in m["parts"].items():  # each committed part: its rows and the sha256 of its bytes
-        assert entry == {"rows": pq.ParquetFile(out / name).metadata.num_rows,
-                         "sha256": hashlib.sha256((out / name).read_bytes()).hexdigest()}
+        assert entry == {
+            "rows": pq.ParquetFile(out / name).metadata.num_rows,
+            "sha256": hashlib.sha256((out / name).read_bytes()).hexdigest(),
+        }
 
 
 def test_metadata_config_hash_and_provenance(tmp_path):
@@ -235,7 +249,9 @@ def test_runner_failure_in_first_chunk_leaves_only_the_manifest(tmp_path):
     other = FakeRunner()  # nothing committed, nothing to mix: another config takes the directory over
     df = run(cfg(seeds={"start": 0, "count": 1}), out, other)
     assert len(df) == 8 and other.episodes == list(range(8))
-    assert json.loads((out / MANIFEST_NAME).read_text())["config_hash"] == config_hash(cfg(seeds={"start": 0, "count": 1}))
+    assert json.loads((out / MANIFEST_NAME).read_text())["config_hash"] == config_hash(
+        cfg(seeds={"start": 0, "count": 1})
+    )
 
 
 def test_cli_runtime_failures_exit_1(tmp_path, monkeypatch):

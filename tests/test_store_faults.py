@@ -64,7 +64,9 @@ def test_store_locks_a_new_directory_before_any_compute(tmp_path):
     try:
         assert out.is_dir()
         a = FakeRunner()
-        with pytest.raises(ResultsDirError, match=re.escape(f"{out}: another mcengine sweep is writing to it right now")):
+        with pytest.raises(
+            ResultsDirError, match=re.escape(f"{out}: another mcengine sweep is writing to it right now")
+        ):
             run(cfg(), out, a)
         assert a.calls == 0
         b.start()
@@ -158,8 +160,11 @@ def test_truncated_part_is_named_by_every_reader_and_recomputed_on_resume(tmp_pa
         read_results(out)
     with pytest.raises(ResultsDirError, match=r"part-00003\.parquet: truncated"):
         store.verify_dataset(out)
-    for args in (["report", str(out)], ["report", str(out), "--plot", "rms_e_free_um", "-o", str(tmp_path / "p.png")],
-                 ["sensitivity", str(out)]):
+    for args in (
+        ["report", str(out)],
+        ["report", str(out), "--plot", "rms_e_free_um", "-o", str(tmp_path / "p.png")],
+        ["sensitivity", str(out)],
+    ):
         assert_exit_2_naming(cli(*args), "part-00003.parquet", "truncated")
     again = FakeRunner()
     df = run(cfg(), out, again)
@@ -186,7 +191,9 @@ def test_edited_part_is_named_by_readers_and_resume(tmp_path):
             getattr(store, check)(out)
     assert_exit_2_naming(cli("report", str(out)), "part-00002.parquet", "changed by hand")
     again = FakeRunner()
-    with pytest.raises(ResultsDirError, match=r"part-00002\.parquet changed since this sweep wrote it.*delete it to recompute"):
+    with pytest.raises(
+        ResultsDirError, match=r"part-00002\.parquet changed since this sweep wrote it.*delete it to recompute"
+    ):
         run(cfg(), out, again)
     assert again.calls == 0 and part(out, 2).read_bytes() == edited  # refused, the edit kept
     part(out, 2).unlink()
@@ -226,7 +233,11 @@ def test_partial_dataset_reads_its_committed_parts_only(tmp_path):
             s.write_chunk(i, runner(list(plan.chunk(i)), "cpu"), {})
         shutil.copy(part(out, 1), part(out, 2))  # mid-commit: renamed, the manifest not yet updated
         df, meta = read_results(out)
-        assert list(df.episode_id) == list(range(6)) and meta["dataset"] == {"parts": 2, "n_chunks": 6, "complete": False}
+        assert list(df.episode_id) == list(range(6)) and meta["dataset"] == {
+            "parts": 2,
+            "n_chunks": 6,
+            "complete": False,
+        }
         assert store.committed_parts(out) == [part(out, 0), part(out, 1)]
         d = str(out)  # the README's one-liner, plain pandas and json
         one_liner = pd.read_parquet([f"{d}/{p}" for p in json.load(open(f"{d}/_manifest.json"))["parts"]])  # noqa: SIM115
@@ -251,7 +262,9 @@ def test_format_1_dataset_reads_with_structural_checks_and_a_resume_upgrades_it(
     run(cfg(), out, again)  # complete: read back, nothing written
     assert again.calls == 0 and (out / MANIFEST_NAME).read_bytes() == before
     table = pq.read_table(part(out, 4))  # structural: a part of another config is named
-    pq.write_table(table.replace_schema_metadata({**table.schema.metadata, b"mcengine.config_hash": b"0" * 64}), part(out, 4))
+    pq.write_table(
+        table.replace_schema_metadata({**table.schema.metadata, b"mcengine.config_hash": b"0" * 64}), part(out, 4)
+    )
     with pytest.raises(ResultsDirError, match=r"part-00004\.parquet: written by another config \(hash 000000000000"):
         store.verify_dataset(out)
     df = run(cfg(), out, again)  # not this chunk: deleted and recomputed
@@ -259,7 +272,9 @@ def test_format_1_dataset_reads_with_structural_checks_and_a_resume_upgrades_it(
     pd.testing.assert_frame_equal(df, ref)
     m = json.loads((out / MANIFEST_NAME).read_text())
     assert m["format"] == "mcengine-results/2" and m["parts"].keys() == sums.keys()
-    assert all(m["parts"][k] == v for k, v in sums.items() if k != "part-00004.parquet")  # the others verified as they were
+    assert all(
+        m["parts"][k] == v for k, v in sums.items() if k != "part-00004.parquet"
+    )  # the others verified as they were
     assert store.verify_dataset(out).endswith("checksums match")
 
 

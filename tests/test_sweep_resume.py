@@ -25,7 +25,7 @@ from typer.testing import CliRunner
 from mcengine.cli import app
 from mcengine.config.load import load_config
 from mcengine.results.store import MANIFEST_NAME, read_metadata
-from mcengine.sweep import run_sweep
+from mcengine.studies.sweep import run_sweep
 
 REPO = Path(__file__).resolve().parents[1]
 HAVE_CPU_RUNNER = importlib.util.find_spec("mcengine.rollout.cpu") is not None
@@ -103,7 +103,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     ref, out = tmp_path / "ref", tmp_path / "res"
     plain = [sys.executable, "-m", "mcengine.cli", "sweep", str(cfg)]
 
-    r = subprocess.run([*plain, "--out", str(ref), "-q"], cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [*plain, "--out", str(ref), "-q"], cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr
     assert "lab_pd" in r.stdout and "impedance" in r.stdout  # summary table on stdout
 
@@ -114,7 +116,9 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     assert 1 <= killed[0] < TOTAL and 3 <= killed[1] < TOTAL, killed
     print(f"SIGKILLed with {killed[0]} and then {killed[1]} of {TOTAL} parts on disk")
 
-    r = subprocess.run([*plain, "--out", str(out)], cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300)
+    r = subprocess.run(
+        [*plain, "--out", str(out)], cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=300
+    )
     assert r.returncode == 0, r.stderr
     assert "already done" in r.stderr
 
@@ -151,8 +155,14 @@ def test_chunking_changes_jax_rows_only_by_reduction_order(tmp_path):
     shape, so another chunk_size may change rows by ~1e-12 relative (not bit for bit)."""
     base = tmp_path / "c.yaml"
     base.write_text(CONFIG)
-    common = ["backend=jax", "controllers=[full,neither]", "grid={}", "seeds.count=3", "duration_s=0.4",
-              "task.free_window_s=[0.1,0.4]"]
+    common = [
+        "backend=jax",
+        "controllers=[full,neither]",
+        "grid={}",
+        "seeds.count=3",
+        "duration_s=0.4",
+        "task.free_window_s=[0.1,0.4]",
+    ]
     a = run_sweep(load_config(base, common + ["chunk_size=1"]), tmp_path / "a", quiet=True, print_summary=False)
     b = run_sweep(load_config(base, common + ["chunk_size=6"]), tmp_path / "b", quiet=True, print_summary=False)
     assert (a["status"] == b["status"]).all() and a["rms_e_free_um"].nunique() == 6

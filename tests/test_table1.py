@@ -57,8 +57,9 @@ def test_qp_infeasibility_ends_episode_with_status():
 
 def test_surface_offset_is_tracked_not_doubled():
     """With a nonzero nominal surface height a0 every controller still tracks the gap."""
-    p = Params.model_validate({"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)},
-                               "surface": {"a0_um": 150.0}})
+    p = Params.model_validate(
+        {"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)}, "surface": {"a0_um": 150.0}}
+    )
     row = run_episode(p, "preview_mpc", seed=0)
     assert row["status"] == "ok"
     assert row["rms_e_contact_um"] < 5.0 and row["rms_e_free_um"] < 15.0

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import json
 
-from mcengine import bench, bench_timing
+from mcengine.bench import qp_timing as bench_timing
+from mcengine.bench import throughput as bench
 
 
 def test_timing_workload_end_to_end(tmp_path, capsys):
@@ -34,7 +35,9 @@ def test_timing_workload_end_to_end(tmp_path, capsys):
         assert o["max_abs_dx_vs_recorded"] == 0.0  # same sequence, same warm starts: same answers
         assert list(o["paper_mean_p95_max_us"]) == list(bench_timing.PAPER_US[which])
         rows = out["admm"][which]
-        assert [(r["batch"], r["mode"]) for r in rows] == [(2, "admm"), (2, "shortcut")] and all(r["n_qp"] == 5 for r in rows)
+        assert [(r["batch"], r["mode"]) for r in rows] == [(2, "admm"), (2, "shortcut")] and all(
+            r["n_qp"] == 5 for r in rows
+        )
         for r in rows:
             assert r["usable_fraction"] == 1.0 and r["per_qp_us_min"] > 0 and r["iters"] == 50
             assert r["per_qp_us_min"] <= r["per_qp_us_median"]

@@ -7,14 +7,15 @@ import pytest
 
 from mcengine.config.schema import StudyConfig
 from mcengine.episode import run_episodes
-from mcengine.run import run_traces
+from mcengine.studies.run import run_traces
 
 SHORT = {"duration_s": 2.3, "task": {"contact_window_s": (2.1, 2.3)}}
 
 
 def _config(backend, dof=1, controllers=("lab_pd", "preview_mpc")):
-    return StudyConfig.model_validate({"study": "t", "controllers": list(controllers), "backend": backend,
-                                       "plant": {"dof": dof}, **SHORT})
+    return StudyConfig.model_validate(
+        {"study": "t", "controllers": list(controllers), "backend": backend, "plant": {"dof": dof}, **SHORT}
+    )
 
 
 def _recompute(tr: pd.DataFrame, params) -> dict:
@@ -26,10 +27,14 @@ def _recompute(tr: pd.DataFrame, params) -> dict:
 
     free, contact = win(params.task.free_window_s), win(params.task.contact_window_s)
     e, edot, f = tr["e_um"].to_numpy(), tr["edot_mm_s"].to_numpy(), tr["force_mN"].to_numpy()
-    out = {"rms_e_free_um": np.sqrt(np.mean(e[free] ** 2)), "rms_e_contact_um": np.sqrt(np.mean(e[contact] ** 2)),
-           "peak_edot_free_mm_s": np.max(np.abs(edot[free])), "peak_edot_contact_mm_s": np.max(np.abs(edot[contact])),
-           "peak_force_contact_mN": np.max(f[contact]),
-           "force_ripple_contact_mN": np.max(f[contact]) - np.min(f[contact])}
+    out = {
+        "rms_e_free_um": np.sqrt(np.mean(e[free] ** 2)),
+        "rms_e_contact_um": np.sqrt(np.mean(e[contact] ** 2)),
+        "peak_edot_free_mm_s": np.max(np.abs(edot[free])),
+        "peak_edot_contact_mm_s": np.max(np.abs(edot[contact])),
+        "peak_force_contact_mN": np.max(f[contact]),
+        "force_ripple_contact_mN": np.max(f[contact]) - np.min(f[contact]),
+    }
     # The window labels agree with the windows.
     assert set(tr.loc[free, "window"]) == {"free"} and set(tr.loc[contact, "window"]) == {"contact"}
     return out
@@ -39,7 +44,7 @@ def _recompute(tr: pd.DataFrame, params) -> dict:
 def test_metrics_from_the_trace_equal_the_sweep_row(backend):
     cfg = _config(backend)
     rows, table = run_traces(cfg)
-    from mcengine.run import _episodes
+    from mcengine.studies.run import _episodes
 
     specs = _episodes(cfg, None)
     sweep_rows = run_episodes(specs, backend)

@@ -36,7 +36,7 @@ def _ynn_roots(hlo: str) -> set[str]:
     """The root instruction kind of every YNNPACK fusion of an optimized HLO module."""
     roots = set()
     for name in re.findall(r'calls=%([\w.\-]+), backend_config=\{"fusion_config":\{"kind":"__ynn_fusion"', hlo):
-        body = hlo[hlo.index(f"\n%{name} "):]
+        body = hlo[hlo.index(f"\n%{name} ") :]
         body = body[: body.index("\n}\n")]
         roots.add(re.search(r"ROOT %[\w.\-]+ = \S+ (\w[\w\-]*)\(", body).group(1))
     return roots

@@ -48,8 +48,13 @@ def consts(params, static, switches) -> Consts:
     c = params.controller
     dt = 1.0 / params.sensor.rate_hz
     f = lambda x: jnp.asarray(x, jnp.float64)  # noqa: E731
-    return Consts(f(c.k_m), f(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)), f(c.latency_ms * 1e-3),
-                  f(1.0 - math.exp(-2.0 * math.pi * c.vel_filter_hz * dt)), f(dt))
+    return Consts(
+        f(c.k_m),
+        f(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)),
+        f(c.latency_ms * 1e-3),
+        f(1.0 - math.exp(-2.0 * math.pi * c.vel_filter_hz * dt)),
+        f(dt),
+    )
 
 
 def init(static, cc, ob) -> State:
@@ -70,5 +75,6 @@ def post(static, cc, st: State, u_direct, x, usable):
     return st, u_direct, aux(1, u_direct.dtype, d_hat=st.y_prev + cc.tau * st.v_filt)
 
 
-FAMILY = Family(name="predictive_pd", dofs=(1,), static_fields=("task",),
-                build=build, consts=consts, init=init, pre=pre, post=post)
+FAMILY = Family(
+    name="predictive_pd", dofs=(1,), static_fields=("task",), build=build, consts=consts, init=init, pre=pre, post=post
+)

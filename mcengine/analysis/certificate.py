@@ -72,8 +72,9 @@ def residual_max_eig(P: np.ndarray, A_cl: np.ndarray) -> float:
     return float(np.linalg.eigvalsh(0.5 * (M + M.T)).max())
 
 
-def stability_boundary(K: np.ndarray, Ts: float, m_nom: float, lo: float = 0.05,
-                       hi: float = 1.0, tol: float = 1e-6) -> float:
+def stability_boundary(
+    K: np.ndarray, Ts: float, m_nom: float, lo: float = 0.05, hi: float = 1.0, tol: float = 1e-6
+) -> float:
     """Mass ratio below which ``rho(A_cl) >= 1``, by bisection (``rho(lo) >= 1 > rho(hi)``)."""
     rho = lambda x: spectral_radius(closed_loop(K, x, Ts, m_nom))  # noqa: E731
     if not (rho(lo) >= 1.0 > rho(hi)):
@@ -88,9 +89,13 @@ def stability_boundary(K: np.ndarray, Ts: float, m_nom: float, lo: float = 0.05,
 
 
 # --------------------------------------------------------------------------- the SDP
-def solve_common_p(vertices: list[np.ndarray], eps: float = EPS_DEFAULT,
-                   objective: str = "trace", solver: str | None = None,
-                   scs_scale: float = 1.0) -> dict[str, Any]:
+def solve_common_p(
+    vertices: list[np.ndarray],
+    eps: float = EPS_DEFAULT,
+    objective: str = "trace",
+    solver: str | None = None,
+    scs_scale: float = 1.0,
+) -> dict[str, Any]:
     """Common ``P >= I`` with ``A' P A - P <= -eps I`` at every vertex ``A``.
 
     Clarabel first, SCS if Clarabel is missing or fails (``solver`` pins one). SCS
@@ -145,14 +150,18 @@ def _solve(cp, vertices, eps, objective, name, d):
     if prob.status in _FEASIBLE and S.value is not None:
         P = D @ S.value @ D
         P = 0.5 * (P + P.T)
-    return {"P": P, "status": str(prob.status), "solver": name, "scale": float(d),
-            "objective": objective}
+    return {"P": P, "status": str(prob.status), "solver": name, "scale": float(d), "objective": objective}
 
 
 # --------------------------------------------------------------------------- certificate
-def compute_certificate(params: Params | None = None, mass_box=(0.6, 1.5),
-                        eps: float = EPS_DEFAULT, objective: str = "trace",
-                        solver: str | None = None, grid: int = 401) -> dict[str, Any]:
+def compute_certificate(
+    params: Params | None = None,
+    mass_box=(0.6, 1.5),
+    eps: float = EPS_DEFAULT,
+    objective: str = "trace",
+    solver: str | None = None,
+    grid: int = 401,
+) -> dict[str, Any]:
     """Common-P certificate of ``K_N`` over ``m / m_nom in mass_box``; JSON-ready dict."""
     p = params if params is not None else Params()
     Ts, m_nom = p.plant.timestep_s, p.plant.tip_mass_kg
@@ -164,8 +173,7 @@ def compute_certificate(params: Params | None = None, mass_box=(0.6, 1.5),
 
     # SCS conditioning: measure velocity in position units, v / omega_n (nominal loop).
     scs_scale = 1.0 / math.sqrt(K[0] / m_nom)
-    sol = solve_common_p(verts, eps=eps, objective=objective, solver=solver,
-                         scs_scale=scs_scale)
+    sol = solve_common_p(verts, eps=eps, objective=objective, solver=solver, scs_scale=scs_scale)
     P = sol["P"]
     out: dict[str, Any] = {
         "K_N": [float(k) for k in K],
@@ -173,10 +181,10 @@ def compute_certificate(params: Params | None = None, mass_box=(0.6, 1.5),
         "epsilon": float(eps),
         "formulation": (
             "min trace(P) s.t. P >= I, A_cl(v)'P A_cl(v) - P <= -eps I at both vertices"
-            if objective == "trace" else
-            "min t s.t. I <= P <= t I, A_cl(v)'P A_cl(v) - P <= -eps I at both vertices"),
-        "solver": {"name": sol["solver"], "status": sol["status"], "objective": objective,
-                   "scale": sol["scale"]},
+            if objective == "trace"
+            else "min t s.t. I <= P <= t I, A_cl(v)'P A_cl(v) - P <= -eps I at both vertices"
+        ),
+        "solver": {"name": sol["solver"], "status": sol["status"], "objective": objective, "scale": sol["scale"]},
         "spectral_radii": [spectral_radius(A) for A in verts],
     }
     if P is not None:
@@ -184,23 +192,31 @@ def compute_certificate(params: Params | None = None, mass_box=(0.6, 1.5),
         res = [residual_max_eig(P, A) for A in verts]
         ratios = np.linspace(lo, hi, grid)
         grid_res = max(residual_max_eig(P, closed_loop(K, r, Ts, m_nom)) for r in ratios)
-        out.update({
-            "P": P.tolist(),
-            "P_eigenvalues": [float(e) for e in ev],
-            "P_condition": float(ev[-1] / ev[0]),
-            "residual_max_eig": res,
-            "grid_residual_max_eig": float(grid_res),
-            "certified": bool(ev[0] > 0 and max(res) < 0 and grid_res < 0),
-        })
+        out.update(
+            {
+                "P": P.tolist(),
+                "P_eigenvalues": [float(e) for e in ev],
+                "P_condition": float(ev[-1] / ev[0]),
+                "residual_max_eig": res,
+                "grid_residual_max_eig": float(grid_res),
+                "certified": bool(ev[0] > 0 and max(res) < 0 and grid_res < 0),
+            }
+        )
     else:
-        out.update({"P": None, "P_eigenvalues": None, "P_condition": None,
-                    "residual_max_eig": None, "grid_residual_max_eig": None,
-                    "certified": False})
+        out.update(
+            {
+                "P": None,
+                "P_eigenvalues": None,
+                "P_condition": None,
+                "residual_max_eig": None,
+                "grid_residual_max_eig": None,
+                "certified": False,
+            }
+        )
 
     # The naive symmetric box: same LMI, same solver; feasibility is the solver's status.
     sv = [closed_loop(K, r, Ts, m_nom) for r in SYMMETRIC_BOX]
-    sym = solve_common_p(sv, eps=eps, objective=objective, solver=sol["solver"],
-                         scs_scale=scs_scale)
+    sym = solve_common_p(sv, eps=eps, objective=objective, solver=sol["solver"], scs_scale=scs_scale)
     sym_ok = sym["P"] is not None and max(residual_max_eig(sym["P"], A) for A in sv) < 0
     out["symmetric_box"] = list(SYMMETRIC_BOX)
     out["symmetric_box_feasible"] = bool(sym_ok)
@@ -224,8 +240,7 @@ def main(json: bool = False) -> int:
     lo, hi = c["mass_box"]
     res = c["residual_max_eig"] or [None, None]
     lines = [
-        f"common-P certificate, m/m_nom in [{lo}, {hi}]  "
-        f"({c['solver']['name']}: {c['solver']['status']})",
+        f"common-P certificate, m/m_nom in [{lo}, {hi}]  ({c['solver']['name']}: {c['solver']['status']})",
         f"  K_N                     [{c['K_N'][0]:.8f}, {c['K_N'][1]:.8f}]",
     ]
     if c["P"] is not None:

@@ -26,9 +26,25 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 __all__ = [
-    "COLORS", "STYLE", "TRACE_COLUMNS", "FigureInputError", "color_of", "unit_of", "label_of",
-    "traces_1dof", "traces_3dof", "traces_drift", "noise_envelope", "ablation_bars", "metric_plot",
-    "check_metric_plot", "plottable_metrics", "case_bars", "TRACE_FIGURES", "LINESTYLES", "ABLATION_VARIANTS",
+    "COLORS",
+    "STYLE",
+    "TRACE_COLUMNS",
+    "FigureInputError",
+    "color_of",
+    "unit_of",
+    "label_of",
+    "traces_1dof",
+    "traces_3dof",
+    "traces_drift",
+    "noise_envelope",
+    "ablation_bars",
+    "metric_plot",
+    "check_metric_plot",
+    "plottable_metrics",
+    "case_bars",
+    "TRACE_FIGURES",
+    "LINESTYLES",
+    "ABLATION_VARIANTS",
 ]
 
 DPI = 150
@@ -92,17 +108,43 @@ _FOCUS = ("edot_mm_s", "shear_mm_s")  # velocity panels: the approach transient 
 _WINDOW_FILL = {"free": "#56B4E9", "contact": "#E69F00", "pre": "#56B4E9", "drift": "#E69F00"}
 
 TRACE_COLUMNS: dict[str, tuple[str, ...]] = {
-    "common": ("controller", "seed", "tick", "t_s", "window", "r_ref_um", "r_um", "e_um", "edot_mm_s",
-               "p_um", "v_mm_s", "d_um", "d_hat_um", "u_mN", "force_mN", "status"),
+    "common": (
+        "controller",
+        "seed",
+        "tick",
+        "t_s",
+        "window",
+        "r_ref_um",
+        "r_um",
+        "e_um",
+        "edot_mm_s",
+        "p_um",
+        "v_mm_s",
+        "d_um",
+        "d_hat_um",
+        "u_mN",
+        "force_mN",
+        "status",
+    ),
     "3dof": ("e_x_um", "e_y_um", "e_lat_um", "shear_mm_s", "friction_mN", "slack_mm_s", "fallback"),
     "drift": ("f_hat_hz", "f_true_hz", "sensor.rate_hz"),
 }
 """The trace table's columns: common, plus the 3-DOF and drift additions."""
 
 _UNITS = (  # name suffix -> unit, longest first
-    ("_mm_s", "mm/s"), ("_um", "µm"), ("_mN", "mN"), ("_ms", "ms"), ("_us", "µs"), ("_hz", "Hz"),
-    ("_N", "N"), ("_s", "s"), ("_ratio", "× nominal"), ("_rate", "fraction"), ("_count", "count"),
-    ("detune", "fraction"), ("steps", "count"),
+    ("_mm_s", "mm/s"),
+    ("_um", "µm"),
+    ("_mN", "mN"),
+    ("_ms", "ms"),
+    ("_us", "µs"),
+    ("_hz", "Hz"),
+    ("_N", "N"),
+    ("_s", "s"),
+    ("_ratio", "× nominal"),
+    ("_rate", "fraction"),
+    ("_count", "count"),
+    ("detune", "fraction"),
+    ("steps", "count"),
 )
 
 
@@ -135,8 +177,9 @@ def color_of(controller: str, others: Sequence[str] = ()) -> str:
 def _require(df: pd.DataFrame, columns: Iterable[str], what: str) -> None:
     missing = [c for c in columns if c not in df.columns]
     if missing:
-        raise FigureInputError(f"{what}: the table has no column(s) {', '.join(missing)}; "
-                               f"it has {', '.join(map(str, df.columns))}")
+        raise FigureInputError(
+            f"{what}: the table has no column(s) {', '.join(missing)}; it has {', '.join(map(str, df.columns))}"
+        )
     if df.empty:
         raise FigureInputError(f"{what}: the table has no rows")
 
@@ -204,9 +247,16 @@ def _mark_failure(ax, g: pd.DataFrame, col: str, color: str, say: bool = False) 
         last = g.iloc[-1]
         ax.plot(last["t_s"], last[col], "x", color=color, ms=5, mew=1.2, label=None)
         if say:
-            ax.annotate(f"{status} at {last['t_s']:.3g} s", (last["t_s"], last[col]), xytext=(4, 4),
-                        textcoords="offset points", fontsize=6, color=color, zorder=6,
-                        bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
+            ax.annotate(
+                f"{status} at {last['t_s']:.3g} s",
+                (last["t_s"], last[col]),
+                xytext=(4, 4),
+                textcoords="offset points",
+                fontsize=6,
+                color=color,
+                zorder=6,
+                bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5),
+            )
 
 
 def _focus_ylim(ax, episodes: Sequence[tuple[str, pd.DataFrame]], col: str) -> None:
@@ -228,20 +278,26 @@ def _focus_ylim(ax, episodes: Sequence[tuple[str, pd.DataFrame]], col: str) -> N
         ax.set_ylabel(ax.get_ylabel() + "\n(approach clipped)")
 
 
-def _trace_panels(df: pd.DataFrame, panels: Sequence[tuple[str, str]], preferred: Sequence[str],
-                  path: str | Path, decorate=None, width: float = 6.4) -> Path:
+def _trace_panels(
+    df: pd.DataFrame,
+    panels: Sequence[tuple[str, str]],
+    preferred: Sequence[str],
+    path: str | Path,
+    decorate=None,
+    width: float = 6.4,
+) -> Path:
     """Stacked panels sharing t: each (column, y label); one line per controller."""
     episodes = _episodes(df, preferred)
     names = [c for c, _ in episodes]
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(len(panels), 1, sharex=True, figsize=(width, 1.45 * len(panels) + 0.6),
-                                 layout="constrained")
+        fig, axes = plt.subplots(
+            len(panels), 1, sharex=True, figsize=(width, 1.45 * len(panels) + 0.6), layout="constrained"
+        )
         axes = np.atleast_1d(axes)
         for i, (ax, (col, ylabel)) in enumerate(zip(axes, panels)):
             for c, g in episodes:
                 col_c = color_of(c, names)
-                ax.plot(g["t_s"], g[col], color=col_c, ls=LINESTYLES.get(c, "-"), lw=LINEWIDTHS.get(c, 1.0),
-                        label=c)
+                ax.plot(g["t_s"], g[col], color=col_c, ls=LINESTYLES.get(c, "-"), lw=LINEWIDTHS.get(c, 1.0), label=c)
                 _mark_failure(ax, g, col, col_c, say=i == 0)
             ax.set_ylabel(ylabel)
         for ax, (col, _) in zip(axes, panels):
@@ -267,7 +323,7 @@ def _symlog_if_wide(ax, values: np.ndarray, linthresh: float) -> None:
     v = np.abs(values[np.isfinite(values)])
     if v.size and v.max() > 20 * linthresh:
         ax.set_yscale("symlog", linthresh=linthresh, linscale=1.0)
-        mags = [linthresh] + [10.0 ** k for k in range(1, 7) if 10.0 ** k > 2 * linthresh and 10.0 ** k <= 1.5 * v.max()]
+        mags = [linthresh] + [10.0**k for k in range(1, 7) if 10.0**k > 2 * linthresh and 10.0**k <= 1.5 * v.max()]
         signs = (1,) if np.nanmin(values) >= 0 else (1, -1)  # a norm: no negative ticks
         if len(signs) == 1:
             ax.set_ylim(bottom=0.0)
@@ -288,12 +344,27 @@ def traces_1dof(df: pd.DataFrame, path: str | Path) -> Path:
         ax.axhspan(-SPEC_BAND_UM, SPEC_BAND_UM, color="#009E73", alpha=0.15, lw=0, zorder=0)
         ax.axhline(SPEC_BAND_UM, color="#009E73", lw=0.6, ls="--")
         ax.axhline(-SPEC_BAND_UM, color="#009E73", lw=0.6, ls="--")
-        ax.text(0.005, SPEC_BAND_UM, "±20 µm spec", transform=ax.get_yaxis_transform(), ha="left", va="bottom",
-                fontsize=6, color="#007755", zorder=5, bbox=dict(fc="white", ec="none", alpha=0.7, pad=0.5))
+        ax.text(
+            0.005,
+            SPEC_BAND_UM,
+            "±20 µm spec",
+            transform=ax.get_yaxis_transform(),
+            ha="left",
+            va="bottom",
+            fontsize=6,
+            color="#007755",
+            zorder=5,
+            bbox=dict(fc="white", ec="none", alpha=0.7, pad=0.5),
+        )
         _symlog_if_wide(ax, df["e_um"].to_numpy(float), SPEC_BAND_UM)
 
-    return _trace_panels(df, [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("force_mN", "contact force (mN)")],
-                         ("lab_pd", "impedance", "preview_mpc"), path, decorate)
+    return _trace_panels(
+        df,
+        [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("force_mN", "contact force (mN)")],
+        ("lab_pd", "impedance", "preview_mpc"),
+        path,
+        decorate,
+    )
 
 
 def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
@@ -309,9 +380,18 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
         _symlog_if_wide(ax, df["e_um"].to_numpy(float), SPEC_BAND_UM)
         ax = axes[2]
         ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--")
-        ax.text(0.995, SHEAR_BUDGET_MM_S, "0.80 mm/s budget", transform=ax.get_yaxis_transform(),
-                ha="right", va="bottom", fontsize=6, color="#CC0000", zorder=5,
-                bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
+        ax.text(
+            0.995,
+            SHEAR_BUDGET_MM_S,
+            "0.80 mm/s budget",
+            transform=ax.get_yaxis_transform(),
+            ha="right",
+            va="bottom",
+            fontsize=6,
+            color="#CC0000",
+            zorder=5,
+            bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5),
+        )
         if "fallback" in df.columns:  # ticks where the QP fell back to the decaying command: rings on the curve
             episodes = _episodes(df, preferred)
             names = [c for c, _ in episodes]
@@ -322,12 +402,30 @@ def traces_3dof(df: pd.DataFrame, path: str | Path) -> Path:
                     ax.plot(fb["t_s"], fb["shear_mm_s"], "o", ms=3, mfc="none", mew=0.6, color=color_of(c, names))
                     counts.append(f"{c} {len(fb)}")
             if counts:
-                ax.text(0.005, 0.97, "○ QP fallback ticks: " + ", ".join(counts), transform=ax.transAxes,
-                        ha="left", va="top", fontsize=6, color="0.25", bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5))
+                ax.text(
+                    0.005,
+                    0.97,
+                    "○ QP fallback ticks: " + ", ".join(counts),
+                    transform=ax.transAxes,
+                    ha="left",
+                    va="top",
+                    fontsize=6,
+                    color="0.25",
+                    bbox=dict(fc="white", ec="none", alpha=0.8, pad=0.5),
+                )
 
-    return _trace_panels(df, [("e_lat_um", "lateral ‖e_xy‖ (µm)"), ("e_um", "axial e (µm)"),
-                              ("shear_mm_s", "lateral shear (mm/s)"), ("force_mN", "contact force (mN)")],
-                         preferred, path, decorate)
+    return _trace_panels(
+        df,
+        [
+            ("e_lat_um", "lateral ‖e_xy‖ (µm)"),
+            ("e_um", "axial e (µm)"),
+            ("shear_mm_s", "lateral shear (mm/s)"),
+            ("force_mN", "contact force (mN)"),
+        ],
+        preferred,
+        path,
+        decorate,
+    )
 
 
 def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
@@ -338,8 +436,15 @@ def traces_drift(df: pd.DataFrame, path: str | Path) -> Path:
     names = _ordered(df["controller"], preferred)
     rows = [("e_um", "e (µm)"), ("edot_mm_s", "ė (mm/s)"), ("f_hat_hz", "cardiac rate (Hz)")]
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(len(rows), len(rates), sharex=True, sharey="row", layout="constrained",
-                                 figsize=(3.3 * len(rates) + 0.4, 1.45 * len(rows) + 0.6), squeeze=False)
+        fig, axes = plt.subplots(
+            len(rows),
+            len(rates),
+            sharex=True,
+            sharey="row",
+            layout="constrained",
+            figsize=(3.3 * len(rates) + 0.4, 1.45 * len(rows) + 0.6),
+            squeeze=False,
+        )
         for j, rate in enumerate(rates):
             sub = df[df["sensor.rate_hz"] == rate]
             episodes = _episodes(sub, preferred)
@@ -378,8 +483,9 @@ def _ok(df: pd.DataFrame) -> pd.DataFrame:
     return df[df["status"] == "ok"] if "status" in df.columns else df
 
 
-def noise_envelope(df: pd.DataFrame, path: str | Path, metric: str = "peak_shear_contact_mm_s",
-                   axis: str = "sensor.noise_um") -> Path:
+def noise_envelope(
+    df: pd.DataFrame, path: str | Path, metric: str = "peak_shear_contact_mm_s", axis: str = "sensor.noise_um"
+) -> Path:
     """Mean peak contact shear vs sensor noise per controller; whiskers min–max over seeds; the
     budget line; ``k/n`` above a point where k of n seeds violated the budget
     (``shear_violation_contact_ms > 0``, as ``mcengine reproduce`` counts them)."""
@@ -400,12 +506,21 @@ def noise_envelope(df: pd.DataFrame, path: str | Path, metric: str = "peak_shear
             m = stats["mean"].to_numpy()
             err = np.vstack([m - stats["min"].to_numpy(), stats["max"].to_numpy() - m])
             col = color_of(c, names)
-            ax.errorbar(x, m, yerr=err, color=col, ls=LINESTYLES.get(c, "-"), marker="o", ms=3.5, capsize=2.5,
-                        lw=1.0, label=c)
+            ax.errorbar(
+                x, m, yerr=err, color=col, ls=LINESTYLES.get(c, "-"), marker="o", ms=3.5, capsize=2.5, lw=1.0, label=c
+            )
             for xi, hi, k, n in zip(x, stats["max"].to_numpy(), viol.to_numpy(), total.to_numpy()):
                 if np.isfinite(hi) and k and k > 0:
-                    ax.annotate(f"{int(k)}/{int(n)}", (xi, hi), xytext=(0, 3), textcoords="offset points",
-                                ha="center", va="bottom", fontsize=6, color=col)
+                    ax.annotate(
+                        f"{int(k)}/{int(n)}",
+                        (xi, hi),
+                        xytext=(0, 3),
+                        textcoords="offset points",
+                        ha="center",
+                        va="bottom",
+                        fontsize=6,
+                        color=col,
+                    )
         ax.axhline(SHEAR_BUDGET_MM_S, color="#CC0000", lw=0.8, ls="--", label=f"budget {SHEAR_BUDGET_MM_S:.2f} mm/s")
         ax.set_xlabel(f"sensor noise, RMS per axis ({unit_of(axis) or '–'})")
         ax.set_ylabel("peak contact shear (mm/s)")
@@ -419,9 +534,12 @@ def noise_envelope(df: pd.DataFrame, path: str | Path, metric: str = "peak_shear
 ABLATION_VARIANTS = ("neither", "preview_only", "offset_free_only", "full")
 
 
-def ablation_bars(df: pd.DataFrame, path: str | Path,
-                  metrics: Sequence[str] = ("rms_e_free_um", "rms_e_contact_um"),
-                  paper: Mapping[str, Mapping[str, float]] | None = None) -> Path:
+def ablation_bars(
+    df: pd.DataFrame,
+    path: str | Path,
+    metrics: Sequence[str] = ("rms_e_free_um", "rms_e_contact_um"),
+    paper: Mapping[str, Mapping[str, float]] | None = None,
+) -> Path:
     """The 2x2 ablation as grouped bars (one group per metric, one bar per variant), log y;
     bar = mean over ok seeds, whiskers min–max; ``paper`` values, if given, as black ticks."""
     _require(df, ("controller", "status", *metrics), "ablation_bars")
@@ -438,13 +556,20 @@ def ablation_bars(df: pd.DataFrame, path: str | Path,
             x = np.arange(len(metrics)) + (i - (len(names) - 1) / 2) * width
             col = color_of(c, names)
             ax.bar(x, mean, width * 0.9, color=col, label=f"{c} (n={len(g)})", zorder=2)
-            ax.errorbar(x, mean, yerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2",
-                        capsize=2, lw=0.8, zorder=3)
+            ax.errorbar(
+                x, mean, yerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2", capsize=2, lw=0.8, zorder=3
+            )
             for xi, m in zip(x, metrics):
                 ref = (paper or {}).get(c, {}).get(m)
                 if ref is not None:
-                    ax.plot([xi - width * 0.45, xi + width * 0.45], [ref, ref], color="k", lw=1.4, zorder=4,
-                            label="paper" if (i, m) == (0, metrics[0]) else None)
+                    ax.plot(
+                        [xi - width * 0.45, xi + width * 0.45],
+                        [ref, ref],
+                        color="k",
+                        lw=1.4,
+                        zorder=4,
+                        label="paper" if (i, m) == (0, metrics[0]) else None,
+                    )
         ax.set_yscale("log")
         ax.set_xticks(np.arange(len(metrics)))
         ax.set_xticklabels([_metric_name(m) for m in metrics])
@@ -453,15 +578,27 @@ def ablation_bars(df: pd.DataFrame, path: str | Path,
         handles, labels = ax.get_legend_handles_labels()
         order = sorted(range(len(labels)), key=lambda i: labels[i] == "paper")  # the variants first
         handles, labels = [handles[i] for i in order], [labels[i] for i in order]
-        ax.legend(handles, labels, loc="upper left", ncol=2,
-                  title="mean over seeds; whiskers min–max" + ("; black: paper" if paper else ""), title_fontsize=6)
+        ax.legend(
+            handles,
+            labels,
+            loc="upper left",
+            ncol=2,
+            title="mean over seeds; whiskers min–max" + ("; black: paper" if paper else ""),
+            title_fontsize=6,
+        )
         ax.margins(y=0.25)
         return _save(fig, path)
 
 
-def case_bars(df: pd.DataFrame, labels: pd.Series, metrics: Sequence[str], path: str | Path,
-              paper: Mapping[str, Mapping[str, float]] | None = None, title: str | None = None,
-              hlines: Mapping[str, tuple[float, str]] | None = None) -> Path:
+def case_bars(
+    df: pd.DataFrame,
+    labels: pd.Series,
+    metrics: Sequence[str],
+    path: str | Path,
+    paper: Mapping[str, Mapping[str, float]] | None = None,
+    title: str | None = None,
+    hlines: Mapping[str, tuple[float, str]] | None = None,
+) -> Path:
     """A study's rows side by side: one panel per metric, one horizontal bar per row label
     (``labels``, aligned with ``df``; first-appearance order) = mean over ok seeds, whiskers
     min–max, ``paper`` values as black ticks, a failed row's status written in its place; a
@@ -474,8 +611,9 @@ def case_bars(df: pd.DataFrame, labels: pd.Series, metrics: Sequence[str], path:
     rows = list(dict.fromkeys(labels))
     y = np.arange(len(rows))
     with plt.rc_context(STYLE):
-        fig, axes = plt.subplots(1, len(metrics), figsize=(2.2 + 2.3 * len(metrics), 0.9 + 0.22 * len(rows)),
-                                 squeeze=False, sharey=True)
+        fig, axes = plt.subplots(
+            1, len(metrics), figsize=(2.2 + 2.3 * len(metrics), 0.9 + 0.22 * len(rows)), squeeze=False, sharey=True
+        )
         for ax, m in zip(axes[0], metrics):
             mean, lo, hi, notes = [], [], [], []
             for r in rows:
@@ -488,10 +626,12 @@ def case_bars(df: pd.DataFrame, labels: pd.Series, metrics: Sequence[str], path:
                 bad = g["status"][g["status"] != "ok"]
                 notes.append(", ".join(f"{k} {n}/{len(g)}" for k, n in bad.value_counts().items()))
             mean, lo, hi = (np.array(a, float) for a in (mean, lo, hi))
-            ax.barh(y, np.nan_to_num(mean), 0.7, color="#0072B2", alpha=0.85, zorder=2,
-                    label="ours (mean over ok seeds)")
-            ax.errorbar(mean, y, xerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2", capsize=2,
-                        lw=0.8, zorder=3)
+            ax.barh(
+                y, np.nan_to_num(mean), 0.7, color="#0072B2", alpha=0.85, zorder=2, label="ours (mean over ok seeds)"
+            )
+            ax.errorbar(
+                mean, y, xerr=np.vstack([mean - lo, hi - mean]), fmt="none", ecolor="0.2", capsize=2, lw=0.8, zorder=3
+            )
             refs = [(paper or {}).get(r, {}).get(m) for r in rows]
             ry = [yi for yi, v in zip(y, refs) if v is not None and np.isfinite(v)]
             rv = [v for v in refs if v is not None and np.isfinite(v)]
@@ -499,7 +639,9 @@ def case_bars(df: pd.DataFrame, labels: pd.Series, metrics: Sequence[str], path:
                 ax.plot(rv, ry, "|", color="k", ms=9, mew=1.6, zorder=4, label="paper")
             for yi, note in zip(y, notes):
                 if note:
-                    ax.text(0.02, yi, note, transform=ax.get_yaxis_transform(), va="center", fontsize=6, color="#D55E00")
+                    ax.text(
+                        0.02, yi, note, transform=ax.get_yaxis_transform(), va="center", fontsize=6, color="#D55E00"
+                    )
             if hlines and m in hlines:
                 value, text = hlines[m]
                 ax.axvline(value, color="#D55E00", ls="--", lw=0.8, label=text)
@@ -534,8 +676,11 @@ def _axes_guess(df: pd.DataFrame) -> list[str]:
 def plottable_metrics(df: pd.DataFrame, axes: Sequence[str]) -> list[str]:
     """Numeric, non-bool columns that are not identity, axes or run columns."""
     skip = {"episode_id", "seed", "t_fail_s", *axes}
-    return [c for c in df.columns if c not in skip and pd.api.types.is_numeric_dtype(df[c])
-            and not pd.api.types.is_bool_dtype(df[c])]
+    return [
+        c
+        for c in df.columns
+        if c not in skip and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])
+    ]
 
 
 def check_metric_plot(df: pd.DataFrame, metric: str, x_axis: str | None, axes: Sequence[str]) -> None:
@@ -552,8 +697,14 @@ def check_metric_plot(df: pd.DataFrame, metric: str, x_axis: str | None, axes: S
         raise FigureInputError(f"--plot: {metric} has no value in any status=ok episode")
 
 
-def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | None = None,
-                axes: Sequence[str] | None = None, hline: tuple[float, str] | None = None) -> Path:
+def metric_plot(
+    df: pd.DataFrame,
+    metric: str,
+    path: str | Path,
+    x_axis: str | None = None,
+    axes: Sequence[str] | None = None,
+    hline: tuple[float, str] | None = None,
+) -> Path:
     """``metric`` against a grid axis per controller: mean ± std over ok seeds.
 
     ``axes`` are the grid/zip axis columns (default: the dotted column names); ``x_axis``
@@ -581,20 +732,39 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
                 st = sub.groupby(x_axis)[metric].agg(["mean", "std", "count"])
                 st = st.reindex([v for v in order if v in st.index])
                 x = np.array([pos[v] for v in st.index])
-                label = c if not split else f"{c}, " + ", ".join(
-                    f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
-                ax.errorbar(x, st["mean"], yerr=st["std"].fillna(0.0), color=color_of(c, names),
-                            ls=styles[k % len(styles)] if split else LINESTYLES.get(c, "-"),
-                            marker=markers[k % len(markers)], ms=3.5, capsize=2.5,
-                            label=label)
+                label = (
+                    c
+                    if not split
+                    else f"{c}, "
+                    + ", ".join(f"{a}={v}" for a, v in zip(split, key if isinstance(key, tuple) else (key,)))
+                )
+                ax.errorbar(
+                    x,
+                    st["mean"],
+                    yerr=st["std"].fillna(0.0),
+                    color=color_of(c, names),
+                    ls=styles[k % len(styles)] if split else LINESTYLES.get(c, "-"),
+                    marker=markers[k % len(markers)],
+                    ms=3.5,
+                    capsize=2.5,
+                    label=label,
+                )
         if hline is not None:
             ax.axhline(hline[0], color="#CC0000", lw=0.8, ls="--", label=hline[1])
         for v in order:  # grid values where no episode ended ok: say why nothing is drawn there
             at = df[df[x_axis] == v]
             if not (at["status"] == "ok").any():
                 why = ", ".join(sorted(map(str, pd.unique(at["status"]))))
-                ax.annotate(f"no ok episode ({why})", (pos[v], 0.5), xycoords=("data", "axes fraction"),
-                            ha="center", va="center", rotation=90, fontsize=6, color="0.35")
+                ax.annotate(
+                    f"no ok episode ({why})",
+                    (pos[v], 0.5),
+                    xycoords=("data", "axes fraction"),
+                    ha="center",
+                    va="center",
+                    rotation=90,
+                    fontsize=6,
+                    color="0.35",
+                )
         partners = [a for a in axes if a != x_axis and a not in split]
         xlabel = label_of(x_axis) + ("; with " + ", ".join(partners) if partners else "")
         ax.set_xlabel(xlabel)
@@ -609,8 +779,11 @@ def metric_plot(df: pd.DataFrame, metric: str, path: str | Path, x_axis: str | N
             ax.set_xticks(ticks)
             ax.set_xticklabels([f"{v:g}" for v in order])
         n_seeds = ok.groupby(["controller", *axes])[metric].count()
-        seeds = f"{int(n_seeds.min())}–{int(n_seeds.max())}" if len(n_seeds) and n_seeds.min() != n_seeds.max() \
+        seeds = (
+            f"{int(n_seeds.min())}–{int(n_seeds.max())}"
+            if len(n_seeds) and n_seeds.min() != n_seeds.max()
             else (f"{int(n_seeds.min())}" if len(n_seeds) else "0")
+        )
         ax.set_title(f"{metric} vs {x_axis}: mean ± std over {seeds} ok seed(s)", loc="left")
         handles, labels = ax.get_legend_handles_labels()
         below = len(labels) > 6 or max(map(len, labels), default=0) > 40

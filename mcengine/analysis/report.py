@@ -24,8 +24,17 @@ import pandas as pd
 from mcengine.metrics import MAIN_METRICS  # the declared list (metrics.Metric.main)
 from mcengine.results.store import fixed_columns, read_results
 
-__all__ = ["MAIN_METRICS", "UnknownMetricError", "metric_columns", "summarize", "fmt_num", "fmt_mean_std", "markdown_table", "render",
-           "report_text"]
+__all__ = [
+    "MAIN_METRICS",
+    "UnknownMetricError",
+    "metric_columns",
+    "summarize",
+    "fmt_num",
+    "fmt_mean_std",
+    "markdown_table",
+    "render",
+    "report_text",
+]
 
 FORMATS = ("table", "markdown", "csv")
 
@@ -46,7 +55,11 @@ def axes_of(df: pd.DataFrame, meta: dict[str, Any] | None = None) -> list[str]:
 
 def metric_columns(df: pd.DataFrame, axes: Sequence[str]) -> list[str]:
     fixed = set(fixed_columns(axes))
-    return [c for c in df.columns if c not in fixed and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])]
+    return [
+        c
+        for c in df.columns
+        if c not in fixed and pd.api.types.is_numeric_dtype(df[c]) and not pd.api.types.is_bool_dtype(df[c])
+    ]
 
 
 def _hashable(v: Any) -> Any:

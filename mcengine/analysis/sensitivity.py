@@ -101,7 +101,9 @@ def load_design(results_dir: str | Path) -> tuple[pd.DataFrame, DesignConfig, di
         )
     missing = [c for c in ("design_row", "status", *design.parameters) if c not in df.columns]
     if missing:
-        raise ConfigError(f"{results_dir}: columns {', '.join(missing)} are missing; not a design sweep of this mcengine")
+        raise ConfigError(
+            f"{results_dir}: columns {', '.join(missing)} are missing; not a design sweep of this mcengine"
+        )
     return df, design, cfg
 
 
@@ -129,14 +131,18 @@ def _apply_on_fail(values: pd.Series, ok: pd.Series, policy: Any, controller: st
         )
     if policy == "worst":
         if not ok.any():
-            raise SensitivityError(f"{controller}: every episode failed; on_fail: worst has no status-ok value of {output!r}")
+            raise SensitivityError(
+                f"{controller}: every episode failed; on_fail: worst has no status-ok value of {output!r}"
+            )
         fill = float(values[ok].max())
     else:
         fill = float(policy)
     return values.astype(float).where(ok, fill)
 
 
-def responses(df: pd.DataFrame, design: DesignConfig, controller: str) -> tuple[pd.DataFrame, np.ndarray, dict[str, float]]:
+def responses(
+    df: pd.DataFrame, design: DesignConfig, controller: str
+) -> tuple[pd.DataFrame, np.ndarray, dict[str, float]]:
     """Per design row (index ``design_row``, sorted): each output after on_fail, averaged over
     seeds, and ``failed``; the sample matrix X (rows, parameters); the failure rate per output."""
     sub = df[df["controller"] == controller].sort_values(["design_row", "seed"], kind="stable")
@@ -178,7 +184,9 @@ def base_sizes(n: int) -> list[int]:
     return sorted({b for b in (n // 4, n // 2, n) if b >= 2})
 
 
-def _analyze(design: DesignConfig, X: np.ndarray, y: np.ndarray, n_base: int, bootstrap: int, seed: int) -> dict[str, Any]:
+def _analyze(
+    design: DesignConfig, X: np.ndarray, y: np.ndarray, n_base: int, bootstrap: int, seed: int
+) -> dict[str, Any]:
     from mcengine.config.design import rows_per_group
 
     rows = n_base * rows_per_group(design)
@@ -188,16 +196,34 @@ def _analyze(design: DesignConfig, X: np.ndarray, y: np.ndarray, n_base: int, bo
         if design.method == "sobol":
             from SALib.analyze import sobol
 
-            return sobol.analyze(problem, y[:rows], calc_second_order=design.second_order,
-                                 num_resamples=bootstrap, conf_level=CONF_LEVEL, seed=seed)
+            return sobol.analyze(
+                problem,
+                y[:rows],
+                calc_second_order=design.second_order,
+                num_resamples=bootstrap,
+                conf_level=CONF_LEVEL,
+                seed=seed,
+            )
         from SALib.analyze import morris
 
-        return morris.analyze(problem, X[:rows], y[:rows], num_resamples=bootstrap, conf_level=CONF_LEVEL,
-                              num_levels=design.levels, seed=seed)
+        return morris.analyze(
+            problem,
+            X[:rows],
+            y[:rows],
+            num_resamples=bootstrap,
+            conf_level=CONF_LEVEL,
+            num_levels=design.levels,
+            seed=seed,
+        )
 
 
-def compute_indices(df: pd.DataFrame, design: DesignConfig, bootstrap: int = 100, seed: int = 1,
-                    controllers: Sequence[str] | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+def compute_indices(
+    df: pd.DataFrame,
+    design: DesignConfig,
+    bootstrap: int = 100,
+    seed: int = 1,
+    controllers: Sequence[str] | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """(indices, s2): one row per (controller, output, parameter, n_base); S2 pairs (sobol second order)."""
     controllers = list(controllers) if controllers is not None else list(dict.fromkeys(df["controller"]))
     names = list(design.parameters)
@@ -220,12 +246,17 @@ def compute_indices(df: pd.DataFrame, design: DesignConfig, bootstrap: int = 100
                 if design.method == "sobol" and design.second_order:
                     for j in range(len(names)):
                         for k in range(j + 1, len(names)):
-                            s2_rows.append({
-                                "controller": controller, "output": output, "parameter": names[j],
-                                "parameter_2": names[k], "n_base": n_base,
-                                "S2": math.nan if res is None else float(res["S2"][j, k]),
-                                "S2_conf": math.nan if res is None else float(res["S2_conf"][j, k]),
-                            })
+                            s2_rows.append(
+                                {
+                                    "controller": controller,
+                                    "output": output,
+                                    "parameter": names[j],
+                                    "parameter_2": names[k],
+                                    "n_base": n_base,
+                                    "S2": math.nan if res is None else float(res["S2"][j, k]),
+                                    "S2_conf": math.nan if res is None else float(res["S2_conf"][j, k]),
+                                }
+                            )
     return pd.DataFrame(rows), pd.DataFrame(s2_rows)
 
 
@@ -241,10 +272,14 @@ def table_text(ind: pd.DataFrame, design: DesignConfig, bootstrap: int) -> str:
     n = design.n
     main_cols = ("S1", "ST") if design.method == "sobol" else ("mu_star",)
     lines = []
-    how = (f"SALib {design.method}.analyze; ± = {int(CONF_LEVEL * 100)} % bootstrap normal-approximation "
-           f"half-width ({bootstrap} resamples)")
-    lines.append(f"{design.method} design, n = {n} ({'base samples' if design.method == 'sobol' else 'trajectories'}), "
-                 f"noise {design.noise}, on_fail {design.on_fail}; {how}")
+    how = (
+        f"SALib {design.method}.analyze; ± = {int(CONF_LEVEL * 100)} % bootstrap normal-approximation "
+        f"half-width ({bootstrap} resamples)"
+    )
+    lines.append(
+        f"{design.method} design, n = {n} ({'base samples' if design.method == 'sobol' else 'trajectories'}), "
+        f"noise {design.noise}, on_fail {design.on_fail}; {how}"
+    )
     for (controller, output), g in ind.groupby(["controller", "output"], sort=False):
         full = g[g.n_base == g.n_base.max()].set_index("parameter")
         rate = float(g["fail_rate"].iloc[0])
@@ -295,8 +330,9 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
     controllers = list(dict.fromkeys(full["controller"]))
     params = list(design.parameters)
     nrow, ncol = len(controllers), len(outputs)
-    fig, axes = plt.subplots(nrow, ncol, figsize=(3.6 * ncol + 1.6, (0.24 * len(params) + 1.1) * nrow),
-                             squeeze=False, sharey=True)
+    fig, axes = plt.subplots(
+        nrow, ncol, figsize=(3.6 * ncol + 1.6, (0.24 * len(params) + 1.1) * nrow), squeeze=False, sharey=True
+    )
     if design.method == "sobol":
         series = [("S1", "S1 (first order)"), ("ST", "ST (total)")]
     else:
@@ -309,8 +345,16 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
             ax = axes[r, c]
             g = full[(full.output == output) & (full.controller == controller)].set_index("parameter").reindex(params)
             for k, (col, label) in enumerate(series):
-                ax.barh(y - 0.4 + height * (k + 0.5), g[col].to_numpy(), height, xerr=g[f"{col}_conf"].to_numpy(),
-                        capsize=2, label=label, color=colors[k], error_kw={"elinewidth": 0.8})
+                ax.barh(
+                    y - 0.4 + height * (k + 0.5),
+                    g[col].to_numpy(),
+                    height,
+                    xerr=g[f"{col}_conf"].to_numpy(),
+                    capsize=2,
+                    label=label,
+                    color=colors[k],
+                    error_kw={"elinewidth": 0.8},
+                )
             unit = _unit(output)
             rate = float(g["fail_rate"].dropna().iloc[0]) if g["fail_rate"].notna().any() else 0.0
             ax.set_title(f"{controller}: {output}" + (f" (fail {rate:.0%})" if rate > 0 else ""), fontsize=8)
@@ -318,8 +362,16 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
             ax.set_ylim(len(params) - 0.5, -0.5)
             ax.tick_params(axis="x", labelsize=7)
             if g[[col for col, _ in series]].isna().all().all():
-                ax.text(0.5, 0.5, f"constant response ({rate:.0%} failed):\nindices undefined", ha="center",
-                        va="center", transform=ax.transAxes, color="0.3", fontsize=8)
+                ax.text(
+                    0.5,
+                    0.5,
+                    f"constant response ({rate:.0%} failed):\nindices undefined",
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                    color="0.3",
+                    fontsize=8,
+                )
                 ax.set_xticks([])
                 continue
             ax.axvline(0, color="0.3", lw=0.6)
@@ -333,9 +385,11 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
             ax.grid(axis="x", alpha=0.3)
             if len(series) > 1 and r == 0 and c == 0:
                 ax.legend(fontsize=7)
-    fig.suptitle(f"{design.method} indices, n = {design.n}; whiskers: {int(CONF_LEVEL * 100)} % bootstrap CI "
-                 f"(SALib normal approx., {bootstrap} resamples)" + ("; no episode failed" if no_failures else ""),
-                 fontsize=10)
+    fig.suptitle(
+        f"{design.method} indices, n = {design.n}; whiskers: {int(CONF_LEVEL * 100)} % bootstrap CI "
+        f"(SALib normal approx., {bootstrap} resamples)" + ("; no episode failed" if no_failures else ""),
+        fontsize=10,
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -344,16 +398,19 @@ def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) ->
 # --------------------------------------------------------------------------- command
 
 
-def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 1,
-                quiet: bool = False) -> tuple[pd.DataFrame, pd.DataFrame, Path]:
+def sensitivity(
+    results_dir: str | Path, out_dir: str | Path | None = None, bootstrap: int = 100, seed: int = 1, quiet: bool = False
+) -> tuple[pd.DataFrame, pd.DataFrame, Path]:
     """Compute, print and write the indices; return (indices, s2, output directory)."""
     import sys
 
     if bootstrap < 2:
         raise ConfigError(f"--bootstrap: given {bootstrap}; the confidence half-widths need at least 2 resamples")
     if seed < 1:
-        raise ConfigError(f"--seed: given {seed}; must be >= 1 (SALib's sobol.analyze treats seed 0 as "
-                          "'unseeded', so its confidence half-widths would not be reproducible)")
+        raise ConfigError(
+            f"--seed: given {seed}; must be >= 1 (SALib's sobol.analyze treats seed 0 as "
+            "'unseeded', so its confidence half-widths would not be reproducible)"
+        )
     from mcengine.results import outdir
 
     # the output first (not a file, not the dataset or inside it, creatable), then the
@@ -373,7 +430,9 @@ def sensitivity(results_dir: str | Path, out_dir: str | Path | None = None, boot
         full = s2[s2.n_base == s2.n_base.max()]
         print("\nsecond order (full n):\n" + full.drop(columns="n_base").to_string(index=False), flush=True)
     if not quiet:
-        print(f"wrote {out}/indices.parquet{' and indices_s2.parquet' if len(s2) else ''}, indices.png", file=sys.stderr)
+        print(
+            f"wrote {out}/indices.parquet{' and indices_s2.parquet' if len(s2) else ''}, indices.png", file=sys.stderr
+        )
     return ind, s2, out
 
 

@@ -1,6 +1,6 @@
 """Backend ``ray``: a sweep's chunks run on long-lived Ray actors; the driver commits them.
 
-The driver (``mcengine.sweep.run_sweep``) plans and checks the sweep exactly as for the
+The driver (``mcengine.studies.sweep.run_sweep``) plans and checks the sweep exactly as for the
 local backends; :func:`run_chunks` then starts (or joins) Ray, creates ``ray.actors``
 :class:`ChunkWorker` actors and keeps each one fed with up to :data:`DEPTH` chunks.
 An actor runs a chunk with ``mcengine.episode.run_episodes(specs, ray.inner_backend)``
@@ -40,9 +40,9 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from mcengine import compile_cache
 from mcengine.config.schema import RAY_INSTALL_HINT, ConfigError, Issue, RaySettings
 from mcengine.results import provenance
+from mcengine.rollout import compile_cache
 
 __all__ = ["DEPTH", "ChunkWorker", "actor_layout", "import_ray", "run_chunks"]
 
@@ -113,8 +113,10 @@ class ChunkWorker:
             "node_id": ctx.get_node_id(),
             "actor_id": ctx.get_actor_id(),
             "gpu_ids": [str(g) for g in ray.get_gpu_ids()],
-            **{k: facts.get(k) for k in ("device", "jax_backend", "jax_device_count", "python",
-                                         "git_commit", "git_dirty")},
+            **{
+                k: facts.get(k)
+                for k in ("device", "jax_backend", "jax_device_count", "python", "git_commit", "git_dirty")
+            },
             "versions": facts["versions"],
         }
 
@@ -139,8 +141,15 @@ def actor_layout(settings: RaySettings, resources: Mapping[str, float]) -> tuple
         n = int(cpus // cpa)
     where = "ray.actors" if settings.actors is not None else ("ray.gpus_per_actor" if gpa > 0 else "ray.cpus_per_actor")
     if n < 1 or n * cpa > cpus + 1e-9 or n * gpa > gpus + 1e-9:
-        raise ConfigError([Issue(where, f"{max(n, 0)} actors x ({cpa:g} CPU, {gpa:g} GPU) do not fit the Ray cluster "
-                                 f"({cpus:g} CPUs, {gpus:g} GPUs); lower ray.actors or the per-actor resources")])
+        raise ConfigError(
+            [
+                Issue(
+                    where,
+                    f"{max(n, 0)} actors x ({cpa:g} CPU, {gpa:g} GPU) do not fit the Ray cluster "
+                    f"({cpus:g} CPUs, {gpus:g} GPUs); lower ray.actors or the per-actor resources",
+                )
+            ]
+        )
     env = {"PYTHONPATH": os.pathsep.join(p for p in (PACKAGE_PARENT, os.environ.get("PYTHONPATH", "")) if p)}
     env.update(compile_cache.for_workers())  # the driver's persistent compilation cache, if any
     if gpa == 0:
@@ -177,7 +186,7 @@ def start_ray(settings: RaySettings, quiet: bool):
     ray = import_ray()
     if ray.is_initialized():
         return ray, False
-    from mcengine.sweep import SweepError
+    from mcengine.studies.sweep import SweepError
 
     try:
         ray.init(address=settings.address, logging_level="WARNING", log_to_driver=not quiet, include_dashboard=False)
@@ -189,13 +198,17 @@ def start_ray(settings: RaySettings, quiet: bool):
 
 def run_chunks(store, pending: Sequence[int], bar, runner: Runner | None = None, quiet: bool = False) -> None:
     """Run ``pending`` chunks of ``store.plan`` on Ray actors, committing each as it returns."""
-    from mcengine.sweep import SweepError
+    from mcengine.studies.sweep import SweepError
 
     plan = store.plan
     settings: RaySettings = plan.config.ray
     if _jax_initialised_in_driver() and not quiet:
-        print("warning: JAX was initialised in the driver before Ray started; on a GPU host it holds "
-              "memory the actors need", file=sys.stderr, flush=True)
+        print(
+            "warning: JAX was initialised in the driver before Ray started; on a GPU host it holds "
+            "memory the actors need",
+            file=sys.stderr,
+            flush=True,
+        )
     ray, started = start_ray(settings, quiet)
     actors: list[Any] = []
     try:
@@ -247,8 +260,12 @@ def run_chunks(store, pending: Sequence[int], bar, runner: Runner | None = None,
             if base is None:
                 base = {**provenance.collect("ray", store.plan.config), "sweep_started_at": provenance.now()}
             worker = {**out["worker"], "submit_to_result_seconds": time.perf_counter() - t_submit}
-            prov = {**base, **{k: worker.get(k) for k in ("device", "jax_backend", "jax_device_count")},
-                    "ray": info, "worker": worker}
+            prov = {
+                **base,
+                **{k: worker.get(k) for k in ("device", "jax_backend", "jax_device_count")},
+                "ray": info,
+                "worker": worker,
+            }
             store.write_chunk(index, out["rows"], prov)
             bar.update(len(r))
             if queue:

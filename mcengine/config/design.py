@@ -49,8 +49,16 @@ from mcengine.config.schema import (
 if TYPE_CHECKING:
     from mcengine.config.schema import StudyConfig
 
-__all__ = ["DesignPoint", "design_issues", "design_points", "salib_problem", "unit_samples", "block_labels", "rows_per_group",
-           "n_rows"]
+__all__ = [
+    "DesignPoint",
+    "design_issues",
+    "design_points",
+    "salib_problem",
+    "unit_samples",
+    "block_labels",
+    "rows_per_group",
+    "n_rows",
+]
 
 DESIGN_COLUMNS = ("design_row", "design_block")
 
@@ -180,7 +188,7 @@ def _structure_keys(base: dict, path: str, value: Any, controllers: list[str]) -
     return [structure_key(params, c) for c in controllers]
 
 
-def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
+def design_issues(config: StudyConfig, base: dict) -> list[Issue]:
     """Every problem of ``config.design`` in the context of the whole study (dotted paths)."""
     from mcengine.control.registry import CONTROLLERS
     from mcengine.metrics import metric_columns
@@ -190,12 +198,22 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
     issues: list[Issue] = []
     if config.grid or config.zip:
         given = ", ".join([f"grid.{k}" for k in config.grid] + [f"zip.{k}" for k in config.zip])
-        issues.append(Issue("design", f"a design replaces grid: and zip: (its rows are the points); remove {given} "
-                            "or sample them as design.parameters"))
+        issues.append(
+            Issue(
+                "design",
+                f"a design replaces grid: and zip: (its rows are the points); remove {given} "
+                "or sample them as design.parameters",
+            )
+        )
     if d.method == "sobol" and (d.n < 4 or d.n & (d.n - 1)):
         p2 = 1 << max(2, round(math.log2(max(d.n, 1))))
-        issues.append(Issue("design.n", f"given {d.n}: sobol needs a power of two >= 4 (the Sobol' sequence's balance "
-                            f"properties, and the n/4, n/2 convergence prefixes), e.g. {p2}"))
+        issues.append(
+            Issue(
+                "design.n",
+                f"given {d.n}: sobol needs a power of two >= 4 (the Sobol' sequence's balance "
+                f"properties, and the n/4, n/2 convergence prefixes), e.g. {p2}",
+            )
+        )
     if d.method == "morris" and d.n < 2:
         issues.append(Issue("design.n", f"given {d.n}: morris needs at least 2 trajectories"))
     if d.method == "latin" and d.n < 2:
@@ -205,8 +223,13 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
     if d.method == "sobol" and d.second_order and len(d.parameters) < 2:
         issues.append(Issue("design.second_order", "second-order indices need at least 2 parameters"))
     if d.noise == "per_row" and config.seeds.count != 1:
-        issues.append(Issue("seeds.count", f"given {config.seeds.count}: with design.noise: per_row, row i runs seed "
-                            "seeds.start + i, so seeds.count must be 1 (use noise: common to run every seed on every row)"))
+        issues.append(
+            Issue(
+                "seeds.count",
+                f"given {config.seeds.count}: with design.noise: per_row, row i runs seed "
+                "seeds.start + i, so seeds.count must be 1 (use noise: common to run every seed on every row)",
+            )
+        )
 
     known = [c for c in config.controllers if c in CONTROLLERS]
     for path, p in d.parameters.items():
@@ -217,22 +240,36 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
             continue
         kind = _numeric_type(leaf)
         if kind is None:
-            issues.append(Issue(where, f"`{path}` is not a numeric key ({describe_field(leaf.info, path)}); "
-                                "a design samples numbers only (use a separate study per choice)"))
+            issues.append(
+                Issue(
+                    where,
+                    f"`{path}` is not a numeric key ({describe_field(leaf.info, path)}); "
+                    "a design samples numbers only (use a separate study per choice)",
+                )
+            )
             continue
         lo, hi = p.bounds
         if not lo < hi:
-            issues.append(Issue(where, f"bounds {fmt_value([lo, hi])} are empty or inverted; give [lo, hi] with lo < hi"))
+            issues.append(
+                Issue(where, f"bounds {fmt_value([lo, hi])} are empty or inverted; give [lo, hi] with lo < hi")
+            )
             continue
         if kind is int and p.step is None:
             issues.append(Issue(where, f"`{path}` is an integer key; give {{bounds: [lo, hi], step: 1}}"))
             continue
         if p.step is not None and p.step > hi - lo:
-            issues.append(Issue(f"{where}.step", f"step {fmt_value(p.step)} is larger than hi - lo = {fmt_value(hi - lo)}"))
+            issues.append(
+                Issue(f"{where}.step", f"step {fmt_value(p.step)} is larger than hi - lo = {fmt_value(hi - lo)}")
+            )
             continue
         if p.step is not None and d.method == "morris" and n_levels(lo, hi, p.step) < d.levels:
-            issues.append(Issue(f"{where}.step", f"gives {n_levels(lo, hi, p.step)} levels, fewer than design.levels = "
-                                f"{d.levels}: some Morris steps would not move it (use a smaller step or fewer levels)"))
+            issues.append(
+                Issue(
+                    f"{where}.step",
+                    f"gives {n_levels(lo, hi, p.step)} levels, fewer than design.levels = "
+                    f"{d.levels}: some Morris steps would not move it (use a smaller step or fewer levels)",
+                )
+            )
             continue
         hi_value = hi if p.step is None else lo + (n_levels(lo, hi, p.step) - 1) * p.step
         bad = False
@@ -241,8 +278,13 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
                 validate_leaf(base, leaf, int(round(v)) if kind is int else v)
             except ValidationError as e:
                 why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
-                issues.append(Issue(where, f"{name} = {fmt_value(v)} is not a valid value: {why} "
-                                    f"(allowed: {describe_field(leaf.info, path)})"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"{name} = {fmt_value(v)} is not a valid value: {why} "
+                        f"(allowed: {describe_field(leaf.info, path)})",
+                    )
+                )
                 bad = True
         if bad or not known:
             continue
@@ -251,9 +293,14 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
         if keys_lo is not None and keys_hi is not None:
             differ = [c for c, a, b in zip(known, keys_lo, keys_hi) if a != b]
             if differ:
-                issues.append(Issue(where, f"`{path}` is structural for {', '.join(differ)}: each sampled value would "
-                                    "compile its own rollout (one compile per design row); sample only data keys, and "
-                                    "sweep this one with grid: in separate studies"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"`{path}` is structural for {', '.join(differ)}: each sampled value would "
+                        "compile its own rollout (one compile per design row); sample only data keys, and "
+                        "sweep this one with grid: in separate studies",
+                    )
+                )
 
     dofs = {CONTROLLERS[c].dof for c in known} or {config.plant.dof}
     allowed = [m for m in metric_columns(min(dofs)) if all(m in metric_columns(x) for x in dofs)]
@@ -263,20 +310,27 @@ def design_issues(config: "StudyConfig", base: dict) -> list[Issue]:
             issues.append(Issue(f"design.outputs[{i}]", f"output {name!r} is listed twice"))
         seen.add(name)
         if name == "failed":
-            issues.append(Issue(f"design.outputs[{i}]", "`failed` (the failure indicator) is always analysed; do not list it"))
+            issues.append(
+                Issue(f"design.outputs[{i}]", "`failed` (the failure indicator) is always analysed; do not list it")
+            )
         elif name not in allowed:
             import difflib
 
             close = difflib.get_close_matches(name, allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            issues.append(Issue(f"design.outputs[{i}]", f"{name!r} is not a metric of the {'/'.join(map(str, sorted(dofs)))}-DOF "
-                                f"controllers{hint}; metrics: {', '.join(allowed)}"))
+            issues.append(
+                Issue(
+                    f"design.outputs[{i}]",
+                    f"{name!r} is not a metric of the {'/'.join(map(str, sorted(dofs)))}-DOF "
+                    f"controllers{hint}; metrics: {', '.join(allowed)}",
+                )
+            )
         else:
             issues += _window_issues(config, i, name)
     return issues
 
 
-def _window_issues(config: "StudyConfig", i: int, name: str) -> list[Issue]:
+def _window_issues(config: StudyConfig, i: int, name: str) -> list[Issue]:
     """An output measured in a window that starts at or after the episode's end is NaN on
     every row (no tick in the window), so the analysis would have nothing to analyse; the
     boundary and gradient commands refuse such a metric the same way. With ``duration_s``
@@ -285,12 +339,20 @@ def _window_issues(config: "StudyConfig", i: int, name: str) -> list[Issue]:
 
     windows = {m.window for m in METRICS if m.name == name} - {"all"}
     sampled = config.design.parameters.get("duration_s")
-    shortest, which = (sampled.bounds[0], "the lower bound of design.parameters.duration_s") if sampled is not None \
+    shortest, which = (
+        (sampled.bounds[0], "the lower bound of design.parameters.duration_s")
+        if sampled is not None
         else (config.duration_s, "duration_s")
+    )
     for w in sorted(windows):
         start = getattr(config.task, f"{w}_window_s")[0]
         if shortest <= start:
-            return [Issue(f"design.outputs[{i}]", f"{name!r} is measured in the {w} window, which starts at "
-                          f"task.{w}_window_s[0] = {start:g} s, but {which} = {shortest:g} s ends the episode "
-                          "before it (the output would be NaN on every row); lengthen duration_s or move the window")]
+            return [
+                Issue(
+                    f"design.outputs[{i}]",
+                    f"{name!r} is measured in the {w} window, which starts at "
+                    f"task.{w}_window_s[0] = {start:g} s, but {which} = {shortest:g} s ends the episode "
+                    "before it (the output would be NaN on every row); lengthen duration_s or move the window",
+                )
+            ]
     return []

@@ -102,9 +102,11 @@ def _yaml_error_text(err: yaml.YAMLError) -> str:
     tag = re.match(r"could not determine a constructor for the tag '([^']*)'", problem)
     if isinstance(err, yaml.constructor.ConstructorError) and tag:
         name = tag.group(1)
-        name = "!!" + name[len(_TAG_PREFIX):] if name.startswith(_TAG_PREFIX) else name
-        return (f"unsupported YAML tag {shorten(repr(name), 80)}{at}: a config holds plain values only (mappings, lists, strings, "
-                "numbers, true/false, null); tags that build objects are not read")
+        name = "!!" + name[len(_TAG_PREFIX) :] if name.startswith(_TAG_PREFIX) else name
+        return (
+            f"unsupported YAML tag {shorten(repr(name), 80)}{at}: a config holds plain values only (mappings, lists, strings, "
+            "numbers, true/false, null); tags that build objects are not read"
+        )
     context, cmark = getattr(err, "context", None), getattr(err, "context_mark", None)
     if context and cmark is not None and (mark is None or cmark.line != mark.line or cmark.column != mark.column):
         context += f" started at line {cmark.line + 1}, column {cmark.column + 1}"
@@ -156,7 +158,12 @@ def _split_override(text: str) -> tuple[str, str]:
     key = key.strip()
     if not sep or not key or any(not part for part in key.split(".")):
         raise ConfigError(
-            [Issue("", f"override {quote_text(text)} is not KEY=VALUE with a dotted KEY, e.g. seeds.count=30 or grid.sensor.noise_um=[5,10]")]
+            [
+                Issue(
+                    "",
+                    f"override {quote_text(text)} is not KEY=VALUE with a dotted KEY, e.g. seeds.count=30 or grid.sensor.noise_um=[5,10]",
+                )
+            ]
         )
     return key, value
 
@@ -184,7 +191,12 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict
             if not isinstance(nxt, dict):
                 prefix = ".".join(parts[: depth + 1])
                 raise ConfigError(
-                    [Issue(key, f"cannot set it: `{prefix}` is a value ({fmt_value(nxt)}), not a section (override {quote_text(text)})")]
+                    [
+                        Issue(
+                            key,
+                            f"cannot set it: `{prefix}` is a value ({fmt_value(nxt)}), not a section (override {quote_text(text)})",
+                        )
+                    ]
                 )
             node = nxt
         node[parts[-1]] = value
@@ -202,7 +214,9 @@ def _mention_override(issue: Issue, origin: dict[str, str]) -> Issue:
     return issue
 
 
-def validate_config(raw: dict[str, Any], source: str | None = None, origin: dict[str, str] | None = None) -> StudyConfig:
+def validate_config(
+    raw: dict[str, Any], source: str | None = None, origin: dict[str, str] | None = None
+) -> StudyConfig:
     """Validate a raw mapping; raise one ConfigError listing every problem found."""
     origin = origin or {}
     try:
@@ -221,6 +235,7 @@ def resolve_trace_paths(raw: dict[str, Any], base_dir: str | Path) -> dict[str, 
     """``raw`` with every relative trace path (``surface.trace``, and the values of a
     ``grid``/``zip`` axis ``surface.trace``) joined to ``base_dir``; anything not a string
     is left for validation to report."""
+
     def fix(v: Any) -> Any:
         return os.path.join(base_dir, v) if isinstance(v, str) and v and not os.path.isabs(v) else v
 

@@ -123,7 +123,7 @@ class Plan:
         for i in range(self.n_chunks):
             yield i, self.chunk(i)
 
-    def rechunk(self, chunk_size: int) -> "Plan":
+    def rechunk(self, chunk_size: int) -> Plan:
         """The same episodes cut into chunks of another size."""
         return Plan(self.config, self.points, self.params, chunk_size)
 

@@ -139,7 +139,7 @@ class ConfigError(Exception):
         self.source = source
         super().__init__(str(self))
 
-    def with_source(self, source: str | None) -> "ConfigError":
+    def with_source(self, source: str | None) -> ConfigError:
         return ConfigError(self.issues, source or self.source)
 
     def __str__(self) -> str:
@@ -271,9 +271,13 @@ def describe_type(ann: Any) -> str:
     origin = typing.get_origin(ann)
     args = typing.get_args(ann)
     if origin is Annotated:  # e.g. Annotated[int, Field(ge=1)]: the type and its bounds
-        bounds = [f"{op} {fmt_value(getattr(m, attr))}" for fi in args[1:]
-                  for m in (fi.metadata if isinstance(fi, FieldInfo) else [fi])
-                  for cls, attr, op in _BOUNDS if isinstance(m, cls)]
+        bounds = [
+            f"{op} {fmt_value(getattr(m, attr))}"
+            for fi in args[1:]
+            for m in (fi.metadata if isinstance(fi, FieldInfo) else [fi])
+            for cls, attr, op in _BOUNDS
+            if isinstance(m, cls)
+        ]
         return describe_type(args[0]) + (" " + " and ".join(bounds) if bounds else "")
     if origin is Literal:
         return "one of " + ", ".join(fmt_value(a) for a in args)
@@ -303,7 +307,12 @@ def describe_type(ann: Any) -> str:
     return getattr(ann, "__name__", str(ann))
 
 
-_BOUNDS = ((annotated_types.Gt, "gt", ">"), (annotated_types.Ge, "ge", ">="), (annotated_types.Lt, "lt", "<"), (annotated_types.Le, "le", "<="))
+_BOUNDS = (
+    (annotated_types.Gt, "gt", ">"),
+    (annotated_types.Ge, "ge", ">="),
+    (annotated_types.Lt, "lt", "<"),
+    (annotated_types.Le, "le", "<="),
+)
 
 
 def describe_field(info: FieldInfo, path: str | None = None) -> str:
@@ -357,8 +366,10 @@ def _seed_problem(value: Any, what: str) -> str | None:
     if value < 0:
         return f"given {fmt_value(value)}: {what} must be >= 0"
     if value > SEED_MAX:
-        return (f"given {value}: {what} must be <= {SEED_MAX} (2**32 - 1): episode noise is keyed by the seed's "
-                f"32 bits, so seed {value} would repeat seed {value % 2**32}")
+        return (
+            f"given {value}: {what} must be <= {SEED_MAX} (2**32 - 1): episode noise is keyed by the seed's "
+            f"32 bits, so seed {value} would repeat seed {value % 2**32}"
+        )
     return None
 
 
@@ -400,7 +411,9 @@ class DesignParameter(_Frozen):
     ``lo, lo + step, ...`` (each level equally likely; the levels must stay <= hi)."""
 
     bounds: tuple[float, float] = Field(description="[lo, hi], lo < hi, both valid values of the key")
-    step: float | None = Field(None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)")
+    step: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)"
+    )
 
     @model_validator(mode="before")
     @classmethod
@@ -428,8 +441,13 @@ class DesignConfig(_Frozen):
     )
     n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
     second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
-    seed: StrictInt = Field(0, ge=0, le=SEED_MAX, description="sampler seed (Sobol' scramble / morris / LHS): "
-                            "bit-reproducible design (0 .. 2**32 - 1, NumPy's seed range)")
+    seed: StrictInt = Field(
+        0,
+        ge=0,
+        le=SEED_MAX,
+        description="sampler seed (Sobol' scramble / morris / LHS): "
+        "bit-reproducible design (0 .. 2**32 - 1, NumPy's seed range)",
+    )
     levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
     noise: Literal["common", "per_row"] = Field(
         "common",
@@ -439,7 +457,9 @@ class DesignConfig(_Frozen):
     on_fail: Literal["error", "worst"] | float = Field(
         "error", description="metrics of status != ok episodes: error, worst (max over ok episodes), or a number"
     )
-    parameters: dict[str, DesignParameter] = Field(min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}")
+    parameters: dict[str, DesignParameter] = Field(
+        min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}"
+    )
     outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
 
     @field_validator("on_fail", mode="plain")
@@ -490,8 +510,11 @@ def _status_names() -> tuple[str, ...]:
 def parse_condition(text: str) -> Condition:
     """``'status != ok'`` / ``'rms_e_contact_um > 20'`` -> :class:`Condition`; ValueError otherwise."""
     m = _COND_RE.match(text)
-    usage = ("write `status != ok` (or `status == <status>`, statuses: " + ", ".join(_status_names())
-             + ") or `<metric> <op> <number>` with op one of >, >=, <, <=, e.g. `rms_e_contact_um > 20`")
+    usage = (
+        "write `status != ok` (or `status == <status>`, statuses: "
+        + ", ".join(_status_names())
+        + ") or `<metric> <op> <number>` with op one of >, >=, <, <=, e.g. `rms_e_contact_um > 20`"
+    )
     if m is None:
         raise ValueError(f"cannot parse condition {text!r}; {usage}")
     lhs, op, rhs = m.groups()
@@ -514,19 +537,24 @@ def parse_condition(text: str) -> Condition:
 
 class BoundarySpec(_Frozen):
     """``boundary:``: where ``condition`` flips along ``parameter`` inside ``bracket``, by
-    batched k-section (``mcengine boundary``; see :mod:`mcengine.boundary`)."""
+    batched k-section (``mcengine boundary``; see :mod:`mcengine.studies.boundary`)."""
 
     parameter: str = Field(description="dotted Params path of the numeric parameter searched along")
     bracket: tuple[float, float] = Field(description="[lo, hi], increasing; both ends valid values of `parameter`")
-    condition: str = Field(description="`status != ok`, `status == <status>` or `<metric> <op> <number>` (op > >= < <=)")
+    condition: str = Field(
+        description="`status != ok`, `status == <status>` or `<metric> <op> <number>` (op > >= < <=)"
+    )
     tol: float = Field(1e-4, gt=0, description="stop when the bracket is narrower than this")
     k: StrictInt = Field(7, ge=1, description="interior points per open bracket per round (width shrinks by k+1)")
     max_rounds: StrictInt = Field(20, ge=1, description="at most this many k-section rounds after the end evaluation")
     seeds_rule: Literal["any", "all"] = Field(
-        "any", description="with several seeds the condition holds at a point if it holds for any / all seeds")
+        "any", description="with several seeds the condition holds at a point if it holds for any / all seeds"
+    )
     on_fail: bool = Field(
-        True, description="metric conditions: the value of the condition for an episode whose status is not ok "
-        "(its metrics are NaN)")
+        True,
+        description="metric conditions: the value of the condition for an episode whose status is not ok "
+        "(its metrics are NaN)",
+    )
 
     @field_validator("condition")
     @classmethod
@@ -542,14 +570,18 @@ class BoundarySpec(_Frozen):
 class GradientSpec(_Frozen):
     """``gradient:``: d(output)/d(parameter) at the config's point by automatic
     differentiation of the batched rollout, checked by central differences
-    (``mcengine gradient``; see :mod:`mcengine.gradient`)."""
+    (``mcengine gradient``; see :mod:`mcengine.studies.gradient`)."""
 
     parameters: list[str] = Field(min_length=1, description="dotted Params paths of float, non-structural keys")
     outputs: list[str] = Field(min_length=1, description="smooth metrics (the rms_* columns) of the controllers' DOF")
-    fd_step: float = Field(1e-3, gt=0, le=0.1, description="relative central-difference step h / |p| (absolute where p = 0)")
+    fd_step: float = Field(
+        1e-3, gt=0, le=0.1, description="relative central-difference step h / |p| (absolute where p = 0)"
+    )
     mode: Literal["auto", "forward", "reverse"] = Field(
-        "auto", description="forward (one jvp per parameter), reverse (one vjp per seed x output), auto: "
-        "forward when parameters <= seeds x outputs")
+        "auto",
+        description="forward (one jvp per parameter), reverse (one vjp per seed x output), auto: "
+        "forward when parameters <= seeds x outputs",
+    )
 
 
 RAY_INSTALL_HINT = 'pip install -e ".[ray]"'
@@ -563,18 +595,30 @@ class RaySettings(_Frozen):
     """
 
     address: str | None = Field(
-        None, min_length=1, description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
-        "null: the RAY_ADDRESS environment variable, else a local Ray instance is started")
+        None,
+        min_length=1,
+        description="existing Ray cluster (e.g. 'auto', 'host:6379', 'ray://host:10001'); "
+        "null: the RAY_ADDRESS environment variable, else a local Ray instance is started",
+    )
     inner_backend: Literal["jax", "cpu"] = Field("jax", description="what each actor runs a chunk with")
     actors: int | None = Field(
-        None, ge=1, strict=True, description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs")
+        None,
+        ge=1,
+        strict=True,
+        description="number of actors; null: one per GPU of the cluster, else one per cpus_per_actor CPUs",
+    )
     cpus_per_actor: float = Field(1.0, gt=0, description="Ray CPUs reserved by each actor")
     gpus_per_actor: float | None = Field(
-        None, ge=0, le=1, description="Ray GPUs per actor; null: 1 where the cluster has GPUs, else 0; "
-        "below 1 actors share a GPU (JAX preallocation is then turned off)")
+        None,
+        ge=0,
+        le=1,
+        description="Ray GPUs per actor; null: 1 where the cluster has GPUs, else 0; "
+        "below 1 actors share a GPU (JAX preallocation is then turned off)",
+    )
     max_restarts: StrictInt = Field(3, ge=-1, description="restarts of a dead actor (-1: unlimited)")
     max_task_retries: StrictInt = Field(
-        3, ge=-1, description="re-runs of a chunk whose actor died while running it (-1: unlimited)")
+        3, ge=-1, description="re-runs of a chunk whose actor died while running it (-1: unlimited)"
+    )
 
 
 def _loc_path(loc: Iterable[Any]) -> str:
@@ -618,23 +662,35 @@ class StudyConfig(Params):
     seeds: SeedRange = Field(default_factory=SeedRange)
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
     chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
-    devices: Literal["all"] | Annotated[int, Field(strict=True, ge=1)] | list[Annotated[int, Field(strict=True, ge=0)]] = Field(
-        "all", description="backend=jax: shard the batch over all local devices, the first N, or these device "
-        "ids (execution only; results do not depend on it)")
+    devices: (
+        Literal["all"] | Annotated[int, Field(strict=True, ge=1)] | list[Annotated[int, Field(strict=True, ge=0)]]
+    ) = Field(
+        "all",
+        description="backend=jax: shard the batch over all local devices, the first N, or these device "
+        "ids (execution only; results do not depend on it)",
+    )
     out: str | None = Field(None, description="output directory; default results/<study>/ (execution only)")
     # exclude=True: not in model_dump, so the config hash (and the resume key) of every sweep
     # config is what it was before this section existed; a boundary config is never swept.
     boundary: BoundarySpec | None = Field(
-        None, exclude=True, description="a boundary search (`mcengine boundary`), not a sweep")
+        None, exclude=True, description="a boundary search (`mcengine boundary`), not a sweep"
+    )
     gradient: GradientSpec | None = Field(
-        None, exclude=True, description="local derivatives at the point (`mcengine gradient`), not a sweep")
+        None, exclude=True, description="local derivatives at the point (`mcengine gradient`), not a sweep"
+    )
     ray: RaySettings = Field(default_factory=RaySettings, description="settings of backend=ray")
     max_episodes: StrictInt = Field(
-        MAX_EPISODES, ge=1, description="refuse a plan of more episodes (controllers x points x seeds) than this; "
-        "raise it deliberately for a larger study (execution only)")
+        MAX_EPISODES,
+        ge=1,
+        description="refuse a plan of more episodes (controllers x points x seeds) than this; "
+        "raise it deliberately for a larger study (execution only)",
+    )
     max_points: StrictInt = Field(
-        MAX_POINTS, ge=1, description="refuse more grid/design points than this (each point's parameters are "
-        "validated and held in memory, about 12 kB each); raise it deliberately (execution only)")
+        MAX_POINTS,
+        ge=1,
+        description="refuse more grid/design points than this (each point's parameters are "
+        "validated and held in memory, about 12 kB each); raise it deliberately (execution only)",
+    )
 
     @field_validator("grid", "zip", "ray", mode="before")
     @classmethod
@@ -642,7 +698,7 @@ class StudyConfig(Params):
         return {} if v is None else v
 
     @model_validator(mode="after")
-    def _check(self) -> "StudyConfig":
+    def _check(self) -> StudyConfig:
         oversize = self._check_axis_lengths()
         if oversize:  # before validating each value of an axis (10^5 values take seconds)
             raise ConfigError(oversize)
@@ -653,8 +709,11 @@ class StudyConfig(Params):
         lengths = {p: len(v) for p, v in self.zip.items()}
         if len(set(lengths.values())) > 1:
             issues.append(
-                Issue("zip", "all zip lists must have the same length; given "
-                      + ", ".join(f"{p}: {n}" for p, n in lengths.items()))
+                Issue(
+                    "zip",
+                    "all zip lists must have the same length; given "
+                    + ", ".join(f"{p}: {n}" for p, n in lengths.items()),
+                )
             )
         for p in self.zip:
             if p in self.grid:
@@ -683,10 +742,16 @@ class StudyConfig(Params):
         ``max_points``, or (without a design) a grid/zip whose count is over ``max_points`` or
         ``max_episodes``, is refused before any of its values is validated, naming the key
         and the count."""
-        issues = [Issue(f"{kind}.{key_text(path)}", f"{len(values)} values, more than max_points = {self.max_points}: "
-                        "make the axis shorter, or raise max_points deliberately")
-                  for kind, axes in (("grid", self.grid), ("zip", self.zip)) for path, values in axes.items()
-                  if len(values) > self.max_points]
+        issues = [
+            Issue(
+                f"{kind}.{key_text(path)}",
+                f"{len(values)} values, more than max_points = {self.max_points}: "
+                "make the axis shorter, or raise max_points deliberately",
+            )
+            for kind, axes in (("grid", self.grid), ("zip", self.zip))
+            for path, values in axes.items()
+            if len(values) > self.max_points
+        ]
         if issues or self.design is not None:
             return issues
         return self._check_seeds_and_size()
@@ -712,7 +777,9 @@ class StudyConfig(Params):
                 except ValidationError as e:
                     why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
                     issues.append(
-                        Issue(f"{where}[{i}]", f"given {fmt_value(v)}: {why} (allowed: {describe_field(leaf.info, path)})")
+                        Issue(
+                            f"{where}[{i}]", f"given {fmt_value(v)}: {why} (allowed: {describe_field(leaf.info, path)})"
+                        )
                     )
                     out.append(v)
                     bad.add(i)
@@ -738,8 +805,13 @@ class StudyConfig(Params):
             if name not in CONTROLLERS and ":" not in name:
                 close = difflib.get_close_matches(name, CONTROLLERS, n=1)
                 if close:
-                    issues.append(Issue(where, f"unknown controller {name!r} (did you mean {close[0]!r}?); "
-                                        f"known: {', '.join(CONTROLLERS)}"))
+                    issues.append(
+                        Issue(
+                            where,
+                            f"unknown controller {name!r} (did you mean {close[0]!r}?); "
+                            f"known: {', '.join(CONTROLLERS)}",
+                        )
+                    )
                     continue
             try:
                 spec = registry.get(name, dofs[0])
@@ -792,14 +864,24 @@ class StudyConfig(Params):
         last = self.seeds.start + (points if per_row else self.seeds.count) - 1
         if last > SEED_MAX:
             if per_row:
-                issues.append(Issue("seeds.start", f"given {self.seeds.start}: with design.noise: per_row row i runs "
-                                    f"seed seeds.start + i, and the last of the design's {points} rows would run seed "
-                                    f"{last} > {SEED_MAX} (2**32 - 1), which repeats seed {last % 2**32}'s noise; "
-                                    f"lower seeds.start to at most {SEED_MAX - points + 1}"))
+                issues.append(
+                    Issue(
+                        "seeds.start",
+                        f"given {self.seeds.start}: with design.noise: per_row row i runs "
+                        f"seed seeds.start + i, and the last of the design's {points} rows would run seed "
+                        f"{last} > {SEED_MAX} (2**32 - 1), which repeats seed {last % 2**32}'s noise; "
+                        f"lower seeds.start to at most {SEED_MAX - points + 1}",
+                    )
+                )
             else:
-                issues.append(Issue("seeds.count", f"given {self.seeds.count} with seeds.start = {self.seeds.start}: "
-                                    f"the last seed {last} exceeds {SEED_MAX} (2**32 - 1), where the noise would "
-                                    f"repeat seed {last % 2**32}'s; lower seeds.count or seeds.start"))
+                issues.append(
+                    Issue(
+                        "seeds.count",
+                        f"given {self.seeds.count} with seeds.start = {self.seeds.start}: "
+                        f"the last seed {last} exceeds {SEED_MAX} (2**32 - 1), where the noise would "
+                        f"repeat seed {last % 2**32}'s; lower seeds.count or seeds.start",
+                    )
+                )
         if self.design is not None:
             where, what = "design.n", f"design.n = {self.design.n} gives {points} design rows"
         else:
@@ -810,17 +892,27 @@ class StudyConfig(Params):
                 where = "grid"
             what = f"{points} grid points (" + " x ".join(f"{k}: {n}" for k, n in sizes) + ")" if sizes else ""
         if points > self.max_points:
-            issues.append(Issue(where, f"{what}, more than max_points = {self.max_points}; each point is validated and "
-                                "held in memory (about 12 kB): make the study smaller, or raise max_points "
-                                "deliberately (e.g. max_points=1000000 needs about 12 GB)"))
+            issues.append(
+                Issue(
+                    where,
+                    f"{what}, more than max_points = {self.max_points}; each point is validated and "
+                    "held in memory (about 12 kB): make the study smaller, or raise max_points "
+                    "deliberately (e.g. max_points=1000000 needs about 12 GB)",
+                )
+            )
         elif episodes > self.max_episodes:
             seeds = 1 if per_row else self.seeds.count
             factors = {"controllers": len(self.controllers), where: points, "seeds.count": seeds}
             key = max(factors, key=lambda k: factors[k])
-            issues.append(Issue(key, f"the plan has {len(self.controllers)} controller(s) x {points} point(s) x "
-                                f"{seeds} seed(s) = {episodes} episodes, more than max_episodes = {self.max_episodes}; "
-                                "make the study smaller, or raise max_episodes deliberately (a key of the config "
-                                "or an override, e.g. max_episodes=100000000)"))
+            issues.append(
+                Issue(
+                    key,
+                    f"the plan has {len(self.controllers)} controller(s) x {points} point(s) x "
+                    f"{seeds} seed(s) = {episodes} episodes, more than max_episodes = {self.max_episodes}; "
+                    "make the study smaller, or raise max_episodes deliberately (a key of the config "
+                    "or an override, e.g. max_episodes=100000000)",
+                )
+            )
         return issues
 
     @property
@@ -842,11 +934,19 @@ class StudyConfig(Params):
         """float32 is an option of the batched path; the CPU reference is float64 only."""
         if self.numerics_backend != "cpu":
             return []
-        for where, values in (("dtype", [self.dtype]), ("grid.dtype", self.grid.get("dtype", [])),
-                              ("zip.dtype", self.zip.get("dtype", []))):
+        for where, values in (
+            ("dtype", [self.dtype]),
+            ("grid.dtype", self.grid.get("dtype", [])),
+            ("zip.dtype", self.zip.get("dtype", [])),
+        ):
             if "float32" in values:
-                return [Issue(where, f"float32 is an option of backend=jax; the cpu reference path "
-                              f"(MuJoCo C + OSQP, {self._backend_key()}) is float64 only")]
+                return [
+                    Issue(
+                        where,
+                        f"float32 is an option of backend=jax; the cpu reference path "
+                        f"(MuJoCo C + OSQP, {self._backend_key()}) is float64 only",
+                    )
+                ]
         return []
 
     def _check_solver(self) -> list[Issue]:
@@ -857,15 +957,27 @@ class StudyConfig(Params):
             return []
         allowed = ("osqp",) if self.numerics_backend == "cpu" else ("admm", "unconstrained")
         if solver not in allowed:
-            return [Issue("controller.solver", f"{solver!r} is not a solver of {self._backend_key()}; "
-                          f"allowed: {', '.join(allowed)} (or leave it unset)")]
-        if solver == "unconstrained" and any(CONTROLLERS[c].family.name == "coupled" for c in self.controllers
-                                             if c in CONTROLLERS):
-            return [Issue("controller.solver", "'unconstrained' ignores the 3-DOF shear rows; "
-                          "use admm for the coupled controllers")]
+            return [
+                Issue(
+                    "controller.solver",
+                    f"{solver!r} is not a solver of {self._backend_key()}; "
+                    f"allowed: {', '.join(allowed)} (or leave it unset)",
+                )
+            ]
+        if solver == "unconstrained" and any(
+            CONTROLLERS[c].family.name == "coupled" for c in self.controllers if c in CONTROLLERS
+        ):
+            return [
+                Issue(
+                    "controller.solver",
+                    "'unconstrained' ignores the 3-DOF shear rows; use admm for the coupled controllers",
+                )
+            ]
         return []
 
-    def _check_boundary(self, base: dict, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+    def _check_boundary(
+        self, base: dict, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]
+    ) -> list[Issue]:
         b = self.boundary
         assert b is not None
         issues: list[Issue] = []
@@ -876,21 +988,46 @@ class StudyConfig(Params):
             return [Issue(where, msg)]
         ann = leaf.info.annotation
         if ann not in (float, int):
-            issues.append(Issue(where, f"`{b.parameter}` is {describe_field(leaf.info, b.parameter)}; the boundary "
-                                "parameter must be a number (a float key, e.g. plant.mass_ratio)"))
+            issues.append(
+                Issue(
+                    where,
+                    f"`{b.parameter}` is {describe_field(leaf.info, b.parameter)}; the boundary "
+                    "parameter must be a number (a float key, e.g. plant.mass_ratio)",
+                )
+            )
         elif ann is int:
-            issues.append(Issue(where, f"`{b.parameter}` is an integer key; k-section needs a continuous (float) "
-                                "parameter: give the integer values as a grid axis instead"))
+            issues.append(
+                Issue(
+                    where,
+                    f"`{b.parameter}` is an integer key; k-section needs a continuous (float) "
+                    "parameter: give the integer values as a grid axis instead",
+                )
+            )
         elif b.parameter in _TICK_KEYS:
-            issues.append(Issue(where, f"`{b.parameter}` is quantised to whole {self.plant.timestep_s * 1e3:g} ms ticks, "
-                                "so it has no continuous boundary; give its values as a grid axis instead"))
+            issues.append(
+                Issue(
+                    where,
+                    f"`{b.parameter}` is quantised to whole {self.plant.timestep_s * 1e3:g} ms ticks, "
+                    "so it has no continuous boundary; give its values as a grid axis instead",
+                )
+            )
         elif b.parameter == "plant.timestep_s":
-            issues.append(Issue(where, "`plant.timestep_s` sets the tick, and latencies must be whole ticks of it, "
-                                "so it has no continuous boundary; give its values as a grid axis instead"))
+            issues.append(
+                Issue(
+                    where,
+                    "`plant.timestep_s` sets the tick, and latencies must be whole ticks of it, "
+                    "so it has no continuous boundary; give its values as a grid axis instead",
+                )
+            )
         for kind, axes in (("grid", grid), ("zip", zipped)):
             if b.parameter in axes:
-                issues.append(Issue(f"{kind}.{b.parameter}", f"`{b.parameter}` is the boundary parameter; it cannot "
-                                    f"also be a {kind} axis (remove it from `{kind}`)"))
+                issues.append(
+                    Issue(
+                        f"{kind}.{b.parameter}",
+                        f"`{b.parameter}` is the boundary parameter; it cannot "
+                        f"also be a {kind} axis (remove it from `{kind}`)",
+                    )
+                )
         if issues:
             return issues
         lo, hi = b.bracket
@@ -899,17 +1036,33 @@ class StudyConfig(Params):
                 validate_leaf(base, leaf, v)
             except ValidationError as e:
                 why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
-                issues.append(Issue(f"boundary.bracket[{i}]", f"given {fmt_value(v)}: {why} "
-                                    f"(allowed for {b.parameter}: {describe_field(leaf.info, b.parameter)})"))
+                issues.append(
+                    Issue(
+                        f"boundary.bracket[{i}]",
+                        f"given {fmt_value(v)}: {why} "
+                        f"(allowed for {b.parameter}: {describe_field(leaf.info, b.parameter)})",
+                    )
+                )
         if not lo < hi:
-            issues.append(Issue("boundary.bracket", f"given {fmt_value(list(b.bracket))}: must be increasing, [lo, hi] with lo < hi"))
+            issues.append(
+                Issue(
+                    "boundary.bracket", f"given {fmt_value(list(b.bracket))}: must be increasing, [lo, hi] with lo < hi"
+                )
+            )
         elif not b.tol < hi - lo:
-            issues.append(Issue("boundary.tol", f"given {fmt_value(b.tol)}: must be smaller than the bracket width "
-                                f"{hi - lo:g}, or nothing is searched"))
+            issues.append(
+                Issue(
+                    "boundary.tol",
+                    f"given {fmt_value(b.tol)}: must be smaller than the bracket width "
+                    f"{hi - lo:g}, or nothing is searched",
+                )
+            )
         issues += self._check_condition(b.parsed, grid, zipped)
         return issues
 
-    def _check_condition(self, cond: Condition, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]) -> list[Issue]:
+    def _check_condition(
+        self, cond: Condition, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]
+    ) -> list[Issue]:
         if cond.on_status:
             return []
         from mcengine.metrics import WINDOWS, metric_columns
@@ -920,16 +1073,26 @@ class StudyConfig(Params):
             if cond.lhs not in cols:
                 close = difflib.get_close_matches(cond.lhs, cols, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
-                return [Issue("boundary.condition", f"{cond.lhs!r} is not a metric of the {dof}-DOF controllers{hint}; "
-                              f"{dof}-DOF metrics: {', '.join(cols)}")]
+                return [
+                    Issue(
+                        "boundary.condition",
+                        f"{cond.lhs!r} is not a metric of the {dof}-DOF controllers{hint}; "
+                        f"{dof}-DOF metrics: {', '.join(cols)}",
+                    )
+                ]
         durations = grid.get("duration_s") or zipped.get("duration_s") or [self.duration_s]
         for w in WINDOWS:
             if f"_{w}_" in cond.lhs:
                 start = getattr(self.task, f"{w}_window_s")[0]
                 if min(durations) <= start:
-                    return [Issue("boundary.condition", f"{cond.lhs!r} is measured in the {w} window, which starts at "
-                                  f"task.{w}_window_s[0] = {start:g} s, but duration_s = {min(durations):g} s ends "
-                                  "before it (the metric would be NaN); lengthen duration_s or move the window")]
+                    return [
+                        Issue(
+                            "boundary.condition",
+                            f"{cond.lhs!r} is measured in the {w} window, which starts at "
+                            f"task.{w}_window_s[0] = {start:g} s, but duration_s = {min(durations):g} s ends "
+                            "before it (the metric would be NaN); lengthen duration_s or move the window",
+                        )
+                    ]
         return []
 
     # -- public helpers
@@ -1175,8 +1338,10 @@ def _issue(e: dict, w: _Where) -> Issue:
     if w.key_error or typ == "invalid_key":
         where = _loc_path(loc[:-1])
         key = str(loc[-1])
-        return Issue(f"{where}.{key}" if where else key, f"the key {fmt_value(loc[-1])} must be a string "
-                     f"({_strip_value_error(e['msg'])}); quote it in the YAML")
+        return Issue(
+            f"{where}.{key}" if where else key,
+            f"the key {fmt_value(loc[-1])} must be a string ({_strip_value_error(e['msg'])}); quote it in the YAML",
+        )
     if typ == "extra_forbidden":
         parent = _model_at(loc[:-1])
         name = str(loc[-1])

@@ -38,7 +38,7 @@ def transition(omegas, t):
     Phi = jnp.zeros((NW, NW)).at[0, 0].set(1.0)
     for j in range(3):
         i = 1 + 2 * j
-        Phi = Phi.at[i:i + 2, i:i + 2].set(_rot(omegas[j] * t))
+        Phi = Phi.at[i : i + 2, i : i + 2].set(_rot(omegas[j] * t))
     return Phi
 
 

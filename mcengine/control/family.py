@@ -66,10 +66,12 @@ class Aux(NamedTuple):
 def aux(n_ax: int, dtype, slack=None, fallback=None, d_hat=None, f_hat=None) -> Aux:
     """An :class:`Aux` with the defaults filled in (no slack, no fallback, no estimates)."""
     nan = jnp.full((), jnp.nan, dtype)
-    return Aux(jnp.zeros((), dtype) if slack is None else slack,
-               jnp.asarray(False) if fallback is None else jnp.asarray(fallback, bool),
-               jnp.full((n_ax,), jnp.nan, dtype) if d_hat is None else d_hat,
-               nan if f_hat is None else f_hat)
+    return Aux(
+        jnp.zeros((), dtype) if slack is None else slack,
+        jnp.asarray(False) if fallback is None else jnp.asarray(fallback, bool),
+        jnp.full((n_ax,), jnp.nan, dtype) if d_hat is None else d_hat,
+        nan if f_hat is None else f_hat,
+    )
 
 
 class QPSpec(NamedTuple):
@@ -91,8 +93,9 @@ class StaticView(Mapping):
         try:
             return self._values[path]
         except KeyError:
-            raise KeyError(f"{path!r} is not among the family's static_fields "
-                           f"({', '.join(self._values)}): declare it") from None
+            raise KeyError(
+                f"{path!r} is not among the family's static_fields ({', '.join(self._values)}): declare it"
+            ) from None
 
     def __iter__(self):
         return iter(self._values)
@@ -158,8 +161,11 @@ def static_switches(family: Family, switches: Mapping[str, Any]) -> tuple:
 def structure_key(family: Family, switches: Mapping[str, Any], params) -> tuple:
     """What forces a separate compile: the family, its static switches and the values
     of its declared static fields (nothing else reaches ``build``)."""
-    return (family.name, static_switches(family, switches),
-            tuple((p, param_at(params, p)) for p in family.static_fields))
+    return (
+        family.name,
+        static_switches(family, switches),
+        tuple((p, param_at(params, p)) for p in family.static_fields),
+    )
 
 
 def hold_and_decay(u_qp, usable, u_hold, n_infeasible, n_fallback, decay, from_qp):
@@ -171,12 +177,13 @@ def hold_and_decay(u_qp, usable, u_hold, n_infeasible, n_fallback, decay, from_q
     """
     usable = jnp.asarray(usable, bool)
     n_inf = jnp.where(usable, 0, n_infeasible + 1)
-    held = u_hold * decay ** n_inf
+    held = u_hold * decay**n_inf
     u = jnp.where(usable | ~from_qp, u_qp, held)
     return u, jnp.where(usable, u, u_hold), n_inf, n_fallback + (~usable)
 
 
 # --------------------------------------------------------------------------- build-time check
+
 
 class FamilyShapeError(Exception):
     """A family's function fails on, or returns the wrong structure for, the documented
@@ -205,12 +212,15 @@ def _same_state(fn: str, got, want) -> None:
     the structure, shapes and dtypes ``init`` made."""
     s_got, s_want = jax.tree.structure(got), jax.tree.structure(want)
     if s_got != s_want:
-        raise FamilyShapeError(f"{fn} returned a state {_describe(got)}, expected the structure init "
-                               f"returned: {_describe(want)}")
+        raise FamilyShapeError(
+            f"{fn} returned a state {_describe(got)}, expected the structure init returned: {_describe(want)}"
+        )
     for (path, a), b in zip(jax.tree_util.tree_flatten_with_path(got)[0], jax.tree.leaves(want)):
         if np.shape(a) != np.shape(b) or np.dtype(a.dtype) != np.dtype(b.dtype):
-            raise FamilyShapeError(f"{fn} returned state{jax.tree_util.keystr(path)} as {_describe(a)}, "
-                                   f"expected {_describe(b)} (as init returned it)")
+            raise FamilyShapeError(
+                f"{fn} returned state{jax.tree_util.keystr(path)} as {_describe(a)}, "
+                f"expected {_describe(b)} (as init returned it)"
+            )
 
 
 def _shape_of(name: str, x, shape: tuple, what: str) -> None:
@@ -240,8 +250,10 @@ def check_shapes(family: Family, static, consts, n_ax: int, dtype=None) -> None:
         except FamilyShapeError:
             raise
         except Exception as e:  # noqa: BLE001 - any failure of the user's function is reported
-            raise FamilyShapeError(f"{fn} raised {_one_line(e)} on the documented inputs "
-                                   f"(vectors of shape [{n_ax}], {np.dtype(dtype).name})") from None
+            raise FamilyShapeError(
+                f"{fn} raised {_one_line(e)} on the documented inputs "
+                f"(vectors of shape [{n_ax}], {np.dtype(dtype).name})"
+            ) from None
 
     obs0 = Obs(k, scalar, vec, vec, vec, new, vec)
     state0 = call("init", lambda ob: family.init(static, consts, ob), obs0)
@@ -270,21 +282,22 @@ def check_shapes(family: Family, static, consts, n_ax: int, dtype=None) -> None:
         n, m = np.shape(spec.P)[0], np.shape(spec.A)[0]
         for field, size in (("q", n), ("l", m), ("u", m)):
             if not hasattr(qp, field):
-                raise FamilyShapeError(f"pre returned qp {_describe(qp)}, expected an object with q, l, u "
-                                       f"(the family's qp(static) is a QPSpec)")
-            _shape_of(f"pre's qp.{field}", getattr(qp, field), (size,),
-                      f"QPSpec.P is {n}x{n}, QPSpec.A is {m}x{n}")
+                raise FamilyShapeError(
+                    f"pre returned qp {_describe(qp)}, expected an object with q, l, u "
+                    f"(the family's qp(static) is a QPSpec)"
+                )
+            _shape_of(f"pre's qp.{field}", getattr(qp, field), (size,), f"QPSpec.P is {n}x{n}, QPSpec.A is {m}x{n}")
         x = sds((n,), dtype)
 
-    out = call("post", lambda st, ud, xx, us: family.post(static, consts, st, ud, xx, us),
-               state1, u_direct, x, new)
+    out = call("post", lambda st, ud, xx, us: family.post(static, consts, st, ud, xx, us), state1, u_direct, x, new)
     if not isinstance(out, tuple) or len(out) != 3:
         raise FamilyShapeError(f"post returned {_describe(out)}, expected a triple (state, u, aux)")
     state2, u, ax = out
     _same_state("post", state2, state0)
     _shape_of("post's u", u, (n_ax,), f"the actuator force per axis, plant.dof = {n_ax}")
     if not all(hasattr(ax, f) for f in Aux._fields):
-        raise FamilyShapeError(f"post returned aux {_describe(ax)}, expected an Aux "
-                               f"(mcengine.control.family.aux builds one)")
+        raise FamilyShapeError(
+            f"post returned aux {_describe(ax)}, expected an Aux (mcengine.control.family.aux builds one)"
+        )
     for field, shape in (("slack", ()), ("fallback", ()), ("d_hat", (n_ax,)), ("f_hat", ())):
         _shape_of(f"post's aux.{field}", getattr(ax, field), shape, "see mcengine.control.family.Aux")

@@ -63,8 +63,7 @@ def build(N: int, Ts: float, m: float, q_p: float, q_v: float, r: float) -> MPCM
     H = 2.0 * (q_p * Su_p.T @ Su_p + q_v * Su_v.T @ Su_v + r * np.eye(N))
     H = 0.5 * (H + H.T)
     A = np.vstack([np.eye(N), Su_v])
-    return MPCMatrices(Sx_p, Sx_v, Su_p, Su_v, Sa_p, Sa_v, H, A, np.linalg.inv(H),
-                       float(q_p), float(q_v))
+    return MPCMatrices(Sx_p, Sx_v, Su_p, Su_v, Sa_p, Sa_v, H, A, np.linalg.inv(H), float(q_p), float(q_v))
 
 
 def first_move_gain(mats: MPCMatrices) -> np.ndarray:
@@ -135,9 +134,9 @@ def build_coupled(axis: MPCMatrices, rows: str, rho_s: float) -> Coupled3:
     n = 3 * N + (N if soft else 0)
     H = np.zeros((n, n))
     for a in range(3):
-        H[a * N:(a + 1) * N, a * N:(a + 1) * N] = axis.H
+        H[a * N : (a + 1) * N, a * N : (a + 1) * N] = axis.H
     if soft:
-        H[3 * N:, 3 * N:] = rho_s * np.eye(N)
+        H[3 * N :, 3 * N :] = rho_s * np.eye(N)
     blocks = [np.hstack([np.eye(3 * N), np.zeros((3 * N, n - 3 * N))])]
     vz = np.zeros((N, n))
     vz[:, :N] = axis.Su_v
@@ -148,8 +147,8 @@ def build_coupled(axis: MPCMatrices, rows: str, rho_s: float) -> Coupled3:
         for i in range(N):
             for j in range(N_FACETS):
                 r = i * N_FACETS + j
-                F[r, N:2 * N] = C[j, 0] * axis.Su_v[i]
-                F[r, 2 * N:3 * N] = C[j, 1] * axis.Su_v[i]
+                F[r, N : 2 * N] = C[j, 0] * axis.Su_v[i]
+                F[r, 2 * N : 3 * N] = C[j, 1] * axis.Su_v[i]
                 if soft:
                     F[r, 3 * N + i] = -1.0
         blocks.append(F)

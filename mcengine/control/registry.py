@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import importlib
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache, lru_cache
 from importlib.metadata import entry_points
 from types import MappingProxyType
 from typing import Any
@@ -105,21 +105,25 @@ def _from_object(name: str, obj: Any, dof: int | None) -> ControllerSpec:
     raise PluginError(f"{name!r} names a {type(obj).__name__}, not an mcengine Family or ControllerSpec")
 
 
-@lru_cache(maxsize=None)
+@cache
 def _plugin(name: str, dof: int | None) -> ControllerSpec:
     target = name
     if ":" not in name:
         eps = {e.name: e for e in entry_points(group=ENTRY_POINT_GROUP)}
         if name not in eps:
-            raise UnknownController(f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}"
-                                    f" (or package.module:Name, or an entry point in {ENTRY_POINT_GROUP})")
+            raise UnknownController(
+                f"unknown controller {name!r}; known: {', '.join(CONTROLLERS)}"
+                f" (or package.module:Name, or an entry point in {ENTRY_POINT_GROUP})"
+            )
         target = eps[name].value
     module, _, attr = (s.strip() for s in target.partition(":"))
     via = "" if target == name else f" (entry point {name!r} of {ENTRY_POINT_GROUP})"
     if not module or not attr or any(not p.isidentifier() for p in attr.split(".")):
         what = "no module" if not module else "no attribute" if not attr else f"attribute {attr!r} is not a dotted name"
-        raise PluginError(f"controller {name!r}{via}: {what} in {target!r}; expected package.module:Name "
-                          f"(a module to import and the Family or ControllerSpec in it)")
+        raise PluginError(
+            f"controller {name!r}{via}: {what} in {target!r}; expected package.module:Name "
+            f"(a module to import and the Family or ControllerSpec in it)"
+        )
     try:
         obj = importlib.import_module(module)
     except ModuleNotFoundError as e:

@@ -30,13 +30,32 @@ from mcengine.plant.model import compile_model
 
 # Plant keys that change numbers of the compiled model, never its layout, and that no
 # controller reads.
-KEYS = ("mass_ratio", "tissue_mass_kg", "servo_kp", "servo_kv", "phantom", "k_env_ratio",
-        "contact_damping_ratio", "friction")
+KEYS = (
+    "mass_ratio",
+    "tissue_mass_kg",
+    "servo_kp",
+    "servo_kv",
+    "phantom",
+    "k_env_ratio",
+    "contact_damping_ratio",
+    "friction",
+)
 
 # The model arrays those keys reach (MuJoCo's names; MJX uses the same).
-FIELDS = ("body_mass", "body_subtreemass", "body_inertia", "body_invweight0", "dof_M0",
-          "dof_invweight0", "geom_solref", "geom_solimp", "geom_friction", "actuator_gainprm",
-          "actuator_biasprm", "actuator_acc0")
+FIELDS = (
+    "body_mass",
+    "body_subtreemass",
+    "body_inertia",
+    "body_invweight0",
+    "dof_M0",
+    "dof_invweight0",
+    "geom_solref",
+    "geom_solimp",
+    "geom_friction",
+    "actuator_gainprm",
+    "actuator_biasprm",
+    "actuator_acc0",
+)
 STAT = ("meanmass", "meaninertia")  # model.stat entries derived from the masses
 
 _DEFAULTS = {k: PlantParams.model_fields[k].default for k in KEYS}

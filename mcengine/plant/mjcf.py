@@ -76,15 +76,22 @@ def numbers(plant: PlantParams) -> Numbers:
     k_env, b_env, d = contact_constants(plant)
     a_hat = inv_weight_sum(plant)
     n = CONTACT_POINTS[plant.tip]
-    return Numbers(plant.tip_mass_kg * plant.mass_ratio, plant.tissue_mass_kg, kp, kv,
-                   k_env * (1.0 - d) * a_hat / n, b_env * (1.0 - d) * a_hat / n, d, plant.friction)
+    return Numbers(
+        plant.tip_mass_kg * plant.mass_ratio,
+        plant.tissue_mass_kg,
+        kp,
+        kv,
+        k_env * (1.0 - d) * a_hat / n,
+        b_env * (1.0 - d) * a_hat / n,
+        d,
+        plant.friction,
+    )
 
 
 def _slides(prefix: str, dof: int) -> str:
     axes = [("z", "0 0 1")] if dof == 1 else [("x", "1 0 0"), ("y", "0 1 0"), ("z", "0 0 1")]
     return "\n".join(
-        f'      <joint name="{prefix}_{a}" type="slide" axis="{ax}" damping="0" armature="0"/>'
-        for a, ax in axes
+        f'      <joint name="{prefix}_{a}" type="slide" axis="{ax}" damping="0" armature="0"/>' for a, ax in axes
     )
 
 
@@ -94,9 +101,7 @@ def build_mjcf(plant: PlantParams) -> str:
     m_tip, m_tissue, kp, kv, stiff, damp, d, mu = numbers(plant)
     if plant.tip == "capsule":
         r, h = CAPSULE_RADIUS, CAPSULE_HALF_LENGTH
-        tip_geom = (
-            f'<geom name="tip" type="capsule" size="{r} {h}" pos="0 0 {r + h}" mass="{m_tip}"'
-        )
+        tip_geom = f'<geom name="tip" type="capsule" size="{r} {h}" pos="0 0 {r + h}" mass="{m_tip}"'
     else:
         bx, by, bz = PROBE_BOX_HALF
         tip_geom = f'<geom name="tip" type="box" size="{bx} {by} {bz}" pos="0 0 {bz}" mass="{m_tip}"'
@@ -110,13 +115,9 @@ def build_mjcf(plant: PlantParams) -> str:
     actuators = []
     axes = ["z"] if dof == 1 else ["x", "y", "z"]
     for a in axes:
-        actuators.append(
-            f'    <motor name="tip_{a}" joint="tip_{a}" gear="1" ctrllimited="false"/>'
-        )
+        actuators.append(f'    <motor name="tip_{a}" joint="tip_{a}" gear="1" ctrllimited="false"/>')
     for a in axes:
-        actuators.append(
-            f'    <position name="servo_{a}" joint="tissue_{a}" kp="{kp}" kv="{kv}" ctrllimited="false"/>'
-        )
+        actuators.append(f'    <position name="servo_{a}" joint="tissue_{a}" kp="{kp}" kv="{kv}" ctrllimited="false"/>')
     act = "\n".join(actuators)
     return f"""<mujoco model="pulsating_cortex_{dof}dof">
   <compiler angle="radian" autolimits="true"/>

@@ -70,6 +70,7 @@ def with_fields(plant):
 def _replace(model, values: dict):
     """``model`` with the named leaves replaced (``stat.x`` names model.stat's), in the
     leaves' own dtype (an int in_axes marker is left as it is)."""
+
     def cast(old, new):
         return new if isinstance(new, int) or old is None else jnp.asarray(new, dtype=jnp.asarray(old).dtype)
 
@@ -109,15 +110,22 @@ def make_data(model):
 
 def reset(data, idx: Indices, tip0, s0, sdot0):
     """Initial ``mjx.Data`` of one episode from a fresh ``make_data`` template."""
-    return data.replace(qpos=data.qpos.at[jnp.array(idx.tip_q)].set(tip0).at[jnp.array(idx.tissue_q)].set(s0),
-                        qvel=data.qvel.at[jnp.array(idx.tissue_v)].set(sdot0))
+    return data.replace(
+        qpos=data.qpos.at[jnp.array(idx.tip_q)].set(tip0).at[jnp.array(idx.tissue_q)].set(s0),
+        qvel=data.qvel.at[jnp.array(idx.tissue_v)].set(sdot0),
+    )
 
 
 def read(idx: Indices, data):
     """(p, v, s, sdot, bad) of one episode (``bad``: MJX has no reset warning; a blow-up
     shows as non-finite state, which the tick driver checks)."""
-    return (data.qpos[jnp.array(idx.tip_q)], data.qvel[jnp.array(idx.tip_v)],
-            data.qpos[jnp.array(idx.tissue_q)], data.qvel[jnp.array(idx.tissue_v)], jnp.asarray(False))
+    return (
+        data.qpos[jnp.array(idx.tip_q)],
+        data.qvel[jnp.array(idx.tip_v)],
+        data.qpos[jnp.array(idx.tissue_q)],
+        data.qvel[jnp.array(idx.tissue_v)],
+        jnp.asarray(False),
+    )
 
 
 def step(model, idx: Indices, data, u_cmd, servo):

@@ -98,11 +98,12 @@ class CPlant:
         self.model, idx = compile_model(plant)
         self.data = mujoco.MjData(self.model)
         self.tq, self.tv, self.sq, self.sv, self.tc, self.sc = (
-            list(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v, idx.tip_ctrl, idx.servo_ctrl))
+            list(x) for x in (idx.tip_q, idx.tip_v, idx.tissue_q, idx.tissue_v, idx.tip_ctrl, idx.servo_ctrl)
+        )
         # Index arrays of the packed per-tick reading and command (one gather per array)
         n = len(self.tq)
-        self._pos, self._row_pos = np.array(self.tq + self.sq), np.r_[0:n, 2 * n:3 * n]
-        self._vel, self._row_vel = np.array(self.tv + self.sv), np.r_[n:2 * n, 3 * n:4 * n]
+        self._pos, self._row_pos = np.array(self.tq + self.sq), np.r_[0:n, 2 * n : 3 * n]
+        self._vel, self._row_vel = np.array(self.tv + self.sv), np.r_[n : 2 * n, 3 * n : 4 * n]
         self._tip_v, self._ctrl = np.array(self.tv), np.array(self.tc + self.sc)
         self._badqacc = int(mujoco.mjtWarning.mjWARN_BADQACC)
 
@@ -134,7 +135,7 @@ class CPlant:
         row[self._row_pos] = d.qpos[self._pos]
         row[self._row_vel] = d.qvel[self._vel]
         row[4 * n] = d.warning[self._badqacc].number > 0
-        row[4 * n + 1:] = d.qfrc_constraint[self._tip_v]
+        row[4 * n + 1 :] = d.qfrc_constraint[self._tip_v]
 
     def step_packed(self, cmd) -> None:
         """:meth:`step` with ``[u_cmd, servo]`` as one vector."""

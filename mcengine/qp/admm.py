@@ -181,9 +181,7 @@ def _row_types(m, l_pattern, u_pattern):
         if p is not None:
             p = jnp.asarray(p)
             if p.dtype == jnp.bool_:
-                raise TypeError(
-                    f"{name} must be representative bound values (may contain ±inf), not a mask"
-                )
+                raise TypeError(f"{name} must be representative bound values (may contain ±inf), not a mask")
             if p.shape != (m,):
                 raise ValueError(f"{name} must have shape ({m},), got {p.shape}")
     no = jnp.zeros((m,), bool)
@@ -261,8 +259,9 @@ def admm_setup(
         return c_t * Pw, Aw, c_t * qw, D, E, c * c_t
 
     ones = lambda k: jnp.ones(k, wdt)  # noqa: E731
-    Pw, Aw, qw, D, E, c = jax.lax.fori_loop(0, settings.scaling_iters, ruiz_pass,
-                                            (Pw, Aw, qw, ones((n,)), ones((m,)), ones(())))
+    Pw, Aw, qw, D, E, c = jax.lax.fori_loop(
+        0, settings.scaling_iters, ruiz_pass, (Pw, Aw, qw, ones((n,)), ones((m,)), ones(()))
+    )
 
     # Per-row rho, OSQP auxil.c `set_rho_vec` (row types fixed at setup here).
     is_eq, is_free = _row_types(m, l_pattern, u_pattern)
@@ -367,9 +366,7 @@ def _residuals(f: ADMMFactors, q, x, z, y):
     prim_res = _inf_norm(Ax - z)
     dual_res = _inf_norm(Px + q + Aty)
     eps_prim = f.eps_abs + f.eps_rel * jnp.maximum(_inf_norm(Ax), _inf_norm(z))
-    eps_dual = f.eps_abs + f.eps_rel * jnp.maximum(
-        jnp.maximum(_inf_norm(Px), _inf_norm(Aty)), _inf_norm(q)
-    )
+    eps_dual = f.eps_abs + f.eps_rel * jnp.maximum(jnp.maximum(_inf_norm(Px), _inf_norm(Aty)), _inf_norm(q))
     return prim_res, dual_res, eps_prim, eps_dual
 
 
@@ -394,11 +391,7 @@ def _primal_infeasible(f: ADMMFactors, l, u, dy):
     l_term = jnp.where(dy < 0, jnp.where(l_inf, 0.0, l) * dy, 0.0)
     ineq_lhs = jnp.sum(u_term) + jnp.sum(l_term)
     At_dy = _inf_norm(jnp.matmul(f.A.T, dy, precision=_HI))
-    return (
-        (norm_dy > OSQP_DIVISION_TOL)
-        & (ineq_lhs < -f.pinf_margin * norm_dy)
-        & (At_dy < f.eps_pinf * norm_dy)
-    )
+    return (norm_dy > OSQP_DIVISION_TOL) & (ineq_lhs < -f.pinf_margin * norm_dy) & (At_dy < f.eps_pinf * norm_dy)
 
 
 def _finish(f: ADMMFactors, q, l, u, it: _Iter, iters):
@@ -429,9 +422,7 @@ def _finish(f: ADMMFactors, q, l, u, it: _Iter, iters):
         iters=jnp.asarray(iters, jnp.int32),
     )
     # A non-finite iterate would poison every later warm start: hand back a cold one.
-    state = ADMMState(
-        x=jnp.where(finite, x, 0.0), z=jnp.where(finite, z, 0.0), y=jnp.where(finite, y, 0.0)
-    )
+    state = ADMMState(x=jnp.where(finite, x, 0.0), z=jnp.where(finite, z, 0.0), y=jnp.where(finite, y, 0.0))
     return sol, state
 
 
@@ -550,7 +541,6 @@ def admm_solve_usable(
     sol, state = _finish(factors, q, l, u, it, iters)
     fail_res = jnp.asarray(fail_res, sol.prim_res.dtype)
     if n_blocks > 0:
-
         rescue = _needs_more(sol, fail_res) & jnp.asarray(extend, bool)  # decided once
 
         def cond(carry):

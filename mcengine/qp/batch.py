@@ -90,8 +90,7 @@ def empty_cache(n: int, m: int, dtype=None) -> FactorCache:
     """One episode's cache before any accepted set (``n`` variables, ``m`` rows)."""
     rows = active_rows(n, m)
     dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    return FactorCache(jnp.full((m,), 2, jnp.int8), jnp.full((rows,), m, jnp.int32),
-                       jnp.eye(rows, dtype=dtype))
+    return FactorCache(jnp.full((m,), 2, jnp.int8), jnp.full((rows,), m, jnp.int32), jnp.eye(rows, dtype=dtype))
 
 
 class BatchResult(NamedTuple):
@@ -128,8 +127,7 @@ def batch_setup(
     S = Aw @ W
     S = 0.5 * (S + S.T)
     dt = f.G.dtype
-    return BatchFactors(f, P_inv.astype(dt), W.astype(dt), S.astype(dt),
-                        jnp.sum(jnp.abs(Aw), axis=1).astype(dt))
+    return BatchFactors(f, P_inv.astype(dt), W.astype(dt), S.astype(dt), jnp.sum(jnp.abs(Aw), axis=1).astype(dt))
 
 
 def unconstrained_batch(bf: BatchFactors, q, l, u):
@@ -140,9 +138,7 @@ def unconstrained_batch(bf: BatchFactors, q, l, u):
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
     x = -jnp.matmul(q, bf.P_inv, precision=_HI)  # P⁻¹ symmetric: (P⁻¹ qᵢ)ᵀ = qᵢᵀ P⁻¹
     Ax = jnp.matmul(x, f.A.T, precision=_HI)
-    feasible = (
-        jnp.all(jnp.isfinite(x), axis=-1) & jnp.all(l <= Ax, axis=-1) & jnp.all(Ax <= u, axis=-1)
-    )
+    feasible = jnp.all(jnp.isfinite(x), axis=-1) & jnp.all(l <= Ax, axis=-1) & jnp.all(Ax <= u, axis=-1)
     return x, Ax, feasible
 
 
@@ -212,7 +208,7 @@ def _vmap_lapack(fn, flop: int, *args):
 
 
 def _potrf_flop(rows: int) -> int:  # jaxlib's estimate for one Cholesky factorisation
-    return rows ** 3 // 3
+    return rows**3 // 3
 
 
 def _trsm_flop(rows: int) -> int:  # ... and for one triangular solve with one right-hand side
@@ -258,8 +254,7 @@ def _factor(bf: BatchFactors, side, rows: int):
     # one gather of the block's elements; S is exactly symmetric (batch_setup), so is M, and
     # jnp.linalg.cholesky's symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
     # (as S[ic][:, ic] with it, XLA:CPU fused two gathers and two transposes into ~6 µs a QP)
-    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]],
-                  jnp.eye(rows, dtype=bf.S.dtype))
+    M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]], jnp.eye(rows, dtype=bf.S.dtype))
     M = M + _shift(bf) * jnp.eye(rows, dtype=M.dtype)
     return idx.astype(jnp.int32), lax.linalg.cholesky(M, symmetrize_input=False)
 
@@ -344,8 +339,7 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, F, rows: int, inv
     dual_ok = eq | (side * y >= -tol_y)
     # every row within its bounds (NaN bounds fail), the active ones at their bound
     held = (l - tol <= Ax) & (Ax <= u + tol) & (~act | (jnp.abs(Ax - b) <= tol))
-    ok = (jnp.sum(act) <= rows) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) \
-        & jnp.all(held) & jnp.all(dual_ok)
+    ok = (jnp.sum(act) <= rows) & jnp.all(jnp.isfinite(x)) & jnp.all(jnp.isfinite(y)) & jnp.all(held) & jnp.all(dual_ok)
     new = jnp.where(act & ~dual_ok, 0, side)
     new = jnp.where(~act & (Ax > u + tol), 1, jnp.where(~act & (Ax < l - tol), -1, new))
     return x, Ax, y, ok, jnp.where(eq, 1, new).astype(side.dtype)
@@ -357,8 +351,7 @@ def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int, invers
     return _solve_guess(bf, x_u, Ax_u, l, u, side, idx, F, rows, inverse)
 
 
-def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int,
-                    inverse: bool = False):
+def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int, inverse: bool = False):
     """Up to ``rounds`` guesses for one QP from :func:`_first_guess`: ``(x, Ax, y, accepted)``
     (for tests and single QPs; :func:`solve_batch` runs each round on the rejected rows only)."""
     side = _first_guess(Ax_u, l, u, y_warm)
@@ -417,6 +410,7 @@ def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
                 ex = jax.tree.map(lambda dst, src: dst.at[at].set(src, mode="drop"), ex, ex_rows)
             out = jax.tree.map(lambda dst, src: dst.at[idx].set(src, mode="drop"), out, res)
             return remaining.at[idx].set(False, mode="drop"), out, ex
+
         return one_pass
 
     # full passes while more than a small pass's rows are left, then small passes
@@ -517,15 +511,19 @@ def solve_batch(
             def cached(x_ub, Axb, lb, ub, sb, ib, Fb, _valid):
                 return guesses(x_ub, Axb, lb, ub, sb, ib, Fb)
 
-            xs, Axs, ys, acc, side = _compacted(cached, hit, cap, (x_u, Ax, l, u, side, cache.idx, cache.factor),
-                                                (xs, Axs, ys, none, side))
+            xs, Axs, ys, acc, side = _compacted(
+                cached, hit, cap, (x_u, Ax, l, u, side, cache.idx, cache.factor), (xs, Axs, ys, none, side)
+            )
             acc = acc & hit
             ok = ok | acc
             need = need & ~acc
 
         def exact(x_ub, Axb, lb, ub, sb, _valid):
-            ib, Fb = _vmap_lapack(lambda s_: _guess_factor(bf, s_, rows, inverse),
-                                  _inverse_flop(rows) if inverse else _potrf_flop(rows), sb)
+            ib, Fb = _vmap_lapack(
+                lambda s_: _guess_factor(bf, s_, rows, inverse),
+                _inverse_flop(rows) if inverse else _potrf_flop(rows),
+                sb,
+            )
             xa, Axa, ya, acc, nxt = guesses(x_ub, Axb, lb, ub, sb, ib, Fb)
             res = (xa, Axa, ya, acc, nxt)
             if cache is None:
@@ -550,8 +548,18 @@ def solve_batch(
     def solve(qb, lb, ub, wb, ext):  # ext: rows whose answer is used (may extend)
         return jax.vmap(
             lambda qi, li, ui, wi, ei: admm.admm_solve_usable(
-                f, qi, li, ui, wi, iters, fail_res, max_iters=max_iters,
-                check_every=check_every, precision=precision, unroll=unroll, extend=ei,
+                f,
+                qi,
+                li,
+                ui,
+                wi,
+                iters,
+                fail_res,
+                max_iters=max_iters,
+                check_every=check_every,
+                precision=precision,
+                unroll=unroll,
+                extend=ei,
             )
         )(qb, lb, ub, wb, ext)
 
@@ -560,5 +568,12 @@ def solve_batch(
     return BatchResult(sol, state, ok, need, cache)
 
 
-__all__ = ["BatchFactors", "BatchResult", "FactorCache", "batch_setup", "empty_cache", "solve_batch",
-           "unconstrained_batch"]
+__all__ = [
+    "BatchFactors",
+    "BatchResult",
+    "FactorCache",
+    "batch_setup",
+    "empty_cache",
+    "solve_batch",
+    "unconstrained_batch",
+]

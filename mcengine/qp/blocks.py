@@ -56,8 +56,10 @@ def separable_blocks(P, A) -> Blocks:
         first.setdefault(lab, len(first))
     row_block = np.array([first.get(lab, 0) for lab in label[n:]], dtype=int)
     var_block = np.array([first[lab] for lab in var_label], dtype=int)
-    return tuple((tuple(int(v) for v in np.nonzero(var_block == b)[0]),
-                  tuple(int(r) for r in np.nonzero(row_block == b)[0])) for b in range(len(first)))
+    return tuple(
+        (tuple(int(v) for v in np.nonzero(var_block == b)[0]), tuple(int(r) for r in np.nonzero(row_block == b)[0]))
+        for b in range(len(first))
+    )
 
 
 def block_matrices(P, A, blocks: Blocks):
@@ -71,8 +73,9 @@ def empty_caches(blocks: Blocks, dtype=None) -> tuple:
     return tuple(batch.empty_cache(len(v), len(r), dtype) for v, r in blocks)
 
 
-def solve_blocks(factors: tuple, blocks: Blocks, q, l, u, warm: ADMMState, *, cache=None,
-                 **kwargs) -> batch.BatchResult:
+def solve_blocks(
+    factors: tuple, blocks: Blocks, q, l, u, warm: ADMMState, *, cache=None, **kwargs
+) -> batch.BatchResult:
     """:func:`mcengine.qp.batch.solve_batch` on each block of a batch of separable QPs.
 
     ``factors``: one :class:`~mcengine.qp.batch.BatchFactors` per block (of
@@ -93,9 +96,15 @@ def solve_blocks(factors: tuple, blocks: Blocks, q, l, u, warm: ADMMState, *, ca
     caches = []
     for b, ((v, r), bf) in enumerate(zip(blocks, factors)):
         vi, ri = np.asarray(v), np.asarray(r)
-        res = batch.solve_batch(bf, q[:, vi], l[:, ri], u[:, ri],
-                                ADMMState(warm.x[:, vi], warm.z[:, ri], warm.y[:, ri]),
-                                cache=None if cache is None else cache[b], **kwargs)
+        res = batch.solve_batch(
+            bf,
+            q[:, vi],
+            l[:, ri],
+            u[:, ri],
+            ADMMState(warm.x[:, vi], warm.z[:, ri], warm.y[:, ri]),
+            cache=None if cache is None else cache[b],
+            **kwargs,
+        )
         s = res.sol
         x, y = x.at[:, vi].set(s.x), y.at[:, ri].set(s.y)
         x_warm = x_warm.at[:, vi].set(res.warm.x)

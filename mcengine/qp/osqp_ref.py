@@ -10,11 +10,14 @@ from mcengine.qp.types import QPSolution, QPStatus, is_usable
 
 # OSQP's status -> ours; any other (dual infeasible, non-convex, time limit, ...) is NON_FINITE,
 # as is an answer with a nan or an inf in x.
-_STATUS = {**dict.fromkeys((osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE,
-                            osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE), QPStatus.PRIMAL_INFEASIBLE),
-           **dict.fromkeys((osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE),
-                           QPStatus.SOLVED),
-           osqp.SolverStatus.OSQP_MAX_ITER_REACHED: QPStatus.MAX_ITER}
+_STATUS = {
+    **dict.fromkeys(
+        (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE),
+        QPStatus.PRIMAL_INFEASIBLE,
+    ),
+    **dict.fromkeys((osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE), QPStatus.SOLVED),
+    osqp.SolverStatus.OSQP_MAX_ITER_REACHED: QPStatus.MAX_ITER,
+}
 
 
 class OSQPSolver:
@@ -39,9 +42,18 @@ class OSQPSolver:
         self.solve_time = float("nan")  # OSQP's own solve time of the last call, s
         self._solver = osqp.OSQP()
         self._solver.setup(
-            sp.triu(sp.csc_matrix(P), format="csc"), np.zeros(n), sp.csc_matrix(A),
-            -np.ones(m), np.ones(m), verbose=False, eps_abs=eps, eps_rel=eps,
-            eps_prim_inf=1e-9, eps_dual_inf=1e-9, polishing=False, warm_starting=True,
+            sp.triu(sp.csc_matrix(P), format="csc"),
+            np.zeros(n),
+            sp.csc_matrix(A),
+            -np.ones(m),
+            np.ones(m),
+            verbose=False,
+            eps_abs=eps,
+            eps_rel=eps,
+            eps_prim_inf=1e-9,
+            eps_dual_inf=1e-9,
+            polishing=False,
+            warm_starting=True,
             max_iter=max_iter,
         )
         self._ext = self._solver._solver

@@ -27,7 +27,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mcengine.qp import admm, batch, blocks as blocks_mod
+from mcengine.qp import admm, batch
+from mcengine.qp import blocks as blocks_mod
 from mcengine.qp.types import is_usable
 
 
@@ -44,7 +45,7 @@ class Settings(NamedTuple):
 
 
 # Where a separable QP is solved block by block. On the 2-core CPU the 3-DOF noise workload's
-# QP groups ran 1.25x faster split (sweeps/ab_bench.py, 150 x 2 s episodes); on one H200 at
+# QP groups ran 1.25x faster split (benchmarks/ab_bench.py, 150 x 2 s episodes); on one H200 at
 # 15 000 episodes the split ran 5 % slower (30.75 vs 29.16 s: the two blocks' pipelines are
 # twice the small kernels) and compiled 26 % longer, so GPUs solve the QP whole.
 SPLIT_PLATFORMS = ("cpu",)
@@ -101,13 +102,20 @@ def solve(s: Settings, factors, qp, warm, active):
         cache = None
         if _has_cache(s):
             warm, cache = warm
-        kw = dict(iters=s.iters, capacity=s.capacity, fail_res=s.fail_res, active=active,
-                  active_rounds=s.active_rounds, cache=cache)
+        kw = dict(
+            iters=s.iters,
+            capacity=s.capacity,
+            fail_res=s.fail_res,
+            active=active,
+            active_rounds=s.active_rounds,
+            cache=cache,
+        )
         if s.blocks is None:
             r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, **kw)
         else:
             r = blocks_mod.solve_blocks(factors, s.blocks, qp.q, qp.l, qp.u, warm, **kw)
         return r.sol.x, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
-    sol, warm, ok = jax.vmap(lambda q, l, u, w, a: admm.admm_solve_usable(
-        factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a))(qp.q, qp.l, qp.u, warm, active)
+    sol, warm, ok = jax.vmap(
+        lambda q, l, u, w, a: admm.admm_solve_usable(factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a)
+    )(qp.q, qp.l, qp.u, warm, active)
     return sol.x, warm, ok, active

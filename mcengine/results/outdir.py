@@ -36,14 +36,28 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["RESULT_HASH_KEY", "OutDir", "check", "check_owner", "choose", "dataset_containing", "is_dataset",
-           "non_empty", "prepare", "result_hash", "stored_result_hash", "writing"]
+__all__ = [
+    "RESULT_HASH_KEY",
+    "OutDir",
+    "check",
+    "check_owner",
+    "choose",
+    "dataset_containing",
+    "is_dataset",
+    "non_empty",
+    "prepare",
+    "result_hash",
+    "stored_result_hash",
+    "writing",
+]
 
 # The dataset layout of mcengine.results.store (MANIFEST_NAME, PART_RE); a test checks they agree.
 MANIFEST_NAME = "_manifest.json"
 PART_RE = re.compile(r"^part-(\d{5,})\.parquet$")
 HIDDEN_PREFIXES = ("_", ".")  # pyarrow's dataset discovery skips names starting with these
-RESULT_HASH_KEY = "mcengine.result_hash"  # a result file's identity (:func:`result_hash`): Parquet metadata or pandas attrs key
+RESULT_HASH_KEY = (
+    "mcengine.result_hash"  # a result file's identity (:func:`result_hash`): Parquet metadata or pandas attrs key
+)
 
 
 def _error(message: str) -> Exception:
@@ -73,8 +87,10 @@ def non_empty(value: str | os.PathLike | None, origin: str = "--out") -> Path | 
         return None
     text = os.fspath(value)
     if not str(text).strip():
-        raise _error(f"{origin}: an empty path; give a directory (e.g. {origin} results/NAME), "
-                     "or leave the option out for the default")
+        raise _error(
+            f"{origin}: an empty path; give a directory (e.g. {origin} results/NAME), "
+            "or leave the option out for the default"
+        )
     return Path(text)
 
 
@@ -141,10 +157,12 @@ def check(out: OutDir | str | os.PathLike, origin: str = "--out", allow_dataset:
     ds = dataset_containing(path, include_self=not allow_dataset)
     if ds is not None:
         where = "is" if Path(os.path.abspath(path)).resolve() == ds else "is inside"
-        raise _error(f"{out.label} {where} the sweep dataset {ds} (it holds {MANIFEST_NAME} or part-*.parquet): "
-                     "files written there would be read with it by pandas.read_parquet and break its resume; "
-                     "use another directory (a name starting with _ inside it is skipped by readers, "
-                     "e.g. DATASET/_sensitivity)")
+        raise _error(
+            f"{out.label} {where} the sweep dataset {ds} (it holds {MANIFEST_NAME} or part-*.parquet): "
+            "files written there would be read with it by pandas.read_parquet and break its resume; "
+            "use another directory (a name starting with _ inside it is skipped by readers, "
+            "e.g. DATASET/_sensitivity)"
+        )
     anc = _existing_ancestor(Path(os.path.abspath(path)))
     if not anc.is_dir():
         raise _error(f"{out.label} cannot be created: {anc} exists and is not a directory")
@@ -158,8 +176,12 @@ class _Created:
     dirs: list[Path] = field(default_factory=list)
 
 
-def prepare(out: OutDir | str | os.PathLike, origin: str = "--out", allow_dataset: bool = False,
-            _created: _Created | None = None) -> OutDir:
+def prepare(
+    out: OutDir | str | os.PathLike,
+    origin: str = "--out",
+    allow_dataset: bool = False,
+    _created: _Created | None = None,
+) -> OutDir:
     """:func:`check`, then create the directory (and parents) and probe-write it: a temporary
     file created and deleted. Any OSError becomes a ResultsDirError naming the path."""
     out = check(out, origin, allow_dataset)
@@ -193,8 +215,10 @@ def result_hash(config, *sections: str) -> str:
     base = config_hash(config)
     if not sections:
         return base
-    extra = {name: (None if getattr(config, name) is None else getattr(config, name).model_dump(mode="python"))
-             for name in sections}
+    extra = {
+        name: (None if getattr(config, name) is None else getattr(config, name).model_dump(mode="python"))
+        for name in sections
+    }
     text = json.dumps([base, extra], sort_keys=True, separators=(",", ":"), allow_nan=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -233,9 +257,12 @@ def check_owner(path: str | os.PathLike, result_hash: str, force: bool = False) 
     stored = stored_result_hash(p)
     if stored == result_hash:
         return
-    whose = (f"written by another config (hash {stored[:12]}, this config {result_hash[:12]})" if stored
-             else f"of an unknown config (no {RESULT_HASH_KEY} readable in it: an older mcengine, or not ours; "
-                  f"this config {result_hash[:12]})")
+    whose = (
+        f"written by another config (hash {stored[:12]}, this config {result_hash[:12]})"
+        if stored
+        else f"of an unknown config (no {RESULT_HASH_KEY} readable in it: an older mcengine, or not ours; "
+        f"this config {result_hash[:12]})"
+    )
     raise _error(f"{p} holds results {whose}; use another --out DIR, or --force to overwrite it")
 
 

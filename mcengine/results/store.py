@@ -123,8 +123,9 @@ def write_table(df: pd.DataFrame, path: str | Path, metadata: Mapping[str, str] 
     path = Path(path)
     table = pa.Table.from_pandas(df, preserve_index=False)
     if metadata:
-        table = table.replace_schema_metadata({**(table.schema.metadata or {}),
-                                               **{k.encode(): v.encode() for k, v in metadata.items()}})
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), **{k.encode(): v.encode() for k, v in metadata.items()}}
+        )
     tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
@@ -183,7 +184,9 @@ def fixed_columns(axes: Sequence[str]) -> tuple[str, ...]:
     return IDENTITY + tuple(axes) + RUN_COLUMNS
 
 
-def chunk_table(plan: Plan, index: int, rows: Sequence[Mapping[str, Any]], axis_types: Mapping[str, pa.DataType]) -> pa.Table:
+def chunk_table(
+    plan: Plan, index: int, rows: Sequence[Mapping[str, Any]], axis_types: Mapping[str, pa.DataType]
+) -> pa.Table:
     """One chunk's rows (runner output) with the plan's identity and axis columns in front."""
     specs = plan.chunk(index)
     if not isinstance(rows, Sequence) or len(rows) != len(specs):
@@ -193,7 +196,9 @@ def chunk_table(plan: Plan, index: int, rows: Sequence[Mapping[str, Any]], axis_
     metric_names: dict[str, None] = {}
     for spec, row in zip(specs, rows):
         if not isinstance(row, Mapping) or "status" not in row:
-            raise RunnerOutputError(f"runner row for episode {spec.episode_id} is not a mapping with a 'status': {row!r:.200}")
+            raise RunnerOutputError(
+                f"runner row for episode {spec.episode_id} is not a mapping with a 'status': {row!r:.200}"
+            )
         for key in ("episode_id", "controller", "seed"):
             if key in row and _py(row[key]) != getattr(spec, key):
                 raise RunnerOutputError(
@@ -314,14 +319,21 @@ def _manifest_problem(m: Any) -> str | None:
     if not isinstance(m, dict):
         return "is not a JSON object"
     if m.get("format", FORMAT_1) not in (FORMAT_1, FORMAT):
-        return (f"has format {m.get('format')!r}, which this mcengine does not read ({FORMAT_1}, {FORMAT}): "
-                "written by a newer one?")
+        return (
+            f"has format {m.get('format')!r}, which this mcengine does not read ({FORMAT_1}, {FORMAT}): "
+            "written by a newer one?"
+        )
     for key in ("config_hash", "chunk_size", "total_episodes", "n_chunks"):
         if key not in m:
             return f"has no {key!r}"
-    if not isinstance(m["config_hash"], str) or not all(
-        isinstance(m[k], int) and not isinstance(m[k], bool) for k in ("chunk_size", "total_episodes", "n_chunks")
-    ) or m["chunk_size"] < 1 or m["n_chunks"] != -(-m["total_episodes"] // m["chunk_size"]):
+    if (
+        not isinstance(m["config_hash"], str)
+        or not all(
+            isinstance(m[k], int) and not isinstance(m[k], bool) for k in ("chunk_size", "total_episodes", "n_chunks")
+        )
+        or m["chunk_size"] < 1
+        or m["n_chunks"] != -(-m["total_episodes"] // m["chunk_size"])
+    ):
         return "has malformed config_hash, chunk_size, total_episodes or n_chunks"
     parts = m.get("parts")
     if parts is None:
@@ -337,7 +349,9 @@ def _manifest_problem(m: Any) -> str | None:
         match = PART_RE.match(name)
         if not match or int(match.group(1)) >= m["n_chunks"]:
             return f"lists {name!r}, which is no part of a sweep of {m['n_chunks']} chunks"
-        if not (isinstance(entry, dict) and isinstance(entry.get("rows"), int) and isinstance(entry.get("sha256"), str)):
+        if not (
+            isinstance(entry, dict) and isinstance(entry.get("rows"), int) and isinstance(entry.get("sha256"), str)
+        ):
             return f"has a malformed entry for {name}"
     return None
 
@@ -375,7 +389,9 @@ def _dataset_manifest(d: Path) -> dict[str, Any]:
                 f"{d}: holds {n} part files but no {MANIFEST_NAME} (removed?), so which of them a sweep committed "
                 "is unknown; rerun the sweep with --force to recompute them"
             )
-        raise ResultsDirError(f"{d}: no {MANIFEST_NAME} and no part-*.parquet files (is it an mcengine results directory?)")
+        raise ResultsDirError(
+            f"{d}: no {MANIFEST_NAME} and no part-*.parquet files (is it an mcengine results directory?)"
+        )
     try:
         return _read_manifest(mpath)
     except ValueError as err:
@@ -437,8 +453,8 @@ def _scan(d: Path, keep: bool) -> tuple[dict[str, Any], list[tuple[str, pa.Table
     problems = [
         f"{n}: a part file {MANIFEST_NAME} does not list (a copy? left by a crash before the manifest update?), and "
         "pandas.read_parquet(DIR) would read it; delete it, or rerun the sweep, which verifies and records it"
-        if PART_RE.match(n) else
-        f"{n}: not part of the dataset, and pandas.read_parquet(DIR) would read it; move it out of the directory"
+        if PART_RE.match(n)
+        else f"{n}: not part of the dataset, and pandas.read_parquet(DIR) would read it; move it out of the directory"
         for n in unlisted
     ]
     tables = []
@@ -457,8 +473,10 @@ def _scan(d: Path, keep: bool) -> tuple[dict[str, Any], list[tuple[str, pa.Table
         ids = _chunk_range(m, int(PART_RE.match(name).group(1)))
         issues = []
         if entry["sha256"] is not None and sha != entry["sha256"]:
-            issues.append(f"its bytes differ from those the sweep wrote (sha256 {sha[:12]}, {MANIFEST_NAME} "
-                          f"{entry['sha256'][:12]}): changed by hand?")
+            issues.append(
+                f"its bytes differ from those the sweep wrote (sha256 {sha[:12]}, {MANIFEST_NAME} "
+                f"{entry['sha256'][:12]}): changed by hand?"
+            )
         if entry["rows"] != len(ids):
             issues.append(f"{MANIFEST_NAME} records {entry['rows']} rows for a chunk of {len(ids)}")
         issues += _part_issues(table, ids, m["config_hash"])
@@ -482,7 +500,9 @@ def read_results(directory: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     if problems:
         raise _problems_error(d, problems)
     if not tables:
-        raise ResultsDirError(f"{d}: no committed parts yet ({MANIFEST_NAME} lists none; did the sweep fail in its first chunk?)")
+        raise ResultsDirError(
+            f"{d}: no committed parts yet ({MANIFEST_NAME} lists none; did the sweep fail in its first chunk?)"
+        )
     meta = _metadata(tables[0][1].schema.metadata or {})
     meta["dataset"] = {"parts": len(tables), "n_chunks": m["n_chunks"], "complete": len(tables) == m["n_chunks"]}
     try:
@@ -597,7 +617,9 @@ class SweepStore:
             )
             return
         if manifest["total_episodes"] != self.plan.n_episodes:
-            self._fail(f"{MANIFEST_NAME} says {manifest['total_episodes']} episodes, this config plans {self.plan.n_episodes}")
+            self._fail(
+                f"{MANIFEST_NAME} says {manifest['total_episodes']} episodes, this config plans {self.plan.n_episodes}"
+            )
             return
         self.manifest = manifest
         if stored_chunk != self.plan.chunk_size:
@@ -702,7 +724,7 @@ class SweepStore:
             os.close(self._dir_fd)
             self._dir_fd = None
 
-    def __enter__(self) -> "SweepStore":
+    def __enter__(self) -> SweepStore:
         return self
 
     def __exit__(self, *exc: Any) -> None:
@@ -735,8 +757,11 @@ class SweepStore:
             p.unlink(missing_ok=True)
         self._bad_parts = []
         m = self.manifest
-        if m is None or self.pending or sorted(self.done) != m.get("completed_chunks") or (
-            "parts" in m and self.parts != m["parts"]
+        if (
+            m is None
+            or self.pending
+            or sorted(self.done) != m.get("completed_chunks")
+            or ("parts" in m and self.parts != m["parts"])
         ):
             self._write_manifest()
 

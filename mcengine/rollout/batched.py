@@ -65,8 +65,10 @@ def solver_kind(params: Params, S: tick.Structure) -> str:
         return "none"
     solver = params.controller.solver or "admm"
     if solver == "osqp":
-        raise ValueError("controller.solver=osqp is the CPU reference solver; backend=jax solves "
-                         "with admm (default) or unconstrained")
+        raise ValueError(
+            "controller.solver=osqp is the CPU reference solver; backend=jax solves "
+            "with admm (default) or unconstrained"
+        )
     return solver
 
 
@@ -76,9 +78,21 @@ def structure_key(params: Params, controller: str):
     spec = registry.get(controller, params.plant.dof)
     c = params.controller
     S = tick.make_structure(params, spec)
-    return (S.key, params.plant.tip, params.duration_s, params.task.hover_only,
-            solver_kind(params, S), c.admm_iters, c.admm_rho, c.admm_fail_res, c.qp_shortcut,
-            c.admm_buffer, c.qp_active_set_rounds, params.dtype, surf.table_key(params.surface, params.plant.timestep_s))
+    return (
+        S.key,
+        params.plant.tip,
+        params.duration_s,
+        params.task.hover_only,
+        solver_kind(params, S),
+        c.admm_iters,
+        c.admm_rho,
+        c.admm_fail_res,
+        c.qp_shortcut,
+        c.admm_buffer,
+        c.qp_active_set_rounds,
+        params.dtype,
+        surf.table_key(params.surface, params.plant.timestep_s),
+    )
 
 
 class Static(NamedTuple):
@@ -98,27 +112,39 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, designs, ds, c: Carry, 
     if designs is not None:  # the Shared recursion once per design, its output per episode
         ds, out = jax.vmap(lambda dc, d: tick.design_step(st, dc, d, k))(designs.consts, ds)
         shared = jax.tree.map(lambda x: x[designs.index], out)
-    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r, sh: tick.pre(st, a, b, t_, r, k, sh))(
-        cc, ec, c.ts, rd, shared)
+    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r, sh: tick.pre(st, a, b, t_, r, k, sh))(cc, ec, c.ts, rd, shared)
     warm, x, usable, n_admm = c.qp, None, jnp.ones(rd.p.shape[0], bool), c.n_admm
     if st.qp is not None:
         active = ts.status == tick.STATUS_OK
         x, warm, usable, used_admm = solvers.solve(S.solver, factors, qp, c.qp, active)
         n_admm = n_admm + (used_admm & active)
     ts, u_cmd, servo, aux = jax.vmap(lambda a, b, t_, ud, xx, us: tick.post(st, a, b, t_, ud, xx, us, k))(
-        cc, ec, ts, u_direct, x, usable)
+        cc, ec, ts, u_direct, x, usable
+    )
     data = jax.vmap(lambda m, d, u, s: mjx_plant.step(m, idx, d, u, s), in_axes=(model_axes, 0, 0, 0))(
-        model, c.data, u_cmd, servo)
+        model, c.data, u_cmd, servo
+    )
     force = jax.vmap(lambda d: mjx_plant.tip_force(idx, d))(data)
     live = ts.status == tick.STATUS_OK
     t = k * st.Ts
     sig = jax.vmap(lambda r, f, sl, fb: tick.signals(st.task, t, r.p, r.v, r.s, r.sdot, f, sl, fb))(
-        rd, force, aux.slack, aux.fallback)
+        rd, force, aux.slack, aux.fallback
+    )
     acc = jax.vmap(metrics.update)(c.acc, ec.win, ec.v_budget, sig, live)
     ys = None
     if S.record:  # the raw per-tick record, the same fields as the CPU path's trace
-        ys = {"p": rd.p, "v": rd.v, "s": rd.s, "sdot": rd.sdot, "qfrc": force, "u": u_cmd,
-              "d_hat": aux.d_hat, "f_hat": aux.f_hat, "slack": aux.slack, "fallback": aux.fallback}
+        ys = {
+            "p": rd.p,
+            "v": rd.v,
+            "s": rd.s,
+            "sdot": rd.sdot,
+            "qfrc": force,
+            "u": u_cmd,
+            "d_hat": aux.d_hat,
+            "f_hat": aux.f_hat,
+            "slack": aux.slack,
+            "fallback": aux.fallback,
+        }
     return Carry(data, ts, acc, warm, n_admm), ds, ys
 
 
@@ -142,16 +168,21 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
     b = PartitionSpec(devices_mod.AXIS)
     out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
     specs = _in_specs(model_axes.value, S.structure.family.shared is not None)
-    return jax.jit(jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False),
-                   compiler_options=xla_options.of_devices(list(mesh.value.devices.flat)))
+    return jax.jit(
+        jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False),
+        compiler_options=xla_options.of_devices(list(mesh.value.devices.flat)),
+    )
 
 
 def _in_specs(model_axes, shared: bool):
     """(model, ec, cc, carry, factors, designs): batch-sharded or replicated (a design's
     constants are replicated, each episode's design index sharded with the batch)."""
     b, rep = PartitionSpec(devices_mod.AXIS), PartitionSpec()
-    model_spec = rep if model_axes is None else jax.tree.map(
-        lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
+    model_spec = (
+        rep
+        if model_axes is None
+        else jax.tree.map(lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
+    )
     return (model_spec, b, b, b, rep, Designs(rep, b) if shared else rep)
 
 
@@ -164,8 +195,11 @@ def _place(args, model_axes, mesh):
         elif isinstance(spec, PartitionSpec):
             out.append(jax.device_put(a, NamedSharding(mesh, spec)))
         else:  # the model: one spec per leaf
-            out.append(jax.tree.map(lambda leaf, sp: jax.device_put(leaf, NamedSharding(mesh, sp)), a, spec,
-                                    is_leaf=lambda x: x is None))
+            out.append(
+                jax.tree.map(
+                    lambda leaf, sp: jax.device_put(leaf, NamedSharding(mesh, sp)), a, spec, is_leaf=lambda x: x is None
+                )
+            )
     return tuple(out)
 
 
@@ -180,6 +214,7 @@ def _interleaved(n: int, n_devices: int) -> list[int]:
 
 def _pad(tree, n: int):
     """Append copies of the first episode so the leading (batch) axis has length ``n``."""
+
     def pad(x):
         extra = n - x.shape[0]
         xp = np if isinstance(x, np.ndarray) else jnp
@@ -192,6 +227,7 @@ def _pad(tree, n: int):
 def _fresh_program(settings, qp_shape, n: int):
     """``n`` episodes' metric accumulators and QP solver states before the first tick
     (None: no QP state), built on the device by one compiled program."""
+
     def fresh():
         broadcast = lambda tree: jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), tree)  # noqa: E731
         qstate = None if qp_shape is None else solvers.initial_state(settings, *qp_shape)
@@ -299,8 +335,7 @@ def admm_capacity(buffer: float, episodes: int, n_devices: int = 1) -> int | Non
 
 
 @float64
-def prepare_group(specs: Sequence, structure_params: Params, record: bool = False,
-                  devices: Any = "all") -> Prepared:
+def prepare_group(specs: Sequence, structure_params: Params, record: bool = False, devices: Any = "all") -> Prepared:
     """Models, initial carries and solver factors for episodes sharing one structure.
 
     The episodes are reordered point by point (``Prepared.specs`` is that order). On
@@ -345,16 +380,21 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         blocks = solvers.qp_blocks(S.qp.P, S.qp.A, solver, c.qp_shortcut, platform)
         factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho, blocks)
         capacity = admm_capacity(c.admm_buffer, len(order), 1 if mesh is None else mesh.size)
-        settings = solvers.Settings(solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity,
-                                    c.qp_active_set_rounds, blocks)
+        settings = solvers.Settings(
+            solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity, c.qp_active_set_rounds, blocks
+        )
     ec, (cc_points, cc_of), carry, designs = _init_batch(S, per_point, seeds, settings)
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
     if model_axes is not None:
         sel = np.asarray(plant_of)  # each episode's plant row, gathered on the host (no compile)
-        model = jax.tree.map(lambda leaf, ax: leaf if ax is None else np.asarray(leaf)[sel], model, model_axes,
-                             is_leaf=lambda x: x is None)
+        model = jax.tree.map(
+            lambda leaf, ax: leaf if ax is None else np.asarray(leaf)[sel],
+            model,
+            model_axes,
+            is_leaf=lambda x: x is None,
+        )
     static = Static(S, settings, idx, tick.n_steps(structure_params), record)
     if mesh is not None:
         n = devices_mod.padded(len(order), mesh.size)
@@ -362,10 +402,14 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
         if designs is not None:
             designs = designs._replace(index=_pad(designs.index, n))
         if model_axes is not None:
-            model = jax.tree.map(lambda leaf, ax: leaf if ax is None else _pad(leaf, n), model, model_axes,
-                                 is_leaf=lambda x: x is None)
-    fn = _compiled(static, tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
-                   tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)))
+            model = jax.tree.map(
+                lambda leaf, ax: leaf if ax is None else _pad(leaf, n), model, model_axes, is_leaf=lambda x: x is None
+            )
+    fn = _compiled(
+        static,
+        tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
+        tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)),
+    )
     dtype = structure_params.dtype
     # Each episode's family constants (3.4 KB an episode in the 1-DOF ablation, the same for
     # every episode of a point): gathered from the points' rows on the device, not on the host.
@@ -405,18 +449,19 @@ def _axes_sig(model_axes):
 
 
 def _rows(final: Carry, specs) -> list[dict]:
-    status = np.asarray(final.ts.status)[:len(specs)]
-    t_fail = np.asarray(final.ts.t_fail)[:len(specs)]
+    status = np.asarray(final.ts.status)[: len(specs)]
+    t_fail = np.asarray(final.ts.t_fail)[: len(specs)]
     p0 = specs[0].params
     cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
-    cols = {k: v[:len(specs)].tolist() for k, v in cols.items()}  # Python floats: one conversion per column
+    cols = {k: v[: len(specs)].tolist() for k, v in cols.items()}  # Python floats: one conversion per column
     ok = status == tick.STATUS_OK
     steps = np.where(ok, tick.n_steps(p0), np.rint(np.where(ok, 0.0, t_fail) / p0.plant.timestep_s)).astype(int)
     admm = None
     if final.qp is not None:
-        admm = (np.asarray(final.n_admm)[:len(specs)] / np.maximum(steps, 1)).tolist()
-    return tick.result_rows(status.tolist(), t_fail.tolist(), cols, p0.plant.dof, p0.task.hover_only,
-                            steps.tolist(), admm_fraction=admm)
+        admm = (np.asarray(final.n_admm)[: len(specs)] / np.maximum(steps, 1)).tolist()
+    return tick.result_rows(
+        status.tolist(), t_fail.tolist(), cols, p0.plant.dof, p0.task.hover_only, steps.tolist(), admm_fraction=admm
+    )
 
 
 def run_batch(specs: Sequence, record: bool = False, devices: Any = "all") -> list[dict]:

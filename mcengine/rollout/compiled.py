@@ -26,4 +26,3 @@ def release_compiled() -> None:
             if isinstance(obj, functools._lru_cache_wrapper):
                 obj.cache_clear()
     jax.clear_caches()
-

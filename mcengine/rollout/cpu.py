@@ -54,6 +54,7 @@ def _unrolled_threefry():
     try:
         from jax._src.interpreters import mlir
         from jax._src.random import threefry2x32 as tf
+
         table = mlir._platform_specific_lowerings["cpu"]
         prim, old, rule = tf.threefry2x32_p, table[tf.threefry2x32_p], tf._threefry2x32_lowering_rule
     except (ImportError, AttributeError, KeyError):
@@ -89,8 +90,9 @@ class _Tick:
         d = S.dof
 
         def reading(rd):
-            return tick.Reading(rd[:d], rd[d:2 * d], rd[2 * d:3 * d], rd[3 * d:4 * d], rd[4 * d] != 0,
-                                rd[4 * d + 1:5 * d + 1])
+            return tick.Reading(
+                rd[:d], rd[d : 2 * d], rd[2 * d : 3 * d], rd[3 * d : 4 * d], rd[4 * d] != 0, rd[4 * d + 1 : 5 * d + 1]
+            )
 
         def pre(cflat, ts, rd, k):
             cc, ec = unravel_c(cflat)
@@ -123,12 +125,17 @@ class _Tick:
                 ts, out = post(cflat, ts_in, u_direct, xu[:nx], xu[nx] != 0, k)
                 return _repack(sflat, ts_in, ts), _pack(*out)
 
-            u_direct0 = jax.tree.map(lambda a: np.zeros(a.shape),
-                                     jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1])
+            u_direct0 = jax.tree.map(lambda a: np.zeros(a.shape), jax.eval_shape(pre_call, cflat, sflat, rd0, 0)[1])
             with _unrolled_threefry():
                 self.pre = _aot(lockstep(pre_call, 3), batch(cflat), batch(sflat), batch(rd0), 0)
-                self.post = _aot(lockstep(post_call, 4), batch(cflat), batch(sflat),
-                                 jax.tree.map(batch, u_direct0), np.zeros((WIDTH, nx + 1)), 0)
+                self.post = _aot(
+                    lockstep(post_call, 4),
+                    batch(cflat),
+                    batch(sflat),
+                    jax.tree.map(batch, u_direct0),
+                    np.zeros((WIDTH, nx + 1)),
+                    0,
+                )
             m = S.qp.A.shape[0]
             self.q_slices = _slices([1, nx, m, m])[1:]
         else:
@@ -149,8 +156,7 @@ class _Tick:
 
         out_shapes = jax.eval_shape(out_of, cflat, sflat, rd0)
         sizes = [int(np.prod(o.shape)) for o in out_shapes]
-        self.out_slices = dict(zip(("status", "u_cmd", "servo", "slack", "fallback", "f_hat", "d_hat"),
-                                   _slices(sizes)))
+        self.out_slices = dict(zip(("status", "u_cmd", "servo", "slack", "fallback", "f_hat", "d_hat"), _slices(sizes)))
         self.out_size = sum(sizes)
         self.unravel_state = unravel_s
 
@@ -190,8 +196,7 @@ def _compiled_tick(S: tick.Structure, layout: tick.Keyed) -> _Tick:
 WIDTH = 8  # episodes one compiled tick steps in lockstep (a short group is padded)
 
 
-def run_episode(params: Params, controller: str, seed: int, record: bool = False,
-                on_qp=None) -> dict:
+def run_episode(params: Params, controller: str, seed: int, record: bool = False, on_qp=None) -> dict:
     """One closed-loop episode; returns the result row (and ``row["trace"]`` if ``record``).
 
     ``on_qp(k, qp_vectors, x)``, if given, sees every QP and its OSQP answer
@@ -222,7 +227,7 @@ def run_episodes(items, record: bool = False, on_qp=None) -> list[dict]:
         groups.setdefault((ep.S, ep.layout, ep.T), []).append((i, ep))
     for (S, layout, T), members in groups.items():
         for j in range(0, len(members), WIDTH):
-            part = members[j:j + WIDTH]
+            part = members[j : j + WIDTH]
             hook = None if on_qp is None else [partial(on_qp, i) for i, _ in part]
             for (i, _), row in zip(part, _run_group(S, layout, T, [ep for _, ep in part], record, hook)):
                 rows[i] = row
@@ -241,7 +246,7 @@ class _Episode(NamedTuple):
 
     @staticmethod
     @float64
-    def start(params: Params, controller: str, seed: int) -> "_Episode":
+    def start(params: Params, controller: str, seed: int) -> _Episode:
         spec = registry.get(controller, params.plant.dof)
         S = tick.make_structure(params, spec)
         cc = spec.family.consts(params, S.static, spec.switches)
@@ -249,8 +254,16 @@ class _Episode(NamedTuple):
         plant = CPlant(params.plant)
         plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
         layout = tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts))
-        return _Episode(params, S, layout, np.asarray(ravel_pytree((cc, ec))[0]),
-                        np.asarray(ravel_pytree(ts)[0]), ec, plant, tick.n_steps(params))
+        return _Episode(
+            params,
+            S,
+            layout,
+            np.asarray(ravel_pytree((cc, ec))[0]),
+            np.asarray(ravel_pytree(ts)[0]),
+            ec,
+            plant,
+            tick.n_steps(params),
+        )
 
 
 @float64
@@ -260,8 +273,7 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
     pad = [eps[0]] * (WIDTH - n)  # slots past n compute a copy of the first episode, unread
     cflat = np.stack([e.cflat for e in eps + pad])
     sflat = jnp.asarray(np.stack([e.sflat for e in eps + pad]))
-    solvers = [OSQPSolver(S.qp.P, S.qp.A, e.params.controller.osqp_eps) for e in eps] \
-        if S.qp is not None else None
+    solvers = [OSQPSolver(S.qp.P, S.qp.A, e.params.controller.osqp_eps) for e in eps] if S.qp is not None else None
     # Raw per-tick record of each episode: the plant reading at t_k (p, v, s, sdot, bad),
     # the tip's constraint force of the step taken from it and the tick's host vector
     # (command, servo target, diagnostics); signals and metrics come from the shared
@@ -271,8 +283,7 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
     qfrc = np.full((n, T, dof), np.nan)
     outs = np.full((n, T, step.out_size), np.nan)
     solve_times = np.empty((n, T))
-    i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start,
-                                                          step.out_slices["servo"].stop)
+    i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start, step.out_slices["servo"].stop)
     if solvers is not None:
         sq, sl, su = step.q_slices
         xu = np.zeros((WIDTH, S.qp.P.shape[0] + 1))
@@ -313,9 +324,21 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
         if not live:
             break
     flat = np.asarray(sflat)
-    return [_row(S, eps[e], step, reads[e], qfrc[e], outs[e], int(steps_done[e]),
-                 step.unravel_state(final[e] if final[e] is not None else flat[e]),
-                 solve_times[e, :n_solves[e]], record) for e in range(n)]
+    return [
+        _row(
+            S,
+            eps[e],
+            step,
+            reads[e],
+            qfrc[e],
+            outs[e],
+            int(steps_done[e]),
+            step.unravel_state(final[e] if final[e] is not None else flat[e]),
+            solve_times[e, : n_solves[e]],
+            record,
+        )
+        for e in range(n)
+    ]
 
 
 def _retire(live: list, ended: list, sflat, final: list) -> list:
@@ -329,27 +352,39 @@ def _retire(live: list, ended: list, sflat, final: list) -> list:
     return [e for e in live if e not in ended]
 
 
-def _row(S: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final,
-         solve_times, record: bool) -> dict:
+def _row(
+    S: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final, solve_times, record: bool
+) -> dict:
     """An episode's result row from its raw per-tick record (shared signals and metrics)."""
     dof, Ts, T, ec = S.dof, S.Ts, ep.T, ep.ec
     status = int(final.status)
     hover = ep.params.task.hover_only
     times = np.arange(T) * Ts
     col = {k: outs[:, s] for k, s in step.out_slices.items()}
-    raw = {"p": reads[:, :dof], "v": reads[:, dof:2 * dof], "s": reads[:, 2 * dof:3 * dof],
-           "sdot": reads[:, 3 * dof:4 * dof], "qfrc": qfrc, "u": col["u_cmd"], "d_hat": col["d_hat"]}
+    raw = {
+        "p": reads[:, :dof],
+        "v": reads[:, dof : 2 * dof],
+        "s": reads[:, 2 * dof : 3 * dof],
+        "sdot": reads[:, 3 * dof : 4 * dof],
+        "qfrc": qfrc,
+        "u": col["u_cmd"],
+        "d_hat": col["d_hat"],
+    }
     for k in ("p", "v", "s", "sdot"):  # a tick that was not completed records nothing
         raw[k][steps_done:] = np.nan
     slack, fallback, f_hat = np.zeros(T), np.zeros(T, dtype=bool), col["f_hat"][:, 0]
     slack[:steps_done], fallback[:steps_done] = col["slack"][:steps_done, 0], col["fallback"][:steps_done, 0] == 1.0
     values = {}
     if status == tick.STATUS_OK:
-        sig = _signals(S.task, jnp.asarray(times), *(jnp.asarray(raw[k]) for k in
-                       ("p", "v", "s", "sdot", "qfrc")), jnp.asarray(slack), jnp.asarray(fallback))
+        sig = _signals(
+            S.task,
+            jnp.asarray(times),
+            *(jnp.asarray(raw[k]) for k in ("p", "v", "s", "sdot", "qfrc")),
+            jnp.asarray(slack),
+            jnp.asarray(fallback),
+        )
         values = metrics.finalize(metrics.from_traces(ec.win, ec.v_budget, sig), dof, Ts, hover)
-    row = tick.result_row(status, float(final.t_fail), values, dof, hover, steps_done,
-                          solve_us=solve_times * 1e6)
+    row = tick.result_row(status, float(final.t_fail), values, dof, hover, steps_done, solve_us=solve_times * 1e6)
     if record:
         raw.update(slack=slack, fallback=fallback, f_hat=f_hat)
         row["trace"] = {k: np.array(v[:steps_done]) for k, v in raw.items()}

@@ -50,6 +50,7 @@ STATUS_NAMES = dict(enumerate(STATUSES))
 
 # --------------------------------------------------------------------------- structure
 
+
 @dataclass(frozen=True, eq=False)
 class Structure:
     """Static part of one controller on one plant: what is traced into a compiled tick.
@@ -81,19 +82,33 @@ def structure_key(params: Params, spec: ControllerSpec) -> tuple:
     in: each dtype gets its own static arrays (JAX caches a traced NumPy constant by
     identity, so one array shared by a float64 and a float32 trace would carry float64
     into the float32 program)."""
-    return (fam.structure_key(spec.family, spec.switches, params), params.plant.dof,
-            params.plant.timestep_s, params.plant.tip_mass_kg, make_task(params.task), params.dtype)
+    return (
+        fam.structure_key(spec.family, spec.switches, params),
+        params.plant.dof,
+        params.plant.timestep_s,
+        params.plant.tip_mass_kg,
+        make_task(params.task),
+        params.dtype,
+    )
 
 
 def make_structure(params: Params, spec: ControllerSpec) -> Structure:
     key = structure_key(params, spec)
     static, qp = _build(Keyed((spec, fam.static_view(spec.family, params)), key))
-    return Structure(spec, static, qp, params.plant.dof, params.plant.timestep_s,
-                     params.plant.tip_mass_kg, make_task(params.task), key)
+    return Structure(
+        spec,
+        static,
+        qp,
+        params.plant.dof,
+        params.plant.timestep_s,
+        params.plant.tip_mass_kg,
+        make_task(params.task),
+        key,
+    )
 
 
 @lru_cache(maxsize=64)
-def _build(held: "Keyed"):
+def _build(held: Keyed):
     spec, view = held.value
     static = spec.family.build(view, spec.switches)
     return static, spec.family.qp(static)
@@ -115,11 +130,14 @@ class Keyed:
 
 def layout_key(*trees) -> tuple:
     """Tree structure, shapes and dtypes: what a compiled function depends on."""
-    return tuple((str(jax.tree.structure(t)), tuple((jnp.shape(x), str(jnp.result_type(x)))
-                                                    for x in jax.tree.leaves(t))) for t in trees)
+    return tuple(
+        (str(jax.tree.structure(t)), tuple((jnp.shape(x), str(jnp.result_type(x))) for x in jax.tree.leaves(t)))
+        for t in trees
+    )
 
 
 # --------------------------------------------------------------------------- world side
+
 
 class EpisodeConsts(NamedTuple):
     """Per-episode numbers for the world side (batchable leaves)."""
@@ -167,10 +185,15 @@ def point_consts(params: Params) -> PointConsts:
         period_steps=np.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
         noise_std=np.asarray(params.sensor.noise_um * 1e-6),
     )
-    return PointConsts(surf.surface_point(params.surface, params.task.contact_window_s, params.plant.timestep_s),
-                       sc, np.asarray(params.sensor.tip_noise_um * 1e-6), np.asarray(metrics.windows(params.task)),
-                       np.asarray(params.task.shear_budget_mm_s * 1e-3),
-                       np.asarray(params.sensor.force_noise_mN * 1e-3), np.asarray(params.task.start_gap_mm * 1e-3))
+    return PointConsts(
+        surf.surface_point(params.surface, params.task.contact_window_s, params.plant.timestep_s),
+        sc,
+        np.asarray(params.sensor.tip_noise_um * 1e-6),
+        np.asarray(metrics.windows(params.task)),
+        np.asarray(params.task.shear_budget_mm_s * 1e-3),
+        np.asarray(params.sensor.force_noise_mN * 1e-3),
+        np.asarray(params.task.start_gap_mm * 1e-3),
+    )
 
 
 def episode_consts_from(pc: PointConsts, seed) -> EpisodeConsts:
@@ -179,8 +202,15 @@ def episode_consts_from(pc: PointConsts, seed) -> EpisodeConsts:
     key = episode_key(seed)
     s = surf.draw_from(pc.surface, stream(key, STREAM_BROADBAND), stream(key, STREAM_ECTOPIC))
     f = jnp.asarray
-    return EpisodeConsts(s, sens.SensorConsts(*(f(x) for x in pc.sensor)), f(pc.tip_noise_std), key,
-                         f(pc.win), f(pc.v_budget), f(pc.force_noise_std))
+    return EpisodeConsts(
+        s,
+        sens.SensorConsts(*(f(x) for x in pc.sensor)),
+        f(pc.tip_noise_std),
+        key,
+        f(pc.win),
+        f(pc.v_budget),
+        f(pc.force_noise_std),
+    )
 
 
 def episode_consts(params: Params, seed) -> EpisodeConsts:
@@ -194,14 +224,14 @@ def draws(ec: EpisodeConsts, k, n_ax: int):
     The batched path calls this inside its scan; the CPU path vmaps it over all
     ticks once per episode (same values, no per-tick RNG dispatch on the host).
     """
-    return (sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax),
-            sens.noise(stream(ec.key, STREAM_TIP), k, n_ax))
+    return (sens.noise(stream(ec.key, STREAM_SENSOR), k, n_ax), sens.noise(stream(ec.key, STREAM_TIP), k, n_ax))
 
 
 def bad_state(p, v, s, sdot):
     """True when the plant state is non-finite or the gap has run away (-> ``diverged``)."""
-    finite = jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) \
-        & jnp.all(jnp.isfinite(sdot))
+    finite = (
+        jnp.all(jnp.isfinite(p)) & jnp.all(jnp.isfinite(v)) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(sdot))
+    )
     return ~finite | (jnp.abs(p[0] - s[0]) > DIVERGED_GAP_M)
 
 
@@ -211,15 +241,31 @@ def signals(task, t, p, v, s, sdot, qfrc_tip, slack, fallback) -> metrics.Signal
     r_ref, rdot_ref = reference(task, t)
     rel_v = v - sdot
     return metrics.Signals(
-        t=t, e=r_ref - (p[0] - s[0]), edot=rdot_ref - rel_v[0],
-        e_lat=jnp.linalg.norm(p[1:] - s[1:]), shear=jnp.linalg.norm(rel_v[1:]),
-        force=qfrc_tip[0], friction=jnp.linalg.norm(qfrc_tip[1:]), slack=slack, fallback=fallback)
+        t=t,
+        e=r_ref - (p[0] - s[0]),
+        edot=rdot_ref - rel_v[0],
+        e_lat=jnp.linalg.norm(p[1:] - s[1:]),
+        shear=jnp.linalg.norm(rel_v[1:]),
+        force=qfrc_tip[0],
+        friction=jnp.linalg.norm(qfrc_tip[1:]),
+        slack=slack,
+        fallback=fallback,
+    )
 
 
 # --------------------------------------------------------------------------- the tick
 
-def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps: int,
-               solve_us=None, admm_fraction: float = float("nan")) -> dict:
+
+def result_row(
+    status: int,
+    t_fail: float,
+    values,
+    dof: int,
+    hover: bool,
+    steps: int,
+    solve_us=None,
+    admm_fraction: float = float("nan"),
+) -> dict:
     """One episode's result row, the same columns on both paths: status, failure time, every
     metric of (dof, hover) in table units (NaN unless the episode ended ``ok``), the QP
     solve-time statistics (µs; the CPU reference's OSQP only, NaN without), the share of
@@ -229,8 +275,9 @@ def result_row(status: int, t_fail: float, values, dof: int, hover: bool, steps:
     if solve_us is not None and len(solve_us):
         st = np.asarray(solve_us, dtype=float)
         solve = [(float(st.mean()), float(np.percentile(st, 95)), float(st.max()))]
-    return result_rows([status], [t_fail], {k: [v] for k, v in values.items()}, dof, hover, [steps],
-                       solve, [admm_fraction])[0]
+    return result_rows(
+        [status], [t_fail], {k: [v] for k, v in values.items()}, dof, hover, [steps], solve, [admm_fraction]
+    )[0]
 
 
 def result_rows(status, t_fail, values, dof: int, hover: bool, steps, solve=None, admm_fraction=None) -> list[dict]:
@@ -241,19 +288,23 @@ def result_rows(status, t_fail, values, dof: int, hover: bool, steps, solve=None
     nan = float("nan")
     n = len(status)
     names = [m.name for m in metrics.select(dof, hover)]
-    keys = ("status", "t_fail_s", *names, "solve_mean_us", "solve_p95_us", "solve_max_us",
-            "admm_fraction", "steps")
+    keys = ("status", "t_fail_s", *names, "solve_mean_us", "solve_p95_us", "solve_max_us", "admm_fraction", "steps")
     missing = [nan] * n  # a metric a failed episode has no value for
-    by_episode = zip(*([float(v) for v in values.get(name, missing)] for name in names)) if names else \
-        iter([()] * n)
+    by_episode = zip(*([float(v) for v in values.get(name, missing)] for name in names)) if names else iter([()] * n)
     no_values = (nan,) * len(names)
     solve = solve if solve is not None else [(nan, nan, nan)] * n
     admm = [nan] * n if admm_fraction is None else admm_fraction
     rows = []
     for st, tf, vals, sv, af, k in zip(status, t_fail, by_episode, solve, admm, steps):
         st = int(st)
-        rows.append(dict(zip(keys, (STATUS_NAMES[st], float(tf), *(vals if st == STATUS_OK else no_values),
-                                    *sv, float(af), int(k)))))
+        rows.append(
+            dict(
+                zip(
+                    keys,
+                    (STATUS_NAMES[st], float(tf), *(vals if st == STATUS_OK else no_values), *sv, float(af), int(k)),
+                )
+            )
+        )
     return rows
 
 
@@ -278,6 +329,7 @@ class TickState(NamedTuple):
 
 
 # --------------------------------------------------------------------------- shared part
+
 
 def design_consts(S: Structure, cc, sensor: sens.SensorConsts):
     """What the family's :class:`~mcengine.control.family.Shared` recursion reads: its

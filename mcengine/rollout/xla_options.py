@@ -16,7 +16,7 @@ programs get no options.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 
 import jax
 import numpy as np
@@ -24,7 +24,7 @@ import numpy as np
 CPU = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
-@lru_cache(maxsize=None)
+@cache
 def for_platform(platform: str) -> dict:
     """The compiler options for ``platform`` ("cpu", "gpu", ...), checked once against
     this jaxlib by compiling a tiny program with them (an unknown option is an error)."""

@@ -61,8 +61,10 @@ def _read(path: str, data: bytes):
 def _check(path: str, df) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     missing = [c for c in COLUMNS if c not in df.columns]
     if missing:
-        raise ValueError(f"{path!r}: missing column(s) {', '.join(missing)}; need time_s (s) and z_um (µm), "
-                         f"optionally x_um and y_um (found {', '.join(map(str, df.columns))})")
+        raise ValueError(
+            f"{path!r}: missing column(s) {', '.join(missing)}; need time_s (s) and z_um (µm), "
+            f"optionally x_um and y_um (found {', '.join(map(str, df.columns))})"
+        )
     lat = [c for c in LATERAL if c in df.columns]
     if len(lat) == 1:
         raise ValueError(f"{path!r}: give both lateral columns x_um and y_um or neither (found only {lat[0]})")
@@ -88,11 +90,15 @@ def _check(path: str, df) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         raise ValueError(f"{path!r}: median sample interval {med:g} s is outside [{MIN_DT_S:g}, {MAX_DT_S:g}] s{hint}")
     disp = a[:, 1:]
     if np.max(np.abs(disp)) > MAX_UM:
-        raise ValueError(f"{path!r}: |displacement| up to {np.max(np.abs(disp)):g} µm exceeds {MAX_UM:g} µm "
-                         "(displacements must be in µm)")
+        raise ValueError(
+            f"{path!r}: |displacement| up to {np.max(np.abs(disp)):g} µm exceeds {MAX_UM:g} µm "
+            "(displacements must be in µm)"
+        )
     if np.ptp(disp[:, 0]) < MIN_PTP_UM:
-        raise ValueError(f"{path!r}: z_um moves only {np.ptp(disp[:, 0]):g} µm peak to peak "
-                         "(displacements must be in µm, not m or mm)")
+        raise ValueError(
+            f"{path!r}: z_um moves only {np.ptp(disp[:, 0]):g} µm peak to peak "
+            "(displacements must be in µm, not m or mm)"
+        )
     return t, disp[:, 0], (disp[:, 1:].T if lat else None)
 
 

@@ -109,14 +109,30 @@ def surface_point(p: SurfaceParams, contact_window: tuple[float, float], Ts: flo
     # Each sinusoid has RMS amp/sqrt(2): equal amplitudes give the requested total RMS.
     bb_amp = np.full((N_BROADBAND,), p.broadband_um * UM * np.sqrt(2.0 / N_BROADBAND))
     return SurfacePoint(
-        a0=f(p.a0_um * UM), f_c0=f(f0), f_c1=f(f1),
-        t_drift0=f(p.drift_window_s[0]), t_drift1=f(p.drift_window_s[1]),
-        a_c=f(p.a_c_um * UM), a_2c=f(p.a_2c_um * UM), f_r=f(p.f_r_hz), a_r=f(p.a_r_um * UM),
-        psi_c=f(p.phase_c), psi_2c=f(p.phase_2c), psi_r=f(p.phase_r),
-        slip_x=f(p.slip_x_um * UM), slip_y=f(p.slip_y_um * UM), slip_phase=f(p.slip_phase),
-        bb_amp=bb_amp, ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0),
-        ect_width=f(p.ectopic_width_s), rec=f(table, dtype=float), rec_period=f(period),
-        bb_lo=f(lo), bb_hi=f(hi), ect_lo=f(c0 + 0.5), ect_hi=f(max(c0 + 0.5, c1 - 0.5)),
+        a0=f(p.a0_um * UM),
+        f_c0=f(f0),
+        f_c1=f(f1),
+        t_drift0=f(p.drift_window_s[0]),
+        t_drift1=f(p.drift_window_s[1]),
+        a_c=f(p.a_c_um * UM),
+        a_2c=f(p.a_2c_um * UM),
+        f_r=f(p.f_r_hz),
+        a_r=f(p.a_r_um * UM),
+        psi_c=f(p.phase_c),
+        psi_2c=f(p.phase_2c),
+        psi_r=f(p.phase_r),
+        slip_x=f(p.slip_x_um * UM),
+        slip_y=f(p.slip_y_um * UM),
+        slip_phase=f(p.slip_phase),
+        bb_amp=bb_amp,
+        ect_amp=f(p.ectopic_um * UM if p.ectopic else 0.0),
+        ect_width=f(p.ectopic_width_s),
+        rec=f(table, dtype=float),
+        rec_period=f(period),
+        bb_lo=f(lo),
+        bb_hi=f(hi),
+        ect_lo=f(c0 + 0.5),
+        ect_hi=f(max(c0 + 0.5, c1 - 0.5)),
     )
 
 
@@ -130,8 +146,9 @@ def draw_from(sp: SurfacePoint, key_bb: jax.Array, key_ect: jax.Array) -> Surfac
     return SurfaceTrue(bb_freq=bb_freq, bb_phase=bb_phase, ect_t=ect_t, **fixed)
 
 
-def draw_surface(p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array,
-                 contact_window: tuple[float, float], Ts: float = 1e-3) -> SurfaceTrue:
+def draw_surface(
+    p: SurfaceParams, key_bb: jax.Array, key_ect: jax.Array, contact_window: tuple[float, float], Ts: float = 1e-3
+) -> SurfaceTrue:
     """:func:`draw_from` of :func:`surface_point`."""
     return draw_from(surface_point(p, contact_window, Ts), key_bb, key_ect)
 
@@ -188,8 +205,12 @@ def surface(s: SurfaceTrue, t, dof: int):
         z = s.a0 + r[0] + _extras(s, t)
         return z[None] if dof == 1 else jnp.stack([z, r[1], r[2]])
     phi = cardiac_phase(s, t)
-    z = (s.a0 + s.a_c * jnp.sin(phi + s.psi_c) + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
-         + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r))
+    z = (
+        s.a0
+        + s.a_c * jnp.sin(phi + s.psi_c)
+        + s.a_2c * jnp.sin(2.0 * phi + s.psi_2c)
+        + s.a_r * jnp.sin(_wrap(s.f_r * t) + s.psi_r)
+    )
     z = z + jnp.sum(s.bb_amp * jnp.sin(_wrap(s.bb_freq * t) + s.bb_phase))
     # Ectopic beat: one extra raised-cosine pulse of the given width.
     x = (t - s.ect_t) / s.ect_width

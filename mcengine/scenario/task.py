@@ -28,8 +28,7 @@ class Task(NamedTuple):
 
 def make_task(p: TaskParams) -> Task:
     g2 = p.hover_gap_mm if p.hover_only else p.depth_mm
-    return Task(p.start_gap_mm * MM, p.hover_gap_mm * MM, g2 * MM,
-                *p.approach_s, *p.ramp_s)
+    return Task(p.start_gap_mm * MM, p.hover_gap_mm * MM, g2 * MM, *p.approach_s, *p.ramp_s)
 
 
 def _blend(t, t0, t1, y0, y1):

@@ -19,20 +19,26 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
-from mcengine.rollout import tick  # noqa: E402
 from mcengine.control import registry  # noqa: E402
 from mcengine.params import Params  # noqa: E402
 from mcengine.qp import admm  # noqa: E402
+from mcengine.rollout import tick  # noqa: E402
 from mcengine.rollout.cpu import run_episode  # noqa: E402
 
 DURATION = 1.0
 WINDOWS = {"free_window_s": (0.2, 0.6), "contact_window_s": (0.6, 1.0)}
 WORKLOADS = {  # name: (params, controller, seed)
     "mpc1": ({"duration_s": DURATION, "task": WINDOWS}, "preview_mpc", 0),
-    "hard3": ({"plant": {"dof": 3}, "sensor": {"noise_um": 5.0}, "duration_s": DURATION,
-               "task": WINDOWS}, "coupled_hard", 1),
-    "soft3": ({"plant": {"dof": 3}, "sensor": {"noise_um": 5.0}, "duration_s": DURATION,
-               "task": WINDOWS}, "coupled_soft", 1),
+    "hard3": (
+        {"plant": {"dof": 3}, "sensor": {"noise_um": 5.0}, "duration_s": DURATION, "task": WINDOWS},
+        "coupled_hard",
+        1,
+    ),
+    "soft3": (
+        {"plant": {"dof": 3}, "sensor": {"noise_um": 5.0}, "duration_s": DURATION, "task": WINDOWS},
+        "coupled_soft",
+        1,
+    ),
 }
 N_FIRST, STRIDE = 24, 40
 
@@ -40,8 +46,7 @@ N_FIRST, STRIDE = 24, 40
 def record(p, controller, seed):
     params = Params.model_validate(p)
     qps = []
-    row = run_episode(params, controller, seed,
-                      on_qp=lambda k, qp, x: qps.append((k, *(np.asarray(v) for v in qp))))
+    row = run_episode(params, controller, seed, on_qp=lambda k, qp, x: qps.append((k, *(np.asarray(v) for v in qp))))
     assert row["status"] == "ok", row["status"]
     P, A = tuple(tick.make_structure(params, registry.get(controller)).qp[:2])
     c = params.controller
@@ -52,11 +57,19 @@ def record(p, controller, seed):
         sol, w_next, _ = admm.admm_solve_usable(f, *d, w, c.admm_iters, c.admm_fail_res)
         return w_next, w
 
-    _, warm = jax.lax.scan(step, admm.admm_init_state(P.shape[0], A.shape[0]),
-                           (jnp.asarray(q), jnp.asarray(l), jnp.asarray(u)))
+    _, warm = jax.lax.scan(
+        step, admm.admm_init_state(P.shape[0], A.shape[0]), (jnp.asarray(q), jnp.asarray(l), jnp.asarray(u))
+    )
     keep = np.nonzero((k < N_FIRST) | (k % STRIDE == 0))[0]
-    return dict(k=k[keep], q=q[keep], l=l[keep], u=u[keep],
-                wx=np.asarray(warm.x)[keep], wz=np.asarray(warm.z)[keep], wy=np.asarray(warm.y)[keep])
+    return dict(
+        k=k[keep],
+        q=q[keep],
+        l=l[keep],
+        u=u[keep],
+        wx=np.asarray(warm.x)[keep],
+        wz=np.asarray(warm.z)[keep],
+        wy=np.asarray(warm.y)[keep],
+    )
 
 
 def main():

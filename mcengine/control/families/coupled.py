@@ -36,8 +36,9 @@ def build(view, switches) -> Static:
 
 def consts(params, static: Static, switches) -> Consts:
     c = params.controller
-    return Consts(pm.consts(params, static.base, switches),
-                  f64(mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)))
+    return Consts(
+        pm.consts(params, static.base, switches), f64(mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff))
+    )
 
 
 def init(static: Static, cc: Consts, ob):
@@ -53,9 +54,10 @@ def pre(static: Static, cc: Consts, st, ob):
 def post(static: Static, cc: Consts, st, u_direct, x, usable):
     N = static.base.N
     u = jnp.stack([x[0], x[N], x[2 * N]])
-    slack = jnp.max(x[3 * N:]) if static.qp.rows == "soft" else jnp.zeros((), x.dtype)
-    u, u_hold, n_inf, n_fb = hold_and_decay(u, usable, st.u_hold, st.n_infeasible, st.n_fallback,
-                                            cc.mpc.decay, jnp.ones(3, bool))
+    slack = jnp.max(x[3 * N :]) if static.qp.rows == "soft" else jnp.zeros((), x.dtype)
+    u, u_hold, n_inf, n_fb = hold_and_decay(
+        u, usable, st.u_hold, st.n_infeasible, st.n_fallback, cc.mpc.decay, jnp.ones(3, bool)
+    )
     st = st._replace(u_prev=u, u_hold=u_hold, n_infeasible=n_inf, n_fallback=n_fb)
     d_now = current_estimate(cc.mpc.exo.rows_p, st.w)
     return st, u, aux(3, u.dtype, slack=jnp.where(usable, slack, 0.0), fallback=jnp.logical_not(usable), d_hat=d_now)
@@ -65,6 +67,15 @@ def qp(static: Static) -> QPSpec:
     return QPSpec(static.qp.H, static.qp.A, "fallback")
 
 
-FAMILY = Family(name="coupled", dofs=(3,), static_fields=pm.MPC_FIELDS + ("controller.rho_s",),
-                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp,
-                shared=pm.kf_shared(lambda cc: cc.mpc))
+FAMILY = Family(
+    name="coupled",
+    dofs=(3,),
+    static_fields=pm.MPC_FIELDS + ("controller.rho_s",),
+    build=build,
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+    qp=qp,
+    shared=pm.kf_shared(lambda cc: cc.mpc),
+)

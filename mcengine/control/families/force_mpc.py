@@ -54,8 +54,12 @@ def build(view, switches) -> Static:
 
 def consts(params, static: Static, switches) -> Consts:
     c = params.controller
-    return Consts(pm.consts(params, static.base, switches), f64(c.f_max_mN * 1e-3),
-                  f64(params.plant.k_env_nominal), f64(1.0 if c.force_sensor else 0.0))
+    return Consts(
+        pm.consts(params, static.base, switches),
+        f64(c.f_max_mN * 1e-3),
+        f64(params.plant.k_env_nominal),
+        f64(1.0 if c.force_sensor else 0.0),
+    )
 
 
 def init(static: Static, cc: Consts, ob):
@@ -74,8 +78,9 @@ def pre(static: Static, cc: Consts, st, ob):
     s_hat = p_des[0] - r_fut  # the previewed surface over the horizon
     gap = force_gap(cc, current_estimate(cc.mpc.exo.rows_p, st.w)[0], ob.p[0], ob.f[0])
     cap = cc.f_max - cc.sensed * gap
-    qp = mpc.force_vectors(static.qp, x0[0], a_hat[0], p_des[0], d_dot[0], cc.mpc.u_max,
-                           cc.mpc.v_max, s_hat - cap / cc.k_env)
+    qp = mpc.force_vectors(
+        static.qp, x0[0], a_hat[0], p_des[0], d_dot[0], cc.mpc.u_max, cc.mpc.v_max, s_hat - cap / cc.k_env
+    )
     return st, qp, None
 
 
@@ -83,18 +88,27 @@ def post(static: Static, cc: Consts, st, u_direct, x, usable):
     N = static.base.N
     u = x[:1]
     slack = jnp.max(x[N:]) if static.qp.soft else jnp.zeros((), x.dtype)
-    u, u_hold, n_inf, n_fb = hold_and_decay(u, usable, st.u_hold, st.n_infeasible, st.n_fallback,
-                                            cc.mpc.decay, jnp.ones(1, bool))
+    u, u_hold, n_inf, n_fb = hold_and_decay(
+        u, usable, st.u_hold, st.n_infeasible, st.n_fallback, cc.mpc.decay, jnp.ones(1, bool)
+    )
     st = st._replace(u_prev=u, u_hold=u_hold, n_infeasible=n_inf, n_fallback=n_fb)
     d_now = current_estimate(cc.mpc.exo.rows_p, st.w)
-    return st, u, aux(1, u.dtype, slack=jnp.where(usable, slack, 0.0),
-                      fallback=jnp.logical_not(usable), d_hat=d_now)
+    return st, u, aux(1, u.dtype, slack=jnp.where(usable, slack, 0.0), fallback=jnp.logical_not(usable), d_hat=d_now)
 
 
 def qp(static: Static) -> QPSpec:
     return QPSpec(static.qp.H, static.qp.A, "fallback")
 
 
-FAMILY = Family(name="force_mpc", dofs=(1,), static_fields=pm.MPC_FIELDS + ("controller.rho_f",),
-                build=build, consts=consts, init=init, pre=pre, post=post, qp=qp,
-                shared=pm.kf_shared(lambda cc: cc.mpc))
+FAMILY = Family(
+    name="force_mpc",
+    dofs=(1,),
+    static_fields=pm.MPC_FIELDS + ("controller.rho_f",),
+    build=build,
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+    qp=qp,
+    shared=pm.kf_shared(lambda cc: cc.mpc),
+)

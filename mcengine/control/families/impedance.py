@@ -29,8 +29,12 @@ class State(NamedTuple):
 def consts(params, static, switches) -> Consts:
     c = params.controller
     dt = 1.0 / params.sensor.rate_hz
-    return Consts(f64(c.k_m), f64(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)),
-                  f64(obs.velocity_alpha(c.vel_filter_hz, dt)), f64(dt))
+    return Consts(
+        f64(c.k_m),
+        f64(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)),
+        f64(obs.velocity_alpha(c.vel_filter_hz, dt)),
+        f64(dt),
+    )
 
 
 def init(static, cc, ob) -> State:
@@ -48,5 +52,13 @@ def post(static: Static, cc: Consts, st: State, u_direct, x, usable):
     return st, u_direct, aux(static.dof, u_direct.dtype, d_hat=st.y_prev)
 
 
-FAMILY = Family(name="impedance", dofs=(1,), static_fields=("plant.dof", "task"),
-                build=build, consts=consts, init=init, pre=pre, post=post)
+FAMILY = Family(
+    name="impedance",
+    dofs=(1,),
+    static_fields=("plant.dof", "task"),
+    build=build,
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+)

@@ -35,8 +35,11 @@ def build(view, switches) -> Static:
 
 def consts(params, static: Static, switches) -> Consts:
     c = params.controller
-    return Consts(f64(c.k_m), f64(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)),
-                  f64([params.surface.a0_um * UM] + [0.0] * (static.dof - 1)))
+    return Consts(
+        f64(c.k_m),
+        f64(math.sqrt(2.0 * params.plant.tip_mass_kg * c.k_m)),
+        f64([params.surface.a0_um * UM] + [0.0] * (static.dof - 1)),
+    )
 
 
 def init(static, cc, ob):
@@ -64,5 +67,13 @@ def post(static: Static, cc: Consts, state, u_direct, x, usable):
     return state, u_direct, aux(static.dof, u_direct.dtype)
 
 
-FAMILY = Family(name="lab_pd", dofs=(1, 3), static_fields=("plant.dof", "task"),
-                build=build, consts=consts, init=init, pre=pre, post=post)
+FAMILY = Family(
+    name="lab_pd",
+    dofs=(1, 3),
+    static_fields=("plant.dof", "task"),
+    build=build,
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+)

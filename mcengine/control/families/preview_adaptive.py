@@ -80,8 +80,11 @@ def exo_at(e: obs.ExoConsts, f_c, f_r, Ts, times) -> obs.ExoConsts:
     """The KF bank's constants with the transition and preview rows rebuilt at ``f_c`` (Hz)."""
     omegas = exo.omegas_from(f_c, f_r)
     rows_p, rows_v = exo.preview_rows(omegas, times)
-    return e._replace(phi=exo.transition(omegas, Ts).astype(e.phi.dtype),
-                      rows_p=rows_p.astype(e.rows_p.dtype), rows_v=rows_v.astype(e.rows_v.dtype))
+    return e._replace(
+        phi=exo.transition(omegas, Ts).astype(e.phi.dtype),
+        rows_p=rows_p.astype(e.rows_p.dtype),
+        rows_v=rows_v.astype(e.rows_v.dtype),
+    )
 
 
 def preview_times(params):
@@ -91,15 +94,23 @@ def preview_times(params):
 
 def consts(params, static, switches) -> Consts:
     b, a = bandpass(params.surface.f_c_hz, params.sensor.rate_hz)
-    return Consts(pm.consts(params, static, switches), preview_times(params), f64(params.plant.timestep_s),
-                  f64(params.surface.f_c_hz), f64(params.surface.f_r_hz), f64(b), f64(a))
+    return Consts(
+        pm.consts(params, static, switches),
+        preview_times(params),
+        f64(params.plant.timestep_s),
+        f64(params.surface.f_c_hz),
+        f64(params.surface.f_r_hz),
+        f64(b),
+        f64(a),
+    )
 
 
 def init(static, cc: Consts, ob) -> State:
     y = ob.y[0]
     z = jnp.zeros((2, 2), y.dtype)
-    tr = Tracker(z, jnp.zeros_like(y), jnp.zeros_like(y), jnp.asarray(False),
-                 jnp.full_like(y, jnp.nan), cc.f_c0.astype(y.dtype))
+    tr = Tracker(
+        z, jnp.zeros_like(y), jnp.zeros_like(y), jnp.asarray(False), jnp.full_like(y, jnp.nan), cc.f_c0.astype(y.dtype)
+    )
     return State(pm.init(static, cc.base, ob), obs.kf_bank_root_init(obs.kf_design(cc.base.exo)), tr)
 
 
@@ -147,6 +158,15 @@ def post(static, cc: Consts, st: State, u_direct, x, usable):
     return State(base, st.S, st.tr), u, aux._replace(f_hat=st.tr.f_hat)
 
 
-FAMILY = Family(name="preview_adaptive", dofs=(1,), static_fields=pm.MPC_FIELDS,
-                build=lambda view, switches: pm.build_static(view), consts=consts, init=init,
-                pre=pre, post=post, qp=pm.qp, data_switches=("preview", "offset_free"))
+FAMILY = Family(
+    name="preview_adaptive",
+    dofs=(1,),
+    static_fields=pm.MPC_FIELDS,
+    build=lambda view, switches: pm.build_static(view),
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+    qp=pm.qp,
+    data_switches=("preview", "offset_free"),
+)

@@ -74,21 +74,30 @@ class State(NamedTuple):
 def consts(params, static, switches) -> Consts:
     base = pm.consts(params, static, switches)
     q, p0 = float(base.exo.q_var[0]), float(base.exo.p0) ** 2
-    return Consts(base, preview_times(params), f64(params.plant.timestep_s),
-                  f64(TWO_PI * params.surface.f_c_hz), f64(params.surface.f_r_hz),
-                  f64([q] * exo.NW + [W_RW**2]), f64([p0] * exo.NW + [W0_STD**2]))
+    return Consts(
+        base,
+        preview_times(params),
+        f64(params.plant.timestep_s),
+        f64(TWO_PI * params.surface.f_c_hz),
+        f64(params.surface.f_r_hz),
+        f64([q] * exo.NW + [W_RW**2]),
+        f64([p0] * exo.NW + [W0_STD**2]),
+    )
 
 
 def init(static, cc: Consts, ob) -> State:
     dt = ob.y.dtype
     x = jnp.zeros(exo.NW + 1, dt).at[0].set(ob.y[0]).at[exo.NW].set(cc.w_c0)
-    return State(EKF(x, jnp.diag(cc.p0_diag).astype(dt)), jnp.stack([ob.p, ob.v, jnp.zeros_like(ob.p)], axis=1),
-                 jnp.zeros_like(ob.p))
+    return State(
+        EKF(x, jnp.diag(cc.p0_diag).astype(dt)),
+        jnp.stack([ob.p, ob.v, jnp.zeros_like(ob.p)], axis=1),
+        jnp.zeros_like(ob.p),
+    )
 
 
 def _f(x, Ts, f_r):
     omegas = exo.omegas_from(x[exo.NW] / TWO_PI, f_r)
-    return jnp.concatenate([exo.transition(omegas, Ts).astype(x.dtype) @ x[:exo.NW], x[exo.NW:]])
+    return jnp.concatenate([exo.transition(omegas, Ts).astype(x.dtype) @ x[: exo.NW], x[exo.NW :]])
 
 
 def ekf_step(cc: Consts, kf: EKF, y, new) -> EKF:
@@ -115,18 +124,27 @@ def _base_consts(cc: Consts, w_c) -> pm.Consts:
 def pre(static, cc: Consts, st: State, ob):
     ekf = ekf_step(cc, st.ekf, ob.y[0], ob.new)
     base = _base_consts(cc, ekf.x[exo.NW])
-    zeta, x0, a_hat, p_des, d_dot = pm.track(static, base, st.zeta, st.u_prev, ekf.x[None, :exo.NW], ob)
+    zeta, x0, a_hat, p_des, d_dot = pm.track(static, base, st.zeta, st.u_prev, ekf.x[None, : exo.NW], ob)
     qp = mpc.qp_vectors(static.mats, x0[0], a_hat[0], p_des[0], d_dot[0], base.u_max, base.v_max)
     return State(ekf, zeta, st.u_prev), qp, None
 
 
 def post(static, cc: Consts, st: State, u_direct, x, usable):
     w_c = st.ekf.x[exo.NW]
-    d_now = obs.current_estimate(_base_consts(cc, w_c).exo.rows_p, st.ekf.x[None, :exo.NW])
+    d_now = obs.current_estimate(_base_consts(cc, w_c).exo.rows_p, st.ekf.x[None, : exo.NW])
     u = x[:1]
     return st._replace(u_prev=u), u, aux(1, u.dtype, d_hat=d_now, f_hat=w_c / TWO_PI)
 
 
-FAMILY = Family(name="preview_ekf", dofs=(1,), static_fields=pm.MPC_FIELDS,
-                build=lambda view, switches: pm.build_static(view), consts=consts, init=init,
-                pre=pre, post=post, qp=pm.qp, data_switches=("preview", "offset_free"))
+FAMILY = Family(
+    name="preview_ekf",
+    dofs=(1,),
+    static_fields=pm.MPC_FIELDS,
+    build=lambda view, switches: pm.build_static(view),
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+    qp=pm.qp,
+    data_switches=("preview", "offset_free"),
+)

@@ -26,8 +26,16 @@ from mcengine.control.observers import f64
 from mcengine.scenario.task import make_task, reference
 
 UM = 1e-6
-MPC_FIELDS = ("plant.dof", "plant.timestep_s", "plant.tip_mass_kg", "controller.horizon",
-              "controller.q_p", "controller.q_v", "controller.r", "task")
+MPC_FIELDS = (
+    "plant.dof",
+    "plant.timestep_s",
+    "plant.tip_mass_kg",
+    "controller.horizon",
+    "controller.q_p",
+    "controller.q_v",
+    "controller.r",
+    "task",
+)
 
 
 class Static(NamedTuple):
@@ -71,13 +79,17 @@ def consts(params, static, switches) -> Consts:
     c = params.controller
     m_nom = params.plant.tip_mass_kg
     return Consts(
-        exo=obs.exo_consts(params, c.horizon), L=f64(c.observer_gain), u_max=f64(c.u_max_N),
+        exo=obs.exo_consts(params, c.horizon),
+        L=f64(c.observer_gain),
+        u_max=f64(c.u_max_N),
         v_max=f64(c.v_max_mm_s * 1e-3),
         preview=f64(1.0 if switches.get("preview", True) else 0.0),
         offset_free=f64(1.0 if switches.get("offset_free", True) else 0.0),
-        k_m=f64(c.k_m), b_m=f64(math.sqrt(2.0 * m_nom * c.k_m)),
+        k_m=f64(c.k_m),
+        b_m=f64(math.sqrt(2.0 * m_nom * c.k_m)),
         d_nom0=f64([params.surface.a0_um * UM] + [0.0] * (static.dof - 1)),
-        decay=f64(c.fallback_decay))
+        decay=f64(c.fallback_decay),
+    )
 
 
 def init(static, cc: Consts, ob) -> State:
@@ -91,9 +103,11 @@ def kf_shared(mpc_consts) -> Shared:
     """The exosystem KF bank's covariance as the family's :class:`Shared` recursion
     (output: the gains ``K``, (n_ax, 7)); ``mpc_consts(consts)`` is the family's
     :class:`Consts` (the coupled and force families hold it as ``consts.mpc``)."""
-    return Shared(consts=lambda cc: obs.kf_design(mpc_consts(cc).exo),
-                  init=lambda static, d: obs.kf_bank_root_init(d),
-                  step=lambda static, d, S, new: obs.kf_bank_gain(d, S, new))
+    return Shared(
+        consts=lambda cc: obs.kf_design(mpc_consts(cc).exo),
+        init=lambda static, d: obs.kf_bank_root_init(d),
+        step=lambda static, d, S, new: obs.kf_bank_gain(d, S, new),
+    )
 
 
 KF_SHARED = kf_shared(lambda cc: cc)
@@ -143,8 +157,9 @@ def post(static: Static, cc: Consts, st: State, u_direct, x, usable):
         u = x[:1]
         return st._replace(u_prev=u), u, aux(1, u.dtype, d_hat=d_now)
     u = jnp.concatenate([x[:1], u_direct[1:]])
-    u, u_hold, n_inf, n_fb = hold_and_decay(u, usable, st.u_hold, st.n_infeasible, st.n_fallback,
-                                            cc.decay, jnp.arange(static.dof) == 0)
+    u, u_hold, n_inf, n_fb = hold_and_decay(
+        u, usable, st.u_hold, st.n_infeasible, st.n_fallback, cc.decay, jnp.arange(static.dof) == 0
+    )
     st = st._replace(u_prev=u, u_hold=u_hold, n_infeasible=n_inf, n_fallback=n_fb)
     return st, u, aux(static.dof, u.dtype, fallback=jnp.logical_not(usable), d_hat=d_now)
 
@@ -153,6 +168,16 @@ def qp(static: Static) -> QPSpec:
     return QPSpec(static.mats.H, static.mats.A, "end" if static.dof == 1 else "fallback")
 
 
-FAMILY = Family(name="preview_mpc", dofs=(1, 3), static_fields=MPC_FIELDS,
-                build=lambda view, switches: build_static(view), consts=consts, init=init,
-                pre=pre, post=post, qp=qp, data_switches=("preview", "offset_free"), shared=KF_SHARED)
+FAMILY = Family(
+    name="preview_mpc",
+    dofs=(1, 3),
+    static_fields=MPC_FIELDS,
+    build=lambda view, switches: build_static(view),
+    consts=consts,
+    init=init,
+    pre=pre,
+    post=post,
+    qp=qp,
+    data_switches=("preview", "offset_free"),
+    shared=KF_SHARED,
+)

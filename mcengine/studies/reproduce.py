@@ -41,13 +41,19 @@ def _ablation_bars(df: pd.DataFrame, path: Path) -> Path:
 def _slip_shear(df: pd.DataFrame, path: Path) -> Path:
     from mcengine.analysis import figures
 
-    return figures.metric_plot(df, "peak_shear_contact_mm_s", path, x_axis="surface.slip_x_um",
-                               axes=["surface.slip_x_um", "surface.slip_y_um"],
-                               hline=(figures.SHEAR_BUDGET_MM_S, "budget 0.80 mm/s"))
+    return figures.metric_plot(
+        df,
+        "peak_shear_contact_mm_s",
+        path,
+        x_axis="surface.slip_x_um",
+        axes=["surface.slip_x_um", "surface.slip_y_um"],
+        hline=(figures.SHEAR_BUDGET_MM_S, "budget 0.80 mm/s"),
+    )
 
 
 def _cases(study: str, metrics: Sequence[str], hlines: Mapping[str, tuple[float, str]] | None = None):
     """A study's rows as bars beside the paper's (:func:`mcengine.analysis.figures.case_bars`)."""
+
     def draw(df: pd.DataFrame, path: Path) -> Path:
         from mcengine.analysis import figures
         from mcengine.analysis.paper import row_labels
@@ -60,31 +66,86 @@ def _cases(study: str, metrics: Sequence[str], hlines: Mapping[str, tuple[float,
 _SHEAR = {"peak_shear_contact_mm_s": (0.80, "budget 0.80 mm/s")}
 
 STUDY_FIGURES: dict[str, list[Figure]] = {
-    "table1": [("Table I: ours (bars, min–max over seeds) and the paper's (black ticks)", "table1_bars.png",
-                _cases("table1", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")))],
-    "robustness": [("Robustness cases: RMS per window and peak force; a failed case shows its status",
-                    "robustness_bars.png",
-                    _cases("robustness", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")))],
-    "table3": [("Table III: lateral RMS, contact shear (budget dashed) and peak force", "table3_bars.png",
-                _cases("table3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"), _SHEAR))],
-    "montecarlo3": [("3-DOF Monte Carlo: mean over seeds, whiskers min–max", "montecarlo3_bars.png",
-                     _cases("montecarlo3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"),
-                            _SHEAR))],
-    "freqdrift": [("Table IV: pre-drift and drifted error, drifted relative-velocity peak", "freqdrift_bars.png",
-                   _cases("freqdrift", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")))],
-    "freqdrift_ekf": [("Drift with the EKF: mean over seeds, whiskers min–max", "freqdrift_ekf_bars.png",
-                       _cases("freqdrift_ekf", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")))],
-    "force": [("Contact-force trade-off: RMS, peak force and fallback share per form and cap", "force_bars.png",
-               _cases("force", ("rms_e_contact_um", "peak_force_contact_mN", "fallback_rate")))],
-    "realism": [("Hardware-realism ablation (soft row, cap 2.0 mN dashed)", "realism_bars.png",
-                 _cases("realism", ("rms_e_contact_um", "peak_force_contact_mN"),
-                        {"peak_force_contact_mN": (2.0, "cap 2.0 mN")}))],
-    "ablation": [("2×2 ablation: RMS relative placement per window, mean and min–max over seeds, "
-                  "paper values as black ticks", "ablation_bars.png", _ablation_bars)],
-    "slip": [("Peak contact shear vs lateral slip amplitude (x; y moves with it), budget 0.80 mm/s",
-              "slip_peak_shear.png", _slip_shear)],
-    "noise": [("Sensor-noise envelope: mean peak contact shear, whiskers min–max over seeds, "
-               "k/n = seeds violating the 0.80 mm/s budget", "noise_envelope.png", _noise_envelope)],
+    "table1": [
+        (
+            "Table I: ours (bars, min–max over seeds) and the paper's (black ticks)",
+            "table1_bars.png",
+            _cases("table1", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")),
+        )
+    ],
+    "robustness": [
+        (
+            "Robustness cases: RMS per window and peak force; a failed case shows its status",
+            "robustness_bars.png",
+            _cases("robustness", ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN")),
+        )
+    ],
+    "table3": [
+        (
+            "Table III: lateral RMS, contact shear (budget dashed) and peak force",
+            "table3_bars.png",
+            _cases("table3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"), _SHEAR),
+        )
+    ],
+    "montecarlo3": [
+        (
+            "3-DOF Monte Carlo: mean over seeds, whiskers min–max",
+            "montecarlo3_bars.png",
+            _cases("montecarlo3", ("rms_lat_contact_um", "peak_shear_contact_mm_s", "peak_force_contact_mN"), _SHEAR),
+        )
+    ],
+    "freqdrift": [
+        (
+            "Table IV: pre-drift and drifted error, drifted relative-velocity peak",
+            "freqdrift_bars.png",
+            _cases("freqdrift", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")),
+        )
+    ],
+    "freqdrift_ekf": [
+        (
+            "Drift with the EKF: mean over seeds, whiskers min–max",
+            "freqdrift_ekf_bars.png",
+            _cases("freqdrift_ekf", ("rms_e_pre_um", "rms_e_drift_um", "peak_edot_drift_mm_s")),
+        )
+    ],
+    "force": [
+        (
+            "Contact-force trade-off: RMS, peak force and fallback share per form and cap",
+            "force_bars.png",
+            _cases("force", ("rms_e_contact_um", "peak_force_contact_mN", "fallback_rate")),
+        )
+    ],
+    "realism": [
+        (
+            "Hardware-realism ablation (soft row, cap 2.0 mN dashed)",
+            "realism_bars.png",
+            _cases(
+                "realism", ("rms_e_contact_um", "peak_force_contact_mN"), {"peak_force_contact_mN": (2.0, "cap 2.0 mN")}
+            ),
+        )
+    ],
+    "ablation": [
+        (
+            "2×2 ablation: RMS relative placement per window, mean and min–max over seeds, paper values as black ticks",
+            "ablation_bars.png",
+            _ablation_bars,
+        )
+    ],
+    "slip": [
+        (
+            "Peak contact shear vs lateral slip amplitude (x; y moves with it), budget 0.80 mm/s",
+            "slip_peak_shear.png",
+            _slip_shear,
+        )
+    ],
+    "noise": [
+        (
+            "Sensor-noise envelope: mean peak contact shear, whiskers min–max over seeds, "
+            "k/n = seeds violating the 0.80 mm/s budget",
+            "noise_envelope.png",
+            _noise_envelope,
+        )
+    ],
 }
 """Result figures by study: (title, file name beside REPORT.md, draw(df, path) -> path)."""
 
@@ -109,8 +170,12 @@ def _embed(title: str, path: Path, report_dir: Path) -> str:
     return f"![{title}]({ref})"
 
 
-def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
-           extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None) -> str:
+def report(
+    results: Path,
+    studies: Sequence[str] = STUDIES,
+    draw: bool = True,
+    extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None,
+) -> str:
     """The markdown report of the datasets under ``results/<study>/``.
 
     With ``draw``, each study's result figures (:data:`STUDY_FIGURES`) are written beside
@@ -121,9 +186,11 @@ def report(results: Path, studies: Sequence[str] = STUDIES, draw: bool = True,
     """
     results = Path(results)
     extra = {s: list(f) for s, f in (extra_figures or {}).items()}
-    parts = ["# mcengine reproduction report", "",
-             "Cells: ours (paper). Ours = mean ± std over seeds of status=ok episodes. "
-             "Generated by `mcengine reproduce`."]
+    parts = [
+        "# mcengine reproduction report",
+        "",
+        "Cells: ours (paper). Ours = mean ± std over seeds of status=ok episodes. Generated by `mcengine reproduce`.",
+    ]
     for study in [*studies, *(s for s in extra if s not in studies)]:
         d = results / study
         figs: list[tuple[str, Path]] = []
@@ -154,22 +221,24 @@ def trace_figure(config, path: Path) -> Path:
     """The trace figure of a study's first grid point(s) and seed, from the same rollout as
     ``mcengine run`` (its trace table is not kept: ``mcengine run`` writes it)."""
     from mcengine.analysis import figures
-    from mcengine.run import run_traces
+    from mcengine.studies.run import run_traces
 
     _, table = run_traces(config)
     draw = {"freqdrift": figures.traces_drift, "table3": figures.traces_3dof}.get(config.study, figures.traces_1dof)
     return draw(table, path)
 
 
-def main(only: list[str] | None = None, out_dir: Path | None = None,
-         extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None) -> int:
+def main(
+    only: list[str] | None = None,
+    out_dir: Path | None = None,
+    extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None,
+) -> int:
     from mcengine.config.load import load_config
     from mcengine.config.schema import ConfigError
-    from mcengine.rollout.compiled import release_compiled
-    from mcengine.sweep import run_sweep
-
-    from mcengine import preflight
     from mcengine.results import outdir
+    from mcengine.rollout.compiled import release_compiled
+    from mcengine.studies import preflight
+    from mcengine.studies.sweep import run_sweep
 
     target = outdir.choose(out_dir, None, Path("results"))
     studies = [s for s in STUDIES if not only or s in only]
@@ -186,12 +255,15 @@ def main(only: list[str] | None = None, out_dir: Path | None = None,
         cfg = configs[study]
         run_sweep(cfg, out / study, quiet=False)
         if study in TRACE_STUDIES:  # one episode per controller, as `mcengine run` draws it
-            extra.setdefault(study, []).append((f"{study} traces (`mcengine run configs/{study}.yaml`)",
-                                                trace_figure(cfg, out / f"{study}_traces.png")))
+            extra.setdefault(study, []).append(
+                (
+                    f"{study} traces (`mcengine run configs/{study}.yaml`)",
+                    trace_figure(cfg, out / f"{study}_traces.png"),
+                )
+            )
         release_compiled()  # one process runs every study: keep its XLA mappings bounded
     text = report(out, studies, extra_figures=extra)
     (out / "REPORT.md").write_text(text)
     print(text)
-    print(json.dumps({"report": str(out / "REPORT.md"),
-                      "figures": sorted(str(p) for p in out.glob("*.png"))}))
+    print(json.dumps({"report": str(out / "REPORT.md"), "figures": sorted(str(p) for p in out.glob("*.png"))}))
     return 0

@@ -6,9 +6,9 @@ beside the working tree's as the package `mcengine_base`, prepares the same work
 structure groups with both, then times the compiled calls in turn (A, B, A, B, ...)
 and prints each group's best and median run time per version.
 
-    python sweeps/ab_bench.py --base HEAD~1 --workload ablation,lab_pd --duration-s 8 --reps 3
-    python sweeps/ab_bench.py --base HEAD~1 --workload ablation --solver unconstrained
-    python sweeps/ab_bench.py --base HEAD~1 --workload noise,lab_pd3 --episodes 150 --duration-s 2
+    python benchmarks/ab_bench.py --base HEAD~1 --workload ablation,lab_pd --duration-s 8 --reps 3
+    python benchmarks/ab_bench.py --base HEAD~1 --workload ablation --solver unconstrained
+    python benchmarks/ab_bench.py --base HEAD~1 --workload noise,lab_pd3 --episodes 150 --duration-s 2
 
 Run it from the repository root, with the package importable (``pip install -e .``).
 """
@@ -53,8 +53,7 @@ def prepare(pkg: str, workloads: list[str], episodes: int, duration_s: float, so
 
     out, first = {}, {}
     for workload in workloads:
-        points = bench.workload_params(workload, duration_s, None,
-                                       solver=solver if bench.has_qp(workload) else None)
+        points = bench.workload_params(workload, duration_s, None, solver=solver if bench.has_qp(workload) else None)
         specs = bench._specs(workload, episodes, points)
         for members in batched.groups(specs).values():
             group = [specs[i] for i in members]
@@ -80,8 +79,10 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    prepared = {name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
-                for name, pkg in ((a.base, "mcengine_base"), ("working tree", "mcengine"))}
+    prepared = {
+        name: prepare(pkg, a.workload.split(","), a.episodes, a.duration_s, a.solver)
+        for name, pkg in ((a.base, "mcengine_base"), ("working tree", "mcengine"))
+    }
     versions = {v: groups for v, (groups, _) in prepared.items()}
     times = {(v, g): [] for v, groups in versions.items() for g in groups}
     outputs = {}
@@ -91,25 +92,33 @@ def main(argv=None) -> int:
                 t = time.perf_counter()
                 outputs[(v, g)] = jax.block_until_ready(prep.fn(*prep.args))
                 times[(v, g)].append(time.perf_counter() - t)
-    print(f"{a.workload}, solver {a.solver or 'default'}, {a.episodes} episodes x {a.duration_s} s, "
-          f"{a.reps} interleaved reps, run s:")
+    print(
+        f"{a.workload}, solver {a.solver or 'default'}, {a.episodes} episodes x {a.duration_s} s, "
+        f"{a.reps} interleaved reps, run s:"
+    )
     for v in versions:
         best = [min(times[(v, g)]) for g in versions[v]]
-        cells = ", ".join(f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})"
-                          for g in versions[v])
+        cells = ", ".join(
+            f"{g} {min(times[(v, g)]):.2f} (median {sorted(times[(v, g)])[a.reps // 2]:.2f})" for g in versions[v]
+        )
         print(f"  {v}: {cells}; sum of bests {sum(best):.2f}")
-    from mcengine import compile_cache
+    from mcengine.rollout import compile_cache
 
     cache = compile_cache.active()
     note = f"; the persistent compilation cache {cache} is on: a hit is a load" if cache else ""
     for v, (_, first) in prepared.items():
-        print(f"  {v}, first call (compile and one run{note}) s: "
-              + ", ".join(f"{g} {s:.1f}" for g, s in first.items()))
+        print(
+            f"  {v}, first call (compile and one run{note}) s: " + ", ".join(f"{g} {s:.1f}" for g, s in first.items())
+        )
     for g in versions["working tree"]:
         base = versions[a.base].get(g)
-        print(f"  outputs of {g}: " + compare(
-            None if base is None else by_episode(outputs[(a.base, g)], base),
-            by_episode(outputs[("working tree", g)], versions["working tree"][g])))
+        print(
+            f"  outputs of {g}: "
+            + compare(
+                None if base is None else by_episode(outputs[(a.base, g)], base),
+                by_episode(outputs[("working tree", g)], versions["working tree"][g]),
+            )
+        )
     return 0
 
 
@@ -137,22 +146,28 @@ def compare(base, tree) -> str:
         if hasattr(base, "_replace") and hasattr(tree, "_replace") and "qp" in base._fields:
             # e.g. a new QP solver state: compare the rest (plant, tick state, metrics)
             return "QP solver state differs in structure; the rest: " + compare(
-                base._replace(qp=None), tree._replace(qp=None))
+                base._replace(qp=None), tree._replace(qp=None)
+            )
         return "different output structure"
-    differ = [(path, np.asarray(x, np.float64), np.asarray(y, np.float64)) for (path, x), y in zip(a, b)
-              if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)]
+    differ = [
+        (path, np.asarray(x, np.float64), np.asarray(y, np.float64))
+        for (path, x), y in zip(a, b)
+        if not np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
+    ]
     if not differ:
         return "bit-identical"
     with np.errstate(invalid="ignore", divide="ignore"):
-        size, path = max((float(np.nanmax(np.abs(x - y), initial=0.0)), jax.tree_util.keystr(path))
-                         for path, x, y in differ)
+        size, path = max(
+            (float(np.nanmax(np.abs(x - y), initial=0.0)), jax.tree_util.keystr(path)) for path, x, y in differ
+        )
         # the metric accumulators (sums, extrema): the change relative to the base
-        rel = [(float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300), initial=0.0)),
-                jax.tree_util.keystr(p))
-               for p, x, y in differ if getattr(p[0], "name", getattr(p[0], "key", None)) == "acc"]
+        rel = [
+            (float(np.nanmax(np.abs(x - y) / np.maximum(np.abs(x), 1e-300), initial=0.0)), jax.tree_util.keystr(p))
+            for p, x, y in differ
+            if getattr(p[0], "name", getattr(p[0], "key", None)) == "acc"
+        ]
     out = f"{len(differ)} of {len(a)} leaves differ, largest |difference| {size:.3g} (in {path})"
-    return out + ("; metric accumulators: largest relative difference {:.3g} (in {})".format(*max(rel))
-                  if rel else "")
+    return out + ("; metric accumulators: largest relative difference {:.3g} (in {})".format(*max(rel)) if rel else "")
 
 
 if __name__ == "__main__":

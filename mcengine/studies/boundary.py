@@ -50,8 +50,16 @@ from typing import Any
 import pandas as pd
 
 from mcengine.config.plan import make_plan
-from mcengine.config.schema import LEAVES, BoundarySpec, Condition, ConfigError, Issue, StudyConfig, fmt_value, \
-    issues_from_validation_error
+from mcengine.config.schema import (
+    LEAVES,
+    BoundarySpec,
+    Condition,
+    ConfigError,
+    Issue,
+    StudyConfig,
+    fmt_value,
+    issues_from_validation_error,
+)
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 
@@ -131,8 +139,9 @@ def _close(b: Bracket, tol: float, max_rounds: int) -> Bracket:
     return replace(b, state=OPEN)
 
 
-def advance(b: Bracket, xs: Sequence[float], cs: Sequence[bool], n_episodes: int, tol: float,
-            max_rounds: int) -> Bracket:
+def advance(
+    b: Bracket, xs: Sequence[float], cs: Sequence[bool], n_episodes: int, tol: float, max_rounds: int
+) -> Bracket:
     """The bracket after evaluating ``points(b, k)`` = ``xs`` with condition values ``cs``."""
     if not b.is_open:
         raise ValueError("advance() of a closed bracket")
@@ -159,8 +168,10 @@ def episode_holds(cond: Condition, row: Mapping[str, Any], on_fail: bool = True)
         return on_fail
     v = float(row[cond.lhs])
     if math.isnan(v):
-        raise BoundaryError(f"{cond.lhs} is NaN in an episode with status ok (a metric window the episode "
-                            "did not reach?); the condition cannot be evaluated")
+        raise BoundaryError(
+            f"{cond.lhs} is NaN in an episode with status ok (a metric window the episode "
+            "did not reach?); the condition cannot be evaluated"
+        )
     ops = {">": v.__gt__, ">=": v.__ge__, "<": v.__lt__, "<=": v.__le__}
     return bool(ops[cond.op](float(cond.rhs)))
 
@@ -222,8 +233,15 @@ def targets(config: StudyConfig) -> list[Target]:
 
 def _spec(config: StudyConfig) -> BoundarySpec:
     if config.boundary is None:
-        raise ConfigError([Issue("boundary", "this config has no `boundary:` section; `mcengine boundary` needs "
-                                 "one (parameter, bracket, condition, ...); for a plain sweep use `mcengine sweep`")])
+        raise ConfigError(
+            [
+                Issue(
+                    "boundary",
+                    "this config has no `boundary:` section; `mcengine boundary` needs "
+                    "one (parameter, bracket, condition, ...); for a plain sweep use `mcengine sweep`",
+                )
+            ]
+        )
     return config.boundary
 
 
@@ -244,8 +262,15 @@ def out_target(config: StudyConfig, out: str | Path | None = None):
 
 def _check_runner(config: StudyConfig, runner: Runner | None) -> None:
     if config.backend == "ray" and runner is None:
-        raise ConfigError([Issue("backend", "backend 'ray' is not implemented for `mcengine boundary` yet; "
-                                 "use backend=jax (batched) or backend=cpu")])
+        raise ConfigError(
+            [
+                Issue(
+                    "backend",
+                    "backend 'ray' is not implemented for `mcengine boundary` yet; "
+                    "use backend=jax (batched) or backend=cpu",
+                )
+            ]
+        )
 
 
 def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
@@ -268,8 +293,12 @@ def _note_text(b: Bracket, cond: Condition) -> str:
     return ""
 
 
-def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True, pad: bool | None = None,
-           ) -> tuple[list[Target], tuple[Bracket, ...], list[dict[str, Any]]]:
+def search(
+    config: StudyConfig,
+    runner: Runner | None = None,
+    quiet: bool = True,
+    pad: bool | None = None,
+) -> tuple[list[Target], tuple[Bracket, ...], list[dict[str, Any]]]:
     """Run the rounds: (targets, final brackets, one log row per evaluated episode).
 
     ``pad`` (default: on for backend jax) pads each round's batch to the largest one
@@ -315,15 +344,27 @@ def search(config: StudyConfig, runner: Runner | None = None, quiet: bool = True
         if len(rows) != len(specs):
             raise BoundaryError(f"round {rnd}: the runner returned {len(rows)} rows for {len(specs)} episodes")
         padded = f", padded to {pad_to}" if pad_to and pad_to > n_real else ""
-        _note(f"round {rnd}: {n_real} episodes ({n_open} open brackets x "
-              f"{'2 ends' if rnd == 0 else f'{b.k} points'} x {len(seeds)} seeds{padded}) in "
-              f"{time.perf_counter() - t0:.1f} s", quiet)
+        _note(
+            f"round {rnd}: {n_real} episodes ({n_open} open brackets x "
+            f"{'2 ends' if rnd == 0 else f'{b.k} points'} x {len(seeds)} seeds{padded}) in "
+            f"{time.perf_counter() - t0:.1f} s",
+            quiet,
+        )
         per: dict[tuple[int, int], list[Mapping[str, Any]]] = {}
         for (t, j), spec, row in zip(where, specs, rows):
             per.setdefault((t, j), []).append(row)
-            log.append({"target": t, "round": rnd, "controller": spec.controller, **tgts[t].point,
-                        b.parameter: spec.point[b.parameter], "seed": spec.seed, **dict(row),
-                        "holds": episode_holds(cond, row, b.on_fail)})
+            log.append(
+                {
+                    "target": t,
+                    "round": rnd,
+                    "controller": spec.controller,
+                    **tgts[t].point,
+                    b.parameter: spec.point[b.parameter],
+                    "seed": spec.seed,
+                    **dict(row),
+                    "holds": episode_holds(cond, row, b.on_fail),
+                }
+            )
         new = []
         for t, xs in asked:
             s = state[t]
@@ -347,8 +388,9 @@ def flips_seen(xs: Sequence[float], cs: Sequence[bool]) -> tuple[int, float, flo
     return len(at), pts[at[0] - 1][0], pts[at[-1]][0]
 
 
-def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Bracket],
-                 log: Sequence[Mapping[str, Any]] = ()) -> pd.DataFrame:
+def result_frame(
+    config: StudyConfig, tgts: Sequence[Target], state: Sequence[Bracket], log: Sequence[Mapping[str, Any]] = ()
+) -> pd.DataFrame:
     """One row per target: grid axes, controller, boundary, final bracket, counts, condition,
     and the flips seen among all evaluated points (``flips_seen``, ``span_lo``, ``span_hi``)."""
     b = _spec(config)
@@ -363,33 +405,41 @@ def result_frame(config: StudyConfig, tgts: Sequence[Target], state: Sequence[Br
         n_flips, span_lo, span_hi = flips_seen(list(pts), [agg(v) for v in pts.values()])
         note = _note_text(s, cond)
         if n_flips > 1:
-            note = "; ".join(x for x in (note, f"{n_flips} flips seen in [{span_lo:.6g}, {span_hi:.6g}]: "
-                                                "not one flip, the boundary is that band") if x)
-        rows.append({
-            "study": config.study,
-            "controller": tg.controller,
-            **dict(tg.point),
-            "parameter": b.parameter,
-            "boundary": (s.lo + s.hi) / 2 if s.found else math.nan,
-            "lo": s.lo,
-            "hi": s.hi,
-            "found": s.found,
-            "converged": s.state == CONVERGED,
-            "holds_lo": s.c_lo,
-            "holds_hi": s.c_hi,
-            "rounds": s.rounds,
-            "episodes": s.episodes,
-            "condition": str(cond),
-            "seeds_rule": b.seeds_rule,
-            "seeds": config.seeds.count,
-            "tol": b.tol,
-            "k": b.k,
-            "backend": config.backend,
-            "flips_seen": n_flips,
-            "span_lo": span_lo,
-            "span_hi": span_hi,
-            "note": note,
-        })
+            note = "; ".join(
+                x
+                for x in (
+                    note,
+                    f"{n_flips} flips seen in [{span_lo:.6g}, {span_hi:.6g}]: not one flip, the boundary is that band",
+                )
+                if x
+            )
+        rows.append(
+            {
+                "study": config.study,
+                "controller": tg.controller,
+                **dict(tg.point),
+                "parameter": b.parameter,
+                "boundary": (s.lo + s.hi) / 2 if s.found else math.nan,
+                "lo": s.lo,
+                "hi": s.hi,
+                "found": s.found,
+                "converged": s.state == CONVERGED,
+                "holds_lo": s.c_lo,
+                "holds_hi": s.c_hi,
+                "rounds": s.rounds,
+                "episodes": s.episodes,
+                "condition": str(cond),
+                "seeds_rule": b.seeds_rule,
+                "seeds": config.seeds.count,
+                "tol": b.tol,
+                "k": b.k,
+                "backend": config.backend,
+                "flips_seen": n_flips,
+                "span_lo": span_lo,
+                "span_hi": span_hi,
+                "note": note,
+            }
+        )
     return pd.DataFrame(rows)
 
 
@@ -402,10 +452,16 @@ def provenance_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
     cfg["boundary"] = _spec(config).model_dump(mode="python")
     from mcengine.results import outdir
 
-    return {"mcengine.config": cfg, "mcengine.config_hash": provenance.config_hash(config),
-            outdir.RESULT_HASH_KEY: outdir.result_hash(config, "boundary"),
-            "mcengine.provenance": {**provenance.collect(config.backend, config),
-                                                            "finished_at": provenance.now(), "wall_s": wall_s}}
+    return {
+        "mcengine.config": cfg,
+        "mcengine.config_hash": provenance.config_hash(config),
+        outdir.RESULT_HASH_KEY: outdir.result_hash(config, "boundary"),
+        "mcengine.provenance": {
+            **provenance.collect(config.backend, config),
+            "finished_at": provenance.now(),
+            "wall_s": wall_s,
+        },
+    }
 
 
 def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
@@ -421,14 +477,28 @@ def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
 
 def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
     b = _spec(config)
-    cols = ["controller", *config.axes, "boundary", "lo", "hi", "found", "rounds", "episodes", "flips_seen",
-            "span_lo", "span_hi", "note"]
+    cols = [
+        "controller",
+        *config.axes,
+        "boundary",
+        "lo",
+        "hi",
+        "found",
+        "rounds",
+        "episodes",
+        "flips_seen",
+        "span_lo",
+        "span_hi",
+        "note",
+    ]
     shown = df[cols].copy()
     for c in ("boundary", "lo", "hi", "span_lo", "span_hi"):
         shown[c] = shown[c].map(lambda v: "nan" if pd.isna(v) else f"{v:.6g}")
-    head = (f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
-            f"[{b.bracket[0]:g}, {b.bracket[1]:g}], tol {b.tol:g}, k {b.k}, seeds {config.seeds.count} "
-            f"({b.seeds_rule}), backend {config.backend}")
+    head = (
+        f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
+        f"[{b.bracket[0]:g}, {b.bracket[1]:g}], tol {b.tol:g}, k {b.k}, seeds {config.seeds.count} "
+        f"({b.seeds_rule}), backend {config.backend}"
+    )
     return head + "\n" + shown.to_string(index=False)
 
 
@@ -436,7 +506,7 @@ def dry_run_text(config: StudyConfig, out_dir: str | Path | None = None, force: 
     """``mcengine boundary --dry-run``: every check of :func:`run_boundary` (config, targets
     at both bracket ends, devices, the output directory and its files' owner), nothing
     created or run; the plan as text."""
-    from mcengine import preflight
+    from mcengine.studies import preflight
 
     b = _spec(config)
     tgts = targets(config)
@@ -448,15 +518,17 @@ def dry_run_text(config: StudyConfig, out_dir: str | Path | None = None, force: 
     width = b.bracket[1] - b.bracket[0]
     rounds = _rounds_to_tol(width, b.tol, b.k, b.max_rounds)
     per_round = len(tgts) * b.k * seeds
-    return "\n".join([
-        f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in [{b.bracket[0]:g}, {b.bracket[1]:g}]"
-        f" (dry run: nothing computed or written)",
-        f"  controllers {len(config.controllers)} ({', '.join(config.controllers)}) x grid points "
-        f"{len(tgts) // max(1, len(config.controllers))} = {len(tgts)} targets; seeds {seeds} ({b.seeds_rule})",
-        f"  round 0: {len(tgts) * 2 * seeds} episodes; then at most {rounds} rounds of {per_round} episodes "
-        f"(k {b.k}, tol {b.tol:g}, max_rounds {b.max_rounds}): at most {len(tgts) * 2 * seeds + rounds * per_round} episodes",
-        f"  backend {config.backend}; output {target.path} ({target.origin}): {BOUNDARY_FILE}, {EPISODES_FILE}",
-    ])
+    return "\n".join(
+        [
+            f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in [{b.bracket[0]:g}, {b.bracket[1]:g}]"
+            f" (dry run: nothing computed or written)",
+            f"  controllers {len(config.controllers)} ({', '.join(config.controllers)}) x grid points "
+            f"{len(tgts) // max(1, len(config.controllers))} = {len(tgts)} targets; seeds {seeds} ({b.seeds_rule})",
+            f"  round 0: {len(tgts) * 2 * seeds} episodes; then at most {rounds} rounds of {per_round} episodes "
+            f"(k {b.k}, tol {b.tol:g}, max_rounds {b.max_rounds}): at most {len(tgts) * 2 * seeds + rounds * per_round} episodes",
+            f"  backend {config.backend}; output {target.path} ({target.origin}): {BOUNDARY_FILE}, {EPISODES_FILE}",
+        ]
+    )
 
 
 def _rounds_to_tol(width: float, tol: float, k: int, max_rounds: int) -> int:
@@ -476,9 +548,15 @@ def _check_owners(config: StudyConfig, out: Path, force: bool) -> None:
         outdir.check_owner(out / name, h, force)
 
 
-def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner: Runner | None = None,
-                 quiet: bool = False, print_summary: bool = True, pad: bool | None = None,
-                 force: bool = False) -> pd.DataFrame:
+def run_boundary(
+    config: StudyConfig,
+    out_dir: str | Path | None = None,
+    runner: Runner | None = None,
+    quiet: bool = False,
+    print_summary: bool = True,
+    pad: bool | None = None,
+    force: bool = False,
+) -> pd.DataFrame:
     """Search, then write ``<out>/boundary.parquet`` (one row per target) and
     ``<out>/boundary_episodes.parquet`` (every evaluated episode, with its round);
     return the boundary frame.
@@ -487,8 +565,8 @@ def run_boundary(config: StudyConfig, out_dir: str | Path | None = None, runner:
     ResultsDirError on an output that cannot be written (created and probe-written
     now) or that holds another config's boundary files (unless ``force``). A failed
     search removes the directories it created."""
-    from mcengine import preflight
     from mcengine.results import outdir
+    from mcengine.studies import preflight
 
     _spec(config)
     targets(config)

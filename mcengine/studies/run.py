@@ -27,9 +27,16 @@ def window_labels(params: Params, t: np.ndarray) -> np.ndarray:
     """The task phase of each tick: approach / free / ramp / contact (pre / drift when the
     task hovers to the end), 'other' between them."""
     task = params.task
-    spans = ([("pre", task.free_window_s), ("drift", task.drift_window_s)] if task.hover_only else
-             [("approach", task.approach_s), ("free", task.free_window_s), ("ramp", task.ramp_s),
-              ("contact", task.contact_window_s)])
+    spans = (
+        [("pre", task.free_window_s), ("drift", task.drift_window_s)]
+        if task.hover_only
+        else [
+            ("approach", task.approach_s),
+            ("free", task.free_window_s),
+            ("ramp", task.ramp_s),
+            ("contact", task.contact_window_s),
+        ]
+    )
     out = np.full(t.shape, "other", dtype=object)
     for name, (a, b) in spans:
         out[(t >= a) & (t < b)] = name
@@ -61,27 +68,55 @@ def trace_table(params: Params, controller: str, seed: int, status: str, trace: 
     with jax.enable_x64(True):
         task = make_task(params.task)
         sig = jax.vmap(lambda *a: tick.signals(task, *a))(
-            jnp.asarray(t), jnp.asarray(p), jnp.asarray(v), jnp.asarray(s), jnp.asarray(sdot),
-            jnp.asarray(trace["qfrc"]), jnp.asarray(trace["slack"]), jnp.asarray(trace["fallback"]))
+            jnp.asarray(t),
+            jnp.asarray(p),
+            jnp.asarray(v),
+            jnp.asarray(s),
+            jnp.asarray(sdot),
+            jnp.asarray(trace["qfrc"]),
+            jnp.asarray(trace["slack"]),
+            jnp.asarray(trace["fallback"]),
+        )
         r_ref = np.asarray(reference(task, jnp.asarray(t))[0])
     gravity = params.plant.tip_mass_kg * GRAVITY
     cols = {
-        "controller": controller, "seed": seed, "tick": np.arange(n), "t_s": t,
-        "window": window_labels(params, t), "r_ref_um": r_ref * UM, "r_um": (p[:, 0] - s[:, 0]) * UM,
-        "e_um": np.asarray(sig.e) * UM, "edot_mm_s": np.asarray(sig.edot) * MM_S,
-        "p_um": p[:, 0] * UM, "v_mm_s": v[:, 0] * MM_S, "d_um": s[:, 0] * UM,
-        "d_hat_um": np.asarray(trace["d_hat"])[:, 0] * UM, "u_mN": (np.asarray(trace["u"])[:, 0] - gravity) * MN,
-        "force_mN": np.asarray(sig.force) * MN, "status": status,
+        "controller": controller,
+        "seed": seed,
+        "tick": np.arange(n),
+        "t_s": t,
+        "window": window_labels(params, t),
+        "r_ref_um": r_ref * UM,
+        "r_um": (p[:, 0] - s[:, 0]) * UM,
+        "e_um": np.asarray(sig.e) * UM,
+        "edot_mm_s": np.asarray(sig.edot) * MM_S,
+        "p_um": p[:, 0] * UM,
+        "v_mm_s": v[:, 0] * MM_S,
+        "d_um": s[:, 0] * UM,
+        "d_hat_um": np.asarray(trace["d_hat"])[:, 0] * UM,
+        "u_mN": (np.asarray(trace["u"])[:, 0] - gravity) * MN,
+        "force_mN": np.asarray(sig.force) * MN,
+        "status": status,
     }
     if params.plant.dof == 3:
-        cols.update({"e_x_um": -(p[:, 1] - s[:, 1]) * UM, "e_y_um": -(p[:, 2] - s[:, 2]) * UM,
-                     "e_lat_um": np.asarray(sig.e_lat) * UM, "shear_mm_s": np.asarray(sig.shear) * MM_S,
-                     "friction_mN": np.asarray(sig.friction) * MN,
-                     "slack_mm_s": np.asarray(trace["slack"]) * MM_S,
-                     "fallback": np.asarray(trace["fallback"], bool)})
+        cols.update(
+            {
+                "e_x_um": -(p[:, 1] - s[:, 1]) * UM,
+                "e_y_um": -(p[:, 2] - s[:, 2]) * UM,
+                "e_lat_um": np.asarray(sig.e_lat) * UM,
+                "shear_mm_s": np.asarray(sig.shear) * MM_S,
+                "friction_mN": np.asarray(sig.friction) * MN,
+                "slack_mm_s": np.asarray(trace["slack"]) * MM_S,
+                "fallback": np.asarray(trace["fallback"], bool),
+            }
+        )
     if params.surface.drift or params.task.hover_only:
-        cols.update({"f_hat_hz": np.asarray(trace["f_hat"]), "f_true_hz": true_cardiac_rate(params, t),
-                     "sensor.rate_hz": params.sensor.rate_hz})
+        cols.update(
+            {
+                "f_hat_hz": np.asarray(trace["f_hat"]),
+                "f_true_hz": true_cardiac_rate(params, t),
+                "sensor.rate_hz": params.sensor.rate_hz,
+            }
+        )
     return pd.DataFrame(cols)
 
 
@@ -108,8 +143,10 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
         from mcengine.rollout.batched import run_batch
 
         rows = run_batch(specs, record=True)
-    table = pd.concat([trace_table(s.params, s.controller, s.seed, r["status"], r.pop("trace"))
-                       for s, r in zip(specs, rows)], ignore_index=True)
+    table = pd.concat(
+        [trace_table(s.params, s.controller, s.seed, r["status"], r.pop("trace")) for s, r in zip(specs, rows)],
+        ignore_index=True,
+    )
     return rows, table
 
 
@@ -126,11 +163,11 @@ def main(config, out_dir: str | Path | None = None, seed: int | None = None, for
     Before any rollout: the seed, the plan, ``devices`` and the output directory (created
     and probe-written; another config's traces.parquet in it kept unless ``force``, while
     a rerun of the same config, with any ``--seed``, overwrites it)."""
-    from mcengine import preflight
     from mcengine.analysis import figures
     from mcengine.config.schema import check_seed
     from mcengine.results import outdir, provenance
     from mcengine.results.store import write_table
+    from mcengine.studies import preflight
 
     if seed is not None:
         check_seed(seed, "--seed")  # the rule of `seeds:` (0 .. 2**32 - 1), so run and sweep accept the same seeds
@@ -143,17 +180,27 @@ def main(config, out_dir: str | Path | None = None, seed: int | None = None, for
     with preflight.writing(config, target) as o:
         out = o.path
         rows, table = run_traces(config, seed)
-        meta = {outdir.RESULT_HASH_KEY: h, "mcengine.config_hash": provenance.config_hash(config),
-                "mcengine.config": provenance.config_json(config),
-                "mcengine.seed": str(specs[0].seed)}
+        meta = {
+            outdir.RESULT_HASH_KEY: h,
+            "mcengine.config_hash": provenance.config_hash(config),
+            "mcengine.config": provenance.config_json(config),
+            "mcengine.seed": str(specs[0].seed),
+        }
         paths = [write_table(table, out / TRACES_FILE, metadata=meta)]
         dof, hover = config.plant.dof, config.task.hover_only
         draw = figures.traces_drift if hover else (figures.traces_3dof if dof == 3 else figures.traces_1dof)
         paths.append(draw(table, out / "traces.png"))
-    summary = pd.DataFrame([{"controller": s.controller, **dict(s.point),
-                             **{k: r[k] for k in ("status", "t_fail_s")},
-                             **{k: v for k, v in r.items() if k.endswith(("_um", "_mm_s", "_mN"))}}
-                            for s, r in zip(specs, rows)])
+    summary = pd.DataFrame(
+        [
+            {
+                "controller": s.controller,
+                **dict(s.point),
+                **{k: r[k] for k in ("status", "t_fail_s")},
+                **{k: v for k, v in r.items() if k.endswith(("_um", "_mm_s", "_mN"))},
+            }
+            for s, r in zip(specs, rows)
+        ]
+    )
     print(summary.to_string(index=False, float_format=lambda x: f"{x:.4g}"))
     for p in paths:
         print(p)

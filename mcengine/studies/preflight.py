@@ -89,12 +89,14 @@ def plan_text(plan, out: OutDir, state: str = "new") -> str:
         axes = ", ".join(f"{a} ({len(v)})" for a, v in [*cfg.grid.items(), *cfg.zip.items()]) or "no axes"
         points = f"{len(plan.points)} grid points ({axes})"
     devices = f", devices {cfg.devices}" if cfg.backend == "jax" else ""
-    return "\n".join([
-        f"study {cfg.study} (dry run: nothing computed or written)",
-        f"  controllers {len(cfg.controllers)}: {', '.join(cfg.controllers)}",
-        f"  {points}",
-        f"  seeds {cfg.seeds.count} from {cfg.seeds.start}",
-        f"  episodes {plan.n_episodes} in {plan.n_chunks} chunks of {plan.chunk_size}",
-        f"  backend {cfg.backend}{devices}, dtype {cfg.dtype}",
-        f"  output {out.path} ({out.origin}): {state}",
-    ])
+    return "\n".join(
+        [
+            f"study {cfg.study} (dry run: nothing computed or written)",
+            f"  controllers {len(cfg.controllers)}: {', '.join(cfg.controllers)}",
+            f"  {points}",
+            f"  seeds {cfg.seeds.count} from {cfg.seeds.start}",
+            f"  episodes {plan.n_episodes} in {plan.n_chunks} chunks of {plan.chunk_size}",
+            f"  backend {cfg.backend}{devices}, dtype {cfg.dtype}",
+            f"  output {out.path} ({out.origin}): {state}",
+        ]
+    )

@@ -24,7 +24,7 @@ PART=${PART:-1}
 if [ "$PART" = 1 ]; then
 stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_100k_2s.json"
 stage ${T1:-75} --sizes 100000 --cpu-episodes 0 --duration-s 2 --dtype float32 --json-out "$OUT/gpu_100k_2s_f32.json"
-timeout ${T3:-110} python3 sweeps/gpu_profile.py --sizes 120,1000,10000,100000 --duration-s 0.2 \
+timeout ${T3:-110} python3 benchmarks/gpu_profile.py --sizes 120,1000,10000,100000 --duration-s 0.2 \
     --json-out "$OUT/gpu_profile.json" 2>&1 | grep -v '^WARNING' | tee -a "$OUT/bench_log.txt"
 stage ${T2:-100} --sizes 10000,1000,120 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_10k_1k_120_2s.json"
 stage ${T5:-240} --workload noise --sizes 15000 --cpu-episodes 0 --duration-s 2 --json-out "$OUT/gpu_noise_15k_2s.json"

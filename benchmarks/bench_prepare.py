@@ -1,7 +1,7 @@
 """Time batched.prepare_group: a Sobol' design (every row a distinct point) and the
 1-DOF ablation case (4 controllers x 1 point x many seeds).
 
-    python sweeps/bench_prepare.py [--sizes 100 400] [--seeds 2000]
+    python benchmarks/bench_prepare.py [--sizes 100 400] [--seeds 2000]
 """
 
 from __future__ import annotations

@@ -34,8 +34,11 @@ from pathlib import Path
 ENV = "MCENGINE_COMPILE_CACHE"
 OFF = frozenset({"off", "0", "false", "no", "none"})
 MIN_COMPILE_S = 0.1
-JAX_DIR, JAX_MIN_S, JAX_ENABLE = ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
-                                  "JAX_ENABLE_COMPILATION_CACHE")
+JAX_DIR, JAX_MIN_S, JAX_ENABLE = (
+    "JAX_COMPILATION_CACHE_DIR",
+    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS",
+    "JAX_ENABLE_COMPILATION_CACHE",
+)
 WORKER_PREFIXES = ("JAX_COMPILATION_CACHE_", "JAX_PERSISTENT_CACHE_", JAX_ENABLE)
 
 
@@ -78,8 +81,11 @@ def enable(environ: MutableMapping[str, str] = os.environ) -> str | None:
         except OSError:
             usable = False
         if not usable:
-            print(f"mcengine: note: the compilation cache directory {where} cannot be written; running without "
-                  f"the cache (set {ENV} to another directory, or to off)", file=sys.stderr)
+            print(
+                f"mcengine: note: the compilation cache directory {where} cannot be written; running without "
+                f"the cache (set {ENV} to another directory, or to off)",
+                file=sys.stderr,
+            )
             environ[ENV] = "off"
             where = None
     environ.update(jax_environment(environ))

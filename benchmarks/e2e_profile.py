@@ -1,12 +1,12 @@
 """Where a user's `mcengine sweep CONFIG` spends its time, end to end, on whatever device JAX finds.
 
 Runs the sweep in this process as the command does (the persistent compilation cache on,
-``mcengine.compile_cache.enable()``, before JAX is imported) and reports, in seconds:
+``mcengine.rollout.compile_cache.enable()``, before JAX is imported) and reports, in seconds:
 imports, config and plan, each chunk's runner call, the writes, and JAX's own
 compile-pipeline events summed by name (``jax.monitoring``: tracing, lowering to MLIR,
 XLA's backend compile, persistent-cache retrievals), with the number of XLA compiles.
 
-    python sweeps/e2e_profile.py configs/ablation.yaml --out /tmp/e2e_ablation [--json-out F]
+    python benchmarks/e2e_profile.py configs/ablation.yaml --out /tmp/e2e_ablation [--json-out F]
 
 Run it twice with the same ``MCENGINE_COMPILE_CACHE`` directory (empty, then the one the
 first run left) for the cold and the warm figures; the output directory is deleted first.
@@ -33,14 +33,14 @@ def main() -> None:
     ap.add_argument("--json-out")
     a = ap.parse_args()
 
-    from mcengine import compile_cache
+    from mcengine.rollout import compile_cache
 
     compile_cache.enable()
     import jax
 
     from mcengine import episode
     from mcengine.config.load import load_config
-    from mcengine.sweep import run_sweep
+    from mcengine.studies.sweep import run_sweep
 
     events: dict[str, float] = collections.defaultdict(float)
     counts: dict[str, int] = collections.defaultdict(int)
@@ -63,8 +63,13 @@ def main() -> None:
         t = time.perf_counter()
         before = dict(events)
         rows = episode.run_episodes(specs, backend)
-        chunks.append({"episodes": len(specs), "s": time.perf_counter() - t,
-                       **{k: events[k] - before.get(k, 0.0) for k in events}})
+        chunks.append(
+            {
+                "episodes": len(specs),
+                "s": time.perf_counter() - t,
+                **{k: events[k] - before.get(k, 0.0) for k in events},
+            }
+        )
         return rows
 
     shutil.rmtree(a.out, ignore_errors=True)

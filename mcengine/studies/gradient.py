@@ -69,8 +69,17 @@ import numpy as np
 import pandas as pd
 
 from mcengine import metrics
-from mcengine.config.schema import LEAVES, ConfigError, GradientSpec, Issue, StudyConfig, _TICK_KEYS, \
-    _unknown_axis_message, describe_field, issues_from_validation_error
+from mcengine.config.schema import (
+    _TICK_KEYS,
+    LEAVES,
+    ConfigError,
+    GradientSpec,
+    Issue,
+    StudyConfig,
+    _unknown_axis_message,
+    describe_field,
+    issues_from_validation_error,
+)
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.rollout import xla_options
@@ -81,7 +90,7 @@ GRADIENT_FILE = "gradient.parquet"
 
 _WHY_NOT = {
     "peak_abs": "a peak is the max of |signal| over ticks: its derivative is that of one tick and jumps "
-                "where the argmax tick moves",
+    "where the argmax tick moves",
     "max": "a maximum over ticks: its derivative is that of one tick and jumps where the argmax tick moves",
     "ripple": "a ripple is max - min over ticks: derivatives of two ticks that jump where they move",
     "time_above_budget": "a count of ticks above a budget is integer-valued (derivative 0 almost everywhere)",
@@ -100,8 +109,15 @@ def step_of(value: float, fd_step: float) -> float:
 
 def _spec(config: StudyConfig) -> GradientSpec:
     if config.gradient is None:
-        raise ConfigError([Issue("gradient", "this config has no `gradient:` section; `mcengine gradient` needs "
-                                 "one (parameters, outputs, fd_step)")])
+        raise ConfigError(
+            [
+                Issue(
+                    "gradient",
+                    "this config has no `gradient:` section; `mcengine gradient` needs "
+                    "one (parameters, outputs, fd_step)",
+                )
+            ]
+        )
     return config.gradient
 
 
@@ -126,11 +142,21 @@ def check(config: StudyConfig) -> list[Issue]:
     g = _spec(config)
     issues: list[Issue] = []
     if config.dtype != "float64":
-        issues.append(Issue("dtype", f"given {config.dtype!r}: derivatives and their finite-difference check need "
-                            "float64 (a float32 central difference at fd_step is rounding noise)"))
+        issues.append(
+            Issue(
+                "dtype",
+                f"given {config.dtype!r}: derivatives and their finite-difference check need "
+                "float64 (a float32 central difference at fd_step is rounding noise)",
+            )
+        )
     if config.controller.solver == "osqp":
-        issues.append(Issue("controller.solver", "osqp is the CPU reference solver and is not differentiable; "
-                            "gradients run through the batched path's admm (or unconstrained)"))
+        issues.append(
+            Issue(
+                "controller.solver",
+                "osqp is the CPU reference solver and is not differentiable; "
+                "gradients run through the batched path's admm (or unconstrained)",
+            )
+        )
     params = make_plan(config).params[0]
     seen: set[str] = set()
     for i, path in enumerate(g.parameters):
@@ -151,10 +177,17 @@ def check(config: StudyConfig) -> list[Issue]:
             issues.append(Issue(where, f"`{path}` is {describe_field(leaf.info, path)}: not a number, no derivative"))
             continue
         if path in _TICK_KEYS or path == "plant.timestep_s":
-            issues.append(Issue(where, f"`{path}` is quantised to whole ticks (or sets the tick): the rollout is "
-                                "piecewise constant in it, no derivative"))
+            issues.append(
+                Issue(
+                    where,
+                    f"`{path}` is quantised to whole ticks (or sets the tick): the rollout is "
+                    "piecewise constant in it, no derivative",
+                )
+            )
             continue
-        p = float(getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name))
+        p = float(
+            getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name)
+        )
         h = step_of(p, g.fd_step)
         bad = False
         for k in (-2, -1, 1, 2):
@@ -162,16 +195,26 @@ def check(config: StudyConfig) -> list[Issue]:
                 q = _with(params, path, p + k * h)
             except ValidationError as err:
                 why = "; ".join(str(e) for e in issues_from_validation_error(err))
-                issues.append(Issue(where, f"`{path}` = {p:g}: the difference point {p + k * h:g} (p {'+-'[k < 0]} "
-                                    f"{abs(k)}h, h = {h:g}) is invalid: {why}; a central difference needs both "
-                                    "sides (move the point inside the range, or lower gradient.fd_step)"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"`{path}` = {p:g}: the difference point {p + k * h:g} (p {'+-'[k < 0]} "
+                        f"{abs(k)}h, h = {h:g}) is invalid: {why}; a central difference needs both "
+                        "sides (move the point inside the range, or lower gradient.fd_step)",
+                    )
+                )
                 bad = True
                 break
             differ = [c for c in config.controllers if structure_key(q, c) != structure_key(params, c)]
             if differ:
-                issues.append(Issue(where, f"`{path}` is structural for {', '.join(differ)}: it changes the compiled "
-                                    "rollout (controller matrices, model layout, step count, ...), so the rollout is "
-                                    "not one differentiable function of it"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"`{path}` is structural for {', '.join(differ)}: it changes the compiled "
+                        "rollout (controller matrices, model layout, step count, ...), so the rollout is "
+                        "not one differentiable function of it",
+                    )
+                )
                 bad = True
                 break
         if bad:
@@ -196,19 +239,34 @@ def check(config: StudyConfig) -> list[Issue]:
                 close = difflib.get_close_matches(name, cols, n=1)
                 hint = f" (did you mean {close[0]!r}?)" if close else ""
                 smooth = [c for c in cols if _metric(c, dof, hover).reduce == "rms"]
-                issues.append(Issue(where, f"{name!r} is not a metric of the {dof}-DOF controllers{hint}; "
-                                    f"differentiable {dof}-DOF metrics: {', '.join(smooth)}"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"{name!r} is not a metric of the {dof}-DOF controllers{hint}; "
+                        f"differentiable {dof}-DOF metrics: {', '.join(smooth)}",
+                    )
+                )
                 break
             if m.reduce != "rms":
-                issues.append(Issue(where, f"{name!r} is not differentiable: {_WHY_NOT[m.reduce]}; differentiable "
-                                    "metrics are the RMS columns (rms_*)"))
+                issues.append(
+                    Issue(
+                        where,
+                        f"{name!r} is not differentiable: {_WHY_NOT[m.reduce]}; differentiable "
+                        "metrics are the RMS columns (rms_*)",
+                    )
+                )
                 break
             if m.window != "all":
                 start = getattr(params.task, f"{m.window}_window_s")[0]
                 if params.duration_s <= start:
-                    issues.append(Issue(where, f"{name!r} is measured in the {m.window} window, which starts at "
-                                        f"task.{m.window}_window_s[0] = {start:g} s, after duration_s = "
-                                        f"{params.duration_s:g} s"))
+                    issues.append(
+                        Issue(
+                            where,
+                            f"{name!r} is measured in the {m.window} window, which starts at "
+                            f"task.{m.window}_window_s[0] = {start:g} s, after duration_s = "
+                            f"{params.duration_s:g} s",
+                        )
+                    )
                     break
     return issues
 
@@ -231,7 +289,9 @@ class Problem:
 
 def _value(params: Params, path: str) -> float:
     leaf = LEAVES[path]
-    return float(getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name))
+    return float(
+        getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name)
+    )
 
 
 def _is_float(x) -> bool:
@@ -325,9 +385,15 @@ def _check_ints(problem: Problem, path: str, ints0, ints1, sign: str):
         if jnp.issubdtype(jnp.result_type(a), jax.dtypes.prng_key):
             a, b = jax.random.key_data(a), jax.random.key_data(b)
         if not np.array_equal(np.asarray(a), np.asarray(b)):
-            raise ConfigError([Issue(f"gradient.parameters[{problem.parameters.index(path)}]",
-                                     f"`{path}` changes an integer argument of the rollout at p {sign} h (a tick "
-                                     "count, an index, a seed): it is piecewise constant there, no derivative")])
+            raise ConfigError(
+                [
+                    Issue(
+                        f"gradient.parameters[{problem.parameters.index(path)}]",
+                        f"`{path}` changes an integer argument of the rollout at p {sign} h (a tick "
+                        "count, an index, a seed): it is piecewise constant there, no derivative",
+                    )
+                ]
+            )
 
 
 def differentiate(problem: Problem, quiet: bool = True) -> dict[str, Any]:
@@ -364,8 +430,14 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
             prep = _prepare(problem, _with(problem.params, path, ps[j] + k * hs[j]))
             flt, ints, lay = _split(prep.args)
             if lay != layout:
-                raise ConfigError([Issue(f"gradient.parameters[{j}]", f"`{path}` changes the rollout's argument "
-                                         "layout: structural, no derivative")])
+                raise ConfigError(
+                    [
+                        Issue(
+                            f"gradient.parameters[{j}]",
+                            f"`{path}` changes the rollout's argument layout: structural, no derivative",
+                        )
+                    ]
+                )
             _check_ints(problem, path, ints0, ints, "+-"[k < 0])
             y, st = (np.asarray(a) for a in primal(flt, ints))
             ys[k] = y
@@ -378,10 +450,15 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
         fd2[j] = (ys[2] - ys[-2]) / (4 * hs[j])
     failed = [b for b in bad[1:] if np.any(b[2] != 0)]
     if np.any(st0 != 0) or failed:
-        raise RuntimeError("an episode failed (status != ok) at the point or at a difference point "
-                           f"{[(b[0], b[1]) for b in failed]}: the metrics are not differentiable through a failure")
-    _note(f"values and finite differences: {(2 * 2 * P + 1)} batched rollouts of {B} seeds in "
-          f"{time.perf_counter() - t0:.1f} s", quiet)
+        raise RuntimeError(
+            "an episode failed (status != ok) at the point or at a difference point "
+            f"{[(b[0], b[1]) for b in failed]}: the metrics are not differentiable through a failure"
+        )
+    _note(
+        f"values and finite differences: {(2 * 2 * P + 1)} batched rollouts of {B} seeds in "
+        f"{time.perf_counter() - t0:.1f} s",
+        quiet,
+    )
     t1 = time.perf_counter()
     mode = problem.mode
     if mode == "auto":
@@ -396,8 +473,11 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
         for j, dflt in enumerate(tangents):
             # only the leaves the parameter moves: MJX's pull-back is NaN on some leaves no
             # parameter here reaches (geom_solmix / geom_solimp: 0 * inf in the mixing rule)
-            tot = sum(jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
-                      for gl, dl in zip(g, dflt) if bool(jnp.any(dl != 0))) + jnp.zeros(B * M)
+            tot = sum(
+                jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
+                for gl, dl in zip(g, dflt)
+                if bool(jnp.any(dl != 0))
+            ) + jnp.zeros(B * M)
             der[j] = np.asarray(tot).reshape(B, M)
     _note(f"{mode}-mode derivatives in {time.perf_counter() - t1:.1f} s", quiet)
     return {"value": y0, "derivative": der, "fd": fd, "fd_2h": fd2, "p": ps, "h": hs, "mode": mode}
@@ -412,25 +492,27 @@ def gradient_table(problem: Problem, res: dict[str, Any]) -> pd.DataFrame:
             fd = res["fd"][j, :, m]
             fd2 = res["fd_2h"][j, :, m]
             dm, fdm = float(d.mean()), float(fd.mean())
-            rows.append({
-                "controller": problem.controller,
-                "parameter": path,
-                "output": out,
-                "p": float(res["p"][j]),
-                "h": float(res["h"][j]),
-                "value": float(res["value"][:, m].mean()),
-                "derivative": dm,
-                "fd": fdm,
-                "fd_2h": float(fd2.mean()),
-                "fd_err": abs(fdm - float(fd2.mean())) / 3.0,
-                "rel_diff": abs(dm - fdm) / abs(fdm) if fdm != 0 else (0.0 if dm == 0 else float("inf")),
-                "seed_mean": dm,
-                "seed_std": float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
-                "seeds": len(d),
-                "per_seed": [float(x) for x in d],
-                "per_seed_fd": [float(x) for x in fd],
-                "mode": res["mode"],
-            })
+            rows.append(
+                {
+                    "controller": problem.controller,
+                    "parameter": path,
+                    "output": out,
+                    "p": float(res["p"][j]),
+                    "h": float(res["h"][j]),
+                    "value": float(res["value"][:, m].mean()),
+                    "derivative": dm,
+                    "fd": fdm,
+                    "fd_2h": float(fd2.mean()),
+                    "fd_err": abs(fdm - float(fd2.mean())) / 3.0,
+                    "rel_diff": abs(dm - fdm) / abs(fdm) if fdm != 0 else (0.0 if dm == 0 else float("inf")),
+                    "seed_mean": dm,
+                    "seed_std": float(d.std(ddof=1)) if len(d) > 1 else float("nan"),
+                    "seeds": len(d),
+                    "per_seed": [float(x) for x in d],
+                    "per_seed_fd": [float(x) for x in fd],
+                    "mode": res["mode"],
+                }
+            )
     return pd.DataFrame(rows)
 
 
@@ -442,8 +524,10 @@ def problems(config: StudyConfig) -> list[Problem]:
 
     g = _spec(config)
     params = make_plan(config).params[0]
-    return [Problem(c, params, tuple(config.seeds.values), tuple(g.parameters), tuple(g.outputs), g.fd_step, g.mode)
-            for c in config.controllers]
+    return [
+        Problem(c, params, tuple(config.seeds.values), tuple(g.parameters), tuple(g.outputs), g.fd_step, g.mode)
+        for c in config.controllers
+    ]
 
 
 def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
@@ -467,20 +551,26 @@ def result_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
 
     cfg = json.loads(provenance.config_json(config))
     cfg["gradient"] = _spec(config).model_dump(mode="python")  # left out of the dump (and the hash) of a sweep
-    return {"mcengine.config": cfg,
-            "mcengine.config_hash": provenance.config_hash(config),
-            outdir.RESULT_HASH_KEY: outdir.result_hash(config, "gradient"),
-            "mcengine.provenance": {**provenance.collect(config.backend, config), "finished_at": provenance.now(),
-                                    "wall_s": wall_s}}
+    return {
+        "mcengine.config": cfg,
+        "mcengine.config_hash": provenance.config_hash(config),
+        outdir.RESULT_HASH_KEY: outdir.result_hash(config, "gradient"),
+        "mcengine.provenance": {
+            **provenance.collect(config.backend, config),
+            "finished_at": provenance.now(),
+            "wall_s": wall_s,
+        },
+    }
 
 
-def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool = False,
-                 force: bool = False) -> pd.DataFrame:
+def run_gradient(
+    config: StudyConfig, out: str | Path | None = None, quiet: bool = False, force: bool = False
+) -> pd.DataFrame:
     """Check (exit-2 errors before any compute: the ``gradient:`` section, ``devices``, the
     output directory, created and probe-written now, and another config's gradient.parquet
     in it unless ``force``), differentiate, print, write gradient.parquet."""
-    from mcengine import preflight
     from mcengine.results import outdir
+    from mcengine.studies import preflight
 
     _spec(config)
     issues = check(config)
@@ -494,8 +584,11 @@ def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool
         t0 = time.perf_counter()
         frames = []
         for pb in problems(config):
-            _note(f"{pb.controller}: d({', '.join(pb.outputs)}) / d({', '.join(pb.parameters)}) over "
-                  f"{len(pb.seeds)} seeds", quiet)
+            _note(
+                f"{pb.controller}: d({', '.join(pb.outputs)}) / d({', '.join(pb.parameters)}) over "
+                f"{len(pb.seeds)} seeds",
+                quiet,
+            )
             frames.append(gradient_table(pb, differentiate(pb, quiet)))
         df = pd.concat(frames, ignore_index=True)
         df.insert(0, "study", config.study)
@@ -513,8 +606,19 @@ def run_gradient(config: StudyConfig, out: str | Path | None = None, quiet: bool
 
 
 def summary_text(df: pd.DataFrame) -> str:
-    cols = ["controller", "parameter", "output", "p", "value", "derivative", "fd", "fd_err", "rel_diff",
-            "seed_mean", "seed_std"]
+    cols = [
+        "controller",
+        "parameter",
+        "output",
+        "p",
+        "value",
+        "derivative",
+        "fd",
+        "fd_err",
+        "rel_diff",
+        "seed_mean",
+        "seed_std",
+    ]
     show = df[cols].copy()
     return show.to_string(index=False, float_format=lambda v: f"{v:.6g}")
 

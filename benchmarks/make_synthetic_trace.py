@@ -1,6 +1,6 @@
 """Write the synthetic non-stationary surface trace shipped in configs/traces/.
 
-    python sweeps/make_synthetic_trace.py            # -> configs/traces/synthetic_nonstationary.csv
+    python benchmarks/make_synthetic_trace.py            # -> configs/traces/synthetic_nonstationary.csv
 
 A stand-in for a recorded intraoperative cortical-motion trace (``surface.kind:
 recorded``), built so that it is *not* what the harmonic exosystem assumes, yet of the
@@ -76,8 +76,14 @@ def make(seed: int = SEED) -> dict[str, np.ndarray]:
     drift -= drift[0]
     z = beat_amp * (200.0 * np.sin(phi_c) + 60.0 * np.sin(2 * phi_c)) + breath_amp * 300.0 * np.sin(phi_r) + drift
     slip = beat_amp * np.sin(phi_c + np.pi / 3)
-    return {"time_s": t, "z_um": z, "x_um": 150.0 * slip, "y_um": 100.0 * slip,
-            "rr_s": np.diff(beat_on), "breath_s": np.diff(breath_on)}
+    return {
+        "time_s": t,
+        "z_um": z,
+        "x_um": 150.0 * slip,
+        "y_um": 100.0 * slip,
+        "rr_s": np.diff(beat_on),
+        "breath_s": np.diff(breath_on),
+    }
 
 
 def main(argv=None) -> int:
@@ -88,14 +94,24 @@ def main(argv=None) -> int:
     cols = make(a.seed)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    header = (f"# synthetic non-stationary cortical surface motion; sweeps/make_synthetic_trace.py seed {a.seed}\n"
-              "time_s,z_um,x_um,y_um")
-    np.savetxt(out, np.column_stack([cols[k] for k in ("time_s", "z_um", "x_um", "y_um")]),
-               delimiter=",", header=header, comments="", fmt=["%.4f", "%.3f", "%.3f", "%.3f"])
-    print(f"wrote {out}: {len(cols['time_s'])} samples, {T_S:g} s at {FS_HZ:g} Hz, "
-          f"z {cols['z_um'].min():.0f}..{cols['z_um'].max():.0f} um; RR {cols['rr_s'].min():.3f}.."
-          f"{cols['rr_s'].max():.3f} s (mean {cols['rr_s'].mean():.3f}); breaths {cols['breath_s'].min():.2f}.."
-          f"{cols['breath_s'].max():.2f} s")
+    header = (
+        f"# synthetic non-stationary cortical surface motion; benchmarks/make_synthetic_trace.py seed {a.seed}\n"
+        "time_s,z_um,x_um,y_um"
+    )
+    np.savetxt(
+        out,
+        np.column_stack([cols[k] for k in ("time_s", "z_um", "x_um", "y_um")]),
+        delimiter=",",
+        header=header,
+        comments="",
+        fmt=["%.4f", "%.3f", "%.3f", "%.3f"],
+    )
+    print(
+        f"wrote {out}: {len(cols['time_s'])} samples, {T_S:g} s at {FS_HZ:g} Hz, "
+        f"z {cols['z_um'].min():.0f}..{cols['z_um'].max():.0f} um; RR {cols['rr_s'].min():.3f}.."
+        f"{cols['rr_s'].max():.3f} s (mean {cols['rr_s'].mean():.3f}); breaths {cols['breath_s'].min():.2f}.."
+        f"{cols['breath_s'].max():.2f} s"
+    )
     return 0
 
 

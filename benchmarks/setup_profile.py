@@ -6,7 +6,7 @@ run's result) under cProfile, and counts the XLA compilations it makes and their
 time (``jax.monitoring``'s backend-compile events). Each size runs twice: first (its
 programs compiled for that batch shape) and again (compiled).
 
-    python sweeps/setup_profile.py --sizes 100000 [--workload ablation] [--top 25]
+    python benchmarks/setup_profile.py --sizes 100000 [--workload ablation] [--top 25]
 """
 
 from __future__ import annotations
@@ -77,9 +77,11 @@ def main():
             setup, compile_s, run = set_up(groups)
             prof.disable()
             # the rollout's own compile (first time only) is in _compiles too: reported apart
-            print(f"\n{a.workload} {len(specs)} episodes, {len(groups)} group(s), {label}: set-up {setup:.2f} s "
-                  f"(the rollout's compile {compile_s:.2f} s, run {run:.2f} s); {len(_compiles)} XLA compiles, "
-                  f"{sum(_compiles):.2f} s, largest {max(_compiles, default=0.0):.2f} s")
+            print(
+                f"\n{a.workload} {len(specs)} episodes, {len(groups)} group(s), {label}: set-up {setup:.2f} s "
+                f"(the rollout's compile {compile_s:.2f} s, run {run:.2f} s); {len(_compiles)} XLA compiles, "
+                f"{sum(_compiles):.2f} s, largest {max(_compiles, default=0.0):.2f} s"
+            )
             for name in _names:
                 print("  compiled", name)
             out = io.StringIO()

@@ -1,6 +1,6 @@
 """Per-chunk overheads of ``backend: ray`` on a local Ray instance (the "at scale" figures).
 
-``python -m mcengine.backends.ray_bench [--chunk-sizes 120,1000,10000] [--rounds 30]
+``python -m mcengine.bench.ray_driver [--chunk-sizes 120,1000,10000] [--rounds 30]
 [--num-cpus 2] [--json-out FILE]`` measures, for each chunk size C (1-DOF rows, the real
 metric columns, and the real ``EpisodeSpec`` payload of a 1-DOF preview-MPC plan):
 
@@ -58,17 +58,32 @@ def _rows(n: int, metric_names: list[str]) -> list[dict[str, Any]]:
 
     rng = np.random.default_rng(0)
     extra = {"solve_mean_us": math.nan, "solve_p95_us": math.nan, "solve_max_us": math.nan}
-    return [{"status": "ok", "t_fail_s": math.nan, **{m: float(v) for m, v in zip(metric_names, rng.normal(size=len(metric_names)))},
-             **extra, "steps": 2000} for _ in range(n)]
+    return [
+        {
+            "status": "ok",
+            "t_fail_s": math.nan,
+            **{m: float(v) for m, v in zip(metric_names, rng.normal(size=len(metric_names)))},
+            **extra,
+            "steps": 2000,
+        }
+        for _ in range(n)
+    ]
 
 
 def _config(episodes: int, chunk_size: int):
     from mcengine.config.schema import StudyConfig
 
-    return StudyConfig.model_validate({
-        "study": "raybench", "controllers": ["preview_mpc"], "duration_s": 2.0, "backend": "ray",
-        "seeds": {"count": episodes}, "chunk_size": chunk_size, "ray": {"actors": 2},
-    })
+    return StudyConfig.model_validate(
+        {
+            "study": "raybench",
+            "controllers": ["preview_mpc"],
+            "duration_s": 2.0,
+            "backend": "ray",
+            "seeds": {"count": episodes},
+            "chunk_size": chunk_size,
+            "ray": {"actors": 2},
+        }
+    )
 
 
 def _median_time(fn, rounds: int) -> float:
@@ -116,24 +131,37 @@ def measure(chunk_sizes=(120, 1000, 10000), rounds: int = 30) -> dict[str, Any]:
                 ray_backend.run_chunks(store, store.pending, clock, runner, quiet=True)
         gaps = [b - a for a, b in zip(clock.t[2:], clock.t[3:])]  # past actor start-up
         driver_s = statistics.median(gaps)
-        results.append({"chunk_size": c, "task_s": task_s, "roundtrip_s": roundtrip_s, "commit_s": commit_s,
-                        "driver_s": driver_s, "driver_chunks_per_s": 1 / driver_s, "driver_episodes_per_s": c / driver_s,
-                        "rows_bytes_pickled": len(__import__("pickle").dumps(rows)),
-                        "specs_bytes_pickled": len(ray.cloudpickle.dumps(specs))})
+        results.append(
+            {
+                "chunk_size": c,
+                "task_s": task_s,
+                "roundtrip_s": roundtrip_s,
+                "commit_s": commit_s,
+                "driver_s": driver_s,
+                "driver_chunks_per_s": 1 / driver_s,
+                "driver_episodes_per_s": c / driver_s,
+                "rows_bytes_pickled": len(__import__("pickle").dumps(rows)),
+                "specs_bytes_pickled": len(ray.cloudpickle.dumps(specs)),
+            }
+        )
     return {"ray_version": ray.__version__, "rounds": rounds, "plan_us_per_episode": plan_us, "results": results}
 
 
 def table(out: dict[str, Any]) -> str:
-    lines = ["| chunk size | empty task ms | submit + transfer ms | Parquet commit ms | driver ms/chunk | driver ceiling episodes/s |",
-             "| --- | --- | --- | --- | --- | --- |"]
+    lines = [
+        "| chunk size | empty task ms | submit + transfer ms | Parquet commit ms | driver ms/chunk | driver ceiling episodes/s |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
     for r in out["results"]:
-        lines.append(f"| {r['chunk_size']} | {r['task_s'] * 1e3:.2f} | {r['roundtrip_s'] * 1e3:.2f} | {r['commit_s'] * 1e3:.2f} "
-                     f"| {r['driver_s'] * 1e3:.2f} | {r['driver_episodes_per_s']:.3g} |")
+        lines.append(
+            f"| {r['chunk_size']} | {r['task_s'] * 1e3:.2f} | {r['roundtrip_s'] * 1e3:.2f} | {r['commit_s'] * 1e3:.2f} "
+            f"| {r['driver_s'] * 1e3:.2f} | {r['driver_episodes_per_s']:.3g} |"
+        )
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m mcengine.backends.ray_bench", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m mcengine.bench.ray_driver", description=__doc__.split("\n\n")[0])
     ap.add_argument("--chunk-sizes", default="120,1000,10000")
     ap.add_argument("--rounds", type=int, default=30)
     ap.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray instance")
@@ -144,8 +172,11 @@ def main(argv: list[str] | None = None) -> int:
         if not sizes or min(sizes) < 1 or args.rounds < 1:
             raise ValueError
     except ValueError:
-        print(f"error: --chunk-sizes must be positive integers separated by commas and --rounds >= 1, "
-              f"given {args.chunk_sizes!r} / {args.rounds}", file=sys.stderr)
+        print(
+            f"error: --chunk-sizes must be positive integers separated by commas and --rounds >= 1, "
+            f"given {args.chunk_sizes!r} / {args.rounds}",
+            file=sys.stderr,
+        )
         return 2
     from mcengine.backends.ray_backend import import_ray
 

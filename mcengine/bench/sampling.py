@@ -24,16 +24,31 @@ import numpy as np
 from mcengine.config.load import validate_config
 from mcengine.config.plan import make_plan
 
-PARAMETERS = {"plant.mass_ratio": [0.7, 1.4], "plant.k_env_ratio": [0.5, 2.0],
-              "plant.contact_damping_ratio": [0.5, 1.5], "plant.tissue_mass_kg": [0.3, 0.7]}
+PARAMETERS = {
+    "plant.mass_ratio": [0.7, 1.4],
+    "plant.k_env_ratio": [0.5, 2.0],
+    "plant.contact_damping_ratio": [0.5, 1.5],
+    "plant.tissue_mass_kg": [0.3, 0.7],
+}
 
 
 def _config(duration_s: float, dtype: str, n: int | None = None, grid: list[float] | None = None):
-    raw = {"study": "bench_sobol", "controllers": ["preview_mpc"], "backend": "jax", "duration_s": duration_s,
-           "dtype": dtype, "seeds": {"start": 0, "count": 1}}
+    raw = {
+        "study": "bench_sobol",
+        "controllers": ["preview_mpc"],
+        "backend": "jax",
+        "duration_s": duration_s,
+        "dtype": dtype,
+        "seeds": {"start": 0, "count": 1},
+    }
     if n is not None:
-        raw["design"] = {"method": "sobol", "n": n, "seed": 7, "parameters": PARAMETERS,
-                         "outputs": ["fallback_rate"]}  # an all-episode window: valid at any duration_s
+        raw["design"] = {
+            "method": "sobol",
+            "n": n,
+            "seed": 7,
+            "parameters": PARAMETERS,
+            "outputs": ["fallback_rate"],
+        }  # an all-episode window: valid at any duration_s
     else:
         raw["grid"] = {"plant.mass_ratio": grid}
     return validate_config(raw)
@@ -64,26 +79,43 @@ def _prepare(specs) -> float:
 
 
 def _run(specs) -> dict:
-    from mcengine.bench import time_group
+    from mcengine.bench.throughput import time_group
 
     t = time_group(_one_group(specs))
-    return {"episodes": len(specs), "setup_s": t.setup_s, "compile_s": t.compile_s, "run_s": t.run_s,
-            "episodes_per_s": len(specs) / t.run_s, "ok": sum(r["status"] == "ok" for r in t.rows)}
+    return {
+        "episodes": len(specs),
+        "setup_s": t.setup_s,
+        "compile_s": t.compile_s,
+        "run_s": t.run_s,
+        "episodes_per_s": len(specs) / t.run_s,
+        "ok": sum(r["status"] == "ok" for r in t.rows),
+    }
 
 
 def run(sizes: list[int], prep_rows: int, duration_s: float, dtype: str = "float64") -> dict:
-    from mcengine.bench import device_info
+    from mcengine.bench.throughput import device_info
 
-    out = {"workload": f"sobol (preview_mpc, Sobol' design over {', '.join(PARAMETERS)})",
-           "duration_s": duration_s, "dtype": dtype, "device": device_info(), "prep": None, "results": []}
+    out = {
+        "workload": f"sobol (preview_mpc, Sobol' design over {', '.join(PARAMETERS)})",
+        "duration_s": duration_s,
+        "dtype": dtype,
+        "device": device_info(),
+        "prep": None,
+        "results": [],
+    }
     if prep_rows > 0:
         n = _sobol_n(prep_rows)
         t0 = time.perf_counter()
         plan = make_plan(_config(duration_s, dtype, n=n))
         plan_s = time.perf_counter() - t0
         prep_s = _prepare(plan.episodes)
-        out["prep"] = {"design_n": n, "rows": plan.n_episodes, "plan_s": plan_s, "prepare_s": prep_s,
-                       "us_per_row": (plan_s + prep_s) / plan.n_episodes * 1e6}
+        out["prep"] = {
+            "design_n": n,
+            "rows": plan.n_episodes,
+            "plan_s": plan_s,
+            "prepare_s": prep_s,
+            "us_per_row": (plan_s + prep_s) / plan.n_episodes * 1e6,
+        }
     for size in sizes:
         n = _sobol_n(size, at_least=True)
         design = list(make_plan(_config(duration_s, dtype, n=n)).episodes)[:size]
@@ -95,16 +127,24 @@ def run(sizes: list[int], prep_rows: int, duration_s: float, dtype: str = "float
 
 def format_table(out: dict) -> str:
     d = out["device"]
-    lines = [f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, {out['dtype']}, "
-             f"device {d['jax_backend']}:{d['device_kind']} (jax {d['jax']})"]
+    lines = [
+        f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, {out['dtype']}, "
+        f"device {d['jax_backend']}:{d['device_kind']} (jax {d['jax']})"
+    ]
     p = out["prep"]
     if p:
-        lines.append(f"prepare a {p['rows']}-row design (n = {p['design_n']}): plan {p['plan_s']:.1f} s + batch "
-                     f"set-up {p['prepare_s']:.1f} s = {p['us_per_row']:.0f} us per row (no per-row compile)")
-    lines.append(f"{'kind':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} {'episodes/s':>11s} {'ok':>9s}")
+        lines.append(
+            f"prepare a {p['rows']}-row design (n = {p['design_n']}): plan {p['plan_s']:.1f} s + batch "
+            f"set-up {p['prepare_s']:.1f} s = {p['us_per_row']:.0f} us per row (no per-row compile)"
+        )
+    lines.append(
+        f"{'kind':8s} {'episodes':>9s} {'setup s':>8s} {'compile s':>10s} {'run s':>9s} {'episodes/s':>11s} {'ok':>9s}"
+    )
     for r in out["results"]:
-        lines.append(f"{r['kind']:8s} {r['episodes']:9d} {r['setup_s']:8.2f} {r['compile_s']:10.1f} {r['run_s']:9.2f} "
-                     f"{r['episodes_per_s']:11.2f} {r['ok']:>4d}/{r['episodes']}")
+        lines.append(
+            f"{r['kind']:8s} {r['episodes']:9d} {r['setup_s']:8.2f} {r['compile_s']:10.1f} {r['run_s']:9.2f} "
+            f"{r['episodes_per_s']:11.2f} {r['ok']:>4d}/{r['episodes']}"
+        )
     runs = out["results"]
     for g, s in zip(runs[::2], runs[1::2]):
         lines.append(f"design / grid run time per episode at {g['episodes']}: {s['run_s'] / g['run_s']:.3f}")

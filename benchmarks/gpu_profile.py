@@ -1,6 +1,6 @@
 """Kernels per control step and device-busy share of the batched rollout (issue 14, 1b).
 
-Runs one structure group of a bench workload (``mcengine.bench``; ``--group``, the first by
+Runs one structure group of a bench workload (``mcengine.bench.throughput``; ``--group``, the first by
 default), compiled once, then once more under ``jax.profiler.trace`` and counts the device
 events of that run from
 the Perfetto trace JSON: events on each device stream thread (kernels and copies),
@@ -17,9 +17,9 @@ matched by name (``fusion_3`` for ``fusion.3``): on one H200 that left 8-12 % of
 kernel time unattributed and 24 % of the 3-DOF ``coupled_hard`` group's (the version before
 the mapping left 45-60 %).
 
-    python sweeps/gpu_profile.py --workload ablation --sizes 120,1000 --duration-s 0.2 \
+    python benchmarks/gpu_profile.py --workload ablation --sizes 120,1000 --duration-s 0.2 \
         --json-out results/bench/profile.json
-    python sweeps/gpu_profile.py --workload noise --sizes 15000 --group 1   # coupled_hard
+    python benchmarks/gpu_profile.py --workload noise --sizes 15000 --group 1   # coupled_hard
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ import time
 
 import jax
 
-from mcengine import bench
+from mcengine.bench import throughput as bench
 from mcengine.rollout import batched, tick
 
 
@@ -69,12 +69,14 @@ def _trace_counts(events: list) -> dict:
 
 
 _INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=.*?metadata=\{([^}]*)\}")
-_PARTS = (("plant", ("mujoco/mjx", "mcengine/plant", "mcengine/scenario")),
-          ("observers", ("control/observers", "control/exosystem")),
-          ("qp", ("mcengine/qp", "control/mpc")),
-          ("metrics", ("mcengine/metrics",)),
-          ("controller", ("mcengine/control",)),
-          ("rollout", ("mcengine/rollout",)))
+_PARTS = (
+    ("plant", ("mujoco/mjx", "mcengine/plant", "mcengine/scenario")),
+    ("observers", ("control/observers", "control/exosystem")),
+    ("qp", ("mcengine/qp", "control/mpc")),
+    ("metrics", ("mcengine/metrics",)),
+    ("controller", ("mcengine/control",)),
+    ("rollout", ("mcengine/rollout",)),
+)
 
 
 def _hlo_sources(hlo_text: str) -> dict:
@@ -119,8 +121,7 @@ def _part(source_file: str) -> str:
 def _attribute(events: list, sources: dict, device_only: bool) -> dict:
     """Busy time of the device (or, on the CPU, thunk) events by source part and line."""
     proc, _ = _names(events)
-    by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(),
-                                           collections.Counter(), [])
+    by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(), collections.Counter(), [])
     for e in events:
         if e.get("ph") != "X" or (device_only and "/device:" not in proc.get(e["pid"], "")):
             continue
@@ -129,8 +130,7 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
             sample.append({"name": e.get("name"), "args": {k: str(v)[:200] for k, v in args.items()}})
         name = str(e.get("name", ""))
         # a kernel of a CUDA graph (command buffer) carries its fusion's name with "_N" for ".N"
-        keys = [args.get("hlo_op"), name, re.sub(r"_(\d+)$", r".\1", name),
-                re.sub(r"_(\d+)(_impl)?$", r".\1", name)]
+        keys = [args.get("hlo_op"), name, re.sub(r"_(\d+)$", r".\1", name), re.sub(r"_(\d+)(_impl)?$", r".\1", name)]
         src = next((sources[k] for k in keys if isinstance(k, str) and k in sources), None)
         if src is None and not device_only:
             continue  # host events that are not thunks
@@ -139,13 +139,23 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
         by_part[_part(f)] += dur
         by_line[f"{re.sub(r'^.*?/(?=(mcengine|mujoco)/)', '', f)}:{n}"] += dur
         by_kernel[name] += dur
-    return {"busy_us_by_part": dict(by_part.most_common()),
-            "busy_us_by_line": dict(by_line.most_common(25)),
-            "busy_us_by_kernel": dict(by_kernel.most_common(25)), "sample_events": sample}
+    return {
+        "busy_us_by_part": dict(by_part.most_common()),
+        "busy_us_by_line": dict(by_line.most_common(25)),
+        "busy_us_by_kernel": dict(by_kernel.most_common(25)),
+        "sample_events": sample,
+    }
 
 
-def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: bool,
-            admm_buffer: float | None = None, group_index: int = 0) -> dict:
+def profile(
+    workload: str,
+    size: int,
+    duration_s: float,
+    dtype: str,
+    shortcut: bool,
+    admm_buffer: float | None = None,
+    group_index: int = 0,
+) -> dict:
     points = bench.workload_params(workload, duration_s, None, dtype, shortcut, admm_buffer=admm_buffer)
     specs = bench._specs(workload, size, points)
     group = [specs[i] for i in list(batched.groups(specs).values())[group_index]]
@@ -165,13 +175,20 @@ def profile(workload: str, size: int, duration_s: float, dtype: str, shortcut: b
     device = {k: v for k, v in lines.items() if "/device:" in k and "Stream" in k}
     kernels = sum(v["events"] for v in device.values())
     busy = sum(v["busy_us"] for v in device.values())
-    return {"workload": workload, "episodes": len(group), "control_steps": steps, "dtype": dtype,
-            "qp_shortcut": shortcut, "wall_s_traced": wall,
-            "ms_per_control_step": wall / steps * 1e3,
-            "device_kernels_per_step": kernels / steps,
-            "device_busy_us_per_step": busy / steps,
-            "device_busy_share": busy * 1e-6 / wall if wall else float("nan"),
-            "lines": lines, **parts}
+    return {
+        "workload": workload,
+        "episodes": len(group),
+        "control_steps": steps,
+        "dtype": dtype,
+        "qp_shortcut": shortcut,
+        "wall_s_traced": wall,
+        "ms_per_control_step": wall / steps * 1e3,
+        "device_kernels_per_step": kernels / steps,
+        "device_busy_us_per_step": busy / steps,
+        "device_busy_share": busy * 1e-6 / wall if wall else float("nan"),
+        "lines": lines,
+        **parts,
+    }
 
 
 def main() -> None:
@@ -182,8 +199,9 @@ def main() -> None:
     ap.add_argument("--dtype", default="float64")
     ap.add_argument("--no-shortcut", action="store_true")
     ap.add_argument("--admm-buffer", type=float, default=None)
-    ap.add_argument("--group", type=int, default=0,
-                    help="which structure group of the workload to profile (0: the first)")
+    ap.add_argument(
+        "--group", type=int, default=0, help="which structure group of the workload to profile (0: the first)"
+    )
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
     if jax.default_backend() == "gpu":
@@ -192,16 +210,18 @@ def main() -> None:
     for n in (int(s) for s in a.sizes.split(",") if s):
         r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer, a.group)
         out["results"].append(r)
-        print(f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
-              f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "
-              f"events/step, device busy {r['device_busy_us_per_step']:.1f} us/step "
-              f"({100 * r['device_busy_share']:.0f} % of wall)", flush=True)
+        print(
+            f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
+            f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "
+            f"events/step, device busy {r['device_busy_us_per_step']:.1f} us/step "
+            f"({100 * r['device_busy_share']:.0f} % of wall)",
+            flush=True,
+        )
         top = sorted(r["lines"].items(), key=lambda kv: -kv[1]["events"])[:6]
         for k, v in top:
             print(f"    {v['events']:8d} events {v['busy_us'] / 1e3:9.1f} ms  {k}")
         total = sum(r["busy_us_by_part"].values()) or 1.0
-        print("    busy by part: " + ", ".join(
-            f"{k} {100 * v / total:.0f} %" for k, v in r["busy_us_by_part"].items()))
+        print("    busy by part: " + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in r["busy_us_by_part"].items()))
         for k, v in list(r["busy_us_by_line"].items())[:10]:
             print(f"    {100 * v / total:5.1f} %  {k}")
     if a.json_out:

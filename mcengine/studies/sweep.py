@@ -16,8 +16,8 @@ only then), each calling ``run_episodes(specs, ray.inner_backend)`` -- or the in
 from __future__ import annotations
 
 import sys
-from functools import partial
 from collections.abc import Callable, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -75,8 +75,8 @@ def run_sweep(
     store's construction on, the directory exists, is locked and (once ``start`` ran)
     holds the manifest, so a failure in the first chunk leaves only the manifest.
     """
-    from mcengine import preflight
     from mcengine.results import outdir
+    from mcengine.studies import preflight
 
     plan = make_plan(config)
     out = outdir.choose(out_dir, config.out, Path("results") / config.study).path  # refuses "" and `out: ""`
