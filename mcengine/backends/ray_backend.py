@@ -186,7 +186,7 @@ def start_ray(settings: RaySettings, quiet: bool):
     ray = import_ray()
     if ray.is_initialized():
         return ray, False
-    from mcengine.studies.sweep import SweepError
+    from mcengine.backends import SweepError
 
     try:
         ray.init(address=settings.address, logging_level="WARNING", log_to_driver=not quiet, include_dashboard=False)
@@ -198,7 +198,7 @@ def start_ray(settings: RaySettings, quiet: bool):
 
 def run_chunks(store, pending: Sequence[int], bar, runner: Runner | None = None, quiet: bool = False) -> None:
     """Run ``pending`` chunks of ``store.plan`` on Ray actors, committing each as it returns."""
-    from mcengine.studies.sweep import SweepError
+    from mcengine.backends import SweepError
 
     plan = store.plan
     settings: RaySettings = plan.config.ray

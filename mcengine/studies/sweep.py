@@ -27,15 +27,12 @@ from mcengine.config.plan import make_plan
 from mcengine.config.schema import StudyConfig
 from mcengine.episode import EpisodeSpec
 from mcengine.results import provenance
+from mcengine.backends import SweepError
 from mcengine.results.store import SweepStore
 
 __all__ = ["SweepError", "run_sweep", "summary_text"]
 
 Runner = Callable[[Sequence[EpisodeSpec], str], Sequence[Mapping[str, Any]]]
-
-
-class SweepError(RuntimeError):
-    """A runtime failure of a sweep (CLI exit 1); completed chunks stay on disk."""
 
 
 def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
