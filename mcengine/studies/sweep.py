@@ -23,11 +23,11 @@ from typing import Any
 
 import pandas as pd
 
+from mcengine.backends import SweepError
 from mcengine.config.plan import make_plan
 from mcengine.config.schema import StudyConfig
 from mcengine.episode import EpisodeSpec
 from mcengine.results import provenance
-from mcengine.backends import SweepError
 from mcengine.results.store import SweepStore
 
 __all__ = ["SweepError", "run_sweep", "summary_text"]
