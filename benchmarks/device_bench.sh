@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# GPU throughput curve for the README (run through the `device` tool, repo root as cwd).
+# GPU throughput curve for docs/performance.md (run on a GPU machine, repo root as cwd).
 # Needs the cp312 wheels of mujoco/mujoco-mjx and their small deps in .whl/ (carried).
 # Each stage writes its own JSON under $OUT so a stage cut short loses only itself.
 set -u

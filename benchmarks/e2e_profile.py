@@ -1,15 +1,26 @@
-"""Where a user's `mcengine sweep CONFIG` spends its time, end to end, on whatever device JAX finds.
+"""Time to result of the shipped user commands, end to end, on whatever device JAX finds.
 
-Runs the sweep in this process as the command does (the persistent compilation cache on,
-``mcengine.rollout.compile_cache.enable()``, before JAX is imported) and reports, in seconds:
-imports, config and plan, each chunk's runner call, the writes, and JAX's own
-compile-pipeline events summed by name (``jax.monitoring``: tracing, lowering to MLIR,
-XLA's backend compile, persistent-cache retrievals), with the number of XLA compiles.
+Each config runs as its own process, exactly as ``mcengine sweep CONFIG --out DIR --quiet
+--force`` (the command's own entry point, with the persistent compilation cache that it
+turns on: ``$MCENGINE_COMPILE_CACHE``, else the default directory), and reports, in seconds:
 
-    python benchmarks/e2e_profile.py configs/ablation.yaml --out /tmp/e2e_ablation [--json-out F]
+- ``wall_s``: the process from start to exit, as a user waits for it;
+- ``import_s``: interpreter start, imports and the JAX backend's start;
+- ``compile_s``: the rollout programs' tracing, lowering and XLA compile (or persistent-cache
+  load), with the number of programs (``compiles``);
+- ``setup_s``: config, plan, checks, each group's models, initial states and solver factors
+  (their small programs' compiles included), the summary;
+- ``run_s``: the rollouts on the device, from dispatch to the rows;
+- ``write_s``: the Parquet parts and the manifest;
 
-Run it twice with the same ``MCENGINE_COMPILE_CACHE`` directory (empty, then the one the
-first run left) for the cold and the warm figures; the output directory is deleted first.
+and JAX's own compile-pipeline events summed by name (``jax.monitoring``).
+
+    python benchmarks/e2e_profile.py --out /tmp/e2e.json                      # ablation.yaml, noise.yaml
+    python benchmarks/e2e_profile.py configs/table3.yaml --out /tmp/t3.json --set seeds.count=2
+
+Run it twice with the same ``MCENGINE_COMPILE_CACHE`` (an empty directory, then the one the
+first run filled) for the cold and the warm figures. The results go to a temporary
+directory (``--results`` to keep them), deleted before each command.
 """
 
 from __future__ import annotations
@@ -21,26 +32,23 @@ T0 = time.perf_counter()
 import argparse  # noqa: E402
 import collections  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import shutil  # noqa: E402
+import subprocess  # noqa: E402
 import sys  # noqa: E402
+import tempfile  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+DEFAULT_CONFIGS = ("configs/ablation.yaml", "configs/noise.yaml")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("config")
-    ap.add_argument("overrides", nargs="*")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--json-out")
-    a = ap.parse_args()
-
+def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
+    """One ``mcengine sweep`` in this process, instrumented."""
     from mcengine.rollout import compile_cache
 
     compile_cache.enable()
     import jax
-
-    from mcengine import episode
-    from mcengine.config.load import load_config
-    from mcengine.studies.sweep import run_sweep
 
     events: dict[str, float] = collections.defaultdict(float)
     counts: dict[str, int] = collections.defaultdict(int)
@@ -51,52 +59,105 @@ def main() -> None:
 
     jax.monitoring.register_event_duration_secs_listener(listen)
     devices = jax.devices()  # starts the backend: counted with the imports
+    from mcengine import cli
+    from mcengine.results.store import SweepStore
+    from mcengine.rollout import batched
+
     t_import = time.perf_counter() - T0
+    writes = [0.0]
+    write_chunk = SweepStore.write_chunk
 
-    t = time.perf_counter()
-    cfg = load_config(a.config, a.overrides)
-    t_config = time.perf_counter() - t
-
-    chunks: list[dict[str, float]] = []
-
-    def runner(specs, backend):
+    def timed_write(self, *a, **kw):
         t = time.perf_counter()
-        before = dict(events)
-        rows = episode.run_episodes(specs, backend)
-        chunks.append(
-            {
-                "episodes": len(specs),
-                "s": time.perf_counter() - t,
-                **{k: events[k] - before.get(k, 0.0) for k in events},
-            }
-        )
-        return rows
+        try:
+            return write_chunk(self, *a, **kw)
+        finally:
+            writes[0] += time.perf_counter() - t
 
-    shutil.rmtree(a.out, ignore_errors=True)
+    SweepStore.write_chunk = timed_write
+    shutil.rmtree(out, ignore_errors=True)
+    sys.argv = ["mcengine", "sweep", config, *overrides, "--out", out, "--quiet", "--force"]
     t = time.perf_counter()
-    run_sweep(cfg, a.out, quiet=True, runner=runner, print_summary=False)
-    t_sweep = time.perf_counter() - t
-    t_chunks = sum(c["s"] for c in chunks)
+    code = 0
+    try:
+        cli.main()
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    t_command = time.perf_counter() - t
+    s = batched.stats
+    compile_s = s.lower_s + s.compile_s
     result = {
-        "config": a.config,
+        "config": config,
+        "overrides": overrides,
+        "exit_code": code,
         "device": f"{devices[0].platform}:{devices[0].device_kind}",
+        "n_devices": len(devices),
         "jax": jax.__version__,
         "compile_cache": compile_cache.active(),
         "total_s": time.perf_counter() - T0,
-        "import_and_device_s": t_import,
-        "config_s": t_config,
-        "sweep_s": t_sweep,
-        "chunk_calls_s": t_chunks,
-        "plan_write_and_read_s": t_sweep - t_chunks,
+        "import_s": t_import,
+        "command_s": t_command,
+        "compile_s": compile_s,
+        "compiles": s.compiles,
+        "programs_reused": s.reused,
+        "lower_s": s.lower_s,
+        "xla_compile_s": s.compile_s,
+        "prepare_s": s.prepare_s,
+        "setup_s": t_command - compile_s - s.run_s - writes[0],
+        "run_s": s.run_s,
+        "write_s": writes[0],
         "jax_events_s": dict(events),
         "jax_event_counts": dict(counts),
-        "chunks": chunks,
     }
-    text = json.dumps(result, indent=1)
+    Path(json_out).write_text(json.dumps(result))
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("configs", nargs="*", default=list(DEFAULT_CONFIGS), help="study configs (default: %(default)s)")
+    ap.add_argument("--out", help="the JSON report (required)")
+    ap.add_argument("--results", help="keep each sweep's dataset under this directory (default: a temporary one)")
+    ap.add_argument(
+        "--set", action="append", default=[], metavar="KEY=VALUE", help="a config override, for every config"
+    )
+    ap.add_argument("--child", nargs=3, metavar=("CONFIG", "OUT", "JSON"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        child(a.child[0], a.child[1], a.set, a.child[2])
+        return 0
+    if not a.out:
+        ap.error("the following arguments are required: --out")
+
+    base = Path(a.results) if a.results else Path(tempfile.mkdtemp(prefix="mcengine-e2e-"))
+    report = []
+    for config in a.configs:
+        out = base / Path(config).stem
+        fd, tmp = tempfile.mkstemp(suffix=".json")
+        os.close(fd)
+        cmd = [sys.executable, str(Path(__file__).resolve()), "--child", config, str(out), tmp]
+        cmd += [f"--set={kv}" for kv in a.set]
+        t = time.perf_counter()
+        proc = subprocess.run(cmd, cwd=REPO)
+        wall = time.perf_counter() - t
+        row = json.loads(Path(tmp).read_text()) if Path(tmp).stat().st_size else {"config": config}
+        os.unlink(tmp)
+        row.update(wall_s=wall, returncode=proc.returncode)
+        report.append(row)
+        if not a.results:
+            shutil.rmtree(out, ignore_errors=True)
+        keys = ("wall_s", "import_s", "compile_s", "setup_s", "run_s", "write_s")
+        print(
+            f"{config}: "
+            + ", ".join(f"{k[:-2]} {row[k]:.2f} s" for k in keys if k in row)
+            + f" ({row.get('compiles', '?')} compiles; {row.get('device', '?')}; cache {row.get('compile_cache')})",
+            flush=True,
+        )
+    if not a.results:
+        shutil.rmtree(base, ignore_errors=True)
+    text = json.dumps(report, indent=1)
     print(text)
-    if a.json_out:
-        with open(a.json_out, "w") as f:
-            f.write(text)
+    Path(a.out).write_text(text)
+    return 0 if all(r.get("returncode") == 0 and r.get("exit_code", 1) == 0 for r in report) else 1
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-# Calibration, step 4 (issue 12 §5; README "Calibrating the gaps to the paper"): Table I at
+# Calibration, step 4 (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): Table I at
 # the candidate settings the screen and the scans point to, beside the defaults. Rows (zip):
 #   1 defaults                      2 tissue servo 3000 N/m, 120 N s/m
 #   3 servo 3000 / 78 (soft phantom) 4 true latency 16 ms (the controller assumes 15)

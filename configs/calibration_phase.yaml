@@ -1,4 +1,4 @@
-# Calibration, step 3b (issue 12 §5; README "Calibrating the gaps to the paper"): the two
+# Calibration, step 3b (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): the two
 # choices the Sobol' step found first-order for the preview MPC (cardiac phase -> free
 # window, true latency -> contact window) on all of Table I, every other key at its default.
 #   mcengine sweep configs/calibration_phase.yaml

@@ -1,4 +1,4 @@
-# Calibration, step 3c (issue 12 §5; README "Calibrating the gaps to the paper"): the Morris
+# Calibration, step 3c (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): the Morris
 # step's largest free-window errors all have a soft tissue servo (servo_kp = 3000 N/m) with a
 # small initial KF covariance; this grid puts the tissue servo and the KF's initial sigma on
 # all of Table I, every other key at its default.

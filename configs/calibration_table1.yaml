@@ -1,4 +1,4 @@
-# Calibration, step 3 (issue 12 §5; README "Calibrating the gaps to the paper"): a grid over
+# Calibration, step 3 (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): a grid over
 # the choices the Morris and Sobol' steps ranked first for the preview MPC's Table I numbers,
 # every other key at its default, to see which settings reach the paper's 12.0 / 1.9 um while
 # the baselines stay where they are (the KF keys do not reach lab_pd or impedance; the true

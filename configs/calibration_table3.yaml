@@ -1,4 +1,4 @@
-# Calibration, step 3 for Table III (issue 12 §5; README "Calibrating the gaps to the paper"):
+# Calibration, step 3 for Table III (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"):
 # the contact stiffness, the lateral KF process noise and the friction (the Morris/Sobol'
 # leaders for the 3-DOF force and shear) on all four Table III controllers.
 #   mcengine sweep configs/calibration_table3.yaml

@@ -1,4 +1,4 @@
-# Demo of a sampling design (README "Sampling designs"): Sobol' indices of the 1-DOF
+# Demo of a sampling design (docs/usage/sensitivity.md): Sobol' indices of the 1-DOF
 # preview MPC's tracking error over four plant / scenario uncertainties.
 #   mcengine sweep configs/sensitivity_demo.yaml         # 64 x (4 + 2) = 384 episodes, JAX-batched
 #   mcengine sensitivity results/sensitivity_demo        # indices -> results/sensitivity_demo/_sensitivity/

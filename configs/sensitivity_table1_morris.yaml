@@ -1,10 +1,10 @@
-# Calibration, step 1 (issue 12 §5; README "Calibrating the gaps to the paper"): which
+# Calibration, step 1 (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): which
 # unpublished choices move Table I's numbers? Morris elementary effects over the KF tuning
 # and start-up, the surface phases, the contact and tissue-servo model and the true latency.
 #   mcengine sweep configs/sensitivity_table1_morris.yaml
 #   mcengine sensitivity results/sensitivity_table1_morris
 # 12 trajectories x 12 rows x 3 controllers = 432 full 8 s episodes (JAX-batched).
-# The sensor pre-history (a two-valued choice, not a number) is the README's start-up table.
+# The sensor pre-history (a two-valued choice, not a number) is the start-up table of docs/reproducing-the-paper.md.
 study: sensitivity_table1_morris
 plant: {dof: 1}
 controllers: [preview_mpc, impedance, lab_pd]

@@ -1,4 +1,4 @@
-# Calibration, step 2 (issue 12 §5; README "Calibrating the gaps to the paper"): Sobol'
+# Calibration, step 2 (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"): Sobol'
 # indices of the preview MPC's Table I numbers over the five choices the Morris screen
 # (configs/sensitivity_table1_morris.yaml) ranked first for it. None of them moves the
 # lab-frame PD or impedance baselines except the cardiac phase.

@@ -1,4 +1,4 @@
-# Calibration, step 1 for Table III (issue 12 §5; README "Calibrating the gaps to the paper"):
+# Calibration, step 1 for Table III (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"):
 # which unpublished choices move the 3-DOF contact force and the coupled forms' contact shear?
 #   mcengine sweep configs/sensitivity_table3_morris.yaml
 #   mcengine sensitivity results/sensitivity_table3_morris

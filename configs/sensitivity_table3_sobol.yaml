@@ -1,4 +1,4 @@
-# Calibration, step 2 for Table III (issue 12 §5; README "Calibrating the gaps to the paper"):
+# Calibration, step 2 for Table III (issue 12 §5; docs/reproducing-the-paper.md, "Calibrating the gaps to the paper"):
 # Sobol' indices of the coupled soft form's contact force, shear and lateral RMS over the four
 # choices the Morris screen (configs/sensitivity_table3_morris.yaml) ranked first.
 #   mcengine sweep configs/sensitivity_table3_sobol.yaml

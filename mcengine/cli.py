@@ -2,6 +2,10 @@
 
 Exit codes: 0 success; 2 bad usage or bad config (nothing written); 1 runtime
 failure; 130 interrupted (completed chunks are kept; rerun to resume).
+
+Start-up is kept light: this module imports typer only; JAX, MuJoCo, pandas and
+matplotlib are imported inside the commands, after their arguments are checked, so
+``--help``, ``--version`` and a missing file answer at once.
 """
 
 from __future__ import annotations
@@ -26,9 +30,54 @@ app = typer.Typer(
 
 EXIT_OK, EXIT_RUNTIME, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
+# The package's exceptions that mean "bad config / bad usage" (exit 2), by class name: matched
+# without importing their modules (which import JAX and pandas) on every call.
+_USAGE_ERRORS = ("ConfigError", "ResultsDirError")
+
+
+class UsageError(Exception):
+    """A bad command line (an option, a path): exit 2 with the message, nothing written."""
+
 
 def _err(msg: str) -> None:
     typer.echo(f"mcengine: error: {msg}", err=True)
+
+
+def _is_usage_error(e: BaseException) -> bool:
+    return any(c.__name__ in _USAGE_ERRORS and c.__module__.startswith("mcengine.") for c in type(e).__mro__)
+
+
+def _config_file(path: Path) -> Path:
+    """Refuse a config path that is not a file before anything heavy is imported."""
+    if not path.exists():
+        raise UsageError(f"config file not found: {path}")
+    if path.is_dir():
+        raise UsageError(f"config file {path} is a directory; give a YAML file")
+    return path
+
+
+def _results_dir(path: Path) -> Path:
+    """Refuse a results directory that does not exist before anything heavy is imported."""
+    if not path.is_dir():
+        raise UsageError(f"{path}: no such results directory")
+    return path
+
+
+def _version(value: bool) -> None:
+    if value:
+        from mcengine import __version__  # the package's __init__ imports nothing
+
+        typer.echo(f"mcengine {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", "-V", help="print the version and exit", is_eager=True, callback=_version
+    ),
+) -> None:
+    pass
 
 
 def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
@@ -37,16 +86,13 @@ def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
     ``compiles``: the command compiles rollouts and keeps them in the persistent compilation
     cache (:mod:`mcengine.rollout.compile_cache`), turned on here, before the body imports JAX. Not
     for ``bench``, whose compile times are cold compiles."""
-    if compiles:  # first: the imports below may import JAX
+    if compiles:  # first: the body may import JAX (this module sets environment variables only)
         from mcengine.rollout import compile_cache
 
         compile_cache.enable()
-    from mcengine.config.schema import ConfigError
-    from mcengine.results.store import ResultsDirError
-
     try:
         return fn()
-    except (ConfigError, ResultsDirError) as e:
+    except UsageError as e:
         _err(str(e))
         raise typer.Exit(EXIT_USAGE) from None
     except KeyboardInterrupt:
@@ -55,6 +101,9 @@ def _guarded(fn: Callable[[], Any], compiles: bool = False) -> Any:
     except typer.Exit:
         raise
     except Exception as e:  # noqa: BLE001 - a runtime failure: say what, show where
+        if _is_usage_error(e):  # ConfigError, ResultsDirError
+            _err(str(e))
+            raise typer.Exit(EXIT_USAGE) from None
         traceback.print_exc(file=sys.stderr)
         _err(f"{type(e).__name__}: {e}")
         raise typer.Exit(EXIT_RUNTIME) from None
@@ -68,7 +117,8 @@ def _exit_with(rc: Any) -> None:
 OVERRIDE_HELP = (
     "Overrides KEY=VALUE: KEY is a dotted config path, VALUE is read as YAML. "
     "E.g. seeds.count=30 backend=cpu chunk_size=64 plant.mass_ratio=1.5 "
-    "controllers=[preview_mpc] 'grid.sensor.noise_um=[5,10]' (quote lists in zsh or when they contain spaces)."
+    "controllers=[preview_mpc] 'grid.sensor.noise_um=[5,10]' "
+    "(quote lists in zsh or when they contain spaces)."
 )
 
 
@@ -86,7 +136,8 @@ def sweep(
     force: bool = typer.Option(
         False,
         "--force",
-        help="delete results of a different config (or a partial sweep with another chunk_size) in the output directory",
+        help="delete results of a different config (or a partial sweep with another chunk_size) "
+        "in the output directory",
     ),
     quiet: bool = typer.Option(
         False, "--quiet", "-q", help="no progress bar or notes on stderr (the summary table still goes to stdout)"
@@ -111,6 +162,7 @@ def sweep(
     """
 
     def body() -> None:
+        _config_file(config)
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError, Issue
         from mcengine.results import outdir
@@ -166,7 +218,8 @@ def boundary(
     force: bool = typer.Option(
         False,
         "--force",
-        help="overwrite boundary files that another config wrote in the output directory (the same config's are overwritten anyway)",
+        help="overwrite boundary files that another config wrote in the output directory "
+        "(the same config's are overwritten anyway)",
     ),
     dry_run: bool = typer.Option(
         False, "--dry-run", help="check everything and print the search plan; compute and write nothing"
@@ -181,10 +234,15 @@ def boundary(
     The output directory is created and probe-written before round 0; boundary files of
     another config in it are kept (exit 2) unless --force.
 
+    With --dry-run: the same checks (config, targets at both bracket ends, devices, the
+    output directory and its files' owner), then the search plan (targets, rounds, episodes,
+    compiles); exit 0, nothing computed or written.
+
     Example: mcengine boundary configs/mass_boundary.yaml boundary.tol=1e-3 --out results/mb
     """
 
     def body() -> None:
+        _config_file(config)
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError
         from mcengine.studies import boundary as bnd
@@ -192,7 +250,7 @@ def boundary(
         cfg = load_config(config, overrides or [])
         try:
             if dry_run:
-                typer.echo(bnd.dry_run_text(cfg, out, force=force))
+                typer.echo(bnd.boundary_dry_run(cfg, out, force=force))
             else:
                 bnd.run_boundary(cfg, out, quiet=quiet, force=force)
         except ConfigError as e:
@@ -241,6 +299,7 @@ def gradient(
     """
 
     def body() -> None:
+        _config_file(config)
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError
 
@@ -262,14 +321,32 @@ def report(
     ),
     fmt: str = typer.Option("table", "--format", "-f", help="table | markdown | csv"),
     metrics: str | None = typer.Option(
-        None, "--metrics", "-m", help="comma-separated metric columns [default: all]", show_default=False
+        None,
+        "--metrics",
+        "-m",
+        help="comma-separated metric columns [default: every one with a value that varies]",
+        show_default=False,
+    ),
+    show_all: bool = typer.Option(
+        False, "--all", "-a", help="also the metric columns with no value, or the same value, in every ok episode"
     ),
     plot: str | None = typer.Option(
         None,
         "--plot",
         "-p",
-        help="draw METRIC against a grid axis per controller (mean ± std over seeds) as PNG instead",
+        help="draw a PNG instead: METRIC (or METRIC,METRIC,... or main: the headline metrics). "
+        "One metric of a grid study: against a grid axis per controller; otherwise bars per "
+        "controller (x grid point), one panel per metric",
         metavar="METRIC",
+        show_default=False,
+    ),
+    bars: bool = typer.Option(
+        False, "--bars", help="with --plot: bars per controller x grid point even for one metric of a grid study"
+    ),
+    log: bool | None = typer.Option(
+        None,
+        "--log/--linear",
+        help="with --plot: log / linear value axes [default: log where the values span more than two decades]",
         show_default=False,
     ),
     x_axis: str | None = typer.Option(
@@ -279,62 +356,118 @@ def report(
         None,
         "--out",
         "-o",
-        help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png beside RESULTS_DIR]",
+        help="with --plot: the PNG path [default: RESULTS_DIR_METRIC_vs_AXIS.png or RESULTS_DIR_METRIC_bars.png "
+        "beside RESULTS_DIR]",
         show_default=False,
     ),
 ) -> None:
     """Mean ± std over seeds per controller and grid point, with n and non-ok status counts.
 
-    With --plot METRIC: a PNG of METRIC against a grid axis (--x, default the first) per
-    controller, mean ± std over the seeds of ok episodes; prints the PNG's path.
+    Rows in the config's order (controllers, then grid points, as listed). Columns with no
+    value, or one value, in every ok episode are left out and named below the table (--all
+    shows them; csv always has every column). A std has 2 significant figures, its mean the
+    same decimal place.
+
+    With --plot METRIC: a PNG (its path is printed): for one metric of a grid study, METRIC
+    against a grid axis (--x, default the first) per controller, mean ± std over the seeds of
+    ok episodes; for a study without a grid (e.g. configs/ablation.yaml), several metrics,
+    `main` or --bars, one panel per metric with a bar per controller (x grid point): mean,
+    ± std whiskers and a dot per seed. Shear peaks get the study's shear budget line.
+
+    Example: mcengine report results/ablation --plot main
     """
 
     def body() -> None:
-        from mcengine.analysis.report import FORMATS, UnknownMetricError, report_text
-        from mcengine.config.schema import ConfigError
-
-        if plot is None and (x_axis is not None or png is not None):
-            raise ConfigError("--x and --out go with --plot METRIC")
-        if plot is not None and (metrics is not None or fmt != "table"):
-            raise ConfigError("--plot draws one metric: drop --metrics/--format")
+        if plot is None and (x_axis is not None or png is not None or bars or log is not None):
+            raise UsageError("--x, --out, --bars and --log/--linear go with --plot METRIC")
+        if plot is not None and (metrics is not None or fmt != "table" or show_all):
+            raise UsageError("--plot draws its own metrics: drop --metrics/--format/--all")
+        if plot is None and fmt not in ("table", "markdown", "csv"):
+            raise UsageError(f"--format must be one of table, markdown, csv, given {fmt!r}")
+        if png is not None and not png.strip():
+            raise UsageError("--out: give a .png path (an empty one was given)")
+        if png is not None and Path(png).suffix.lower() != ".png":
+            raise UsageError(f"--out: {png} is not a .png path")
+        _results_dir(results_dir)
         if plot is not None:
-            from mcengine.results import outdir
-
-            typer.echo(_plot_metric(results_dir, plot, x_axis, outdir.non_empty(png, "--out")))
+            wanted = [m.strip() for m in plot.split(",") if m.strip()]
+            if not wanted:
+                raise UsageError("--plot: give a metric column, several separated by commas, or main")
+            typer.echo(_plot(results_dir, wanted, x_axis, Path(png) if png else None, bars=bars, log=log))
             return
-        if fmt not in FORMATS:
-            raise ConfigError(f"--format must be one of {', '.join(FORMATS)}, given {fmt!r}")
+        from mcengine.analysis.report import UnknownMetricError, report_text
+
         chosen = [m.strip() for m in metrics.split(",") if m.strip()] if metrics else None
         try:
-            text = report_text(results_dir, fmt, chosen)
+            text = report_text(results_dir, fmt, chosen, show_all=show_all)
         except UnknownMetricError as e:  # only the metric check: a corrupt part is the store's error
-            raise ConfigError(f"--metrics: {e}") from None
+            raise UsageError(f"--metrics: {e}") from None
         typer.echo(text, nl=not text.endswith("\n"))
 
     _guarded(body)
 
 
-def _plot_metric(results_dir: Path, metric: str, x_axis: str | None, png: Path | None) -> Path:
-    """``report --plot``: validate the metric and axis against the dataset, then draw."""
+def _plot(
+    results_dir: Path, wanted: list[str], x_axis: str | None, png: Path | None, bars: bool, log: bool | None
+) -> Path:
+    """``report --plot``: validate the metrics and axis against the dataset, then draw."""
     from mcengine.analysis import figures
-    from mcengine.analysis.report import axes_of
-    from mcengine.config.schema import ConfigError
+    from mcengine.analysis.report import MAIN_METRICS, axes_of, config_order, informative
     from mcengine.results.store import read_results
 
     df, meta = read_results(results_dir)
+    config = meta.get("config") or {}
     axes = axes_of(df, meta)
+    choices = figures.plottable_metrics(df, axes)
+    if wanted == ["main"]:
+        present = [m for m in MAIN_METRICS if m in choices]
+        metrics, _, _ = informative(df, present)
+        if not metrics:
+            raise UsageError(
+                f"--plot main: no headline metric varies in this dataset; choose from {', '.join(choices)}"
+            )
+    else:
+        unknown = [m for m in wanted if m not in choices]
+        if unknown:
+            raise UsageError(
+                f"--plot: {', '.join(map(repr, unknown))} not a metric column; choose from {', '.join(choices)}"
+            )
+        metrics = list(dict.fromkeys(wanted))
+    if config.get("design"):
+        axes = []  # a design's rows are samples, not conditions: per controller
+    use_bars = bars or not axes or len(metrics) > 1 or wanted == ["main"]
+    if use_bars and x_axis is not None:
+        raise UsageError("--x goes with a line plot of one metric of a grid study (drop --bars, or plot one metric)")
+    df = config_order(df.sort_values("episode_id", kind="stable"), axes, config)
+    controllers = list(config.get("controllers") or [])
+    name = "main" if wanted == ["main"] else "_".join(metrics) if len(metrics) <= 2 else f"{len(metrics)}_metrics"
     try:
+        if use_bars:
+            for m in metrics:
+                if not df.loc[df["status"] == "ok", m].notna().any():
+                    raise figures.FigureInputError(f"--plot: {m} has no value in any status=ok episode")
+            png = png or _default_png(results_dir, f"{name}_bars")
+            _check_png(png)
+            lines = {m: figures.reference_lines(m, config) for m in metrics}
+            study = str(config.get("study") or results_dir.resolve().name)
+            return figures.condition_bars(
+                df, metrics, png, axes=axes, controllers=controllers, log=log, hlines=lines, title=study
+            )
+        (metric,) = metrics
         figures.check_metric_plot(df, metric, x_axis, axes)
+        x = x_axis or axes[0]
+        png = png or _default_png(results_dir, f"{metric}_vs_{x}")
+        _check_png(png)
+        return figures.metric_plot(
+            df, metric, png, x, axes, log=log, hlines=figures.reference_lines(metric, config), controllers=controllers
+        )
     except figures.FigureInputError as e:
-        raise ConfigError(str(e)) from None
-    x = x_axis or axes[0]
-    if png is None:
-        rd = results_dir.resolve()  # "." has no name
-        png = rd.parent / f"{rd.name}_{metric}_vs_{x}.png"
-    if png.suffix.lower() != ".png":
-        raise ConfigError(f"--out: {png} is not a .png path")
-    _check_png(png)
-    return figures.metric_plot(df, metric, png, x, axes)
+        raise UsageError(str(e)) from None
+
+
+def _default_png(results_dir: Path, stem: str) -> Path:
+    rd = results_dir.resolve()  # "." has no name
+    return rd.parent / f"{rd.name}_{stem}.png"
 
 
 def _check_png(png: Path) -> None:
@@ -364,7 +497,8 @@ def sensitivity(
         None,
         "--out",
         "-o",
-        help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]; not the dataset or a visible directory inside it",
+        help="where indices.parquet and indices.png go [default: RESULTS_DIR/_sensitivity/]; "
+        "not the dataset or a visible directory inside it",
         show_default=False,
     ),
     bootstrap: int = typer.Option(
@@ -379,11 +513,12 @@ def sensitivity(
     """
 
     def body() -> None:
+        _results_dir(results_dir)
         from mcengine.analysis import sensitivity as sens
 
         try:
             _exit_with(sens.main(results_dir, out_dir=out, bootstrap=bootstrap, seed=seed))
-        except sens.SensitivityError as e:  # an unfinished dataset, NaN outputs, on_fail: error: the user's to fix
+        except sens.SensitivityError as e:  # unfinished dataset, NaN outputs, on_fail: error: the user's to fix
             _err(str(e))
             raise typer.Exit(EXIT_USAGE) from None
 
@@ -413,6 +548,7 @@ def run(
     """
 
     def body() -> None:
+        _config_file(config)
         from mcengine.config.load import load_config
         from mcengine.studies.run import main as run_main
 
@@ -424,9 +560,7 @@ def run(
 
 @app.command()
 def reproduce(
-    only: str | None = typer.Option(
-        None, "--only", help="comma-separated studies [default: all]", show_default=False
-    ),
+    only: str | None = typer.Option(None, "--only", help="comma-separated studies [default: all]", show_default=False),
     out: str | None = typer.Option(
         None, "--out", "-o", help="output directory [default: results/]", show_default=False
     ),
@@ -455,6 +589,7 @@ def verify(
     """
 
     def body() -> None:
+        _results_dir(results_dir)
         from mcengine.results.store import verify_dataset
 
         typer.echo(verify_dataset(results_dir))
@@ -488,13 +623,13 @@ def bench(
     admm_iters: int | None = typer.Option(
         None, "--admm-iters", help="ADMM iterations of the JAX QP", show_default=False
     ),
-    json_out: str | None = typer.Option(
-        None, "--json-out", help="where to write the JSON result", show_default=False
-    ),
+    json_out: str | None = typer.Option(None, "--json-out", help="where to write the JSON result", show_default=False),
     workload: str | None = typer.Option(
         None,
         "--workload",
-        help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); comma-separated (e.g. ablation,lab_pd): several runs compared in one process",
+        help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), "
+        "timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); "
+        "comma-separated (e.g. ablation,lab_pd): several runs compared in one process",
         show_default=False,
     ),
     reps: int | None = typer.Option(
@@ -509,19 +644,22 @@ def bench(
     active_rounds: str | None = typer.Option(
         None,
         "--active-rounds",
-        help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); comma-separated: several runs compared",
+        help="guesses of the exact active-set tier before ADMM (controller.qp_active_set_rounds; 0 = off); "
+        "comma-separated: several runs compared",
         show_default=False,
     ),
     solver: str | None = typer.Option(
         None,
         "--solver",
-        help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, no constraints: what the MPC costs without a QP); comma-separated: several runs compared",
+        help="the JAX path's QP solver: admm (default) or unconstrained (the MPC's closed form, "
+        "no constraints: what the MPC costs without a QP); comma-separated: several runs compared",
         show_default=False,
     ),
     admm_buffer: str | None = typer.Option(
         None,
         "--admm-buffer",
-        help="the compacted QP buffer's share of each batch (controller.admm_buffer, default 0.25; 1 = one full pass); comma-separated: several runs compared",
+        help="the compacted QP buffer's share of each batch (controller.admm_buffer, default 0.25; "
+        "1 = one full pass); comma-separated: several runs compared",
         show_default=False,
     ),
     prep_rows: int | None = typer.Option(

@@ -21,13 +21,18 @@ Adding a metric: one entry below (and a signal in :class:`Signals` plus its line
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Literal, NamedTuple
+from typing import TYPE_CHECKING, Literal, NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from mcengine.params import TaskParams
+
+if TYPE_CHECKING:
+    import jax.numpy as jnp
+
+# JAX is imported by the functions that compute (init, update, from_traces,
+# finalize_batch), not here: the metric declarations (names, windows, DOFs) are read by
+# config validation, which imports no JAX.
 
 WINDOWS = ("free", "contact", "drift", "all")  # "all": every valid tick of the episode
 
@@ -143,7 +148,11 @@ def windows(task: TaskParams) -> np.ndarray:
     return np.array([spans[w] for w in WINDOWS], dtype=float)
 
 
-def init(dtype=jnp.float64) -> Acc:
+def init(dtype=None) -> Acc:
+    """The empty accumulator (``dtype`` None: float64, as the x64 setting allows)."""
+    import jax.numpy as jnp
+
+    dtype = jnp.float64 if dtype is None else dtype
     W = len(WINDOWS)
     acc = {"n": jnp.zeros(W, dtype)}
     for stat, sig in _STAT_KEYS:
@@ -153,6 +162,8 @@ def init(dtype=jnp.float64) -> Acc:
 
 def update(acc: Acc, win, v_budget, s: Signals, valid=True) -> Acc:
     """Fold one tick in. ``win``: (W, 2) [start, end) times; ``valid`` masks failed ticks."""
+    import jax.numpy as jnp
+
     inside = (s.t >= win[:, 0]) & (s.t < win[:, 1]) & valid
     out = {"n": acc["n"] + inside}
     for stat, sig in _STAT_KEYS:
@@ -173,15 +184,26 @@ def update(acc: Acc, win, v_budget, s: Signals, valid=True) -> Acc:
     return out
 
 
-@jax.jit
-def from_traces(win, v_budget, signals: Signals) -> Acc:
-    """The same accumulator folded over a recorded trajectory (CPU path)."""
+def _from_traces(win, v_budget, signals: Signals) -> Acc:
+    import jax
 
     def body(acc, s):
         return update(acc, win, v_budget, s), None
 
     acc, _ = jax.lax.scan(body, init(signals.e.dtype), signals)
     return acc
+
+
+@lru_cache(maxsize=1)
+def _from_traces_jit():
+    import jax
+
+    return jax.jit(_from_traces)
+
+
+def from_traces(win, v_budget, signals: Signals) -> Acc:
+    """The same accumulator folded over a recorded trajectory (CPU path), jitted."""
+    return _from_traces_jit()(win, v_budget, signals)
 
 
 def _value(m: Metric, a: dict, seen, Ts: float):
@@ -209,6 +231,8 @@ def _value(m: Metric, a: dict, seen, Ts: float):
 def finalize_batch(acc: Acc, dof: int, Ts: float, hover: bool = False) -> dict[str, np.ndarray]:
     """Metric arrays in table units (µm, mm/s, mN, ms) for an accumulator whose leaves
     may carry leading batch axes; NaN where a window saw no tick."""
+    import jax
+
     a = jax.tree.map(np.asarray, acc)
     seen = a["n"] > 0
     with np.errstate(invalid="ignore", divide="ignore"):

@@ -19,14 +19,6 @@ GRAVITY = 9.81  # m/s^2, MuJoCo's default |g| is 9.81
 SENSOR_BUFFER_TICKS = 128  # the sensor's ring buffer; > the largest latency allowed (100 ms at 1 kHz)
 
 
-def _only_default(model, value, info, feature: str):
-    """Accept a key of a not-yet-implemented feature only at its default value."""
-    default = model.model_fields[info.field_name].default
-    if value != default:
-        raise ValueError(f"{feature}: not implemented yet; leave {info.field_name} at its default {default:g}")
-    return value
-
-
 class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
@@ -105,7 +97,10 @@ class SurfaceParams(_Frozen):
 
     @field_validator("trace")
     @classmethod
-    def _trace_readable(cls, v: str | None, info) -> str | None:
+    def _trace_given(cls, v: str | None, info) -> str | None:
+        """A trace with ``kind: recorded`` and only then. Its file is not read here (building
+        Params touches no file): :func:`mcengine.config.load.validate_config` checks it once
+        where a config is loaded, and the scenario reads it where the surface is built."""
         kind = info.data.get("kind")
         if kind == "recorded" and v is None:
             raise ValueError(
@@ -114,14 +109,11 @@ class SurfaceParams(_Frozen):
         if v is not None:
             if kind != "recorded":
                 raise ValueError("a trace is only read with surface.kind: recorded")
-            from mcengine.scenario.recorded import load_trace  # I/O at the edge: checked here, once
-
             # Absolute, so the resolved config names one file wherever it is read back (a
             # manifest, another working directory). A relative path here is relative to the
             # working directory; mcengine.config.load resolves the ones written in a config
             # file against the file's directory before they get here.
             v = os.path.abspath(v)
-            load_trace(v)
         return v
 
     @field_validator("broadband_band_hz", "drift_window_s")

@@ -5,11 +5,11 @@ Every module's compiled programs are released after it
 together exceed Linux's default ``vm.max_map_count`` in one process, where the next
 compile aborts the interpreter.
 
-The session shares one persistent compilation cache (a fresh temporary directory, also
+A test run shares one persistent compilation cache (a fresh temporary directory, also
 seen by the xdist workers, the subprocesses the tests start and the commands they run,
 whatever ``MCENGINE_COMPILE_CACHE`` the developer has set): a program that a later module builds again
 after that release is loaded instead of compiled again. Each program is still compiled
-once per session; the cache only changes how long the suite takes.
+once per test run; the cache only changes how long the suite takes.
 """
 
 import os

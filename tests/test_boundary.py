@@ -10,7 +10,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.load import load_config
 from mcengine.config.schema import ConfigError, parse_condition
@@ -234,7 +234,7 @@ def test_max_rounds_noted(tmp_path):
 def test_cli_prints_table_and_writes(tmp_path, monkeypatch):
     p = tmp_path / "c.yaml"
     p.write_text(BASE)
-    monkeypatch.setattr(mcengine.episode, "run_episodes", FakeRunner())
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", FakeRunner())
     monkeypatch.chdir(tmp_path)
     r = CliRunner().invoke(app, ["boundary", str(p), "boundary.tol=1e-3"])
     assert r.exit_code == 0, r.output
@@ -251,7 +251,7 @@ def no_compute(monkeypatch):
     def boom(specs, backend="cpu"):
         raise AssertionError("a bad config must not reach the runner")
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", boom)
 
 
 BAD = [

@@ -79,7 +79,7 @@ def test_an_unwritable_directory_turns_the_cache_off(tmp_path, capsys):
 @pytest.fixture
 def cache_env(monkeypatch, tmp_path):
     for k in CACHE_VARS:
-        monkeypatch.delenv(k, raising=False)  # restored after the test (the session's own cache)
+        monkeypatch.delenv(k, raising=False)  # restored after the test (the test run's own cache)
     monkeypatch.setenv(compile_cache.ENV, str(tmp_path / "c"))
     return str(tmp_path / "c")
 

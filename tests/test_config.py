@@ -5,10 +5,11 @@ from __future__ import annotations
 import math
 import textwrap
 
+import pydantic
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.load import ConfigError, load_config
 from mcengine.config.plan import make_plan
@@ -36,7 +37,7 @@ def no_compute(monkeypatch):
     def boom(specs, backend="cpu"):
         raise AssertionError("a bad config must not reach the runner")
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", boom)
 
 
 # (id, yaml text, overrides, substrings that must appear in the message)
@@ -351,10 +352,10 @@ def test_plan_is_deterministic_and_chunking_only_slices(tmp_path):
 
 def test_schema_is_usable_without_yaml():
     c = StudyConfig.model_validate({"study": "x", "controllers": ["preview_mpc"]})
-    assert (c.backend, c.chunk_size, c.seeds.start, c.seeds.count, c.out) == ("jax", 64, 0, 1, None)
+    assert (c.backend, c.chunk_size, c.seeds.start, c.seeds.count, c.out) == ("jax", "auto", 0, 1, None)
     with pytest.raises(ConfigError):
         StudyConfig.model_validate({"study": "x", "controllers": ["coupled_soft"]})
-    with pytest.raises(Exception):
+    with pytest.raises(pydantic.ValidationError):
         c.chunk_size = 3  # frozen
 
 

@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.load import ConfigError, load_config, validate_config
 from mcengine.config.plan import make_plan
@@ -64,7 +64,7 @@ def no_compute(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("a bad config must not reach the runner")
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", boom)
 
 
 def _sweep_exits_2(tmp_path, monkeypatch, text, overrides=()) -> str:
@@ -264,8 +264,8 @@ def test_distinct_accepted_seeds_give_distinct_episode_keys(x64):
         (
             GOOD,
             [
-                "grid.sensor.noise_um=[%s]" % ",".join(str(i) for i in range(5000)),
-                "grid.plant.mass_ratio=[%s]" % ",".join(str(1 + i / 1e4) for i in range(2000)),
+                f"grid.sensor.noise_um=[{','.join(str(i) for i in range(5000))}]",
+                f"grid.plant.mass_ratio=[{','.join(str(1 + i / 1e4) for i in range(2000))}]",
             ],
             "grid",
             "10000000 grid points",
@@ -571,14 +571,14 @@ def test_an_oversize_axis_is_refused_before_its_values_are_validated(tmp_path):
 def test_leaf_context_validates_as_the_whole_params_would():
     from pydantic import ValidationError
 
-    from mcengine.config.plan import params_at
+    from mcengine.config.paths import with_param
     from mcengine.config.schema import LEAVES, LeafContext, validate_leaf
     from mcengine.params import Params
 
     base = Params().model_dump()
     ctx = LeafContext(base)
     point = {"plant.mass_ratio": 1.5, "sensor.noise_um": 3, "duration_s": 2, "design_row": 0}
-    assert ctx.params(point) == params_at(base, point)
+    assert ctx.params(point) == with_param(base, point)
     for path, value in [("sensor.latency_ms", 2), ("duration_s", 3), ("plant.dof", 3), ("task.ramp_s", [1.5, 2.5])]:
         assert validate_leaf(ctx, LEAVES[path], value) == validate_leaf(base, LEAVES[path], value)
     for path, value in [

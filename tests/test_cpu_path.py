@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from mcengine.bench import throughput as bench
+from mcengine.bench.timing import GroupTiming
 from mcengine.params import ControllerParams, Params
 from mcengine.qp.osqp_ref import OSQPSolver
 from mcengine.rollout import cpu, tick
@@ -26,7 +27,7 @@ FIELDS = ("p", "v", "s", "sdot", "qfrc", "u", "d_hat", "slack", "fallback", "f_h
 
 def _plain_episode(params, controller, seed):
     ep = cpu._Episode.start(params, controller, seed)  # structure, constants, initial state, plant
-    S, plant, ((cc, ec), ts) = ep.S, ep.plant, ep.layout.value
+    S, plant, ((cc, ec), ts) = ep.st, ep.plant, ep.layout.value
     W = cpu.WIDTH
 
     def wide(tree):  # W copies along a new leading axis
@@ -118,7 +119,7 @@ def test_an_episode_row_does_not_depend_on_its_lockstep_group(controller):
     items = [(p, controller, 0), (heavy, controller, 1), (far, controller, 2)] + [
         (p, controller, s) for s in range(3, 3 + cpu.WIDTH)
     ]
-    together = cpu.run_episodes(items, record=True)
+    together = cpu.run_cpu(items, record=True)
     alone = [cpu.run_episode(*it, record=True) for it in (items[0], items[1], items[2], items[-1])]
     for a, b in zip([together[0], together[1], together[2], together[-1]], alone):
         np.testing.assert_equal(_without_timing(a), _without_timing(b))  # NaN == NaN here
@@ -201,7 +202,7 @@ def test_bench_reports_device_count_and_per_device_throughput(monkeypatch):
 
     def fake_group(group):
         captured["n"] = len(group)
-        return bench.GroupTiming(0.1, 0.2, 2.0, [{"status": "ok", "admm_fraction": 0.25}] * len(group))
+        return GroupTiming(0.1, 0.2, 2.0, [{"status": "ok", "admm_fraction": 0.25}] * len(group))
 
     monkeypatch.setattr(bench, "time_group", fake_group)
     monkeypatch.setattr(jax, "local_device_count", lambda: 4)
@@ -228,7 +229,7 @@ def _fake_groups(monkeypatch, run_s, share=lambda group: 0.0):
     compile) and gives ok rows with the ADMM share ``share(group)``."""
 
     def fake_group(group):
-        return bench.GroupTiming(0.0, 0.0, run_s(group), [{"status": "ok", "admm_fraction": share(group)}] * len(group))
+        return GroupTiming(0.0, 0.0, run_s(group), [{"status": "ok", "admm_fraction": share(group)}] * len(group))
 
     monkeypatch.setattr(bench, "time_group", fake_group)
 

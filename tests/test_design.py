@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.design import block_labels, design_points, salib_problem
 from mcengine.config.load import ConfigError, load_config, validate_config
@@ -54,7 +54,7 @@ def no_compute(monkeypatch):
     def boom(specs, backend="cpu"):
         raise AssertionError("a bad config must not reach the runner")
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", boom)
 
 
 MASS = "plant.mass_ratio: [0.7, 1.4]"
@@ -321,8 +321,8 @@ def test_parquet_rows_reproduce_salib_matrix_and_resume(tmp_path):
     assert {"design_row", "design_block", *cfg.design.parameters} <= set(df.columns)
     assert df["design_row"].dtype == np.int64 and pd.api.types.is_string_dtype(df["design_block"])
     X = _salib_matrix(cfg.design)
-    for controller, g in df.groupby("controller"):
-        for seed, gs in g.groupby("seed"):
+    for _controller, g in df.groupby("controller"):
+        for _seed, gs in g.groupby("seed"):
             gs = gs.sort_values("design_row")
             assert list(gs.design_row) == list(range(len(X)))
             np.testing.assert_array_equal(gs[["plant.mass_ratio", "surface.detune"]].to_numpy(), X[:, [0, 2]])

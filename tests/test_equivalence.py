@@ -162,7 +162,7 @@ def test_vmap_equals_loop_of_single_rollouts():
 
 def test_kf_covariance_runs_once_per_design_and_matches_single_runs():
     """The exosystem KF's covariance is stepped once per distinct design in a batch
-    (``batched.Designs``): points that differ only where the covariance does not look
+    (``batched.SharedGroups``): points that differ only where the covariance does not look
     (the controller's assumed latency, the true sensor noise under the default fixed
     ``kf_r_um``, the ablation switches, the seed) share a design, the others (process
     and measurement variances, sample rate) get their own, and every episode's row
@@ -250,7 +250,7 @@ def test_float32_runs_in_float32():
     # the KF's covariance (run once per design, not in the carry) steps in float32 too
     S = tick.make_structure(p, registry.get("preview_mpc", 1))
     dc = jax.tree.map(lambda x: x[0], prep.args[5].consts)
-    out = jax.eval_shape(lambda d: tick.design_step(S, d, tick.design_init(S, d), 0), dc)
+    out = jax.eval_shape(lambda d: tick.shared_step(S, d, tick.shared_init(S, d), 0), dc)
     assert {x.dtype for x in jax.tree.leaves(out) if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.dtype("float32")}
     assert int(final.ts.status[0]) == tick.STATUS_OK
     with pytest.raises(ValueError, match="float64 only"):

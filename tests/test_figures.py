@@ -181,8 +181,40 @@ def test_units_from_names():
     assert figures.unit_of("peak_force_contact_mN") == "mN"
     assert figures.unit_of("shear_violation_contact_ms") == "ms"
     assert figures.unit_of("plant.mass_ratio") == "× nominal"
-    assert figures.label_of("fallback_rate") == "fallback_rate (fraction)"
+    assert figures.label_of("fallback_rate") == "fallback share of steps (fraction)"
     assert figures.label_of("weird") == "weird (–)"
+
+
+def test_readable_labels_from_the_metric_registry():
+    from mcengine.metrics import METRICS
+
+    assert figures.label_of("rms_e_contact_um") == "RMS axial error, contact window (µm)"
+    assert figures.label_of("peak_shear_contact_mm_s") == "peak shear velocity, contact window (mm/s)"
+    assert figures.label_of("peak_edot_free_mm_s") == "peak |relative velocity|, free window (mm/s)"
+    assert figures.label_of("rms_e_pre_um") == "RMS axial error, pre-drift window (µm)"
+    assert figures.label_of("fallback_contact_count") == "fallback steps, contact window (count)"
+    assert figures.label_of("solve_mean_us") == "mean QP solve time (µs)"
+    assert figures.label_of("sensor.noise_um") == "sensor noise (µm)"
+    assert figures.param_label("plant.mass_ratio") == "plant mass ratio (× nominal)"
+    assert figures.param_label("sensor.latency_ms") == "sensor latency (ms)"
+    for m in METRICS:  # every metric has words, not its raw name, and a unit
+        label = figures.label_of(m.name)
+        assert m.name not in label and "_" not in label and not label.endswith("(–)"), label
+
+
+def test_reference_lines_and_log_choice():
+    assert figures.reference_lines("peak_shear_contact_mm_s", {"task": {"shear_budget_mm_s": 0.6}}) == [
+        (0.6, "shear budget 0.60 mm/s")
+    ]
+    assert figures.reference_lines("peak_shear_contact_mm_s") == [(0.8, "shear budget 0.80 mm/s")]  # the default
+    assert figures.reference_lines("peak_force_contact_mN", {"controller": {"f_max_mN": 4.0}}) == [
+        (4.0, "force cap 4 mN")
+    ]
+    assert figures.reference_lines("peak_force_contact_mN", {"controller": {"f_max_mN": float("inf")}}) == []
+    assert figures.reference_lines("rms_e_free_um") == []
+    assert figures.wants_log([1.0, 150.0]) and not figures.wants_log([1.0, 50.0])
+    assert not figures.wants_log([0.0, 150.0])  # a zero cannot go on a log axis
+    assert figures.wants_log([1.0, 2.0], log=True) and not figures.wants_log([1.0, 1e4], log=False)
 
 
 def results_table(kind: str) -> pd.DataFrame:
@@ -373,3 +405,104 @@ def test_case_bars_every_study_with_a_figure_draws_from_its_rows(tmp_path, monke
             tmp_path / "x.png",
         )
     assert not (tmp_path / "x.png").exists() and math.isfinite(force["rms_e_contact_um"].sum())
+
+
+def test_metric_plot_draws_reference_lines_and_log_axis(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    scales, lines = [], []
+    orig_scale, orig_line = matplotlib.axes.Axes.set_yscale, matplotlib.axes.Axes.axhline
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "set_yscale", lambda self, v, **k: scales.append(v) or orig_scale(self, v, **k)
+    )
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "axhline",
+        lambda self, y=0, *a, **k: lines.append((y, k.get("label"))) or orig_line(self, y, *a, **k),
+    )
+    df = results_table("noise")
+    budget = figures.reference_lines("peak_shear_contact_mm_s", {"task": {"shear_budget_mm_s": 0.8}})
+    _png(
+        figures.metric_plot(df, "peak_shear_contact_mm_s", tmp_path / "n.png", axes=["sensor.noise_um"], hlines=budget)
+    )
+    assert (0.8, "shear budget 0.80 mm/s") in lines and "log" not in scales
+    spread = df.assign(peak_shear_contact_mm_s=df.peak_shear_contact_mm_s * 10.0**df.seed)
+    figures.metric_plot(spread, "peak_shear_contact_mm_s", tmp_path / "l.png", axes=["sensor.noise_um"])
+    assert "log" in scales  # values over more than two decades: log by itself
+
+
+def test_condition_bars_grid_free_and_per_grid_point(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    ticks = []
+    orig = matplotlib.axes.Axes.set_yticks
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "set_yticks",
+        lambda self, t, labels=None, **k: ticks.append(list(labels or [])) or orig(self, t, labels, **k),
+    )
+    abl = results_table("ablation")
+    order = ["full", "neither", "preview_only", "offset_free_only"]
+    w, h = _png(
+        figures.condition_bars(abl, ["rms_e_free_um", "rms_e_contact_um"], tmp_path / "a.png", controllers=order)
+    )
+    assert ticks[0] == order
+    noise = results_table("noise")
+    noise.loc[noise.index[:3], "status"] = "diverged"
+    _png(
+        figures.condition_bars(
+            noise,
+            ["peak_shear_contact_mm_s"],
+            tmp_path / "n.png",
+            axes=["sensor.noise_um"],
+            hlines={"peak_shear_contact_mm_s": [(0.8, "budget")]},
+        )
+    )
+    assert ticks[-1][:2] == ["no_row: sensor noise 5 µm", "no_row: sensor noise 7.5 µm"]
+    with pytest.raises(FigureInputError, match="rms_nope"):
+        figures.condition_bars(abl, ["rms_nope"], tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
+
+
+def _indices(method):
+    params = ["plant.mass_ratio", "plant.k_env_ratio", "sensor.latency_ms", "surface.detune"]
+    rows = []
+    for out in ("rms_e_free_um", "rms_e_contact_um", "peak_force_contact_mN", "failed"):
+        for nb in (16, 32):
+            for i, p in enumerate(params):
+                v = np.nan if out == "failed" else (0.1, 0.3, 0.5, 0.05)[i]
+                if method == "sobol":
+                    rows.append(dict(S1=v, S1_conf=0.05, ST=v + 0.1, ST_conf=0.05))
+                else:
+                    rows.append(dict(mu_star=30 * v, mu_star_conf=1.0, sigma=2.0))
+                rows[-1].update(controller="preview_mpc", output=out, parameter=p, n_base=nb, fail_rate=0.0)
+    return pd.DataFrame(rows), params
+
+
+def test_sensitivity_indices_stacked_panels_readable_names(tmp_path, monkeypatch):
+    import matplotlib.axes
+
+    ticks, xlims = [], []
+    orig = matplotlib.axes.Axes.set_yticks
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "set_yticks",
+        lambda self, t, labels=None, **k: ticks.append(list(labels or [])) or orig(self, t, labels, **k),
+    )
+    orig_x = matplotlib.axes.Axes.set_xlim
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "set_xlim", lambda self, *a, **k: xlims.append(a) or orig_x(self, *a, **k)
+    )
+    ind, params = _indices("sobol")
+    w, h = _png(figures.sensitivity_indices(ind, tmp_path / "indices.png", "sobol", params, n=32, bootstrap=50))
+    assert w < 1.5 * h  # one column of panels, not a 6:1 strip
+    assert len(ticks) == 3  # the constant failure indicator has no panel
+    assert ticks[0] == [
+        "plant mass ratio (× nominal)",
+        "plant contact stiffness ratio (× nominal)",
+        "sensor latency (ms)",
+        "surface detune (fraction)",
+    ]
+    assert (0.0, 1.0) in xlims  # one shared [0, 1] axis
+    ind, params = _indices("morris")
+    _png(figures.sensitivity_indices(ind, tmp_path / "morris.png", "morris", params, n=32))

@@ -70,7 +70,7 @@ def test_rate_estimates_follow_the_ramp(both_paths):
     last = {
         (s.controller, s.params.sensor.rate_hz): float(np.asarray(b["trace"]["f_hat"])[-1]) for s, b in zip(specs, cp)
     }
-    for s, b in zip(specs, cp):
+    for _s, b in zip(specs, cp):
         assert float(np.asarray(b["trace"]["f_hat"])[0]) == pytest.approx(1.2)
     assert all(1.22 < f < 1.65 for f in last.values()), last
     for rate in (25.0, 1000.0):

@@ -69,7 +69,7 @@ def ref_surface(p: SurfaceParams, bb_freq, bb_phase, ect_t, t):
         + p.a_2c_um * np.sin(2 * phi + p.phase_2c)
         + p.a_r_um * np.sin(2 * np.pi * p.f_r_hz * t + p.phase_r)
     ) * UM
-    # Broadband: 24 equal sinusoids whose total RMS is broadband_um (README's claim).
+    # Broadband: 24 equal sinusoids whose total RMS is broadband_um (docs/spec.md).
     amp = p.broadband_um * UM * np.sqrt(2.0 / 24)
     z = z + amp * np.sin(2 * np.pi * np.outer(t, bb_freq) + bb_phase).sum(axis=1)
     if p.ectopic:  # raised cosine of full width ectopic_width_s, peak ectopic_um
@@ -429,7 +429,7 @@ def test_square_root_kf_equals_covariance_form():
     a stretch held at 25 Hz: the square-root filter (Potter update, Householder
     re-triangularisation) vs a covariance-form KF.
 
-    Measured |dw| max 8.4e-15 m (the README's ~6e-15). Asserted: 1e-12 m, i.e. about
+    Measured |dw| max 8.4e-15 m. Asserted: 1e-12 m, i.e. about
     3e-9 of the state (~3e-4 m) and 5e-7 of the posterior sigma (~2 um): 100 x the
     rounding seen, while a real difference (a wrong Potter gamma, a missed predict on
     a held tick) moves w by ~1e-7 m. S S' = P to 1e-9 of max|P| at every tick (worst

@@ -16,7 +16,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.schema import StudyConfig
 from mcengine.results import outdir
@@ -166,7 +166,7 @@ def test_run_unwritable_out_exits_2_before_compute(tmp_path, file_parent, monkey
 
 
 def test_boundary_unwritable_out_exits_2_before_compute(tmp_path, file_parent, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     r = _cli("boundary", _write(tmp_path, BOUNDARY), "--out", file_parent)
     assert r.exit_code == 2, r.output
     assert str(file_parent) in r.stderr
@@ -203,7 +203,7 @@ def test_reproduce_unwritable_out_exits_2_before_compute(file_parent, monkeypatc
 
 
 def test_sweep_unwritable_out_exits_2_before_compute(tmp_path, file_parent, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     r = _cli("sweep", _write(tmp_path, PLAIN), "--out", file_parent)
     assert r.exit_code == 2, r.output
     assert str(file_parent) in r.stderr
@@ -217,7 +217,7 @@ def test_empty_out_refused(tmp_path, monkeypatch, command):
     from mcengine.analysis import sensitivity as sens
     from mcengine.studies import gradient as G
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     monkeypatch.setattr("mcengine.studies.run.run_traces", _never)
     monkeypatch.setattr(G, "differentiate", _never)
     monkeypatch.setattr(sens, "load_design", _never)
@@ -271,20 +271,20 @@ def test_sensitivity_default_under_underscore_passes_the_policy(fake_dataset, mo
 
 
 def test_boundary_keeps_another_configs_results_without_force(tmp_path, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _fake_boundary_runner)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _fake_boundary_runner)
     cfg = _write(tmp_path, BOUNDARY)
     out = tmp_path / "o"
     assert _cli("boundary", cfg, "--out", out).exit_code == 0
     r = _cli("boundary", cfg, "--out", out)  # the same config: a deterministic rerun overwrites
     assert r.exit_code == 0, r.output
     first = (out / "boundary.parquet").read_bytes()
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     r = _cli("boundary", cfg, "boundary.tol=2e-2", "--out", out)
     assert r.exit_code == 2, r.output
     assert "boundary.parquet" in r.stderr and "--force" in r.stderr
     assert len(re.findall(r"\b[0-9a-f]{12}\b", r.stderr)) == 2  # both hashes' prefixes
     assert (out / "boundary.parquet").read_bytes() == first
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _fake_boundary_runner)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _fake_boundary_runner)
     r = _cli("boundary", cfg, "boundary.tol=2e-2", "--out", out, "--force")
     assert r.exit_code == 0, r.output
     assert pd.read_parquet(out / "boundary.parquet").attrs["mcengine.config"]["boundary"]["tol"] == 2e-2
@@ -348,7 +348,7 @@ def test_run_keeps_another_configs_traces_without_force(tmp_path, monkeypatch):
 
 
 def test_boundary_bad_devices_exit_2_as_sweep(tmp_path, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     cfg = _write(tmp_path, BOUNDARY)
     out = tmp_path / "o"
     for command in ("boundary", "sweep"):
@@ -370,7 +370,7 @@ def test_run_negative_seed_exit_2(tmp_path, monkeypatch):
 
 
 def test_sweep_dry_run_prints_plan_and_writes_nothing(tmp_path, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", _never)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", _never)
     monkeypatch.chdir(tmp_path)
     cfg = _write(tmp_path, PLAIN + "grid: {sensor.noise_um: [5, 10, 20]}\n")
     before = _tree(tmp_path)
@@ -448,7 +448,7 @@ def test_mujoco_warning_is_a_python_warning_not_a_log_file(tmp_path, monkeypatch
     assert list(tmp_path.iterdir()) == []
 
 
-# --------------------------------------------------------------------------- corrupt datasets (needs the store's read_results)
+# ------------------------------------------------------------- corrupt datasets (needs the store's read_results)
 
 
 @pytest.fixture

@@ -168,8 +168,8 @@ def _old_initial(S, params, cc, seed):
         sdot0 = jnp.zeros_like(s0)
     z = jnp.zeros_like(tip0)
     cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
-    dc = tick.design_consts(S, cc, sc)  # the family's Shared state (the KF's p0 I per axis)
-    ds = None if dc is None else tick.design_init(S, dc)
+    dc = tick.shared_consts(S, cc, sc)  # the family's Shared state (the KF's p0 I per axis)
+    ds = None if dc is None else tick.shared_init(S, dc)
     ts = tick.TickState(cs, ss, jnp.asarray(tick.STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype), ds)
     return ec, ts, tip0, s0, sdot0
 

@@ -137,7 +137,8 @@ def test_dependent_guesses_do_not_stall_the_tier(recorded, name, inverse):
     """Three facet rows of one predicted step are dependent (eight rows of rank two; with the
     soft form's step slack, four of rank three). Such a guess's factor is finite (the
     shifted factor of batch._factor; unshifted it was NaN, and the rounds alternated
-    between that guess and none), and on the recorded QPs' lateral block the tier's rounds (batch.ACTIVE_ROUNDS = 6), from the recorded warm starts,
+    between that guess and none), and on the recorded QPs' lateral block the tier's rounds
+    (batch.ACTIVE_ROUNDS = 6), from the recorded warm starts,
     find the optimum of at least 3/4 of the QPs the unconstrained minimiser violates (23 of
     28; before the shift 8 in hard3 and 12 in soft3); each is the optimum by an
     independent KKT check. ``inverse``: the guesses solved with the inverse (GPUs)."""

@@ -25,7 +25,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params, SurfaceParams
@@ -69,7 +69,7 @@ def no_compute(monkeypatch):
     def boom(*a, **k):
         raise AssertionError("compute ran on bad input")
 
-    monkeypatch.setattr(mcengine.episode, "run_episodes", boom)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", boom)
 
 
 @pytest.mark.parametrize(

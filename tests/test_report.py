@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
-from mcengine.analysis.report import fmt_num
+from mcengine.analysis.report import config_order, fmt_mean_std, informative
 from mcengine.cli import app
 from mcengine.config.schema import StudyConfig
 from mcengine.studies.sweep import run_sweep
@@ -58,7 +58,7 @@ def test_table_has_controllers_means_and_counts(results):
     ok = df[df.status == "ok"]
     for (ctrl, noise), grp in ok.groupby(["controller", "sensor.noise_um"]):
         mean, sd = grp.rms_e_free_um.mean(), grp.rms_e_free_um.std()
-        assert f"{fmt_num(mean)} ± {fmt_num(sd)}" in text, (ctrl, noise)
+        assert fmt_mean_std(mean, sd) in text, (ctrl, noise)
     assert "qp_infeasible" in text  # a column counting non-ok episodes
     line = next(l for l in text.splitlines() if l.split()[:2] == ["preview_mpc", "10"])
     assert line.split()[2:5] == ["3", "2", "1"]  # n, ok, qp_infeasible
@@ -102,6 +102,103 @@ def test_sweep_prints_summary_on_stdout(tmp_path, capsys):
     assert " 106 " in text  # lab_pd at 5 µm: mean of 105, 106, 107
 
 
+def test_mean_std_format_two_significant_figures_of_the_std():
+    assert fmt_mean_std(141.234, 3.4567) == "141.2 ± 3.5"
+    assert fmt_mean_std(21.4712, 0.15) == "21.47 ± 0.15"
+    assert fmt_mean_std(12345.6, 789.1) == "12350 ± 790"
+    assert fmt_mean_std(0.5, 120.0) == "0.50 ± 120"  # the mean keeps 2 significant figures
+    assert fmt_mean_std(21.4712, 0.0004) == "21.471 ± 4.0e-04"  # and at most 5
+    assert fmt_mean_std(2.5e-5, 1e-6) == "2.50e-05 ± 1.0e-06"
+    assert fmt_mean_std(7.5, 0.0) == "7.5 ± 0"
+    assert fmt_mean_std(3.577, math.nan) == "3.577" and fmt_mean_std(math.nan, math.nan) == "n/a"
+
+
+CONST_CONFIG = {
+    "study": "const",
+    "controllers": ["preview_mpc", "lab_pd", "impedance"],  # not alphabetical
+    "grid": {"sensor.noise_um": [10, 5]},  # not sorted
+    "seeds": {"start": 0, "count": 2},
+    "backend": "cpu",
+    "chunk_size": 5,
+}
+
+
+def const_runner(specs, backend):
+    return [
+        {
+            "status": "ok",
+            "t_fail_s": math.nan,
+            "rms_e_free_um": 10.0 + s.seed + s.point["sensor.noise_um"],
+            "peak_edot_free_mm_s": math.nan,  # never a value
+            "fallback_rate": 0.0,  # the same everywhere
+            "steps": 4000,
+        }
+        for s in specs
+    ]
+
+
+@pytest.fixture(scope="module")
+def const_results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("const") / "o"
+    run_sweep(StudyConfig.model_validate(CONST_CONFIG), out, runner=const_runner, quiet=True, print_summary=False)
+    return out
+
+
+def test_report_drops_empty_and_constant_columns_and_names_them(const_results):
+    r = CliRunner().invoke(app, ["report", str(const_results)])
+    assert r.exit_code == 0, r.output
+    head = next(l for l in r.stdout.splitlines() if l.strip().startswith("controller"))
+    assert head.split() == ["controller", "sensor.noise_um", "n", "ok", "rms_e_free_um"]
+    note = r.stdout.strip().splitlines()[-1]
+    assert note.startswith("not shown (--all shows them):")
+    assert "peak_edot_free_mm_s" in note and "fallback_rate = 0" in note and "steps = 4000" in note
+    full = CliRunner().invoke(app, ["report", str(const_results), "--all"])
+    assert full.exit_code == 0 and "not shown" not in full.stdout
+    for col in ("peak_edot_free_mm_s", "fallback_rate", "steps"):
+        assert col in full.stdout
+    csv = CliRunner().invoke(app, ["report", str(const_results), "--format", "csv"])
+    assert "steps_mean" in csv.stdout and "not shown" not in csv.stdout  # csv: every column
+    chosen = CliRunner().invoke(app, ["report", str(const_results), "-m", "steps"])
+    assert chosen.exit_code == 0 and "steps" in chosen.stdout and "not shown" not in chosen.stdout
+
+
+def test_report_rows_in_config_order(const_results):
+    r = CliRunner().invoke(app, ["report", str(const_results)])
+    rows = [
+        l.split()[:2] for l in r.stdout.splitlines() if l.split()[:1] in (["preview_mpc"], ["lab_pd"], ["impedance"])
+    ]
+    assert rows == [[c, n] for c in ("preview_mpc", "lab_pd", "impedance") for n in ("10", "5")]
+
+
+def test_config_order_sorts_by_the_listed_order():
+    df = pd.DataFrame(
+        {
+            "controller": ["b", "a", "c", "b", "a", "x"],
+            "g.v_um": [5.0, 10.0, 5.0, 10.0, 5.0, 5.0],
+            "episode_id": range(6),
+        }
+    )
+    cfg = {"controllers": ["c", "b", "a"], "grid": {"g.v_um": [10.0, 5.0]}}
+    got = config_order(df, ["g.v_um"], cfg)
+    assert list(zip(got.controller, got["g.v_um"])) == [
+        ("c", 5.0),
+        ("b", 10.0),
+        ("b", 5.0),
+        ("a", 10.0),
+        ("a", 5.0),
+        ("x", 5.0),  # not in the config: after the listed ones
+    ]
+    assert config_order(df, ["g.v_um"], None) is df
+
+
+def test_informative_splits_columns():
+    df = pd.DataFrame(
+        {"status": ["ok", "ok", "diverged"], "a": [1.0, 2.0, 3.0], "b": [math.nan, math.nan, 1.0], "c": [4.0, 4.0, 9.0]}
+    )
+    kept, empty, constant = informative(df, ["a", "b", "c"])
+    assert kept == ["a"] and empty == ["b"] and constant == {"c": 4.0}  # over the ok episodes only
+
+
 # --------------------------------------------------------------------------- report --plot
 
 
@@ -119,6 +216,87 @@ def test_report_plot_writes_png_and_prints_path(results, tmp_path):
     assert not [p for p in out.iterdir() if p.suffix == ".png"]  # nothing inside the dataset directory
 
 
+ABLATION_CONFIG = {
+    "study": "abl",
+    "controllers": ["neither", "preview_only", "offset_free_only", "full"],
+    "seeds": {"start": 0, "count": 3},
+    "backend": "cpu",
+}
+
+
+def ablation_runner(specs, backend):
+    base = {
+        "neither": (21.0, 147.0),
+        "preview_only": (7.0, 125.0),
+        "offset_free_only": (21.0, 32.0),
+        "full": (7.0, 1.1),
+    }
+    return [
+        {
+            "status": "diverged" if (s.controller == "full" and s.seed == 2) else "ok",
+            "t_fail_s": math.nan,
+            "rms_e_free_um": base[s.controller][0] + 0.1 * s.seed,
+            "rms_e_contact_um": base[s.controller][1] * (1 + 0.01 * s.seed),
+            "peak_force_contact_mN": 3.0 + 0.1 * s.seed,
+            "fallback_rate": 0.0,
+        }
+        for s in specs
+    ]
+
+
+@pytest.fixture(scope="module")
+def ablation_results(tmp_path_factory):
+    out = tmp_path_factory.mktemp("abl") / "abl"
+    run_sweep(StudyConfig.model_validate(ABLATION_CONFIG), out, runner=ablation_runner, quiet=True, print_summary=False)
+    return out
+
+
+def test_report_plot_bars_for_a_study_without_grid(ablation_results, tmp_path, monkeypatch):
+    import matplotlib.axes
+    from PIL import Image
+
+    drawn = []
+    orig = matplotlib.axes.Axes.barh
+    monkeypatch.setattr(
+        matplotlib.axes.Axes, "barh", lambda self, y, w, *a, **k: drawn.append(list(w)) or orig(self, y, w, *a, **k)
+    )
+    ticks = []
+    orig_ticks = matplotlib.axes.Axes.set_yticks
+    monkeypatch.setattr(
+        matplotlib.axes.Axes,
+        "set_yticks",
+        lambda self, t, labels=None, **k: ticks.append(list(labels or [])) or orig_ticks(self, t, labels, **k),
+    )
+    r = CliRunner().invoke(app, ["report", str(ablation_results), "--plot", "main"])
+    assert r.exit_code == 0, r.output
+    png = ablation_results.parent / "abl_main_bars.png"
+    assert r.stdout.strip() == str(png)
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] > 300
+    # the headline metrics that vary (fallback_rate is 0 everywhere): one panel each
+    assert len(drawn) == 3
+    assert drawn[1] == pytest.approx([147.0 * 1.01, 125.0 * 1.01, 32.0 * 1.01, 1.1 * 1.005])  # ok seeds' mean
+    assert ticks[0] == ABLATION_CONFIG["controllers"]  # config order
+    one = tmp_path / "one.png"
+    r = CliRunner().invoke(
+        app, ["report", str(ablation_results), "--plot", "rms_e_contact_um", "--log", "-o", str(one)]
+    )
+    assert r.exit_code == 0 and one.is_file(), r.output
+    r = CliRunner().invoke(app, ["report", str(ablation_results), "--plot", "rms_e_free_um", "--x", "sensor.noise_um"])
+    assert r.exit_code == 2 and "--x" in r.stderr
+
+
+def test_report_plot_bars_on_a_grid_study(results, tmp_path):
+    target = tmp_path / "bars.png"
+    r = CliRunner().invoke(app, ["report", str(results[0]), "--plot", "rms_e_free_um", "--bars", "-o", str(target)])
+    assert r.exit_code == 0 and target.is_file(), r.output
+    two = tmp_path / "two.png"
+    r = CliRunner().invoke(
+        app, ["report", str(results[0]), "--plot", "rms_e_free_um,peak_force_contact_mN", "-o", str(two)]
+    )
+    assert r.exit_code == 0 and two.is_file(), r.output
+
+
 def test_report_plot_bad_usage_exits_2_and_writes_nothing(results, tmp_path):
     out, _ = results
     before = sorted(out.parent.glob("*.png"))
@@ -128,6 +306,8 @@ def test_report_plot_bad_usage_exits_2_and_writes_nothing(results, tmp_path):
         (["--plot", "sensor.noise_um"], ("--plot", "choose from")),
         (["--plot", "rms_e_free_um", "--out", str(tmp_path / "x.pdf")], ("--out", ".png")),
         (["--x", "sensor.noise_um"], ("--plot",)),
+        (["--log"], ("--plot",)),
+        (["--plot", ","], ("--plot",)),
         (["--plot", "rms_e_free_um", "-m", "rms_e_free_um"], ("--metrics",)),
         (["--plot", "rms_e_free_um", "--format", "csv"], ("--format",)),
     ):
@@ -248,7 +428,7 @@ def test_reproduce_noise_table_cells(studies):
     # no_row at 10 µm: shears 1.1, 1.11, 1.12 -> mean ± std, worst, 3/3 violating; paper (0.988), (1.175), 10/10
     row = lines["no_row 10 um"].split(" | ")
     assert row[1:3] == ["3", "ok 3"]
-    assert row[3] == f"{fmt_num(1.11)} ± {fmt_num(0.01)} (0.988)"
+    assert row[3] == f"{fmt_mean_std(1.11, 0.01)} (0.988)" == "1.110 ± 0.010 (0.988)"
     assert row[4] == "1.12 (1.175)" and row[5].rstrip(" |") == "3/3 (10/10)"
     bad = lines["coupled_hard 10 um"].split(" | ")
     assert bad[2] == "ok 2, qp_infeasible 1 at 0.5 s" and bad[5].rstrip(" |") == "0/3 (1/10)"
@@ -262,7 +442,7 @@ def test_study_table_shares_the_report_formatter(studies):
     df, _ = read_results(studies / "ablation")
     table = study_table("ablation", df)
     full = df[df.controller == "full"].rms_e_free_um
-    assert f"| full | 3 | ok 3 | {fmt_num(full.mean())} ± {fmt_num(full.std())} (11.4) |" in table
+    assert f"| full | 3 | ok 3 | {fmt_mean_std(full.mean(), full.std())} (11.4) |" in table
     assert table.splitlines()[0] == (
         "| row | n | status | rms_e_free_um | rms_e_contact_um | peak_edot_contact_mm_s | peak_force_contact_mN |"
     )

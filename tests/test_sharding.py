@@ -19,7 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = textwrap.dedent("""
     import json, sys
     import jax
-    from mcengine.episode import EpisodeSpec, run_episodes
+    from mcengine.episode import EpisodeSpec
+    from mcengine.rollout import run_episodes
     from mcengine.params import Params
     assert jax.local_device_count() == 4, jax.local_devices()
     short = {"duration_s": 0.4, "task": {"free_window_s": [0.1, 0.4]}, "sensor": {"noise_um": 8.0}}

@@ -14,7 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.plan import make_plan
 from mcengine.config.schema import StudyConfig
@@ -196,7 +196,7 @@ def test_different_config_refused_then_force(tmp_path):
 
 
 def test_cli_refuses_different_config_exit_2_and_force_accepts(tmp_path, monkeypatch):
-    monkeypatch.setattr(mcengine.episode, "run_episodes", FakeRunner())
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", FakeRunner())
     c = tmp_path / "c.yaml"
     c.write_text("study: st\ncontrollers: [lab_pd]\nbackend: cpu\nduration_s: 0.3\nseeds: {count: 2}\n")
     out = tmp_path / "o"
@@ -257,7 +257,7 @@ def test_runner_failure_in_first_chunk_leaves_only_the_manifest(tmp_path):
 def test_cli_runtime_failures_exit_1(tmp_path, monkeypatch):
     c = tmp_path / "c.yaml"
     c.write_text("study: st\ncontrollers: [lab_pd]\nbackend: cpu\nseeds: {count: 2}\n")
-    monkeypatch.setattr(mcengine.episode, "run_episodes", lambda specs, backend: [{"status": "ok"}])  # 1 row for 2
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", lambda specs, backend: [{"status": "ok"}])  # 1 row for 2
     r = CliRunner().invoke(app, ["sweep", str(c), "--out", str(tmp_path / "o"), "-q"])
     assert r.exit_code == 1 and "1 rows for 2 episodes" in r.stderr
     assert os.listdir(tmp_path / "o") == [MANIFEST_NAME]  # backend=ray without Ray (exit 2): tests/test_ray.py

@@ -21,7 +21,7 @@ import pyarrow.parquet as pq
 import pytest
 from typer.testing import CliRunner
 
-import mcengine.episode
+import mcengine.rollout
 from mcengine.cli import app
 from mcengine.config.plan import make_plan
 from mcengine.results import store
@@ -301,7 +301,7 @@ def test_unwritable_out_is_refused_before_any_compute(tmp_path, monkeypatch):
         with pytest.raises(ResultsDirError, match=re.escape(str(out)) + ".*" + why):
             SweepStore(out, make_plan(cfg()))  # and so does the store, for callers that skip the policy
     runner = FakeRunner()
-    monkeypatch.setattr(mcengine.episode, "run_episodes", runner)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", runner)
     c = tmp_path / "c.yaml"
     c.write_text("study: st\ncontrollers: [lab_pd]\nbackend: cpu\nduration_s: 0.3\nseeds: {count: 2}\n")
     assert_exit_2_naming(cli("sweep", str(c), "--out", str(blocker / "sub"), "-q"), str(blocker / "sub"))
@@ -330,7 +330,7 @@ def test_empty_out_is_refused_not_the_current_directory(tmp_path, monkeypatch):
             run(cfg(), out, runner)  # "": the output policy; Path("") (= Path(".")): the store
         with pytest.raises(ResultsDirError, match=re.escape("the results directory is '' or '.'")):
             SweepStore(out, make_plan(cfg()))
-    monkeypatch.setattr(mcengine.episode, "run_episodes", runner)
+    monkeypatch.setattr(mcengine.rollout, "run_episodes", runner)
     c = tmp_path / "c.yaml"
     c.write_text("study: st\ncontrollers: [lab_pd]\nbackend: cpu\nduration_s: 0.3\nseeds: {count: 2}\n")
     assert_exit_2_naming(cli("sweep", str(c), "--out", "", "-q"))  # the CLI or the store refuses it

@@ -8,7 +8,6 @@ rows, bit for bit, no duplicate episodes, no temp files.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import signal
@@ -22,14 +21,13 @@ import pandas as pd
 import pytest
 from typer.testing import CliRunner
 
+import mcengine.rollout.cpu  # noqa: F401 - the real runner: a move fails these tests, never skips them
 from mcengine.cli import app
 from mcengine.config.load import load_config
 from mcengine.results.store import MANIFEST_NAME, read_metadata
 from mcengine.studies.sweep import run_sweep
 
 REPO = Path(__file__).resolve().parents[1]
-HAVE_CPU_RUNNER = importlib.util.find_spec("mcengine.rollout.cpu") is not None
-needs_runner = pytest.mark.skipif(not HAVE_CPU_RUNNER, reason="mcengine.rollout.cpu (real runner) not available")
 
 # Short episodes with the metric windows moved inside them, cheap controllers, CPU path.
 CONFIG = """\
@@ -47,7 +45,7 @@ TOTAL = 8
 # The real runner, slowed after each chunk so that a kill lands while a chunk is in flight.
 SLOW_CLI = """\
 import os, sys, time
-import mcengine.episode as ep
+import mcengine.rollout as ep
 from mcengine.cli import main
 real = ep.run_episodes
 def slow(specs, backend):
@@ -94,7 +92,6 @@ def _frame(d: Path) -> pd.DataFrame:
     return pd.read_parquet(d).sort_values("episode_id").reset_index(drop=True)
 
 
-@needs_runner
 def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     cfg = tmp_path / "kill.yaml"
     cfg.write_text(CONFIG)
@@ -137,7 +134,6 @@ def test_resume_after_sigkill_matches_uninterrupted_run(tmp_path):
     assert rep.exit_code == 0 and "lab_pd" in rep.stdout and "impedance" in rep.stdout and "±" in rep.stdout
 
 
-@needs_runner
 def test_chunking_does_not_change_rows_real_runner(tmp_path):
     base = tmp_path / "c.yaml"
     base.write_text(CONFIG)

@@ -38,7 +38,7 @@ def test_table1_ordering_short_episode():
 def test_table1_full_episode_near_paper():
     t = _table(Params())
     _check_ordering(t)
-    # Magnitudes near Table I (see README for ours vs the paper's).
+    # Magnitudes near Table I (see results/REPORT.md for ours vs the paper's).
     assert 150 < t["lab_pd"]["rms_e_free_um"] < 400
     assert 10 < t["impedance"]["rms_e_free_um"] < 30
     assert 130 < t["impedance"]["rms_e_contact_um"] < 220

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from mcengine.config.schema import StudyConfig
-from mcengine.episode import run_episodes
+from mcengine.rollout import run_episodes
 from mcengine.studies.run import run_traces
 
 SHORT = {"duration_s": 2.3, "task": {"contact_window_s": (2.1, 2.3)}}

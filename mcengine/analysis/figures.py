@@ -33,6 +33,12 @@ __all__ = [
     "color_of",
     "unit_of",
     "label_of",
+    "metric_title",
+    "param_label",
+    "reference_lines",
+    "wants_log",
+    "condition_bars",
+    "sensitivity_indices",
     "traces_1dof",
     "traces_3dof",
     "traces_drift",
@@ -160,9 +166,135 @@ def unit_of(name: str) -> str | None:
     return None
 
 
+_SIGNALS = {  # metric signal -> words (mcengine.metrics.Signals)
+    "e": "axial error",
+    "edot": "relative velocity",
+    "e_lat": "lateral error",
+    "shear": "shear velocity",
+    "force": "contact force",
+    "friction": "friction force",
+    "slack": "QP slack",
+    "fallback": "fallback",
+}
+_WINDOWS = {"free": "free window", "contact": "contact window", "drift": "drift window", "all": "whole episode"}
+_REDUCES = {
+    "rms": "RMS {}",
+    "mean": "mean {}",
+    "peak_abs": "peak |{}|",
+    "max": "peak {}",
+    "ripple": "{} ripple (max − min)",
+    "time_above_budget": "time {} above budget",
+    "count": "{} steps",
+    "rate": "{} share of steps",
+}
+_OTHER_COLUMNS = {  # result columns that are not registry metrics
+    "solve_mean_us": ("mean QP solve time", "µs"),
+    "solve_p95_us": ("95th-percentile QP solve time", "µs"),
+    "solve_max_us": ("max QP solve time", "µs"),
+    "admm_fraction": ("share of QPs solved by ADMM", "fraction"),
+    "steps": ("control steps", "count"),
+    "t_fail_s": ("time of failure", "s"),
+}
+_WORDS = {"k env": "contact stiffness", "f c": "cardiac rate", "a c": "cardiac amplitude", "f max": "force cap"}
+
+
+def _registry() -> dict[str, object]:
+    """The metric registry by column name (:data:`mcengine.metrics.METRICS`)."""
+    from mcengine.metrics import METRICS
+
+    return {m.name: m for m in METRICS}
+
+
+def metric_title(name: str) -> str:
+    """A result column in words, without its unit: ``rms_e_contact_um`` -> ``RMS axial error,
+    contact window``; a column the metric registry does not hold is named from its name."""
+    if name in _OTHER_COLUMNS:
+        return _OTHER_COLUMNS[name][0]
+    m = _registry().get(name)
+    if m is None:
+        return param_label(name, unit=False)
+    sig = _SIGNALS.get(m.signal, m.signal)
+    if m.signal == "slack" and "slack_f" in name:
+        sig = "force-row QP slack"
+    what = _REDUCES.get(m.reduce, m.reduce + " {}").format(sig)
+    window = "pre-drift window" if "_pre_" in name else _WINDOWS.get(m.window, m.window)
+    return f"{what}, {window}" if m.window != "all" else what
+
+
+def param_label(name: str, unit: bool = True) -> str:
+    """A config key or column in words: ``sensor.noise_um`` -> ``sensor noise (µm)``,
+    ``plant.k_env_ratio`` -> ``plant contact stiffness (× nominal)``."""
+    u = unit_of(name)
+    base = name
+    for suffix, su in _UNITS:
+        if su == u and name.endswith(suffix) and suffix.startswith("_") and suffix != "_ratio":
+            base = name[: -len(suffix)]
+            break
+    words = base.replace(".", " ").replace("_", " ")
+    for raw, nice in _WORDS.items():
+        words = words.replace(raw, nice)
+    return f"{words} ({u})" if unit and u else words
+
+
 def label_of(name: str) -> str:
-    """Axis label: the column name and its unit, '(–)' when the name states none."""
-    return f"{name} ({unit_of(name) or '–'})"
+    """Axis label: the column in words and its unit (``RMS axial error, contact window (µm)``),
+    '(–)' when it has none."""
+    if name in _OTHER_COLUMNS:
+        title, unit = _OTHER_COLUMNS[name]
+        return f"{title} ({unit})"
+    if name in _registry():
+        return f"{metric_title(name)} ({_metric_unit(name) or '–'})"
+    return param_label(name, unit=False) + f" ({unit_of(name) or '–'})"
+
+
+def _metric_unit(name: str) -> str | None:
+    m = _registry().get(name)
+    if m is not None and m.reduce == "count":
+        return "count"
+    if m is not None and m.reduce == "rate":
+        return "fraction"
+    return unit_of(name)
+
+
+def reference_lines(metric: str, config: Mapping[str, object] | None = None) -> list[tuple[float, str]]:
+    """(value, label) lines a metric is read against, from the study's config (the stored
+    resolved config; missing keys: the defaults of :mod:`mcengine.params`): the shear
+    budget ``task.shear_budget_mm_s`` on shear-velocity peaks, a finite force cap
+    ``controller.f_max_mN`` on contact-force peaks."""
+    m = _registry().get(metric)
+    if m is None:
+        return []
+    cfg = config or {}
+
+    def value(section: str, key: str) -> float:
+        got = (cfg.get(section) or {}).get(key) if isinstance(cfg.get(section), Mapping) else None
+        if got is None:
+            from mcengine import params
+
+            model = {"task": params.TaskParams, "controller": params.ControllerParams}[section]
+            got = model.model_fields[key].default
+        return float(got)
+
+    if m.signal == "shear" and m.reduce in ("max", "peak_abs"):
+        v = value("task", "shear_budget_mm_s")
+        return [(v, f"shear budget {v:.2f} mm/s")]
+    if m.signal == "force" and m.reduce == "max":
+        v = value("controller", "f_max_mN")
+        if np.isfinite(v):
+            return [(v, f"force cap {v:g} mN")]
+    return []
+
+
+def wants_log(values: Iterable[float], log: bool | None = None) -> bool:
+    """``log`` if given; else True where the positive finite values span more than two decades
+    (and none is zero or negative, which a log axis cannot show)."""
+    if log is not None:
+        return bool(log)
+    v = np.asarray(list(values), float)
+    v = v[np.isfinite(v)]
+    if not v.size or (v <= 0).any():
+        return False
+    return bool(v.max() / v.min() > 100.0)
 
 
 def color_of(controller: str, others: Sequence[str] = ()) -> str:
@@ -704,13 +836,18 @@ def metric_plot(
     x_axis: str | None = None,
     axes: Sequence[str] | None = None,
     hline: tuple[float, str] | None = None,
+    log: bool | None = None,
+    hlines: Sequence[tuple[float, str]] = (),
+    controllers: Sequence[str] = (),
 ) -> Path:
     """``metric`` against a grid axis per controller: mean ± std over ok seeds.
 
     ``axes`` are the grid/zip axis columns (default: the dotted column names); ``x_axis``
     defaults to the first. Other axes that vary independently of x split a controller's
-    line (one per value); zip partners of x (determined by it) do not. ``hline``:
-    (value, label) of a reference line (a budget).
+    line (one per value); zip partners of x (determined by it) do not. ``hline`` /
+    ``hlines``: (value, label) of reference lines (a budget). ``log``: a log y axis (None:
+    where the values span more than two decades). ``controllers``: the legend's order
+    (the config's; others after, in first-appearance order).
     """
     axes = list(axes) if axes is not None else _axes_guess(df)
     check_metric_plot(df, metric, x_axis, axes)
@@ -721,7 +858,8 @@ def metric_plot(
     numeric_x = pd.api.types.is_numeric_dtype(df[x_axis])
     order = sorted(xs_all) if numeric_x else list(xs_all)
     pos = {v: (float(v) if numeric_x else float(i)) for i, v in enumerate(order)}
-    names = list(dict.fromkeys(df["controller"]))
+    names = _ordered(df["controller"], controllers)
+    lines = [*([hline] if hline is not None else []), *hlines]
     styles, markers = ("-", "--", ":", "-."), ("o", "s", "^", "D", "v", "P")
     with plt.rc_context(STYLE):
         fig, ax = plt.subplots(figsize=(5.0, 3.2))
@@ -749,8 +887,11 @@ def metric_plot(
                     capsize=2.5,
                     label=label,
                 )
-        if hline is not None:
-            ax.axhline(hline[0], color="#CC0000", lw=0.8, ls="--", label=hline[1])
+        for value, text in lines:
+            ax.axhline(value, color="#CC0000", lw=0.8, ls="--", label=text)
+        vals = ok[metric].astype(float)
+        if wants_log([*vals, *(v for v, _ in lines)], log):
+            ax.set_yscale("log")
         for v in order:  # grid values where no episode ended ok: say why nothing is drawn there
             at = df[df[x_axis] == v]
             if not (at["status"] == "ok").any():
@@ -766,9 +907,9 @@ def metric_plot(
                     color="0.35",
                 )
         partners = [a for a in axes if a != x_axis and a not in split]
-        xlabel = label_of(x_axis) + ("; with " + ", ".join(partners) if partners else "")
+        xlabel = label_of(x_axis) + ("; with " + ", ".join(map(param_label, partners)) if partners else "")
         ax.set_xlabel(xlabel)
-        ax.set_ylabel(label_of(metric))
+        ax.set_ylabel(label_of(metric) + (", log" if ax.get_yscale() == "log" else ""))
         ticks = [pos[v] for v in order]
         span = (max(ticks) - min(ticks)) or 1.0
         ax.set_xlim(min(ticks) - 0.06 * span, max(ticks) + 0.06 * span)
@@ -784,7 +925,7 @@ def metric_plot(
             if len(n_seeds) and n_seeds.min() != n_seeds.max()
             else (f"{int(n_seeds.min())}" if len(n_seeds) else "0")
         )
-        ax.set_title(f"{metric} vs {x_axis}: mean ± std over {seeds} ok seed(s)", loc="left")
+        ax.set_title(f"{metric_title(metric)}: mean ± std over {seeds} ok seed(s)", loc="left")
         handles, labels = ax.get_legend_handles_labels()
         below = len(labels) > 6 or max(map(len, labels), default=0) > 40
         if below:  # long case labels: a legend under the axes, which keep their size
@@ -793,6 +934,203 @@ def metric_plot(
         else:
             ax.legend(loc="best")
         return _save(fig, path, layout=not below)
+
+
+def _point_text(axes: Sequence[str], values: Sequence[object]) -> str:
+    """``sensor noise 5 µm, plant mass ratio 1.5`` for one grid point."""
+    parts = []
+    for a, v in zip(axes, values):
+        u = unit_of(a)
+        text = f"{v:g}" if isinstance(v, (int, float, np.floating, np.integer)) else str(v)
+        parts.append(f"{param_label(a, unit=False)} {text}" + (f" {u}" if u and u != "× nominal" else ""))
+    return ", ".join(parts)
+
+
+def condition_bars(
+    df: pd.DataFrame,
+    metrics: Sequence[str],
+    path: str | Path,
+    axes: Sequence[str] = (),
+    controllers: Sequence[str] = (),
+    log: bool | None = None,
+    hlines: Mapping[str, Sequence[tuple[float, str]]] | None = None,
+    title: str | None = None,
+) -> Path:
+    """A study without a grid (or any study, per grid point): one panel per metric, one
+    horizontal bar per controller (x grid point of ``axes``, rows in the table's order,
+    ``controllers`` first in their order) = mean over ok seeds, whiskers ± std, a dot per
+    seed; a row's non-ok episodes are counted at its right. ``log``: log x axes (None: a
+    panel whose values span more than two decades). ``hlines``: metric -> (value, label)
+    reference lines (a budget)."""
+    axes = list(axes)
+    _require(df, ("controller", "status", *axes, *metrics), "condition_bars")
+    if not metrics:
+        raise FigureInputError("condition_bars: no metric to draw")
+    keys = ["controller", *axes]
+    data = df.assign(**{a: df[a].map(lambda v: tuple(v) if isinstance(v, list) else v) for a in axes})
+    names = _ordered(data["controller"], controllers)
+    groups = {k: g for k, g in data.groupby(keys, sort=False, dropna=False)}
+    rows = sorted(groups, key=lambda k: names.index(k[0]))  # stable: first appearance within a controller
+    labels = [k[0] if not axes else f"{k[0]}: {_point_text(axes, k[1:])}" for k in rows]
+    y = np.arange(len(rows))
+    ncol = 1 if len(metrics) < 3 else 2
+    nrow = -(-len(metrics) // ncol)
+    width = 3.4 + 0.06 * max(map(len, labels)) if ncol == 1 else 5.2 + 0.06 * max(map(len, labels))
+    with plt.rc_context(STYLE):
+        fig, grid = plt.subplots(
+            nrow, ncol, figsize=(width, nrow * (0.75 + 0.2 * len(rows)) + 0.5), squeeze=False, sharey=True
+        )
+        for ax in grid.ravel()[len(metrics) :]:
+            ax.set_visible(False)
+        for ax, m in zip(grid.ravel(), metrics):
+            mean, sd, notes, every = [], [], [], []
+            for k in rows:
+                g = groups[k]
+                v = g.loc[g["status"] == "ok", m].astype(float)
+                v = v[np.isfinite(v)]
+                mean.append(v.mean() if len(v) else np.nan)
+                sd.append(v.std(ddof=1) if len(v) > 1 else 0.0)
+                every.append(v.to_numpy())
+                bad = g["status"][g["status"] != "ok"]
+                notes.append(", ".join(f"{s} {n}/{len(g)}" for s, n in bad.value_counts().items()))
+            mean, sd = np.array(mean, float), np.array(sd, float)
+            lines = list((hlines or {}).get(m, ()))
+            use_log = wants_log([*np.concatenate(every or [np.array([])]), *(v for v, _ in lines)], log)
+            colors = [color_of(k[0], names) for k in rows]
+            ax.barh(y, np.nan_to_num(mean), 0.7, color=colors, alpha=0.85, zorder=2)
+            lo = np.maximum(mean - sd, mean * 1e-3) if use_log else mean - sd  # a log axis stops at 0
+            ax.errorbar(
+                mean, y, xerr=np.vstack([mean - lo, sd]), fmt="none", ecolor="0.15", capsize=2, lw=0.8, zorder=3
+            )
+            for yi, v in zip(y, every):
+                if len(v):
+                    jitter = np.linspace(-0.18, 0.18, len(v)) if len(v) > 1 else np.zeros(1)
+                    ax.plot(v, yi + jitter, ".", color="0.1", ms=2.5, alpha=0.7, zorder=4)
+            for yi, note, mu in zip(y, notes, mean):
+                if note or not np.isfinite(mu):
+                    ax.text(
+                        0.98,
+                        yi,
+                        note or "no ok episode",
+                        transform=ax.get_yaxis_transform(),
+                        ha="right",
+                        va="center",
+                        fontsize=6,
+                        color="#D55E00",
+                        zorder=5,
+                    )
+            for value, text in lines:
+                ax.axvline(value, color="#CC0000", ls="--", lw=0.8, label=text, zorder=4)
+            if lines:
+                ax.legend(loc="lower right", fontsize=6)
+            if use_log:
+                ax.set_xscale("log")
+            ax.set_xlabel(label_of(m) + (", log" if use_log else ""))
+            ax.set_yticks(y, labels)
+            ax.set_ylim(len(rows) - 0.5, -0.5)
+            ax.grid(axis="y", visible=False)
+        n_ok = [int((groups[k]["status"] == "ok").sum()) for k in rows]
+        seeds = f"{min(n_ok)}" if min(n_ok) == max(n_ok) else f"{min(n_ok)}–{max(n_ok)}"
+        head = f"{title}: " if title else ""
+        fig.suptitle(f"{head}bar = mean over {seeds} ok seed(s), whiskers ± std, dots = seeds", fontsize=8)
+        return _save(fig, path)
+
+
+def sensitivity_indices(
+    ind: pd.DataFrame,
+    path: str | Path,
+    method: str,
+    parameters: Sequence[str],
+    n: int | None = None,
+    bootstrap: int | None = None,
+    conf_level: float = 0.95,
+    failed: str = "failed",
+) -> Path:
+    """``indices.png`` of ``mcengine sensitivity``: one panel per (controller, output), stacked
+    in one column (readable at column width), one horizontal bar per parameter (in words) at
+    the full base size with its bootstrap CI whisker. Sobol: S1 and ST on one shared [0, 1]
+    axis; Morris: μ* on each output's own scale. A constant ``failed`` indicator (nothing or
+    everything failed) gets no panel; the title says so."""
+    _require(ind, ("controller", "output", "parameter", "n_base"), "sensitivity_indices")
+    full = ind[ind["n_base"] == ind["n_base"].max()]
+    series = [("S1", "S1 (first order)"), ("ST", "ST (total)")] if method == "sobol" else [("mu_star", "μ*")]
+    _require(full, [c for col, _ in series for c in (col, f"{col}_conf")], "sensitivity_indices")
+    cols = [col for col, _ in series]
+    outputs = list(dict.fromkeys(full["output"]))
+    no_failures = failed in outputs and full.loc[full["output"] == failed, cols].isna().all().all()
+    if no_failures and len(outputs) > 1:
+        outputs.remove(failed)
+    controllers = list(dict.fromkeys(full["controller"]))
+    panels = [(c, o) for c in controllers for o in outputs]
+    params = list(parameters)
+    names = [param_label(p) for p in params]
+    y = np.arange(len(params))
+    height = 0.8 / len(series)
+    palette = ("#0072B2", "#E69F00")
+    sobol = method == "sobol"
+    with plt.rc_context(STYLE):
+        fig, axes = plt.subplots(
+            len(panels),
+            1,
+            figsize=(3.6 + 0.05 * max(map(len, names), default=0), len(panels) * (0.55 + 0.2 * len(params)) + 0.6),
+            squeeze=False,
+            sharex=sobol,
+        )
+        for ax, (controller, output) in zip(axes[:, 0], panels):
+            g = full[(full["output"] == output) & (full["controller"] == controller)].set_index("parameter")
+            g = g.reindex(params)
+            rate = float(g["fail_rate"].dropna().iloc[0]) if "fail_rate" in g and g["fail_rate"].notna().any() else 0.0
+            what = (
+                "failure indicator" if output == failed else f"{metric_title(output)} ({_metric_unit(output) or '–'})"
+            )
+            prefix = f"{controller}: " if len(controllers) > 1 else ""
+            ax.set_title(prefix + what + (f"; {rate:.0%} failed" if rate > 0 else ""), loc="left")
+            ax.set_yticks(y, names)
+            ax.set_ylim(len(params) - 0.5, -0.5)
+            ax.grid(axis="y", visible=False)
+            if g[cols].isna().all().all():
+                ax.text(
+                    0.5,
+                    0.5,
+                    "constant response: indices undefined",
+                    ha="center",
+                    va="center",
+                    transform=ax.transAxes,
+                    color="0.3",
+                )
+                continue
+            for k, (col, label) in enumerate(series):
+                ax.barh(
+                    y - 0.4 + height * (k + 0.5),
+                    g[col].to_numpy(float),
+                    height * 0.95,
+                    xerr=g[f"{col}_conf"].to_numpy(float),
+                    capsize=1.5,
+                    color=palette[k],
+                    label=label,
+                    error_kw={"elinewidth": 0.7},
+                    zorder=2,
+                )
+            ax.axvline(0, color="0.3", lw=0.6)
+            if not sobol:
+                ax.set_xlim(left=0)
+                unit = "failure probability" if output == failed else (_metric_unit(output) or "output units")
+                ax.set_xlabel(f"μ* ({unit} per parameter range)")
+        if sobol:
+            axes[0, 0].set_xlim(0.0, 1.0)
+            axes[-1, 0].set_xlabel("Sobol index (fraction of output variance)")
+            for ax in axes[:-1, 0]:
+                ax.tick_params(labelbottom=False)
+        handles, labels = axes[0, 0].get_legend_handles_labels()
+        if len(series) > 1 and handles:
+            axes[0, 0].legend(handles, labels, loc="lower right", fontsize=6, frameon=True, framealpha=0.85)
+        bits = [f"{method} indices" + (f", n = {n}" if n is not None else "")]
+        ci = f"whiskers: {int(conf_level * 100)} % bootstrap CI"
+        bits.append(ci + (f" ({bootstrap} resamples)" if bootstrap else ""))
+        if no_failures:
+            bits.append("no episode failed")
+        fig.suptitle("; ".join(bits), fontsize=7)
+        return _save(fig, path)
 
 
 TRACE_FIGURES = {"table1": traces_1dof, "table3": traces_3dof, "freqdrift": traces_drift}

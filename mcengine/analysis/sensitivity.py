@@ -68,7 +68,8 @@ INDEX_COLUMNS = {
 
 
 class SensitivityError(RuntimeError):
-    """The dataset cannot be analysed as declared (CLI exit 2: the user fixes the dataset or the design): failures under on_fail: error, NaN metrics, missing rows."""
+    """The dataset cannot be analysed as declared (CLI exit 2: the user fixes the dataset or
+    the design): failures under on_fail: error, NaN metrics, missing rows."""
 
 
 # --------------------------------------------------------------------------- input
@@ -88,7 +89,7 @@ def load_design(results_dir: str | Path) -> tuple[pd.DataFrame, DesignConfig, di
     if raw is None:
         raise ConfigError(
             f"{results_dir}: study {cfg.get('study')!r} has no design: section (a grid sweep); "
-            "sensitivity indices need a sobol or morris design, see README 'Sampling designs'"
+            "sensitivity indices need a sobol or morris design, see docs/usage/sensitivity.md"
         )
     try:
         design = DesignConfig.model_validate(raw)
@@ -303,96 +304,20 @@ def table_text(ind: pd.DataFrame, design: DesignConfig, bootstrap: int) -> str:
 # --------------------------------------------------------------------------- figure
 
 
-_UNITS = {"_um": "µm", "_mm_s": "mm/s", "_mN": "mN", "_ms": "ms", "_count": "", "_rate": ""}
-
-
-def _unit(output: str) -> str:
-    for suffix, unit in _UNITS.items():
-        if output.endswith(suffix):
-            return unit
-    return ""
-
-
 def plot(ind: pd.DataFrame, design: DesignConfig, path: Path, bootstrap: int) -> None:
-    """One panel per (controller, output): a horizontal bar per parameter at full N with
-    CI whiskers, each panel on its own scale (a controller's indices are read apart)."""
-    import matplotlib
+    """``indices.png``: the stacked panels of :func:`mcengine.analysis.figures.sensitivity_indices`."""
+    from mcengine.analysis.figures import sensitivity_indices
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    full = ind[ind.n_base == ind.n_base.max()]
-    outputs = list(dict.fromkeys(full["output"]))
-    main_cols = ["S1", "ST"] if design.method == "sobol" else ["mu_star"]
-    no_failures = FAILED in outputs and full.loc[full.output == FAILED, main_cols].isna().all().all()
-    if no_failures and len(outputs) > 1:
-        outputs.remove(FAILED)  # constant indicator: no panel, said in the title
-    controllers = list(dict.fromkeys(full["controller"]))
-    params = list(design.parameters)
-    nrow, ncol = len(controllers), len(outputs)
-    fig, axes = plt.subplots(
-        nrow, ncol, figsize=(3.6 * ncol + 1.6, (0.24 * len(params) + 1.1) * nrow), squeeze=False, sharey=True
+    sensitivity_indices(
+        ind,
+        path,
+        method=design.method,
+        parameters=list(design.parameters),
+        n=design.n,
+        bootstrap=bootstrap,
+        conf_level=CONF_LEVEL,
+        failed=FAILED,
     )
-    if design.method == "sobol":
-        series = [("S1", "S1 (first order)"), ("ST", "ST (total)")]
-    else:
-        series = [("mu_star", "μ*")]
-    height = 0.8 / len(series)
-    y = np.arange(len(params))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for r, controller in enumerate(controllers):
-        for c, output in enumerate(outputs):
-            ax = axes[r, c]
-            g = full[(full.output == output) & (full.controller == controller)].set_index("parameter").reindex(params)
-            for k, (col, label) in enumerate(series):
-                ax.barh(
-                    y - 0.4 + height * (k + 0.5),
-                    g[col].to_numpy(),
-                    height,
-                    xerr=g[f"{col}_conf"].to_numpy(),
-                    capsize=2,
-                    label=label,
-                    color=colors[k],
-                    error_kw={"elinewidth": 0.8},
-                )
-            unit = _unit(output)
-            rate = float(g["fail_rate"].dropna().iloc[0]) if g["fail_rate"].notna().any() else 0.0
-            ax.set_title(f"{controller}: {output}" + (f" (fail {rate:.0%})" if rate > 0 else ""), fontsize=8)
-            ax.set_yticks(y, params, fontsize=7)
-            ax.set_ylim(len(params) - 0.5, -0.5)
-            ax.tick_params(axis="x", labelsize=7)
-            if g[[col for col, _ in series]].isna().all().all():
-                ax.text(
-                    0.5,
-                    0.5,
-                    f"constant response ({rate:.0%} failed):\nindices undefined",
-                    ha="center",
-                    va="center",
-                    transform=ax.transAxes,
-                    color="0.3",
-                    fontsize=8,
-                )
-                ax.set_xticks([])
-                continue
-            ax.axvline(0, color="0.3", lw=0.6)
-            if r == nrow - 1:
-                if design.method == "sobol":
-                    ax.set_xlabel("Sobol index (fraction of variance)", fontsize=8)
-                elif output == FAILED:
-                    ax.set_xlabel("μ* (failure prob. per parameter range)", fontsize=8)
-                else:
-                    ax.set_xlabel(f"μ* ({unit or 'output units'} per parameter range)", fontsize=8)
-            ax.grid(axis="x", alpha=0.3)
-            if len(series) > 1 and r == 0 and c == 0:
-                ax.legend(fontsize=7)
-    fig.suptitle(
-        f"{design.method} indices, n = {design.n}; whiskers: {int(CONF_LEVEL * 100)} % bootstrap CI "
-        f"(SALib normal approx., {bootstrap} resamples)" + ("; no episode failed" if no_failures else ""),
-        fontsize=10,
-    )
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # --------------------------------------------------------------------------- command
@@ -412,6 +337,7 @@ def sensitivity(
             "'unseeded', so its confidence half-widths would not be reproducible)"
         )
     from mcengine.results import outdir
+    from mcengine.results.store import write_table
 
     # the output first (not a file, not the dataset or inside it, creatable), then the
     # dataset, then created and probe-written: nothing is analysed that cannot be written
@@ -421,9 +347,9 @@ def sensitivity(
     with outdir.writing(target) as o:
         out = o.path
         ind, s2 = compute_indices(df, design, bootstrap=bootstrap, seed=seed)
-        ind.to_parquet(out / "indices.parquet", index=False)
+        write_table(ind, out / "indices.parquet")
         if len(s2):
-            s2.to_parquet(out / "indices_s2.parquet", index=False)
+            write_table(s2, out / "indices_s2.parquet")
         plot(ind, design, out / "indices.png", bootstrap)
     print(table_text(ind, design, bootstrap), flush=True)
     if len(s2):

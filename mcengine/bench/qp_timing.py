@@ -272,7 +272,8 @@ def format_table(out: dict) -> str:
             )
         lines.append(f"{'':6s} re-solve vs recorded answer: max |dx| = {o['max_abs_dx_vs_recorded']:.2e}")
     lines.append(
-        "Batched path solver (jit(scan(qp.solvers.solve)) over the batch, after compile), amortised per QP; ADMM = fraction of lane-solves that ran the ADMM:"
+        "Batched path solver (jit(scan(qp.solvers.solve)) over the batch, after compile), amortised per QP; "
+        "ADMM = fraction of lane-solves that ran the ADMM:"
     )
     lines.append(
         f"{'QP':6s} {'mode':9s} {'batch':>7s} {'QPs':>5s} {'iters':>5s} {'dtype':8s} {'compile s':>9s} "

@@ -79,7 +79,7 @@ def _prepare(specs) -> float:
 
 
 def _run(specs) -> dict:
-    from mcengine.bench.throughput import time_group
+    from mcengine.bench.timing import time_group
 
     t = time_group(_one_group(specs))
     return {
@@ -93,7 +93,7 @@ def _run(specs) -> dict:
 
 
 def run(sizes: list[int], prep_rows: int, duration_s: float, dtype: str = "float64") -> dict:
-    from mcengine.bench.throughput import device_info
+    from mcengine.bench.timing import device_info
 
     out = {
         "workload": f"sobol (preview_mpc, Sobol' design over {', '.join(PARAMETERS)})",

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import platform
 import time
 import typing
 from pathlib import Path
@@ -29,6 +27,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from mcengine.bench.timing import device_info, time_group
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.rollout import compile_cache, tick
@@ -102,32 +101,6 @@ def _specs(workload: str, n_episodes: int, points: list[Params]) -> list[Episode
     return specs
 
 
-class GroupTiming(typing.NamedTuple):
-    setup_s: float  # prepare_group (until its arguments are ready) + the rows from the result
-    compile_s: float  # explicit lower().compile()
-    run_s: float  # the compiled call
-    rows: list
-
-
-def time_group(group) -> GroupTiming:
-    """Set up, compile and run one structure group of the batched path, each timed apart."""
-    from mcengine.rollout import batched
-
-    t0 = time.perf_counter()
-    prep = batched.prepare_group(group, group[0].params)
-    jax.block_until_ready(prep.args)
-    setup_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    compiled = prep.fn.lower(*prep.args).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    final = jax.block_until_ready(compiled(*prep.args))
-    run_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    rows = batched._rows(final, prep.specs)
-    return GroupTiming(setup_s + time.perf_counter() - t0, compile_s, run_s, rows)
-
-
 def bench_jax(workload: str, n_episodes: int, points: list[Params]) -> dict:
     from mcengine.rollout import batched
 
@@ -179,7 +152,7 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
     import mujoco
 
     from mcengine.plant.model import compile_model
-    from mcengine.rollout.cpu import run_episode, run_episodes
+    from mcengine.rollout.cpu import run_cpu, run_episode
 
     specs = _specs(workload, n_episodes, points)
     t0 = time.perf_counter()
@@ -187,7 +160,7 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
         run_episode(points[0], c, 10_000)
     compile_s = time.perf_counter() - t0  # includes one episode per controller
     t0 = time.perf_counter()
-    rows = run_episodes([(s.params, s.controller, s.seed) for s in specs])
+    rows = run_cpu([(s.params, s.controller, s.seed) for s in specs])
     run_s = time.perf_counter() - t0
     steps = len(specs) * tick.n_steps(points[0])
     t0 = time.perf_counter()
@@ -215,18 +188,6 @@ def bench_cpu(workload: str, n_episodes: int, points: list[Params]) -> dict:
         "osqp_solve_mean_us_alone": float(alone["solve_mean_us"]),
         "setup_s": 0.0,
         "end_to_end_episodes_per_s": len(specs) / (compile_s + run_s),
-    }
-
-
-def device_info() -> dict:
-    dev = jax.devices()[0]
-    return {
-        "jax_backend": jax.default_backend(),
-        "device_kind": dev.device_kind,
-        "n_devices": jax.device_count(),
-        "jax": jax.__version__,
-        "cpu_count": os.cpu_count(),
-        "machine": platform.machine(),
     }
 
 
@@ -279,9 +240,11 @@ def format_table(out: dict) -> str:
     elif out.get("solver") == "unconstrained":
         qp = "MPC closed form -H^-1 q, no constraints"
     else:
+        shortcut = out.get("qp_shortcut", True)
+        rounds = out.get("qp_active_set_rounds")
         qp = (
-            f"ADMM {out['admm_iters']} it{' + exact shortcut' if out.get('qp_shortcut', True) else ''}"
-            f"{' + active set x' + str(out['qp_active_set_rounds']) if out.get('qp_shortcut', True) and out.get('qp_active_set_rounds') else ''}"
+            f"ADMM {out['admm_iters']} it{' + exact shortcut' if shortcut else ''}"
+            f"{' + active set x' + str(rounds) if shortcut and rounds else ''}"
         )
     lines = [
         f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, "

@@ -1,4 +1,5 @@
-"""Sampling designs (``design:`` in a study config): checks, and the ordered design points.
+"""Sampling designs (``design:`` in a study config): the section's model, and the ordered
+design points (the checks that need the whole study are in :mod:`mcengine.config.schema`).
 
 SALib generates the unit-cube sample matrix; each column is mapped to its bounds the
 way SALib's own ``scale_samples`` does (``u * (hi - lo) + lo``), so a continuous
@@ -30,37 +31,102 @@ import math
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
-import numpy as np
-from pydantic import ValidationError
+from pydantic import Field, StrictInt, field_validator, model_validator
 
-from mcengine.config.schema import (
-    LEAVES,
-    DesignConfig,
-    Issue,
-    _strip_value_error,
-    _unknown_axis_message,
-    describe_field,
-    fmt_value,
-    validate_leaf,
-)
+from mcengine.config.paths import LEAVES, SEED_MAX, _Frozen
 
 if TYPE_CHECKING:
-    from mcengine.config.schema import StudyConfig
+    import numpy as np
 
 __all__ = [
+    "DesignConfig",
+    "DesignParameter",
     "DesignPoint",
-    "design_issues",
     "design_points",
     "salib_problem",
     "unit_samples",
     "block_labels",
     "rows_per_group",
     "n_rows",
+    "extremes",
 ]
 
-DESIGN_COLUMNS = ("design_row", "design_block")
+
+# --------------------------------------------------------------------------- the models
+
+
+class DesignParameter(_Frozen):
+    """One sampled parameter: uniform on ``bounds``; with ``step``, quantised to
+    ``lo, lo + step, ...`` (each level equally likely; the levels must stay <= hi)."""
+
+    bounds: tuple[float, float] = Field(description="[lo, hi], lo < hi, both valid values of the key")
+    step: float | None = Field(
+        None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _list_is_bounds(cls, v: Any) -> Any:
+        return {"bounds": v} if isinstance(v, (list, tuple)) else v
+
+    @field_validator("bounds")
+    @classmethod
+    def _finite(cls, v: tuple[float, float]) -> tuple[float, float]:
+        if not all(x == x and abs(x) != float("inf") for x in v):
+            raise ValueError("bounds must be finite numbers")
+        return v
+
+
+class DesignConfig(_Frozen):
+    """A sampling design over Params keys (``mcengine.config.design``); replaces grid/zip.
+
+    Cross-checks that need the whole study (paths, bounds as values of their key,
+    outputs of the controllers' DOF) run in :func:`mcengine.config.schema.design_issues`;
+    whether a sampled key is structural (one compile per row) in
+    :func:`mcengine.studies.preflight.check_runtime`, which needs the rollout.
+    """
+
+    method: Literal["sobol", "morris", "latin"] = Field(
+        description="sobol (Saltelli design on a scrambled Sobol' sequence), morris (trajectories), latin (LHS)"
+    )
+    n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
+    second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
+    seed: StrictInt = Field(
+        0,
+        ge=0,
+        le=SEED_MAX,
+        description="sampler seed (Sobol' scramble / morris / LHS): "
+        "bit-reproducible design (0 .. 2**32 - 1, NumPy's seed range)",
+    )
+    levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
+    noise: Literal["common", "per_row"] = Field(
+        "common",
+        description="common: every row runs every seed (common random numbers, averaged per row); "
+        "per_row: row i runs seed seeds.start + i (the noise is then part of the model)",
+    )
+    on_fail: Literal["error", "worst"] | float = Field(
+        "error", description="metrics of status != ok episodes: error, worst (max over ok episodes), or a number"
+    )
+    parameters: dict[str, DesignParameter] = Field(
+        min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}"
+    )
+    outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
+
+    @field_validator("on_fail", mode="plain")
+    @classmethod
+    def _on_fail(cls, v: Any) -> Any:
+        """One clear message instead of pydantic's one-per-union-member."""
+        if v in ("error", "worst"):
+            return v
+        try:
+            x = float(v) if not isinstance(v, bool) else None
+        except (TypeError, ValueError):
+            x = None
+        if x is None or not (x == x and abs(x) != float("inf")):
+            raise ValueError("on_fail must be error, worst or a finite number")
+        return x
 
 
 @dataclass(frozen=True)
@@ -122,8 +188,17 @@ def n_levels(lo: float, hi: float, step: float) -> int:
     return int(math.floor((hi - lo) / step + 1e-9)) + 1
 
 
+def extremes(p: DesignParameter) -> tuple[float, float]:
+    """The smallest and the largest value ``p`` is sampled at: its bounds, or with a
+    ``step`` the lowest and the highest level."""
+    lo, hi = p.bounds
+    return lo, hi if p.step is None else lo + (n_levels(lo, hi, p.step) - 1) * p.step
+
+
 def scale(design: DesignConfig, unit: np.ndarray) -> np.ndarray:
     """Unit samples -> parameter values (continuous: SALib's scaling; stepped: levels)."""
+    import numpy as np
+
     out = np.empty_like(unit)
     for j, p in enumerate(design.parameters.values()):
         lo, hi = p.bounds
@@ -160,199 +235,3 @@ def design_points(design: DesignConfig) -> list[DesignPoint]:
         DesignPoint(r, blocks[r], {name: cast[j](values[r, j]) for j, name in enumerate(names)})
         for r in range(len(values))
     ]
-
-
-# --------------------------------------------------------------------------- checks
-
-
-def _numeric_type(leaf) -> type | None:
-    """float or int for a numeric leaf (``float | None`` counts as float), else None."""
-    import types
-    import typing
-
-    ann = leaf.info.annotation
-    if typing.get_origin(ann) in (typing.Union, types.UnionType):
-        rest = [a for a in typing.get_args(ann) if a is not type(None)]
-        ann = rest[0] if len(rest) == 1 else None
-    return ann if ann in (float, int) else None
-
-
-def _structure_keys(base: dict, path: str, value: Any, controllers: list[str]) -> list[Any] | None:
-    from mcengine.config.plan import params_at
-    from mcengine.rollout.batched import structure_key
-
-    try:
-        params = params_at(base, {path: value})
-    except ValidationError:
-        return None
-    return [structure_key(params, c) for c in controllers]
-
-
-def design_issues(config: StudyConfig, base: dict) -> list[Issue]:
-    """Every problem of ``config.design`` in the context of the whole study (dotted paths)."""
-    from mcengine.control.registry import CONTROLLERS
-    from mcengine.metrics import metric_columns
-
-    d = config.design
-    assert d is not None
-    issues: list[Issue] = []
-    if config.grid or config.zip:
-        given = ", ".join([f"grid.{k}" for k in config.grid] + [f"zip.{k}" for k in config.zip])
-        issues.append(
-            Issue(
-                "design",
-                f"a design replaces grid: and zip: (its rows are the points); remove {given} "
-                "or sample them as design.parameters",
-            )
-        )
-    if d.method == "sobol" and (d.n < 4 or d.n & (d.n - 1)):
-        p2 = 1 << max(2, round(math.log2(max(d.n, 1))))
-        issues.append(
-            Issue(
-                "design.n",
-                f"given {d.n}: sobol needs a power of two >= 4 (the Sobol' sequence's balance "
-                f"properties, and the n/4, n/2 convergence prefixes), e.g. {p2}",
-            )
-        )
-    if d.method == "morris" and d.n < 2:
-        issues.append(Issue("design.n", f"given {d.n}: morris needs at least 2 trajectories"))
-    if d.method == "latin" and d.n < 2:
-        issues.append(Issue("design.n", f"given {d.n}: a Latin hypercube needs at least 2 rows"))
-    if d.second_order and d.method != "sobol":
-        issues.append(Issue("design.second_order", f"second-order indices are a sobol option, not {d.method}"))
-    if d.method == "sobol" and d.second_order and len(d.parameters) < 2:
-        issues.append(Issue("design.second_order", "second-order indices need at least 2 parameters"))
-    if d.noise == "per_row" and config.seeds.count != 1:
-        issues.append(
-            Issue(
-                "seeds.count",
-                f"given {config.seeds.count}: with design.noise: per_row, row i runs seed "
-                "seeds.start + i, so seeds.count must be 1 (use noise: common to run every seed on every row)",
-            )
-        )
-
-    known = [c for c in config.controllers if c in CONTROLLERS]
-    for path, p in d.parameters.items():
-        where = f"design.parameters.{path}"
-        leaf = LEAVES.get(path)
-        if leaf is None:
-            issues.append(Issue(where, _unknown_axis_message(path).replace("grid axis", "design parameter")))
-            continue
-        kind = _numeric_type(leaf)
-        if kind is None:
-            issues.append(
-                Issue(
-                    where,
-                    f"`{path}` is not a numeric key ({describe_field(leaf.info, path)}); "
-                    "a design samples numbers only (use a separate study per choice)",
-                )
-            )
-            continue
-        lo, hi = p.bounds
-        if not lo < hi:
-            issues.append(
-                Issue(where, f"bounds {fmt_value([lo, hi])} are empty or inverted; give [lo, hi] with lo < hi")
-            )
-            continue
-        if kind is int and p.step is None:
-            issues.append(Issue(where, f"`{path}` is an integer key; give {{bounds: [lo, hi], step: 1}}"))
-            continue
-        if p.step is not None and p.step > hi - lo:
-            issues.append(
-                Issue(f"{where}.step", f"step {fmt_value(p.step)} is larger than hi - lo = {fmt_value(hi - lo)}")
-            )
-            continue
-        if p.step is not None and d.method == "morris" and n_levels(lo, hi, p.step) < d.levels:
-            issues.append(
-                Issue(
-                    f"{where}.step",
-                    f"gives {n_levels(lo, hi, p.step)} levels, fewer than design.levels = "
-                    f"{d.levels}: some Morris steps would not move it (use a smaller step or fewer levels)",
-                )
-            )
-            continue
-        hi_value = hi if p.step is None else lo + (n_levels(lo, hi, p.step) - 1) * p.step
-        bad = False
-        for name, v in (("lo", lo), ("hi", hi_value)):
-            try:
-                validate_leaf(base, leaf, int(round(v)) if kind is int else v)
-            except ValidationError as e:
-                why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
-                issues.append(
-                    Issue(
-                        where,
-                        f"{name} = {fmt_value(v)} is not a valid value: {why} "
-                        f"(allowed: {describe_field(leaf.info, path)})",
-                    )
-                )
-                bad = True
-        if bad or not known:
-            continue
-        keys_lo = _structure_keys(base, path, lo, known)
-        keys_hi = _structure_keys(base, path, hi_value, known)
-        if keys_lo is not None and keys_hi is not None:
-            differ = [c for c, a, b in zip(known, keys_lo, keys_hi) if a != b]
-            if differ:
-                issues.append(
-                    Issue(
-                        where,
-                        f"`{path}` is structural for {', '.join(differ)}: each sampled value would "
-                        "compile its own rollout (one compile per design row); sample only data keys, and "
-                        "sweep this one with grid: in separate studies",
-                    )
-                )
-
-    dofs = {CONTROLLERS[c].dof for c in known} or {config.plant.dof}
-    allowed = [m for m in metric_columns(min(dofs)) if all(m in metric_columns(x) for x in dofs)]
-    seen: set[str] = set()
-    for i, name in enumerate(d.outputs):
-        if name in seen:
-            issues.append(Issue(f"design.outputs[{i}]", f"output {name!r} is listed twice"))
-        seen.add(name)
-        if name == "failed":
-            issues.append(
-                Issue(f"design.outputs[{i}]", "`failed` (the failure indicator) is always analysed; do not list it")
-            )
-        elif name not in allowed:
-            import difflib
-
-            close = difflib.get_close_matches(name, allowed, n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else ""
-            issues.append(
-                Issue(
-                    f"design.outputs[{i}]",
-                    f"{name!r} is not a metric of the {'/'.join(map(str, sorted(dofs)))}-DOF "
-                    f"controllers{hint}; metrics: {', '.join(allowed)}",
-                )
-            )
-        else:
-            issues += _window_issues(config, i, name)
-    return issues
-
-
-def _window_issues(config: StudyConfig, i: int, name: str) -> list[Issue]:
-    """An output measured in a window that starts at or after the episode's end is NaN on
-    every row (no tick in the window), so the analysis would have nothing to analyse; the
-    boundary and gradient commands refuse such a metric the same way. With ``duration_s``
-    sampled, its lower bound is the shortest episode."""
-    from mcengine.metrics import METRICS
-
-    windows = {m.window for m in METRICS if m.name == name} - {"all"}
-    sampled = config.design.parameters.get("duration_s")
-    shortest, which = (
-        (sampled.bounds[0], "the lower bound of design.parameters.duration_s")
-        if sampled is not None
-        else (config.duration_s, "duration_s")
-    )
-    for w in sorted(windows):
-        start = getattr(config.task, f"{w}_window_s")[0]
-        if shortest <= start:
-            return [
-                Issue(
-                    f"design.outputs[{i}]",
-                    f"{name!r} is measured in the {w} window, which starts at "
-                    f"task.{w}_window_s[0] = {start:g} s, but {which} = {shortest:g} s ends the episode "
-                    "before it (the output would be NaN on every row); lengthen duration_s or move the window",
-                )
-            ]
-    return []

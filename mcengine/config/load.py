@@ -44,7 +44,15 @@ from mcengine.config.schema import (
     shorten,
 )
 
-__all__ = ["ConfigError", "load_config", "load_yaml", "apply_overrides", "validate_config", "resolve_trace_paths"]
+__all__ = [
+    "ConfigError",
+    "load_config",
+    "load_yaml",
+    "apply_overrides",
+    "validate_config",
+    "resolve_trace_paths",
+    "trace_issues",
+]
 
 _AXIS_KEYS = ("grid", "zip")
 
@@ -104,8 +112,8 @@ def _yaml_error_text(err: yaml.YAMLError) -> str:
         name = tag.group(1)
         name = "!!" + name[len(_TAG_PREFIX) :] if name.startswith(_TAG_PREFIX) else name
         return (
-            f"unsupported YAML tag {shorten(repr(name), 80)}{at}: a config holds plain values only (mappings, lists, strings, "
-            "numbers, true/false, null); tags that build objects are not read"
+            f"unsupported YAML tag {shorten(repr(name), 80)}{at}: a config holds plain values only "
+            "(mappings, lists, strings, numbers, true/false, null); tags that build objects are not read"
         )
     context, cmark = getattr(err, "context", None), getattr(err, "context_mark", None)
     if context and cmark is not None and (mark is None or cmark.line != mark.line or cmark.column != mark.column):
@@ -161,7 +169,8 @@ def _split_override(text: str) -> tuple[str, str]:
             [
                 Issue(
                     "",
-                    f"override {quote_text(text)} is not KEY=VALUE with a dotted KEY, e.g. seeds.count=30 or grid.sensor.noise_um=[5,10]",
+                    f"override {quote_text(text)} is not KEY=VALUE with a dotted KEY, "
+                    "e.g. seeds.count=30 or grid.sensor.noise_um=[5,10]",
                 )
             ]
         )
@@ -194,7 +203,8 @@ def apply_overrides(raw: dict[str, Any], overrides: Iterable[str]) -> tuple[dict
                     [
                         Issue(
                             key,
-                            f"cannot set it: `{prefix}` is a value ({fmt_value(nxt)}), not a section (override {quote_text(text)})",
+                            f"cannot set it: `{prefix}` is a value ({fmt_value(nxt)}), not a section "
+                            f"(override {quote_text(text)})",
                         )
                     ]
                 )
@@ -220,12 +230,38 @@ def validate_config(
     """Validate a raw mapping; raise one ConfigError listing every problem found."""
     origin = origin or {}
     try:
-        return StudyConfig.model_validate(raw)
+        config = StudyConfig.model_validate(raw)
+        issues = trace_issues(config)
+        if not issues:
+            return config
     except ValidationError as err:
         issues = issues_from_validation_error(err)
     except ConfigError as err:
         issues = err.issues
     raise ConfigError([_mention_override(i, origin) for i in issues], source=source)
+
+
+def trace_issues(config: StudyConfig) -> list[Issue]:
+    """Every recorded trace the config names (``surface.trace``, the values of a
+    ``grid``/``zip`` axis ``surface.trace``) read and checked, once per file: I/O at the
+    edge, so building :class:`~mcengine.params.Params` touches no file. The reasons are
+    :func:`mcengine.scenario.recorded.load_trace`'s, under the key that names the file."""
+    from mcengine.scenario.recorded import load_trace
+
+    where: dict[str, list[str]] = {}
+    if config.surface.trace is not None:
+        where.setdefault(config.surface.trace, []).append(_TRACE)
+    for kind, axes in (("grid", config.grid), ("zip", config.zip)):
+        for i, v in enumerate(axes.get(_TRACE, [])):
+            if isinstance(v, str):
+                where.setdefault(v, []).append(f"{kind}.{_TRACE}[{i}]")
+    issues: list[Issue] = []
+    for path, keys in where.items():
+        try:
+            load_trace(path)
+        except ValueError as err:
+            issues += [Issue(k, str(err) if k == _TRACE else f"given {fmt_value(path)}: {err}") for k in keys]
+    return issues
 
 
 _TRACE = "surface.trace"

@@ -4,7 +4,8 @@ Order (outermost first): controllers (as listed) x grid points x seeds. Grid poi
 are the cartesian product of the ``grid`` axes in file order (first axis slowest),
 with the ``zip`` lists as one more, innermost, axis. ``episode_id`` is the index in
 this list. Each episode's :class:`Params` is built by
-``Params.model_validate(defaults <- file sections <- grid point)``, so a
+``Params.model_validate(defaults <- file sections <- grid point)``
+(:func:`mcengine.config.paths.with_param`), so a
 combination that no single value betrays (e.g. two sensor keys that only clash
 together) is still rejected here, before anything runs.
 
@@ -30,11 +31,16 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from mcengine.config.schema import LEAVES, ConfigError, Issue, StudyConfig, fmt_value, issues_from_validation_error
+from mcengine.config.design import design_points
+from mcengine.config.paths import LEAVES, ConfigError, Issue, fmt_value, with_param
+from mcengine.config.schema import StudyConfig, issues_from_validation_error
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 
-__all__ = ["Plan", "make_plan", "grid_points", "params_at"]
+__all__ = ["Plan", "make_plan", "grid_points"]
+
+# ``chunk_size: auto`` where no device chooses (the sweep picks by device: rollout/devices.py)
+CHUNK_AUTO = 64
 
 
 def grid_points(config: StudyConfig) -> list[dict[str, Any]]:
@@ -44,21 +50,6 @@ def grid_points(config: StudyConfig) -> list[dict[str, Any]]:
         paths = list(config.zip)
         axes.append([dict(zip(paths, row)) for row in zip(*config.zip.values())])
     return [{k: v for part in combo for k, v in part.items()} for combo in itertools.product(*axes)]
-
-
-def params_at(base: dict[str, Any], point: Mapping[str, Any]) -> Params:
-    """``Params.model_validate(base <- point)``; keys of ``point`` that are not leaves
-    (``design_row``, ``design_block``) are ignored."""
-    data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
-    for path, value in point.items():
-        leaf = LEAVES.get(path)
-        if leaf is None:
-            continue
-        if leaf.section is None:
-            data[leaf.name] = value
-        else:
-            data[leaf.section][leaf.name] = value
-    return Params.model_validate(data)
 
 
 @dataclass(frozen=True)
@@ -130,8 +121,6 @@ class Plan:
 
 def design_plan_points(config: StudyConfig) -> list[dict[str, Any]]:
     """The design's points as {design_row, design_block, path: value}, in SALib's row order."""
-    from mcengine.config.design import design_points
-
     return [{"design_row": p.row, "design_block": p.block, **p.values} for p in design_points(config.design)]
 
 
@@ -145,7 +134,7 @@ def make_plan(config: StudyConfig) -> Plan:
     size_issues = config._check_seeds_and_size()  # again: a config may be built without validation
     if size_issues:
         raise ConfigError(size_issues)
-    base = config.base_params().model_dump()
+    base = config.base_params()
     design = config.design
     points = design_plan_points(config) if design is not None else grid_points(config)
     kind = "design" if design is not None else "grid"
@@ -153,7 +142,7 @@ def make_plan(config: StudyConfig) -> Plan:
     issues: list[Issue] = []
     for i, point in enumerate(points):
         try:
-            params.append(params_at(base, point))
+            params.append(with_param(base, point))
         except ValidationError as err:
             label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items() if k in LEAVES)
             why = "; ".join(str(x) for x in issues_from_validation_error(err))
@@ -161,4 +150,5 @@ def make_plan(config: StudyConfig) -> Plan:
     if issues:
         raise ConfigError(issues[:10] + ([Issue(kind, f"... and {len(issues) - 10} more")] if len(issues) > 10 else []))
     frozen_points = tuple(MappingProxyType(dict(p)) for p in points)
-    return Plan(config, frozen_points, tuple(params), config.chunk_size)
+    chunk = config.chunk_size if isinstance(config.chunk_size, int) else CHUNK_AUTO
+    return Plan(config, frozen_points, tuple(params), chunk)

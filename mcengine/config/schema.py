@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import difflib
 import importlib.util
-import json
 import math
 import re
 import types
@@ -37,12 +36,35 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-import annotated_types
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, Field, StrictInt, ValidationError, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
+from mcengine.config.design import DesignConfig, DesignParameter, extremes, n_levels, n_rows
+from mcengine.config.paths import (
+    ISSUE_LIMIT,
+    LEAVES,
+    MAX_LISTED,
+    PATH_LIMIT,
+    SEED_MAX,
+    ConfigError,
+    Issue,
+    Leaf,
+    LeafContext,
+    _Frozen,
+    _is_model,
+    _section_model,
+    _strip_value_error,
+    _unknown_axis_message,
+    describe_field,
+    describe_type,
+    fmt_value,
+    key_text,
+    quote_text,
+    shorten,
+    validate_leaf,
+)
 from mcengine.control import registry
-from mcengine.control.registry import CONTROLLERS
+from mcengine.control.registry import BUILTINS
 from mcengine.params import Params
 
 __all__ = [
@@ -64,298 +86,20 @@ __all__ = [
     "quote_text",
     "shorten",
     "issues_from_validation_error",
+    # defined in mcengine.config.paths and mcengine.config.design
+    "DesignParameter",
+    "ISSUE_LIMIT",
+    "MAX_LISTED",
+    "PATH_LIMIT",
+    "Leaf",
+    "describe_field",
+    "describe_type",
+    "fmt_value",
+    "validate_leaf",
 ]
-
-# --------------------------------------------------------------------------- errors
-
-
-MAX_LISTED = 10
-"""At most this many problems are listed in a :class:`ConfigError`'s message ("... and N more")."""
-
-ISSUE_LIMIT = 1000
-"""Characters of one problem's sentence in a message (a longer one is cut with "...")."""
-
-PATH_LIMIT = 120
-"""Characters of a key path in a message (a user's key may be any length)."""
-
-MESSAGE_BUDGET = 3500
-"""Characters of the listed problems together; past it the rest are counted, not listed."""
-
-
-def shorten(text: str, limit: int) -> str:
-    """``text`` cut to at most ``limit`` characters, ending in "..." where it was cut."""
-    return text if len(text) <= limit else text[: max(limit - 3, 0)] + "..."
-
-
-def quote_text(text: str, limit: int = 80) -> str:
-    """``text`` quoted (as ``repr``) for a message, at most about ``limit`` characters of it:
-    an override of a thousand values is named by its start and its length."""
-    if len(text) <= limit:
-        return repr(text)
-    return f"{text[:limit]!r}... ({len(text)} characters)"
-
-
-def key_text(key: Any) -> str:
-    """One key of a path as a message shows it: as written, or quoted (``''``, ``'count '``)
-    where it is empty, has surrounding spaces, a backtick or characters that do not print."""
-    s = str(key)
-    if not s or s != s.strip() or "`" in s or not s.isprintable():
-        return repr(s).replace("`", "\\x60")
-    return s
-
-
-def _path_text(path: str) -> str:
-    """A whole key path for a message: never empty, never with a backtick, bounded."""
-    if not path or path[:1].isspace() or "`" in path or not path.isprintable():
-        path = key_text(path)
-    return shorten(path, PATH_LIMIT)
-
-
-@dataclass(frozen=True)
-class Issue:
-    """One problem in a config: the dotted key path and a sentence about it."""
-
-    path: str
-    message: str
-
-    def __str__(self) -> str:
-        message = shorten(self.message, ISSUE_LIMIT)
-        return f"`{_path_text(self.path)}`: {message}" if self.path else message
-
-
-class ConfigError(Exception):
-    """A config that cannot run. ``str()`` is the message for the user (no traceback).
-
-    Deliberately not a ``ValueError``: raised inside a pydantic validator it passes
-    through unchanged, keeping its key paths.
-
-    ``issues`` holds every problem found; the message lists the first :data:`MAX_LISTED`
-    (within :data:`MESSAGE_BUDGET` characters) and counts the rest, so a list of a
-    thousand bad values gives a message of a few lines, not megabytes.
-    """
-
-    def __init__(self, issues: Sequence[Issue] | str, source: str | None = None):
-        self.issues: list[Issue] = [Issue("", issues)] if isinstance(issues, str) else list(issues)
-        self.source = source
-        super().__init__(str(self))
-
-    def with_source(self, source: str | None) -> ConfigError:
-        return ConfigError(self.issues, source or self.source)
-
-    def __str__(self) -> str:
-        head = f"{self.source}: " if self.source else ""
-        if len(self.issues) == 1:
-            return f"{head}invalid config: {self.issues[0]}"
-        lines = [f"{head}invalid config ({len(self.issues)} problems):"]
-        size = 0
-        for n, issue in enumerate(self.issues):
-            line = f"  - {issue}"
-            if n and (n >= MAX_LISTED or size + len(line) > MESSAGE_BUDGET):
-                lines.append(f"  ... and {len(self.issues) - n} more")
-                break
-            lines.append(line)
-            size += len(line)
-        return "\n".join(lines)
-
-
-class _Full(Exception):
-    """Raised inside :func:`fmt_value` once enough text was written."""
-
-
-def _scalar_text(x: Any) -> str:
-    try:
-        return json.dumps(x, allow_nan=True)
-    except (TypeError, ValueError):
-        return json.dumps(repr(x))
-
-
-def fmt_value(v: Any, limit: int = 60) -> str:
-    """A given value as the user would have typed it (YAML/JSON-ish), shortened.
-
-    Written piece by piece and abandoned once past the limit: a YAML alias bomb (a few
-    lines of ``&a [*b, *b, ...]`` that expand to billions of items) or a cyclic
-    value must still give a short message promptly, so this never serialises the
-    whole value first (``json.dumps`` would)."""
-    budget = 3 * limit + 16  # "Infinity" -> "inf" shortens afterwards
-    parts: list[str] = []
-    size = 0
-
-    def emit(text: str) -> None:
-        nonlocal size
-        parts.append(text)
-        size += len(text)
-        if size > budget:
-            raise _Full
-
-    def walk(x: Any, depth: int) -> None:
-        if depth > 32:
-            emit("...")
-        elif isinstance(x, Mapping):
-            emit("{")
-            for i, (k, item) in enumerate(x.items()):
-                emit(", " if i else "")
-                key = _scalar_text(k)
-                emit(key if key.startswith('"') else json.dumps(key))
-                emit(": ")
-                walk(item, depth + 1)
-            emit("}")
-        elif isinstance(x, (list, tuple)):
-            emit("[")
-            for i, item in enumerate(x):
-                emit(", " if i else "")
-                walk(item, depth + 1)
-            emit("]")
-        else:
-            emit(_scalar_text(x))
-
-    cut = False
-    try:
-        walk(v, 0)
-    except _Full:
-        cut = True
-    s = "".join(parts).replace("Infinity", "inf").replace("NaN", "nan")
-    if cut or len(s) > limit:
-        return s[: limit - 3] + "..."
-    return s
-
-
-# --------------------------------------------------------------------------- leaves of Params
-
-
-@dataclass(frozen=True)
-class Leaf:
-    """One settable value of :class:`Params`, e.g. ``sensor.noise_um``."""
-
-    path: str
-    section: str | None  # None for top-level leaves such as ``duration_s``
-    name: str
-    info: FieldInfo
-
-
-def _is_model(ann: Any) -> bool:
-    return isinstance(ann, type) and issubclass(ann, BaseModel)
-
-
-def _section_model(ann: Any) -> type[BaseModel] | None:
-    """The model of a section annotated ``Model`` or ``Model | None`` (the optional ``design:``,
-    ``boundary:``)."""
-    if _is_model(ann):
-        return ann
-    if typing.get_origin(ann) in (typing.Union, types.UnionType):
-        models = [a for a in typing.get_args(ann) if _is_model(a)]
-        if len(models) == 1 and type(None) in typing.get_args(ann):
-            return models[0]
-    return None
-
-
-def _leaves() -> dict[str, Leaf]:
-    out: dict[str, Leaf] = {}
-    for sec, finfo in Params.model_fields.items():
-        if _is_model(finfo.annotation):
-            for name, fi in finfo.annotation.model_fields.items():
-                out[f"{sec}.{name}"] = Leaf(f"{sec}.{name}", sec, name, fi)
-        else:
-            out[sec] = Leaf(sec, None, sec, finfo)
-    return out
-
-
-LEAVES: dict[str, Leaf] = _leaves()
-"""Every dotted path that may be a grid/zip axis (and an override)."""
-
-
-def _list_of(item: str) -> str:
-    return f"a list of {item}s" if " " not in item else f"a list, each {item}"
-
-
-def describe_type(ann: Any) -> str:
-    origin = typing.get_origin(ann)
-    args = typing.get_args(ann)
-    if origin is Annotated:  # e.g. Annotated[int, Field(ge=1)]: the type and its bounds
-        bounds = [
-            f"{op} {fmt_value(getattr(m, attr))}"
-            for fi in args[1:]
-            for m in (fi.metadata if isinstance(fi, FieldInfo) else [fi])
-            for cls, attr, op in _BOUNDS
-            if isinstance(m, cls)
-        ]
-        return describe_type(args[0]) + (" " + " and ".join(bounds) if bounds else "")
-    if origin is Literal:
-        return "one of " + ", ".join(fmt_value(a) for a in args)
-    if origin in (typing.Union, types.UnionType):
-        parts = [describe_type(a) for a in args if a is not type(None)]
-        return " or ".join(parts) + (", or null" if type(None) in args else "")
-    if origin is tuple:
-        if len(args) == 2 and args[1] is Ellipsis:
-            return _list_of(describe_type(args[0]))
-        if args and all(a is args[0] for a in args):
-            return f"a list of {len(args)} {describe_type(args[0])}s"
-        return f"a list of {len(args)} items"
-    if origin is list:
-        return _list_of(describe_type(args[0])) if args else "a list"
-    if origin is dict:
-        return "a mapping"
-    if ann is bool:
-        return "true/false"
-    if ann is int:
-        return "integer"
-    if ann is float:
-        return "number"
-    if ann is str:
-        return "string"
-    if _is_model(ann):
-        return "a section with keys " + ", ".join(ann.model_fields)
-    return getattr(ann, "__name__", str(ann))
-
-
-_BOUNDS = (
-    (annotated_types.Gt, "gt", ">"),
-    (annotated_types.Ge, "ge", ">="),
-    (annotated_types.Lt, "lt", "<"),
-    (annotated_types.Le, "le", "<="),
-)
-
-
-def describe_field(info: FieldInfo, path: str | None = None) -> str:
-    """'number >= 0 (surface sensor noise σ per axis; default 5.0)'."""
-    ann = info.annotation
-    args = typing.get_args(ann)
-    nullable = typing.get_origin(ann) in (typing.Union, types.UnionType) and type(None) in args
-    if nullable:
-        rest = [a for a in args if a is not type(None)]
-        ann = rest[0] if len(rest) == 1 else typing.Union[tuple(rest)]
-    text = describe_type(ann)
-    bounds = []
-    for m in info.metadata:
-        for cls, attr, op in _BOUNDS:
-            if isinstance(m, cls):
-                bounds.append(f"{op} {fmt_value(getattr(m, attr))}")
-        if isinstance(m, annotated_types.MinLen):
-            bounds.append(f"with at least {m.min_length}")
-    if bounds:
-        text += " " + " and ".join(bounds)
-    if path is not None and text.startswith("number"):
-        text += ", finite" if path != "controller.f_max_mN" else ", inf allowed"
-    if nullable:
-        text += ", or null"
-    extra = []
-    if info.description:
-        extra.append(info.description)
-    if not info.is_required():
-        extra.append(f"default {fmt_value(info.get_default(call_default_factory=True))}")
-    return text + (f" ({'; '.join(extra)})" if extra else "")
 
 
 # --------------------------------------------------------------------------- the models
-
-
-class _Frozen(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-
-SEED_MAX = 2**32 - 1
-"""The largest seed an episode can use. The episode key is ``jax.random.fold_in(PRNGKey(ROOT),
-seed)`` (:func:`mcengine.rollout.tick.episode_key`), which keeps the seed's low 32 bits:
-seed ``2**32`` would repeat seed 0's noise bit for bit, so larger seeds are refused."""
 
 
 def _seed_problem(value: Any, what: str) -> str | None:
@@ -404,77 +148,6 @@ class SeedRange(_Frozen):
     @property
     def values(self) -> range:
         return range(self.start, self.start + self.count)
-
-
-class DesignParameter(_Frozen):
-    """One sampled parameter: uniform on ``bounds``; with ``step``, quantised to
-    ``lo, lo + step, ...`` (each level equally likely; the levels must stay <= hi)."""
-
-    bounds: tuple[float, float] = Field(description="[lo, hi], lo < hi, both valid values of the key")
-    step: float | None = Field(
-        None, gt=0, allow_inf_nan=False, description="quantisation step (e.g. 1 for whole ms ticks)"
-    )
-
-    @model_validator(mode="before")
-    @classmethod
-    def _list_is_bounds(cls, v: Any) -> Any:
-        return {"bounds": v} if isinstance(v, (list, tuple)) else v
-
-    @field_validator("bounds")
-    @classmethod
-    def _finite(cls, v: tuple[float, float]) -> tuple[float, float]:
-        if not all(x == x and abs(x) != float("inf") for x in v):
-            raise ValueError("bounds must be finite numbers")
-        return v
-
-
-class DesignConfig(_Frozen):
-    """A sampling design over Params keys (``mcengine.config.design``); replaces grid/zip.
-
-    Cross-checks that need the whole study (paths, bounds as values of their key,
-    structural keys, outputs of the controllers' DOF) run in
-    :func:`mcengine.config.design.design_issues`.
-    """
-
-    method: Literal["sobol", "morris", "latin"] = Field(
-        description="sobol (Saltelli design on a scrambled Sobol' sequence), morris (trajectories), latin (LHS)"
-    )
-    n: StrictInt = Field(ge=1, description="base samples (sobol: a power of two) or trajectories (morris)")
-    second_order: bool = Field(False, description="sobol only: add the BA_i blocks for S2")
-    seed: StrictInt = Field(
-        0,
-        ge=0,
-        le=SEED_MAX,
-        description="sampler seed (Sobol' scramble / morris / LHS): "
-        "bit-reproducible design (0 .. 2**32 - 1, NumPy's seed range)",
-    )
-    levels: StrictInt = Field(4, ge=2, description="morris only: grid levels")
-    noise: Literal["common", "per_row"] = Field(
-        "common",
-        description="common: every row runs every seed (common random numbers, averaged per row); "
-        "per_row: row i runs seed seeds.start + i (the noise is then part of the model)",
-    )
-    on_fail: Literal["error", "worst"] | float = Field(
-        "error", description="metrics of status != ok episodes: error, worst (max over ok episodes), or a number"
-    )
-    parameters: dict[str, DesignParameter] = Field(
-        min_length=1, description="dotted Params path -> [lo, hi] or {bounds, step}"
-    )
-    outputs: list[str] = Field(min_length=1, description="metric columns to analyse")
-
-    @field_validator("on_fail", mode="plain")
-    @classmethod
-    def _on_fail(cls, v: Any) -> Any:
-        """One clear message instead of pydantic's one-per-union-member."""
-        if v in ("error", "worst"):
-            return v
-        try:
-            x = float(v) if not isinstance(v, bool) else None
-        except (TypeError, ValueError):
-            x = None
-        if x is None or not (x == x and abs(x) != float("inf")):
-            raise ValueError("on_fail must be error, worst or a finite number")
-        return x
 
 
 # --------------------------------------------------------------------------- boundary search
@@ -619,6 +292,17 @@ class RaySettings(_Frozen):
     max_task_retries: StrictInt = Field(
         3, ge=-1, description="re-runs of a chunk whose actor died while running it (-1: unlimited)"
     )
+    chunk_timeout_s: float | None = Field(
+        None,
+        gt=0,
+        description="a chunk not returned this long after its actor started it is re-run on a fresh actor "
+        "(an actor's first chunk gets 300 s more for its compile); null: no timeout",
+    )
+    actor_writes: bool = Field(
+        True,
+        description="actors write their parts into the output directory when they can read it (a shared "
+        "filesystem) and the driver commits them; false: parts travel to the driver as bytes",
+    )
 
 
 def _loc_path(loc: Iterable[Any]) -> str:
@@ -661,7 +345,11 @@ class StudyConfig(Params):
     design: DesignConfig | None = Field(None, description="sampling design (sobol | morris | latin); replaces grid/zip")
     seeds: SeedRange = Field(default_factory=SeedRange)
     backend: Literal["jax", "cpu", "ray"] = Field("jax", description="jax (batched), cpu (reference), ray")
-    chunk_size: StrictInt = Field(64, ge=1, description="episodes per Parquet part (execution only)")
+    chunk_size: Literal["auto"] | Annotated[int, Field(strict=True, ge=1)] = Field(
+        "auto",
+        description="episodes per Parquet part (execution only); auto: 64, or on a GPU with the jax backend "
+        "up to 8192 (a small study is one chunk); a partial sweep resumes with its stored size",
+    )
     devices: (
         Literal["all"] | Annotated[int, Field(strict=True, ge=1)] | list[Annotated[int, Field(strict=True, ge=0)]]
     ) = Field(
@@ -720,12 +408,12 @@ class StudyConfig(Params):
                 issues.append(Issue(f"zip.{p}", f"`{p}` is both a grid axis and a zip axis; put it in one of them"))
         issues += self._check_controllers(grid, zipped)
         if self.design is not None:
-            from mcengine.config.design import design_issues  # imports the rollout's structure_key
-
             issues += design_issues(self, base)
 
         if self.boundary is not None:
             issues += self._check_boundary(base, grid, zipped)
+        if self.gradient is not None:
+            issues += self._check_gradient_outputs()
         if not issues:  # the counts need valid axes and a valid design
             issues += self._check_seeds_and_size()
         if issues:
@@ -735,7 +423,7 @@ class StudyConfig(Params):
         object.__setattr__(self, "zip", zipped)
         return self
 
-    # -- helpers used by _check
+    # -- the checks _check runs
 
     def _check_axis_lengths(self) -> list[Issue]:
         """The plan-size limits, from the axes' lengths alone: an axis longer than
@@ -802,29 +490,31 @@ class StudyConfig(Params):
         seen: set[str] = set()
         for i, name in enumerate(self.controllers):
             where = f"controllers[{i}]"
-            if name not in CONTROLLERS and ":" not in name:
-                close = difflib.get_close_matches(name, CONTROLLERS, n=1)
+            if name not in BUILTINS and ":" not in name:
+                close = difflib.get_close_matches(name, BUILTINS, n=1)
                 if close:
                     issues.append(
                         Issue(
                             where,
-                            f"unknown controller {name!r} (did you mean {close[0]!r}?); "
-                            f"known: {', '.join(CONTROLLERS)}",
+                            f"unknown controller {name!r} (did you mean {close[0]!r}?); known: {', '.join(BUILTINS)}",
                         )
                     )
                     continue
-            try:
-                spec = registry.get(name, dofs[0])
-            except registry.UnknownController as e:
-                issues.append(Issue(where, str(e)))
-                continue
+            builtin = BUILTINS.get(name)
+            if builtin is not None:  # known without importing its family (nor JAX)
+                supported: tuple[int, ...] = (builtin.dof,)
+            else:
+                try:  # a plug-in: imported and its shapes checked once (registry.get caches both)
+                    supported = tuple(registry.get(name, dofs[0]).family.dofs)
+                except registry.UnknownController as e:
+                    issues.append(Issue(where, str(e)))
+                    continue
             if name in seen:
                 issues.append(Issue(where, f"controller {name!r} is listed twice"))
             seen.add(name)
-            supported = (spec.dof,) if name in CONTROLLERS else spec.family.dofs
             bad = sorted({d for d in dofs if d not in supported})
             if bad:
-                same = [n for n, s in CONTROLLERS.items() if s.dof == bad[0]]
+                same = [n for n, b in BUILTINS.items() if b.dof == bad[0]]
                 issues.append(
                     Issue(
                         where,
@@ -838,14 +528,16 @@ class StudyConfig(Params):
         issues += self._check_ray()
         return issues
 
+    def _builtin_dofs(self) -> set[int]:
+        """The DOFs of the listed public controllers (known without importing them)."""
+        return {BUILTINS[c].dof for c in self.controllers if c in BUILTINS}
+
     def plan_counts(self) -> tuple[int, int]:
         """``(points, episodes)`` of this config's plan, counted without building it: the
         grid's product (zip as one more axis) or the design's rows (SALib's count: sobol
         ``n (D + 2)`` or ``n (2 D + 2)``, morris ``n (D + 1)``, latin ``n``), times the
         controllers and the seeds (``noise: per_row``: one seed per row)."""
         if self.design is not None:
-            from mcengine.config.design import n_rows
-
             points = n_rows(self.design)
         else:
             points = math.prod(len(v) for v in self.grid.values())
@@ -965,7 +657,7 @@ class StudyConfig(Params):
                 )
             ]
         if solver == "unconstrained" and any(
-            CONTROLLERS[c].family.name == "coupled" for c in self.controllers if c in CONTROLLERS
+            BUILTINS[c].family == "coupled" for c in self.controllers if c in BUILTINS
         ):
             return [
                 Issue(
@@ -1060,26 +752,29 @@ class StudyConfig(Params):
         issues += self._check_condition(b.parsed, grid, zipped)
         return issues
 
+    def _check_gradient_outputs(self) -> list[Issue]:
+        """Each ``gradient.outputs`` name is a metric of the controllers' DOF (with "did you
+        mean"); whether it is differentiable is :func:`mcengine.studies.gradient.check`'s."""
+        dofs = self._builtin_dofs() or {self.plant.dof}
+        return [
+            issue
+            for i, name in enumerate(self.gradient.outputs)
+            if name not in ("status", "t_fail_s", "failed")
+            for issue in [metric_name_issue(f"gradient.outputs[{i}]", name, dofs, self.task.hover_only)]
+            if issue is not None
+        ]
+
     def _check_condition(
         self, cond: Condition, grid: Mapping[str, list[Any]], zipped: Mapping[str, list[Any]]
     ) -> list[Issue]:
         if cond.on_status:
             return []
-        from mcengine.metrics import WINDOWS, metric_columns
+        from mcengine.metrics import WINDOWS
 
-        dofs = sorted({CONTROLLERS[c].dof for c in self.controllers if c in CONTROLLERS})
-        for dof in dofs:
-            cols = metric_columns(dof)
-            if cond.lhs not in cols:
-                close = difflib.get_close_matches(cond.lhs, cols, n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                return [
-                    Issue(
-                        "boundary.condition",
-                        f"{cond.lhs!r} is not a metric of the {dof}-DOF controllers{hint}; "
-                        f"{dof}-DOF metrics: {', '.join(cols)}",
-                    )
-                ]
+        dofs = self._builtin_dofs()
+        unknown = metric_name_issue("boundary.condition", cond.lhs, dofs) if dofs else None
+        if unknown is not None:
+            return [unknown]
         durations = grid.get("duration_s") or zipped.get("duration_s") or [self.duration_s]
         for w in WINDOWS:
             if f"_{w}_" in cond.lhs:
@@ -1095,7 +790,7 @@ class StudyConfig(Params):
                     ]
         return []
 
-    # -- public helpers
+    # -- public methods
 
     def base_params(self) -> Params:
         """The file's Params sections (defaults <- file), before any grid point."""
@@ -1114,74 +809,179 @@ _TICK_KEYS = ("sensor.latency_ms", "controller.latency_ms", "sensor.rate_hz")
 """Keys that :class:`Params` requires to be whole ticks (no continuum to bisect)."""
 
 
-class LeafContext:
-    """A valid base point (a Params dump) for validating many leaf values against it quickly.
-
-    :func:`validate_leaf` with a dict validates the whole :class:`Params` again for each
-    value; with a context only the leaf's section is validated again and the other sections
-    are the base's validated instances (pydantic does not validate those again), with
-    ``Params``' own validator (the cross-section checks) run as always. Same result, same
-    errors, about a quarter of the time: what an axis of 10^5 values needs."""
-
-    def __init__(self, base: dict):
-        self.base = base
-        params = Params.model_validate(base)
-        self.sections = {k: getattr(params, k) for k in Params.model_fields}
-
-    def params(self, point: Mapping[str, Any]) -> Params:
-        """``Params`` of the base with ``point``'s leaves ({dotted path: value}) set, as
-        ``Params.model_validate(base <- point)`` would give (keys that are not leaves are
-        ignored); only the sections ``point`` touches are validated again."""
-        data: dict[str, Any] = dict(self.sections)
-        changed: dict[str, dict[str, Any]] = {}
-        for path, value in point.items():
-            leaf = LEAVES.get(path)
-            if leaf is None:
-                continue
-            if leaf.section is None:
-                data[leaf.name] = value
-            else:
-                changed.setdefault(leaf.section, dict(self.base[leaf.section]))[leaf.name] = value
-        for section, values in changed.items():
-            data[section] = type(self.sections[section]).model_validate(values)
-        return Params.model_validate(data)
-
-    def validate(self, leaf: Leaf, value: Any) -> Any:
-        params = self.params({leaf.path: value})
-        return getattr(params, leaf.name) if leaf.section is None else getattr(getattr(params, leaf.section), leaf.name)
+# --------------------------------------------------------------------------- design checks
 
 
-def validate_leaf(base: dict | LeafContext, leaf: Leaf, value: Any) -> Any:
-    """Validate ``value`` as ``leaf`` in the context of ``base`` (a Params dump, or a
-    :class:`LeafContext` of one for many values); return it typed."""
-    if isinstance(base, LeafContext):
-        return base.validate(leaf, value)
-    data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
-    if leaf.section is None:
-        data[leaf.name] = value
-        return getattr(Params.model_validate(data), leaf.name)
-    data[leaf.section][leaf.name] = value
-    return getattr(getattr(Params.model_validate(data), leaf.section), leaf.name)
+def _numeric_type(leaf) -> type | None:
+    """float or int for a numeric leaf (``float | None`` counts as float), else None."""
+    import types
+    import typing
+
+    ann = leaf.info.annotation
+    if typing.get_origin(ann) in (typing.Union, types.UnionType):
+        rest = [a for a in typing.get_args(ann) if a is not type(None)]
+        ann = rest[0] if len(rest) == 1 else None
+    return ann if ann in (float, int) else None
 
 
-def _strip_value_error(msg: str) -> str:
-    return msg.removeprefix("Value error, ")
+def design_issues(config: StudyConfig, base: dict) -> list[Issue]:
+    """Every problem of ``config.design`` in the context of the whole study (dotted paths).
+
+    Whether a sampled key changes the compiled rollout (a structural key) needs the
+    rollout: :func:`mcengine.studies.preflight.check_runtime` checks it, before any compute."""
+    d = config.design
+    assert d is not None
+    issues: list[Issue] = []
+    if config.grid or config.zip:
+        given = ", ".join([f"grid.{k}" for k in config.grid] + [f"zip.{k}" for k in config.zip])
+        issues.append(
+            Issue(
+                "design",
+                f"a design replaces grid: and zip: (its rows are the points); remove {given} "
+                "or sample them as design.parameters",
+            )
+        )
+    if d.method == "sobol" and (d.n < 4 or d.n & (d.n - 1)):
+        p2 = 1 << max(2, round(math.log2(max(d.n, 1))))
+        issues.append(
+            Issue(
+                "design.n",
+                f"given {d.n}: sobol needs a power of two >= 4 (the Sobol' sequence's balance "
+                f"properties, and the n/4, n/2 convergence prefixes), e.g. {p2}",
+            )
+        )
+    if d.method == "morris" and d.n < 2:
+        issues.append(Issue("design.n", f"given {d.n}: morris needs at least 2 trajectories"))
+    if d.method == "latin" and d.n < 2:
+        issues.append(Issue("design.n", f"given {d.n}: a Latin hypercube needs at least 2 rows"))
+    if d.second_order and d.method != "sobol":
+        issues.append(Issue("design.second_order", f"second-order indices are a sobol option, not {d.method}"))
+    if d.method == "sobol" and d.second_order and len(d.parameters) < 2:
+        issues.append(Issue("design.second_order", "second-order indices need at least 2 parameters"))
+    if d.noise == "per_row" and config.seeds.count != 1:
+        issues.append(
+            Issue(
+                "seeds.count",
+                f"given {config.seeds.count}: with design.noise: per_row, row i runs seed "
+                "seeds.start + i, so seeds.count must be 1 (use noise: common to run every seed on every row)",
+            )
+        )
+
+    for path, p in d.parameters.items():
+        where = f"design.parameters.{path}"
+        leaf = LEAVES.get(path)
+        if leaf is None:
+            issues.append(Issue(where, _unknown_axis_message(path).replace("grid axis", "design parameter")))
+            continue
+        kind = _numeric_type(leaf)
+        if kind is None:
+            issues.append(
+                Issue(
+                    where,
+                    f"`{path}` is not a numeric key ({describe_field(leaf.info, path)}); "
+                    "a design samples numbers only (use a separate study per choice)",
+                )
+            )
+            continue
+        lo, hi = p.bounds
+        if not lo < hi:
+            issues.append(
+                Issue(where, f"bounds {fmt_value([lo, hi])} are empty or inverted; give [lo, hi] with lo < hi")
+            )
+            continue
+        if kind is int and p.step is None:
+            issues.append(Issue(where, f"`{path}` is an integer key; give {{bounds: [lo, hi], step: 1}}"))
+            continue
+        if p.step is not None and p.step > hi - lo:
+            issues.append(
+                Issue(f"{where}.step", f"step {fmt_value(p.step)} is larger than hi - lo = {fmt_value(hi - lo)}")
+            )
+            continue
+        if p.step is not None and d.method == "morris" and n_levels(lo, hi, p.step) < d.levels:
+            issues.append(
+                Issue(
+                    f"{where}.step",
+                    f"gives {n_levels(lo, hi, p.step)} levels, fewer than design.levels = "
+                    f"{d.levels}: some Morris steps would not move it (use a smaller step or fewer levels)",
+                )
+            )
+            continue
+        for name, v in zip(("lo", "hi"), extremes(p)):
+            try:
+                validate_leaf(base, leaf, int(round(v)) if kind is int else v)
+            except ValidationError as e:
+                why = "; ".join(_strip_value_error(x["msg"]) for x in e.errors())
+                issues.append(
+                    Issue(
+                        where,
+                        f"{name} = {fmt_value(v)} is not a valid value: {why} "
+                        f"(allowed: {describe_field(leaf.info, path)})",
+                    )
+                )
+    dofs = config._builtin_dofs() or {config.plant.dof}
+    seen: set[str] = set()
+    for i, name in enumerate(d.outputs):
+        if name in seen:
+            issues.append(Issue(f"design.outputs[{i}]", f"output {name!r} is listed twice"))
+        seen.add(name)
+        if name == "failed":
+            issues.append(
+                Issue(f"design.outputs[{i}]", "`failed` (the failure indicator) is always analysed; do not list it")
+            )
+            continue
+        unknown = metric_name_issue(f"design.outputs[{i}]", name, dofs)
+        if unknown is not None:
+            issues.append(unknown)
+        else:
+            issues += _window_issues(config, i, name)
+    return issues
 
 
-def _unknown_axis_message(path: str) -> str:
-    close = difflib.get_close_matches(path, LEAVES, n=3, cutoff=0.6) if len(path) <= PATH_LIMIT else []
-    shown = shorten(key_text(path), PATH_LIMIT)
-    hint = f"; did you mean {', '.join(close)}?" if close else "."
-    head, _, _ = path.partition(".")
-    model = Params.model_fields.get(head)
-    if model is not None and _is_model(model.annotation):
-        if path == head:
-            return f"`{path}` is a section, not a value; use one of its keys, e.g. {head}.{next(iter(model.annotation.model_fields))}"
-        valid = ", ".join(f"{head}.{k}" for k in model.annotation.model_fields)
-        return f"unknown grid axis `{shown}`{hint} Valid axes in `{head}`: {valid}"
-    sections = ", ".join(k for k, f in Params.model_fields.items() if _is_model(f.annotation))
-    tops = ", ".join(k for k, f in Params.model_fields.items() if not _is_model(f.annotation))
-    return f"unknown grid axis `{shown}`{hint} An axis is `<section>.<key>` with section one of {sections}, or one of: {tops}"
+def _window_issues(config: StudyConfig, i: int, name: str) -> list[Issue]:
+    """An output measured in a window that starts at or after the episode's end is NaN on
+    every row (no tick in the window), so the analysis would have nothing to analyse; the
+    boundary and gradient commands refuse such a metric the same way. With ``duration_s``
+    sampled, its lower bound is the shortest episode."""
+    from mcengine.metrics import METRICS
+
+    windows = {m.window for m in METRICS if m.name == name} - {"all"}
+    sampled = config.design.parameters.get("duration_s")
+    shortest, which = (
+        (sampled.bounds[0], "the lower bound of design.parameters.duration_s")
+        if sampled is not None
+        else (config.duration_s, "duration_s")
+    )
+    for w in sorted(windows):
+        start = getattr(config.task, f"{w}_window_s")[0]
+        if shortest <= start:
+            return [
+                Issue(
+                    f"design.outputs[{i}]",
+                    f"{name!r} is measured in the {w} window, which starts at "
+                    f"task.{w}_window_s[0] = {start:g} s, but {which} = {shortest:g} s ends the episode "
+                    "before it (the output would be NaN on every row); lengthen duration_s or move the window",
+                )
+            ]
+    return []
+
+
+def metric_name_issue(where: str, name: str, dofs: Iterable[int], hover: bool = False) -> Issue | None:
+    """None where ``name`` is a metric column of every DOF in ``dofs`` (``hover``: of the
+    hover task), else the :class:`Issue` naming ``where``, with the closest metric name
+    ("did you mean") and the metrics there are."""
+    from mcengine.metrics import metric_columns
+
+    ds = sorted(set(dofs))
+    allowed = [m for m in metric_columns(ds[0], hover) if all(m in metric_columns(x, hover) for x in ds)]
+    if name in allowed:
+        return None
+    close = difflib.get_close_matches(name, allowed, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    label = "/".join(map(str, ds))
+    return Issue(
+        where,
+        f"{name!r} is not a metric of the {label}-DOF controllers{hint}; {label}-DOF metrics: {', '.join(allowed)}",
+    )
 
 
 # --------------------------------------------------------------------------- pydantic -> Issue

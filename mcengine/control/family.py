@@ -13,7 +13,7 @@ of optax's ``GradientTransformation``; no base class, no hidden state)::
 ``u`` is the actuator force per axis (z[, x, y]) *without* the gravity feed-forward
 ``m_nom g``, which the tick driver adds on z for every controller. ``build`` sees only
 the :class:`StaticView` of the dotted ``Params`` paths the family declares in
-``static_fields``, so the compile key (:func:`structure_key`) is derived from exactly
+``static_fields``, so the compile key (:func:`static_key`) is derived from exactly
 what the static part was built from, never kept by hand. ``switches`` are the
 registry's per-name settings; those named in ``data_switches`` are per-episode data
 (``consts`` reads them; the 2x2 ablation variants share one compile), the rest are
@@ -158,7 +158,7 @@ def static_switches(family: Family, switches: Mapping[str, Any]) -> tuple:
     return tuple(sorted((k, v) for k, v in switches.items() if k not in family.data_switches))
 
 
-def structure_key(family: Family, switches: Mapping[str, Any], params) -> tuple:
+def static_key(family: Family, switches: Mapping[str, Any], params) -> tuple:
     """What forces a separate compile: the family, its static switches and the values
     of its declared static fields (nothing else reaches ``build``)."""
     return (

@@ -12,35 +12,24 @@ to import (any exception, a ``SyntaxError`` included), the name is not
 ``package.module:Name``, or its family's ``init``/``pre``/``post`` raise on, or return
 the wrong structure for, the documented inputs (checked once when it is resolved,
 :func:`mcengine.control.family.check_shapes`: traced, nothing compiled or run).
+
+The public names are data (:data:`BUILTINS`: DOF, family module, switches), so checking
+a config that names only them imports no family and no JAX; a family module is imported
+when its spec is first asked for (:data:`CONTROLLERS`, :func:`get`).
 """
 
 from __future__ import annotations
 
 import importlib
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from importlib.metadata import entry_points
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
-import jax
-
-from mcengine.control.families import (
-    coupled,
-    force_mpc,
-    impedance,
-    lab_pd,
-    preview_adaptive,
-    preview_ekf,
-    preview_mpc,
-)
-from mcengine.control.family import (
-    Family,
-    FamilyShapeError,
-    _one_line,
-    check_shapes,
-    static_view,
-)
+if TYPE_CHECKING:
+    from mcengine.control.family import Family
 
 ENTRY_POINT_GROUP = "mcengine.controllers"
 
@@ -53,33 +42,98 @@ class ControllerSpec:
     switches: MappingProxyType = field(default_factory=lambda: MappingProxyType({}), compare=False)
 
 
-def _spec(name: str, dof: int, family: Family, **switches: Any) -> ControllerSpec:
-    return ControllerSpec(name, dof, family, MappingProxyType(switches))
+class Builtin(NamedTuple):
+    """A public name as data: its DOF, the module of its family under
+    ``mcengine.control.families`` (whose ``FAMILY.name`` it is) and its switches."""
+
+    dof: int
+    family: str
+    switches: Mapping[str, Any] = MappingProxyType({})
 
 
-_SPECS = [
-    _spec("lab_pd", 1, lab_pd.FAMILY),
-    _spec("impedance", 1, impedance.FAMILY),
-    _spec("preview_mpc", 1, preview_mpc.FAMILY),
-    _spec("neither", 1, preview_mpc.FAMILY, preview=False, offset_free=False),
-    _spec("preview_only", 1, preview_mpc.FAMILY, preview=True, offset_free=False),
-    _spec("offset_free_only", 1, preview_mpc.FAMILY, preview=False, offset_free=True),
-    _spec("full", 1, preview_mpc.FAMILY),
-    _spec("force_hard", 1, force_mpc.FAMILY, soft=False),  # SPEC §3.6
-    _spec("force_soft", 1, force_mpc.FAMILY, soft=True),
-    # 3-DOF (SPEC §3.4).
-    _spec("lab_pd_3axis", 3, lab_pd.FAMILY),
-    _spec("axial_only", 3, preview_mpc.FAMILY),
-    _spec("coupled_hard", 3, coupled.FAMILY, rows="hard"),
-    _spec("coupled_soft", 3, coupled.FAMILY, rows="soft"),
-    _spec("no_row", 3, coupled.FAMILY, rows="none"),
-    # Cardiac-rate drift (SPEC §3.5): fixed-frequency preview is preview_mpc at the assumed rate.
-    _spec("preview_fixed", 1, preview_mpc.FAMILY),
-    _spec("preview_adaptive", 1, preview_adaptive.FAMILY),
-    _spec("preview_ekf", 1, preview_ekf.FAMILY),
-]
+def _builtin(dof: int, family: str, **switches: Any) -> Builtin:
+    return Builtin(dof, family, MappingProxyType(switches))
 
-CONTROLLERS: dict[str, ControllerSpec] = {s.name: s for s in _SPECS}
+
+BUILTINS: Mapping[str, Builtin] = MappingProxyType(
+    {
+        "lab_pd": _builtin(1, "lab_pd"),
+        "impedance": _builtin(1, "impedance"),
+        "preview_mpc": _builtin(1, "preview_mpc"),
+        "neither": _builtin(1, "preview_mpc", preview=False, offset_free=False),
+        "preview_only": _builtin(1, "preview_mpc", preview=True, offset_free=False),
+        "offset_free_only": _builtin(1, "preview_mpc", preview=False, offset_free=True),
+        "full": _builtin(1, "preview_mpc"),
+        "force_hard": _builtin(1, "force_mpc", soft=False),  # SPEC §3.6
+        "force_soft": _builtin(1, "force_mpc", soft=True),
+        # 3-DOF (SPEC §3.4).
+        "lab_pd_3axis": _builtin(3, "lab_pd"),
+        "axial_only": _builtin(3, "preview_mpc"),
+        "coupled_hard": _builtin(3, "coupled", rows="hard"),
+        "coupled_soft": _builtin(3, "coupled", rows="soft"),
+        "no_row": _builtin(3, "coupled", rows="none"),
+        # Cardiac-rate drift (SPEC §3.5): fixed-frequency preview is preview_mpc at the assumed rate.
+        "preview_fixed": _builtin(1, "preview_mpc"),
+        "preview_adaptive": _builtin(1, "preview_adaptive"),
+        "preview_ekf": _builtin(1, "preview_ekf"),
+    }
+)
+"""The public names, known without importing a family (nor JAX): what config validation
+needs (names, DOFs, family names). :data:`CONTROLLERS` builds the specs from it."""
+
+
+class _Specs(Mapping[str, ControllerSpec]):
+    """name -> :class:`ControllerSpec` of the public names; a family module (and with it
+    JAX) is imported on the first lookup of a name that uses it, and each spec is built
+    once. Iterating, ``len`` and ``in`` import nothing."""
+
+    def __init__(self, table: Mapping[str, Builtin]):
+        self._table = table
+        self._built: dict[str, ControllerSpec] = {}
+
+    def __getitem__(self, name: str) -> ControllerSpec:
+        spec = self._built.get(name)
+        if spec is None:
+            b = self._table[name]
+            module = importlib.import_module(f"mcengine.control.families.{b.family}")
+            spec = self._built[name] = ControllerSpec(name, b.dof, module.FAMILY, b.switches)
+        return spec
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._table
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._table)
+
+    def __len__(self) -> int:
+        return len(self._table)
+
+    def __repr__(self) -> str:
+        return f"CONTROLLERS({', '.join(self._table)})"
+
+
+CONTROLLERS: Mapping[str, ControllerSpec] = _Specs(BUILTINS)
+
+
+_FAMILY_NAMES = ("Family", "FamilyShapeError", "_one_line", "check_shapes", "static_view")
+
+
+def __getattr__(name: str) -> Any:
+    """The family protocol's names (:mod:`mcengine.control.family`, which imports JAX),
+    imported on first use."""
+    if name in _FAMILY_NAMES:
+        from mcengine.control import family
+
+        value = getattr(family, name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def _family(name: str) -> Any:
+    """:func:`__getattr__` for this module's own code (a global lookup does not call it);
+    a value set on the module (a test's monkeypatch) wins."""
+    return globals()[name] if name in globals() else __getattr__(name)
 
 
 class UnknownController(KeyError):
@@ -95,6 +149,7 @@ class PluginError(UnknownController):
 
 
 def _from_object(name: str, obj: Any, dof: int | None) -> ControllerSpec:
+    Family = _family("Family")
     if isinstance(obj, ControllerSpec):
         return ControllerSpec(name, obj.dof, obj.family, obj.switches)
     if isinstance(obj, Family):
@@ -124,6 +179,7 @@ def _plugin(name: str, dof: int | None) -> ControllerSpec:
             f"controller {name!r}{via}: {what} in {target!r}; expected package.module:Name "
             f"(a module to import and the Family or ControllerSpec in it)"
         )
+    _one_line = _family("_one_line")
     try:
         obj = importlib.import_module(module)
     except ModuleNotFoundError as e:
@@ -154,6 +210,10 @@ def _checked(spec: ControllerSpec, dof: int, params) -> None:
     """Build the family's static part and constants from ``params`` at ``plant.dof = dof``
     and trace its functions on the documented inputs
     (:func:`~mcengine.control.family.check_shapes`)."""
+    import jax
+
+    FamilyShapeError, _one_line = _family("FamilyShapeError"), _family("_one_line")
+    check_shapes, static_view = _family("check_shapes"), _family("static_view")
     fam = spec.family
     p = _params_at(params, dof)
     where = f"controller {spec.name!r}: family {fam.name!r}" + (f" at plant.dof = {dof}" if len(fam.dofs) > 1 else "")

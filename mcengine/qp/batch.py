@@ -1,4 +1,4 @@
-"""Batch QP solve with the exact unconstrained shortcut (issue 14, part 1).
+"""Batch QP solve with the exact unconstrained shortcut.
 
 Every episode of a batch (leading axis B) poses one QP of the same structure
 (OSQP form, see :mod:`mcengine.qp.admm`)::
@@ -186,15 +186,11 @@ def active_rows(n: int, m: int) -> int:
 _LAPACK_SPLIT_FLOP = 200_000
 
 # Platforms whose tier solves a guess with its block's inverse (:func:`_inverse`) instead of
-# two triangular solves with its factor per step; the answers agree to rounding (on one
-# H200 the 1-DOF ablation's outputs were bit for bit the same). On one H100 the batched
-# single-column triangular solves were 22 % of the 1-DOF kernel time at 100 000 episodes, and
-# the inverse made one H200's run 7-10 % faster; on a 2-core CPU it made the 3-DOF coupled
-# groups 1.7x slower (a solve with 48 columns is one matrix per LAPACK chunk, above). Its
-# L⁻ᵀL⁻¹ form (:func:`_inverse`) on the CPU for blocks of up to 32 rows ran the 1-DOF
-# ablation within this VM's noise of the factor (best of 8 interleaved runs 11.80 -> 9.98 s,
-# medians 12.80 -> 12.57 s) and the 3-DOF groups as fast, but compiled 7-40 % longer (the
-# unrolled products), so CPUs keep the factor.
+# two triangular solves with its factor per step; the answers agree to rounding. On a GPU the
+# batched single-column triangular solves are a large share of the kernel time and products
+# with the inverse are cheaper; on the CPU a solve with many columns is one matrix per LAPACK
+# chunk (above), the inverse is no faster and its unrolled products compile longer, so CPUs
+# keep the factor.
 INVERSE_PLATFORMS = ("gpu",)
 
 
@@ -253,7 +249,7 @@ def _factor(bf: BatchFactors, side, rows: int):
     ic = jnp.minimum(idx, m - 1)
     # one gather of the block's elements; S is exactly symmetric (batch_setup), so is M, and
     # jnp.linalg.cholesky's symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
-    # (as S[ic][:, ic] with it, XLA:CPU fused two gathers and two transposes into ~6 µs a QP)
+    # (written as S[ic][:, ic] with it, XLA:CPU fuses two gathers and two transposes, slower)
     M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]], jnp.eye(rows, dtype=bf.S.dtype))
     M = M + _shift(bf) * jnp.eye(rows, dtype=M.dtype)
     return idx.astype(jnp.int32), lax.linalg.cholesky(M, symmetrize_input=False)
@@ -262,8 +258,8 @@ def _factor(bf: BatchFactors, side, rows: int):
 def _inverse(L):
     """The inverse of the shifted block whose Cholesky factor is ``L`` (:func:`_factor`),
     as ``L⁻ᵀ L⁻¹``: one triangular solve with the identity's ``rows`` columns and one
-    product (:data:`INVERSE_PLATFORMS`; a ``cho_solve`` with the identity made two such
-    solves, 19 % of one H200's kernel time at 100 000 1-DOF episodes). A guess's solves
+    product (:data:`INVERSE_PLATFORMS`; a ``cho_solve`` with the identity would make two
+    such solves, each a costly kernel on a GPU). A guess's solves
     (:func:`_solve_guess`) are then products with it, and a cached set's guess needs no
     library call at all. The product runs at full precision (no TF32 for float32)."""
     eye = jnp.eye(L.shape[-1], dtype=L.dtype)
@@ -533,9 +529,8 @@ def solve_batch(
 
         # each round on the rows still without an answer; an accepted row takes the exact
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess.
-        # Unrolled: as one lax.while_loop over the rounds (one compiled round, none once
-        # every row is answered) the 1-DOF ablation ran 1.39x slower on the CPU (8 s
-        # episodes, 120 of them: 20.6 s vs 14.9 s) and compiled no faster (18.4 s vs 17.3 s).
+        # Unrolled: a lax.while_loop over the rounds (one compiled round, none once every
+        # row is answered) runs slower on the CPU and compiles no faster.
         for _ in range(int(active_rounds)):
             out = _compacted(exact, need, cap, (x_u, Ax, l, u, side), (xs, Axs, ys, none, side), cache)
             (xs, Axs, ys, acc, side), cache = out if cache is not None else (out, None)

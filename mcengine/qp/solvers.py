@@ -20,8 +20,8 @@ written once; an unusable solve's warm start is reset. (The CPU reference's OSQP
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -32,22 +32,59 @@ from mcengine.qp import blocks as blocks_mod
 from mcengine.qp.types import is_usable
 
 
-class Settings(NamedTuple):
-    """Static solver settings of one compiled rollout (hashable)."""
+@dataclass(frozen=True)
+class Settings:
+    """The batched QP solver's settings: static in one compiled rollout, hashable, and part
+    of its compile key (:func:`mcengine.rollout.batched.compile_key`).
+
+    :meth:`from_params` reads every solver setting a study can set (the ``controller``
+    fields in :data:`PARAMS`, and nothing else), so a key built from it cannot miss one.
+    ``capacity`` and ``blocks`` follow from the batch and the device (:meth:`for_batch`);
+    they are None in the key, which the batch shape and the platform complete."""
 
     kind: str  # "admm" | "unconstrained"
-    iters: int
-    fail_res: float
-    shortcut: bool
-    capacity: int | None  # ADMM buffer rows per pass (None: the whole batch)
+    iters: int = 50
+    fail_res: float = 1e-4
+    shortcut: bool = True
+    capacity: int | None = None  # ADMM buffer rows per pass (None: the whole batch)
     active_rounds: int = batch.ACTIVE_ROUNDS  # active-set guesses before ADMM (0: none)
     blocks: tuple | None = None  # the QP's independent blocks (blocks.separable_blocks), or None
+    rho: float = 0.03  # ADMM step size (the factors, :func:`setup`)
+    buffer: float = 1.0  # the ADMM buffer as a fraction of the batch (>= 1: the whole batch)
+
+    @classmethod
+    def from_params(cls, params, qp) -> Settings | None:
+        """The settings of a structure whose QP is ``qp`` (None: no QP, no solver)."""
+        if qp is None:
+            return None
+        kind = params.controller.solver or "admm"
+        if kind == "osqp":
+            raise ValueError(
+                "controller.solver=osqp is the CPU reference solver; backend=jax solves "
+                "with admm (default) or unconstrained"
+            )
+        c = params.controller
+        return cls(kind=kind, **{name: getattr(c, field) for name, field in PARAMS.items()})
+
+    def for_batch(self, capacity: int | None, blocks: tuple | None) -> Settings:
+        """These settings with the batch's ADMM buffer rows and the QP's blocks."""
+        return replace(self, capacity=capacity, blocks=blocks)
 
 
-# Where a separable QP is solved block by block. On the 2-core CPU the 3-DOF noise workload's
-# QP groups ran 1.25x faster split (benchmarks/ab_bench.py, 150 x 2 s episodes); on one H200 at
-# 15 000 episodes the split ran 5 % slower (30.75 vs 29.16 s: the two blocks' pipelines are
-# twice the small kernels) and compiled 26 % longer, so GPUs solve the QP whole.
+# Each solver setting read from ``Params.controller`` (Settings field: controller field).
+PARAMS = {
+    "iters": "admm_iters",
+    "fail_res": "admm_fail_res",
+    "shortcut": "qp_shortcut",
+    "active_rounds": "qp_active_set_rounds",
+    "rho": "admm_rho",
+    "buffer": "admm_buffer",
+}
+
+
+# Where a separable QP is solved block by block: on the CPU each block takes the cheapest
+# tier that answers it, which is faster; on a GPU the two blocks' pipelines are twice the
+# small kernels, slower to run and to compile, so GPUs solve the QP whole.
 SPLIT_PLATFORMS = ("cpu",)
 
 

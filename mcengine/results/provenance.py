@@ -130,17 +130,38 @@ def _jax_state(backend: str) -> dict[str, Any]:
     }
 
 
+def mcengine_version() -> str | None:
+    """The installed mcengine's version (its package metadata), None where it is not installed."""
+    return _version("mcengine")
+
+
+def float64_state(backend: str, config: StudyConfig | None = None) -> dict[str, Any]:
+    """Whether the arithmetic was float64: always on the CPU reference (also under ray with
+    ``ray.inner_backend: cpu``); on the batched
+    path the config's ``dtype`` (each rollout scopes ``jax_enable_x64`` to it), or, where a
+    ``grid``/``zip`` axis varies ``dtype``, ``float64: null`` and the ``dtypes`` used."""
+    numerics = config.numerics_backend if config is not None else backend
+    if numerics == "cpu":
+        return {"float64": True}
+    if config is None:
+        return {"float64": None}
+    axis = config.grid.get("dtype") or config.zip.get("dtype")
+    dtypes = sorted(set(axis)) if axis else [config.dtype]
+    if len(dtypes) == 1:
+        return {"float64": dtypes[0] == "float64"}
+    return {"float64": None, "dtypes": dtypes}
+
+
 def collect(backend: str, config: StudyConfig | None = None) -> dict[str, Any]:
     """Software, code and device facts for a sweep (call after the first chunk ran).
 
     With ``config``, also ``traces``: :func:`trace_files` (``{path: sha256}``) where the
-    config reads recorded traces, so a result names the exact trace contents it came from."""
-    import mcengine
-
+    config reads recorded traces, so a result names the exact trace contents it came from;
+    ``float64``: whether the arithmetic was double (:func:`float64_state`)."""
     traces = trace_files(config) if config is not None else {}
     return {
         **({"traces": traces} if traces else {}),
-        "mcengine_version": getattr(mcengine, "__version__", None),
+        "mcengine_version": mcengine_version(),
         "git_commit": git_commit(),
         "git_dirty": git_dirty(),
         "python": platform.python_version(),
@@ -148,6 +169,7 @@ def collect(backend: str, config: StudyConfig | None = None) -> dict[str, Any]:
         "versions": {name: _version(name) for name in PACKAGES},
         "backend": backend,
         **_jax_state(backend),
+        **float64_state(backend, config),
     }
 
 

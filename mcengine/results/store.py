@@ -70,9 +70,9 @@ import json
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import pandas as pd
@@ -118,24 +118,53 @@ class RunnerOutputError(RuntimeError):
     """The episode runner returned something that is not one row per spec."""
 
 
-def write_table(df: pd.DataFrame, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
-    """Write one Parquet table atomically (temp file in the same directory, fsync, rename)."""
+def atomic_write(path: str | Path, data: bytes | Callable[[BinaryIO], object], dir_fd: int | None = None) -> Path:
+    """Write ``path`` atomically: ``data`` (bytes, or a function writing to the open file)
+    into a temporary file in the same directory, fsynced, renamed over ``path`` and the
+    directory fsynced (``dir_fd``: an open descriptor of it, else it is opened for that).
+    A crash leaves the old file or the new one, never a part of either; the temporary
+    file (``.tmp-<name>.<pid>``) is removed on failure."""
     path = Path(path)
-    table = pa.Table.from_pandas(df, preserve_index=False)
-    if metadata:
-        table = table.replace_schema_metadata(
-            {**(table.schema.metadata or {}), **{k.encode(): v.encode() for k, v in metadata.items()}}
-        )
     tmp = path.with_name(f"{TMP_PREFIX}{path.name}.{os.getpid()}")
     try:
         with open(tmp, "wb") as f:
-            pq.write_table(table, f)
+            if callable(data):
+                data(f)
+            else:
+                f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+    if dir_fd is not None:
+        _fsync_dir(dir_fd)
+    else:
+        fd = os.open(path.parent, os.O_RDONLY)
+        try:
+            _fsync_dir(fd)
+        finally:
+            os.close(fd)
     return path
+
+
+def write_table(df: pd.DataFrame, path: str | Path, metadata: Mapping[str, str] | None = None) -> Path:
+    """Write one Parquet table atomically (:func:`atomic_write`). Without ``metadata`` as
+    ``df.to_parquet(index=False)`` writes it (``df.attrs`` kept, read back by
+    ``pd.read_parquet``); with it, the table without the index and ``metadata`` added to
+    its schema's."""
+
+    def write(f: BinaryIO) -> None:
+        if metadata is None:
+            df.to_parquet(f, index=False)
+            return
+        table = pa.Table.from_pandas(df, preserve_index=False)
+        table = table.replace_schema_metadata(
+            {**(table.schema.metadata or {}), **{k.encode(): v.encode() for k, v in metadata.items()}}
+        )
+        pq.write_table(table, f)
+
+    return atomic_write(path, write)
 
 
 def part_name(index: int) -> str:
@@ -202,7 +231,8 @@ def chunk_table(
         for key in ("episode_id", "controller", "seed"):
             if key in row and _py(row[key]) != getattr(spec, key):
                 raise RunnerOutputError(
-                    f"runner row {key}={row[key]!r} does not match episode {spec.episode_id} ({key}={getattr(spec, key)!r}); rows must come back in spec order"
+                    f"runner row {key}={row[key]!r} does not match episode {spec.episode_id} "
+                    f"({key}={getattr(spec, key)!r}); rows must come back in spec order"
                 )
         for key in row:
             if key not in fixed:
@@ -527,7 +557,10 @@ def verify_dataset(directory: str | Path) -> str:
         raise _problems_error(d, problems)
     rows = sum(e["rows"] for e in listed.values())
     checks = "no checksums (format 1)" if "parts" not in m else "checksums match"
-    return f"{d}: complete, {len(listed)}/{m['n_chunks']} parts, {rows} rows, config hash {m['config_hash'][:12]}…, {checks}"
+    return (
+        f"{d}: complete, {len(listed)}/{m['n_chunks']} parts, {rows} rows, "
+        f"config hash {m['config_hash'][:12]}…, {checks}"
+    )
 
 
 # --------------------------------------------------------------------------- the store
@@ -540,10 +573,11 @@ class SweepStore:
     two sweeps cannot both pass the checks); :meth:`start` writes the manifest before any
     compute. Every OS error on the way is a ResultsDirError naming the path."""
 
-    def __init__(self, out_dir: str | Path, plan: Plan, force: bool = False):
+    def __init__(self, out_dir: str | Path, plan: Plan, force: bool = False, adopt_chunk_size: bool = False):
         self.dir = Path(out_dir)
         self.plan = plan
         self.force = force
+        self.adopt_chunk_size = adopt_chunk_size  # chunk_size: auto -- a partial sweep resumes with its own
         self.config_hash = provenance.config_hash(plan.config)
         self.axis_types = axis_types(plan)
         self.manifest: dict[str, Any] | None = None
@@ -593,7 +627,8 @@ class SweepStore:
         foreign = [n for n in names if not (PART_RE.match(n) or n == MANIFEST_NAME or n.startswith(HIDDEN))]
         if foreign:
             raise ResultsDirError(
-                f"{self.dir} holds files that are not part of an mcengine results dataset ({', '.join(sorted(foreign)[:5])}); "
+                f"{self.dir} holds files that are not part of an mcengine results dataset "
+                f"({', '.join(sorted(foreign)[:5])}); "
                 "pandas.read_parquet(DIR) would try to read them. Use an empty or new --out DIR"
             )
         parts = [n for n in names if PART_RE.match(n)]
@@ -627,12 +662,13 @@ class SweepStore:
             done = self._verify_parts(stored_plan, record=False)
             if self._clear:
                 return
-            if len(done) == stored_plan.n_chunks:  # complete: just read it back
+            if len(done) == stored_plan.n_chunks or self.adopt_chunk_size:  # complete, or chunk_size: auto
                 self.plan = stored_plan
             else:
                 self.manifest = None
                 self._fail(
-                    f"holds a partial sweep ({len(done)}/{stored_plan.n_chunks} chunks) written with chunk_size={stored_chunk}, "
+                    f"holds a partial sweep ({len(done)}/{stored_plan.n_chunks} chunks) "
+                    f"written with chunk_size={stored_chunk}, "
                     f"not {self.plan.chunk_size}",
                     f"rerun with chunk_size={stored_chunk} to resume it, or --force to start over",
                 )
@@ -766,8 +802,6 @@ class SweepStore:
             self._write_manifest()
 
     def _new_manifest(self) -> dict[str, Any]:
-        import mcengine
-
         return {
             "format": FORMAT,
             "study": self.plan.config.study,
@@ -780,21 +814,12 @@ class SweepStore:
             "complete": False,
             "parts": {},
             "git_commit": provenance.git_commit(),
-            "mcengine_version": getattr(mcengine, "__version__", None),
+            "mcengine_version": provenance.mcengine_version(),
             "created_at": provenance.now(),
         }
 
     def _atomic_write(self, name: str, data: bytes) -> None:
-        tmp = self.dir / f"{TMP_PREFIX}{name}.{os.getpid()}"
-        try:
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.dir / name)
-        finally:
-            tmp.unlink(missing_ok=True)
-        _fsync_dir(self._dir_fd)
+        atomic_write(self.dir / name, data, self._dir_fd)
 
     def _write_manifest(self, extra: Mapping[str, Any] | None = None) -> None:
         m = self.manifest if self.manifest is not None else self._new_manifest()

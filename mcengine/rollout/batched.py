@@ -12,19 +12,34 @@ batch costs a fixed part plus about a millisecond or two per distinct point. Tim
 nothing accumulates a float time. ``Params.dtype = "float32"`` runs a group in single
 precision (:class:`~mcengine.rollout.precision.Precision`).
 
-One compiled function per (structure, batch layout): a ``lax.scan`` over ticks whose
-body steps the family's Shared recursion once per distinct design (:class:`Designs`; the
-exosystem KF's covariance), runs the tick driver's ``pre`` vmapped over the batch, then
-the QP solver on the whole batch, then ``post`` and the MJX step vmapped again. Failures (QP infeasible,
-divergence) set a per-episode status and freeze that episode's metrics without
-stopping the batch.
+One compiled program per (structure, batch layout), keyed by :func:`compile_key` and the
+batch shape: a ``lax.scan`` over ticks whose body steps the family's Shared recursion once
+per distinct set of its constants (:class:`SharedGroups`; the exosystem KF's covariance),
+runs the tick driver's ``pre`` vmapped over the batch, then the QP solver on the whole
+batch, then ``post`` and the MJX step vmapped again. Failures (QP infeasible, divergence)
+set a per-episode status and freeze that episode's metrics without stopping the batch.
+
+Shapes and compiles: a group is padded to a :class:`BatchShape` the caller may give per
+compile key (:func:`options`, ``shapes``; the sweep gives each structure the most of its
+episodes, and of its distinct (controller, point) pairs, in any chunk), so the short last
+chunk of a structure runs the program the others compiled; the padding rows are copies
+of the group's first episode (and of its first set of Shared constants) and never reach
+a row. Each program is lowered and compiled once per process (:func:`program`, held
+in :data:`_programs`), ahead of time, so its compile is timed and reported apart from
+its run; :func:`run_batch` prepares every group first, then compiles each while the
+groups before it run (dispatch is asynchronous) and reads every result back at the end.
 """
 
 from __future__ import annotations
 
 import math
+import threading
+import time
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from contextvars import ContextVar
+from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, NamedTuple
 
@@ -40,16 +55,18 @@ from mcengine.plant import fields, mjx_plant
 from mcengine.qp import solvers
 from mcengine.rollout import devices as devices_mod
 from mcengine.rollout import tick, xla_options
+from mcengine.rollout.compiled import ProgramCache
 from mcengine.rollout.precision import Precision, cast_args, float64
 from mcengine.scenario import surface as surf
 
 
-class Designs(NamedTuple):
-    """The distinct designs of a family's Shared recursion in a batch
-    (:func:`tick.design_consts`; the exosystem KF's covariance): run once per design."""
+class SharedGroups(NamedTuple):
+    """The distinct constants of a family's Shared recursion in a batch
+    (:func:`tick.shared_consts`; the exosystem KF's covariance): the recursion runs once
+    per distinct set, and each episode reads its set's output."""
 
-    consts: Any  # (D, ...) each design's constants (replicated over devices)
-    index: Any  # (B,) int32: each episode's design
+    consts: Any  # (D, ...) each set's constants (replicated over devices)
+    index: Any  # (B,) int32: each episode's set
 
 
 class Carry(NamedTuple):
@@ -60,39 +77,36 @@ class Carry(NamedTuple):
     n_admm: jnp.ndarray  # (B,) live ticks whose QP needed the ADMM (the shortcut did not apply)
 
 
-def solver_kind(params: Params, S: tick.Structure) -> str:
-    if S.qp is None:
-        return "none"
-    solver = params.controller.solver or "admm"
-    if solver == "osqp":
-        raise ValueError(
-            "controller.solver=osqp is the CPU reference solver; backend=jax solves "
-            "with admm (default) or unconstrained"
-        )
-    return solver
+class GroupStructure(NamedTuple):
+    """What a group of episodes shares, built once per (Params, controller): its compile
+    key (:func:`compile_key`), the tick driver's :class:`~mcengine.rollout.tick.Structure`
+    and the batched solver's settings (None: the family has no QP)."""
+
+    key: tuple
+    st: tick.Structure
+    solver: solvers.Settings | None
 
 
 @lru_cache(maxsize=4096)
-def structure_key(params: Params, controller: str):
-    """Episodes with equal keys share one compiled rollout."""
-    spec = registry.get(controller, params.plant.dof)
-    c = params.controller
-    S = tick.make_structure(params, spec)
-    return (
-        S.key,
+def group_structure(params: Params, controller: str) -> GroupStructure:
+    st = tick.make_structure(params, registry.get(controller, params.plant.dof))
+    solver = solvers.Settings.from_params(params, st.qp)
+    key = (
+        st.key,
         params.plant.tip,
         params.duration_s,
         params.task.hover_only,
-        solver_kind(params, S),
-        c.admm_iters,
-        c.admm_rho,
-        c.admm_fail_res,
-        c.qp_shortcut,
-        c.admm_buffer,
-        c.qp_active_set_rounds,
+        solver,
         params.dtype,
         surf.table_key(params.surface, params.plant.timestep_s),
     )
+    return GroupStructure(key, st, solver)
+
+
+def compile_key(params: Params, controller: str) -> tuple:
+    """What one compiled rollout is keyed on (with the batch shape): episodes with equal keys
+    share it. Every solver setting is in it through :class:`~mcengine.qp.solvers.Settings`."""
+    return group_structure(params, controller).key
 
 
 class Static(NamedTuple):
@@ -105,18 +119,18 @@ class Static(NamedTuple):
     record: bool = False  # also return every tick's raw trace (``mcengine run``)
 
 
-def _tick(S: Static, model, model_axes, ec, cc, factors, designs, ds, c: Carry, k):
-    st, idx = S.structure, S.idx
+def _tick(static: Static, model, model_axes, ec, cc, factors, shared, sh_state, c: Carry, k):
+    st, idx = static.structure, static.idx
     rd = jax.vmap(lambda d: tick.Reading(*mjx_plant.read(idx, d), mjx_plant.tip_force(idx, d)))(c.data)
-    shared = None
-    if designs is not None:  # the Shared recursion once per design, its output per episode
-        ds, out = jax.vmap(lambda dc, d: tick.design_step(st, dc, d, k))(designs.consts, ds)
-        shared = jax.tree.map(lambda x: x[designs.index], out)
-    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r, sh: tick.pre(st, a, b, t_, r, k, sh))(cc, ec, c.ts, rd, shared)
+    sh_out = None
+    if shared is not None:  # the Shared recursion once per distinct set, its output per episode
+        sh_state, out = jax.vmap(lambda sc, s: tick.shared_step(st, sc, s, k))(shared.consts, sh_state)
+        sh_out = jax.tree.map(lambda x: x[shared.index], out)
+    ts, qp, u_direct, rd = jax.vmap(lambda a, b, t_, r, sh: tick.pre(st, a, b, t_, r, k, sh))(cc, ec, c.ts, rd, sh_out)
     warm, x, usable, n_admm = c.qp, None, jnp.ones(rd.p.shape[0], bool), c.n_admm
     if st.qp is not None:
         active = ts.status == tick.STATUS_OK
-        x, warm, usable, used_admm = solvers.solve(S.solver, factors, qp, c.qp, active)
+        x, warm, usable, used_admm = solvers.solve(static.solver, factors, qp, c.qp, active)
         n_admm = n_admm + (used_admm & active)
     ts, u_cmd, servo, aux = jax.vmap(lambda a, b, t_, ud, xx, us: tick.post(st, a, b, t_, ud, xx, us, k))(
         cc, ec, ts, u_direct, x, usable
@@ -132,7 +146,7 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, designs, ds, c: Carry, 
     )
     acc = jax.vmap(metrics.update)(c.acc, ec.win, ec.v_budget, sig, live)
     ys = None
-    if S.record:  # the raw per-tick record, the same fields as the CPU path's trace
+    if static.record:  # the raw per-tick record, the same fields as the CPU path's trace
         ys = {
             "p": rd.p,
             "v": rd.v,
@@ -145,29 +159,32 @@ def _tick(S: Static, model, model_axes, ec, cc, factors, designs, ds, c: Carry, 
             "slack": aux.slack,
             "fallback": aux.fallback,
         }
-    return Carry(data, ts, acc, warm, n_admm), ds, ys
+    return Carry(data, ts, acc, warm, n_admm), sh_state, ys
 
 
 @lru_cache(maxsize=32)
-def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
+def _compiled(static: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
     """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
     On several devices each runs the whole scan on its shard of the batch (shard_map)."""
 
-    def rollout(model, ec, cc, init: Carry, factors, designs):
-        ds0 = None if designs is None else jax.vmap(lambda dc: tick.design_init(S.structure, dc))(designs.consts)
+    def rollout(model, ec, cc, init: Carry, factors, shared):
+        sh0 = None
+        if shared is not None:
+            sh0 = jax.vmap(lambda sc: tick.shared_init(static.structure, sc))(shared.consts)
 
-        def body(cd, k):
-            c, ds, ys = _tick(S, model, model_axes.value, ec, cc, factors, designs, cd[1], cd[0], k)
-            return (c, ds), ys
+        def body(carry, k):
+            c, sh_state = carry
+            c, sh_state, ys = _tick(static, model, model_axes.value, ec, cc, factors, shared, sh_state, c, k)
+            return (c, sh_state), ys
 
-        (final, _), ys = jax.lax.scan(body, (init, ds0), jnp.arange(S.n_steps))
-        return (final, ys) if S.record else final
+        (final, _), ys = jax.lax.scan(body, (init, sh0), jnp.arange(static.n_steps))
+        return (final, ys) if static.record else final
 
     if mesh.value is None:
         return jax.jit(rollout, compiler_options=xla_options.of_devices())
     b = PartitionSpec(devices_mod.AXIS)
-    out = (b, PartitionSpec(None, devices_mod.AXIS)) if S.record else b
-    specs = _in_specs(model_axes.value, S.structure.family.shared is not None)
+    out = (b, PartitionSpec(None, devices_mod.AXIS)) if static.record else b
+    specs = _in_specs(model_axes.value, static.structure.family.shared is not None)
     return jax.jit(
         jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False),
         compiler_options=xla_options.of_devices(list(mesh.value.devices.flat)),
@@ -175,23 +192,23 @@ def _compiled(S: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
 
 
 def _in_specs(model_axes, shared: bool):
-    """(model, ec, cc, carry, factors, designs): batch-sharded or replicated (a design's
-    constants are replicated, each episode's design index sharded with the batch)."""
+    """(model, ec, cc, carry, factors, shared): batch-sharded or replicated (the Shared
+    constants are replicated, each episode's index into them sharded with the batch)."""
     b, rep = PartitionSpec(devices_mod.AXIS), PartitionSpec()
     model_spec = (
         rep
         if model_axes is None
         else jax.tree.map(lambda ax: rep if ax is None else b, model_axes, is_leaf=lambda x: x is None)
     )
-    return (model_spec, b, b, b, rep, Designs(rep, b) if shared else rep)
+    return (model_spec, b, b, b, rep, SharedGroups(rep, b) if shared else rep)
 
 
 def _place(args, model_axes, mesh):
     """Put each argument on the mesh as the rollout's shard_map expects it."""
     out = []
     for a, spec in zip(args, _in_specs(model_axes, args[-1] is not None)):
-        if isinstance(spec, Designs):
-            out.append(Designs(*(jax.device_put(x, NamedSharding(mesh, sp)) for x, sp in zip(a, spec))))
+        if isinstance(spec, SharedGroups):
+            out.append(SharedGroups(*(jax.device_put(x, NamedSharding(mesh, sp)) for x, sp in zip(a, spec))))
         elif isinstance(spec, PartitionSpec):
             out.append(jax.device_put(a, NamedSharding(mesh, spec)))
         else:  # the model: one spec per leaf
@@ -212,13 +229,37 @@ def _interleaved(n: int, n_devices: int) -> list[int]:
     return [i for d in range(n_devices) for i in range(d, n, n_devices)]
 
 
-def _pad(tree, n: int):
-    """Append copies of the first episode so the leading (batch) axis has length ``n``."""
+class BatchShape(NamedTuple):
+    """The leading axes a group's program is compiled for, each at least what the group
+    needs: ``rows`` episodes, ``shared`` sets of Shared-recursion constants (the family's
+    :class:`~mcengine.control.family.Shared`; at most one per (controller, point))."""
+
+    rows: int
+    shared: int = 1
+
+
+def batch_rows(n: int, rows: int | None = None, n_devices: int = 1) -> int:
+    """Rows of the batch that runs ``n`` episodes: at least ``rows`` (the shape the group's
+    program is compiled for), a multiple of the device count. A lone episode keeps its
+    batch of one (see :func:`_padded_axis`)."""
+    return devices_mod.padded(_padded_axis(n, rows), n_devices)
+
+
+def _padded_axis(n: int, to: int | None) -> int:
+    """The length a batched axis of ``n`` is padded to for a program compiled at ``to``.
+    An axis of one stays one: XLA compiles a unit batch axis as no axis at all (a batched
+    product becomes a plain one), whose rounding differs from a batch's, so padding it
+    would change the episode's numbers; axes of two or more round alike at any length."""
+    return n if n < 2 or to is None else max(n, to)
+
+
+def _pad_rows(tree, n: int):
+    """Append copies of the first row so every leaf's leading axis has length ``n``."""
 
     def pad(x):
+        x = np.asarray(x)
         extra = n - x.shape[0]
-        xp = np if isinstance(x, np.ndarray) else jnp
-        return x if extra == 0 else xp.concatenate([x, xp.broadcast_to(x[:1], (extra,) + x.shape[1:])])
+        return x if extra <= 0 else np.concatenate([x, np.broadcast_to(x[:1], (extra,) + x.shape[1:])])
 
     return jax.tree.map(pad, tree)
 
@@ -246,7 +287,7 @@ def _stack(trees):
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
 
 
-def _init_batch(S: tick.Structure, points, seeds, settings):
+def _init_batch(st: tick.Structure, points, seeds, settings):
     """Batched initial carry of a group: ``points`` is one (params, spec) per distinct
     (point, controller), ``seeds`` (point index, seed) per episode. The world constants
     (:func:`tick.point_consts`) and the family's constants are built per point on the
@@ -263,7 +304,7 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     sel = np.asarray([i for i, _ in seeds], dtype=np.intp)
     seed = np.asarray([s for _, s in seeds])
     pcs = [tick.point_consts(p) for p, _ in points]
-    ccs = [spec.family.consts(p, S.static, spec.switches) for p, spec in points]
+    ccs = [spec.family.consts(p, st.static, spec.switches) for p, spec in points]
     pc, cc = _stack(pcs), _stack(ccs)  # one row per point; episode e reads row sel[e]
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
@@ -271,19 +312,19 @@ def _init_batch(S: tick.Structure, points, seeds, settings):
     parts, perm = [], []
     for kind, members in kinds.items():
         m = slice(None) if len(kinds) == 1 else np.asarray(members, dtype=np.intp)
-        parts.append(tick.initial_batch(S, pc, cc, seed[m], kind, rows=sel[m]))
+        parts.append(tick.initial_batch(st, pc, cc, seed[m], kind, rows=sel[m]))
         perm += members
     if len(parts) == 1:
         ec, ts, tip0, s0, sdot0 = parts[0]
     else:
         inv = np.argsort(np.asarray(perm))
         ec, ts, tip0, s0, sdot0 = jax.tree.map(lambda *xs: np.concatenate(xs)[inv], *parts)
-    qp_shape = None if settings is None or settings.kind != "admm" else (S.qp.P.shape[0], S.qp.A.shape[0])
+    qp_shape = None if settings is None or settings.kind != "admm" else (st.qp.P.shape[0], st.qp.A.shape[0])
     acc, qstate = _fresh_program(settings, qp_shape, n)()
-    designs = _designs(S, ccs, pcs, sel)
-    if designs is not None:  # the rollout steps the Shared state once per design, not per episode
-        ts = ts._replace(design=None)
-    return ec, (cc, sel), Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), designs
+    shared = _shared_groups(st, ccs, pcs, sel)
+    if shared is not None:  # the rollout steps the Shared state once per distinct set, not per episode
+        ts = ts._replace(shared=None)
+    return ec, (cc, sel), Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), shared
 
 
 @jax.jit
@@ -298,54 +339,76 @@ def _reset_program(idx):
     return jax.jit(jax.vmap(lambda d, a, b, c: mjx_plant.reset(d, idx, a, b, c), in_axes=(None, 0, 0, 0)))
 
 
-def _designs(S: tick.Structure, ccs, pcs, sel) -> Designs | None:
-    """The distinct designs of the family's Shared recursion among the points (compared
-    bit for bit on the host) and each episode's design (None: no recursion)."""
-    if S.family.shared is None:
+def _shared_groups(st: tick.Structure, ccs, pcs, sel) -> SharedGroups | None:
+    """The distinct constants of the family's Shared recursion among the points (compared
+    bit for bit on the host) and each episode's index into them (None: no recursion)."""
+    if st.family.shared is None:
         return None
     table: dict[tuple, int] = {}
     consts, of_point = [], []
     for c, p in zip(ccs, pcs):
-        dc = tick.design_consts(S, c, p.sensor)
-        key = tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in jax.tree.leaves(dc))
+        sc = tick.shared_consts(st, c, p.sensor)
+        key = tuple((np.asarray(x).dtype.str, np.shape(x), np.asarray(x).tobytes()) for x in jax.tree.leaves(sc))
         if key not in table:
             table[key] = len(consts)
-            consts.append(dc)
+            consts.append(sc)
         of_point.append(table[key])
     stacked = jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *consts)
-    return Designs(stacked, np.asarray(of_point, dtype=np.int32)[sel])
+    return SharedGroups(stacked, np.asarray(of_point, dtype=np.int32)[sel])
 
 
 class Prepared(NamedTuple):
     """A group ready to run: the jitted batch function, its arguments, the episode order."""
 
-    fn: Any
+    fn: Any  # Precision(jit): call it, or lower it (``program`` compiles it once per process)
     args: tuple
-    specs: Sequence  # the group's episodes in batch order
+    specs: Sequence  # the group's episodes in batch order (the batch's first len(specs) rows)
     order: list[int]  # their positions in the group as given
+    program_key: tuple = ()  # what the compiled program depends on (compile key, batch layout)
+    description: str = ""  # the structure and batch shape, for "compiling ..." notes
 
 
 def admm_capacity(buffer: float, episodes: int, n_devices: int = 1) -> int | None:
     """Rows of the ADMM buffer (``controller.admm_buffer`` of the batch each device runs,
-    its shard); None: one full pass. Per shard, not per group: on two CPU devices the
-    3-DOF noise bench ran 1.15x faster with it (49.8 -> 43.3 s, rows bit-identical)."""
+    its shard); None: one full pass. Per shard, not per group: each device compacts its
+    own rows, so a buffer sized on the group would be too large on every shard."""
     if buffer >= 1.0:
         return None
     return max(1, math.ceil(buffer * (devices_mod.padded(episodes, n_devices) // n_devices)))
 
 
+def describe(controllers: Sequence[str], st: tick.Structure, rows: int, dtype: str) -> str:
+    """``name[, name…] (dof-DOF, rows episodes, dtype)`` of a group's compiled program."""
+    names = ", ".join(dict.fromkeys(controllers))
+    return f"{names} ({st.dof}-DOF, {rows} episode{'' if rows == 1 else 's'}, {dtype})"
+
+
 @float64
-def prepare_group(specs: Sequence, structure_params: Params, record: bool = False, devices: Any = "all") -> Prepared:
+def prepare_group(
+    specs: Sequence,
+    structure_params: Params,
+    record: bool = False,
+    devices: Any = "all",
+    shape: BatchShape | None = None,
+    group: GroupStructure | None = None,
+) -> Prepared:
     """Models, initial carries and solver factors for episodes sharing one structure.
 
     The episodes are reordered point by point (``Prepared.specs`` is that order). On
-    several devices that order is interleaved (:func:`_interleaved`) and the batch is padded
-    to a multiple of their count (rows beyond ``len(Prepared.specs)`` are padding).
+    several devices that order is interleaved (:func:`_interleaved`). The batch is padded
+    with copies of its first episode to :func:`batch_rows` (``shape.rows``, a multiple of
+    the device count; rows beyond ``len(Prepared.specs)`` are padding) and the Shared
+    constants to ``shape.shared`` sets (copies of the first, which no episode reads); an
+    axis of one is not padded (:func:`_padded_axis`). ``group``: the
+    :func:`group_structure` of ``(structure_params, specs[0].controller)``, if already built.
     """
     dof = structure_params.plant.dof
-    S = tick.make_structure(structure_params, registry.get(specs[0].controller, dof))
-    solver = solver_kind(structure_params, S)
-    key = structure_key(structure_params, specs[0].controller)
+    group = group or group_structure(structure_params, specs[0].controller)
+    st = group.st
+    spec_of = {specs[0].controller: st.spec}  # one registry look-up per controller
+    for s in specs:
+        if s.controller not in spec_of:
+            spec_of[s.controller] = registry.get(s.controller, dof)
     # The episodes of one point usually share one Params object: hash and compare each
     # distinct object once, not once per episode.
     by_object: dict[tuple, list[int]] = defaultdict(list)
@@ -365,25 +428,30 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     order, plant_of, per_point, seeds = [], [], [], []
     for j, ((params, controller), members) in enumerate(points.items()):
         members.sort()  # spec order within a point
-        per_point.append((params, registry.get(controller, dof)))
+        per_point.append((params, spec_of[controller]))
         seeds += [(j, specs[i].seed) for i in members]
         order += members
         plant_of += [plant_row[id(specs[i].params)] for i in members]
     factors, settings = None, None
-    c = structure_params.controller
     mesh = devices_mod.mesh(devices)
+    n_devices = 1 if mesh is None else mesh.size
     if mesh is not None:  # each device's shard a strided sample of the points, not a run of them
         perm = _interleaved(len(order), mesh.size)
         order, plant_of, seeds = ([x[i] for i in perm] for x in (order, plant_of, seeds))
-    if solver != "none":
+    n = batch_rows(len(order), None if shape is None else shape.rows, n_devices)
+    # padding rows: copies of the first episode (its seed, its point, its plant)
+    plant_of += plant_of[:1] * (n - len(order))
+    seeds += seeds[:1] * (n - len(order))
+    if group.solver is not None:
+        sv = group.solver
         platform = devices_mod.local_devices(devices)[0].platform
-        blocks = solvers.qp_blocks(S.qp.P, S.qp.A, solver, c.qp_shortcut, platform)
-        factors = solvers.setup(S.qp.P, S.qp.A, solver, c.admm_rho, blocks)
-        capacity = admm_capacity(c.admm_buffer, len(order), 1 if mesh is None else mesh.size)
-        settings = solvers.Settings(
-            solver, c.admm_iters, c.admm_fail_res, c.qp_shortcut, capacity, c.qp_active_set_rounds, blocks
-        )
-    ec, (cc_points, cc_of), carry, designs = _init_batch(S, per_point, seeds, settings)
+        blocks = solvers.qp_blocks(st.qp.P, st.qp.A, sv.kind, sv.shortcut, platform)
+        factors = solvers.setup(st.qp.P, st.qp.A, sv.kind, sv.rho, blocks)
+        settings = sv.for_batch(admm_capacity(sv.buffer, n, n_devices), blocks)
+    ec, (cc_points, cc_of), carry, shared = _init_batch(st, per_point, seeds, settings)
+    if shared is not None and shape is not None:
+        n_sets = jax.tree.leaves(shared.consts)[0].shape[0]
+        shared = shared._replace(consts=_pad_rows(shared.consts, _padded_axis(n_sets, shape.shared)))
     data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
@@ -395,26 +463,15 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
             model_axes,
             is_leaf=lambda x: x is None,
         )
-    static = Static(S, settings, idx, tick.n_steps(structure_params), record)
-    if mesh is not None:
-        n = devices_mod.padded(len(order), mesh.size)
-        ec, cc_of, carry = _pad((ec, cc_of, carry), n)
-        if designs is not None:
-            designs = designs._replace(index=_pad(designs.index, n))
-        if model_axes is not None:
-            model = jax.tree.map(
-                lambda leaf, ax: leaf if ax is None else _pad(leaf, n), model, model_axes, is_leaf=lambda x: x is None
-            )
-    fn = _compiled(
-        static,
-        tick.Keyed(model_axes, (key, _axes_sig(model_axes))),
-        tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat)),
-    )
+    static = Static(st, settings, idx, tick.n_steps(structure_params), record)
+    axes = tick.Keyed(model_axes, (group.key, _axes_sig(model_axes)))
+    on = tick.Keyed(mesh, None if mesh is None else tuple(d.id for d in mesh.devices.flat))
+    fn = _compiled(static, axes, on)
     dtype = structure_params.dtype
     # Each episode's family constants (3.4 KB an episode in the 1-DOF ablation, the same for
     # every episode of a point): gathered from the points' rows on the device, not on the host.
     cc = _gather(jax.device_put(cast_args(cc_points, dtype)), jax.device_put(np.asarray(cc_of, np.int32)))
-    args = cast_args((model, ec, cc, carry, factors, designs), dtype)
+    args = cast_args((model, ec, cc, carry, factors, shared), dtype)
     # Host (NumPy) leaves become device arrays here, under float64: a caller that runs an
     # AOT-compiled `fn.lower(*args).compile()` outside the float64 context (mcengine bench)
     # must not see them converted to float32 at the call. (`device_put`, not `jnp.asarray`:
@@ -422,24 +479,169 @@ def prepare_group(specs: Sequence, structure_params: Params, record: bool = Fals
     args = jax.tree.map(lambda x: jax.device_put(x) if isinstance(x, np.ndarray) else x, args)
     if mesh is not None:
         args = _place(args, model_axes, mesh)
-    return Prepared(Precision(fn, dtype == "float64"), args, [specs[i] for i in order], order)
+    program_key = (static, axes, on, _arg_layout(args))
+    return Prepared(
+        Precision(fn, dtype == "float64"),
+        args,
+        [specs[i] for i in order],
+        order,
+        program_key,
+        describe([s.controller for s in specs], st, n, dtype),
+    )
+
+
+# ----------------------------------------------------------------- compiled programs
+
+
+@dataclass
+class Stats:
+    """Where this process's batched rollouts spent their time (seconds) and how many programs
+    it compiled (:func:`program`); read by the benchmarks, reset with :meth:`reset`."""
+
+    compiles: int = 0  # rollout programs lowered and compiled (loads from the persistent cache included)
+    reused: int = 0  # rollout programs taken from this process's cache
+    lower_s: float = 0.0  # tracing and lowering to StableHLO
+    compile_s: float = 0.0  # XLA's compile (or the persistent cache's load)
+    prepare_s: float = 0.0  # models, initial states, factors (prepare_group)
+    run_s: float = 0.0  # from the first dispatch to the rows, less the compiles in between
+
+    def reset(self) -> None:
+        for k, v in Stats().__dict__.items():
+            setattr(self, k, v)
+
+
+stats = Stats()
+_stats_lock = threading.Lock()
+_programs = ProgramCache()  # Prepared.program_key -> Precision(compiled executable)
+
+
+class Options(NamedTuple):
+    shapes: Mapping[Any, BatchShape] | None = None  # compile key -> the shape of its program
+    on_compile: Callable[[str, float | None], None] | None = None  # (description, None | seconds)
+
+
+_OPTIONS: ContextVar[Options | None] = ContextVar("mcengine_batched_options", default=None)
+
+
+@contextmanager
+def options(
+    shapes: Mapping[Any, BatchShape] | None = None, on_compile: Callable[[str, float | None], None] | None = None
+) -> Iterator[None]:
+    """Within the block, :func:`run_batch` pads each group whose compile key is in
+    ``shapes`` to that :class:`BatchShape`, and calls ``on_compile(description, None)`` before
+    and ``on_compile(description, seconds)`` after each compile (a chunk's runner keeps the
+    ``(specs, backend)`` signature; the sweep sets these around its chunks)."""
+    token = _OPTIONS.set(Options(shapes, on_compile))
+    try:
+        yield
+    finally:
+        _OPTIONS.reset(token)
+
+
+def _lower(prep: Prepared):
+    """Trace and lower a group's rollout (in the calling thread: it holds the precision)."""
+    t0 = time.perf_counter()
+    with jax.enable_x64(prep.fn.x64):
+        lowered = prep.fn.fn.lower(*prep.args)
+    with _stats_lock:
+        stats.lower_s += time.perf_counter() - t0
+    return lowered
+
+
+def _compile(prep: Prepared, lowered) -> Precision:
+    """XLA's compile (or the persistent cache's load) of a lowered rollout, kept in
+    :data:`_programs`; safe to run in a worker thread."""
+    t0 = time.perf_counter()
+    exe = Precision(lowered.compile(), prep.fn.x64)
+    with _stats_lock:
+        stats.compiles += 1
+        stats.compile_s += time.perf_counter() - t0
+        _programs[prep.program_key] = exe
+    return exe
+
+
+def program(prep: Prepared, on_compile: Callable[[str, float | None], None] | None = None) -> Precision:
+    """The compiled executable of a prepared group: lowered and compiled once per
+    ``prep.program_key`` in this process (a persistent-cache hit still lowers once, to key
+    the cache), then reused by every group of the same structure and batch shape."""
+    return _Programs([prep], on_compile).get(0)
+
+
+COMPILE_THREADS = 4  # programs compiled at once (XLA's compile of one program is mostly serial)
+
+
+class _Programs:
+    """The programs of several prepared groups: each new one is lowered here, in order,
+    and compiled in a worker thread, so the compiles run side by side and beside the
+    groups already dispatched; :meth:`get` waits for group ``i``'s. ``on_compile`` hears
+    ``(description, None)`` when a compile starts and ``(description, seconds)`` when the
+    caller has waited for it (the seconds its lowering and the wait took)."""
+
+    def __init__(self, preps: Sequence[Prepared], on_compile=None):
+        self.preps, self.on_compile = preps, on_compile
+        self.pending: dict[tuple, Any] = {}  # program key -> Future
+        self.lowering: dict[tuple, float] = {}  # program key -> seconds its lowering took here
+        new = [p for p in preps if p.program_key not in _programs]
+        new = list({p.program_key: p for p in new}.values())
+        self.pool = None
+        if new:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(max_workers=min(len(new), COMPILE_THREADS))
+        for p in new:
+            if on_compile is not None:
+                on_compile(p.description, None)
+            t0 = time.perf_counter()
+            lowered = _lower(p)
+            self.lowering[p.program_key] = time.perf_counter() - t0
+            self.pending[p.program_key] = self.pool.submit(_compile, p, lowered)
+
+    def get(self, i: int) -> Precision:
+        prep = self.preps[i]
+        future = self.pending.pop(prep.program_key, None)
+        if future is None:
+            with _stats_lock:
+                stats.reused += 1
+            return _programs[prep.program_key]
+        t0 = time.perf_counter()
+        exe = future.result()
+        if self.on_compile is not None:
+            self.on_compile(prep.description, self.lowering[prep.program_key] + time.perf_counter() - t0)
+        if not self.pending and self.pool is not None:
+            self.pool.shutdown(wait=False)
+        return exe
 
 
 def execute(prep: Prepared) -> list[dict]:
     """Run a prepared group; rows in ``prep.specs`` order."""
-    return _rows(prep.fn(*prep.args), prep.specs)
+    record = bool(prep.program_key) and prep.program_key[0].record
+    picked, _ = jax.device_get(_results(program(prep)(*prep.args), record))
+    return _rows_from(picked, prep.specs)
 
 
 def groups(specs: Sequence) -> dict[Any, list[int]]:
-    """Indices of ``specs`` grouped by compiled structure, in first-seen order."""
-    out: dict[Any, list[int]] = defaultdict(list)
-    seen: dict[tuple, Any] = {}  # the key of each (Params object, controller): hashed once
+    """Indices of ``specs`` grouped by compile key, in first-seen order."""
+    return {g.key: members for g, members in _grouped(specs)}
+
+
+def _grouped(specs: Sequence) -> list[tuple[GroupStructure, list[int]]]:
+    out: dict[Any, tuple[GroupStructure, list[int]]] = {}
+    seen: dict[tuple, GroupStructure] = {}  # each (Params object, controller): hashed once
     for i, s in enumerate(specs):
         k = (id(s.params), s.controller)
         if k not in seen:
-            seen[k] = structure_key(s.params, s.controller)
-        out[seen[k]].append(i)
-    return out
+            seen[k] = group_structure(s.params, s.controller)
+        g = seen[k]
+        out.setdefault(g.key, (g, []))[1].append(i)
+    return list(out.values())
+
+
+def _arg_layout(args) -> tuple:
+    """What a compiled executable takes: the arguments' tree structure (compared as jit
+    compares it: the MJX model's static fields by value) and each leaf's shape, dtype and
+    placement."""
+    leaves, treedef = jax.tree.flatten(args)
+    return treedef, tuple((x.shape, str(x.dtype), getattr(x, "sharding", None)) for x in leaves)
 
 
 def _axes_sig(model_axes):
@@ -448,37 +650,82 @@ def _axes_sig(model_axes):
     return tuple(jax.tree.leaves(model_axes, is_leaf=lambda x: x is None))
 
 
+def _results(out, record: bool):
+    """The parts of a rollout's output the rows read (and the trace): what comes back to
+    the host, in one transfer for every group (not the final plant and solver states)."""
+    final, ys = out if record else (out, None)
+    picked = (final.ts.status, final.ts.t_fail, final.acc, None if final.qp is None else final.n_admm)
+    return picked, ys
+
+
 def _rows(final: Carry, specs) -> list[dict]:
-    status = np.asarray(final.ts.status)[: len(specs)]
-    t_fail = np.asarray(final.ts.t_fail)[: len(specs)]
+    """The rows of a rollout's final carry (on the device or the host), in ``specs`` order."""
+    return _rows_from(_results(final, False)[0], specs)
+
+
+def _rows_from(picked, specs) -> list[dict]:
+    status, t_fail, acc, n_admm = (None if x is None else jax.tree.map(np.asarray, x) for x in picked)
+    n = len(specs)
+    status, t_fail = status[:n], t_fail[:n]
     p0 = specs[0].params
-    cols = metrics.finalize_batch(final.acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
-    cols = {k: v[: len(specs)].tolist() for k, v in cols.items()}  # Python floats: one conversion per column
+    cols = metrics.finalize_batch(acc, p0.plant.dof, p0.plant.timestep_s, p0.task.hover_only)
+    cols = {k: v[:n].tolist() for k, v in cols.items()}  # Python floats: one conversion per column
     ok = status == tick.STATUS_OK
     steps = np.where(ok, tick.n_steps(p0), np.rint(np.where(ok, 0.0, t_fail) / p0.plant.timestep_s)).astype(int)
     admm = None
-    if final.qp is not None:
-        admm = (np.asarray(final.n_admm)[: len(specs)] / np.maximum(steps, 1)).tolist()
+    if n_admm is not None:
+        admm = (n_admm[:n] / np.maximum(steps, 1)).tolist()
     return tick.result_rows(
         status.tolist(), t_fail.tolist(), cols, p0.plant.dof, p0.task.hover_only, steps.tolist(), admm_fraction=admm
     )
 
 
-def run_batch(specs: Sequence, record: bool = False, devices: Any = "all") -> list[dict]:
+def run_batch(
+    specs: Sequence,
+    record: bool = False,
+    devices: Any = "all",
+    shapes: Mapping[Any, BatchShape] | None = None,
+    on_compile: Callable[[str, float | None], None] | None = None,
+) -> list[dict]:
     """Backend ``jax``: group by structure, one batched call per group, rows in input order.
+
+    Every group is prepared first; then each group's program is compiled (or taken from
+    this process's cache) and dispatched, so a compile overlaps the groups already
+    running, and every group's results come back in one transfer at the end.
+    ``shapes`` (compile key -> :class:`BatchShape`) and ``on_compile`` default to the
+    enclosing :func:`options`.
 
     ``record``: each row also carries ``row["trace"]``, the episode's raw per-tick record
     (the CPU path's fields; ticks after a failure are dropped).
     """
-    rows: list[dict | None] = [None] * len(specs)
-    for members in groups(specs).values():
+    opts = _OPTIONS.get() or Options()
+    shapes = opts.shapes if shapes is None else shapes
+    on_compile = opts.on_compile if on_compile is None else on_compile
+    t0 = time.perf_counter()
+    preps, members_of = [], []
+    for g, members in _grouped(specs):
         group = [specs[i] for i in members]
-        prep = prepare_group(group, group[0].params, record, devices)
-        out = prep.fn(*prep.args)
-        final, ys = out if record else (out, None)
-        for j, (b, r) in enumerate(zip(prep.order, _rows(final, prep.specs))):
+        shape = None if shapes is None else shapes.get(g.key)
+        preps.append(prepare_group(group, group[0].params, record, devices, shape=shape, group=g))
+        members_of.append(members)
+    t1 = time.perf_counter()
+    waited = [0.0]  # the lowering and the compiles this thread waited for
+
+    def note(description: str, seconds: float | None) -> None:
+        if seconds is not None:
+            waited[0] += seconds
+        if on_compile is not None:
+            on_compile(description, seconds)
+
+    programs = _Programs(preps, note)
+    outs = [_results(programs.get(i)(*prep.args), record) for i, prep in enumerate(preps)]
+    outs = jax.device_get(outs)
+    stats.prepare_s += t1 - t0
+    stats.run_s += time.perf_counter() - t1 - waited[0]
+    rows: list[dict | None] = [None] * len(specs)
+    for prep, members, (picked, ys) in zip(preps, members_of, outs):
+        for j, (b, r) in enumerate(zip(prep.order, _rows_from(picked, prep.specs))):
             if record:
-                n = r["steps"]
-                r["trace"] = {k: np.asarray(v[:n, j]) for k, v in ys.items()}
+                r["trace"] = {k: np.asarray(v[: r["steps"], j]) for k, v in ys.items()}
             rows[members[b]] = r
     return rows  # type: ignore[return-value]

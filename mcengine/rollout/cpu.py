@@ -8,7 +8,7 @@ path's own.
 Speed (the per-tick cost is host overhead, not arithmetic: the tick's programs are a
 few hundred tiny XLA:CPU ops, ~1 µs each whatever their size): episodes of one
 structure run in lockstep, ``WIDTH`` at a time, so one call of each compiled half tick
-serves all of them (:func:`run_episodes`); each half of the tick is an ahead-of-time
+serves all of them (:func:`run_cpu`); each half of the tick is an ahead-of-time
 compiled executable called directly, the constants and the tick state cross the call as
 flat vectors (the state stays a device array from one call to the next, and each call
 writes back only the parts of it the tick changed: :func:`_repack`), the plant
@@ -84,10 +84,10 @@ class _Tick:
     ``out = [status, u_cmd, servo, slack, fallback, f_hat, d_hat]`` (:attr:`out_slices`).
     """
 
-    def __init__(self, S: tick.Structure, consts, state):
+    def __init__(self, st: tick.Structure, consts, state):
         cflat, unravel_c = ravel_pytree(consts)
         sflat, unravel_s = ravel_pytree(state)
-        d = S.dof
+        d = st.dof
 
         def reading(rd):
             return tick.Reading(
@@ -96,12 +96,12 @@ class _Tick:
 
         def pre(cflat, ts, rd, k):
             cc, ec = unravel_c(cflat)
-            ts, qp, u_direct, _ = tick.pre(S, cc, ec, ts, reading(rd), k)
+            ts, qp, u_direct, _ = tick.pre(st, cc, ec, ts, reading(rd), k)
             return ts, qp, u_direct
 
         def post(cflat, ts, u_direct, x, usable, k):
             cc, ec = unravel_c(cflat)
-            ts, u_cmd, servo, aux = tick.post(S, cc, ec, ts, u_direct, x, usable, k)
+            ts, u_cmd, servo, aux = tick.post(st, cc, ec, ts, u_direct, x, usable, k)
             return ts, (ts.status, u_cmd, servo, aux.slack, aux.fallback, aux.f_hat, aux.d_hat)
 
         def lockstep(fn, n_args):
@@ -112,8 +112,8 @@ class _Tick:
             return np.zeros((WIDTH,) + np.shape(a))
 
         rd0 = np.zeros(5 * d + 1)
-        if S.qp is not None:
-            nx = S.qp.P.shape[0]
+        if st.qp is not None:
+            nx = st.qp.P.shape[0]
 
             def pre_call(cflat, sflat, rd, k):
                 ts_in = unravel_s(sflat)
@@ -136,7 +136,7 @@ class _Tick:
                     np.zeros((WIDTH, nx + 1)),
                     0,
                 )
-            m = S.qp.A.shape[0]
+            m = st.qp.A.shape[0]
             self.q_slices = _slices([1, nx, m, m])[1:]
         else:
             nx = None
@@ -189,8 +189,8 @@ def _aot(fn, *args):
 
 
 @lru_cache(maxsize=32)
-def _compiled_tick(S: tick.Structure, layout: tick.Keyed) -> _Tick:
-    return _Tick(S, *layout.value)
+def _compiled_tick(st: tick.Structure, layout: tick.Keyed) -> _Tick:
+    return _Tick(st, *layout.value)
 
 
 WIDTH = 8  # episodes one compiled tick steps in lockstep (a short group is padded)
@@ -203,10 +203,10 @@ def run_episode(params: Params, controller: str, seed: int, record: bool = False
     (used to record real QPs for the solver-equivalence tests).
     """
     hook = None if on_qp is None else (lambda i, k, qp, x: on_qp(k, qp, x))
-    return run_episodes([(params, controller, seed)], record, hook)[0]
+    return run_cpu([(params, controller, seed)], record, hook)[0]
 
 
-def run_episodes(items, record: bool = False, on_qp=None) -> list[dict]:
+def run_cpu(items, record: bool = False, on_qp=None) -> list[dict]:
     """Episodes ``(params, controller, seed)``: one result row each, in order.
 
     Episodes of one controller structure (same compiled tick, same length) run in
@@ -224,19 +224,19 @@ def run_episodes(items, record: bool = False, on_qp=None) -> list[dict]:
         if params.dtype != "float64":
             raise ValueError(f"dtype: the cpu reference path is float64 only, got {params.dtype!r}")
         ep = _Episode.start(params, controller, seed)
-        groups.setdefault((ep.S, ep.layout, ep.T), []).append((i, ep))
-    for (S, layout, T), members in groups.items():
+        groups.setdefault((ep.st, ep.layout, ep.T), []).append((i, ep))
+    for (st, layout, T), members in groups.items():
         for j in range(0, len(members), WIDTH):
             part = members[j : j + WIDTH]
             hook = None if on_qp is None else [partial(on_qp, i) for i, _ in part]
-            for (i, _), row in zip(part, _run_group(S, layout, T, [ep for _, ep in part], record, hook)):
+            for (i, _), row in zip(part, _run_group(st, layout, T, [ep for _, ep in part], record, hook)):
                 rows[i] = row
     return rows
 
 
 class _Episode(NamedTuple):
     params: Params
-    S: tick.Structure
+    st: tick.Structure
     layout: tick.Keyed
     cflat: np.ndarray
     sflat: np.ndarray
@@ -248,15 +248,15 @@ class _Episode(NamedTuple):
     @float64
     def start(params: Params, controller: str, seed: int) -> _Episode:
         spec = registry.get(controller, params.plant.dof)
-        S = tick.make_structure(params, spec)
-        cc = spec.family.consts(params, S.static, spec.switches)
-        ec, ts, tip0, s0, sdot0 = tick.initial(S, params, cc, seed)
+        st = tick.make_structure(params, spec)
+        cc = spec.family.consts(params, st.static, spec.switches)
+        ec, ts, tip0, s0, sdot0 = tick.initial(st, params, cc, seed)
         plant = CPlant(params.plant)
         plant.reset(np.asarray(tip0), np.asarray(s0), np.asarray(sdot0))
         layout = tick.Keyed(((cc, ec), ts), tick.layout_key((cc, ec), ts))
         return _Episode(
             params,
-            S,
+            st,
             layout,
             np.asarray(ravel_pytree((cc, ec))[0]),
             np.asarray(ravel_pytree(ts)[0]),
@@ -267,13 +267,13 @@ class _Episode(NamedTuple):
 
 
 @float64
-def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record: bool, on_qp) -> list[dict]:
-    n, dof = len(eps), S.dof
-    step = _compiled_tick(S, layout)
+def _run_group(st: tick.Structure, layout: tick.Keyed, T: int, eps: list, record: bool, on_qp) -> list[dict]:
+    n, dof = len(eps), st.dof
+    step = _compiled_tick(st, layout)
     pad = [eps[0]] * (WIDTH - n)  # slots past n compute a copy of the first episode, unread
     cflat = np.stack([e.cflat for e in eps + pad])
     sflat = jnp.asarray(np.stack([e.sflat for e in eps + pad]))
-    solvers = [OSQPSolver(S.qp.P, S.qp.A, e.params.controller.osqp_eps) for e in eps] if S.qp is not None else None
+    solvers = [OSQPSolver(st.qp.P, st.qp.A, e.params.controller.osqp_eps) for e in eps] if st.qp is not None else None
     # Raw per-tick record of each episode: the plant reading at t_k (p, v, s, sdot, bad),
     # the tip's constraint force of the step taken from it and the tick's host vector
     # (command, servo target, diagnostics); signals and metrics come from the shared
@@ -286,7 +286,7 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
     i_st, i_cmd = step.out_slices["status"].start, slice(step.out_slices["u_cmd"].start, step.out_slices["servo"].stop)
     if solvers is not None:
         sq, sl, su = step.q_slices
-        xu = np.zeros((WIDTH, S.qp.P.shape[0] + 1))
+        xu = np.zeros((WIDTH, st.qp.P.shape[0] + 1))
     ok = float(tick.STATUS_OK)
     n_solves, steps_done = np.zeros(n, int), np.zeros(n, int)
     final: list = [None] * n  # an ended episode's tick state (flat), taken when it ends
@@ -326,7 +326,7 @@ def _run_group(S: tick.Structure, layout: tick.Keyed, T: int, eps: list, record:
     flat = np.asarray(sflat)
     return [
         _row(
-            S,
+            st,
             eps[e],
             step,
             reads[e],
@@ -353,10 +353,10 @@ def _retire(live: list, ended: list, sflat, final: list) -> list:
 
 
 def _row(
-    S: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final, solve_times, record: bool
+    st: tick.Structure, ep: _Episode, step: _Tick, reads, qfrc, outs, steps_done: int, final, solve_times, record: bool
 ) -> dict:
     """An episode's result row from its raw per-tick record (shared signals and metrics)."""
-    dof, Ts, T, ec = S.dof, S.Ts, ep.T, ep.ec
+    dof, Ts, T, ec = st.dof, st.Ts, ep.T, ep.ec
     status = int(final.status)
     hover = ep.params.task.hover_only
     times = np.arange(T) * Ts
@@ -377,7 +377,7 @@ def _row(
     values = {}
     if status == tick.STATUS_OK:
         sig = _signals(
-            S.task,
+            st.task,
             jnp.asarray(times),
             *(jnp.asarray(raw[k]) for k in ("p", "v", "s", "sdot", "qfrc")),
             jnp.asarray(slack),

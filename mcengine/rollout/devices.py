@@ -40,3 +40,18 @@ def mesh(devices: Any = "all") -> Mesh | None:
 
 def padded(n: int, n_devices: int) -> int:
     return -(-n // n_devices) * n_devices
+
+
+CHUNK_CPU = 64  # episodes a chunk on the CPU: a part of the dataset every few seconds to minutes
+CHUNK_ACCELERATOR = 8192  # on a GPU/TPU: a small study's structure groups in one chunk each
+
+
+def default_chunk_size(backend: str, n_episodes: int) -> int:
+    """Episodes per chunk when a study leaves ``chunk_size`` to the engine. On the batched
+    path on an accelerator a chunk's groups run side by side for the price of one, and each
+    chunk costs a dispatch, a transfer and a part: up to :data:`CHUNK_ACCELERATOR` episodes
+    (a study that small is one chunk). On the CPU the run time grows with the batch, and a
+    chunk is what a resumed sweep keeps: :data:`CHUNK_CPU`."""
+    if backend == "jax" and jax.default_backend() != "cpu":
+        return max(1, min(n_episodes, CHUNK_ACCELERATOR))
+    return CHUNK_CPU

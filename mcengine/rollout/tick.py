@@ -3,11 +3,11 @@
 A tick is split around the QP solve so that the paths differ only in the plant stepper
 (MuJoCo C vs MJX, :mod:`mcengine.plant`) and the QP solver (OSQP vs ADMM, :mod:`mcengine.qp`)::
 
-    reading              = stepper.read(data)                    # plant state at t_k
-    ts, qp, u_direct     = pre(S, cc, ec, ts, reading, k)        # status, sensor, family.pre
-    x, usable            = solver(qp)                            # if S.qp is not None
-    ts, u_cmd, servo, aux = post(S, cc, ec, ts, u_direct, x, usable, k)
-    data                 = stepper.step(data, u_cmd, servo)
+    reading              = stepper.read(data)                     # plant state at t_k
+    ts, qp, u_direct     = pre(st, cc, ec, ts, reading, k)        # status, sensor, family.pre
+    x, usable            = solver(qp)                             # if st.qp is not None
+    ts, u_cmd, servo, aux = post(st, cc, ec, ts, u_direct, x, usable, k)
+    data                  = stepper.step(data, u_cmd, servo)
 
 ``pre`` and ``post`` hold every rule around the controller: divergence (non-finite
 state or a runaway gap -> ``diverged``), "an unusable solve ends a 1-DOF MPC episode"
@@ -83,7 +83,7 @@ def structure_key(params: Params, spec: ControllerSpec) -> tuple:
     identity, so one array shared by a float64 and a float32 trace would carry float64
     into the float32 program)."""
     return (
-        fam.structure_key(spec.family, spec.switches, params),
+        fam.static_key(spec.family, spec.switches, params),
         params.plant.dof,
         params.plant.timestep_s,
         params.plant.tip_mass_kg,
@@ -273,8 +273,8 @@ def result_row(
     metric name to its value (e.g. :func:`mcengine.metrics.finalize`)."""
     solve = None
     if solve_us is not None and len(solve_us):
-        st = np.asarray(solve_us, dtype=float)
-        solve = [(float(st.mean()), float(np.percentile(st, 95)), float(st.max()))]
+        us = np.asarray(solve_us, dtype=float)
+        solve = [(float(us.mean()), float(np.percentile(us, 95)), float(us.max()))]
     return result_rows(
         [status], [t_fail], {k: [v] for k, v in values.items()}, dof, hover, [steps], solve, [admm_fraction]
     )[0]
@@ -295,13 +295,20 @@ def result_rows(status, t_fail, values, dof: int, hover: bool, steps, solve=None
     solve = solve if solve is not None else [(nan, nan, nan)] * n
     admm = [nan] * n if admm_fraction is None else admm_fraction
     rows = []
-    for st, tf, vals, sv, af, k in zip(status, t_fail, by_episode, solve, admm, steps):
-        st = int(st)
+    for code, tf, vals, sv, af, k in zip(status, t_fail, by_episode, solve, admm, steps):
+        code = int(code)
         rows.append(
             dict(
                 zip(
                     keys,
-                    (STATUS_NAMES[st], float(tf), *(vals if st == STATUS_OK else no_values), *sv, float(af), int(k)),
+                    (
+                        STATUS_NAMES[code],
+                        float(tf),
+                        *(vals if code == STATUS_OK else no_values),
+                        *sv,
+                        float(af),
+                        int(k),
+                    ),
                 )
             )
         )
@@ -325,41 +332,41 @@ class TickState(NamedTuple):
     ss: sens.SensorState
     status: jnp.ndarray
     t_fail: jnp.ndarray
-    design: Any = None  # the family's Shared state, when the episode carries its own (CPU path)
+    shared: Any = None  # the family's Shared state, when the episode carries its own (CPU path)
 
 
 # --------------------------------------------------------------------------- shared part
 
 
-def design_consts(S: Structure, cc, sensor: sens.SensorConsts):
+def shared_consts(st: Structure, cc, sensor: sens.SensorConsts):
     """What the family's :class:`~mcengine.control.family.Shared` recursion reads: its
     part of the family's constants and the sensor's sample period (None: no recursion).
-    Episodes with equal design constants compute equal numbers in it."""
-    sh = S.family.shared
+    Episodes with equal Shared constants compute equal numbers in it."""
+    sh = st.family.shared
     return None if sh is None else (sh.consts(cc), sensor.period_steps)
 
 
-def design_init(S: Structure, dc):
-    return S.family.shared.init(S.static, dc[0])
+def shared_init(st: Structure, consts):
+    return st.family.shared.init(st.static, consts[0])
 
 
-def design_step(S: Structure, dc, ds, k):
-    """The Shared recursion one tick: ``(state, out)``."""
-    return S.family.shared.step(S.static, dc[0], ds, sens.fresh(dc[1], k))
+def shared_step(st: Structure, consts, state, k):
+    """The Shared recursion one tick from its :func:`shared_consts`: ``(state, out)``."""
+    return st.family.shared.step(st.static, consts[0], state, sens.fresh(consts[1], k))
 
 
-def initial(S: Structure, params: Params, cc, seed):
+def initial(st: Structure, params: Params, cc, seed):
     """One episode's :func:`initial_from` of the point's :func:`point_consts`, through the
     same compiled program as a batch (:func:`initial_batch`, a batch of one)."""
     one = lambda t: jax.tree.map(lambda x: np.asarray(x)[None], t)  # noqa: E731
-    out = initial_batch(S, one(point_consts(params)), one(cc), np.asarray([seed]), params.sensor.prehistory)
+    out = initial_batch(st, one(point_consts(params)), one(cc), np.asarray([seed]), params.sensor.prehistory)
     return jax.tree.map(lambda x: jax.device_put(x[0]), out)
 
 
 INIT_CHUNK = 1024  # episodes per call of the compiled init (one program shape for every batch)
 
 
-def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows=None):
+def initial_batch(st: Structure, pc: PointConsts, cc, seed, prehistory: str, rows=None):
     """:func:`initial_from` vmapped over episodes (leading axis of ``pc``, ``cc`` and
     ``seed``; host or device arrays), returned as NumPy arrays. With ``rows`` (one index per
     episode), ``pc`` and ``cc`` have one row per point instead and episode i reads row
@@ -373,7 +380,7 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows
     Against op-by-op (eager) evaluation they may differ by rounding (XLA contracts
     multiply-adds into FMAs: ≲ 1e-14 relative)."""
     n = int(np.shape(seed)[0])
-    program = _initial_program(S, prehistory)
+    program = _initial_program(st, prehistory)
     part = lambda t, i: jax.tree.map(lambda x: np.asarray(x)[i], t)  # noqa: E731 - rows i of every leaf
     parts = []
     for a in range(0, n, INIT_CHUNK):
@@ -391,11 +398,11 @@ def initial_batch(S: Structure, pc: PointConsts, cc, seed, prehistory: str, rows
 
 
 @lru_cache(maxsize=256)
-def _initial_program(S: Structure, prehistory: str):
-    return jax.jit(jax.vmap(lambda pc, cc, seed: initial_from(S, pc, cc, seed, prehistory)))
+def _initial_program(st: Structure, prehistory: str):
+    return jax.jit(jax.vmap(lambda pc, cc, seed: initial_from(st, pc, cc, seed, prehistory)))
 
 
-def initial_from(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
+def initial_from(st: Structure, pc: PointConsts, cc, seed, prehistory: str):
     """World constants, initial tick state and the plant's initial (tip position, tissue
     position, tissue velocity); traceable and vmappable over (``pc``, ``cc``, ``seed``).
     The tip starts at rest at the start gap; the tissue at d(0), at rest with the
@@ -403,60 +410,60 @@ def initial_from(S: Structure, pc: PointConsts, cc, seed, prehistory: str):
     buffer holding the surface's motion before t = 0 (``"true_motion"``, a static
     choice: ``sensor.prehistory``)."""
     ec = episode_consts_from(pc, seed)
-    s0 = surf.surface(ec.surface, jnp.asarray(0.0), S.dof)
+    s0 = surf.surface(ec.surface, jnp.asarray(0.0), st.dof)
     tip0 = s0.at[0].add(pc.start_gap)
     if prehistory == "true_motion":
-        past = S.Ts * (jnp.arange(sens.BUFFER) - sens.BUFFER)
-        ss = sens.sensor_init(s0, jax.vmap(lambda t: surf.surface(ec.surface, t, S.dof), out_axes=1)(past))
-        sdot0 = jax.jacfwd(lambda t: surf.surface(ec.surface, t, S.dof))(jnp.asarray(0.0))
+        past = st.Ts * (jnp.arange(sens.BUFFER) - sens.BUFFER)
+        ss = sens.sensor_init(s0, jax.vmap(lambda t: surf.surface(ec.surface, t, st.dof), out_axes=1)(past))
+        sdot0 = jax.jacfwd(lambda t: surf.surface(ec.surface, t, st.dof))(jnp.asarray(0.0))
     else:
         ss = sens.sensor_init(s0)
         sdot0 = jnp.zeros_like(s0)
     z = jnp.zeros_like(tip0)
-    cs = S.family.init(S.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
-    dc = design_consts(S, cc, ec.sensor)
-    ds = None if dc is None else design_init(S, dc)
-    ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype), ds)
+    cs = st.family.init(st.static, cc, fam.Obs(jnp.asarray(0), jnp.asarray(0.0), tip0, z, s0, jnp.asarray(True), z))
+    sh_consts = shared_consts(st, cc, ec.sensor)
+    sh_state = None if sh_consts is None else shared_init(st, sh_consts)
+    ts = TickState(cs, ss, jnp.asarray(STATUS_OK), jnp.asarray(jnp.nan, tip0.dtype), sh_state)
     return ec, ts, tip0, s0, sdot0
 
 
-def pre(S: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k, shared=None):
+def pre(st: Structure, cc, ec: EpisodeConsts, ts: TickState, rd: Reading, k, shared=None):
     """Status, sensor and the family's ``pre`` for tick k. Returns
     ``(ts, qp, u_direct, reading)`` with the reading made finite (a diverged episode
     keeps running, parked, on zeros). ``shared``: this tick's output of the family's
-    Shared recursion, computed by the caller once per design (the batched path); None
-    steps the episode's own ``ts.design``."""
-    t = k * S.Ts
+    Shared recursion, computed by the caller once per distinct set of Shared constants
+    (the batched path); None steps the episode's own ``ts.shared``."""
+    t = k * st.Ts
     diverged = (ts.status == STATUS_OK) & (bad_state(rd.p, rd.v, rd.s, rd.sdot) | rd.bad)
     status = jnp.where(diverged, STATUS_DIVERGED, ts.status)
     t_fail = jnp.where(diverged, t, ts.t_fail)
     p, v, s, sdot = (jnp.where(jnp.isfinite(a), a, 0.0) for a in (rd.p, rd.v, rd.s, rd.sdot))
-    z_s, z_p = draws(ec, k, S.dof)
+    z_s, z_p = draws(ec, k, st.dof)
     ss, y, new = sens.sensor_step(ec.sensor, ts.ss, s, k, z_s)
     f = jnp.zeros_like(p) if rd.f is None else jnp.where(jnp.isfinite(rd.f), rd.f, 0.0)
-    z_f = sens.noise(stream(ec.key, STREAM_FORCE), k, S.dof)
-    ds = ts.design
-    if S.family.shared is not None and shared is None:
-        ds, shared = design_step(S, design_consts(S, cc, ec.sensor), ds, k)
+    z_f = sens.noise(stream(ec.key, STREAM_FORCE), k, st.dof)
+    sh_state = ts.shared
+    if st.family.shared is not None and shared is None:
+        sh_state, shared = shared_step(st, shared_consts(st, cc, ec.sensor), sh_state, k)
     ob = fam.Obs(k, t, p + ec.tip_noise_std * z_p, v, y, new, f + ec.force_noise_std * z_f, shared)
-    cs, qp, u_direct = S.family.pre(S.static, cc, ts.cs, ob)
-    return TickState(cs, ss, status, t_fail, ds), qp, u_direct, Reading(p, v, s, sdot, f=f)
+    cs, qp, u_direct = st.family.pre(st.static, cc, ts.cs, ob)
+    return TickState(cs, ss, status, t_fail, sh_state), qp, u_direct, Reading(p, v, s, sdot, f=f)
 
 
-def post(S: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable, k):
+def post(st: Structure, cc, ec: EpisodeConsts, ts: TickState, u_direct, x, usable, k):
     """The family's ``post``, the QP-failure rule, gravity feed-forward and parking.
     Returns ``(ts, u_cmd, servo_target, aux)``; ``u_cmd`` is the tip actuator force."""
-    t = k * S.Ts
+    t = k * st.Ts
     status, t_fail = ts.status, ts.t_fail
     usable = jnp.asarray(usable, bool)
-    if S.qp is not None:
+    if st.qp is not None:
         x = jnp.where(usable, x, 0.0)
-        if S.qp.on_infeasible == "end":
+        if st.qp.on_infeasible == "end":
             ended = (status == STATUS_OK) & ~usable
             status = jnp.where(ended, STATUS_QP_INFEASIBLE, status)
             t_fail = jnp.where(ended, t, t_fail)
-    cs, u, aux = S.family.post(S.static, cc, ts.cs, u_direct, x, usable)
-    gravity = jnp.zeros_like(u).at[0].set(S.m_nom * GRAVITY)
+    cs, u, aux = st.family.post(st.static, cc, ts.cs, u_direct, x, usable)
+    gravity = jnp.zeros_like(u).at[0].set(st.m_nom * GRAVITY)
     u_cmd = jnp.where(status == STATUS_OK, u + gravity, gravity)
-    servo = surf.surface(ec.surface, t, S.dof)
-    return TickState(cs, ts.ss, status, t_fail, ts.design), u_cmd, servo, aux
+    servo = surf.surface(ec.surface, t, st.dof)
+    return TickState(cs, ts.ss, status, t_fail, ts.shared), u_cmd, servo, aux

@@ -7,7 +7,7 @@ squares over a (120, 1, 12, 3) array in MJX's position stage took ~0.1 ms a tick
 about a quarter of the no-QP tick. :data:`CPU` restricts YNNPACK to single dot
 products; the rest goes to XLA's own loop emitter. On the 1-DOF ablation, the no-QP
 runs and the 3-DOF noise workload the outputs were bit for bit the same with and without
-it; only the run time changed (README, Performance).
+it; only the run time changed (docs/perf-log.md).
 
 The option is experimental in XLA; where a jaxlib does not know it,
 :func:`for_platform` returns no options and compilation is XLA's default. GPU

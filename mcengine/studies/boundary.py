@@ -17,7 +17,7 @@ parameters) -- gets its own bracket, and all targets advance together:
   (``converged``) or after ``max_rounds`` rounds. So a search takes
   ``ceil(log(width / tol) / log(k + 1))`` rounds (the smallest r with
   ``width / (k+1)^r < tol``) and each round is **one** call of the runner
-  (``mcengine.episode.run_episodes(specs, backend)``) with every open bracket's
+  (``mcengine.rollout.run_episodes(specs, backend)``) with every open bracket's
   points x seeds in it: the JAX backend batches the whole round.
 - **Seeds**: at a point, the condition holds if it holds for ``any`` seed (default;
   ``seeds_rule: all`` for every seed). Seeds are paired: every point uses the same
@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -49,9 +47,9 @@ from typing import Any
 
 import pandas as pd
 
+from mcengine.config.paths import with_param
 from mcengine.config.plan import make_plan
 from mcengine.config.schema import (
-    LEAVES,
     BoundarySpec,
     Condition,
     ConfigError,
@@ -62,6 +60,7 @@ from mcengine.config.schema import (
 )
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
+from mcengine.studies import common
 
 __all__ = [
     "BOUNDARY_FILE",
@@ -75,6 +74,7 @@ __all__ = [
     "run_boundary",
     "start",
     "summary_text",
+    "boundary_dry_run",
 ]
 
 BOUNDARY_FILE = "boundary.parquet"
@@ -196,16 +196,6 @@ class Target:
     params: Params
 
 
-def _with(params: Params, path: str, value: float) -> Params:
-    leaf = LEAVES[path]
-    data = params.model_dump()
-    if leaf.section is None:
-        data[leaf.name] = value
-    else:
-        data[leaf.section][leaf.name] = value
-    return Params.model_validate(data)
-
-
 def targets(config: StudyConfig) -> list[Target]:
     """Every (controller, grid point), with both bracket ends validated as full Params
     (ConfigError naming the grid point otherwise), before anything runs."""
@@ -218,7 +208,7 @@ def targets(config: StudyConfig) -> list[Target]:
     for point, params in zip(plan.points, plan.params):
         for i, x in enumerate(b.bracket):
             try:
-                _with(params, b.parameter, x)
+                with_param(params, {b.parameter: x})
             except ValidationError as err:
                 label = ", ".join(f"{k}={fmt_value(v)}" for k, v in point.items()) or "the base config"
                 why = "; ".join(str(e) for e in issues_from_validation_error(err))
@@ -232,17 +222,9 @@ def targets(config: StudyConfig) -> list[Target]:
 
 
 def _spec(config: StudyConfig) -> BoundarySpec:
-    if config.boundary is None:
-        raise ConfigError(
-            [
-                Issue(
-                    "boundary",
-                    "this config has no `boundary:` section; `mcengine boundary` needs "
-                    "one (parameter, bracket, condition, ...); for a plain sweep use `mcengine sweep`",
-                )
-            ]
-        )
-    return config.boundary
+    return common.section(
+        config, "boundary", "parameter, bracket, condition, ...", "; for a plain sweep use `mcengine sweep`"
+    )
 
 
 # --------------------------------------------------------------------------- driver
@@ -254,10 +236,8 @@ def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
 
 
 def out_target(config: StudyConfig, out: str | Path | None = None):
-    """The output directory and how it was named (:func:`mcengine.results.outdir.choose`)."""
-    from mcengine.results import outdir
-
-    return outdir.choose(out, config.out, Path("results") / config.study)
+    """The output directory and how it was named (:func:`mcengine.studies.common.out_target`)."""
+    return common.out_target(config, out)
 
 
 def _check_runner(config: StudyConfig, runner: Runner | None) -> None:
@@ -273,16 +253,8 @@ def _check_runner(config: StudyConfig, runner: Runner | None) -> None:
         )
 
 
-def _default_runner(specs: Sequence[EpisodeSpec], backend: str, devices: Any = "all") -> Sequence[Mapping[str, Any]]:
-    from mcengine import episode  # looked up per call, so tests can monkeypatch it
-
-    # two arguments unless devices are chosen, as the sweep's runner
-    return episode.run_episodes(specs, backend) if devices == "all" else episode.run_episodes(specs, backend, devices)
-
-
-def _note(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(msg, file=sys.stderr, flush=True)
+_default_runner = common.default_runner
+_note = common.note
 
 
 def _note_text(b: Bracket, cond: Condition) -> str:
@@ -324,7 +296,7 @@ def search(
         for t, xs in asked:
             tg = tgts[t]
             for j, x in enumerate(xs):
-                params = _with(tg.params, b.parameter, x)
+                params = with_param(tg.params, {b.parameter: x})
                 point = {**tg.point, b.parameter: x}
                 for seed in seeds:
                     specs.append(EpisodeSpec(len(specs), tg.controller, seed, params, point))
@@ -464,17 +436,6 @@ def provenance_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
     }
 
 
-def _atomic_parquet(df: pd.DataFrame, path: Path) -> None:
-    tmp = path.with_name(f".tmp-{path.name}.{os.getpid()}")
-    try:
-        df.to_parquet(tmp, index=False)
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
     b = _spec(config)
     cols = [
@@ -491,21 +452,20 @@ def summary_text(df: pd.DataFrame, config: StudyConfig) -> str:
         "span_hi",
         "note",
     ]
-    shown = df[cols].copy()
-    for c in ("boundary", "lo", "hi", "span_lo", "span_hi"):
-        shown[c] = shown[c].map(lambda v: "nan" if pd.isna(v) else f"{v:.6g}")
     head = (
         f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
         f"[{b.bracket[0]:g}, {b.bracket[1]:g}], tol {b.tol:g}, k {b.k}, seeds {config.seeds.count} "
         f"({b.seeds_rule}), backend {config.backend}"
     )
-    return head + "\n" + shown.to_string(index=False)
+    return common.table_text(df, cols, head, six_digits=("boundary", "lo", "hi", "span_lo", "span_hi"))
 
 
-def dry_run_text(config: StudyConfig, out_dir: str | Path | None = None, force: bool = False) -> str:
+def boundary_dry_run(config: StudyConfig, out_dir: str | Path | None = None, force: bool = False) -> str:
     """``mcengine boundary --dry-run``: every check of :func:`run_boundary` (config, targets
     at both bracket ends, devices, the output directory and its files' owner), nothing
-    created or run; the plan as text."""
+    created, compiled or run; the plan as text: targets, rounds and episodes, and on the
+    batched path the compiles at the bracket ends and a device-memory estimate of one round
+    (:func:`mcengine.studies.preflight.groups_text`)."""
     from mcengine.studies import preflight
 
     b = _spec(config)
@@ -518,17 +478,28 @@ def dry_run_text(config: StudyConfig, out_dir: str | Path | None = None, force: 
     width = b.bracket[1] - b.bracket[0]
     rounds = _rounds_to_tol(width, b.tol, b.k, b.max_rounds)
     per_round = len(tgts) * b.k * seeds
-    return "\n".join(
-        [
-            f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in [{b.bracket[0]:g}, {b.bracket[1]:g}]"
-            f" (dry run: nothing computed or written)",
-            f"  controllers {len(config.controllers)} ({', '.join(config.controllers)}) x grid points "
-            f"{len(tgts) // max(1, len(config.controllers))} = {len(tgts)} targets; seeds {seeds} ({b.seeds_rule})",
-            f"  round 0: {len(tgts) * 2 * seeds} episodes; then at most {rounds} rounds of {per_round} episodes "
-            f"(k {b.k}, tol {b.tol:g}, max_rounds {b.max_rounds}): at most {len(tgts) * 2 * seeds + rounds * per_round} episodes",
-            f"  backend {config.backend}; output {target.path} ({target.origin}): {BOUNDARY_FILE}, {EPISODES_FILE}",
-        ]
-    )
+    first = len(tgts) * 2 * seeds
+    lines = [
+        f"study {config.study}: boundary of `{b.condition}` along {b.parameter} in "
+        f"[{b.bracket[0]:g}, {b.bracket[1]:g}] (dry run: nothing computed or written)",
+        f"  controllers {len(config.controllers)} ({', '.join(config.controllers)}) x grid points "
+        f"{len(tgts) // max(1, len(config.controllers))} = {len(tgts)} targets; seeds {seeds} ({b.seeds_rule})",
+        f"  round 0: {first} episodes; then at most {rounds} rounds of {per_round} episodes "
+        f"(k {b.k}, tol {b.tol:g}, max_rounds {b.max_rounds}): at most {first + rounds * per_round} episodes",
+        f"  backend {config.backend}, dtype {config.dtype}",
+    ]
+    if config.backend == "jax":
+        ends = [(with_param(t.params, {b.parameter: x}), t.controller, seeds) for t in tgts for x in b.bracket]
+        groups = preflight.structure_groups(ends)
+        found = preflight.groups_text(groups, len(tgts) * max(2, b.k) * seeds, per_group=False)  # a padded round
+        lines += [found[0].removesuffix(":") + " at the bracket ends:", *found[1:]]
+    else:
+        lines.append("  compiles none: the CPU reference runs each episode on MuJoCo C + OSQP")
+    lines.append(f"  output {target.path} ({target.origin}): {BOUNDARY_FILE}, {EPISODES_FILE}")
+    return "\n".join(lines)
+
+
+dry_run_text = boundary_dry_run  # the name the command line calls
 
 
 def _rounds_to_tol(width: float, tol: float, k: int, max_rounds: int) -> int:
@@ -566,6 +537,7 @@ def run_boundary(
     now) or that holds another config's boundary files (unless ``force``). A failed
     search removes the directories it created."""
     from mcengine.results import outdir
+    from mcengine.results.store import write_table
     from mcengine.studies import preflight
 
     _spec(config)
@@ -585,8 +557,8 @@ def run_boundary(
         df.attrs = provenance_attrs(config, wall)
         eps = pd.DataFrame(log)
         eps.attrs = df.attrs
-        _atomic_parquet(eps, out / EPISODES_FILE)
-        _atomic_parquet(df, out / BOUNDARY_FILE)
+        write_table(eps, out / EPISODES_FILE)
+        write_table(df, out / BOUNDARY_FILE)
     if print_summary:
         print(summary_text(df, config), flush=True)
         _note(f"{int(df['episodes'].sum())} episodes in {wall:.1f} s; wrote {out / BOUNDARY_FILE}", quiet)

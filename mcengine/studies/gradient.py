@@ -47,7 +47,7 @@ max over ticks is the derivative of one tick, and jumps where the argmax moves),
 ripple (max - min), counts, rates and time-above-budget (integer-valued: derivative 0
 almost everywhere, the FD measures jumps), status; integer parameters and the keys
 quantised to whole ticks (latencies, sensor rate); structural parameters (those that
-change the compiled rollout: :func:`mcengine.rollout.batched.structure_key` differs at
+change the compiled rollout: :func:`mcengine.rollout.batched.compile_key` differs at
 ``p`` and ``p(1 +- 2 fd_step)``) and parameters that change an integer leaf of the
 rollout's arguments.
 """
@@ -55,8 +55,6 @@ rollout's arguments.
 from __future__ import annotations
 
 import difflib
-import os
-import sys
 import time
 from dataclasses import dataclass
 from functools import lru_cache
@@ -69,6 +67,7 @@ import numpy as np
 import pandas as pd
 
 from mcengine import metrics
+from mcengine.config.paths import with_param
 from mcengine.config.schema import (
     _TICK_KEYS,
     LEAVES,
@@ -83,6 +82,7 @@ from mcengine.config.schema import (
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.rollout import xla_options
+from mcengine.studies import common
 
 __all__ = ["GRADIENT_FILE", "Problem", "check", "gradient_table", "main", "run_gradient", "step_of"]
 
@@ -108,23 +108,7 @@ def step_of(value: float, fd_step: float) -> float:
 
 
 def _spec(config: StudyConfig) -> GradientSpec:
-    if config.gradient is None:
-        raise ConfigError(
-            [
-                Issue(
-                    "gradient",
-                    "this config has no `gradient:` section; `mcengine gradient` needs "
-                    "one (parameters, outputs, fd_step)",
-                )
-            ]
-        )
-    return config.gradient
-
-
-def _with(params: Params, path: str, value: float) -> Params:
-    from mcengine.config.plan import params_at
-
-    return params_at(params.model_dump(), {path: value})
+    return common.section(config, "gradient", "parameters, outputs, fd_step")
 
 
 def _metric(name: str, dof: int, hover: bool) -> metrics.Metric | None:
@@ -137,7 +121,7 @@ def check(config: StudyConfig) -> list[Issue]:
 
     from mcengine.config.plan import make_plan
     from mcengine.control import registry
-    from mcengine.rollout.batched import structure_key
+    from mcengine.studies.preflight import compile_key
 
     g = _spec(config)
     issues: list[Issue] = []
@@ -192,7 +176,7 @@ def check(config: StudyConfig) -> list[Issue]:
         bad = False
         for k in (-2, -1, 1, 2):
             try:
-                q = _with(params, path, p + k * h)
+                q = with_param(params, {path: p + k * h})
             except ValidationError as err:
                 why = "; ".join(str(e) for e in issues_from_validation_error(err))
                 issues.append(
@@ -205,7 +189,8 @@ def check(config: StudyConfig) -> list[Issue]:
                 )
                 bad = True
                 break
-            differ = [c for c in config.controllers if structure_key(q, c) != structure_key(params, c)]
+            key = compile_key()
+            differ = [c for c in config.controllers if key(q, c) != key(params, c)]
             if differ:
                 issues.append(
                     Issue(
@@ -406,9 +391,7 @@ def differentiate(problem: Problem, quiet: bool = True) -> dict[str, Any]:
     return float64(_differentiate)(problem, quiet)
 
 
-def _note(msg: str, quiet: bool) -> None:
-    if not quiet:
-        print(msg, file=sys.stderr, flush=True)
+_note = common.note
 
 
 def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
@@ -427,7 +410,7 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     for j, path in enumerate(problem.parameters):
         ys = {}
         for k in (-2, -1, 1, 2):
-            prep = _prepare(problem, _with(problem.params, path, ps[j] + k * hs[j]))
+            prep = _prepare(problem, with_param(problem.params, {path: ps[j] + k * hs[j]}))
             flt, ints, lay = _split(prep.args)
             if lay != layout:
                 raise ConfigError(
@@ -536,9 +519,8 @@ def default_out_dir(config: StudyConfig, out: str | Path | None = None) -> Path:
 
 
 def out_target(config: StudyConfig, out: str | Path | None = None):
-    from mcengine.results import outdir
-
-    return outdir.choose(out, config.out, Path("results") / config.study)
+    """The output directory and how it was named (:func:`mcengine.studies.common.out_target`)."""
+    return common.out_target(config, out)
 
 
 def result_attrs(config: StudyConfig, wall_s: float) -> dict[str, Any]:
@@ -570,6 +552,7 @@ def run_gradient(
     output directory, created and probe-written now, and another config's gradient.parquet
     in it unless ``force``), differentiate, print, write gradient.parquet."""
     from mcengine.results import outdir
+    from mcengine.results.store import write_table
     from mcengine.studies import preflight
 
     _spec(config)
@@ -593,13 +576,7 @@ def run_gradient(
         df = pd.concat(frames, ignore_index=True)
         df.insert(0, "study", config.study)
         df.attrs = result_attrs(config, time.perf_counter() - t0)
-        path = o.path / GRADIENT_FILE
-        tmp = o.path / f".{GRADIENT_FILE}.tmp-{os.getpid()}"
-        try:
-            df.to_parquet(tmp, index=False)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        path = write_table(df, o.path / GRADIENT_FILE)
     print(summary_text(df))
     print(f"wrote {path}")
     return df
@@ -619,8 +596,7 @@ def summary_text(df: pd.DataFrame) -> str:
         "seed_mean",
         "seed_std",
     ]
-    show = df[cols].copy()
-    return show.to_string(index=False, float_format=lambda v: f"{v:.6g}")
+    return common.table_text(df, cols)
 
 
 def main(config: StudyConfig, out_dir: str | Path | None = None, quiet: bool = False, force: bool = False) -> int:

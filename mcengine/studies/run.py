@@ -136,7 +136,7 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
     """Rows and the trace table of one episode per controller on the config's backend."""
     specs = _episodes(config, seed)
     if config.backend == "cpu":
-        from mcengine.rollout.cpu import run_episodes as run_cpu
+        from mcengine.rollout.cpu import run_cpu
 
         rows = run_cpu([(s.params, s.controller, s.seed) for s in specs], record=True)
     else:
@@ -152,9 +152,9 @@ def run_traces(config, seed: int | None = None) -> tuple[list[dict], pd.DataFram
 
 def out_target(config, out_dir: str | Path | None = None):
     """``--out`` > ``results/<study>_run/`` (the config's ``out:`` key is the sweep's dataset, not used here)."""
-    from mcengine.results import outdir
+    from mcengine.studies.common import out_target
 
-    return outdir.choose(out_dir, None, Path("results") / f"{config.study}_run")
+    return out_target(config, out_dir, suffix="_run", use_config=False)
 
 
 def main(config, out_dir: str | Path | None = None, seed: int | None = None, force: bool = False) -> int:
