@@ -47,7 +47,10 @@ def export_base(rev: str, root: pathlib.Path) -> pathlib.Path:
 def prepare(pkg: str, workloads: list[str], episodes: int, duration_s: float, solver: str | None):
     """Every structure group of the workloads, prepared, compiled and run once; with each
     group's first call (compile and one run) in seconds."""
-    bench = importlib.import_module(pkg + ".bench")
+    try:  # the benches' module since the package's layers (mcengine/bench/), before it mcengine/bench.py
+        bench = importlib.import_module(pkg + ".bench.throughput")
+    except ModuleNotFoundError:
+        bench = importlib.import_module(pkg + ".bench")
     batched = importlib.import_module(pkg + ".rollout.batched")
     import jax
 

@@ -37,7 +37,7 @@ def test_compare_reports_identity_and_the_metric_change():
 
     import numpy as np
 
-    compare = runpy.run_path(str(ROOT / "sweeps" / "ab_bench.py"))["compare"]
+    compare = runpy.run_path(str(ROOT / "benchmarks" / "ab_bench.py"))["compare"]
     base = {"acc": {"sum": np.array([2.0, 4.0])}, "n_admm": np.array([3, 0])}
     assert compare(base, {"acc": {"sum": np.array([2.0, 4.0])}, "n_admm": np.array([3, 0])}) == "bit-identical"
     out = compare(base, {"acc": {"sum": np.array([2.0, 4.004])}, "n_admm": np.array([5, 0])})
