@@ -111,6 +111,29 @@ def _hlo_sources(hlo_text: str) -> dict:
     return {name: where(frame) for name, frame in frame_of.items()}
 
 
+def hlo_loops(hlo_text: str) -> dict:
+    """The compiled module's ``while`` loops: all of them and those XLA knows the trip count
+    of (a ``lax.scan`` / ``fori_loop``: on a GPU these run without reading their test back);
+    each of the others copies its test to the host once per trip (issue 39)."""
+    loops = [ln for ln in hlo_text.splitlines() if " while(" in ln and "=" in ln]
+    known = sum("known_trip_count" in ln for ln in loops)
+    return {
+        "while_loops": len(loops),
+        "while_loops_known_trip": known,
+        "while_loops_data_dependent": len(loops) - known,
+    }
+
+
+def _host_copies(events: list) -> int:
+    """Device-to-host copies in the trace (a data-dependent loop's test is one per trip)."""
+    names = ("dtoh", "d2h", "devicetohost", "device to host")
+    return sum(
+        1
+        for e in events
+        if e.get("ph") == "X" and any(k in str(e.get("name", "")).lower().replace("_", "") for k in names)
+    )
+
+
 def _part(source_file: str) -> str:
     for name, keys in _PARTS:
         if any(k in source_file for k in keys):
@@ -161,7 +184,8 @@ def profile(
     group = [specs[i] for i in list(batched.groups(specs).values())[group_index]]
     prep = batched.prepare_group(group, group[0].params)
     compiled = prep.fn.lower(*prep.args).compile()
-    sources = _hlo_sources(compiled.as_text())
+    hlo_text = compiled.as_text()
+    sources = _hlo_sources(hlo_text)
     jax.block_until_ready(compiled(*prep.args))  # warm
     steps = tick.n_steps(points[0])
     with tempfile.TemporaryDirectory() as log_dir:
@@ -186,6 +210,8 @@ def profile(
         "device_kernels_per_step": kernels / steps,
         "device_busy_us_per_step": busy / steps,
         "device_busy_share": busy * 1e-6 / wall if wall else float("nan"),
+        **hlo_loops(hlo_text),
+        "host_copies_per_step": _host_copies(events) / steps,
         "lines": lines,
         **parts,
     }
@@ -214,7 +240,9 @@ def main() -> None:
             f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
             f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "
             f"events/step, device busy {r['device_busy_us_per_step']:.1f} us/step "
-            f"({100 * r['device_busy_share']:.0f} % of wall)",
+            f"({100 * r['device_busy_share']:.0f} % of wall); while loops {r['while_loops']} "
+            f"({r['while_loops_data_dependent']} data-dependent), {r['host_copies_per_step']:.1f} "
+            "device-to-host copies/step",
             flush=True,
         )
         top = sorted(r["lines"].items(), key=lambda kv: -kv[1]["events"])[:6]

@@ -122,6 +122,16 @@ OVERRIDE_HELP = (
 )
 
 
+def _profile_option():
+    return typer.Option(
+        None,
+        "--profile",
+        help="a profile file (YAML mapping of config keys, e.g. configs/profiles/paper_fit.yaml) "
+        "applied before the KEY=VALUE overrides; repeatable",
+        show_default=False,
+    )
+
+
 @app.command(epilog=OVERRIDE_HELP)
 def sweep(
     config: Path = typer.Argument(
@@ -130,6 +140,7 @@ def sweep(
     overrides: list[str] | None = typer.Argument(
         None, metavar="KEY=VALUE", help="config overrides, see below", show_default=False
     ),
+    profile: list[Path] | None = _profile_option(),
     out: str | None = typer.Option(
         None, "--out", "-o", help="output directory [default: out: key, else results/STUDY/]", show_default=False
     ),
@@ -168,7 +179,7 @@ def sweep(
         from mcengine.results import outdir
         from mcengine.studies import preflight
 
-        cfg = load_config(config, overrides or [])
+        cfg = load_config(config, overrides or [], profile or [])
         if cfg.boundary is not None:
             raise ConfigError(
                 [
@@ -338,6 +349,7 @@ def optimize(
         help="config overrides, as for sweep (e.g. optimize.iterations=5)",
         show_default=False,
     ),
+    profile: list[Path] | None = _profile_option(),
     out: str | None = typer.Option(
         None,
         "--out",
@@ -368,7 +380,7 @@ def optimize(
         from mcengine.config.load import load_config
         from mcengine.config.schema import ConfigError
 
-        cfg = load_config(config, overrides or [])
+        cfg = load_config(config, overrides or [], profile or [])
         from mcengine.studies import optimize as opt  # imports JAX: after the config loaded
 
         try:
@@ -633,6 +645,7 @@ def run(
     overrides: list[str] | None = typer.Argument(
         None, metavar="KEY=VALUE", help="config overrides, as for sweep", show_default=False
     ),
+    profile: list[Path] | None = _profile_option(),
     out: str | None = typer.Option(
         None, "--out", "-o", help="output directory [default: results/STUDY_run/]", show_default=False
     ),
@@ -654,7 +667,7 @@ def run(
         from mcengine.config.load import load_config
         from mcengine.studies.run import main as run_main
 
-        cfg = load_config(config, overrides or [])
+        cfg = load_config(config, overrides or [], profile or [])
         _exit_with(run_main(config=cfg, out_dir=out, seed=seed, force=force))
 
     _guarded(body, compiles=True)
@@ -666,14 +679,18 @@ def reproduce(
     out: str | None = typer.Option(
         None, "--out", "-o", help="output directory [default: results/]", show_default=False
     ),
+    profile: list[Path] | None = _profile_option(),
 ) -> None:
-    """Every study -> tables, figures and a markdown report with our numbers beside the paper's."""
+    """Every study -> tables, figures and a markdown report with our numbers beside the paper's.
+
+    With --profile, every study's config takes the profile's keys (a grid or zip row that
+    sets the same key sets it absolutely, not relative to the profile)."""
 
     def body() -> None:
         from mcengine.studies.reproduce import main as reproduce_main
 
         studies = [s.strip() for s in only.split(",") if s.strip()] if only else None
-        _exit_with(reproduce_main(only=studies, out_dir=out))
+        _exit_with(reproduce_main(only=studies, out_dir=out, profiles=profile or []))
 
     _guarded(body, compiles=True)
 

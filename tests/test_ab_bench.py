@@ -7,9 +7,12 @@ import pathlib
 import subprocess
 import sys
 
+import pytest
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow  # imports and compiles two versions of the rollout in a subprocess
 def test_ab_bench_times_a_revision_beside_the_working_tree():
     probe = (
         "import sys, runpy\n"

@@ -151,13 +151,14 @@ def test_off_nominal_jax_equals_cpu(mass_ratio):
 
 def test_vmap_equals_loop_of_single_rollouts():
     params = Params.model_validate({**SHORT, "sensor": {"noise_um": 8.0}})
-    specs = [EpisodeSpec(i, "full", seed, params) for i, seed in enumerate([0, 5, 11])]
+    # four episodes: the batch shape of the ablation test below, whose compiled program this runs
+    specs = [EpisodeSpec(i, "full", seed, params) for i, seed in enumerate([0, 5, 11, 17])]
     batched = run_batch(specs)
     single = [run_batch([s])[0] for s in specs]
     for a, b in zip(batched, single):
         for m in METRICS:
             assert a[m] == pytest.approx(b[m], rel=1e-12, abs=1e-12), m
-    assert len({round(r["rms_e_free_um"], 9) for r in batched}) == 3, "seeds must differ"
+    assert len({round(r["rms_e_free_um"], 9) for r in batched}) == 4, "seeds must differ"
 
 
 def test_kf_covariance_runs_once_per_design_and_matches_single_runs():
@@ -216,7 +217,11 @@ def test_ablation_variants_in_one_batch_match_their_single_runs():
 
 @pytest.mark.parametrize(
     "dof,ctrls",
-    [(1, ["lab_pd", "impedance", "preview_mpc"]), pytest.param(3, ["coupled_hard"], marks=pytest.mark.slow)],
+    [
+        (1, ["preview_mpc"]),  # one float32 compile in the default run; the baselines and 3-DOF under -m slow
+        pytest.param(1, ["lab_pd", "impedance"], marks=pytest.mark.slow),
+        pytest.param(3, ["coupled_hard"], marks=pytest.mark.slow),
+    ],
 )
 def test_float32_matches_float64_without_sensor_noise(dof, ctrls):
     p64 = Params.model_validate({**SHORT, "plant": {"dof": dof}, "sensor": {"noise_um": 0.0}})

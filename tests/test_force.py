@@ -253,3 +253,18 @@ def test_force_and_realism_orderings_hold_on_the_paper_numbers_and_can_fail():
     i = same.index[same["controller.force_sensor"] & (same["plant.tip"] == "capsule")][0]
     same.loc[i, ["rms_e_contact_um", "peak_force_contact_mN"]] = [175.7, 4.29]
     assert [ok for _, ok in realism_orderings(same)] == [True, True, False, False]
+
+
+def test_a_case_whose_episodes_all_fail_does_not_shift_the_later_labels():
+    """Zip studies are labelled by file order: labelling only the ok episodes gave a wholly
+    failed case's label to the next case (realism's "needle geometry" failed: "phantom
+    compliance" got its numbers, and so on)."""
+    from mcengine.analysis.paper import REALISM_CASES, _label_means
+
+    _, realism = _paper_frames()
+    failed = realism.copy()
+    failed.loc[failed.index[1], "status"] = "qp_infeasible"
+    means = _label_means("realism", failed, ["rms_e_contact_um"])
+    assert REALISM_CASES[1] not in means.index
+    for k, c in enumerate(REALISM_CASES[2:], start=2):
+        assert means.loc[c, "rms_e_contact_um"] == realism.loc[k, "rms_e_contact_um"]

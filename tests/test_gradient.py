@@ -1,7 +1,7 @@
 """mcengine gradient: AD derivatives of the batched rollout against central differences.
 
 One short differentiation (0.8 s, free window 0.4-0.8 s, 2 seeds, 3 parameters, forward
-mode) is computed once per module; the refusals run no rollout at all.
+mode) is computed once per module, under ``-m slow``; the refusals run no rollout at all.
 
 Tolerance: 2 % relative between the AD derivative and the central difference at h.
 It is justified from the FD's own error, measured by comparing the steps h and 2h: a
@@ -44,6 +44,9 @@ def result():
     return pb, res, G.gradient_table(pb, res)
 
 
+# slow: the study's forward-mode and FD runs (two compiles); tests/test_derivatives.py checks the
+# same derivatives (the shared diff_fns) against central differences in the default run
+@pytest.mark.slow
 def test_derivatives_match_central_differences(result):
     pb, res, df = result
     smooth = df[df.parameter != "plant.k_env_ratio"]
@@ -63,6 +66,9 @@ def test_derivatives_match_central_differences(result):
     assert r.per_seed[0] != r.per_seed[1]
 
 
+# slow: the study's forward-mode and FD runs (two compiles); tests/test_derivatives.py checks the
+# same derivatives (the shared diff_fns) against central differences in the default run
+@pytest.mark.slow
 def test_contact_stiffness_cannot_move_the_free_window(result):
     """The tip is 2 mm above the tissue during the free window: the contact stiffness
     enters MJX's model leaves (its tangent is not zero) but no active constraint."""
@@ -119,6 +125,9 @@ def test_check_refuses_before_any_rollout(monkeypatch):
         G.run_gradient(cfg, "/nonexistent/never", quiet=True)
 
 
+# slow: the study's forward-mode and FD runs (two compiles); tests/test_derivatives.py checks the
+# same derivatives (the shared diff_fns) against central differences in the default run
+@pytest.mark.slow
 def test_table_columns(result):
     _, _, df = result
     for c in (

@@ -8,6 +8,10 @@ soft_trips.npz the six soft-shear QPs that the old rule (50 iterations,
 prim_res <= 1e-4) declared unusable in the noise study (15 µm, seeds 0..9), with
 their warm starts from the batched path (found with a probe of the batched rollout).
 Measured values are printed (``pytest -s``).
+
+Where a property is checked over several workloads or options, the default run keeps the
+cases that together cover every workload and option (each case is a compile of its
+own); the others run under ``-m slow``.
 """
 
 import functools
@@ -266,7 +270,7 @@ def _assert_identical(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@pytest.mark.parametrize("inverse", [False, True])
+@pytest.mark.parametrize("inverse", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_factor_cache_changes_no_answer_on_a_saturated_approach(inverse):
     """A 1-DOF closed loop from 1 mm off target (the relative-velocity rows active for
     most of the 60 ticks): with the per-episode factor cache every answer, warm state and
@@ -307,7 +311,7 @@ def test_factor_cache_changes_no_answer_on_a_saturated_approach(inverse):
     assert not np.asarray(r_0.used_admm).any()  # every constrained tick was exact
 
 
-@pytest.mark.parametrize("name", ["mpc1", "soft3"])
+@pytest.mark.parametrize("name", [pytest.param("mpc1", marks=pytest.mark.slow), "soft3"])
 def test_factor_cache_changes_no_answer_on_recorded_start_up(recorded, name):
     """The recorded start-up ticks 0..23 (active sets changing from tick to tick), one
     episode posed three times, the second inactive: bit-identical with and without the cache."""
@@ -409,8 +413,15 @@ def _lateral_qp(rows, v_mm_s, axis_index):
     return name, v
 
 
-@pytest.mark.parametrize("rounds", [0, batch.ACTIVE_ROUNDS])
-@pytest.mark.parametrize("rows, axis_index", [("hard", 1), ("soft", 0)])
+@pytest.mark.parametrize(
+    "rows, axis_index, rounds",
+    [
+        ("hard", 1, batch.ACTIVE_ROUNDS),
+        ("soft", 0, 0),
+        pytest.param("hard", 1, 0, marks=pytest.mark.slow),
+        pytest.param("soft", 0, batch.ACTIVE_ROUNDS, marks=pytest.mark.slow),
+    ],
+)
 def test_infeasible_qps_still_flagged(rows, axis_index, rounds):
     """The hard octagon with 60 mm/s of lateral velocity, and the *soft* form with 60
     mm/s of axial velocity (its input box and axial rows can conflict: the soft QP
@@ -450,7 +461,7 @@ def test_infeasible_qps_still_flagged(rows, axis_index, rounds):
     assert int(sol.iters) == ITERS and not bool(ok)
 
 
-@pytest.mark.parametrize("rounds", [0, batch.ACTIVE_ROUNDS])
+@pytest.mark.parametrize("rounds", [pytest.param(0, marks=pytest.mark.slow), batch.ACTIVE_ROUNDS])
 def test_non_finite_episode_is_isolated(synthetic, rounds):
     bf = factors("mpc1")
     q, l, u = (np.array(a) for a in data_of(synthetic)[:3])
@@ -469,8 +480,17 @@ def test_non_finite_episode_is_isolated(synthetic, rounds):
 # --- the exact active-set tier ---------------------------------------------------------
 
 
-@pytest.mark.parametrize("inverse", [False, True])
-@pytest.mark.parametrize("name", list(WORKLOADS))
+@pytest.mark.parametrize(
+    "name, inverse",
+    [
+        ("mpc1", False),
+        ("hard3", True),
+        ("soft3", False),
+        pytest.param("mpc1", True, marks=pytest.mark.slow),
+        pytest.param("hard3", False, marks=pytest.mark.slow),
+        pytest.param("soft3", True, marks=pytest.mark.slow),
+    ],
+)
 def test_active_set_tier_is_exact(recorded, synthetic, name, inverse):
     """Where the unconstrained minimiser is infeasible, an accepted active-set guess is
     the QP's optimum: KKT to rounding (checked in NumPy), status SOLVED, 0 iterations,
@@ -548,7 +568,12 @@ def _lapack_calls(hlo: str):
 
 @pytest.mark.parametrize(
     "name, capacity, inverse",
-    [("hard3", None, False), ("soft3", 13, False), ("mpc1", None, False), ("hard3", None, True)],
+    [
+        ("soft3", 13, False),
+        ("hard3", None, True),
+        pytest.param("hard3", None, False, marks=pytest.mark.slow),
+        pytest.param("mpc1", None, False, marks=pytest.mark.slow),
+    ],
 )
 def test_lapack_batches_stay_below_jaxlibs_thread_split(recorded, name, capacity, inverse):
     """jaxlib 0.10 splits a LAPACK batch of >= 2e5 flop (its estimate) over the CPU thread

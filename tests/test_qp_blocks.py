@@ -131,8 +131,15 @@ def test_block_answers_are_the_optimum_or_admm_within_tolerance(recorded, name):
     np.testing.assert_array_equal(np.asarray(r.warm.y)[~used], y[~used])
 
 
-@pytest.mark.parametrize("inverse", [False, True])
-@pytest.mark.parametrize("name", list(CONTROLLERS))
+@pytest.mark.parametrize(
+    "name, inverse",  # one case per controller and option in the default run, the other two under -m slow
+    [
+        ("hard3", False),
+        ("soft3", True),
+        pytest.param("hard3", True, marks=pytest.mark.slow),
+        pytest.param("soft3", False, marks=pytest.mark.slow),
+    ],
+)
 def test_dependent_guesses_do_not_stall_the_tier(recorded, name, inverse):
     """Three facet rows of one predicted step are dependent (eight rows of rank two; with the
     soft form's step slack, four of rank three). Such a guess's factor is finite (the

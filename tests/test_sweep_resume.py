@@ -146,6 +146,8 @@ def test_chunking_does_not_change_rows_real_runner(tmp_path):
     assert a.rms_e_free_um.nunique() == 3  # seeds differ, so the check is not vacuous
 
 
+# slow: two more compiles (batch 1 and 6); tests/test_sharding.py checks the same tolerance between batch shapes
+@pytest.mark.slow
 def test_chunking_changes_jax_rows_only_by_reduction_order(tmp_path):
     """On the JAX path a chunk is one batch; XLA's reduction order depends on the batch
     shape, so another chunk_size may change rows by ~1e-12 relative (not bit for bit)."""

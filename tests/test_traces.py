@@ -1,5 +1,7 @@
 """`mcengine run`'s per-step traces: the metrics recomputed from a trace (plain numpy,
-from the table's own columns) equal that episode's sweep row, on both backends."""
+from the table's own columns) equal that episode's sweep row, on both backends (each JAX
+structure is two compiles, the recording rollout and the sweep's: the default run traces
+the preview MPC on JAX, lab-PD under ``-m slow``)."""
 
 import numpy as np
 import pandas as pd
@@ -9,12 +11,17 @@ from mcengine.config.schema import StudyConfig
 from mcengine.rollout import run_episodes
 from mcengine.studies.run import run_traces
 
-SHORT = {"duration_s": 2.3, "task": {"contact_window_s": (2.1, 2.3)}}
+# The episodes of tests/test_equivalence.py (1-DOF) and tests/test_3dof.py (3-DOF): the sweep
+# rows' rollouts are the programs those tests compiled (the persistent cache of the test run).
+SHORT = {
+    1: {"duration_s": 4.0, "task": {"contact_window_s": (3.0, 4.0)}},
+    3: {"duration_s": 3.5, "task": {"contact_window_s": (3.0, 3.5)}},
+}
 
 
 def _config(backend, dof=1, controllers=("lab_pd", "preview_mpc")):
     return StudyConfig.model_validate(
-        {"study": "t", "controllers": list(controllers), "backend": backend, "plant": {"dof": dof}, **SHORT}
+        {"study": "t", "controllers": list(controllers), "backend": backend, "plant": {"dof": dof}, **SHORT[dof]}
     )
 
 
@@ -40,9 +47,16 @@ def _recompute(tr: pd.DataFrame, params) -> dict:
     return out
 
 
-@pytest.mark.parametrize("backend", ["cpu", "jax"])
-def test_metrics_from_the_trace_equal_the_sweep_row(backend):
-    cfg = _config(backend)
+@pytest.mark.parametrize(
+    "backend, controllers",
+    [
+        ("cpu", ("lab_pd", "preview_mpc")),
+        ("jax", ("preview_mpc",)),
+        pytest.param("jax", ("lab_pd",), marks=pytest.mark.slow),
+    ],
+)
+def test_metrics_from_the_trace_equal_the_sweep_row(backend, controllers):
+    cfg = _config(backend, controllers=controllers)
     rows, table = run_traces(cfg)
     from mcengine.studies.run import _episodes
 
@@ -50,15 +64,17 @@ def test_metrics_from_the_trace_equal_the_sweep_row(backend):
     sweep_rows = run_episodes(specs, backend)
     for spec, row in zip(specs, sweep_rows):
         tr = table[table["controller"] == spec.controller]
-        assert len(tr) == 2300 and (tr["status"] == "ok").all()
+        assert len(tr) == 4000 and (tr["status"] == "ok").all()
         np.testing.assert_allclose(tr["e_um"], tr["r_ref_um"] - tr["r_um"], atol=1e-9)
         for m, v in _recompute(tr, spec.params).items():
             assert v == pytest.approx(row[m], rel=1e-9, abs=1e-9), (backend, spec.controller, m)
-    mpc = table[table["controller"] == "preview_mpc"]
-    # The preview MPC's surface estimate tracks the true surface once the KF has converged.
-    late = mpc["t_s"] > 1.0
-    assert np.max(np.abs(mpc.loc[late, "d_hat_um"] - mpc.loc[late, "d_um"])) < 60.0
-    assert table.loc[table["controller"] == "lab_pd", "d_hat_um"].isna().all()
+    if "preview_mpc" in controllers:
+        mpc = table[table["controller"] == "preview_mpc"]
+        # The preview MPC's surface estimate tracks the true surface once the KF has converged.
+        late = mpc["t_s"] > 1.0
+        assert np.max(np.abs(mpc.loc[late, "d_hat_um"] - mpc.loc[late, "d_um"])) < 60.0
+    if "lab_pd" in controllers:
+        assert table.loc[table["controller"] == "lab_pd", "d_hat_um"].isna().all()
 
 
 def test_3dof_trace_has_the_lateral_columns_and_matches_its_row():

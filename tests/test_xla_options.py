@@ -42,6 +42,7 @@ def _ynn_roots(hlo: str) -> set[str]:
     return roots
 
 
+@pytest.mark.slow  # two compiles of the full 1-DOF rollout (ours and XLA's defaults): minutes on 2 cores
 def test_batched_rollout_compiles_with_dot_only_ynn_fusions():
     """The 1-DOF rollout (MJX plant + MPC) compiled by the batched path holds YNNPACK
     fusions of dot products only; the same function compiled with XLA's defaults also

@@ -389,10 +389,13 @@ def study_table(study: str, df: pd.DataFrame) -> str:
 
 
 def _label_means(study: str, df: pd.DataFrame, metrics: Sequence[str]) -> pd.DataFrame:
-    ok = df[df["status"] == "ok"]
+    """Means of ok episodes by paper row; the rows are labelled on every episode first (a
+    zip study's labels go by file order, which a case whose episodes all fail would shift)."""
+    labelled = df.assign(_row=row_labels(study, df))
+    ok = labelled[labelled["status"] == "ok"]
     if not len(ok):
         return pd.DataFrame(columns=list(metrics))
-    return ok.assign(_row=row_labels(study, ok)).groupby("_row")[list(metrics)].mean()
+    return ok.groupby("_row")[list(metrics)].mean()
 
 
 def _get(mean: pd.DataFrame, row: str, metric: str) -> float:

@@ -24,6 +24,7 @@ as a string; the models convert numeric strings, so that still works.
 from __future__ import annotations
 
 import copy
+import json
 import os
 import re
 from collections.abc import Iterable, Sequence
@@ -48,6 +49,8 @@ __all__ = [
     "ConfigError",
     "load_config",
     "load_yaml",
+    "mapping_overrides",
+    "profile_overrides",
     "apply_overrides",
     "validate_config",
     "resolve_trace_paths",
@@ -286,12 +289,53 @@ def resolve_trace_paths(raw: dict[str, Any], base_dir: str | Path) -> dict[str, 
     return data
 
 
-def load_config(path: str | Path, overrides: Sequence[str] = ()) -> StudyConfig:
+def profile_overrides(paths: Iterable[str | Path]) -> list[str]:
+    """``KEY=VALUE`` overrides of profile files, in order: each a YAML mapping of config
+    sections (``configs/profiles/paper_fit.yaml``), its nested keys joined with dots."""
+    out: list[str] = []
+    for path in paths:
+        p = Path(path)
+        try:
+            raw = _parse_yaml(p.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise ConfigError(f"profile file not found: {p}") from None
+        except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
+            raise ConfigError(f"cannot read profile file {p}: {err}") from None
+        except yaml.YAMLError as err:
+            raise ConfigError(_yaml_error_text(err), source=str(p)) from None
+        if not isinstance(raw, dict) or not raw:
+            raise ConfigError(
+                "a profile is a non-empty mapping of config keys (controller:, plant:, ...)", source=str(p)
+            )
+
+        out += mapping_overrides(raw)
+    return out
+
+
+def mapping_overrides(mapping: dict[str, Any]) -> list[str]:
+    """``KEY=VALUE`` overrides that set what a nested mapping of config keys holds (nested
+    keys joined with dots, values written as JSON, which YAML reads back as they were)."""
+    out: list[str] = []
+
+    def flat(node: dict, prefix: str) -> None:
+        for k, v in node.items():
+            if isinstance(v, dict) and v:
+                flat(v, f"{prefix}{k}.")
+            else:
+                out.append(f"{prefix}{k}={json.dumps(v)}")
+
+    flat(mapping, "")
+    return out
+
+
+def load_config(path: str | Path, overrides: Sequence[str] = (), profiles: Sequence[str | Path] = ()) -> StudyConfig:
     """Read, override and validate a study config (SPEC §7).
 
-    Trace paths of the file resolve against its directory, those of ``overrides``
-    against the current directory (see the module docstring)."""
+    ``profiles``: profile files (:func:`profile_overrides`) applied before ``overrides``,
+    which win. Trace paths of the file resolve against its directory, those of
+    ``overrides`` against the current directory (see the module docstring)."""
     raw = resolve_trace_paths(load_yaml(path), os.path.dirname(os.path.abspath(path)))
+    overrides = [*profile_overrides(profiles), *overrides]
     try:
         data, origin = apply_overrides(raw, overrides)
     except ConfigError as err:

@@ -37,6 +37,7 @@ __all__ = [
     "ScenarioSpec",
     "SeedBlock",
     "Variable",
+    "cell_name",
     "optimize_issues",
 ]
 
@@ -107,7 +108,10 @@ class ObjectiveTerm(_Frozen):
     stat: Literal["mean", "quantile", "cvar", "max"] = Field("mean", description="mean | quantile | cvar | max")
     q: float | None = Field(None, gt=0, lt=1, description="quantile level (stat: quantile); default 0.9")
     alpha: float | None = Field(None, gt=0, lt=1, description="CVaR level (stat: cvar): mean of the worst 1 - alpha")
-    targets: dict[str, float] | None = Field(None, description="metric -> target value of its scenario mean")
+    targets: dict[str, float | dict[str, float]] | None = Field(
+        None,
+        description="metric -> target value of its scenario mean; several controllers: controller -> metric -> value",
+    )
     loss: Literal["sq_log_ratio", "rel_error"] = Field(
         "sq_log_ratio", description="targets: sum of log(mean / target)^2, or of ((mean - target) / target)^2"
     )
@@ -120,7 +124,15 @@ class ObjectiveTerm(_Frozen):
         if self.targets is not None:
             if not self.targets:
                 raise ValueError("targets must name at least one metric")
-            bad = [k for k, v in self.targets.items() if not (math.isfinite(v) and v > 0)]
+            tables = [isinstance(v, dict) for v in self.targets.values()]
+            if any(tables) and not all(tables):
+                raise ValueError(
+                    "targets is either {metric: value} (one controller) or {controller: {metric: value}}, not a mix"
+                )
+            if any(not v for v in self.targets.values() if isinstance(v, dict)):
+                empty = [k for k, v in self.targets.items() if isinstance(v, dict) and not v]
+                raise ValueError(f"targets.{empty[0]} must name at least one metric")
+            bad = [f"{c}.{m}" if c else m for c, m, v in self.cells if not (math.isfinite(v) and v > 0)]
             if bad:
                 raise ValueError(f"target values must be finite and > 0 (given for {', '.join(bad)})")
         _level_issue(self.stat, self.q, self.alpha)
@@ -131,10 +143,30 @@ class ObjectiveTerm(_Frozen):
         return _level(self.stat, self.q, self.alpha)
 
     @property
+    def by_controller(self) -> bool:
+        """``targets`` is a table {controller: {metric: value}}."""
+        return self.targets is not None and isinstance(next(iter(self.targets.values())), dict)
+
+    @property
+    def cells(self) -> list[tuple[str | None, str, float]]:
+        """The target cells ``(controller, metric, value)``; controller None: the flat form
+        (the mean over every episode of the candidate)."""
+        if self.targets is None:
+            return []
+        if self.by_controller:
+            return [(c, m, v) for c, row in self.targets.items() for m, v in row.items()]
+        return [(None, m, v) for m, v in self.targets.items()]
+
+    @property
     def name(self) -> str:
-        if self.targets is not None:
+        if self.targets is not None:  # the metrics, or the table's controllers
             return f"{self.loss}({','.join(self.targets)})"
         return _stat_name(self.metric, self.stat, self.level)
+
+
+def cell_name(controller: str | None, metric: str) -> str:
+    """A target cell's name: ``metric``, or ``controller.metric`` in the table form."""
+    return metric if controller is None else f"{controller}.{metric}"
 
 
 class Constraint(_Frozen):
@@ -225,6 +257,13 @@ def _metric_issue(where: str, name: str, dofs: set[int], hover: bool) -> Issue |
     return Issue(where, f"{name!r} is not a metric of these controllers{hint}; metrics: {', '.join(allowed)}")
 
 
+def _controller_dof(name: str, default: int) -> int:
+    """A public controller's DOF (known without importing it); else the plant's."""
+    from mcengine.control.registry import BUILTINS
+
+    return BUILTINS[name].dof if name in BUILTINS else default
+
+
 def _float_key(leaf) -> bool:
     """A float key (``float | None`` counts: the number where it is set)."""
     import types
@@ -310,10 +349,36 @@ def optimize_issues(config, base: dict, dofs: set[int]) -> list[Issue]:
         if t.metric is not None:
             bad = _metric_issue(f"optimize.objective[{i}].metric", t.metric, dofs, hover)
             issues += [bad] if bad else []
-        else:
+        elif not t.by_controller:
+            if len(config.controllers) > 1:
+                issues.append(
+                    Issue(
+                        f"optimize.objective[{i}].targets",
+                        f"{len(config.controllers)} controllers: give the targets by controller, "
+                        "{controller: {metric: value}}",
+                    )
+                )
             for name in t.targets:
                 bad = _metric_issue(f"optimize.objective[{i}].targets.{name}", name, dofs, hover)
                 issues += [bad] if bad else []
+        else:
+            for ctrl, row in t.targets.items():
+                where = f"optimize.objective[{i}].targets.{ctrl}"
+                if ctrl not in config.controllers:
+                    close = difflib.get_close_matches(ctrl, config.controllers, n=1)
+                    hint = f" (did you mean {close[0]!r}?)" if close else ""
+                    issues.append(
+                        Issue(
+                            where,
+                            f"{ctrl!r} is not a controller of this config{hint}; controllers: "
+                            f"{', '.join(config.controllers)}",
+                        )
+                    )
+                    continue
+                own = {_controller_dof(ctrl, config.plant.dof)}
+                for name in row:
+                    bad = _metric_issue(f"{where}.{name}", name, own, hover)
+                    issues += [bad] if bad else []
     for i, c in enumerate(o.constraints):
         if c.metric != "failed":
             bad = _metric_issue(f"optimize.constraints[{i}].metric", c.metric, dofs, hover)

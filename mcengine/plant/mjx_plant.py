@@ -6,6 +6,10 @@ under ``vmap``, so they are capped per DOF (:data:`MJX_SOLVER`): for the frictio
 1-DOF contact one iteration is exact (MJX = MuJoCo C to ~1e-16 m); the 3-DOF elliptic
 friction cone needs 3/6 (6e-8 m after 0.9 s of sliding contact, against 1.4e-5 m
 with 1/4). Both are tested against MuJoCo C.
+
+Stages MuJoCo C skips for this model are switched off in MJX too (:func:`disable_flags`):
+MJX has no such test of its own and would run them as no-ops. The MuJoCo C model of the
+reference path is left as it is.
 """
 
 from __future__ import annotations
@@ -26,11 +30,29 @@ from mcengine.plant.model import Indices, indices
 MJX_SOLVER = {1: (1, 4), 3: (3, 6)}  # (Newton iterations, line-search iterations) by DOF
 
 
+def disable_flags(m: mujoco.MjModel) -> int:
+    """MuJoCo disable flags (``mjDSBL_*``) for the stages of ``mjx.step`` that MuJoCo C skips
+    on this model and MJX runs regardless: ``EULERDAMP``. MuJoCo C's Euler step adds the
+    joints' damping implicitly (a second factorisation and solve of the mass matrix: three
+    library calls a step in MJX) only if some joint has damping; MJX does it always. The
+    plant's joints have none (``damping="0"``), so C takes the solver's ``qacc`` as it is,
+    and with the flag MJX does the same (its trajectory moves by rounding, 7e-15 m over
+    1.5 s of contact: ``benchmarks/plant_profile.py``).
+
+    The other stages this model does not use (equality, friction loss, limits, springs,
+    sensors) have no element in it, and MJX already leaves them out when tracing; clamping
+    the unlimited controls compiles to nothing. Warm start is used (as in C)."""
+    if np.any(m.dof_damping > 0):
+        return 0
+    return int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+
+
 @lru_cache(maxsize=64)
 def mjx_model(plant) -> tuple[Any, Indices]:
     """(mjx.Model, Indices) of a plant point; same MJCF as the CPU path."""
     m = mujoco.MjModel.from_xml_string(build_mjcf(plant))
     m.opt.iterations, m.opt.ls_iterations = MJX_SOLVER[plant.dof]
+    m.opt.disableflags |= disable_flags(m)
     return mjx.put_model(m), indices(m, plant.dof)
 
 

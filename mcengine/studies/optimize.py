@@ -1,17 +1,23 @@
 """Robust tuning and calibration: optimise a statistic over a batch of closed-loop episodes.
 
-``mcengine optimize CONFIG`` searches the ``optimize.variables`` of one controller at the
-config's point for the lowest objective over a fixed set of scenario episodes
+``mcengine optimize CONFIG`` searches the ``optimize.variables`` at the config's point for
+the lowest objective over a fixed set of scenario episodes of every listed controller
 (``optimize.scenarios``: ``n`` sampled points of the scenario parameters, Latin hypercube
 or scrambled Sobol' from scipy.stats.qmc, times every seed; drawn once, so every candidate
 sees the same noise and the same plants: common random numbers, and the objective is a
-deterministic function of the variables).
+deterministic function of the variables). Several ``controllers:`` run side by side: each
+candidate's episodes are controllers x points x seeds, one batched rollout (method
+``gradient``: one :func:`~mcengine.studies.derivatives.batch_jacobian` per controller,
+each controller being its own compiled program).
 
 **Objective.** A weighted sum of terms, each linear in the episode values at the current
 point (:func:`stat_weights`): the mean, the empirical quantile (linear interpolation of
 two order statistics), CVaR_alpha (the mean of the worst ``1 - alpha`` of the episodes,
 the boundary episode weighted by its fraction) or the maximum (the argmax episode); or a
-calibration loss of the scenario means against target values. A failed episode (status
+calibration loss of the scenario means against target values (``targets``: {metric:
+value}, the mean over every episode; or a table {controller: {metric: value}}, each cell
+the mean over its controller's episodes). A metric term's statistic and a constraint pool
+every controller's episodes. A failed episode (status
 != ok) has no metrics; it counts at the worst value of the candidate's ok episodes (with
 no derivative) and is the ``failed`` constraint's business.
 
@@ -51,7 +57,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mcengine.config.optimize import OptimizeSpec
+from mcengine.config.load import mapping_overrides
+from mcengine.config.optimize import OptimizeSpec, cell_name
 from mcengine.config.paths import LEAVES, with_param
 from mcengine.config.schema import _TICK_KEYS, ConfigError, Issue, StudyConfig
 from mcengine.episode import EpisodeSpec
@@ -109,8 +116,6 @@ def check(config: StudyConfig) -> list[Issue]:
 
     o = _spec(config)
     issues: list[Issue] = []
-    if len(config.controllers) != 1:
-        issues.append(Issue("controllers", f"given {len(config.controllers)}: an optimisation tunes one controller"))
     if config.backend == "ray":
         issues.append(Issue("backend", "optimize runs on jax (batched) or cpu, not ray"))
     grad = o.method == "gradient"
@@ -123,9 +128,8 @@ def check(config: StudyConfig) -> list[Issue]:
     if issues:
         return issues
     params = make_plan(config).params[0]
-    controller = config.controllers[0]
     key = compile_key()
-    k0 = key(params, controller)
+    k0 = {c: key(params, c) for c in config.controllers}
     for kind, items in (("variables", o.variables), ("scenarios.parameters", o.scenarios.parameters)):
         for path, v in items.items():
             where = f"optimize.{kind}.{path}"
@@ -142,7 +146,9 @@ def check(config: StudyConfig) -> list[Issue]:
                 except Exception as err:  # noqa: BLE001 - a cross-section check (reported, not raised)
                     issues.append(Issue(where, f"`{path}` = {x:g} is invalid at the config's point: {err}"))
                     break
-                if key(q, controller) != k0:
+                changed = [c for c in config.controllers if key(q, c) != k0[c]]
+                if changed:
+                    controller = changed[0]
                     issues.append(
                         Issue(
                             where,
@@ -156,10 +162,9 @@ def check(config: StudyConfig) -> list[Issue]:
         dof, hover = params.plant.dof, params.task.hover_only
         names = [(f"optimize.objective[{i}].metric", t.metric) for i, t in enumerate(o.objective) if t.metric]
         names += [
-            (f"optimize.objective[{i}].targets.{m}", m)
+            (f"optimize.objective[{i}].targets.{cell_name(c, m)}", m)
             for i, t in enumerate(o.objective)
-            if t.targets
-            for m in t.targets
+            for c, m, _ in t.cells
         ]
         for where, name in names:
             m = metric(name, dof, hover)
@@ -227,14 +232,16 @@ def _scenarios(o: OptimizeSpec, fresh: bool = False) -> Scenarios:
     return Scenarios(tuple(pts), tuple(seeds))
 
 
-def candidate_specs(base: Params, controller: str, x: dict[str, float], sc: Scenarios, first_id: int = 0):
-    """The episodes of candidate ``x`` ({variable: value}) over ``sc``: point-major, seeds inside."""
+def candidate_specs(base: Params, controllers, x: dict[str, float], sc: Scenarios, first_id: int = 0):
+    """The episodes of candidate ``x`` ({variable: value}) over ``sc`` for each of
+    ``controllers`` (a name or a sequence): controller-major, then points, seeds inside."""
     params = with_param(base, x)
+    pts = [with_param(params, pt) if pt else params for pt in sc.points]
     specs = []
-    for pt in sc.points:
-        p = with_param(params, pt) if pt else params
-        for seed in sc.seeds:
-            specs.append(EpisodeSpec(first_id + len(specs), controller, seed, p, {}))
+    for controller in [controllers] if isinstance(controllers, str) else controllers:
+        for p in pts:
+            for seed in sc.seeds:
+                specs.append(EpisodeSpec(first_id + len(specs), controller, seed, p, {}))
     return specs
 
 
@@ -281,6 +288,7 @@ class Score:
     constraints: dict[str, float]
     feasible: bool
     grad_x: np.ndarray | None  # d objective / d variable (None: not computed)
+    cells: dict[str, float] = None  # target cell -> its scenario mean (cell_name)
 
 
 def _filled(values: np.ndarray, ok: np.ndarray, deriv: np.ndarray | None):
@@ -295,16 +303,25 @@ def _filled(values: np.ndarray, ok: np.ndarray, deriv: np.ndarray | None):
 
 
 def score(
-    o: OptimizeSpec, values: dict[str, np.ndarray], ok: np.ndarray, deriv: dict[str, np.ndarray] | None = None
+    o: OptimizeSpec,
+    values: dict[str, np.ndarray],
+    ok: np.ndarray,
+    deriv: dict[str, np.ndarray] | None = None,
+    controllers: np.ndarray | None = None,
 ) -> Score:
-    """Objective, its terms, the constraints and (``deriv``: {metric: (P, E)}) its gradient."""
+    """Objective, its terms, the constraints and (``deriv``: {metric: (P, E)}) its gradient.
+    ``controllers``: each episode's controller (a target table's cell is the mean over its
+    controller's episodes); None: one controller."""
     P = None if deriv is None else next(iter(deriv.values())).shape[0]
     grad = None if P is None else np.zeros(P)
-    total, terms, cons = 0.0, {}, {}
+    total, terms, cons, cells = 0.0, {}, {}, {}
 
-    def vd(name):
-        v, d = _filled(values[name], ok, None if deriv is None or name not in deriv else deriv[name])
-        return v, d
+    def vd(name, controller=None):
+        sel = slice(None) if controller is None else np.asarray(controllers) == controller
+        if controller is not None and not sel.any():
+            raise ValueError(f"no episode of controller {controller!r} among the candidate's episodes")
+        d = None if deriv is None or name not in deriv else deriv[name][:, sel]
+        return _filled(values[name][sel], ok[sel], d)
 
     for t in o.objective:
         if t.metric is not None:
@@ -315,9 +332,10 @@ def score(
                 grad += t.weight * (d @ w)
         else:
             val = 0.0
-            for name, target in t.targets.items():
-                v, d = vd(name)
+            for ctrl, name, target in t.cells:
+                v, d = vd(name, ctrl)
                 m = float(v.mean())
+                cells[cell_name(ctrl, name)] = m
                 if t.loss == "sq_log_ratio":
                     r = math.log(m / target)
                     val += r * r
@@ -352,7 +370,7 @@ def score(
                 grad += o.penalty * 2 * g * scale * dval
     if not math.isfinite(total):
         total, feasible = math.inf, False
-    return Score(total, terms, cons, feasible, grad)
+    return Score(total, terms, cons, feasible, grad, cells)
 
 
 # --------------------------------------------------------------------------- variables and transforms
@@ -367,8 +385,8 @@ class Box:
         self.log = np.array([v.log for v in o.variables.values()])
         lo = np.array([v.bounds[0] for v in o.variables.values()], float)
         hi = np.array([v.bounds[1] for v in o.variables.values()], float)
-        self.a = np.where(self.log, np.log(lo), lo)
-        self.b = np.where(self.log, np.log(hi), hi)
+        self.a = np.where(self.log, np.log(np.where(self.log, lo, 1.0)), lo)
+        self.b = np.where(self.log, np.log(np.where(self.log, hi, 1.0)), hi)
 
     def x_of_y(self, y):
         u = self.a + (self.b - self.a) * np.asarray(y, float)
@@ -376,7 +394,7 @@ class Box:
 
     def y_of_x(self, x):
         x = np.asarray(x, float)
-        u = np.where(self.log, np.log(x), x)
+        u = np.where(self.log, np.log(np.where(self.log, x, 1.0)), x)
         return (u - self.a) / (self.b - self.a)
 
     def x_of_z(self, z):
@@ -399,45 +417,75 @@ class Box:
 
 
 def _metric_names(o: OptimizeSpec) -> list[str]:
-    names = [t.metric for t in o.objective if t.metric] + [m for t in o.objective if t.targets for m in t.targets]
+    names = [t.metric for t in o.objective if t.metric] + [m for t in o.objective for _, m, _ in t.cells]
     names += [c.metric for c in o.constraints if c.metric != "failed"]
     return list(dict.fromkeys(names))
 
 
 def _evaluate_rows(config, o, xs: list[np.ndarray], box: Box, sc: Scenarios) -> list[Score]:
     """Scores of candidates ``xs``, all their episodes in one :func:`run_episodes` call."""
-    base, controller = _base(config), config.controllers[0]
+    base, controllers = _base(config), list(config.controllers)
     specs = []
     for x in xs:
-        specs += candidate_specs(base, controller, box.point(x), sc, len(specs))
-    rows = common.default_runner(specs, config.backend)
+        specs += candidate_specs(base, controllers, box.point(x), sc, len(specs))
+    with _shapes(config, o, base, sc):
+        rows = common.default_runner(specs, config.backend)
     names = _metric_names(o)
+    E = len(controllers) * sc.size
+    ctrl = np.array([s.controller for s in specs[:E]])
     out = []
     for i in range(len(xs)):
-        part = rows[i * sc.size : (i + 1) * sc.size]
+        part = rows[i * E : (i + 1) * E]
         ok = np.array([r["status"] == "ok" for r in part])
-        values = {n: np.array([r[n] if r[n] is not None else np.nan for r in part], float) for n in names}
-        out.append(score(o, values, ok))
+        values = {n: np.array([r[n] if r.get(n) is not None else np.nan for r in part], float) for n in names}
+        out.append(score(o, values, ok, controllers=ctrl))
     return out
+
+
+def _shapes(config, o: OptimizeSpec, base: Params, sc: Scenarios):
+    """method cmaes on jax: every batch padded to a generation's shape per controller (the
+    population's episodes, a Shared set per candidate and point), so the rescoring of two
+    candidates runs the generations' compiled programs instead of compiling its own."""
+    import contextlib
+
+    if o.method != "cmaes" or config.backend != "jax":
+        return contextlib.nullcontext()
+    from mcengine.rollout import batched
+
+    pop = o.population or 4 + int(3 * math.log(len(o.variables)))
+    shape = batched.BatchShape(rows=pop * sc.size, shared=pop * len(sc.points))
+    try:
+        shapes = {batched.compile_key(base, c): shape for c in config.controllers}
+    except Exception:  # noqa: BLE001 - a point the runner rejects reports itself there
+        return contextlib.nullcontext()
+    return batched.options(shapes=shapes)
 
 
 def _evaluate_jacobian(config, o, xs: list[np.ndarray], box: Box, sc: Scenarios, zs) -> list[Score]:
     """Scores and gradients (d objective / d z) of candidates ``xs``, one batch_jacobian."""
     from mcengine.studies.derivatives import batch_jacobian
 
-    base, controller = _base(config), config.controllers[0]
+    base, controllers = _base(config), list(config.controllers)
     specs = []
     for x in xs:
-        specs += candidate_specs(base, controller, box.point(x), sc, len(specs))
+        specs += candidate_specs(base, controllers, box.point(x), sc, len(specs))
     names = _metric_names(o)
-    jac = batch_jacobian(specs, box.paths, names, o.fd_step)
+    # one batch_jacobian per controller (each controller's episodes share one compiled rollout)
+    E, P, M = len(specs), len(box.paths), len(names)
+    value, status, derivative = np.zeros((E, M)), np.zeros(E, dtype=int), np.zeros((P, E, M))
+    ctrl_all = np.array([s.controller for s in specs])
+    for c in controllers:
+        idx = np.flatnonzero(ctrl_all == c)
+        jac = batch_jacobian([specs[j] for j in idx], box.paths, names, o.fd_step)
+        value[idx], status[idx], derivative[:, idx] = jac.value, jac.status, jac.derivative
+    n = len(controllers) * sc.size
     out = []
     for i, z in enumerate(zs):
-        sl = slice(i * sc.size, (i + 1) * sc.size)
-        ok = jac.status[sl] == 0
-        values = {n: jac.value[sl, m] for m, n in enumerate(names)}
-        deriv = {n: jac.derivative[:, sl, m] for m, n in enumerate(names)}
-        s = score(o, values, ok, deriv)
+        sl = slice(i * n, (i + 1) * n)
+        ok = status[sl] == 0
+        values = {nm: value[sl, m] for m, nm in enumerate(names)}
+        deriv = {nm: derivative[:, sl, m] for m, nm in enumerate(names)}
+        s = score(o, values, ok, deriv, controllers=ctrl_all[sl])
         s.grad_x = s.grad_x * box.dx_dz(z)  # chain rule to the unbounded variable
         out.append(s)
     return out
@@ -461,6 +509,7 @@ def _row(iteration: int, candidate: int, box: Box, x, s: Score, wall: float) -> 
     row["objective"] = s.objective
     row.update({f"term:{k}": v for k, v in s.terms.items()})
     row.update({f"constraint:{k}": v for k, v in s.constraints.items()})
+    row.update({f"cell:{k}": v for k, v in (s.cells or {}).items()})
     row["feasible"] = s.feasible
     row["grad_norm"] = float(np.linalg.norm(s.grad_x)) if s.grad_x is not None else float("nan")
     row["wall_s"] = wall
@@ -477,12 +526,14 @@ def _save_state(path: Path, state: dict) -> None:
 
 
 def _gradient_run(config, o, box, sc, state, save, quiet, stop_after):
+    import jax
     import jax.numpy as jnp
     import optax
 
     # Adam, its step decayed along a cosine to a tenth over the iterations: large steps first,
     # then steps small enough to settle where the (fixed-scenario) objective is lowest
     opt = optax.adam(optax.cosine_decay_schedule(o.learning_rate, o.iterations, alpha=0.1))
+    update = jax.jit(opt.update)  # one compiled step (eager, each of its small ops dispatches on its own)
     if state is None:
         x0 = np.array([_value(_base(config), p) for p in box.paths])
         rng = np.random.default_rng(o.seed)
@@ -498,7 +549,7 @@ def _gradient_run(config, o, box, sc, state, save, quiet, stop_after):
         wall = time.perf_counter() - t0
         rows = [_row(k, i, box, x, s, wall) for i, (x, s) in enumerate(zip(xs, scores))]
         g = np.stack([s.grad_x for s in scores])
-        updates, opt_state = opt.update(jnp.asarray(g), state["opt"], jnp.asarray(z))
+        updates, opt_state = update(jnp.asarray(g), state["opt"], jnp.asarray(z))
         z_new = np.asarray(optax.apply_updates(jnp.asarray(z), updates))
         state = {"iteration": k + 1, "z": z_new, "opt": opt_state, "rows": state["rows"] + rows}
         save(state)
@@ -584,13 +635,7 @@ def best_overlay(box: Box, x) -> dict[str, Any]:
 
 def overrides_of(overlay: dict[str, Any]) -> list[str]:
     """``KEY=VALUE`` overrides of a nested overlay (what ``mcengine sweep CONFIG`` takes)."""
-    out = []
-    for k, v in overlay.items():
-        if isinstance(v, dict):
-            out += [f"{k}.{n}={x!r}" for n, x in v.items()]
-        else:
-            out.append(f"{k}={v!r}")
-    return out
+    return mapping_overrides(overlay)
 
 
 def run_optimize(
@@ -637,8 +682,8 @@ def run_optimize(
             write_table(df, od.path / ITERATIONS_FILE)
 
         _note(
-            f"{o.method}: {len(box.paths)} variables, {sc.size} scenario episodes per candidate "
-            f"({len(sc.points)} points x {len(sc.seeds)} seeds)",
+            f"{o.method}: {len(box.paths)} variables, {sc.size * len(config.controllers)} scenario episodes per "
+            f"candidate ({len(config.controllers)} controllers x {len(sc.points)} points x {len(sc.seeds)} seeds)",
             quiet,
         )
         run = _gradient_run if o.method == "gradient" else _cmaes_run
@@ -682,10 +727,11 @@ def _rescore(config, o, box, x0, xb, sc) -> pd.DataFrame:
     rows = []
     for name, s in sets:
         for label, x, sco in zip(("start", "best"), (x0, xb), _evaluate_rows(config, o, [x0, xb], box, s)):
-            row = {"point": label, "scenarios": name, "episodes": s.size, **box.point(x)}
+            row = {"point": label, "scenarios": name, "episodes": s.size * len(config.controllers), **box.point(x)}
             row["objective"] = sco.objective
             row.update({f"term:{k}": v for k, v in sco.terms.items()})
             row.update({f"constraint:{k}": v for k, v in sco.constraints.items()})
+            row.update({f"cell:{k}": v for k, v in (sco.cells or {}).items()})
             row["feasible"] = sco.feasible
             rows.append(row)
     return pd.DataFrame(rows)

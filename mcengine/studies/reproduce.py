@@ -232,6 +232,7 @@ def main(
     only: list[str] | None = None,
     out_dir: Path | None = None,
     extra_figures: Mapping[str, Sequence[tuple[str, str | Path]]] | None = None,
+    profiles: Sequence[str | Path] = (),
 ) -> int:
     from mcengine.config.load import load_config
     from mcengine.config.schema import ConfigError
@@ -246,7 +247,7 @@ def main(
     if unknown:  # before any compute: exit 2 through the CLI
         raise ConfigError(f"--only: unknown studies {', '.join(unknown)}; choose from {', '.join(STUDIES)}")
     # every study's config and runtime keys, and the output directory, before the first sweep
-    configs = {study: load_config(Path("configs") / f"{study}.yaml") for study in studies}
+    configs = {study: load_config(Path("configs") / f"{study}.yaml", profiles=profiles) for study in studies}
     for cfg in configs.values():
         preflight.check_runtime(cfg)
     out = outdir.prepare(target).path
