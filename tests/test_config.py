@@ -404,7 +404,7 @@ def test_delegating_commands(tmp_path, monkeypatch):
     assert runner.invoke(app, ["run", str(cfg), "seeds.count=1"]).exit_code == 0
     assert calls[0] == ((), {"json": True})
     assert calls[1] == ((), {"cpu_episodes": 3, "sizes": "8,16"})
-    assert calls[2] == ((), {"only": ["table1", "ablation"], "out_dir": None})
+    assert calls[2] == ((), {"only": ["table1", "ablation"], "out_dir": None, "profiles": []})
     (args, kwargs) = calls[3]
     assert isinstance(kwargs["config"], StudyConfig) and kwargs["config"].seeds.count == 1
     # `run` validates its config like `sweep` does
