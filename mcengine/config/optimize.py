@@ -26,6 +26,7 @@ from mcengine.config.paths import (
     _unknown_axis_message,
     describe_field,
     fmt_value,
+    metric_name_issue,
     validate_leaf,
 )
 
@@ -246,17 +247,6 @@ class OptimizeSpec(_Frozen):
 # --------------------------------------------------------------------------- cross-checks
 
 
-def _metric_issue(where: str, name: str, dofs: set[int], hover: bool) -> Issue | None:
-    from mcengine.metrics import metric_columns
-
-    allowed = [m for m in metric_columns(min(dofs), hover) if all(m in metric_columns(d, hover) for d in dofs)]
-    if name in allowed:
-        return None
-    close = difflib.get_close_matches(name, allowed, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    return Issue(where, f"{name!r} is not a metric of these controllers{hint}; metrics: {', '.join(allowed)}")
-
-
 def _controller_dof(name: str, default: int) -> int:
     """A public controller's DOF (known without importing it); else the plant's."""
     from mcengine.control.registry import BUILTINS
@@ -347,7 +337,7 @@ def optimize_issues(config, base: dict, dofs: set[int]) -> list[Issue]:
         issues.append(Issue("optimize.fresh.n", f"given {o.fresh.n}: sobol needs a power of two"))
     for i, t in enumerate(o.objective):
         if t.metric is not None:
-            bad = _metric_issue(f"optimize.objective[{i}].metric", t.metric, dofs, hover)
+            bad = metric_name_issue(f"optimize.objective[{i}].metric", t.metric, dofs, hover)
             issues += [bad] if bad else []
         elif not t.by_controller:
             if len(config.controllers) > 1:
@@ -359,7 +349,7 @@ def optimize_issues(config, base: dict, dofs: set[int]) -> list[Issue]:
                     )
                 )
             for name in t.targets:
-                bad = _metric_issue(f"optimize.objective[{i}].targets.{name}", name, dofs, hover)
+                bad = metric_name_issue(f"optimize.objective[{i}].targets.{name}", name, dofs, hover)
                 issues += [bad] if bad else []
         else:
             for ctrl, row in t.targets.items():
@@ -377,10 +367,10 @@ def optimize_issues(config, base: dict, dofs: set[int]) -> list[Issue]:
                     continue
                 own = {_controller_dof(ctrl, config.plant.dof)}
                 for name in row:
-                    bad = _metric_issue(f"{where}.{name}", name, own, hover)
+                    bad = metric_name_issue(f"{where}.{name}", name, own, hover)
                     issues += [bad] if bad else []
     for i, c in enumerate(o.constraints):
         if c.metric != "failed":
-            bad = _metric_issue(f"optimize.constraints[{i}].metric", c.metric, dofs, hover)
+            bad = metric_name_issue(f"optimize.constraints[{i}].metric", c.metric, dofs, hover)
             issues += [bad] if bad else []
     return issues

@@ -15,7 +15,7 @@ import difflib
 import json
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
@@ -39,6 +39,7 @@ __all__ = [
     "shorten",
     "validate_leaf",
     "with_param",
+    "metric_name_issue",
 ]
 
 # --------------------------------------------------------------------------- errors
@@ -429,4 +430,23 @@ def _unknown_axis_message(path: str) -> str:
     return (
         f"unknown grid axis `{shown}`{hint} An axis is `<section>.<key>` with section one of {sections}, "
         f"or one of: {tops}"
+    )
+
+
+def metric_name_issue(where: str, name: str, dofs: Iterable[int], hover: bool = False) -> Issue | None:
+    """None where ``name`` is a metric column of every DOF in ``dofs`` (``hover``: of the
+    hover task), else the :class:`Issue` naming ``where``, with the closest metric name
+    ("did you mean") and the metrics there are."""
+    from mcengine.metrics import metric_columns
+
+    ds = sorted(set(dofs))
+    allowed = [m for m in metric_columns(ds[0], hover) if all(m in metric_columns(x, hover) for x in ds)]
+    if name in allowed:
+        return None
+    close = difflib.get_close_matches(name, allowed, n=1)
+    hint = f" (did you mean {close[0]!r}?)" if close else ""
+    label = "/".join(map(str, ds))
+    return Issue(
+        where,
+        f"{name!r} is not a metric of the {label}-DOF controllers{hint}; {label}-DOF metrics: {', '.join(allowed)}",
     )

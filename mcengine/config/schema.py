@@ -60,6 +60,7 @@ from mcengine.config.paths import (
     describe_type,
     fmt_value,
     key_text,
+    metric_name_issue,
     quote_text,
     shorten,
     validate_leaf,
@@ -971,25 +972,6 @@ def _window_issues(config: StudyConfig, i: int, name: str) -> list[Issue]:
                 )
             ]
     return []
-
-
-def metric_name_issue(where: str, name: str, dofs: Iterable[int], hover: bool = False) -> Issue | None:
-    """None where ``name`` is a metric column of every DOF in ``dofs`` (``hover``: of the
-    hover task), else the :class:`Issue` naming ``where``, with the closest metric name
-    ("did you mean") and the metrics there are."""
-    from mcengine.metrics import metric_columns
-
-    ds = sorted(set(dofs))
-    allowed = [m for m in metric_columns(ds[0], hover) if all(m in metric_columns(x, hover) for x in ds)]
-    if name in allowed:
-        return None
-    close = difflib.get_close_matches(name, allowed, n=1)
-    hint = f" (did you mean {close[0]!r}?)" if close else ""
-    label = "/".join(map(str, ds))
-    return Issue(
-        where,
-        f"{name!r} is not a metric of the {label}-DOF controllers{hint}; {label}-DOF metrics: {', '.join(allowed)}",
-    )
 
 
 # --------------------------------------------------------------------------- pydantic -> Issue
