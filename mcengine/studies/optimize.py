@@ -442,6 +442,12 @@ def _evaluate_rows(config, o, xs: list[np.ndarray], box: Box, sc: Scenarios) -> 
     return out
 
 
+def _population(o: OptimizeSpec) -> int:
+    """CMA-ES's population: ``optimize.population``, else the usual 4 + floor(3 ln d) (the
+    ``cmaes`` package's own default), given to it explicitly so the batch shapes agree."""
+    return o.population or 4 + math.floor(3 * math.log(len(o.variables)))
+
+
 def _shapes(config, o: OptimizeSpec, base: Params, sc: Scenarios):
     """method cmaes on jax: every batch padded to a generation's shape per controller (the
     population's episodes, a Shared set per candidate and point), so the rescoring of two
@@ -452,7 +458,7 @@ def _shapes(config, o: OptimizeSpec, base: Params, sc: Scenarios):
         return contextlib.nullcontext()
     from mcengine.rollout import batched
 
-    pop = o.population or 4 + int(3 * math.log(len(o.variables)))
+    pop = _population(o)
     shape = batched.BatchShape(rows=pop * sc.size, shared=pop * len(sc.points))
     try:
         shapes = {batched.compile_key(base, c): shape for c in config.controllers}
@@ -567,7 +573,7 @@ def _cmaes_run(config, o, box, sc, state, save, quiet, stop_after):
     if state is None:
         x0 = np.array([_value(_base(config), p) for p in box.paths])
         bounds = np.tile([0.0, 1.0], (d, 1))
-        cma = CMA(mean=box.y_of_x(x0), sigma=o.sigma0, bounds=bounds, seed=o.seed, population_size=o.population)
+        cma = CMA(mean=box.y_of_x(x0), sigma=o.sigma0, bounds=bounds, seed=o.seed, population_size=_population(o))
         state = {"iteration": 0, "cma": cma, "rows": []}
     while state["iteration"] < o.generations:
         k = state["iteration"]
