@@ -367,8 +367,34 @@ def _where_rows(mask, a, b):
 
 _SMALL_PASS = 8  # the last passes of a tier take a buffer of cap // _SMALL_PASS rows (_compacted)
 
+# Loop forms by platform (:func:`solve_batch`'s ``small_passes`` and ``whole_tier``). On a GPU
+# every trip of a data-dependent ``lax.while_loop`` copies its test to the host and waits for
+# it (XLA's while loop without a known trip count; a scan's or fori_loop's runs on the device).
+# On LOOP_PLATFORMS a buffer of at most ``ONE_LOOP_ROWS`` rows takes one loop of full passes
+# (no small passes: one test fewer a tier), and a batch of at most ``WHOLE_TIER_ROWS``
+# episodes runs the active-set tier (its cached sets and its rounds) on the whole batch with
+# a select, no loop at all (the ADMM keeps its loop: its iterations on every row would cost
+# more than the test). The answers are the same in every form (the passes never change them;
+# tests/test_plant_trim.py). The thresholds are measured (one H200, 2026-12-24, 1-DOF
+# ablation workload, ``benchmarks/loop_forms.py``, ms a control step, two loops / one loop /
+# whole tier): batch 120 1.20 / 1.09 / 0.87, 1 000 1.44 / 1.23 / 1.31, 10 000 1.91 / 1.94 /
+# 5.87 (buffer 2 500). So one loop up to the largest buffer measured, the whole tier below
+# the crossover between 120 and 1 000. CPUs keep the two loops everywhere.
+LOOP_PLATFORMS = ("gpu",)
+ONE_LOOP_ROWS = 2_500
+WHOLE_TIER_ROWS = 256
 
-def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
+
+def loop_forms(batch: int, cap: int, platform: str | None = None) -> tuple[bool, bool]:
+    """``(small_passes, whole_tier)`` for a batch of ``batch`` rows and a buffer of ``cap``
+    on ``platform`` (default: JAX's default backend): see :data:`LOOP_PLATFORMS`."""
+    platform = jax.default_backend() if platform is None else platform
+    if platform not in LOOP_PLATFORMS:
+        return True, False
+    return cap > ONE_LOOP_ROWS, batch <= WHOLE_TIER_ROWS
+
+
+def _compacted(fn, mask, cap: int, inputs, outputs, extra=None, small_passes: bool = True):
     """``fn`` on the rows where ``mask`` holds, ``cap`` rows per pass, scattered into ``outputs``.
 
     ``fn(*rows, valid)`` maps a batch of input rows (and a (b,) bool of the rows that are
@@ -379,7 +405,8 @@ def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
     is left (the last rows do not pay for a full buffer), so the answer never depends on
     ``cap``, only the time does, and a tick with no masked row costs two tests (one when
     ``cap < _SMALL_PASS``).
-    ``cap >= B``: one pass over the whole batch with a select.
+    ``cap >= B``: one pass over the whole batch with a select. ``small_passes=False``: one
+    loop of ``cap``-row passes only (one test fewer a call; :data:`LOOP_PLATFORMS`).
 
     ``extra``: a second pytree of outputs, written only on the rows that ``fn`` flags:
     ``fn`` then returns ``(res, (write, extra_rows))`` and the call ``(outputs, extra)``.
@@ -410,7 +437,7 @@ def _compacted(fn, mask, cap: int, inputs, outputs, extra=None):
         return one_pass
 
     # full passes while more than a small pass's rows are left, then small passes
-    small = max(1, cap // _SMALL_PASS)
+    small = max(1, cap // _SMALL_PASS) if small_passes else cap
     carry = (mask, outputs, extra)
     if small < cap:
         carry = lax.while_loop(lambda c: jnp.sum(c[0]) > small, body(cap), carry)
@@ -453,6 +480,8 @@ def solve_batch(
     cache: FactorCache | None = None,
     inverse: bool | None = None,
     kernel: str = "jnp",
+    small_passes: bool | None = None,
+    whole_tier: bool | None = None,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -487,6 +516,10 @@ def solve_batch(
             :data:`INVERSE_PLATFORMS` only. A cache holds what this choice computes.
         kernel: what runs the ADMM's fixed iterations (:func:`iterate_fn`): ``"jnp"``
             (default) or ``"pallas"`` (one Pallas kernel per pass over the buffer).
+        small_passes, whole_tier: the loops' form (:func:`loop_forms`; None: by the batch,
+            the buffer and the platform): the tiers' last passes with a smaller buffer,
+            and the active-set tier on the whole batch without a loop. Neither changes
+            an answer.
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -496,6 +529,10 @@ def solve_batch(
     f = bf.admm
     B = q.shape[0]
     cap = B if capacity is None else max(1, min(int(capacity), B))
+    forms = loop_forms(B, cap)
+    small_passes = forms[0] if small_passes is None else bool(small_passes)
+    whole_tier = forms[1] if whole_tier is None else bool(whole_tier)
+    tier_cap = B if whole_tier else cap
     x_u, Ax, feasible = unconstrained_batch(bf, q, l, u)
     ok = jnp.all(jnp.isfinite(x_u), axis=-1)  # equal to True on every shortcut row
     need = ~feasible
@@ -527,7 +564,12 @@ def solve_batch(
                 return guesses(x_ub, Axb, lb, ub, sb, ib, Fb)
 
             xs, Axs, ys, acc, side = _compacted(
-                cached, hit, cap, (x_u, Ax, l, u, side, cache.idx, cache.factor), (xs, Axs, ys, none, side)
+                cached,
+                hit,
+                tier_cap,
+                (x_u, Ax, l, u, side, cache.idx, cache.factor),
+                (xs, Axs, ys, none, side),
+                small_passes=small_passes,
             )
             acc = acc & hit
             ok = ok | acc
@@ -551,7 +593,9 @@ def solve_batch(
         # Unrolled: a lax.while_loop over the rounds (one compiled round, none once every
         # row is answered) runs slower on the CPU and compiles no faster.
         for _ in range(int(active_rounds)):
-            out = _compacted(exact, need, cap, (x_u, Ax, l, u, side), (xs, Axs, ys, none, side), cache)
+            out = _compacted(
+                exact, need, tier_cap, (x_u, Ax, l, u, side), (xs, Axs, ys, none, side), cache, small_passes
+            )
             (xs, Axs, ys, acc, side), cache = out if cache is not None else (out, None)
             acc = acc & need
             ok = ok | acc
@@ -579,7 +623,7 @@ def solve_batch(
             )
         )(qb, lb, ub, wb, ext)
 
-    sol, state, ok = _compacted(solve, need, cap, (q, l, u, warm), (sol, state, ok))
+    sol, state, ok = _compacted(solve, need, cap, (q, l, u, warm), (sol, state, ok), small_passes=small_passes)
     state = _where_rows(ok, state, jax.tree.map(jnp.zeros_like, state))
     return BatchResult(sol, state, ok, need, cache)
 

@@ -1,0 +1,126 @@
+"""The batched rollout's loop forms side by side in one process (issue 39).
+
+For each batch size, each form below is compiled and run on the same prepared group of a
+bench workload (``mcengine.bench.throughput``), and its outputs compared bit for bit with
+the first form's:
+
+* ``two_loops``: every tier's passes in two ``while`` loops (full passes, then passes of
+  an eighth of the buffer): the CPU's form;
+* ``one_loop``: one loop of full passes per tier (``qp.batch.ONE_LOOP_ROWS``);
+* ``whole_tier``: ``one_loop`` with the active-set tier on the whole batch, no loop
+  (``qp.batch.WHOLE_TIER_ROWS``);
+
+It prints each form's compile and run time, ms per control step and the compiled module's
+while loops (all, and those whose trip count XLA does not know: on a GPU each of their trips
+reads its test back to the host).
+
+    python benchmarks/loop_forms.py --sizes 120,1000 --duration-s 2 --json-out forms.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+from gpu_profile import hlo_loops  # noqa: E402
+
+from mcengine.bench import throughput as bench  # noqa: E402
+from mcengine.qp import batch  # noqa: E402
+from mcengine.rollout import batched, tick  # noqa: E402
+
+FORMS = {
+    "two_loops": dict(ONE_LOOP_ROWS=-1, WHOLE_TIER_ROWS=0),
+    "one_loop": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=0),
+    "whole_tier": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30),
+}
+
+
+def _set(form: dict, defaults: dict) -> None:
+    for name, value in {**defaults, **form}.items():
+        setattr(batch, name, value)
+    batched._compiled.cache_clear()
+    jax.clear_caches()
+
+
+def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[dict]:
+    defaults = {
+        "ONE_LOOP_ROWS": batch.ONE_LOOP_ROWS,
+        "WHOLE_TIER_ROWS": batch.WHOLE_TIER_ROWS,
+    }
+    points = bench.workload_params(workload, duration_s, None, "float64", True)
+    specs = bench._specs(workload, size, points)
+    group = [specs[i] for i in list(batched.groups(specs).values())[0]]
+    steps = tick.n_steps(points[0])
+    out, first = [], None
+    try:
+        for name in forms:
+            _set(FORMS[name], defaults)
+            prep = batched.prepare_group(group, group[0].params)
+            t0 = time.perf_counter()
+            with jax.enable_x64(prep.fn.x64):
+                compiled = prep.fn.fn.lower(*prep.args).compile()
+            compile_s = time.perf_counter() - t0
+            jax.block_until_ready(compiled(*prep.args))
+            t0 = time.perf_counter()
+            res = compiled(*prep.args)
+            jax.block_until_ready(res)
+            run_s = time.perf_counter() - t0
+            picked = jax.tree.map(np.asarray, jax.device_get(batched._results(res, False)[0]))
+            if first is None:
+                first = picked
+            same = all(
+                np.array_equal(a, b, equal_nan=True) for a, b in zip(jax.tree.leaves(picked), jax.tree.leaves(first))
+            )
+            r = {
+                "form": name,
+                "episodes": len(group),
+                "compile_s": compile_s,
+                "run_s": run_s,
+                "ms_per_control_step": run_s / steps * 1e3,
+                "outputs_equal_to_first": same,
+                **hlo_loops(compiled.as_text()),
+            }
+            out.append(r)
+            print(
+                f"B={len(group)} {name:10s} compile {compile_s:6.1f} s run {run_s:7.3f} s "
+                f"{r['ms_per_control_step']:.3f} ms/step while {r['while_loops']} "
+                f"({r['while_loops_data_dependent']} data-dependent) equal={same}",
+                flush=True,
+            )
+    finally:
+        _set({}, defaults)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--workload", default="ablation", choices=sorted(bench.WORKLOADS))
+    ap.add_argument("--sizes", default="120")
+    ap.add_argument("--duration-s", type=float, default=2.0)
+    ap.add_argument("--forms", default=",".join(FORMS))
+    ap.add_argument("--json-out", default=None)
+    a = ap.parse_args()
+    if jax.default_backend() == "gpu":
+        jax.config.update("jax_default_matmul_precision", "highest")
+    forms = [f for f in a.forms.split(",") if f]
+    unknown = [f for f in forms if f not in FORMS]
+    if unknown:
+        ap.error(f"--forms: unknown form(s) {unknown}; choose from {sorted(FORMS)}")
+    results = {"device": bench.device_info(), "results": []}
+    for n in (int(s) for s in a.sizes.split(",") if s):
+        results["results"] += run(a.workload, n, a.duration_s, forms)
+    if a.json_out:
+        with open(a.json_out, "w") as fh:
+            json.dump(results, fh, indent=2)
+
+
+if __name__ == "__main__":
+    main()
