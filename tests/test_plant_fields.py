@@ -78,6 +78,22 @@ def test_a_batch_of_plants_is_one_layout_with_stacked_fields():
         _assert_same_model(row, mjx_plant.mjx_model(p)[0])
 
 
+@pytest.mark.parametrize(
+    "dof, differ",
+    [(1, {"mass_ratio": (0.8, 1.2)}), (3, {"friction": (0.2, 0.3)}), (1, {"tissue_mass_kg": (0.4, 0.6)})],
+)
+def test_a_field_the_batch_shares_keeps_its_value(dof, differ):
+    """Plants that differ in one field and share non-default values of the others: the
+    shared values are in the batch's model (they were left at the layout's defaults)."""
+    shared = {"k_env_ratio": 0.255, "contact_damping_ratio": 1.3, "servo_kp": 6000.0}
+    ((key, values),) = differ.items()
+    plants = [PlantParams(dof=dof, **{**shared, key: v}) for v in values]
+    model, axes, _ = mjx_plant.plant_batch(plants)
+    for i, p in enumerate(plants):
+        row = jax.tree.map(lambda leaf, ax: leaf if ax is None else leaf[i], model, axes, is_leaf=lambda x: x is None)
+        _assert_same_model(row, mjx_plant.mjx_model(p)[0])
+
+
 def test_layout_keeps_what_is_not_a_field():
     p = _random_plant(3, "probe_box", "stiff_contact")
     lay = fields.layout(p)

@@ -78,7 +78,8 @@ def plant_batch(plants) -> tuple[Any, Any, Indices]:
         col = np.stack([f[name] for f in per])
         if not (col == col[:1]).all():
             varying[name] = col
-    model = _replace(base, varying)
+    # every field written: those the plants share too (the layout's model has the defaults)
+    model = _replace(base, {**per[0], **varying})
     axes = _replace(jax.tree.map(lambda _: None, base), {k: 0 for k in varying})
     return model, axes, idx
 
