@@ -165,6 +165,13 @@ class ControllerParams(_Frozen):
     kf_p0_um: float = Field(300.0, gt=0, description="initial KF state σ")
     k_m: float = Field(10.0, gt=0, description="impedance stiffness K_m, N/m (baselines)")
     vel_filter_hz: float = Field(10.0, gt=0, description="impedance baseline velocity filter cutoff")
+    tracker_f0_hz: float | None = Field(
+        None,
+        ge=0.5,
+        le=3.0,
+        description="preview_adaptive: the rate tracker's initial estimate, Hz (within its "
+        "plausible 0.5-3 Hz); None = the assumed surface.f_c_hz",
+    )
     f_max_mN: float = Field(math.inf, gt=0, description="force cap (force studies); inf = none")
     force_sensor: bool = Field(
         False,

@@ -1,5 +1,8 @@
 """``--profile FILE``: a YAML mapping of config keys applied before the KEY=VALUE overrides
-(configs/profiles/paper_fit.yaml, the calibration's fitted point)."""
+(configs/profiles/paper_fit.yaml and paper_fit_3dof.yaml, the calibrations' fitted points)."""
+
+import re
+from pathlib import Path
 
 import pytest
 import yaml
@@ -10,6 +13,36 @@ from mcengine.config.load import load_config, profile_overrides
 from mcengine.config.schema import ConfigError
 
 PAPER_FIT = "configs/profiles/paper_fit.yaml"
+SHIPPED = sorted(str(p) for p in Path("configs/profiles").glob("*.yaml"))
+
+
+def _leaves(tree: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in tree.items():
+        out.update(_leaves(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def test_the_3dof_profile_is_shipped():
+    assert "configs/profiles/paper_fit_3dof.yaml" in SHIPPED
+
+
+@pytest.mark.parametrize("profile", SHIPPED)
+def test_every_shipped_profile_applies_to_the_study_its_header_names(profile):
+    """The header's ``mcengine sweep CONFIG --profile PROFILE`` loads, with every key of the
+    profile set to the profile's value and inside its schema."""
+    text = Path(profile).read_text()
+    named = re.findall(rf"mcengine sweep (\S+\.yaml) --profile {re.escape(profile)}", text)
+    assert named, f"{profile}: its header names no `mcengine sweep CONFIG --profile {profile}`"
+    leaves = _leaves(yaml.safe_load(text))
+    assert leaves, profile
+    for config in named:
+        cfg = load_config(config, profiles=[profile]).model_dump()
+        for key, want in leaves.items():
+            got = cfg
+            for part in key.split("."):
+                got = got[part]
+            assert got == want, (config, key)
 
 
 def test_the_shipped_profile_sets_its_keys_and_the_command_line_wins():

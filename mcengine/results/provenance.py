@@ -75,7 +75,7 @@ def trace_files(config: StudyConfig) -> dict[str, str]:
 # Keys added to the model after datasets were written, with the value every earlier dataset
 # ran with: left out of the hash at that value (an existing dataset keeps its hash and
 # resumes), in it at any other (another value is another dataset).
-ADDED_KEYS = {("controller", "qp_kernel"): "jnp"}
+ADDED_KEYS = {("controller", "qp_kernel"): "jnp", ("controller", "tracker_f0_hz"): None}
 
 
 def canonical_config(config: StudyConfig) -> dict[str, Any]:

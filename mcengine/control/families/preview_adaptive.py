@@ -17,7 +17,8 @@ the (delayed, sample-and-held) surface reading, updated on fresh samples only:
   (hysteresis against noise), is timed by linear interpolation between samples; the
   interval since the previous crossing is one period measurement ``T``;
 * ``f_hat <- f_hat + GAIN (1/T - f_hat)`` when ``1/T`` lies in [``F_LO``, ``F_HI``];
-  ``f_hat`` starts at the assumed rate.
+  ``f_hat`` starts at the assumed rate (``controller.tracker_f0_hz`` sets another start;
+  the band-pass stays centred on the assumed rate).
 
 A constant phase lag of the band-pass does not bias a period, so the filter needs no
 compensation. 1-DOF only.
@@ -47,7 +48,7 @@ class Consts(NamedTuple):
     base: pm.Consts
     times: jnp.ndarray  # (N+1,) tau + i Ts: the preview rows' times
     Ts: jnp.ndarray
-    f_c0: jnp.ndarray  # assumed cardiac rate, Hz (initial estimate)
+    f_c0: jnp.ndarray  # initial estimate, Hz: controller.tracker_f0_hz, else the assumed rate
     f_r: jnp.ndarray  # assumed respiratory rate, Hz
     b: jnp.ndarray  # (3,) band-pass numerator
     a: jnp.ndarray  # (2,) band-pass denominator a1, a2 (a0 = 1)
@@ -93,12 +94,13 @@ def preview_times(params):
 
 
 def consts(params, static, switches) -> Consts:
+    c = params.controller
     b, a = bandpass(params.surface.f_c_hz, params.sensor.rate_hz)
     return Consts(
         pm.consts(params, static, switches),
         preview_times(params),
         f64(params.plant.timestep_s),
-        f64(params.surface.f_c_hz),
+        f64(params.surface.f_c_hz if c.tracker_f0_hz is None else c.tracker_f0_hz),
         f64(params.surface.f_r_hz),
         f64(b),
         f64(a),
