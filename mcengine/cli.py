@@ -747,7 +747,8 @@ def bench(
         None,
         "--workload",
         help="ablation (1-DOF, default), noise (3-DOF), lab_pd / lab_pd3 (1-DOF / 3-DOF, no QP), "
-        "timing (time per QP: OSQP, batched ADMM) or sobol (a design's preparation and run cost vs a grid); "
+        "timing (time per QP: OSQP, batched ADMM), sobol (a design's preparation and run cost vs a grid) or "
+        "optimize (one optimisation step: gradient vs rollout, a CMA-ES generation, reverse-mode memory); "
         "comma-separated (e.g. ablation,lab_pd): several runs compared in one process",
         show_default=False,
     ),

@@ -327,7 +327,7 @@ def format_ratios(outs: list[dict]) -> str:
 def main(
     sizes: str | None = None,
     cpu_episodes: int = 8,
-    duration_s: float = 8.0,
+    duration_s: float | None = None,
     admm_iters: int | None = None,
     json_out: str | None = "default",
     workload: str = "ablation",
@@ -344,6 +344,9 @@ def main(
     the recorded episode, ``reps`` the OSQP repetitions, ``qps`` the QPs per ADMM run.
     ``sobol``: ``sizes`` are the run sizes (default 120), ``prep_rows`` the design whose
     preparation is timed (default 100 000).
+    ``optimize``: ``sizes`` are the scenario episodes of the gradient step (default 1000),
+    ``duration_s`` their length (default 3 s; 8 s for the other workloads): see
+    :mod:`mcengine.bench.optimize_step`.
     Several ``workload``s (``ablation,lab_pd``) and/or ``active_rounds`` (``4,0``), comma-
     separated, run one after the other in this process (the CPU reference once, with the
     first), and their run times are compared (ratios to the last), so the ratios are of one
@@ -354,8 +357,8 @@ def main(
     names = [w for w in workload.split(",") if w]
     if len(names) > 1 and any(w not in WORKLOADS for w in names):
         raise SystemExit(f"several workloads: choose among {', '.join(WORKLOADS)}")
-    if not names or any(w not in WORKLOADS and w not in ("timing", "sobol") for w in names):
-        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing, sobol")
+    if not names or any(w not in WORKLOADS and w not in ("timing", "sobol", "optimize") for w in names):
+        raise SystemExit(f"unknown workload {workload!r}; choose from {', '.join(WORKLOADS)}, timing, sobol, optimize")
     if prep_rows is not None and workload != "sobol":
         raise SystemExit("--prep-rows is an option of --workload sobol")
     try:
@@ -381,6 +384,8 @@ def main(
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
+    if workload != "optimize":
+        duration_s = 8.0 if duration_s is None else duration_s
     if workload == "timing":
         from mcengine.bench import qp_timing as bench_timing
 
@@ -399,6 +404,18 @@ def main(
         out = bench_design.run(batch, 100_000 if prep_rows is None else prep_rows, duration_s, dtype)
         print(bench_design.format_table(out))
         json_out = "results/bench/sobol.json" if json_out == "default" else json_out
+    elif workload == "optimize":
+        from mcengine.bench import optimize_step
+
+        if admm_iters is not None or not shortcut or cpu_episodes != 8 or dtype != "float64":
+            raise SystemExit(
+                "--admm-iters/--no-shortcut/--cpu-episodes/--dtype: the optimize workload runs the defaults "
+                "on JAX in float64 (derivatives need float64)"
+            )
+        batch = [int(s) for s in (sizes or "1000").split(",") if s and int(s) > 0]
+        out = optimize_step.run(batch, 3.0 if duration_s is None else duration_s)
+        print(optimize_step.format_table(out))
+        json_out = "results/bench/optimize.json" if json_out == "default" else json_out
     else:
         batch = [int(s) for s in (sizes or "120").split(",") if s and int(s) > 0]  # 0: CPU path only
         outs = []

@@ -49,6 +49,7 @@ __all__ = [
     "metric",
     "param_value",
     "prepare",
+    "reverse_available",
     "secant",
     "shifted",
     "split",
@@ -171,6 +172,19 @@ def diff_fns(rollout, metric_key, layout):
 
     opts = xla_options.of_devices()  # the batched rollout's XLA options
     return tuple(jax.jit(fn, compiler_options=opts) for fn in (primal, forward, reverse))
+
+
+def reverse_available(params: Params, controller: str) -> bool:
+    """Whether reverse mode can pass ``controller``'s rollout at ``params``: not where the
+    batched QP solver runs (its compacted passes and the ADMM's extension are data-dependent
+    ``lax.while_loop``s, which JAX does not transpose); the MPC's closed-form gain
+    (``controller.solver: unconstrained``) and the controllers without a QP can."""
+    from mcengine.control import registry
+    from mcengine.rollout import tick
+
+    if params.controller.solver == "unconstrained":
+        return True
+    return tick.make_structure(params, registry.get(controller)).qp is None
 
 
 def prepare(specs: Sequence[EpisodeSpec]):

@@ -25,7 +25,9 @@ differentiated *exactly* through the whole scan along ``dA``:
 
 **Forward or reverse.** ``mode: auto`` picks forward mode (one ``jax.jvp`` per
 parameter, each giving every seed's and every output's derivative) when the parameter
-count P is at most seeds x outputs, else reverse mode (one ``jax.vjp`` and a vmapped
+count P is at most seeds x outputs or reverse mode cannot pass the rollout (the batched QP's
+data-dependent loops: :func:`~mcengine.studies.derivatives.reverse_available`; an explicit
+``mode: reverse`` there exits 2 naming ``gradient.mode``), else reverse mode (one ``jax.vjp`` and a vmapped
 pull-back of the seeds x outputs unit cotangents, each giving every parameter at once,
 contracted with the P tangents ``dA``, over the leaves each one moves). Forward mode
 needs no stored trajectory (memory of one rollout); reverse mode stores the scan's
@@ -83,7 +85,7 @@ from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.studies import common
 from mcengine.studies.derivatives import diff_fns as _diff_fns
-from mcengine.studies.derivatives import ints_differ, step_of
+from mcengine.studies.derivatives import ints_differ, reverse_available, step_of
 from mcengine.studies.derivatives import metric as _metric
 from mcengine.studies.derivatives import param_value as _value
 from mcengine.studies.derivatives import secant as _secant
@@ -139,6 +141,17 @@ def check(config: StudyConfig) -> list[Issue]:
         )
         return issues  # the parameters' checks build the batched path's compile key, which refuses osqp
     params = make_plan(config).params[0]
+    if g.mode == "reverse":
+        blocked = [c for c in config.controllers if not reverse_available(params, c)]
+        if blocked:
+            issues.append(
+                Issue(
+                    "gradient.mode",
+                    f"reverse mode cannot pass the batched QP of {', '.join(blocked)} (its data-dependent "
+                    "loops are not transposable): use forward or auto (forward there), or "
+                    "controller.solver=unconstrained (the MPC's closed-form gain)",
+                )
+            )
     seen: set[str] = set()
     for i, path in enumerate(g.parameters):
         where = f"gradient.parameters[{i}]"
@@ -361,7 +374,8 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     t1 = time.perf_counter()
     mode = problem.mode
     if mode == "auto":
-        mode = "forward" if P <= B * M else "reverse"
+        reverse_ok = reverse_available(problem.params, problem.controller)
+        mode = "forward" if P <= B * M or not reverse_ok else "reverse"
     der = np.zeros((P, B, M))
     if mode == "forward":
         for j, dflt in enumerate(tangents):
