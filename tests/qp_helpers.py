@@ -1,5 +1,6 @@
-"""QP helpers shared by tests/test_qp_batch.py and tests/test_qp_blocks.py: a KKT check in
-NumPy, independent of the solvers under test, and the 3-DOF MPC's QP at rest."""
+"""QP helpers shared by tests/test_qp_batch.py, tests/test_qp_blocks.py and
+tests/test_plant_trim.py: a KKT check in NumPy, independent of the solvers under test, the
+3-DOF MPC's QP at rest, and 1-DOF MPC QPs about a previewed motion."""
 
 import jax.numpy as jnp
 import numpy as np
@@ -37,3 +38,30 @@ def qp_at_rest(rows, v_mm_s, axis_index):
     vf = mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)
     v = mpc.coupled_vectors(cm, jnp.asarray(x0), jnp.zeros(3), z, z, c.u_max_N, c.v_max_mm_s * 1e-3, vf)
     return cm.A, tuple(np.asarray(a) for a in v)
+
+
+def previewed_mpc_qps(n: int, seed: int):
+    """``n`` default 1-DOF MPC QP vectors from random initial errors (10-300 µm, ~1 mm/s)
+    about a previewed 200 µm / 1.2 Hz motion (most have active rows): stacked host
+    ``(q, l, u)``, each (n, rows)."""
+    c, pl = ControllerParams(), Params().plant
+    mats = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
+    rng = np.random.default_rng(seed)
+    w = 2 * np.pi * 1.2
+    t = pl.timestep_s * np.arange(1, c.horizon + 1)
+    qs, ls, us = [], [], []
+    for _ in range(n):
+        ph = rng.uniform(0, 2 * np.pi)
+        e = np.array([rng.choice([-1, 1]) * rng.uniform(10e-6, 300e-6), rng.normal(0, 1e-3)])
+        x0 = 200e-6 * np.array([np.sin(ph), w * np.cos(ph)]) + e
+        v = mpc.qp_vectors(
+            mats,
+            jnp.asarray(x0),
+            0.0,
+            200e-6 * np.sin(w * t + ph),
+            200e-6 * w * np.cos(w * t + ph),
+            c.u_max_N,
+            c.v_max_mm_s * 1e-3,
+        )
+        qs.append(np.asarray(v.q)), ls.append(np.asarray(v.l)), us.append(np.asarray(v.u))
+    return np.stack(qs), np.stack(ls), np.stack(us)

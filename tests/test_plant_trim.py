@@ -18,9 +18,10 @@ import jax.numpy as jnp  # noqa: E402
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from qp_helpers import previewed_mpc_qps  # noqa: E402
 
-from mcengine.control import mpc, registry  # noqa: E402
-from mcengine.params import ControllerParams, Params, PlantParams  # noqa: E402
+from mcengine.control import registry  # noqa: E402
+from mcengine.params import Params, PlantParams  # noqa: E402
 from mcengine.plant import mjx_plant  # noqa: E402
 from mcengine.plant.mjcf import build_mjcf  # noqa: E402
 from mcengine.plant.model import compile_model  # noqa: E402
@@ -93,30 +94,11 @@ def _synthetic(n=40):
     """1-DOF MPC QPs from random initial errors about a previewed motion: most constrained."""
     st = tick.make_structure(Params(), registry.get("preview_mpc"))
     P, A = st.qp[:2]
-    c, pl = ControllerParams(), Params().plant
-    mats = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
-    rng = np.random.default_rng(1)
-    w = 2 * np.pi * 1.2
-    t = pl.timestep_s * np.arange(1, c.horizon + 1)
-    qs, ls, us = [], [], []
-    for _ in range(n):
-        ph = rng.uniform(0, 2 * np.pi)
-        e = np.array([rng.choice([-1, 1]) * rng.uniform(10e-6, 300e-6), rng.normal(0, 1e-3)])
-        x0 = 200e-6 * np.array([np.sin(ph), w * np.cos(ph)]) + e
-        v = mpc.qp_vectors(
-            mats,
-            jnp.asarray(x0),
-            0.0,
-            200e-6 * np.sin(w * t + ph),
-            200e-6 * w * np.cos(w * t + ph),
-            c.u_max_N,
-            c.v_max_mm_s * 1e-3,
-        )
-        qs.append(np.asarray(v.q)), ls.append(np.asarray(v.l)), us.append(np.asarray(v.u))
+    q, l, u = previewed_mpc_qps(n, seed=1)
     bf = batch.batch_setup(jnp.asarray(P), jnp.asarray(A), ADMMSettings(rho=0.03))
     cold = ADMMState(np.zeros((n, P.shape[0])), np.zeros((n, A.shape[0])), np.zeros((n, A.shape[0])))
     cache = jax.tree.map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), batch.empty_cache(P.shape[0], A.shape[0]))
-    return bf, np.stack(qs), np.stack(ls), np.stack(us), cold, cache
+    return bf, q, l, u, cold, cache
 
 
 @functools.partial(jax.jit, static_argnames=("small_passes", "whole_tier"))

@@ -25,7 +25,7 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
-from qp_helpers import kkt_violation, qp_at_rest  # noqa: E402
+from qp_helpers import kkt_violation, previewed_mpc_qps, qp_at_rest  # noqa: E402
 
 from mcengine.control import mpc, registry  # noqa: E402
 from mcengine.params import ControllerParams, Params  # noqa: E402
@@ -73,28 +73,9 @@ def synthetic():
     """40 1-DOF MPC QPs from random initial errors (10-300 µm, ~1 mm/s) about a
     previewed 200 µm / 1.2 Hz motion: most have active rows; cold starts."""
     P, A = matrices("mpc1")
-    c, pl = ControllerParams(), Params().plant
-    mats = mpc.build(c.horizon, pl.timestep_s, pl.tip_mass_kg, c.q_p, c.q_v, c.r)
-    rng = np.random.default_rng(0)
-    w = 2 * np.pi * 1.2
-    t = pl.timestep_s * np.arange(1, N + 1)
-    qs, ls, us = [], [], []
-    for _ in range(40):
-        ph = rng.uniform(0, 2 * np.pi)
-        e = np.array([rng.choice([-1, 1]) * rng.uniform(10e-6, 300e-6), rng.normal(0, 1e-3)])
-        x0 = 200e-6 * np.array([np.sin(ph), w * np.cos(ph)]) + e
-        v = mpc.qp_vectors(
-            mats,
-            jnp.asarray(x0),
-            0.0,
-            200e-6 * np.sin(w * t + ph),
-            200e-6 * w * np.cos(w * t + ph),
-            c.u_max_N,
-            c.v_max_mm_s * 1e-3,
-        )
-        qs.append(np.asarray(v.q)), ls.append(np.asarray(v.l)), us.append(np.asarray(v.u))
+    q, l, u = previewed_mpc_qps(40, seed=0)
     cold = ADMMState(np.zeros((40, P.shape[0])), np.zeros((40, A.shape[0])), np.zeros((40, A.shape[0])))
-    return dict(q=np.stack(qs), l=np.stack(ls), u=np.stack(us), warm=cold)
+    return dict(q=q, l=l, u=u, warm=cold)
 
 
 @functools.partial(jax.jit, static_argnames=("capacity", "iters", "max_iters", "rounds", "inverse"))
