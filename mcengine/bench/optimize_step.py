@@ -48,12 +48,17 @@ def _config(duration_s: float, n: int, method: str, population: int | None = Non
 
     opt = {
         "variables": VARIABLES,
-        "scenarios": {"seeds": {"start": 0, "count": 1}, "n": n, "method": "latin", "seed": 0},
+        "scenarios": {
+            "seeds": {"start": 0, "count": 1},
+            "n": n,
+            "method": "latin",
+            "seed": 0,
+            "parameters": SCENARIO_PARAMETERS,
+        },
         "objective": [{"metric": "rms_e_contact_um", "stat": "cvar", "alpha": 0.9}],
         "constraints": [{"metric": "failed", "max": 0}],
         "method": method,
     }
-    opt["scenarios"]["parameters"] = SCENARIO_PARAMETERS
     if population:
         opt["population"] = population
     raw = {
@@ -68,6 +73,17 @@ def _config(duration_s: float, n: int, method: str, population: int | None = Non
     if solver:
         raw["controller"] = {"solver": solver}
     return validate_config(raw)
+
+
+def _problem(config):
+    """``(o, box, scenarios, x0)`` of an optimize config, as ``mcengine optimize`` builds
+    them (x0: the config's point, where every variable starts)."""
+    from mcengine.studies import optimize as opt
+
+    o = config.optimize
+    box = opt.Box(o)
+    x0 = np.array([opt._value(opt._base(config), p) for p in box.paths])
+    return o, box, opt._scenarios(o), x0
 
 
 def _rollout_programs() -> int:
@@ -91,9 +107,7 @@ def step_costs(size: int, duration_s: float) -> dict:
     from mcengine.studies import optimize as opt
 
     config = _config(duration_s, size, "gradient")
-    o, box = config.optimize, opt.Box(config.optimize)
-    sc = opt._scenarios(o)
-    x0 = np.array([opt._value(opt._base(config), p) for p in box.paths])
+    o, box, sc, x0 = _problem(config)
     z0 = box.z_of_x(x0)
     objective = {}
 
@@ -127,8 +141,7 @@ def generation_cost(population: int, scenarios: int, duration_s: float) -> dict:
     from mcengine.studies import optimize as opt
 
     config = _config(duration_s, scenarios, "cmaes", population)
-    o, box = config.optimize, opt.Box(config.optimize)
-    sc = opt._scenarios(o)
+    o, box, sc, _ = _problem(config)
     rng = np.random.default_rng(0)
     xs = [box.x_of_y(y) for y in rng.uniform(0.2, 0.8, size=(population, len(box.paths)))]
     specs = []
@@ -154,9 +167,8 @@ def memory(episodes: int, duration_s: float) -> dict:
     from mcengine.studies import optimize as opt
 
     config = _config(duration_s, episodes, "gradient", solver=MEMORY_SOLVER)
-    o, box = config.optimize, opt.Box(config.optimize)
-    x0 = np.array([opt._value(opt._base(config), p) for p in box.paths])
-    specs = opt.candidate_specs(opt._base(config), "preview_mpc", box.point(x0), opt._scenarios(o))
+    _, box, sc, x0 = _problem(config)
+    specs = opt.candidate_specs(opt._base(config), "preview_mpc", box.point(x0), sc)
 
     def run():
         base = d.prepare(specs)

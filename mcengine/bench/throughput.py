@@ -384,8 +384,8 @@ def main(
     dtypes = typing.get_args(Params.model_fields["dtype"].annotation)
     if dtype not in dtypes:
         raise SystemExit(f"unknown dtype {dtype!r}; choose from {', '.join(dtypes)}")
-    if workload != "optimize":
-        duration_s = 8.0 if duration_s is None else duration_s
+    if duration_s is None:
+        duration_s = 3.0 if workload == "optimize" else 8.0
     if workload == "timing":
         from mcengine.bench import qp_timing as bench_timing
 
@@ -413,7 +413,7 @@ def main(
                 "on JAX in float64 (derivatives need float64)"
             )
         batch = [int(s) for s in (sizes or "1000").split(",") if s and int(s) > 0]
-        out = optimize_step.run(batch, 3.0 if duration_s is None else duration_s)
+        out = optimize_step.run(batch, duration_s)
         print(optimize_step.format_table(out))
         json_out = "results/bench/optimize.json" if json_out == "default" else json_out
     else:

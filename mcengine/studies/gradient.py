@@ -374,8 +374,7 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     t1 = time.perf_counter()
     mode = problem.mode
     if mode == "auto":
-        reverse_ok = reverse_available(problem.params, problem.controller)
-        mode = "forward" if P <= B * M or not reverse_ok else "reverse"
+        mode = "forward" if P <= B * M or not reverse_available(problem.params, problem.controller) else "reverse"
     der = np.zeros((P, B, M))
     if mode == "forward":
         for j, dflt in enumerate(tangents):
