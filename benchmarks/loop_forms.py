@@ -9,6 +9,9 @@ the first form's:
 * ``one_loop``: one loop of full passes per tier (``qp.batch.ONE_LOOP_ROWS``);
 * ``whole_tier``: ``one_loop`` with the active-set tier on the whole batch, no loop
   (``qp.batch.WHOLE_TIER_ROWS``);
+* ``pallas``: the platform's default form with the ADMM's fixed iterations as one Pallas
+  kernel a pass (``controller.qp_kernel: pallas``, :mod:`mcengine.qp.pallas_admm`); its
+  outputs differ from the others by rounding, so it reports the largest relative difference.
 
 It prints each form's compile and run time, ms per control step and the compiled module's
 while loops (all, and those whose trip count XLA does not know: on a GPU each of their trips
@@ -33,6 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from gpu_profile import hlo_loops  # noqa: E402
 
 from mcengine.bench import throughput as bench  # noqa: E402
+from mcengine.config.paths import with_param  # noqa: E402
 from mcengine.qp import batch  # noqa: E402
 from mcengine.rollout import batched, tick  # noqa: E402
 
@@ -40,12 +44,14 @@ FORMS = {
     "two_loops": dict(ONE_LOOP_ROWS=-1, WHOLE_TIER_ROWS=0),
     "one_loop": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=0),
     "whole_tier": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30),
+    "pallas": dict(qp_kernel="pallas"),
 }
 
 
 def _set(form: dict, defaults: dict) -> None:
     for name, value in {**defaults, **form}.items():
-        setattr(batch, name, value)
+        if name != "qp_kernel":
+            setattr(batch, name, value)
     batched._compiled.cache_clear()
     jax.clear_caches()
 
@@ -55,13 +61,15 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
         "ONE_LOOP_ROWS": batch.ONE_LOOP_ROWS,
         "WHOLE_TIER_ROWS": batch.WHOLE_TIER_ROWS,
     }
-    points = bench.workload_params(workload, duration_s, None, "float64", True)
-    specs = bench._specs(workload, size, points)
-    group = [specs[i] for i in list(batched.groups(specs).values())[0]]
-    steps = tick.n_steps(points[0])
+    base = bench.workload_params(workload, duration_s, None, "float64", True)
+    steps = tick.n_steps(base[0])
     out, first = [], None
     try:
         for name in forms:
+            kernel = FORMS[name].get("qp_kernel", "jnp")
+            points = [with_param(p, {"controller.qp_kernel": kernel}) for p in base]
+            specs = bench._specs(workload, size, points)
+            group = [specs[i] for i in list(batched.groups(specs).values())[0]]
             _set(FORMS[name], defaults)
             prep = batched.prepare_group(group, group[0].params)
             t0 = time.perf_counter()
@@ -76,9 +84,17 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
             picked = jax.tree.map(np.asarray, jax.device_get(batched._results(res, False)[0]))
             if first is None:
                 first = picked
-            same = all(
-                np.array_equal(a, b, equal_nan=True) for a, b in zip(jax.tree.leaves(picked), jax.tree.leaves(first))
-            )
+            pairs = list(zip(jax.tree.leaves(picked), jax.tree.leaves(first)))
+            same = all(np.array_equal(a, b, equal_nan=True) for a, b in pairs)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rel = max(
+                    (
+                        float(np.nanmax(np.abs(a - b) / np.maximum(np.abs(b), 1e-300), initial=0.0))
+                        for a, b in pairs
+                        if np.issubdtype(np.asarray(a).dtype, np.floating)
+                    ),
+                    default=0.0,
+                )
             r = {
                 "form": name,
                 "episodes": len(group),
@@ -86,13 +102,14 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
                 "run_s": run_s,
                 "ms_per_control_step": run_s / steps * 1e3,
                 "outputs_equal_to_first": same,
+                "max_rel_diff_to_first": rel,
                 **hlo_loops(compiled.as_text()),
             }
             out.append(r)
             print(
                 f"B={len(group)} {name:10s} compile {compile_s:6.1f} s run {run_s:7.3f} s "
                 f"{r['ms_per_control_step']:.3f} ms/step while {r['while_loops']} "
-                f"({r['while_loops_data_dependent']} data-dependent) equal={same}",
+                f"({r['while_loops_data_dependent']} data-dependent) equal={same} rel {rel:.1e}",
                 flush=True,
             )
     finally:

@@ -97,7 +97,6 @@ def _cli(*args):
         ("gradient.parameters=[sensor.tip_noise_um]", "gradient.parameters[0]", "both sides"),
         ("gradient.fd_step=0.5", "gradient.fd_step", ""),
         ("dtype=float32", "dtype", "float64"),
-        ("gradient.mode=reverse", "gradient.mode", "reverse mode cannot pass the batched QP of preview_mpc"),
     ],
 )
 def test_bad_input_exits_2_naming_the_key(tmp_path, override, key, words):
@@ -105,21 +104,6 @@ def test_bad_input_exits_2_naming_the_key(tmp_path, override, key, words):
     assert res.exit_code == 2, res.output
     assert f"`{key}`" in res.output and words in res.output
     assert not (tmp_path / "o").exists()
-
-
-def test_reverse_mode_refused_through_the_qp():
-    """The batched QP's compacted passes and the ADMM's extension are data-dependent while
-    loops: reverse mode cannot pass them (auto then picks forward); the closed-form gain and
-    the controllers without a QP can."""
-    from mcengine.params import Params
-    from mcengine.studies.derivatives import reverse_available
-
-    p = Params()
-    assert not reverse_available(p, "preview_mpc")
-    assert reverse_available(
-        p.model_copy(update={"controller": p.controller.model_copy(update={"solver": "unconstrained"})}), "preview_mpc"
-    )
-    assert reverse_available(p, "impedance")
 
 
 def test_config_without_gradient_section_exits_2(tmp_path):
@@ -165,19 +149,18 @@ def test_table_columns(result):
 @pytest.mark.slow  # two more compiles (reverse and forward) of a new rollout length: minutes on 2 cores
 def test_reverse_mode_equals_forward_mode():
     """Reverse mode (vjp of every seed x output, contracted with the tangents) gives the
-    forward-mode derivatives, on the MPC's closed-form gain (reverse mode cannot pass the
-    batched QP: test_reverse_mode_refused_through_the_qp); a 0.1 s episode keeps its
-    compile short."""
+    forward-mode derivatives through the MPC's batched QP (its answer's derivative at the
+    active set, mcengine.qp.implicit, which reverse mode transposes); a 0.3 s episode with
+    its free window after the first constrained ticks keeps its compile short."""
     cfg = load_config(
         DEMO,
         [
-            "duration_s=0.1",
-            "task.free_window_s=[0.05,0.1]",
+            "duration_s=0.3",
+            "task.free_window_s=[0.05,0.3]",
             "seeds.count=1",
             "gradient.outputs=[rms_e_free_um]",
             "gradient.mode=reverse",
             "gradient.parameters=[sensor.noise_um,controller.kf_q_um]",
-            "controller.solver=unconstrained",  # reverse mode cannot pass the batched QP's loops
         ],
     )
     pb = G.problems(cfg)[0]

@@ -16,7 +16,8 @@ with three variables (the exosystem KF's process noise, measurement σ and initi
 3. **Reverse-mode memory.** XLA's buffer sizes (``memory_analysis``) of the compiled
    rollout, its forward-mode and its reverse-mode derivative, for ``memory_episodes``
    episodes (default 4) of the same duration: what reverse mode stores per control step
-   (with the MPC's closed-form gain: :data:`MEMORY_SOLVER`).
+   (with the MPC's closed-form gain: :data:`MEMORY_SOLVER`), with the plain scan and with
+   the checkpointed one (segments of about √T ticks), and each reverse form's time.
 """
 
 from __future__ import annotations
@@ -30,10 +31,9 @@ VARIABLES = {
     "controller.kf_r_um": {"bounds": [1.0, 25.0], "log": True},
     "controller.kf_p0_um": {"bounds": [5.0, 2000.0], "log": True},
 }
-# Reverse mode cannot pass the batched QP's data-dependent loops (its compacted passes and the
-# ADMM's extension are ``lax.while_loop``s, which JAX does not transpose), so the memory item
-# runs the MPC's closed-form gain (``controller.solver: unconstrained``): the same plant,
-# observers and scan, no QP.
+# The memory item runs the MPC's closed-form gain (``controller.solver: unconstrained``: the
+# same plant, observers and scan, no QP), as its figures of 2026-12-24 were measured before
+# reverse mode could pass the batched QP (:mod:`mcengine.qp.implicit`).
 MEMORY_SOLVER = "unconstrained"
 SCENARIO_PARAMETERS = {
     "plant.mass_ratio": [0.6, 1.4],
@@ -160,8 +160,14 @@ def generation_cost(population: int, scenarios: int, duration_s: float) -> dict:
     }
 
 
-def memory(episodes: int, duration_s: float) -> dict:
-    """Item 3 of the module text: bytes of XLA's buffers (arguments, outputs, temporaries)."""
+def memory(episodes: int, duration_s: float, timed: bool = True) -> dict:
+    """Item 3 of the module text: bytes of XLA's buffers (arguments, outputs, temporaries)
+    of the rollout, its forward mode and its reverse mode, the latter both with the plain
+    scan (every tick's residuals stored) and checkpointed (segments of about √T ticks,
+    :func:`mcengine.rollout.batched.checkpointed`; what ``mcengine gradient`` runs).
+    ``timed``: also each reverse form's second call (seconds) and how far apart the two
+    gradients are (the largest difference over the largest magnitude, every finite leaf)."""
+    from mcengine.rollout import batched
     from mcengine.rollout.precision import float64
     from mcengine.studies import derivatives as d
     from mcengine.studies import optimize as opt
@@ -174,19 +180,55 @@ def memory(episodes: int, duration_s: float) -> dict:
         base = d.prepare(specs)
         flt, ints, layout = d.split(base.args)
         p0 = specs[0].params
-        fns = d.diff_fns(base.fn.fn, (("rms_e_contact_um",), p0.plant.dof, p0.task.hover_only), layout)
-        out = {"episodes": len(specs), "steps": int(round(duration_s / p0.plant.timestep_s))}
-        for name, fn, args in zip(("rollout", "forward", "reverse"), fns, ((flt, ints), (flt, ints, flt), (flt, ints))):
+        key = (("rms_e_contact_um",), p0.plant.dof, p0.task.hover_only)
+        primal, forward, reverse = d.diff_fns(base.fn.fn, key, layout, None)
+        reverse_ck = d.diff_fns(base.fn.fn, key, layout, "auto")[2]
+        steps = int(round(duration_s / p0.plant.timestep_s))
+        out = {"episodes": len(specs), "steps": steps, "segment": batched.segment_length(steps)}
+        grads = {}
+        for name, fn, args in (
+            ("rollout", primal, (flt, ints)),
+            ("forward", forward, (flt, ints, [x[None] for x in flt])),  # one direction
+            ("reverse", reverse, (flt, ints)),
+            ("reverse_checkpointed", reverse_ck, (flt, ints)),
+        ):
             t0 = time.perf_counter()
-            m = fn.lower(*args).compile().memory_analysis()
+            exe = fn.lower(*args).compile()
+            m = exe.memory_analysis()
             out[f"{name}_compile_s"] = time.perf_counter() - t0
             out[f"{name}_temp_bytes"] = int(m.temp_size_in_bytes)
             out[f"{name}_bytes"] = int(m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes)
-        extra = out["reverse_temp_bytes"] - out["rollout_temp_bytes"]
-        out["reverse_bytes_per_step_episode"] = extra / out["steps"] / out["episodes"]
+            if timed and name.startswith("reverse"):
+                _, out[f"{name}_s"] = _twice(lambda: grads.__setitem__(name, _ready(exe(*args))[2]))
+        for name in ("reverse", "reverse_checkpointed"):
+            extra = out[f"{name}_temp_bytes"] - out["rollout_temp_bytes"]
+            out[f"{name}_bytes_per_step_episode"] = extra / out["steps"] / out["episodes"]
+        if timed:
+            out["checkpoint_time_ratio"] = out["reverse_checkpointed_s"] / out["reverse_s"]
+            out["checkpoint_max_rel_diff"] = _rel_diff(grads["reverse"], grads["reverse_checkpointed"])
         return out
 
     return float64(run)()
+
+
+def _ready(tree):
+    import jax
+
+    return jax.block_until_ready(tree)
+
+
+def _rel_diff(a, b) -> float:
+    """max |a - b| / max |a| over the finite entries of two lists of leaves (the pull-back is
+    NaN on a few model leaves no parameter reaches: the same entries in both)."""
+    num = den = 0.0
+    for x, y in zip(a, b):
+        x, y = np.asarray(x), np.asarray(y)
+        ok = np.isfinite(x) & np.isfinite(y)
+        if np.any(np.isfinite(x) != np.isfinite(y)):
+            return float("inf")
+        if ok.any():
+            num, den = max(num, float(np.abs(x - y)[ok].max())), max(den, float(np.abs(x)[ok].max()))
+    return num / den if den else num
 
 
 def run(
@@ -232,6 +274,15 @@ def format_table(out: dict) -> str:
             f"memory, {m['episodes']} episodes x {m['steps']} steps (XLA temporaries): rollout "
             f"{m['rollout_temp_bytes'] / 1e6:.2f} MB, forward {m['forward_temp_bytes'] / 1e6:.2f} MB, reverse "
             f"{m['reverse_temp_bytes'] / 1e6:.1f} MB ({m['reverse_bytes_per_step_episode'] / 1e3:.1f} kB "
-            "per step and episode)"
+            f"per step and episode), reverse checkpointed ({m['segment']}-step segments) "
+            f"{m['reverse_checkpointed_temp_bytes'] / 1e6:.2f} MB "
+            f"({m['reverse_checkpointed_bytes_per_step_episode'] / 1e3:.2f} kB)"
         )
+        if "reverse_s" in m:
+            lines.append(
+                f"reverse step: {m['reverse_s']:.2f} s plain, {m['reverse_checkpointed_s']:.2f} s checkpointed "
+                f"({m['checkpoint_time_ratio']:.2f}x; gradients apart by {m['checkpoint_max_rel_diff']:.1e} "
+                f"of their largest); compiles {m['reverse_compile_s']:.0f} s / "
+                f"{m['reverse_checkpointed_compile_s']:.0f} s"
+            )
     return "\n".join(lines)

@@ -254,7 +254,7 @@ class GradientSpec(_Frozen):
     )
     mode: Literal["auto", "forward", "reverse"] = Field(
         "auto",
-        description="forward (one jvp per parameter), reverse (one vjp per seed x output), auto: "
+        description="forward (one jvp along every parameter at once), reverse (one vjp per seed x output), auto: "
         "forward when parameters <= seeds x outputs",
     )
 

@@ -220,10 +220,18 @@ def _first_guess(Ax_u, l, u, y_warm):
     previous answer's active rows (``|y_warm|`` above ``_WARM_ACTIVE`` of its largest:
     an ADMM answer's inactive multipliers are small but not zero), the rows the
     unconstrained minimiser violates, and every equality row."""
-    big = jnp.abs(y_warm) > _WARM_ACTIVE * jnp.max(jnp.abs(y_warm), initial=0.0)
-    side = jnp.where(big & (y_warm > 0), 1, jnp.where(big & (y_warm < 0), -1, 0))
-    side = jnp.where(Ax_u > u, 1, jnp.where(Ax_u < l, -1, side))
+    side = jnp.where(Ax_u > u, 1, jnp.where(Ax_u < l, -1, marked_sides(y_warm)))
     return jnp.where(l == u, 1, side).astype(jnp.int32)
+
+
+def marked_sides(y, exact=False):
+    """The sides (+1 upper, −1 lower, 0 inactive) an answer's multipliers mark, by their
+    sign (OSQP's convention: ``y > 0`` on an upper bound): the rows whose ``|y|`` is above
+    ``_WARM_ACTIVE`` of the largest (an ADMM answer's inactive multipliers are small but not
+    zero), or where ``exact`` (a bool, may be traced: the shortcut's or the tier's answer,
+    whose inactive multipliers are zero) every row with a nonzero multiplier."""
+    big = jnp.abs(y) > jnp.where(exact, 0.0, _WARM_ACTIVE * jnp.max(jnp.abs(y), initial=0.0))
+    return jnp.where(big & (y > 0), 1, jnp.where(big & (y < 0), -1, 0)).astype(jnp.int32)
 
 
 def _factor(bf: BatchFactors, side, rows: int):
@@ -292,6 +300,28 @@ def _shift(bf: BatchFactors):
     return _SHIFT * jnp.max(jnp.diagonal(bf.S))
 
 
+def equality_solution(bf: BatchFactors, x_u, Ax_u, b, idx, F, rows: int, inverse: bool = False):
+    """The minimiser of one QP's objective with the rows ``idx`` (padded with ``m``) held
+    at ``b``: ``(x, A x, y)``, ``x = x_u − W_K λ`` with ``S_KK λ = A_K x_u − b_K``, solved with
+    the rows' shifted factor ``F`` (:func:`_factor`; with ``inverse`` its :func:`_inverse`)
+    and ``_REFINE`` steps of iterative refinement. Linear in ``(x_u, Ax_u, b)`` for given
+    rows and factor, so it also gives the optimum's derivative at an active set
+    (:mod:`mcengine.qp.implicit`)."""
+    m = b.shape[0]
+    valid = idx < m
+    ic = jnp.minimum(idx, m - 1)
+    Wk = bf.W[:, ic]
+    lam = jnp.zeros((rows,), x_u.dtype)
+    x, Ax = x_u, Ax_u
+    for _ in range(1 + _REFINE):  # λ and its refinements: S_KK d = A_K x − b_K at the current x
+        r = jnp.where(valid, Ax[ic] - b[ic], 0.0)
+        d = jnp.where(valid, _product(F, r) if inverse else jax.scipy.linalg.cho_solve((F, True), r), 0.0)
+        lam = lam + d
+        x = x - jnp.matmul(Wk, d, precision=_HI)
+        Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
+    return x, Ax, jnp.zeros((m,), x_u.dtype).at[idx].set(lam, mode="drop")
+
+
 def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, F, rows: int, inverse: bool = False):
     """One QP's candidate optimum for one guess of its active set, given its rows and
     their shifted block's factor ``F`` (:func:`_factor`), or with ``inverse`` that
@@ -312,24 +342,11 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, F, rows: int, inv
     primal–dual active-set correction of a rejected guess (drop wrong-sign rows, add
     violated ones).
     """
-    m = l.shape[0]
-    dtype = x_u.dtype
-    eps = jnp.finfo(dtype).eps
+    eps = jnp.finfo(x_u.dtype).eps
     eq = l == u
     act = side != 0
     b = jnp.where(side > 0, u, l)
-    valid = idx < m
-    ic = jnp.minimum(idx, m - 1)
-    Wk = bf.W[:, ic]
-    lam = jnp.zeros((rows,), dtype)
-    x, Ax = x_u, Ax_u
-    for _ in range(1 + _REFINE):  # λ and its refinements: S_KK d = A_K x − b_K at the current x
-        r = jnp.where(valid, Ax[ic] - b[ic], 0.0)
-        d = jnp.where(valid, _product(F, r) if inverse else jax.scipy.linalg.cho_solve((F, True), r), 0.0)
-        lam = lam + d
-        x = x - jnp.matmul(Wk, d, precision=_HI)
-        Ax = jnp.matmul(bf.admm.A, x, precision=_HI)
-    y = jnp.zeros((m,), dtype).at[idx].set(lam, mode="drop")
+    x, Ax, y = equality_solution(bf, x_u, Ax_u, b, idx, F, rows, inverse)
     tol = _ROUND_TOL * eps * (bf.row_norm * jnp.max(jnp.abs(x)) + jnp.abs(jnp.where(act, b, 0.0)))
     tol_y = _ROUND_TOL * eps * jnp.max(jnp.abs(y), initial=1.0)
     dual_ok = eq | (side * y >= -tol_y)

@@ -17,6 +17,10 @@
 ``jnp`` (XLA operations, the default and the reference) or ``pallas`` (one Pallas kernel per
 pass, :mod:`mcengine.qp.pallas_admm`).
 
+Derivatives: the ``admm`` forms run without them and give their answer the optimum's own
+derivative at its active set (:mod:`mcengine.qp.implicit`), so forward mode costs one small
+solve a tick and reverse mode passes the solver; ``unconstrained`` is differentiated directly.
+
 The usability rule is :func:`mcengine.qp.admm.usable` (certificate or primal residual),
 written once; an unusable solve's warm start is reset. (The CPU reference's OSQP is
 :class:`mcengine.qp.osqp_ref.OSQPSolver`, which keeps its own warm start.)
@@ -30,8 +34,9 @@ from functools import lru_cache
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
-from mcengine.qp import admm, batch
+from mcengine.qp import admm, batch, implicit
 from mcengine.qp import blocks as blocks_mod
 from mcengine.qp.types import is_usable
 
@@ -141,6 +146,15 @@ def solve(s: Settings, factors, qp, warm, active):
     if s.kind == "unconstrained":
         sol = jax.vmap(lambda q: admm.unconstrained_solve(factors, q))(qp.q)
         return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
+    # the solver runs without derivatives; its answer takes the optimum's (implicit.solution)
+    x, y, warm, usable, used_admm = _solve_admm(s, factors, lax.stop_gradient(qp), lax.stop_gradient(warm), active)
+    blocks = s.blocks if s.shortcut else None
+    x = implicit.solution(factors, blocks, qp.q, qp.l, qp.u, x, y, ~used_admm)
+    return x, warm, usable, used_admm
+
+
+def _solve_admm(s: Settings, factors, qp, warm, active):
+    """:func:`solve`'s ``admm`` forms: ``(x, y, warm, usable, used_admm)``."""
     if s.shortcut:
         cache = None
         if _has_cache(s):
@@ -158,11 +172,11 @@ def solve(s: Settings, factors, qp, warm, active):
             r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, **kw)
         else:
             r = blocks_mod.solve_blocks(factors, s.blocks, qp.q, qp.l, qp.u, warm, **kw)
-        return r.sol.x, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
+        return r.sol.x, r.sol.y, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
     iterate = batch.iterate_fn(s.kernel)
     sol, warm, ok = jax.vmap(
         lambda q, l, u, w, a: admm.admm_solve_usable(
             factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a, iterate=iterate
         )
     )(qp.q, qp.l, qp.u, warm, active)
-    return sol.x, warm, ok, active
+    return sol.x, sol.y, warm, ok, active

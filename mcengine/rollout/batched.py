@@ -28,6 +28,12 @@ a row. Each program is lowered and compiled once per process (:func:`program`, h
 in :data:`_programs`), ahead of time, so its compile is timed and reported apart from
 its run; :func:`run_batch` prepares every group first, then compiles each while the
 groups before it run (dispatch is asynchronous) and reads every result back at the end.
+
+Reverse-mode derivatives (:mod:`mcengine.studies.derivatives`) take the same rollout with
+its scan in checkpointed segments of about √T ticks (:func:`checkpointed`): an outer scan
+over segments, each an inner scan under ``jax.checkpoint``, so the backward pass keeps
+only the carry at each segment's start and recomputes one segment's ticks at a time.
+Nothing else runs that form; the compiled programs above are the plain scan's.
 """
 
 from __future__ import annotations
@@ -162,10 +168,12 @@ def _tick(static: Static, model, model_axes, ec, cc, factors, shared, sh_state, 
     return Carry(data, ts, acc, warm, n_admm), sh_state, ys
 
 
-@lru_cache(maxsize=32)
-def _compiled(static: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
-    """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
-    On several devices each runs the whole scan on its shard of the batch (shard_map)."""
+def _rollout_fn(static: Static, model_axes: tick.Keyed, mesh: tick.Keyed, segment: int | None = None):
+    """The rollout of one structure as a plain function of ``(model, ec, cc, init, factors,
+    shared)``: a ``lax.scan`` of :func:`_tick` over ``static.n_steps`` ticks (``segment``
+    None, what :func:`_compiled` jits), or the same ticks in checkpointed segments of
+    ``segment`` ticks (:func:`_scan`, :func:`checkpointed`). On several devices each runs
+    the whole scan on its shard of the batch (shard_map)."""
 
     def rollout(model, ec, cc, init: Carry, factors, shared):
         sh0 = None
@@ -177,18 +185,81 @@ def _compiled(static: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
             c, sh_state, ys = _tick(static, model, model_axes.value, ec, cc, factors, shared, sh_state, c, k)
             return (c, sh_state), ys
 
-        (final, _), ys = jax.lax.scan(body, (init, sh0), jnp.arange(static.n_steps))
+        (final, _), ys = _scan(body, (init, sh0), static.n_steps, segment)
         return (final, ys) if static.record else final
 
     if mesh.value is None:
-        return jax.jit(rollout, compiler_options=xla_options.of_devices())
+        return rollout
     b = PartitionSpec(devices_mod.AXIS)
     out = (b, PartitionSpec(None, devices_mod.AXIS)) if static.record else b
     specs = _in_specs(model_axes.value, static.structure.family.shared is not None)
-    return jax.jit(
-        jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False),
-        compiler_options=xla_options.of_devices(list(mesh.value.devices.flat)),
-    )
+    return jax.shard_map(rollout, mesh=mesh.value, in_specs=specs, out_specs=out, check_vma=False)
+
+
+def _scan(body, init, n_steps: int, segment: int | None):
+    """``lax.scan(body, init, arange(n_steps))``; with ``segment`` = L, the same ticks as an
+    outer scan over ``n_steps // L`` segments, each an inner scan of L ticks under
+    ``jax.checkpoint``, and a checkpointed tail of ``n_steps % L`` ticks. The values are
+    the plain scan's; what changes is what reverse mode keeps: the carry at each segment's
+    start (not every tick's residuals), each segment's ticks recomputed in the backward
+    pass, so its memory goes as ``n_steps / L`` carries plus ``L`` ticks' residuals."""
+    ks = jnp.arange(n_steps)
+    if segment is None:
+        return jax.lax.scan(body, init, ks)
+    if segment < 1:
+        raise ValueError(f"a checkpoint segment has at least one tick, given {segment}")
+    n_seg, tail = divmod(n_steps, segment)
+    # prevent_cse=False: JAX's documented setting for a checkpoint inside a scan (the scan
+    # itself keeps the recomputation from being merged with the forward pass)
+    run = jax.checkpoint(lambda c, k: jax.lax.scan(body, c, k), prevent_cse=False)
+    carry, parts = init, []
+    if n_seg:
+        carry, ys = jax.lax.scan(run, carry, ks[: n_seg * segment].reshape(n_seg, segment))
+        parts.append(jax.tree.map(lambda y: y.reshape((n_seg * segment,) + y.shape[2:]), ys))
+    if tail:
+        carry, ys = run(carry, ks[n_seg * segment :])
+        parts.append(ys)
+    if not parts:  # no ticks
+        return jax.lax.scan(body, init, ks)
+    return carry, jax.tree.map(lambda *y: jnp.concatenate(y), *parts)
+
+
+def segment_length(n_steps: int) -> int:
+    """The checkpoint segment :func:`checkpointed` takes by default for a T-tick rollout:
+    about √T ticks (where the T / L stored carries and the L ticks of residuals balance).
+    The divisor of T nearest √T within [⌈√T⌉ / 2, 2 ⌈√T⌉] (50 of 3 000, 25 of 750), so that
+    there is no tail (a tail is one more copy of the tick in the compiled program: minutes
+    of XLA's compile on a CPU); ⌈√T⌉ and a tail where T has no such divisor."""
+    if n_steps < 1:
+        return 1
+    root = math.isqrt(n_steps - 1) + 1
+    near = sorted(range(max(1, root // 2), 2 * root + 1), key=lambda L: (abs(L * L - n_steps), L))
+    return next((L for L in near if n_steps % L == 0), root)
+
+
+@lru_cache(maxsize=32)
+def _compiled(static: Static, model_axes: tick.Keyed, mesh: tick.Keyed):
+    """The jit(scan(vmap)) of one structure; cached by structure, batch layout and mesh.
+    Its unjitted function (``__wrapped__``) carries ``(static, model_axes, mesh)`` for
+    :func:`checkpointed`."""
+    fn = _rollout_fn(static, model_axes, mesh)
+    fn.rollout_source = (static, model_axes, mesh)
+    devices = None if mesh.value is None else list(mesh.value.devices.flat)
+    return jax.jit(fn, compiler_options=xla_options.of_devices(devices))
+
+
+def checkpointed(rollout, segment: int | None = None):
+    """The rollout of a compiled program (``Prepared.fn.fn``, from :func:`_compiled`) as a
+    plain function of the same arguments whose scan over ticks runs in checkpointed
+    segments of ``segment`` ticks (default :func:`segment_length`: about √T), for reverse-mode
+    derivatives (:func:`mcengine.studies.derivatives.diff_fns`): the same ticks and values,
+    with memory bounded in the rollout's length (:func:`_scan`). The compiled program itself,
+    its key and its stored executable are untouched: nothing else runs this form."""
+    source = getattr(getattr(rollout, "__wrapped__", rollout), "rollout_source", None)
+    if source is None:
+        raise TypeError(f"{rollout!r} is not a batched rollout (a Prepared.fn.fn)")
+    static = source[0]
+    return _rollout_fn(*source, segment_length(static.n_steps) if segment is None else segment)
 
 
 def _in_specs(model_axes, shared: bool):

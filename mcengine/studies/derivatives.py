@@ -12,11 +12,12 @@ which imports its pieces from here) for a batch of different points:
   arguments are built with every episode's value moved to ``p_e + h_e`` and ``p_e - h_e``
   (``h_e = step_of(p_e, fd_step)``, each episode its own step), and their half difference
   ``dA = (A(p + h) - A(p - h)) / 2`` on the float leaves is the direction.
-- **Exact derivative along it.** One ``jax.jvp`` per parameter of the metric of the whole
-  batch along ``dA``. Episode ``e``'s output reads only its own rows of the batched leaves
-  (and leaves shared by every episode, which move only where every episode has the same
-  value, hence the same step), so its tangent is ``h_e dm_e/dp`` and dividing it by
-  ``h_e`` gives the derivative. Leaves affine in the parameter are exact up to rounding;
+- **Exact derivative along it.** The ``jax.jvp`` of the metric of the whole batch along
+  every parameter's ``dA`` in one pass (the jvp vmapped over the directions: the primal
+  once). Episode ``e``'s output reads only its own rows of the batched leaves (and leaves
+  shared by every episode, which move only where every episode has the same value, hence
+  the same step), so its tangent is ``h_e dm_e/dp`` and dividing it by ``h_e`` gives the
+  derivative. Leaves affine in the parameter are exact up to rounding;
   leaves MuJoCo's compiler derives nonlinearly get a central difference (error O(h^2)).
 
 The base and shifted batches must line up row for row and leaf for leaf (same episode
@@ -49,7 +50,6 @@ __all__ = [
     "metric",
     "param_value",
     "prepare",
-    "reverse_available",
     "secant",
     "shifted",
     "split",
@@ -143,27 +143,48 @@ def _metric_fn(outputs: tuple[str, ...], dof: int, hover: bool):
 
 
 @lru_cache(maxsize=16)
-def diff_fns(rollout, metric_key, layout):
+def diff_fns(rollout, metric_key, layout, checkpoint: int | str | None = "auto"):
     """Jitted (values, statuses) and the forward / reverse derivative functions of one
     compiled rollout, metric list ``(outputs, dof, hover)`` and argument layout (cached:
-    one compile each)."""
+    one compile each).
+
+    ``checkpoint``: how the reverse function runs the scan over ticks. ``"auto"``: in
+    checkpointed segments of about √T ticks (:func:`mcengine.rollout.batched.checkpointed`),
+    so it stores the carry at every segment's start and one segment's residuals, not
+    every tick's (memory ~ √T, not T; each tick's forward runs twice); an int: segments
+    of that many ticks; None: the plain scan (every tick's residuals stored). The primal
+    and the forward (jvp) function always run the compiled rollout's plain scan."""
     metric_fn = _metric_fn(*metric_key)
     # the rollout's function inside these jits, not its own jit: a nested jit may not carry
     # compiler options (these jits carry the batched rollout's, xla_options)
     inner = getattr(rollout, "__wrapped__", rollout)
+    if checkpoint is None:
+        inner_rev = inner
+    else:
+        from mcengine.rollout.batched import checkpointed
 
-    def f(flt, ints):
-        return metric_fn(inner(*merge(flt, ints, layout)))
+        if checkpoint != "auto" and (isinstance(checkpoint, bool) or not isinstance(checkpoint, int) or checkpoint < 1):
+            raise ValueError(f"checkpoint is 'auto', a segment length >= 1 or None, given {checkpoint!r}")
+        inner_rev = checkpointed(rollout, None if checkpoint == "auto" else checkpoint)
+
+    def f(flt, ints, fn=inner):
+        return metric_fn(fn(*merge(flt, ints, layout)))
 
     def primal(flt, ints):
         return f(flt, ints)
 
-    def forward(flt, ints, dflt):
-        (y, st), (dy, _) = jax.jvp(lambda x: f(x, ints), (flt,), (dflt,))
-        return y, st, dy
+    def forward(flt, ints, dflts):
+        # every direction in one pass (each leaf of ``dflts`` has a leading axis, one row per
+        # direction): the primal is computed once, the tangents side by side
+        def one(d):
+            (y, st), (dy, _) = jax.jvp(lambda x: f(x, ints), (flt,), (d,))
+            return y, st, dy
+
+        y, st, dy = jax.vmap(one)(dflts)
+        return y[0], st[0], dy
 
     def reverse(flt, ints):
-        (y, st), pull = jax.vjp(lambda x: f(x, ints), flt)
+        (y, st), pull = jax.vjp(lambda x: f(x, ints, inner_rev), flt)
         B, M = y.shape
         basis = jnp.eye(B * M, dtype=y.dtype).reshape(B * M, B, M)
         zero_st = np.zeros(st.shape, jax.dtypes.float0)
@@ -172,19 +193,6 @@ def diff_fns(rollout, metric_key, layout):
 
     opts = xla_options.of_devices()  # the batched rollout's XLA options
     return tuple(jax.jit(fn, compiler_options=opts) for fn in (primal, forward, reverse))
-
-
-def reverse_available(params: Params, controller: str) -> bool:
-    """Whether reverse mode can pass ``controller``'s rollout at ``params``: not where the
-    batched QP solver runs (its compacted passes and the ADMM's extension are data-dependent
-    ``lax.while_loop``s, which JAX does not transpose); the MPC's closed-form gain
-    (``controller.solver: unconstrained``) and the controllers without a QP can."""
-    from mcengine.control import registry
-    from mcengine.rollout import tick
-
-    if params.controller.solver == "unconstrained":
-        return True
-    return tick.make_structure(params, registry.get(controller)).qp is None
 
 
 def prepare(specs: Sequence[EpisodeSpec]):
@@ -235,7 +243,7 @@ def batch_jacobian(
 ) -> Jacobian:
     """Outputs ``outputs`` (rms metrics) of every episode of ``specs`` and their derivatives
     with respect to ``parameters`` (dotted config paths), each episode at its own point;
-    one forward-mode ``jax.jvp`` of the whole batch per parameter (see the module text)."""
+    one forward-mode pass of the whole batch along every parameter's direction (see the module text)."""
     from mcengine.rollout.precision import float64
 
     return float64(_batch_jacobian)(list(specs), tuple(parameters), tuple(outputs), fd_step)
@@ -252,8 +260,8 @@ def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
     rows = np.asarray(base.order)  # batch row b is specs[base.order[b]]
     steps = np.array([[step_of(param_value(s.params, x), fd_step) for s in specs] for x in parameters]).reshape(P, E)
     der = np.zeros((P, E, M))
-    y0 = st0 = None
-    for j, path in enumerate(parameters):
+    tangents = []
+    for path in parameters:
         ends = []
         for k in (1, -1):
             try:
@@ -272,13 +280,15 @@ def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
                     "piecewise constant there, no derivative"
                 )
             ends.append(flt)
-        tangent = [secant(a, b, 2.0) for a, b in zip(*ends)]
-        y, st, dy = forward(flt0, ints0, tangent)
-        y0, st0 = np.asarray(y), np.asarray(st)
-        der[j, rows] = np.asarray(dy)[:E] / steps[j, rows][:, None]
-    if y0 is None:
+        tangents.append([secant(a, b, 2.0) for a, b in zip(*ends)])
+    if tangents:  # every parameter's direction in one forward pass
+        y, st, dy = forward(flt0, ints0, [jnp.stack(leaves) for leaves in zip(*tangents)])
+        dy = np.asarray(dy)
+        for j in range(P):
+            der[j, rows] = dy[j, :E] / steps[j, rows][:, None]
+    else:
         y, st = primal(flt0, ints0)
-        y0, st0 = np.asarray(y), np.asarray(st)
+    y0, st0 = np.asarray(y), np.asarray(st)
     value, status = np.zeros((E, M)), np.zeros(E, dtype=int)
     value[rows], status[rows] = y0[:E], st0[:E]
     der[:, status != 0, :] = np.nan

@@ -5,7 +5,7 @@ differentiation of the batched rollout.
 Sobol' or Latin sampler, :func:`mcengine.config.design.design_points`), runs every
 controller's points x seeds as **one batch** through
 :func:`mcengine.studies.derivatives.batch_jacobian` (forward mode: one ``jax.jvp`` of the
-whole batch per parameter) and estimates, per (controller, output, parameter),
+whole batch along every parameter at once) and estimates, per (controller, output, parameter),
 
     nu_i = E[(df/dx_i)^2]  and the bound  nu_i (b_i - a_i)^2 / (pi^2 Var f) >= ST_i
 

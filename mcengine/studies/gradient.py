@@ -23,18 +23,19 @@ second-order finite difference of those leaves (error O(h^2)). The metric is the
 differentiated *exactly* through the whole scan along ``dA``:
 ``dm/dp = J_R(A) dA``, where ``m = sqrt(sumsq/n) * scale`` of the final accumulator.
 
-**Forward or reverse.** ``mode: auto`` picks forward mode (one ``jax.jvp`` per
-parameter, each giving every seed's and every output's derivative) when the parameter
-count P is at most seeds x outputs or reverse mode cannot pass the rollout (the batched QP's
-data-dependent loops: :func:`~mcengine.studies.derivatives.reverse_available`; an explicit
-``mode: reverse`` there exits 2 naming ``gradient.mode``), else reverse mode (one ``jax.vjp`` and a vmapped
+**Forward or reverse.** ``mode: auto`` picks forward mode (one ``jax.jvp`` along every
+parameter's direction at once, vmapped: the primal once, each direction giving every seed's
+and every output's derivative) when the parameter
+count P is at most seeds x outputs, else reverse mode (one ``jax.vjp`` and a vmapped
 pull-back of the seeds x outputs unit cotangents, each giving every parameter at once,
-contracted with the P tangents ``dA``, over the leaves each one moves). Forward mode
-needs no stored trajectory (memory of one rollout); reverse mode stores the scan's
-residuals. MJX's pull-back is NaN on ``geom_solmix`` / ``geom_solimp`` (a 0 * inf in its
-mixing rule), so a parameter that moved those leaves would get a NaN reverse-mode
-derivative, shown beside its FD (forward mode is unaffected; ``auto`` picks forward
-whenever P <= seeds x outputs).
+contracted with the P tangents ``dA``, over the leaves each one moves). Either passes the
+batched QP by its answer's own derivative at the active set (:mod:`mcengine.qp.implicit`),
+not through the solver's loops. Forward mode needs no stored trajectory (memory of one
+rollout); reverse mode stores the carry at the start of each of its √T checkpointed
+segments and one segment's residuals (:func:`mcengine.rollout.batched.checkpointed`). MJX's pull-back is NaN on
+``geom_solmix`` / ``geom_solimp`` (a 0 * inf in its mixing rule), so a parameter that moved
+those leaves would get a NaN reverse-mode derivative, shown beside its FD (forward mode is
+unaffected; ``auto`` picks forward whenever P <= seeds x outputs).
 
 **The check.** The same compiled rollout is run at ``A(p +- h)`` and ``A(p +- 2h)``:
 ``fd = (m(p+h) - m(p-h)) / 2h`` and ``fd_2h`` likewise. A central difference's
@@ -85,7 +86,7 @@ from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.studies import common
 from mcengine.studies.derivatives import diff_fns as _diff_fns
-from mcengine.studies.derivatives import ints_differ, reverse_available, step_of
+from mcengine.studies.derivatives import ints_differ, step_of
 from mcengine.studies.derivatives import metric as _metric
 from mcengine.studies.derivatives import param_value as _value
 from mcengine.studies.derivatives import secant as _secant
@@ -141,17 +142,6 @@ def check(config: StudyConfig) -> list[Issue]:
         )
         return issues  # the parameters' checks build the batched path's compile key, which refuses osqp
     params = make_plan(config).params[0]
-    if g.mode == "reverse":
-        blocked = [c for c in config.controllers if not reverse_available(params, c)]
-        if blocked:
-            issues.append(
-                Issue(
-                    "gradient.mode",
-                    f"reverse mode cannot pass the batched QP of {', '.join(blocked)} (its data-dependent "
-                    "loops are not transposable): use forward or auto (forward there), or "
-                    "controller.solver=unconstrained (the MPC's closed-form gain)",
-                )
-            )
     seen: set[str] = set()
     for i, path in enumerate(g.parameters):
         where = f"gradient.parameters[{i}]"
@@ -374,12 +364,11 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
     t1 = time.perf_counter()
     mode = problem.mode
     if mode == "auto":
-        mode = "forward" if P <= B * M or not reverse_available(problem.params, problem.controller) else "reverse"
+        mode = "forward" if P <= B * M else "reverse"
     der = np.zeros((P, B, M))
-    if mode == "forward":
-        for j, dflt in enumerate(tangents):
-            y, st, dy = forward(flt0, ints0, dflt)
-            der[j] = np.asarray(dy)
+    if mode == "forward":  # every parameter's direction in one pass
+        y, st, dy = forward(flt0, ints0, [jnp.stack(leaves) for leaves in zip(*tangents)])
+        der[:] = np.asarray(dy)
     else:
         y, st, g = reverse(flt0, ints0)
         for j, dflt in enumerate(tangents):
