@@ -310,11 +310,12 @@ def gradient(
 ) -> None:
     """d(metric)/d(parameter) at the config's point (first grid point) by automatic differentiation.
 
-    Differentiates the smooth metrics (rms_*) through the batched rollout (MJX + fixed-iteration
-    ADMM), per seed, forward- or reverse-mode by the parameter count, and checks each derivative
-    against a central finite difference of the same rollout (steps h and 2h). Prints the table
-    and writes DIR/gradient.parquet. Peaks, counts, rates, status, integer, tick-quantised and
-    structural parameters are refused (exit 2) before any compute.
+    Differentiates the smooth metrics (rms_*) through the batched rollout (the MJX plant and the
+    batched QP, the QP differentiated at its answer), per seed, forward- or reverse-mode by the
+    parameter count, and checks each derivative against a central finite difference of the same
+    rollout (steps h and 2h). Prints the table and writes DIR/gradient.parquet. Peaks, counts,
+    rates, status, integer, tick-quantised and structural parameters are refused (exit 2)
+    before any compute.
 
     Example: mcengine gradient configs/gradient_demo.yaml --out results/gradient_demo
     """

@@ -121,17 +121,42 @@ def factors_P_inv(factors):
 
 @pytest.mark.parametrize("name", CASES)
 def test_reverse_mode_is_the_transpose(name):
-    """``<c, J t> = <J^T c, t>`` for random c and t: reverse mode passes the batched solver."""
-    _, _, (q, l, u), _, fwd, rev = compiled(name)
+    """Reverse mode passes the batched solver and gives the optimum's derivative:
+    ``<J^T c, t>`` equals the central difference ``<c, fd>`` for random c (on the exactly
+    answered episodes) and t, and ``<c, J t>`` to rounding."""
+    _, _, (q, l, u), primal, fwd, rev = compiled(name)
+    _, (usable, used_admm) = primal(q, l, u)
     t = directions(q, l, u, seed=2)
-    c = jnp.asarray(np.random.default_rng(3).normal(size=q.shape))
+    c = np.random.default_rng(3).normal(size=q.shape) * np.asarray(usable & ~used_admm)[:, None]
     _, dx = fwd((q, l, u), t)
-    g = rev((q, l, u), c)
-    lhs = float(jnp.sum(c * dx))
+    g = rev((q, l, u), jnp.asarray(c))
     rhs = sum(float(jnp.sum(gi * ti)) for gi, ti in zip(g, t))
-    assert abs(lhs - rhs) <= 1e-10 * max(abs(lhs), 1e-300)
+    h = FD_REL
+    xp, _ = primal(*(a + h * d for a, d in zip((q, l, u), t)))
+    xm, _ = primal(*(a - h * d for a, d in zip((q, l, u), t)))
+    fd = float(np.sum(c * (np.asarray(xp) - np.asarray(xm)) / (2 * h)))
+    assert abs(rhs - fd) <= TOL * np.abs(c).sum() * np.abs(np.asarray(dx)).max()
+    assert abs(float(jnp.sum(c * dx)) - rhs) <= 1e-10 * max(abs(rhs), 1e-300)
+
+
+def test_no_row_is_active_where_the_unconstrained_minimiser_is_feasible():
+    """Plain ADMM (no shortcut, every answer the ADMM's) on QPs whose bounds are far: the
+    tangent is the unconstrained minimiser's, ``-P^-1 dq``, whatever the ADMM's multipliers'
+    rounding residue."""
+    P, A = tick.make_structure(Params(), registry.get("preview_mpc")).qp[:2]
+    q, l, u = previewed_mpc_qps(8, seed=4)
+    far = 1e3 * max(np.abs(l[np.isfinite(l)]).max(), np.abs(u[np.isfinite(u)]).max())
+    l, u = l - far, u + far  # every bound far away (infinite ones stay infinite)
+    s = solvers.Settings(kind="admm", shortcut=False)
+    factors = solvers.setup(P, A, "admm", s.rho)
+    q, l, u = (jnp.asarray(a) for a in (q, l, u))
+    f = solve_fn(s, factors, q.shape[0], q.shape[1], l.shape[1])
+    t = directions(q, l, u, seed=5)
+    _, dx = jax.jit(lambda a, d: jax.jvp(lambda *v: f(*v)[0], a, d))((q, l, u), t)
+    np.testing.assert_allclose(np.asarray(dx), -np.asarray(t[0]) @ np.asarray(factors.P_inv), rtol=1e-12, atol=0)
 
 
 def test_marked_sides():
     y = jnp.array([0.0, 2.0, -1.0, 1e-5, -1e-4, 0.5])
     np.testing.assert_array_equal(np.asarray(batch.marked_sides(y)), [0, 1, -1, 0, 0, 1])
+    np.testing.assert_array_equal(np.asarray(batch.marked_sides(y, True)), [0, 1, -1, 1, -1, 1])

@@ -117,7 +117,7 @@ SHORT = [
     "duration_s=0.1",
     "task.free_window_s=[0.05,0.1]",
     "seeds.count=2",
-    "controller.solver=unconstrained",  # reverse mode cannot pass the batched QP's loops
+    "controller.solver=unconstrained",  # the closed-form gain, as the memory figures of the log
 ]
 OUTPUTS = ("rms_e_free_um",)
 PARAMETERS = ("sensor.noise_um", "controller.kf_q_um")
@@ -128,16 +128,6 @@ def _specs(overrides):
     from mcengine.config.plan import make_plan
 
     return list(make_plan(load_config(DEMO, overrides)).episodes)
-
-
-def _contract(g, tangent, B, M):
-    """Reverse mode's cotangents (B*M, *leaf) against a tangent of the arguments (only the
-    leaves it moves: MJX's pull-back is NaN on some leaves no parameter reaches)."""
-    tot = jnp.zeros(B * M)
-    for gl, dl in zip(g, tangent):
-        if bool(jnp.any(dl != 0)):
-            tot = tot + jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
-    return np.asarray(tot).reshape(B, M)
 
 
 @pytest.mark.slow  # three compiles (forward, reverse, checkpointed reverse) of a 1-DOF rollout: minutes on 2 cores
@@ -172,12 +162,12 @@ def test_checkpointed_reverse_equals_plain_reverse_and_forward():
         for path in PARAMETERS:  # each parameter's tangent of the construction, as batch_jacobian builds it
             ends = [D.split(D.prepare(D.shifted(specs, path, k, 1e-3)).args)[0] for k in (1, -1)]
             tangent = [D.secant(a, b, 2.0) for a, b in zip(*ends)]
-            _, _, dy = forward(flt0, ints0, [t[None] for t in tangent])
+            _, _, dy = forward(flt0, ints0, D.directions([tangent]))
             dy = dy[0]
             dy = np.asarray(dy)
             assert np.all(np.abs(dy) > 0), path
-            np.testing.assert_allclose(_contract(g_ck, tangent, B, M), dy, rtol=1e-9, atol=1e-12)
-            np.testing.assert_allclose(_contract(g, tangent, B, M), dy, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(D.contract(g_ck, tangent, B, M), dy, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(D.contract(g, tangent, B, M), dy, rtol=1e-9, atol=1e-12)
 
     run()
 

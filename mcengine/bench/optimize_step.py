@@ -188,7 +188,7 @@ def memory(episodes: int, duration_s: float, timed: bool = True) -> dict:
         grads = {}
         for name, fn, args in (
             ("rollout", primal, (flt, ints)),
-            ("forward", forward, (flt, ints, [x[None] for x in flt])),  # one direction
+            ("forward", forward, (flt, ints, d.directions([flt]))),  # one direction
             ("reverse", reverse, (flt, ints)),
             ("reverse_checkpointed", reverse_ck, (flt, ints)),
         ):

@@ -101,6 +101,8 @@ class BatchResult(NamedTuple):
     usable: jax.Array  # (B,) bool: the answer may be applied (admm.usable's rule)
     used_admm: jax.Array  # (B,) bool: the unconstrained minimiser was infeasible, ADMM ran
     cache: FactorCache | None = None  # the next factor cache (when one was given)
+    # by blocks (:func:`mcengine.qp.blocks.solve_blocks`): each block's own ``used_admm``
+    block_used_admm: tuple | None = None
 
 
 def batch_setup(
@@ -130,14 +132,19 @@ def batch_setup(
     return BatchFactors(f, P_inv.astype(dt), W.astype(dt), S.astype(dt), jnp.sum(jnp.abs(Aw), axis=1).astype(dt))
 
 
+def unconstrained(bf: BatchFactors, q):
+    """``(x_u, A x_u)`` for a batch of linear terms ``q`` (B, n): ``x_u = −P⁻¹q`` (linear in
+    ``q``, so also the tangent of the minimiser, :mod:`mcengine.qp.implicit`)."""
+    x = -jnp.matmul(q, bf.P_inv, precision=_HI)  # P⁻¹ symmetric: (P⁻¹ qᵢ)ᵀ = qᵢᵀ P⁻¹
+    return x, jnp.matmul(x, bf.admm.A.T, precision=_HI)
+
+
 def unconstrained_batch(bf: BatchFactors, q, l, u):
     """``(x_u, A x_u, feasible)`` for a batch: the unconstrained minimisers, their row
     values and whether every row holds exactly (NaN or inf anywhere -> not feasible)."""
-    f = bf.admm
-    dtype = f.G.dtype
+    dtype = bf.admm.G.dtype
     q, l, u = (jnp.asarray(v, dtype) for v in (q, l, u))
-    x = -jnp.matmul(q, bf.P_inv, precision=_HI)  # P⁻¹ symmetric: (P⁻¹ qᵢ)ᵀ = qᵢᵀ P⁻¹
-    Ax = jnp.matmul(x, f.A.T, precision=_HI)
+    x, Ax = unconstrained(bf, q)
     feasible = jnp.all(jnp.isfinite(x), axis=-1) & jnp.all(l <= Ax, axis=-1) & jnp.all(Ax <= u, axis=-1)
     return x, Ax, feasible
 

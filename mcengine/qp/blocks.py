@@ -83,7 +83,7 @@ def solve_blocks(
     B); ``cache``: one :class:`~mcengine.qp.batch.FactorCache` per block, or None;
     ``kwargs``: :func:`~mcengine.qp.batch.solve_batch`'s (``active``, ``iters``,
     ``capacity``, ...). Returns the whole QPs' :class:`~mcengine.qp.batch.BatchResult`
-    (its ``cache`` the blocks' tuple)."""
+    (its ``cache`` the blocks' tuple, ``block_used_admm`` each block's ``used_admm``)."""
     B, n = q.shape
     m = l.shape[-1]
     dtype = factors[0].admm.G.dtype
@@ -93,7 +93,7 @@ def solve_blocks(
     prim = dual = jnp.zeros((B,), dtype)
     iters = jnp.zeros((B,), jnp.int32)
     usable, used = jnp.ones((B,), bool), jnp.zeros((B,), bool)
-    caches = []
+    caches, block_used = [], []
     for b, ((v, r), bf) in enumerate(zip(blocks, factors)):
         vi, ri = np.asarray(v), np.asarray(r)
         res = batch.solve_batch(
@@ -113,11 +113,12 @@ def solve_blocks(
         prim, dual = jnp.maximum(prim, s.prim_res), jnp.maximum(dual, s.dual_res)
         iters = jnp.maximum(iters, s.iters)
         usable, used = usable & res.usable, used | res.used_admm
+        block_used.append(res.used_admm)
         caches.append(res.cache)
     state = ADMMState(x_warm, z_warm, y_warm)
     state = batch._where_rows(usable, state, jax.tree.map(jnp.zeros_like, state))
     sol = QPSolution(x, y, status, prim, dual, iters)
-    return batch.BatchResult(sol, state, usable, used, None if cache is None else tuple(caches))
+    return batch.BatchResult(sol, state, usable, used, None if cache is None else tuple(caches), tuple(block_used))
 
 
 __all__ = ["Blocks", "block_matrices", "empty_caches", "separable_blocks", "solve_blocks"]

@@ -17,11 +17,15 @@ linear in ``(q, b_K)``; its tangent is the same map applied to the tangents::
     dx = dx_u − W_K dλ,   dx_u = −P⁻¹ dq,   S_KK dλ = A_K dx_u − db_K,
 
 the KKT system's derivative (OptNet's and DiffMPC's rule, for a fixed ``P`` and ``A``:
-both are structural here, closed over by the compiled rollout, so no tangent reaches them).
+both are in the rollout's compile key, so a parameter that moved them is refused as
+structural, and a tangent of the factors is ignored).
 :func:`solution` returns the solver's answer unchanged and gives it this tangent, using the
 tier's own equality solve (:func:`mcengine.qp.batch.equality_solution`) with the rows the
 answer's multipliers mark (:func:`mcengine.qp.batch.marked_sides`: every nonzero one of an
-exact answer, the clearly nonzero ones of an ADMM answer; and every equality row).
+exact answer, the clearly nonzero ones of an ADMM answer, none where the unconstrained
+minimiser is feasible; and every equality row). Exactness is known per block of a separable
+QP (:mod:`mcengine.qp.blocks`), so a block the tier answered is marked as exact beside one
+the ADMM answered.
 The solver itself runs on inputs with their tangents stopped, so no derivative passes
 through its loops: forward mode costs one small solve a tick instead of a second solver
 pass, and reverse mode passes the batched QP.
@@ -47,15 +51,13 @@ from jax import lax
 
 from mcengine.qp import batch
 
-_HI = lax.Precision.HIGHEST
-
 
 def solution(factors, blocks, q, l, u, x, y, exact):
     """``x`` (B, n), the batched solver's answers to the QPs ``(q, l, u)`` (B, n), (B, m)
     whose multipliers are ``y`` (B, m), with the optimum's tangent in ``(q, l, u)``;
-    ``exact`` (B,) bool: the answer is the exact optimum (the shortcut's or the tier's),
-    whose multipliers are zero on every inactive row (else the ADMM's: see
-    :func:`mcengine.qp.batch.marked_sides`).
+    ``exact`` (B,) bool (with ``blocks``, one per block): the answer is the exact optimum
+    (the shortcut's or the tier's), whose multipliers are zero on every inactive row (else
+    the ADMM's: see :func:`mcengine.qp.batch.marked_sides`).
 
     ``factors``: the QPs' :class:`~mcengine.qp.batch.BatchFactors`, or with ``blocks`` (the
     QP's independent blocks, :func:`mcengine.qp.blocks.separable_blocks`) one per block; a
@@ -63,9 +65,9 @@ def solution(factors, blocks, q, l, u, x, y, exact):
     if blocks is None:
         return _solution(factors, q, l, u, x, y, exact)
     out = x
-    for (v, r), bf in zip(blocks, factors):
+    for (v, r), bf, ex in zip(blocks, factors, exact):
         vi, ri = np.asarray(v), np.asarray(r)
-        out = out.at[:, vi].set(_solution(bf, q[:, vi], l[:, ri], u[:, ri], x[:, vi], y[:, ri], exact))
+        out = out.at[:, vi].set(_solution(bf, q[:, vi], l[:, ri], u[:, ri], x[:, vi], y[:, ri], ex))
     return out
 
 
@@ -79,25 +81,27 @@ def _solution(bf, q, l, u, x, y, exact):
 def _solution_jvp(primals, tangents):
     bf, q, l, u, x, y, exact = primals
     _, dq, dl, du, _, _, _ = tangents
-    return x, tangent(bf, l, u, y, exact, dq, dl, du)
+    return x, tangent(bf, q, l, u, y, exact, dq, dl, du)
 
 
-def tangent(bf, l, u, y, exact, dq, dl, du):
+def tangent(bf, q, l, u, y, exact, dq, dl, du):
     """The optimum's tangent (B, n) along ``(dq, dl, du)`` at the active sets the answers'
     multipliers ``y`` mark (see the module text); linear in the tangents."""
     n, m = bf.P_inv.shape[0], l.shape[-1]
     rows = batch.active_rows(n, m)
     dtype = bf.P_inv.dtype
-    side = jnp.where(l == u, 1, jax.vmap(batch.marked_sides)(y, exact))
+    # no inequality row is active where the unconstrained minimiser is feasible (the
+    # shortcut's test): there an ADMM answer's multipliers are rounding residue, not a set
+    free = batch.unconstrained_batch(bf, q, l, u)[2]
+    marked = jnp.where(free[:, None], 0, jax.vmap(batch.marked_sides)(y, exact))
+    side = jnp.where(l == u, 1, marked)
     idx, F = batch._vmap_lapack(
         lambda s: batch._guess_factor(bf, s, rows, True), batch._inverse_flop(rows), lax.stop_gradient(side)
     )
     dq, dl, du = (jnp.asarray(v, dtype) for v in (dq, dl, du))
-    dx_u = -jnp.matmul(dq, bf.P_inv, precision=_HI)  # P⁻¹ symmetric
-    dAx = jnp.matmul(dx_u, bf.admm.A.T, precision=_HI)
+    dx_u, dAx = batch.unconstrained(bf, dq)
     db = jnp.where(side > 0, du, dl)
-    one = functools.partial(batch.equality_solution, bf, rows=rows, inverse=True)
-    dx, _, _ = jax.vmap(lambda a, b_, c, i, f: one(a, b_, c, i, f))(dx_u, dAx, db, idx, F)
+    dx, _, _ = jax.vmap(functools.partial(batch.equality_solution, bf, rows=rows, inverse=True))(dx_u, dAx, db, idx, F)
     return dx
 
 

@@ -147,14 +147,17 @@ def solve(s: Settings, factors, qp, warm, active):
         sol = jax.vmap(lambda q: admm.unconstrained_solve(factors, q))(qp.q)
         return sol.x, warm, is_usable(sol.status), jnp.zeros_like(active)
     # the solver runs without derivatives; its answer takes the optimum's (implicit.solution)
-    x, y, warm, usable, used_admm = _solve_admm(s, factors, lax.stop_gradient(qp), lax.stop_gradient(warm), active)
     blocks = s.blocks if s.shortcut else None
-    x = implicit.solution(factors, blocks, qp.q, qp.l, qp.u, x, y, ~used_admm)
-    return x, warm, usable, used_admm
+    x_out, y, warm, usable, used_admm, exact = _solve_admm(
+        s, factors, lax.stop_gradient(qp), lax.stop_gradient(warm), active
+    )
+    return implicit.solution(factors, blocks, qp.q, qp.l, qp.u, x_out, y, exact), warm, usable, used_admm
 
 
 def _solve_admm(s: Settings, factors, qp, warm, active):
-    """:func:`solve`'s ``admm`` forms: ``(x, y, warm, usable, used_admm)``."""
+    """:func:`solve`'s ``admm`` forms: ``(x, y, warm, usable, used_admm, exact)``; ``exact``
+    (B,) bool, or by blocks one per block: the answer is the shortcut's or the tier's exact
+    optimum, not the ADMM's (:func:`mcengine.qp.implicit.solution`)."""
     if s.shortcut:
         cache = None
         if _has_cache(s):
@@ -172,11 +175,12 @@ def _solve_admm(s: Settings, factors, qp, warm, active):
             r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, **kw)
         else:
             r = blocks_mod.solve_blocks(factors, s.blocks, qp.q, qp.l, qp.u, warm, **kw)
-        return r.sol.x, r.sol.y, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm
+        exact = ~r.used_admm if s.blocks is None else tuple(~u for u in r.block_used_admm)
+        return r.sol.x, r.sol.y, (r.warm if cache is None else (r.warm, r.cache)), r.usable, r.used_admm, exact
     iterate = batch.iterate_fn(s.kernel)
     sol, warm, ok = jax.vmap(
         lambda q, l, u, w, a: admm.admm_solve_usable(
             factors.admm, q, l, u, w, s.iters, s.fail_res, extend=a, iterate=iterate
         )
     )(qp.q, qp.l, qp.u, warm, active)
-    return sol.x, sol.y, warm, ok, active
+    return sol.x, sol.y, warm, ok, active, jnp.zeros_like(active)  # every answer the ADMM's

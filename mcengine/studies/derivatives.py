@@ -44,7 +44,9 @@ from mcengine.rollout import xla_options
 __all__ = [
     "Jacobian",
     "batch_jacobian",
+    "contract",
     "diff_fns",
+    "directions",
     "ints_differ",
     "merge",
     "metric",
@@ -195,6 +197,24 @@ def diff_fns(rollout, metric_key, layout, checkpoint: int | str | None = "auto")
     return tuple(jax.jit(fn, compiler_options=opts) for fn in (primal, forward, reverse))
 
 
+def directions(tangents) -> list:
+    """The forward function's argument for several directions: ``tangents`` (one list of
+    float leaves per direction) stacked leaf by leaf on a leading axis."""
+    return [jnp.stack(leaves) for leaves in zip(*tangents)]
+
+
+def contract(g, tangent, B: int, M: int) -> np.ndarray:
+    """Reverse mode's pull-backs ``g`` (one (B*M, *leaf) array per leaf, :func:`diff_fns`)
+    against one direction ``tangent``: the (B, M) derivatives along it. Only the leaves the
+    direction moves: MJX's pull-back is NaN on some leaves no parameter reaches
+    (``geom_solmix`` / ``geom_solimp``: 0 * inf in the mixing rule)."""
+    tot = jnp.zeros(B * M)
+    for gl, dl in zip(g, tangent):
+        if bool(jnp.any(dl != 0)):
+            tot = tot + jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
+    return np.asarray(tot).reshape(B, M)
+
+
 def prepare(specs: Sequence[EpisodeSpec]):
     """The batched rollout's :class:`~mcengine.rollout.batched.Prepared` group of ``specs``
     (one compile key; a ValueError naming the first two keys otherwise)."""
@@ -282,7 +302,7 @@ def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
             ends.append(flt)
         tangents.append([secant(a, b, 2.0) for a, b in zip(*ends)])
     if tangents:  # every parameter's direction in one forward pass
-        y, st, dy = forward(flt0, ints0, [jnp.stack(leaves) for leaves in zip(*tangents)])
+        y, st, dy = forward(flt0, ints0, directions(tangents))
         dy = np.asarray(dy)
         for j in range(P):
             der[j, rows] = dy[j, :E] / steps[j, rows][:, None]

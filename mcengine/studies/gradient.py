@@ -2,7 +2,8 @@
 
 ``mcengine gradient CONFIG`` differentiates the smooth metrics (the RMS columns,
 ``reduce == "rms"``) of the batched rollout (:mod:`mcengine.rollout.batched`: MJX plant,
-fixed-iteration ADMM, all inside one ``lax.scan``) with respect to the parameters of a
+the batched QP differentiated at its answer by :mod:`mcengine.qp.implicit`, all inside one
+``lax.scan``) with respect to the parameters of a
 ``gradient:`` section, at the config's point (its first grid point), for every seed of
 ``seeds`` at once, and checks every derivative against a central finite difference of
 the same rollout. The pieces of the technique (the argument split, the secant, the
@@ -24,15 +25,15 @@ differentiated *exactly* through the whole scan along ``dA``:
 ``dm/dp = J_R(A) dA``, where ``m = sqrt(sumsq/n) * scale`` of the final accumulator.
 
 **Forward or reverse.** ``mode: auto`` picks forward mode (one ``jax.jvp`` along every
-parameter's direction at once, vmapped: the primal once, each direction giving every seed's
-and every output's derivative) when the parameter
-count P is at most seeds x outputs, else reverse mode (one ``jax.vjp`` and a vmapped
-pull-back of the seeds x outputs unit cotangents, each giving every parameter at once,
-contracted with the P tangents ``dA``, over the leaves each one moves). Either passes the
-batched QP by its answer's own derivative at the active set (:mod:`mcengine.qp.implicit`),
-not through the solver's loops. Forward mode needs no stored trajectory (memory of one
-rollout); reverse mode stores the carry at the start of each of its √T checkpointed
-segments and one segment's residuals (:func:`mcengine.rollout.batched.checkpointed`). MJX's pull-back is NaN on
+parameter's direction at once, vmapped: the primal once, each direction giving every seed's and
+every output's derivative) when the parameter count P is at most seeds x outputs, else reverse
+mode (one ``jax.vjp`` and a vmapped pull-back of the seeds x outputs unit cotangents, each
+giving every parameter at once, contracted with the P tangents ``dA``, over the leaves each one
+moves). Either passes the batched QP by its answer's own derivative at the active set
+(:mod:`mcengine.qp.implicit`), not through the solver's loops. Forward mode needs no stored
+trajectory (memory of one rollout's state and one tangent of it per parameter); reverse mode
+stores the carry at the start of each of its √T checkpointed segments and one segment's
+residuals (:func:`mcengine.rollout.batched.checkpointed`). MJX's pull-back is NaN on
 ``geom_solmix`` / ``geom_solimp`` (a 0 * inf in its mixing rule), so a parameter that moved
 those leaves would get a NaN reverse-mode derivative, shown beside its FD (forward mode is
 unaffected; ``auto`` picks forward whenever P <= seeds x outputs).
@@ -65,7 +66,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import jax.numpy as jnp
 import numpy as np
 import pandas as pd
 
@@ -85,8 +85,8 @@ from mcengine.config.schema import (
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.studies import common
+from mcengine.studies.derivatives import contract, directions, ints_differ, step_of
 from mcengine.studies.derivatives import diff_fns as _diff_fns
-from mcengine.studies.derivatives import ints_differ, step_of
 from mcengine.studies.derivatives import metric as _metric
 from mcengine.studies.derivatives import param_value as _value
 from mcengine.studies.derivatives import secant as _secant
@@ -367,19 +367,12 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
         mode = "forward" if P <= B * M else "reverse"
     der = np.zeros((P, B, M))
     if mode == "forward":  # every parameter's direction in one pass
-        y, st, dy = forward(flt0, ints0, [jnp.stack(leaves) for leaves in zip(*tangents)])
+        y, st, dy = forward(flt0, ints0, directions(tangents))
         der[:] = np.asarray(dy)
     else:
         y, st, g = reverse(flt0, ints0)
         for j, dflt in enumerate(tangents):
-            # only the leaves the parameter moves: MJX's pull-back is NaN on some leaves no
-            # parameter here reaches (geom_solmix / geom_solimp: 0 * inf in the mixing rule)
-            tot = sum(
-                jnp.where(dl != 0, gl * dl, 0.0).reshape(B * M, -1).sum(axis=1)
-                for gl, dl in zip(g, dflt)
-                if bool(jnp.any(dl != 0))
-            ) + jnp.zeros(B * M)
-            der[j] = np.asarray(tot).reshape(B, M)
+            der[j] = contract(g, dflt, B, M)
     _note(f"{mode}-mode derivatives in {time.perf_counter() - t1:.1f} s", quiet)
     return {"value": y0, "derivative": der, "fd": fd, "fd_2h": fd2, "p": ps, "h": hs, "mode": mode}
 
