@@ -145,6 +145,7 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
     """Busy time of the device (or, on the CPU, thunk) events by source part and line."""
     proc, _ = _names(events)
     by_part, by_line, by_kernel, sample = (collections.Counter(), collections.Counter(), collections.Counter(), [])
+    n_part = collections.Counter()
     for e in events:
         if e.get("ph") != "X" or (device_only and "/device:" not in proc.get(e["pid"], "")):
             continue
@@ -160,10 +161,12 @@ def _attribute(events: list, sources: dict, device_only: bool) -> dict:
         dur = float(e.get("dur", 0.0))
         f, n = src if src else ("", 0)
         by_part[_part(f)] += dur
+        n_part[_part(f)] += 1
         by_line[f"{re.sub(r'^.*?/(?=(mcengine|mujoco)/)', '', f)}:{n}"] += dur
         by_kernel[name] += dur
     return {
         "busy_us_by_part": dict(by_part.most_common()),
+        "events_by_part": dict(n_part.most_common()),
         "busy_us_by_line": dict(by_line.most_common(25)),
         "busy_us_by_kernel": dict(by_kernel.most_common(25)),
         "sample_events": sample,
@@ -250,6 +253,8 @@ def main() -> None:
             print(f"    {v['events']:8d} events {v['busy_us'] / 1e3:9.1f} ms  {k}")
         total = sum(r["busy_us_by_part"].values()) or 1.0
         print("    busy by part: " + ", ".join(f"{k} {100 * v / total:.0f} %" for k, v in r["busy_us_by_part"].items()))
+        steps = r["control_steps"]
+        print("    events a step by part: " + ", ".join(f"{k} {v / steps:.0f}" for k, v in r["events_by_part"].items()))
         for k, v in list(r["busy_us_by_line"].items())[:10]:
             print(f"    {100 * v / total:5.1f} %  {k}")
     if a.json_out:

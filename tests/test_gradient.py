@@ -152,20 +152,23 @@ def test_reverse_mode_equals_forward_mode():
     forward-mode derivatives through the MPC's batched QP (its answer's derivative at the
     active set, mcengine.qp.implicit, which reverse mode transposes); a 0.3 s episode with
     its free window after the first constrained ticks keeps its compile short."""
-    cfg = load_config(
-        DEMO,
-        [
-            "duration_s=0.3",
-            "task.free_window_s=[0.05,0.3]",
-            "seeds.count=1",
-            "gradient.outputs=[rms_e_free_um]",
-            "gradient.mode=reverse",
-            "gradient.parameters=[sensor.noise_um,controller.kf_q_um]",
-        ],
-    )
+    cfg_args = [
+        "duration_s=0.3",
+        "task.free_window_s=[0.05,0.3]",
+        "seeds.count=1",
+        "gradient.outputs=[rms_e_free_um]",
+        "gradient.mode=reverse",
+        "gradient.parameters=[sensor.noise_um,controller.kf_q_um]",
+    ]
+    cfg = load_config(DEMO, cfg_args)
     pb = G.problems(cfg)[0]
     rev = G.differentiate(pb)
     assert rev["mode"] == "reverse"
     fwd = G.differentiate(G.Problem(**{**pb.__dict__, "mode": "forward"}))
     np.testing.assert_allclose(rev["derivative"], fwd["derivative"], rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(rev["derivative"], rev["fd"], rtol=REL_TOL)
+    # the QP's constraints bind in this episode: the derivative differs from that of the
+    # MPC without them (its closed-form gain, no QP), so it went through the active set
+    unc_cfg = load_config(DEMO, [*cfg_args, "controller.solver=unconstrained", "gradient.mode=forward"])
+    unc = G.differentiate(G.problems(unc_cfg)[0])
+    assert not np.allclose(unc["derivative"], fwd["derivative"], rtol=1e-3)
