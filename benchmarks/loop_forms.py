@@ -11,7 +11,10 @@ the first form's:
   (``qp.batch.WHOLE_TIER_ROWS``);
 * ``pallas``: the platform's default form with the ADMM's fixed iterations as one Pallas
   kernel a pass (``controller.qp_kernel: pallas``, :mod:`mcengine.qp.pallas_admm`); its
-  outputs differ from the others by rounding, so it reports the largest relative difference.
+  outputs differ from the others by rounding, so it reports the largest relative difference;
+* ``inverse_kernel``: the platform's default form with each guess's block inverse formed by
+  one Pallas kernel (:mod:`mcengine.qp.pallas_inverse`, ``qp.batch.INVERSE_KERNEL_PLATFORMS``;
+  GPUs only, where the tier uses inverses); outputs differ by rounding.
 
 It prints each form's compile and run time, ms per control step and the compiled module's
 while loops (all, and those whose trip count XLA does not know: on a GPU each of their trips
@@ -45,6 +48,7 @@ FORMS = {
     "one_loop": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=0),
     "whole_tier": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30),
     "pallas": dict(qp_kernel="pallas"),
+    "inverse_kernel": dict(INVERSE_KERNEL_PLATFORMS=("gpu",)),
 }
 
 
@@ -60,6 +64,7 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
     defaults = {
         "ONE_LOOP_ROWS": batch.ONE_LOOP_ROWS,
         "WHOLE_TIER_ROWS": batch.WHOLE_TIER_ROWS,
+        "INVERSE_KERNEL_PLATFORMS": batch.INVERSE_KERNEL_PLATFORMS,
     }
     base = bench.workload_params(workload, duration_s, None, "float64", True)
     steps = tick.n_steps(base[0])

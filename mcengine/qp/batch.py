@@ -258,16 +258,22 @@ def _factor(bf: BatchFactors, side, rows: int):
     multipliers stay finite and the correction drops the wrong-sign rows. (A shift within
     rounding, ``rows·eps·max diag S`` without refinement, kept the factor finite too but
     moved the answers of ill-conditioned axial sets past the KKT test's tolerance.)"""
+    idx, M = _block(bf, side, rows)
+    # S is exactly symmetric (batch_setup), so is M, and jnp.linalg.cholesky's
+    # symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
+    return idx, lax.linalg.cholesky(M, symmetrize_input=False)
+
+
+def _block(bf: BatchFactors, side, rows: int):
+    """A guess's rows ``idx`` and their shifted block of ``S`` (:func:`_factor`)."""
     m = side.shape[0]
     (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
     valid = idx < m
     ic = jnp.minimum(idx, m - 1)
-    # one gather of the block's elements; S is exactly symmetric (batch_setup), so is M, and
-    # jnp.linalg.cholesky's symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
-    # (written as S[ic][:, ic] with it, XLA:CPU fuses two gathers and two transposes, slower)
+    # one gather of the block's elements (written as S[ic][:, ic], XLA:CPU fuses two gathers
+    # and two transposes, slower)
     M = jnp.where(valid[:, None] & valid[None, :], bf.S[ic[:, None], ic[None, :]], jnp.eye(rows, dtype=bf.S.dtype))
-    M = M + _shift(bf) * jnp.eye(rows, dtype=M.dtype)
-    return idx.astype(jnp.int32), lax.linalg.cholesky(M, symmetrize_input=False)
+    return idx.astype(jnp.int32), M + _shift(bf) * jnp.eye(rows, dtype=M.dtype)
 
 
 def _inverse(L):
@@ -293,9 +299,23 @@ def _product(M, v):
     return out
 
 
+# Platforms where a guess's inverse is formed by one Pallas kernel (Gauss–Jordan,
+# :mod:`mcengine.qp.pallas_inverse`) instead of the Cholesky factor, a triangular solve and a
+# product (:func:`_inverse`): three library calls, a quarter of the 1-DOF step's kernel time
+# at 120 episodes on one H200. Off until measured faster in the closed loop
+# (``benchmarks/loop_forms.py --forms ...,inverse_kernel``).
+INVERSE_KERNEL_PLATFORMS: tuple[str, ...] = ()
+
+
 def _guess_factor(bf: BatchFactors, side, rows: int, inverse: bool):
     """A guess's rows and what its solves use: :func:`_factor`'s ``(idx, L)``, or with
-    ``inverse`` ``(idx, _inverse(L))``."""
+    ``inverse`` ``(idx, _inverse(L))`` (on :data:`INVERSE_KERNEL_PLATFORMS` the inverse of
+    :func:`_block` by the kernel)."""
+    if inverse and jax.default_backend() in INVERSE_KERNEL_PLATFORMS:
+        from mcengine.qp import pallas_inverse
+
+        idx, M = _block(bf, side, rows)
+        return idx, pallas_inverse.inverse(M)
     idx, L = _factor(bf, side, rows)
     return idx, _inverse(L) if inverse else L
 
