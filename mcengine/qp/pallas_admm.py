@@ -179,13 +179,13 @@ def iterate_batch(
         in_specs=[whole(v) for v in (*mats, rho, alpha)] + [per_block(w) for w in width],
         out_specs=tuple(per_block(w) for w in out_w),
         interpret=interpret,
-        compiler_params=None if interpret else _gpu_params(),
+        compiler_params=None if interpret else gpu_params(),
         name="admm_iterate",
     )(*mats, rho, alpha, *rows)
     return _Iter(out[0][:B, :n], out[1][:B, :m], out[2][:B, :m], out[3][:B, :m])
 
 
-def _gpu_params():
+def gpu_params():
     """The GPU lowering: Triton (the only Pallas GPU backend with float64 arithmetic)."""
     from jax.experimental.pallas import triton as pl_triton
 
@@ -247,4 +247,4 @@ def iterate(factors, Kq, l_s, u_s, it: _Iter, iters: int, precision=None, unroll
     return _Iter(*fn(shared(factors), Kq, l_s, u_s, _Iter(*it)))
 
 
-__all__ = ["BLOCK", "TILE", "Shared", "interpret_mode", "iterate", "iterate_batch", "shared"]
+__all__ = ["BLOCK", "TILE", "Shared", "gpu_params", "interpret_mode", "iterate", "iterate_batch", "shared"]

@@ -28,9 +28,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.experimental import pallas as pl
 
-from mcengine.qp.pallas_admm import interpret_mode
-
-NUM_WARPS = 4  # Triton: warps per program
+from mcengine.qp.pallas_admm import gpu_params, interpret_mode
 
 
 def _kernel(m_ref, o_ref, *, r: int):
@@ -72,16 +70,10 @@ def inverse_batch(M, *, interpret=None):
         in_specs=[pl.BlockSpec((None, R, R), lambda i: (i, 0, 0))],
         out_specs=pl.BlockSpec((None, R, R), lambda i: (i, 0, 0)),
         interpret=interpret,
-        compiler_params=None if interpret else _gpu_params(),
+        compiler_params=None if interpret else gpu_params(),
         name="block_inverse",
     )(M)
     return out[:, :r, :r]
-
-
-def _gpu_params():
-    from jax.experimental.pallas import triton as pl_triton
-
-    return pl_triton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
 
 
 @functools.lru_cache(maxsize=8)
