@@ -20,6 +20,15 @@ the mapping left 45-60 %).
     python benchmarks/gpu_profile.py --workload ablation --sizes 120,1000 --duration-s 0.2 \
         --json-out results/bench/profile.json
     python benchmarks/gpu_profile.py --workload noise --sizes 15000 --group 1   # coupled_hard
+
+``--forward-mode PATHS`` profiles the forward-mode derivative program instead (what a
+gradient step of ``mcengine optimize`` / ``mcengine gradient`` runs,
+:func:`mcengine.studies.derivatives.diff_fns`): the jvp of ``rms_e_contact_um`` along
+each comma-separated config path's secant direction, every direction in one pass; it also
+times the group's plain rollout in the same process and prints the ratio.
+
+    python benchmarks/gpu_profile.py --sizes 1000 --duration-s 0.2 \
+        --forward-mode controller.kf_q_um,controller.kf_r_um,controller.kf_p0_um
 """
 
 from __future__ import annotations
@@ -181,20 +190,29 @@ def profile(
     shortcut: bool,
     admm_buffer: float | None = None,
     group_index: int = 0,
+    forward_paths: tuple[str, ...] = (),
 ) -> dict:
     points = bench.workload_params(workload, duration_s, None, dtype, shortcut, admm_buffer=admm_buffer)
     specs = bench._specs(workload, size, points)
     group = [specs[i] for i in list(batched.groups(specs).values())[group_index]]
     prep = batched.prepare_group(group, group[0].params)
     compiled = prep.fn.lower(*prep.args).compile()
+    args = prep.args
+    extra = {}
+    if forward_paths:
+        extra["rollout_s"] = _timed(compiled, args)
+        compiled, args = _forward_program(prep, group, forward_paths)
+        extra["forward_s"] = _timed(compiled, args)
+        extra["forward_over_rollout"] = extra["forward_s"] / extra["rollout_s"]
+        extra["forward_paths"] = list(forward_paths)
     hlo_text = compiled.as_text()
     sources = _hlo_sources(hlo_text)
-    jax.block_until_ready(compiled(*prep.args))  # warm
+    jax.block_until_ready(compiled(*args))  # warm
     steps = tick.n_steps(points[0])
     with tempfile.TemporaryDirectory() as log_dir:
         t0 = time.perf_counter()
         with jax.profiler.trace(log_dir, create_perfetto_trace=True):
-            jax.block_until_ready(compiled(*prep.args))
+            jax.block_until_ready(compiled(*args))
         wall = time.perf_counter() - t0
         events = _events(log_dir)
     lines = _trace_counts(events)
@@ -216,8 +234,36 @@ def profile(
         **hlo_loops(hlo_text),
         "host_copies_per_step": _host_copies(events) / steps,
         "lines": lines,
+        **extra,
         **parts,
     }
+
+
+def _timed(compiled, args) -> float:
+    """Seconds of a second call of ``compiled`` (the first warms it)."""
+    jax.block_until_ready(compiled(*args))
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    return time.perf_counter() - t0
+
+
+def _forward_program(prep, group, paths: tuple[str, ...]):
+    """The compiled forward-mode derivative of the group's ``rms_e_contact_um`` along each
+    path's secant direction (as :func:`mcengine.studies.derivatives.batch_jacobian` builds
+    them), and its arguments."""
+    from mcengine.studies import derivatives
+
+    flt0, ints0, layout = derivatives.split(prep.args)
+    p0 = group[0].params
+    _, forward, _ = derivatives.diff_fns(prep.fn.fn, (("rms_e_contact_um",), p0.plant.dof, p0.task.hover_only), layout)
+    with jax.enable_x64(True):
+        tangents = []
+        for path in paths:
+            ends = [derivatives.prepare(derivatives.shifted(group, path, k, 1e-3)).args for k in (1, -1)]
+            ends = [derivatives.split(e)[0] for e in ends]
+            tangents.append([derivatives.secant(a, b, 2.0) for a, b in zip(*ends)])
+        args = (flt0, ints0, derivatives.directions(tangents))
+        return forward.lower(*args).compile(), args
 
 
 def main() -> None:
@@ -231,14 +277,27 @@ def main() -> None:
     ap.add_argument(
         "--group", type=int, default=0, help="which structure group of the workload to profile (0: the first)"
     )
+    ap.add_argument(
+        "--forward-mode",
+        default="",
+        metavar="PATHS",
+        help="profile the forward-mode derivative along these comma-separated config paths (float64)",
+    )
     ap.add_argument("--json-out", default=None)
     a = ap.parse_args()
     if jax.default_backend() == "gpu":
         jax.config.update("jax_default_matmul_precision", "highest")
     out = {"device": bench.device_info(), "results": []}
     for n in (int(s) for s in a.sizes.split(",") if s):
-        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer, a.group)
+        paths = tuple(p for p in a.forward_mode.split(",") if p)
+        r = profile(a.workload, n, a.duration_s, a.dtype, not a.no_shortcut, a.admm_buffer, a.group, paths)
         out["results"].append(r)
+        if paths:
+            print(
+                f"forward mode along {len(paths)} directions: {r['forward_s']:.3f} s against the rollout's "
+                f"{r['rollout_s']:.3f} s ({r['forward_over_rollout']:.2f}x)",
+                flush=True,
+            )
         print(
             f"{a.workload} B={r['episodes']} {a.dtype} shortcut={r['qp_shortcut']}: "
             f"{r['ms_per_control_step']:.3f} ms/step traced, {r['device_kernels_per_step']:.1f} device "

@@ -39,6 +39,7 @@ def test_one_step_and_one_generation():
     # the gradient step's objective is the plain rollout's, from the same episodes
     assert s["objective_in_gradient_step"] == pytest.approx(s["objective"], rel=1e-12)
     assert np.isfinite(s["grad_norm"]) and s["grad_norm"] > 0
+    assert 0 < s["setups_s"] < s["gradient_s"]  # the step's seven set-ups are part of it
     g = optimize_step.generation_cost(4, 2, 3.0)
     assert g["episodes"] == 8 and g["structures"] == 1 and g["rollout_programs_compiled"] <= 1
 

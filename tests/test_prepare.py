@@ -13,6 +13,8 @@ of ``tick.initial_from`` over all episodes of a group.
   ``tick.initial`` is a batch of one) equals that op-by-op evaluation up to XLA's
   contraction of multiply-adds (≤ 1e-13 relative on the float leaves, every other leaf
   bit for bit), and the CPU path's initial state is the batched path's row bit for bit.
+* The kept constants (``observers.exo_consts``' tables, ``fields.model_fields``) are what a
+  fresh computation gives, bit for bit, read-only, and kept apart per precision.
 """
 
 from __future__ import annotations
@@ -275,6 +277,45 @@ def test_exo_tables_equal_eager_ops():
         new = obs._exo_tables(f_c, f_r, tau + Ts * np.arange(h + 1), Ts)
         for x, y in zip(new, (exo.transition(om, Ts), rows_p, rows_v)):
             np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_kept_exo_tables_are_a_fresh_computation():
+    p = Params.model_validate({"surface": {"f_c_hz": 1.3}, "controller": {"latency_ms": 14.0}})
+    h = p.controller.horizon
+    tau, Ts = p.controller.latency_ms * 1e-3, p.plant.timestep_s
+    with jax.enable_x64(True):
+        obs._exo_tables_host.cache_clear()
+        kept = [obs.exo_consts(p, h) for _ in range(2)]
+        assert obs._exo_tables_host.cache_info().hits == 1
+        fresh = obs._exo_tables(p.surface.f_c_hz, p.surface.f_r_hz, tau + Ts * np.arange(h + 1), Ts)
+    for k in kept:
+        for x, y in zip((k.phi, k.rows_p, k.rows_v), fresh):
+            np.testing.assert_array_equal(x, np.asarray(y))
+            assert x.dtype == np.float64 and not x.flags.writeable
+    # the tables computed in float32 are kept apart from the float64 ones
+    with jax.enable_x64(False):
+        single = obs.exo_consts(p, h)
+    assert obs._exo_tables_host.cache_info().misses == 2
+    assert not np.array_equal(single.rows_p, kept[0].rows_p)
+
+
+def test_kept_model_fields_are_a_fresh_computation():
+    from mcengine.plant import fields
+
+    a = Params.model_validate({"plant": {"mass_ratio": 1.3}}).plant
+    b = Params.model_validate({"plant": {"mass_ratio": 1.3}}).plant  # equal, another object
+    fields._model_fields.cache_clear()
+    first, again = fields.model_fields(a), fields.model_fields(b)
+    assert fields._model_fields.cache_info().hits == 1
+    fields._model_fields.cache_clear()
+    fresh = fields.model_fields(a)
+    other = fields.model_fields(Params.model_validate({"plant": {"mass_ratio": 1.4}}).plant)
+    assert first.keys() == fresh.keys() == again.keys()
+    for k in fresh:
+        np.testing.assert_array_equal(first[k], fresh[k])
+        np.testing.assert_array_equal(again[k], fresh[k])
+        assert not first[k].flags.writeable
+    assert not np.array_equal(other["body_mass"], fresh["body_mass"])
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])

@@ -10,6 +10,8 @@ with three variables (the exosystem KF's process noise, measurement σ and initi
    candidate is scored) and the objective with its gradient (method ``gradient``: forward
    mode, :func:`mcengine.studies.derivatives.batch_jacobian`). Each is called twice; the
    second call is timed (compiled, set-up included), and the ratio is gradient / rollout.
+   Then the step's set-ups are timed on their own (``setups_s``: the point's and the two
+   shifted points' of each variable, the host work whose secants give the directions).
 2. **A CMA-ES generation.** ``population`` candidates (default 32) × ``scenarios``
    (default 64) episodes scored in one :func:`~mcengine.studies.optimize` evaluation: the
    number of compiled rollout structures it runs (1: one batched call) and its time.
@@ -121,6 +123,25 @@ def step_costs(size: int, duration_s: float) -> dict:
 
     r_first, r_s = _twice(rollout)
     g_first, g_s = _twice(gradient)
+    return {**_step(r_first, r_s, g_first, g_s, sc, box, objective), "setups_s": _setups_s(config, box, sc, x0, o)}
+
+
+def _setups_s(config, box, sc, x0, o) -> float:
+    """Seconds of the set-ups one gradient step makes (the first controller's episodes, as
+    :func:`mcengine.studies.derivatives.batch_jacobian` makes them)."""
+    from mcengine.studies import derivatives
+    from mcengine.studies import optimize as opt
+
+    specs = opt.candidate_specs(opt._base(config), list(config.controllers)[:1], box.point(x0), sc, 0)
+    t0 = time.perf_counter()
+    derivatives.prepare(specs)
+    for path in box.paths:
+        for k in (1, -1):
+            derivatives.prepare(derivatives.shifted(specs, path, k, o.fd_step))
+    return time.perf_counter() - t0
+
+
+def _step(r_first, r_s, g_first, g_s, sc, box, objective) -> dict:
     return {
         "episodes": sc.size,
         "variables": len(box.paths),
@@ -254,12 +275,12 @@ def format_table(out: dict) -> str:
         f"mcengine bench: {out['workload']}, {out['duration_s']} s episodes, {out['dtype']}, "
         f"device {dev['jax_backend']}:{dev['device_kind']} (jax {dev['jax']})",
         f"{'episodes':>9s} {'vars':>5s} {'rollout s':>10s} {'gradient s':>11s} {'ratio':>6s} "
-        f"{'(first calls: rollout / gradient s)':>36s}",
+        f"{'(first calls: rollout / gradient s)':>36s} {'set-ups s':>9s}",
     ]
     for r in out["steps"]:
         lines.append(
             f"{r['episodes']:9d} {r['variables']:5d} {r['rollout_s']:10.2f} {r['gradient_s']:11.2f} "
-            f"{r['ratio']:6.2f} {r['rollout_first_s']:17.1f} / {r['gradient_first_s']:.1f}"
+            f"{r['ratio']:6.2f} {r['rollout_first_s']:17.1f} / {r['gradient_first_s']:.1f} {r['setups_s']:9.2f}"
         )
     g = out["generation"]
     if g:

@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -54,9 +55,22 @@ def exo_consts(params, horizon: int) -> ExoConsts:
     kf_r = (c.kf_r_um if c.kf_r_um is not None else max(sen.noise_um, 0.1)) * UM
     q_ax = [c.kf_q_um * UM] + [c.kf_q_lat_um * UM] * (n_ax - 1)
     tau = c.latency_ms * 1e-3
-    tables = _exo_tables(s.f_c_hz, s.f_r_hz, tau + Ts * np.arange(horizon + 1), Ts)
+    where = (str(jax.dtypes.canonicalize_dtype(jnp.float64)), jax.config.jax_default_device, jax.default_backend())
+    tables = _exo_tables_host(float(s.f_c_hz), float(s.f_r_hz), tau, Ts, horizon, where)
     f = f64
-    return ExoConsts(*(f(x) for x in tables), f(np.square(q_ax)), f(kf_r**2), f(c.kf_p0_um * UM))
+    return ExoConsts(*tables, f(np.square(q_ax)), f(kf_r**2), f(c.kf_p0_um * UM))
+
+
+@functools.lru_cache(maxsize=4096)
+def _exo_tables_host(f_c, f_r, tau, Ts, horizon, _where):
+    """:func:`_exo_tables` as read-only float64 NumPy arrays, kept for points that repeat
+    them (a sweep's or a derivative's set-ups of points whose frequencies and latency
+    agree: one device call and three transfers each otherwise). ``_where``: the precision
+    and device the call ran with, which its numbers depend on."""
+    out = tuple(f64(x) for x in _exo_tables(f_c, f_r, tau + Ts * np.arange(horizon + 1), Ts))
+    for x in out:
+        x.flags.writeable = False
+    return out
 
 
 @jax.jit

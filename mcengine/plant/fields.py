@@ -79,7 +79,14 @@ def _work(base: PlantParams):
 
 
 def model_fields(plant: PlantParams) -> dict[str, np.ndarray]:
-    """The :data:`FIELDS` and ``stat.`` :data:`STAT` arrays of the plant's compiled model."""
+    """The :data:`FIELDS` and ``stat.`` :data:`STAT` arrays of the plant's compiled model
+    (read-only arrays, kept for plants that repeat: a derivative's shifted set-ups of a
+    parameter outside the plant rebuild every plant as it was)."""
+    return dict(_model_fields(plant))
+
+
+@lru_cache(maxsize=4096)
+def _model_fields(plant: PlantParams) -> tuple[tuple[str, np.ndarray], ...]:
     m, d, body, servos, inertia = _work(layout(plant))
     v = numbers(plant)
     for name, mass in (("tip", v.m_tip), ("tissue", v.m_tissue)):
@@ -97,4 +104,6 @@ def model_fields(plant: PlantParams) -> dict[str, np.ndarray]:
     # diagonal inertia at qpos0, over the non-world bodies / all dofs
     out["stat.meanmass"] = np.array(m.body_mass[1:].mean())
     out["stat.meaninertia"] = np.array(out["dof_M0"].mean())
-    return out
+    for x in out.values():
+        x.flags.writeable = False
+    return tuple(out.items())

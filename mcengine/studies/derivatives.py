@@ -53,6 +53,7 @@ __all__ = [
     "param_value",
     "prepare",
     "secant",
+    "secants",
     "shifted",
     "split",
     "step_of",
@@ -114,6 +115,13 @@ def secant(a, b, width):
     ends: ``t_fail``'s NaN, the accumulators' -inf/+inf starts)."""
     same = (a == b) | (jnp.isnan(a) & jnp.isnan(b))
     return jnp.where(same, 0.0, (a - b) / width).astype(a.dtype)
+
+
+@jax.jit
+def secants(a, b, width):
+    """:func:`secant` of every leaf of two lists, in one compiled call (a few eager ops per
+    leaf otherwise, each a device dispatch: hundreds of leaves per direction)."""
+    return [secant(x, y, width) for x, y in zip(a, b)]
 
 
 def ints_differ(ints0, ints1) -> bool:
@@ -300,7 +308,7 @@ def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
                     "piecewise constant there, no derivative"
                 )
             ends.append(flt)
-        tangents.append([secant(a, b, 2.0) for a, b in zip(*ends)])
+        tangents.append(secants(*ends, 2.0))
     if tangents:  # every parameter's direction in one forward pass
         y, st, dy = forward(flt0, ints0, directions(tangents))
         dy = np.asarray(dy)

@@ -85,11 +85,10 @@ from mcengine.config.schema import (
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
 from mcengine.studies import common
-from mcengine.studies.derivatives import contract, directions, ints_differ, step_of
+from mcengine.studies.derivatives import contract, directions, ints_differ, secants, step_of
 from mcengine.studies.derivatives import diff_fns as _diff_fns
 from mcengine.studies.derivatives import metric as _metric
 from mcengine.studies.derivatives import param_value as _value
-from mcengine.studies.derivatives import secant as _secant
 from mcengine.studies.derivatives import split as _split
 
 __all__ = ["GRADIENT_FILE", "Problem", "check", "gradient_table", "main", "run_gradient", "step_of"]
@@ -347,7 +346,7 @@ def _differentiate(problem: Problem, quiet: bool) -> dict[str, Any]:
             if k == -1:
                 flt_m = flt
             if k == 1:
-                tangents.append([_secant(a, b, 2 * hs[j]) for a, b in zip(flt, flt_m)])
+                tangents.append(secants(flt, flt_m, 2 * hs[j]))
         fd[j] = (ys[1] - ys[-1]) / (2 * hs[j])
         fd2[j] = (ys[2] - ys[-2]) / (4 * hs[j])
     failed = [b for b in bad[1:] if np.any(b[2] != 0)]
