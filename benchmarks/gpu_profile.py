@@ -257,11 +257,7 @@ def _forward_program(prep, group, paths: tuple[str, ...]):
     p0 = group[0].params
     _, forward, _ = derivatives.diff_fns(prep.fn.fn, (("rms_e_contact_um",), p0.plant.dof, p0.task.hover_only), layout)
     with jax.enable_x64(True):
-        tangents = []
-        for path in paths:
-            ends = [derivatives.prepare(derivatives.shifted(group, path, k, 1e-3)).args for k in (1, -1)]
-            ends = [derivatives.split(e)[0] for e in ends]
-            tangents.append([derivatives.secant(a, b, 2.0) for a, b in zip(*ends)])
+        tangents = [derivatives.tangent(group, path, 1e-3, prep) for path in paths]
         args = (flt0, ints0, derivatives.directions(tangents))
         return forward.lower(*args).compile(), args
 

@@ -57,6 +57,7 @@ __all__ = [
     "shifted",
     "split",
     "step_of",
+    "tangent",
 ]
 
 
@@ -259,6 +260,35 @@ def shifted(specs: Sequence[EpisodeSpec], path: str, k: float, fd_step: float) -
     return out
 
 
+def tangent(specs: Sequence[EpisodeSpec], path: str, fd_step: float, base) -> list:
+    """The rollout's float arguments' direction along ``path``: the central secant (in units
+    of each episode's step, :func:`step_of`) of the set-ups of ``specs`` shifted by ± one
+    step, against ``base`` (:func:`prepare` of ``specs``). A ValueError where a difference
+    point is invalid or the shift changes the arguments' layout or an integer argument."""
+    from pydantic import ValidationError
+
+    flt0, ints0, layout = split(base.args)
+    ends = []
+    for k in (1, -1):
+        try:
+            prep = prepare(shifted(specs, path, k, fd_step))
+        except ValidationError as err:
+            raise ValueError(
+                f"`{path}`: a difference point p {'+-'[k < 0]} h of an episode is invalid ({err}); a "
+                "central difference needs both sides (move the point inside the range, or lower fd_step)"
+            ) from err
+        flt, ints, lay = split(prep.args)
+        if lay != layout or _shapes(flt) != _shapes(flt0) or list(prep.order) != list(base.order):
+            raise ValueError(f"`{path}` changes the rollout's argument layout: structural, no derivative")
+        if ints_differ(ints0, ints):
+            raise ValueError(
+                f"`{path}` changes an integer argument of the rollout (a tick count, an index, a seed): "
+                "piecewise constant there, no derivative"
+            )
+        ends.append(flt)
+    return secants(*ends, 2.0)
+
+
 def _shapes(flt) -> tuple:
     return tuple((tuple(x.shape), str(x.dtype)) for x in flt)
 
@@ -278,8 +308,6 @@ def batch_jacobian(
 
 
 def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
-    from pydantic import ValidationError
-
     base = prepare(specs)
     flt0, ints0, layout = split(base.args)
     p0 = specs[0].params
@@ -288,27 +316,7 @@ def _batch_jacobian(specs, parameters, outputs, fd_step) -> Jacobian:
     rows = np.asarray(base.order)  # batch row b is specs[base.order[b]]
     steps = np.array([[step_of(param_value(s.params, x), fd_step) for s in specs] for x in parameters]).reshape(P, E)
     der = np.zeros((P, E, M))
-    tangents = []
-    for path in parameters:
-        ends = []
-        for k in (1, -1):
-            try:
-                prep = prepare(shifted(specs, path, k, fd_step))
-            except ValidationError as err:
-                raise ValueError(
-                    f"`{path}`: a difference point p {'+-'[k < 0]} h of an episode is invalid ({err}); a "
-                    "central difference needs both sides (move the point inside the range, or lower fd_step)"
-                ) from err
-            flt, ints, lay = split(prep.args)
-            if lay != layout or _shapes(flt) != _shapes(flt0) or list(prep.order) != list(base.order):
-                raise ValueError(f"`{path}` changes the rollout's argument layout: structural, no derivative")
-            if ints_differ(ints0, ints):
-                raise ValueError(
-                    f"`{path}` changes an integer argument of the rollout (a tick count, an index, a seed): "
-                    "piecewise constant there, no derivative"
-                )
-            ends.append(flt)
-        tangents.append(secants(*ends, 2.0))
+    tangents = [tangent(specs, path, fd_step, base) for path in parameters]
     if tangents:  # every parameter's direction in one forward pass
         y, st, dy = forward(flt0, ints0, directions(tangents))
         dy = np.asarray(dy)
