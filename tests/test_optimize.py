@@ -54,13 +54,25 @@ def _cli(*args):
         ("optimize.variables={sensor.noise_um: [-1.0, 10.0]}", "optimize.variables.sensor.noise_um", "not a valid"),
         ("optimize.variables={controller.q_p: [1.0e8, 1.0e9]}", "optimize.variables.controller.q_p", "structural"),
         ("optimize.variables={controller.horizon: [5, 30]}", "optimize.variables.controller.horizon", "not a float"),
-        ("optimize.variables={sensor.latency_ms: [1.0, 20.0]}", "optimize.variables.sensor.latency_ms", "quantised"),
+        (
+            "optimize.variables={controller.latency_ms: [10.0, 20.0]}",
+            "optimize.variables.controller.latency_ms",
+            "quantised",
+        ),
         ("optimize.variables={controller.kf_q_um: [0.5, 1.0]}", "optimize.variables.controller.kf_q_um", "start"),
         ("optimize.objective=[{metric: rms_e_contactt_um}]", "optimize.objective[0].metric", "not a metric"),
         ("optimize.objective=[{metric: peak_force_contact_mN}]", "optimize.objective[0].metric", "not smooth"),
         ("optimize.constraints=[{metric: rms_e_fre_um, max: 1.0}]", "optimize.constraints[0].metric", "not a metric"),
         ("optimize.constraints=[{metric: failed, stat: max, max: 0}]", "optimize.constraints[0]", "stat: mean"),
         ("optimize.scenarios.parameters={plant.tip_mass_kg: [5.0e-4, 2.0e-3]}", "scenarios.parameters", "structural"),
+        # a quantised scenario parameter is drawn on levels of whole ticks: without a step, or
+        # with one that is not whole ticks, it is refused
+        ("optimize.scenarios.parameters={sensor.latency_ms: [13.0, 17.0]}", "parameters.sensor.latency_ms", "step"),
+        (
+            "optimize.scenarios.parameters={sensor.latency_ms: {bounds: [13.0, 17.0], step: 0.5}}",
+            "parameters.sensor.latency_ms",
+            "whole number of 1 ms ticks",
+        ),
         ("dtype=float32", "dtype", "float64"),
     ],
 )

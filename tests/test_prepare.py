@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from mcengine import metrics
+from mcengine.config.paths import with_param
 from mcengine.control import exosystem as exo
 from mcengine.control import family as fam
 from mcengine.control import observers as obs
@@ -316,6 +317,76 @@ def test_kept_model_fields_are_a_fresh_computation():
         np.testing.assert_array_equal(again[k], fresh[k])
         assert not first[k].flags.writeable
     assert not np.array_equal(other["body_mass"], fresh["body_mass"])
+
+
+def test_by_identity_keeps_a_value_for_the_very_arguments():
+    from mcengine.memo import ByIdentity
+
+    calls = []
+    kept = ByIdentity(lambda a, n: calls.append((a, n)) or (a.plant.mass_ratio, n), maxsize=2)
+    p = Params.model_validate({"plant": {"mass_ratio": 1.3}})
+    q = Params.model_validate({"plant": {"mass_ratio": 1.3}})  # equal, another object
+    assert kept(p, 1) == kept(p, 1) == (1.3, 1)
+    assert (kept.hits, kept.misses) == (1, 1)
+    kept(q, 1)  # looked up by identity: computed again
+    kept(p, 2)  # numbers by value
+    assert (kept.hits, kept.misses) == (1, 3)
+    kept(p, 1)  # the oldest of three went (maxsize 2)
+    assert (kept.hits, kept.misses) == (1, 4) and len(calls) == 4
+
+
+def test_the_collector_is_paused_inside_and_restored_after():
+    import gc
+
+    from mcengine import collector
+
+    assert gc.isenabled()
+    with collector.paused():
+        with collector.paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()  # the outer context still holds it
+    assert gc.isenabled()
+    gc.disable()  # off before: off after
+    try:
+        with collector.paused():
+            pass
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+    with pytest.raises(RuntimeError):
+        with collector.paused():
+            raise RuntimeError
+    assert gc.isenabled()
+
+
+def test_kept_world_constants_and_plants_are_a_fresh_computation():
+    """A derivative's shifted set-up of a controller parameter reuses the base's world
+    constants, layout and plant batch (the same section instances): its arguments are those
+    of a set-up that keeps nothing."""
+    from mcengine.plant import fields
+    from mcengine.studies import derivatives
+
+    base = Params.model_validate({"duration_s": 0.05})
+    points = [base.model_copy(update={"plant": base.plant.model_copy(update={"mass_ratio": m})}) for m in (0.8, 1.2)]
+    specs = [EpisodeSpec(i, "preview_mpc", i, points[i % 2]) for i in range(4)]
+    memos = (tick._point_consts, batched._plant_rows, batched._stacked_kept, fields._layout)
+    for memo in memos:
+        memo.cache_clear()
+    derivatives.prepare(specs)
+    shifted = derivatives.shifted(specs, "controller.kf_q_um", 1, 1e-3)
+    assert shifted[0].params.plant is specs[0].params.plant  # the untouched sections are the base's
+    assert shifted[0].params.controller is shifted[1].params.controller  # the moved one validated once
+    q = specs[0].params.controller.kf_q_um
+    assert shifted[0].params == with_param(specs[0].params, {"controller.kf_q_um": q + derivatives.step_of(q, 1e-3)})
+    kept = derivatives.prepare(shifted)
+    assert all(memo.hits > 0 for memo in memos)
+    for memo in memos:
+        memo.cache_clear()
+    fresh = derivatives.prepare(derivatives.shifted(specs, "controller.kf_q_um", 1, 1e-3))
+    a, b = jax.tree.leaves(kept.args), jax.tree.leaves(fresh.args)
+    assert len(a) == len(b) and all(np.array_equal(x, y, equal_nan=True) for x, y in zip(a, b))
+    pc = tick.point_consts(specs[0].params)
+    assert not [x for x in jax.tree.leaves(pc) if isinstance(x, np.ndarray) and x.flags.writeable]
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])

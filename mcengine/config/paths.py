@@ -352,7 +352,7 @@ def _assign(point: Mapping[str, Any]) -> tuple[dict[str, Any], dict[str, dict[st
     return top, sections
 
 
-def with_param(base: Params | Mapping[str, Any], point: Mapping[str, Any]) -> Params:
+def with_param(base: Params | Mapping[str, Any], point: Mapping[str, Any], kept: dict | None = None) -> Params:
     """The :class:`Params` of ``base`` with ``point``'s leaves ({dotted path: value}) set,
     as ``Params.model_validate(base <- point)`` gives it; keys of ``point`` that are not
     leaves are ignored. ``ValidationError`` with the full key paths for an invalid result.
@@ -362,7 +362,11 @@ def with_param(base: Params | Mapping[str, Any], point: Mapping[str, Any]) -> Pa
     sections ``point`` touches are validated again, the others are the base's instances
     (pydantic does not validate those again), with ``Params``' own validator (the
     cross-section checks) run as always. Same result and errors, in about a quarter of the
-    time: what an axis of 10^5 values needs. Touches no file."""
+    time: what an axis of 10^5 values needs. Touches no file.
+
+    ``kept``: a dict the caller keeps across calls that set the same values on bases
+    sharing a section instance (a derivative's shifted points): each such section is
+    validated once and its instance shared, as the untouched sections are."""
     top, sections = _assign(point)
     if not isinstance(base, BaseModel):
         data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
@@ -373,11 +377,26 @@ def with_param(base: Params | Mapping[str, Any], point: Mapping[str, Any]) -> Pa
     try:
         for section, values in sections.items():
             current = data[section]
+            key = (section, id(current), tuple(values.items())) if kept is not None else None
+            hit = kept.get(key) if key is not None and _hashable(key) else None
+            if hit is not None and hit[0] is current:
+                data[section] = hit[1]
+                continue
             data[section] = type(current).model_validate({**current.model_dump(), **values})
+            if key is not None and _hashable(key):
+                kept[key] = (current, data[section])  # holds `current`: its id is not reused
     except ValidationError:  # raise it again with its whole path (sensor.noise_um, not noise_um)
         dump = {k: v.model_dump() if isinstance(v, BaseModel) else v for k, v in data.items()}
         return with_param({**dump, **{k: getattr(base, k).model_dump() for k in sections}}, point)
     return Params.model_validate({**data, **top})
+
+
+def _hashable(x) -> bool:
+    try:
+        hash(x)
+    except TypeError:
+        return False
+    return True
 
 
 class LeafContext:

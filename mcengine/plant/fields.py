@@ -24,6 +24,7 @@ from functools import lru_cache
 import mujoco
 import numpy as np
 
+from mcengine.memo import ByIdentity
 from mcengine.params import PlantParams
 from mcengine.plant.mjcf import numbers
 from mcengine.plant.model import compile_model
@@ -62,8 +63,12 @@ _DEFAULTS = {k: PlantParams.model_fields[k].default for k in KEYS}
 
 
 def layout(plant: PlantParams) -> PlantParams:
-    """The plant whose compiled model every plant differing only in :data:`KEYS` shares."""
-    return plant.model_copy(update=_DEFAULTS)
+    """The plant whose compiled model every plant differing only in :data:`KEYS` shares
+    (kept for the plant instance: :mod:`mcengine.memo`)."""
+    return _layout(plant)
+
+
+_layout = ByIdentity(lambda plant: plant.model_copy(update=_DEFAULTS), maxsize=1 << 14)
 
 
 @lru_cache(maxsize=16)

@@ -55,7 +55,9 @@ import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
 from mcengine import metrics
+from mcengine.collector import while_paused
 from mcengine.control import registry
+from mcengine.memo import ByIdentity
 from mcengine.params import Params
 from mcengine.plant import fields, mjx_plant
 from mcengine.qp import solvers
@@ -348,6 +350,20 @@ def _fresh_program(settings, qp_shape, n: int):
     return jax.jit(fresh)
 
 
+def _plant_rows_of(where: str, *plant_of_point):
+    """The distinct plants of a group's points (equal ones once), each point's row among
+    them, and their :func:`mjx_plant.plant_batch` (``where``: the backend and default
+    device its arrays were put on)."""
+    plants = list(dict.fromkeys(plant_of_point))
+    row = {pl: i for i, pl in enumerate(plants)}
+    return plants, tuple(row[p] for p in plant_of_point), mjx_plant.plant_batch(plants)
+
+
+# kept for the points' very plant instances: a derivative's shifted set-ups of a parameter
+# outside the plant pass the base's (mcengine.memo)
+_plant_rows = ByIdentity(_plant_rows_of, maxsize=8)
+
+
 def _init_key(params: Params) -> Params:
     """The point with the true plant's numbers (fields.KEYS) at their defaults."""
     return params.model_copy(update={"plant": fields.layout(params.plant)})
@@ -356,6 +372,18 @@ def _init_key(params: Params) -> Params:
 def _stack(trees):
     """Leaf-wise NumPy stack of per-point pytrees (one row per point)."""
     return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def _stacked_of(*trees):
+    stacked = _stack(trees)
+    for x in jax.tree.leaves(stacked):
+        x.flags.writeable = False
+    return stacked
+
+
+# The points' world constants stacked, kept for the very (kept) constants of
+# tick.point_consts: a derivative's shifted set-ups of a controller parameter pass the same.
+_stacked_kept = ByIdentity(_stacked_of, maxsize=4)
 
 
 def _init_batch(st: tick.Structure, points, seeds, settings):
@@ -376,7 +404,7 @@ def _init_batch(st: tick.Structure, points, seeds, settings):
     seed = np.asarray([s for _, s in seeds])
     pcs = [tick.point_consts(p) for p, _ in points]
     ccs = [spec.family.consts(p, st.static, spec.switches) for p, spec in points]
-    pc, cc = _stack(pcs), _stack(ccs)  # one row per point; episode e reads row sel[e]
+    pc, cc = _stacked_kept(*pcs), _stack(ccs)  # one row per point; episode e reads row sel[e]
     kinds: dict[str, list[int]] = defaultdict(list)  # sensor.prehistory is static (a branch)
     for e, i in enumerate(sel):
         kinds[points[i][0].sensor.prehistory].append(e)
@@ -454,6 +482,7 @@ def describe(controllers: Sequence[str], st: tick.Structure, rows: int, dtype: s
     return f"{names} ({st.dof}-DOF, {rows} episode{'' if rows == 1 else 's'}, {dtype})"
 
 
+@while_paused
 @float64
 def prepare_group(
     specs: Sequence,
@@ -486,10 +515,9 @@ def prepare_group(
     for i, s in enumerate(specs):
         by_object[(id(s.params), s.controller)].append(i)
     distinct = {id(specs[m[0]].params): specs[m[0]].params for m in by_object.values()}
-    plants = list(dict.fromkeys(p.plant for p in distinct.values()))
-    model, model_axes, idx = mjx_plant.plant_batch(plants)
-    row = {pl: i for i, pl in enumerate(plants)}
-    plant_row = {k: row[p.plant] for k, p in distinct.items()}
+    where = f"{jax.default_backend()}/{jax.config.jax_default_device}"
+    plants, rows, (model, model_axes, idx) = _plant_rows(where, *(p.plant for p in distinct.values()))
+    plant_row = dict(zip(distinct, rows))
     init_key = {k: _init_key(p) for k, p in distinct.items()}
     # Episodes whose points differ only in the true plant's numbers (fields.KEYS, which no
     # controller reads) share one initial-carry computation, vmapped over their seeds.

@@ -35,6 +35,7 @@ from mcengine import metrics
 from mcengine.control import family as fam
 from mcengine.control.registry import ControllerSpec
 from mcengine.episode import STATUSES
+from mcengine.memo import ByIdentity
 from mcengine.params import GRAVITY, Params
 from mcengine.scenario import sensor as sens
 from mcengine.scenario import surface as surf
@@ -178,22 +179,34 @@ class PointConsts(NamedTuple):
 
 
 def point_consts(params: Params) -> PointConsts:
-    """The world side's deterministic numbers of a point (pure NumPy/Python)."""
-    Ts_ms = params.plant.timestep_s * 1e3
+    """The world side's deterministic numbers of a point (pure NumPy/Python; read-only
+    arrays, kept for the point's sections: :mod:`mcengine.memo`)."""
+    return _point_consts(params.plant.timestep_s, params.surface, params.sensor, params.task)
+
+
+def _point_consts_of(Ts: float, surface, sensor, task) -> PointConsts:
+    Ts_ms = Ts * 1e3
     sc = sens.SensorConsts(
-        latency_steps=np.asarray(int(round(params.sensor.latency_ms / Ts_ms))),
-        period_steps=np.asarray(int(round(1000.0 / params.sensor.rate_hz / Ts_ms))),
-        noise_std=np.asarray(params.sensor.noise_um * 1e-6),
+        latency_steps=np.asarray(int(round(sensor.latency_ms / Ts_ms))),
+        period_steps=np.asarray(int(round(1000.0 / sensor.rate_hz / Ts_ms))),
+        noise_std=np.asarray(sensor.noise_um * 1e-6),
     )
-    return PointConsts(
-        surf.surface_point(params.surface, params.task.contact_window_s, params.plant.timestep_s),
+    pc = PointConsts(
+        surf.surface_point(surface, task.contact_window_s, Ts),
         sc,
-        np.asarray(params.sensor.tip_noise_um * 1e-6),
-        np.asarray(metrics.windows(params.task)),
-        np.asarray(params.task.shear_budget_mm_s * 1e-3),
-        np.asarray(params.sensor.force_noise_mN * 1e-3),
-        np.asarray(params.task.start_gap_mm * 1e-3),
+        np.asarray(sensor.tip_noise_um * 1e-6),
+        np.asarray(metrics.windows(task)),
+        np.asarray(task.shear_budget_mm_s * 1e-3),
+        np.asarray(sensor.force_noise_mN * 1e-3),
+        np.asarray(task.start_gap_mm * 1e-3),
     )
+    for x in jax.tree.leaves(pc):
+        if isinstance(x, np.ndarray):
+            x.flags.writeable = False
+    return pc
+
+
+_point_consts = ByIdentity(_point_consts_of, maxsize=1 << 14)
 
 
 def episode_consts_from(pc: PointConsts, seed) -> EpisodeConsts:

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mcengine import metrics
+from mcengine.collector import while_paused
 from mcengine.config.paths import LEAVES, with_param
 from mcengine.episode import EpisodeSpec
 from mcengine.params import Params
@@ -224,6 +225,7 @@ def contract(g, tangent, B: int, M: int) -> np.ndarray:
     return np.asarray(tot).reshape(B, M)
 
 
+@while_paused
 def prepare(specs: Sequence[EpisodeSpec]):
     """The batched rollout's :class:`~mcengine.rollout.batched.Prepared` group of ``specs``
     (one compile key; a ValueError naming the first two keys otherwise)."""
@@ -246,20 +248,24 @@ def prepare(specs: Sequence[EpisodeSpec]):
     return prepare_group(list(specs), specs[0].params)
 
 
+@while_paused
 def shifted(specs: Sequence[EpisodeSpec], path: str, k: float, fd_step: float) -> list[EpisodeSpec]:
     """``specs`` with each one's ``path`` moved by ``k`` of its own step (``step_of``); specs
-    that share a Params object share the shifted one (so the batch groups alike)."""
+    that share a Params object share the shifted one (so the batch groups alike), and
+    points that share the moved section's instance share the moved section."""
     done: dict[int, Params] = {}
+    sections: dict = {}  # points sharing the moved section's instance share the moved one
     out = []
     for s in specs:
         q = done.get(id(s.params))
         if q is None:
             p = param_value(s.params, path)
-            q = done[id(s.params)] = with_param(s.params, {path: p + k * step_of(p, fd_step)})
+            q = done[id(s.params)] = with_param(s.params, {path: p + k * step_of(p, fd_step)}, sections)
         out.append(EpisodeSpec(s.episode_id, s.controller, s.seed, q, s.point))
     return out
 
 
+@while_paused
 def tangent(specs: Sequence[EpisodeSpec], path: str, fd_step: float, base) -> list:
     """The rollout's float arguments' direction along ``path``: the central secant (in units
     of each episode's step, :func:`step_of`) of the set-ups of ``specs`` shifted by ± one

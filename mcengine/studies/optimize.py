@@ -50,18 +50,20 @@ from __future__ import annotations
 import math
 import pickle
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from mcengine.collector import while_paused
 from mcengine.config.load import mapping_overrides
 from mcengine.config.optimize import OptimizeSpec, cell_name
 from mcengine.config.paths import LEAVES, with_param
 from mcengine.config.schema import _TICK_KEYS, ConfigError, Issue, StudyConfig
 from mcengine.episode import EpisodeSpec
+from mcengine.memo import Bounded
 from mcengine.params import Params
 from mcengine.studies import common
 
@@ -107,8 +109,8 @@ def _is_floaty(path: str) -> bool:
 
 def check(config: StudyConfig) -> list[Issue]:
     """What the schema cannot see (dotted paths): one controller, dtype and solver for
-    derivatives, tick-quantised and structural variables and scenario parameters, smooth
-    metrics for ``method: gradient``."""
+    derivatives, tick-quantised variables, structural variables and scenario parameters,
+    smooth metrics for ``method: gradient``."""
     from mcengine import metrics
     from mcengine.config.plan import make_plan
     from mcengine.studies.derivatives import metric
@@ -136,11 +138,26 @@ def check(config: StudyConfig) -> list[Issue]:
             if not _is_floaty(path):
                 issues.append(Issue(where, f"`{path}` is not a float key"))
                 continue
-            if path in _TICK_KEYS or path == "plant.timestep_s":
+            lo, hi = v.bounds
+            values = (lo, hi, 0.5 * (lo + hi))
+            if path in _TICK_KEYS and kind == "scenarios.parameters":
+                # a scenario parameter is drawn, never differentiated: a quantised one (a true
+                # latency) is a scenario like any other, drawn on its levels (`step`)
+                if v.step is None:
+                    issues.append(
+                        Issue(
+                            where,
+                            f"`{path}` is quantised to whole ticks: give it a `step` of whole ticks, "
+                            f"e.g. {{bounds: [{lo:g}, {hi:g}], step: 1.0}}",
+                        )
+                    )
+                    continue
+                levels = int(math.floor((hi - lo) / v.step + 1e-9)) + 1
+                values = tuple(lo + k * v.step for k in sorted({0, 1, levels - 1}) if k < levels)
+            elif path in _TICK_KEYS or path == "plant.timestep_s":
                 issues.append(Issue(where, f"`{path}` is quantised to whole ticks: the rollout is piecewise constant"))
                 continue
-            lo, hi = v.bounds
-            for x in (lo, hi, 0.5 * (lo + hi)):
+            for x in values:
                 try:
                     q = with_param(params, {path: x})
                 except Exception as err:  # noqa: BLE001 - a cross-section check (reported, not raised)
@@ -214,6 +231,10 @@ def scenario_points(parameters, n: int, method: str, seed: int) -> list[dict[str
 class Scenarios:
     points: tuple[dict[str, float], ...]
     seeds: tuple[int, ...]
+    # the points' sections as validated for earlier candidates (with_param's ``kept``): a
+    # candidate that leaves a point's section as it was shares that instance, and with it
+    # the set-up values kept for it (mcengine.memo)
+    sections: Bounded = field(default_factory=lambda: Bounded(1 << 15), compare=False, repr=False)
 
     @property
     def size(self) -> int:
@@ -232,11 +253,12 @@ def _scenarios(o: OptimizeSpec, fresh: bool = False) -> Scenarios:
     return Scenarios(tuple(pts), tuple(seeds))
 
 
+@while_paused
 def candidate_specs(base: Params, controllers, x: dict[str, float], sc: Scenarios, first_id: int = 0):
     """The episodes of candidate ``x`` ({variable: value}) over ``sc`` for each of
     ``controllers`` (a name or a sequence): controller-major, then points, seeds inside."""
     params = with_param(base, x)
-    pts = [with_param(params, pt) if pt else params for pt in sc.points]
+    pts = [with_param(params, pt, sc.sections) if pt else params for pt in sc.points]
     specs = []
     for controller in [controllers] if isinstance(controllers, str) else controllers:
         for p in pts:
