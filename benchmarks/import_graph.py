@@ -18,7 +18,7 @@ ROOT = Path(__file__).resolve().parent.parent / "mcengine"
 
 # Bottom to top. A module may import its own layer (without a cycle) and those below.
 LAYERS: list[tuple[str, ...]] = [
-    ("params", "metrics", "episode"),  # the core contract
+    ("params", "metrics", "episode", "memo", "collector"),  # the core contract, and host-side helpers
     ("scenario", "plant", "qp"),  # the model's pieces
     ("control",),  # controller families, observers, the MPC
     ("config",),  # validation and plans
@@ -30,7 +30,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("bench",),  # benchmarks
     ("cli", "__init__"),  # the command line and the lazy public API
 ]
-TOP_LEVEL = {"params", "metrics", "episode", "cli", "__init__"}
+TOP_LEVEL = {"params", "metrics", "episode", "memo", "collector", "cli", "__init__"}
 
 
 def modules(root: Path = ROOT) -> dict[str, Path]:
