@@ -21,7 +21,7 @@ _BY_VALUE = (int, float, str, bool, type(None))
 
 
 def _key(args: tuple) -> tuple:
-    return tuple((0, a) if type(a) in _BY_VALUE else (1, id(a)) for a in args)
+    return tuple((type(a), a) if type(a) in _BY_VALUE else (None, id(a)) for a in args)
 
 
 class ByIdentity:

@@ -361,7 +361,7 @@ def _plant_rows_of(where: str, *plant_of_point):
 
 # kept for the points' very plant instances: a derivative's shifted set-ups of a parameter
 # outside the plant pass the base's (mcengine.memo)
-_plant_rows = ByIdentity(_plant_rows_of, maxsize=8)
+_plant_rows = ByIdentity(_plant_rows_of, maxsize=2)
 
 
 def _init_key(params: Params) -> Params:
@@ -383,7 +383,7 @@ def _stacked_of(*trees):
 
 # The points' world constants stacked, kept for the very (kept) constants of
 # tick.point_consts: a derivative's shifted set-ups of a controller parameter pass the same.
-_stacked_kept = ByIdentity(_stacked_of, maxsize=4)
+_stacked_kept = ByIdentity(_stacked_of, maxsize=2)
 
 
 def _init_batch(st: tick.Structure, points, seeds, settings):

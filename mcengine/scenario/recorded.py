@@ -135,8 +135,16 @@ def period_s(t: np.ndarray) -> float:
 
 
 def resampled(path: str, Ts: float) -> tuple[np.ndarray, float]:
-    """The trace on its periodic grid: ``(table (3, N) in m (z, x, y), period T in s)``."""
-    t, z, xy = load_trace(path)
+    """The trace on its periodic grid: ``(table (3, N) in m (z, x, y), period T in s)``; the
+    table read-only, one per file as it is and period (the points of a sweep share it)."""
+    load_trace(path)  # checked, or the ValueError
+    st = os.stat(path)
+    return _resampled(path, st.st_mtime_ns, st.st_size, Ts)
+
+
+@lru_cache(maxsize=16)
+def _resampled(path: str, mtime_ns: int, size: int, Ts: float) -> tuple[np.ndarray, float]:
+    t, z, xy = _load(path, mtime_ns, size)[0]
     T = period_s(t)
     n = max(2, int(round(T / Ts)))
     tj = np.arange(n) * (T / n)
@@ -145,7 +153,9 @@ def resampled(path: str, Ts: float) -> tuple[np.ndarray, float]:
     table = np.zeros((3, n))
     for i, v in enumerate(rows):
         table[i] = np.interp(tj, rel, v, period=T)
-    return table * 1e-6, T
+    table = table * 1e-6
+    table.flags.writeable = False
+    return table, T
 
 
 def table_len(path: str, Ts: float) -> int:
