@@ -136,10 +136,11 @@ def test_stat_weights_are_the_subgradient():
 def test_box_transforms_round_trip():
     cfg = load_config(ROBUST)
     box = O.Box(cfg.optimize)
-    x = np.array([0.1, 5.0])
+    assert box.paths == ["controller.kf_q_um", "controller.kf_r_um", "controller.kf_p0_um"]
+    x = np.array([0.1, 5.0, 300.0])
     np.testing.assert_allclose(box.x_of_z(box.z_of_x(x)), x, rtol=1e-12)
-    np.testing.assert_allclose(box.x_of_y([0.0, 1.0]), [0.01, 25.0], rtol=1e-12)
-    z, h = np.array([0.3, -0.7]), 1e-6
+    np.testing.assert_allclose(box.x_of_y([0.0, 1.0, 0.0]), [0.01, 25.0, 5.0], rtol=1e-12)
+    z, h = np.array([0.3, -0.7, 0.1]), 1e-6
     fd = (box.x_of_z(z + h) - box.x_of_z(z - h)) / (2 * h)
     np.testing.assert_allclose(box.dx_dz(z), fd, rtol=1e-6)
 
