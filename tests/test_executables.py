@@ -9,6 +9,7 @@ import os
 import subprocess
 import sys
 import textwrap
+import threading
 
 import jax
 import numpy as np
@@ -22,8 +23,8 @@ from mcengine.rollout.compiled import release_compiled
 SHORT = {"duration_s": 0.2, "task": {"contact_window_s": (0.1, 0.2)}}
 
 
-def _specs(controller: str = "preview_mpc", count: int = 2):
-    config = StudyConfig.model_validate({"study": "t", "controllers": [controller], "seeds": {"count": count}, **SHORT})
+def _specs(controller: str = "preview_mpc", count: int = 2, short: dict = SHORT):
+    config = StudyConfig.model_validate({"study": "t", "controllers": [controller], "seeds": {"count": count}, **short})
     return list(make_plan(config).episodes)
 
 
@@ -60,8 +61,54 @@ def test_a_compiled_rollout_is_stored_and_loaded_bit_for_bit(store_dir):
         np.testing.assert_array_equal(a, b)
 
 
+def test_several_stored_programs_load_side_by_side_bit_for_bit(store_dir, monkeypatch):
+    """A sweep's structures load their stored programs in threads (_load_all), each under the
+    caller's precision, and run as the compiled ones."""
+    own = {"duration_s": 0.15, "task": {"contact_window_s": (0.1, 0.15)}}  # programs no other test compiles
+    preps = [_prep(_specs("preview_mpc", short=own)), _prep(_specs("impedance", short=own))]
+    release_compiled()
+    with jax.enable_x64(True):
+        compiled = [batched._Programs(preps).get(i) for i in range(2)]
+    assert len(list(store_dir.glob("*.bin"))) == 2
+    release_compiled()
+    batched.stats.reset()
+    threads = set()
+    load = batched._load
+    monkeypatch.setattr(batched, "_load", lambda p, d: threads.add(threading.get_ident()) or load(p, d))
+    with jax.enable_x64(True):
+        programs = batched._Programs(preps)
+        loaded = [programs.get(i) for i in range(2)]
+    assert batched.stats.loaded == 2 and batched.stats.compiles == 0
+    assert threading.get_ident() not in threads  # loaded by the workers
+    for prep, c, lo in zip(preps, compiled, loaded):
+        for a, b in zip(_leaves(c(*prep.args)), _leaves(lo(*prep.args))):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_a_program_from_jax_s_own_cache_is_not_stored_again(store_dir, monkeypatch, tmp_path):
+    """A rollout that JAX takes from its persistent cache (the test run shares one) is run but
+    not written as an entry: on XLA:CPU such an executable, serialised again, loads and then
+    fails when run ("Function ... not found")."""
+    assert jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir
+    own = {"duration_s": 0.25, "task": {"contact_window_s": (0.1, 0.25)}}
+    prep = _prep(_specs(short=own))
+    release_compiled()
+    first = batched.program(prep)  # compiled by XLA (into JAX's cache too) and stored
+    assert len(list(store_dir.glob("*.bin"))) == 1
+    other = tmp_path / "other"
+    monkeypatch.setattr(executables, "directory", lambda: other)
+    release_compiled()
+    batched.stats.reset()
+    again = batched.program(prep)  # no entry here: compiled, i.e. taken from JAX's cache
+    assert batched.stats.compiles == 1 and batched.stats.loaded == 0
+    assert not list(other.glob("*.bin"))
+    for a, b in zip(_leaves(first(*prep.args)), _leaves(again(*prep.args))):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_a_torn_entry_is_dropped_and_compiled_again(store_dir):
-    prep = _prep(_specs())
+    # a program no other test compiles: XLA compiles it here (not JAX's cache), so it is stored
+    prep = _prep(_specs(short={"duration_s": 0.3, "task": {"contact_window_s": (0.1, 0.3)}}))
     digest = batched._digest(prep)
     (store_dir / f"{digest}.bin").write_bytes(b"not an executable")
     release_compiled()

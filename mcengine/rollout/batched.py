@@ -43,6 +43,7 @@ import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
@@ -651,16 +652,16 @@ def _lower(prep: Prepared):
 
 def _compile(prep: Prepared, lowered, digest: str | None = None) -> Precision:
     """XLA's compile (or the persistent cache's load) of a lowered rollout, kept in
-    :data:`_programs` and, under ``digest``, on disk (:mod:`executables`); safe to run in a
-    worker thread."""
+    :data:`_programs` and, under ``digest``, on disk (:mod:`executables`; not when it came
+    from the persistent cache); safe to run in a worker thread."""
     t0 = time.perf_counter()
-    compiled = lowered.compile()
+    compiled, fresh = executables.compile_fresh(lowered)
     exe = Precision(compiled, prep.fn.x64)
     with _stats_lock:
         stats.compiles += 1
         stats.compile_s += time.perf_counter() - t0
         _programs[prep.program_key] = exe
-    if digest is not None:
+    if digest is not None and fresh:
         executables.store(digest, compiled)
     return exe
 
@@ -709,6 +710,22 @@ def _load(prep: Prepared, digest: str | None) -> Precision | None:
     return exe
 
 
+def _load_all(preps: Sequence[Prepared], digests: Mapping[tuple, str | None]) -> list[Precision | None]:
+    """:func:`_load` of each group's program, side by side in threads when there are several
+    (deserialising an executable is C++ work outside the GIL: on one H100 the three 3-DOF
+    programs of ``noise.yaml`` loaded in 1.8 s instead of 5.0 s one after another)."""
+    if len(preps) < 2 or executables.directory() is None:
+        return [_load(p, digests[p.program_key]) for p in preps]
+    x64 = jax.config.jax_enable_x64  # the caller's (a thread-local context): the workers load under it
+
+    def load(p):
+        with jax.enable_x64(x64):
+            return _load(p, digests[p.program_key])
+
+    with ThreadPoolExecutor(max_workers=min(len(preps), COMPILE_THREADS)) as pool:
+        return list(pool.map(load, preps))
+
+
 def program(prep: Prepared, on_compile: Callable[[str, float | None], None] | None = None) -> Precision:
     """The compiled executable of a prepared group: loaded from its stored executable
     (:mod:`executables`) or lowered and compiled, once per ``prep.program_key`` in this
@@ -733,11 +750,9 @@ class _Programs:
         new = [p for p in preps if p.program_key not in _programs]
         new = list({p.program_key: p for p in new}.values())
         digests = {p.program_key: _digest(p) for p in new}
-        new = [p for p in new if _load(p, digests[p.program_key]) is None]
+        new = [p for p, exe in zip(new, _load_all(new, digests)) if exe is None]
         self.pool = None
         if new:
-            from concurrent.futures import ThreadPoolExecutor
-
             self.pool = ThreadPoolExecutor(max_workers=min(len(new), COMPILE_THREADS))
         for p in new:
             if on_compile is not None:

@@ -20,7 +20,8 @@ program is lowered and compiled as before. Entries live in ``mcengine-executable
 inside the persistent cache's directory, only where that cache is on and local (the
 commands that turn it on, :func:`mcengine.rollout.compile_cache.enable`; ``mcengine
 bench`` does not, its compiles are cold by design), are written atomically and are never
-trusted blindly: one that fails to load is deleted and the program compiled again.
+trusted blindly: one that fails to load is deleted and the program compiled again. A
+program that JAX took from its own persistent cache is not written (:func:`compile_fresh`).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ import os
 import pickle
 import sys
 import tempfile
+import threading
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -141,6 +143,30 @@ def load(digest: str) -> Any | None:
     except Exception:  # noqa: BLE001 - a stale or torn entry: drop it, compile again
         path.unlink(missing_ok=True)
         return None
+
+
+# JAX reports a hit of its persistent cache as a monitoring event, in the thread that
+# compiles. An executable that came from that cache is not stored here: on XLA:CPU (jax
+# 0.10.2) serialising such a deserialised executable again gives an entry that loads and
+# then fails when run ("Function ... not found"). It is loaded from JAX's cache next time.
+_CACHE_HIT_EVENT = "/jax/compilation_cache/cache_hits"
+_compiling = threading.local()
+
+
+def _on_event(event: str, **_) -> None:
+    if event == _CACHE_HIT_EVENT:
+        _compiling.hit = True
+
+
+jax.monitoring.register_event_listener(_on_event)
+
+
+def compile_fresh(lowered):
+    """``lowered.compile()`` and whether XLA compiled it in this call (False: it came from
+    JAX's persistent cache, and :func:`store` must not write it)."""
+    _compiling.hit = False
+    compiled = lowered.compile()
+    return compiled, not _compiling.hit
 
 
 def store(digest: str, compiled) -> bool:
