@@ -152,8 +152,8 @@ def check(config: StudyConfig) -> list[Issue]:
                         )
                     )
                     continue
-                levels = int(math.floor((hi - lo) / v.step + 1e-9)) + 1
-                values = tuple(lo + k * v.step for k in sorted({0, 1, levels - 1}) if k < levels)
+                n = _levels(lo, hi, v.step)
+                values = tuple(lo + k * v.step for k in sorted({0, 1, n - 1}) if k < n)
             elif path in _TICK_KEYS or path == "plant.timestep_s":
                 issues.append(Issue(where, f"`{path}` is quantised to whole ticks: the rollout is piecewise constant"))
                 continue
@@ -202,6 +202,11 @@ def check(config: StudyConfig) -> list[Issue]:
 # --------------------------------------------------------------------------- scenarios
 
 
+def _levels(lo: float, hi: float, step: float) -> int:
+    """How many levels ``lo + k * step`` a quantised parameter has within its bounds."""
+    return int(math.floor((hi - lo) / step + 1e-9)) + 1
+
+
 def scenario_points(parameters, n: int, method: str, seed: int) -> list[dict[str, float]]:
     """``n`` points of ``parameters`` ({path: DesignParameter}) from scipy.stats.qmc (Latin
     hypercube or scrambled Sobol'), mapped to the bounds (``step``: quantised to its levels,
@@ -221,7 +226,7 @@ def scenario_points(parameters, n: int, method: str, seed: int) -> list[dict[str
             if p.step is None:
                 pt[path] = float(lo + x * (hi - lo))
             else:
-                levels = int(math.floor((hi - lo) / p.step + 1e-9)) + 1
+                levels = _levels(lo, hi, p.step)
                 pt[path] = float(lo + min(math.floor(x * levels), levels - 1) * p.step)
         out.append(pt)
     return out
