@@ -205,3 +205,82 @@ def test_mjx_matches_mujoco_c_3dof_with_friction():
     assert np.abs(fc[:, lat]).max() > 1e-5, "friction must be active"
     np.testing.assert_allclose(np.asarray(q), qc, rtol=0, atol=2e-7)
     np.testing.assert_allclose(np.asarray(f), fc, rtol=0, atol=2e-5)
+
+
+def _tier(cm, qps, ys, pinned=0):
+    """The batched solver on a batch of ``cm``'s QPs, warm-started from the multipliers
+    ``ys`` (so the tier's first guess is the optimum's set): (x, used_admm)."""
+    from mcengine.qp import batch
+
+    q, l, u = (jnp.stack([getattr(v, f) for v in qps]) for f in "qlu")
+    B = q.shape[0]
+    rep = lambda t: jax.tree.map(lambda a: jnp.broadcast_to(a, (B,) + a.shape), t)  # noqa: E731
+    warm = admm.admm_init_state(cm.n, cm.m)
+    r = batch.solve_batch(
+        batch.batch_setup(cm.H, cm.A),
+        q,
+        l,
+        u,
+        rep(warm)._replace(y=jnp.asarray(np.stack(ys))),
+        cache=rep(batch.empty_cache(cm.n, cm.m, pinned=pinned)),
+        pinned=pinned,
+    )
+    return np.asarray(r.sol.x), np.asarray(r.used_admm)
+
+
+@pytest.mark.parametrize("rows", ["none", "hard"])
+def test_the_soft_qp_poses_the_no_row_and_hard_qps(axis, rows):
+    """A merged structure (Family.merged): the soft QP with the facets off (no_row) or the
+    slack pinned at 0 (hard) has that QP's optimum (OSQP, eps 1e-9). The batched tier finds
+    it where its guesses may hold the pinned slack rows on top of the QP's own active rows
+    (QPSpec.pinned); without that allowance a hard set of 24-32 rows goes to ADMM."""
+    rho_s = ControllerParams().rho_s
+    own, soft = mpc.build_coupled(axis, rows, rho_s), mpc.build_coupled(axis, "soft", rho_s)
+    N = axis.H.shape[0]
+    rng = np.random.default_rng(1)
+    kept_own, kept_soft, y_own, y_soft, active = [], [], [], [], []
+    for _ in range(200):  # lateral set-points that make the facets bind on many predicted steps
+        args = _lateral_args(axis, rng.uniform(0, 2 * np.pi), rng.uniform(0.02, 0.6) * 1e-3)
+        qo = mpc.coupled_vectors(own, *args)
+        qe = mpc.coupled_vectors(soft, *args, facets=rows != "none", soft=False)
+        (xo, yo, so, *_), _ = OSQPSolver(own.H, own.A, 1e-9).solve(*qo)
+        (xe, ye, se, *_), _ = OSQPSolver(soft.H, soft.A, 1e-9).solve(*qe)
+        assert so == se == QPStatus.SOLVED
+        np.testing.assert_allclose(xe[: 3 * N], xo, rtol=0, atol=1e-9)
+        assert np.max(np.abs(xe[3 * N :])) <= 1e-12
+        n_act = int(np.sum(np.abs(np.asarray(own.A @ xo) - np.asarray(qo.u)) <= 1e-9))
+        if rows == "none" or 24 <= n_act <= 32:
+            kept_own.append(qo), kept_soft.append(qe), active.append(n_act)
+            y_own.append(yo), y_soft.append(ye)
+            if len(kept_own) == 4:
+                break
+    assert len(kept_own) == 4, active
+    x_own, admm_own = _tier(own, kept_own, y_own)
+    x_soft, admm_soft = _tier(soft, kept_soft, y_soft, pinned=N)
+    assert not admm_own.any() and not admm_soft.any(), (admm_own, admm_soft, active)
+    np.testing.assert_allclose(x_soft[:, : 3 * N], x_own, rtol=0, atol=1e-12)
+    if rows == "hard":
+        assert _tier(soft, kept_soft, y_soft)[1].all()  # 25 pinned + 24..32 own rows > the 48 a guess holds
+
+
+def _lateral_args(axis, angle, offset):
+    """coupled_vectors' arguments for a tip at rest and a lateral set-point ``offset`` (m) away."""
+    N = axis.H.shape[0]
+    p_des = jnp.zeros((3, N)).at[1].set(offset * np.cos(angle)).at[2].set(offset * np.sin(angle))
+    return jnp.zeros((3, 2)), jnp.zeros(3), p_des, jnp.zeros((3, N)), 0.05, 2e-3, mpc.facet_bound(V_SHEAR, 0.70)
+
+
+def test_merged_structures_share_one_program_and_match_the_cpu_reference(monkeypatch):
+    """On a merging platform (batched.MERGE_PLATFORMS, GPUs; here the CPU for the test)
+    no_row, coupled_hard and coupled_soft run as one program over the soft QP, and each
+    matches its own CPU reference episode within the JAX-vs-CPU tolerances."""
+    from mcengine.rollout import batched
+
+    params = Params.model_validate(TABLE3_PARAMS)
+    ctrls = ["no_row", "coupled_hard", "coupled_soft"]
+    specs = [EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)]
+    assert len(batched.groups(specs)) == 3
+    monkeypatch.setattr(batched, "MERGE_PLATFORMS", (jax.default_backend(),))
+    assert len(batched.groups(specs)) == 1
+    assert batched.group_structure(params, "no_row").solver.pinned == params.controller.horizon
+    _jax_equals_cpu_3dof(ctrls)

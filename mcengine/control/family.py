@@ -25,6 +25,14 @@ solver (OSQP on the CPU reference, ADMM / closed form on the batched path) betwe
 ``"end"`` ends the episode with status ``qp_infeasible`` (1-DOF MPC), ``"fallback"``
 hands ``usable=False`` to ``post`` (hold-and-decay, :func:`hold_and_decay`).
 
+A family whose ``merged`` names static switches with one value each, ``((switch, value),
+...)``, can pose every value's QP inside the QP that value builds (a row another value
+lacks gets an infinite bound, a variable it lacks is pinned at 0 by its bounds). Where one
+program for several structures beats one each (the batched path on
+:data:`mcengine.rollout.batched.MERGE_PLATFORMS`), episodes that differ only in those
+switches are built with the merged values and share one compile; ``consts`` still gets each
+episode's own switches and ``static`` tells it which structure was built.
+
 A family whose ``shared`` is a :class:`Shared` has a part that is the same for every
 episode of one design (the exosystem KF's covariance); ``pre`` reads its output as
 ``obs.shared``.
@@ -81,6 +89,10 @@ class QPSpec(NamedTuple):
     P: np.ndarray
     A: np.ndarray
     on_infeasible: Literal["end", "fallback"]
+    # the number of rows, the last of A, that an embedded QP holds as equalities (a variable
+    # it lacks, pinned at 0) on top of its own active rows, when this QP is a merged
+    # structure's (Family.merged); the batched tier's guesses may then hold this many more
+    pinned: int = 0
 
 
 class StaticView(Mapping):
@@ -140,6 +152,7 @@ class Family(NamedTuple):
     qp: Callable[[Any], QPSpec | None] = _no_qp
     data_switches: tuple[str, ...] = ()
     shared: Shared | None = None
+    merged: tuple[tuple[str, Any], ...] = ()
 
 
 def param_at(params, path: str) -> Any:
@@ -158,12 +171,19 @@ def static_switches(family: Family, switches: Mapping[str, Any]) -> tuple:
     return tuple(sorted((k, v) for k, v in switches.items() if k not in family.data_switches))
 
 
-def static_key(family: Family, switches: Mapping[str, Any], params) -> tuple:
-    """What forces a separate compile: the family, its static switches and the values
-    of its declared static fields (nothing else reaches ``build``)."""
+def build_switches(family: Family, switches: Mapping[str, Any], merged: bool = False) -> Mapping[str, Any]:
+    """The switches ``build`` sees: an episode's own, or with ``merged`` its
+    :attr:`Family.merged` switches set to the values whose structure embeds the others."""
+    return {**switches, **dict(family.merged)} if merged and family.merged else switches
+
+
+def static_key(family: Family, switches: Mapping[str, Any], params, merged: bool = False) -> tuple:
+    """What forces a separate compile: the family, its static switches (those ``build``
+    sees, :func:`build_switches`) and the values of its declared static fields (nothing
+    else reaches ``build``)."""
     return (
         family.name,
-        static_switches(family, switches),
+        static_switches(family, build_switches(family, switches, merged)),
         tuple((p, param_at(params, p)) for p in family.static_fields),
     )
 

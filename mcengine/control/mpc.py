@@ -158,8 +158,15 @@ def build_coupled(axis: MPCMatrices, rows: str, rho_s: float) -> Coupled3:
     return Coupled3(axis, rows, H, A, C, n, A.shape[0])
 
 
-def coupled_vectors(cm: Coupled3, x0, a_hat, p_des, v_des, u_max, v_max, v_facet) -> QPVectors:
-    """Per-step data of the 3-axis QP. ``x0``: (3, 2); ``a_hat``: (3,); refs: (3, N)."""
+def coupled_vectors(cm: Coupled3, x0, a_hat, p_des, v_des, u_max, v_max, v_facet, facets=True, soft=True) -> QPVectors:
+    """Per-step data of the 3-axis QP. ``x0``: (3, 2); ``a_hat``: (3,); refs: (3, N).
+
+    ``facets``, ``soft`` (bools, may be traced): the rows of the QP to pose inside the one
+    ``cm`` holds. Without ``facets`` its facet rows get an infinite upper bound (the
+    ``none`` QP); without ``soft`` its slack is pinned at 0 (``0 <= s <= 0``, the
+    ``hard`` QP; without either the slack keeps ``s >= 0``, which its weight and zero
+    linear term already make 0). Either way the optimum over ``U`` is that QP's, with
+    ``s = 0``. Rows ``cm`` lacks are not added."""
     ax = cm.axis
     N = ax.H.shape[0]
     free_p = x0 @ ax.Sx_p.T + a_hat[:, None] * ax.Sa_p[None, :]  # (3, N)
@@ -172,11 +179,11 @@ def coupled_vectors(cm: Coupled3, x0, a_hat, p_des, v_des, u_max, v_max, v_facet
         rel_free = (free_v[1:] - v_des[1:]).T  # (N, 2) predicted lateral rel. velocity at U = 0
         b = v_facet - rel_free @ cm.C.T  # (N, 8)
         lo.append(jnp.full(N_FACETS * N, -jnp.inf))
-        hi.append(b.reshape(-1))
+        hi.append(jnp.where(facets, b.reshape(-1), jnp.inf))
     if cm.rows == "soft":
         q = jnp.concatenate([q, jnp.zeros(N)])
         lo.append(jnp.zeros(N))
-        hi.append(jnp.full(N, jnp.inf))
+        hi.append(jnp.where(soft | ~jnp.asarray(facets), jnp.inf, jnp.zeros(N)))
     return QPVectors(q, jnp.concatenate(lo), jnp.concatenate(hi))
 
 

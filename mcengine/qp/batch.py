@@ -55,6 +55,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from mcengine.qp import admm
@@ -86,9 +87,10 @@ class FactorCache(NamedTuple):
     factor: jax.Array
 
 
-def empty_cache(n: int, m: int, dtype=None) -> FactorCache:
-    """One episode's cache before any accepted set (``n`` variables, ``m`` rows)."""
-    rows = active_rows(n, m)
+def empty_cache(n: int, m: int, dtype=None, pinned: int = 0) -> FactorCache:
+    """One episode's cache before any accepted set (``n`` variables, ``m`` rows; ``pinned``:
+    :func:`active_rows`)."""
+    rows = active_rows(n, m, pinned)
     dtype = dtype or (jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     return FactorCache(jnp.full((m,), 2, jnp.int8), jnp.full((rows,), m, jnp.int32), jnp.eye(rows, dtype=dtype))
 
@@ -176,9 +178,12 @@ _SHIFT = 1e-10  # diagonal shift of a guess's factor, relative to S's largest di
 _REFINE = 1  # iterative-refinement steps of a guess's solve with the shifted factor
 
 
-def active_rows(n: int, m: int) -> int:
-    """Most active rows a guess may hold for ``n`` variables and ``m`` rows."""
-    return min(ACTIVE_ROWS, n, m)
+def active_rows(n: int, m: int, pinned: int = 0) -> int:
+    """Most active rows a guess may hold for ``n`` variables and ``m`` rows: ``ACTIVE_ROWS``,
+    plus ``pinned``, the number of rows (the QP's last) that some episodes hold as
+    equalities on top of their own active rows (a merged structure's pinned variables,
+    :attr:`mcengine.control.family.QPSpec.pinned`; :func:`_block` lists them first)."""
+    return min(ACTIVE_ROWS + pinned, n, m)
 
 
 # jaxlib 0.10's CPU LAPACK kernels (potrf, trsm) split a batch whose flop estimate reaches
@@ -241,7 +246,7 @@ def marked_sides(y, exact=False):
     return jnp.where(big & (y > 0), 1, jnp.where(big & (y < 0), -1, 0)).astype(jnp.int32)
 
 
-def _factor(bf: BatchFactors, side, rows: int):
+def _factor(bf: BatchFactors, side, rows: int, pinned: int = 0):
     """The active rows of a guess and the Cholesky factor of their block of ``S``:
     ``(idx, L)``. ``idx`` holds the active rows' indices in order, padded with ``m``
     (no row); the padding's block is the identity. ``L`` depends on the set alone
@@ -258,16 +263,24 @@ def _factor(bf: BatchFactors, side, rows: int):
     multipliers stay finite and the correction drops the wrong-sign rows. (A shift within
     rounding, ``rows·eps·max diag S`` without refinement, kept the factor finite too but
     moved the answers of ill-conditioned axial sets past the KKT test's tolerance.)"""
-    idx, M = _block(bf, side, rows)
+    idx, M = _block(bf, side, rows, pinned)
     # S is exactly symmetric (batch_setup), so is M, and jnp.linalg.cholesky's
     # symmetrisation (M + Mᵀ)/2 would return M bit for bit: skipped
     return idx, lax.linalg.cholesky(M, symmetrize_input=False)
 
 
-def _block(bf: BatchFactors, side, rows: int):
-    """A guess's rows ``idx`` and their shifted block of ``S`` (:func:`_factor`)."""
+def _block(bf: BatchFactors, side, rows: int, pinned: int = 0):
+    """A guess's rows ``idx`` and their shifted block of ``S`` (:func:`_factor`). The last
+    ``pinned`` rows (those a merged structure's episodes may pin, :func:`active_rows`) are
+    listed first, so a set cut at ``rows`` keeps them: without them its answer is not the
+    pinned QP's, and the corrections from it do not lead to that QP's set."""
     m = side.shape[0]
-    (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
+    if pinned:
+        order = np.concatenate([np.arange(m - pinned, m), np.arange(m - pinned), [m]])
+        (j,) = jnp.nonzero(side[order[:-1]] != 0, size=rows, fill_value=m)
+        idx = jnp.asarray(order, jnp.int32)[j]
+    else:
+        (idx,) = jnp.nonzero(side != 0, size=rows, fill_value=m)
     valid = idx < m
     ic = jnp.minimum(idx, m - 1)
     # one gather of the block's elements (written as S[ic][:, ic], XLA:CPU fuses two gathers
@@ -307,16 +320,16 @@ def _product(M, v):
 INVERSE_KERNEL_PLATFORMS: tuple[str, ...] = ()
 
 
-def _guess_factor(bf: BatchFactors, side, rows: int, inverse: bool):
+def _guess_factor(bf: BatchFactors, side, rows: int, inverse: bool, pinned: int = 0):
     """A guess's rows and what its solves use: :func:`_factor`'s ``(idx, L)``, or with
     ``inverse`` ``(idx, _inverse(L))`` (on :data:`INVERSE_KERNEL_PLATFORMS` the inverse of
     :func:`_block` by the kernel)."""
     if inverse and jax.default_backend() in INVERSE_KERNEL_PLATFORMS:
         from mcengine.qp import pallas_inverse
 
-        idx, M = _block(bf, side, rows)
+        idx, M = _block(bf, side, rows, pinned)
         return idx, pallas_inverse.inverse(M)
-    idx, L = _factor(bf, side, rows)
+    idx, L = _factor(bf, side, rows, pinned)
     return idx, _inverse(L) if inverse else L
 
 
@@ -385,19 +398,21 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, F, rows: int, inv
     return x, Ax, y, ok, jnp.where(eq, 1, new).astype(side.dtype)
 
 
-def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int, inverse: bool = False):
+def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int, inverse: bool = False, pinned: int = 0):
     """:func:`_solve_guess` with the guess's factor (or inverse) computed afresh."""
-    idx, F = _guess_factor(bf, side, rows, inverse)
+    idx, F = _guess_factor(bf, side, rows, inverse, pinned)
     return _solve_guess(bf, x_u, Ax_u, l, u, side, idx, F, rows, inverse)
 
 
-def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int, inverse: bool = False):
+def _active_set_one(
+    bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int, inverse: bool = False, pinned: int = 0
+):
     """Up to ``rounds`` guesses for one QP from :func:`_first_guess`: ``(x, Ax, y, accepted)``
     (for tests and single QPs; :func:`solve_batch` runs each round on the rejected rows only)."""
     side = _first_guess(Ax_u, l, u, y_warm)
-    x, Ax, y, ok, side = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse)
+    x, Ax, y, ok, side = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse, pinned)
     for _ in range(rounds - 1):
-        x2, Ax2, y2, ok2, side2 = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse)
+        x2, Ax2, y2, ok2, side2 = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse, pinned)
         x, Ax, y = (jnp.where(ok, a, b) for a, b in ((x, x2), (Ax, Ax2), (y, y2)))
         side = jnp.where(ok, side, side2)
         ok = ok | ok2
@@ -526,6 +541,7 @@ def solve_batch(
     kernel: str = "jnp",
     small_passes: bool | None = None,
     whole_tier: bool | None = None,
+    pinned: int = 0,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -564,6 +580,8 @@ def solve_batch(
             the buffer and the platform): the tiers' last passes with a smaller buffer,
             and the active-set tier on the whole batch without a loop. Neither changes
             an answer.
+        pinned: rows some episodes hold as equalities besides their own active rows: a
+            guess may hold this many more (:func:`active_rows`; the cache's size).
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -589,7 +607,7 @@ def solve_batch(
     warm = jax.tree.map(lambda a: jnp.asarray(a, dtype), warm)
     xs, Axs, ys = x_u, Ax, jnp.zeros_like(Ax)  # each row's exact pair so far (y = 0: x_u's)
     if active_rounds > 0:
-        rows = active_rows(x_u.shape[-1], l.shape[-1])
+        rows = active_rows(x_u.shape[-1], l.shape[-1], pinned)
         side = jax.vmap(_first_guess)(Ax, l, u, warm.y)
 
         if inverse is None:
@@ -621,7 +639,7 @@ def solve_batch(
 
         def exact(x_ub, Axb, lb, ub, sb, _valid):
             ib, Fb = _vmap_lapack(
-                lambda s_: _guess_factor(bf, s_, rows, inverse),
+                lambda s_: _guess_factor(bf, s_, rows, inverse, pinned),
                 _inverse_flop(rows) if inverse else _potrf_flop(rows),
                 sb,
             )

@@ -68,9 +68,9 @@ def block_matrices(P, A, blocks: Blocks):
     return tuple((P[np.ix_(v, v)], A[np.ix_(r, v)]) for v, r in blocks)
 
 
-def empty_caches(blocks: Blocks, dtype=None) -> tuple:
+def empty_caches(blocks: Blocks, dtype=None, pinned: int = 0) -> tuple:
     """One episode's factor caches (:func:`mcengine.qp.batch.empty_cache`), one per block."""
-    return tuple(batch.empty_cache(len(v), len(r), dtype) for v, r in blocks)
+    return tuple(batch.empty_cache(len(v), len(r), dtype, pinned) for v, r in blocks)
 
 
 def solve_blocks(

@@ -52,7 +52,7 @@ from jax import lax
 from mcengine.qp import batch
 
 
-def solution(factors, blocks, q, l, u, x, y, exact):
+def solution(factors, blocks, q, l, u, x, y, exact, pinned: int = 0):
     """``x`` (B, n), the batched solver's answers to the QPs ``(q, l, u)`` (B, n), (B, m)
     whose multipliers are ``y`` (B, m), with the optimum's tangent in ``(q, l, u)``;
     ``exact`` (B,) bool (with ``blocks``, one per block): the answer is the exact optimum
@@ -63,32 +63,33 @@ def solution(factors, blocks, q, l, u, x, y, exact):
     QP's independent blocks, :func:`mcengine.qp.blocks.separable_blocks`) one per block; a
     separable QP's KKT system is block diagonal, so each block is differentiated on its own."""
     if blocks is None:
-        return _solution(factors, q, l, u, x, y, exact)
+        return _solution(factors, q, l, u, x, y, exact, pinned)
     out = x
     for (v, r), bf, ex in zip(blocks, factors, exact):
         vi, ri = np.asarray(v), np.asarray(r)
-        out = out.at[:, vi].set(_solution(bf, q[:, vi], l[:, ri], u[:, ri], x[:, vi], y[:, ri], ex))
+        out = out.at[:, vi].set(_solution(bf, q[:, vi], l[:, ri], u[:, ri], x[:, vi], y[:, ri], ex, pinned))
     return out
 
 
-@jax.custom_jvp
-def _solution(bf, q, l, u, x, y, exact):
+@functools.partial(jax.custom_jvp, nondiff_argnums=(7,))
+def _solution(bf, q, l, u, x, y, exact, pinned):
     del bf, q, l, u, y, exact
     return x
 
 
 @_solution.defjvp
-def _solution_jvp(primals, tangents):
+def _solution_jvp(pinned, primals, tangents):
     bf, q, l, u, x, y, exact = primals
     _, dq, dl, du, _, _, _ = tangents
-    return x, tangent(bf, q, l, u, y, exact, dq, dl, du)
+    return x, tangent(bf, q, l, u, y, exact, dq, dl, du, pinned)
 
 
-def tangent(bf, q, l, u, y, exact, dq, dl, du):
+def tangent(bf, q, l, u, y, exact, dq, dl, du, pinned: int = 0):
     """The optimum's tangent (B, n) along ``(dq, dl, du)`` at the active sets the answers'
-    multipliers ``y`` mark (see the module text); linear in the tangents."""
+    multipliers ``y`` mark (see the module text); linear in the tangents. ``pinned``:
+    :func:`mcengine.qp.batch.active_rows`."""
     n, m = bf.P_inv.shape[0], l.shape[-1]
-    rows = batch.active_rows(n, m)
+    rows = batch.active_rows(n, m, pinned)
     dtype = bf.P_inv.dtype
     # no inequality row is active where the unconstrained minimiser is feasible (the
     # shortcut's test): there an ADMM answer's multipliers are rounding residue, not a set
@@ -96,7 +97,7 @@ def tangent(bf, q, l, u, y, exact, dq, dl, du):
     marked = jnp.where(free[:, None], 0, jax.vmap(batch.marked_sides)(y, exact))
     side = jnp.where(l == u, 1, marked)
     idx, F = batch._vmap_lapack(
-        lambda s: batch._guess_factor(bf, s, rows, True), batch._inverse_flop(rows), lax.stop_gradient(side)
+        lambda s: batch._guess_factor(bf, s, rows, True, pinned), batch._inverse_flop(rows), lax.stop_gradient(side)
     )
     dq, dl, du = (jnp.asarray(v, dtype) for v in (dq, dl, du))
     dx_u, dAx = batch.unconstrained(bf, dq)

@@ -61,6 +61,9 @@ class Settings:
     rho: float = 0.03  # ADMM step size (the factors, :func:`setup`)
     buffer: float = 1.0  # the ADMM buffer as a fraction of the batch (>= 1: the whole batch)
     kernel: str = "jnp"  # what runs the ADMM's fixed iterations: "jnp" | "pallas" (batch.iterate_fn)
+    # rows some episodes pin besides their own active ones (a merged structure's
+    # QPSpec.pinned; batch.active_rows): 0 unless merged
+    pinned: int = 0
 
     @classmethod
     def from_params(cls, params, qp) -> Settings | None:
@@ -137,7 +140,9 @@ def initial_state(s: Settings, n: int, m: int):
     w = admm.admm_init_state(n, m)
     if not _has_cache(s):
         return w
-    return w, (batch.empty_cache(n, m) if s.blocks is None else blocks_mod.empty_caches(s.blocks))
+    if s.blocks is None:
+        return w, batch.empty_cache(n, m, pinned=s.pinned)
+    return w, blocks_mod.empty_caches(s.blocks, None, s.pinned)
 
 
 def solve(s: Settings, factors, qp, warm, active):
@@ -151,7 +156,8 @@ def solve(s: Settings, factors, qp, warm, active):
     x_out, y, warm, usable, used_admm, exact = _solve_admm(
         s, factors, lax.stop_gradient(qp), lax.stop_gradient(warm), active
     )
-    return implicit.solution(factors, blocks, qp.q, qp.l, qp.u, x_out, y, exact), warm, usable, used_admm
+    x = implicit.solution(factors, blocks, qp.q, qp.l, qp.u, x_out, y, exact, s.pinned)
+    return x, warm, usable, used_admm
 
 
 def _solve_admm(s: Settings, factors, qp, warm, active):
@@ -170,6 +176,7 @@ def _solve_admm(s: Settings, factors, qp, warm, active):
             active_rounds=s.active_rounds,
             cache=cache,
             kernel=s.kernel,
+            pinned=s.pinned,
         )
         if s.blocks is None:
             r = batch.solve_batch(factors, qp.q, qp.l, qp.u, warm, **kw)

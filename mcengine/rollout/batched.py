@@ -46,7 +46,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from contextvars import ContextVar
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from typing import Any, NamedTuple
 
@@ -96,10 +96,34 @@ class GroupStructure(NamedTuple):
     solver: solvers.Settings | None
 
 
-@lru_cache(maxsize=4096)
+# Platforms where structures that differ only in a family's merged switches
+# (:attr:`~mcengine.control.family.Family.merged`: noise.yaml's no_row, coupled_hard and
+# coupled_soft) share one program, built with the merged values: a GPU runs a control step
+# of a small batch in about the same time whatever the batch (its ≈ 900 kernels each take a
+# few µs), so one program over the three groups' episodes takes about the time of one group
+# instead of three. A CPU's time grows with the work, and the embedded QP is larger
+# (the no-row QP gains the facet rows and the slack), so CPUs keep one program each.
+MERGE_PLATFORMS = ("gpu",)
+
+
+def merges(platform: str | None = None) -> bool:
+    """Whether ``platform`` (default: JAX's default backend) merges structures
+    (:data:`MERGE_PLATFORMS`)."""
+    return (jax.default_backend() if platform is None else platform) in MERGE_PLATFORMS
+
+
 def group_structure(params: Params, controller: str) -> GroupStructure:
-    st = tick.make_structure(params, registry.get(controller, params.plant.dof))
+    """The :class:`GroupStructure` of ``controller`` at ``params`` on JAX's default backend
+    (merged there, :data:`MERGE_PLATFORMS`)."""
+    return _group_structure(params, controller, merges())
+
+
+@lru_cache(maxsize=4096)
+def _group_structure(params: Params, controller: str, merged: bool) -> GroupStructure:
+    st = tick.make_structure(params, registry.get(controller, params.plant.dof), merged)
     solver = solvers.Settings.from_params(params, st.qp)
+    if merged and solver is not None and st.qp.pinned:
+        solver = replace(solver, pinned=st.qp.pinned)
     key = (
         st.key,
         params.plant.tip,

@@ -77,14 +77,15 @@ class Structure:
         return self.spec.family
 
 
-def structure_key(params: Params, spec: ControllerSpec) -> tuple:
+def structure_key(params: Params, spec: ControllerSpec, merged: bool = False) -> tuple:
     """The family's key plus what the driver itself closes over (DOF, period, nominal
     mass of the feed-forward, the task of the metric signals) and the dtype it is traced
     in: each dtype gets its own static arrays (JAX caches a traced NumPy constant by
     identity, so one array shared by a float64 and a float32 trace would carry float64
-    into the float32 program)."""
+    into the float32 program). ``merged``: built with the family's merged switches
+    (:attr:`~mcengine.control.family.Family.merged`)."""
     return (
-        fam.static_key(spec.family, spec.switches, params),
+        fam.static_key(spec.family, spec.switches, params, merged),
         params.plant.dof,
         params.plant.timestep_s,
         params.plant.tip_mass_kg,
@@ -93,9 +94,10 @@ def structure_key(params: Params, spec: ControllerSpec) -> tuple:
     )
 
 
-def make_structure(params: Params, spec: ControllerSpec) -> Structure:
-    key = structure_key(params, spec)
-    static, qp = _build(Keyed((spec, fam.static_view(spec.family, params)), key))
+def make_structure(params: Params, spec: ControllerSpec, merged: bool = False) -> Structure:
+    key = structure_key(params, spec, merged)
+    switches = fam.build_switches(spec.family, spec.switches, merged)
+    static, qp = _build(Keyed((spec, fam.static_view(spec.family, params), switches), key))
     return Structure(
         spec,
         static,
@@ -110,8 +112,8 @@ def make_structure(params: Params, spec: ControllerSpec) -> Structure:
 
 @lru_cache(maxsize=64)
 def _build(held: Keyed):
-    spec, view = held.value
-    static = spec.family.build(view, spec.switches)
+    spec, view, switches = held.value
+    static = spec.family.build(view, switches)
     return static, spec.family.qp(static)
 
 

@@ -165,16 +165,15 @@ def structure_groups(pairs: Sequence[tuple[Params, str, int]]) -> list[Group]:
     """``(params, controller, episodes)`` -> the compiled-rollout groups of the batched path,
     in first-seen order: one compile each. Imports JAX; builds each distinct structure on
     the host (NumPy) and compiles nothing."""
-    from mcengine.control import registry
-    from mcengine.rollout import tick
+    from mcengine.rollout import batched, tick
 
-    key = compile_key()
     found: dict[Any, dict[str, Any]] = {}
     for params, controller, n in pairs:
-        k = key(params, controller)
+        group = batched.group_structure(params, controller)
+        k = group.key
         g = found.get(k)
         if g is None:
-            S = tick.make_structure(params, registry.get(controller, params.plant.dof))
+            S = group.st
             qp = None if S.qp is None else (int(S.qp.A.shape[1]), int(S.qp.A.shape[0]))
             g = found[k] = {
                 "controllers": {},

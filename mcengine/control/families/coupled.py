@@ -5,6 +5,11 @@ Switch ``rows`` (static): ``none`` (``no_row``: lateral preview + offset-free, n
 rows), ``hard`` (8 facet rows ``c_j' rdot_lat,i <= v_facet`` on predicted steps 1..N)
 or ``soft`` (one shared slack per step, unbounded above, weight ``rho_s``). An unusable
 solve holds the last good command on every axis and decays it.
+
+The soft QP embeds the other two (``merged``): an episode's facet rows get an infinite
+bound where it has none (``none``), its slack is pinned at 0 where it has none (``hard``),
+and the optimum is the one of its own QP. So on a platform that merges structures
+(:data:`mcengine.rollout.batched.MERGE_PLATFORMS`) the three share one program.
 """
 
 from __future__ import annotations
@@ -27,6 +32,8 @@ class Static(NamedTuple):
 class Consts(NamedTuple):
     mpc: pm.Consts
     v_facet: jnp.ndarray  # facet bound of the lateral shear octagon, m/s
+    facets: jnp.ndarray  # () bool: the episode's own rows include the facets (hard, soft)
+    soft: jnp.ndarray  # () bool: ... and its slack (soft); the built QP may hold more (merged)
 
 
 def build(view, switches) -> Static:
@@ -36,8 +43,12 @@ def build(view, switches) -> Static:
 
 def consts(params, static: Static, switches) -> Consts:
     c = params.controller
+    rows = switches["rows"]
     return Consts(
-        pm.consts(params, static.base, switches), f64(mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff))
+        pm.consts(params, static.base, switches),
+        f64(mpc.facet_bound(c.v_shear_mm_s * 1e-3, c.facet_backoff)),
+        jnp.asarray(rows != "none"),
+        jnp.asarray(rows == "soft"),
     )
 
 
@@ -47,14 +58,16 @@ def init(static: Static, cc: Consts, ob):
 
 def pre(static: Static, cc: Consts, st, ob):
     st, x0, a_hat, p_des, d_dot = pm.observe(static.base, cc.mpc, st, ob)
-    qp = mpc.coupled_vectors(static.qp, x0, a_hat, p_des, d_dot, cc.mpc.u_max, cc.mpc.v_max, cc.v_facet)
+    qp = mpc.coupled_vectors(
+        static.qp, x0, a_hat, p_des, d_dot, cc.mpc.u_max, cc.mpc.v_max, cc.v_facet, cc.facets, cc.soft
+    )
     return st, qp, None
 
 
 def post(static: Static, cc: Consts, st, u_direct, x, usable):
     N = static.base.N
     u = jnp.stack([x[0], x[N], x[2 * N]])
-    slack = jnp.max(x[3 * N :]) if static.qp.rows == "soft" else jnp.zeros((), x.dtype)
+    slack = jnp.where(cc.soft, jnp.max(x[3 * N :]), 0.0) if static.qp.rows == "soft" else jnp.zeros((), x.dtype)
     u, u_hold, n_inf, n_fb = hold_and_decay(
         u, usable, st.u_hold, st.n_infeasible, st.n_fallback, cc.mpc.decay, jnp.ones(3, bool)
     )
@@ -64,7 +77,9 @@ def post(static: Static, cc: Consts, st, u_direct, x, usable):
 
 
 def qp(static: Static) -> QPSpec:
-    return QPSpec(static.qp.H, static.qp.A, "fallback")
+    # merged, the hard QP's slack (one per predicted step) is pinned by its rows
+    pinned = static.base.N if static.qp.rows == "soft" else 0
+    return QPSpec(static.qp.H, static.qp.A, "fallback", pinned)
 
 
 FAMILY = Family(
@@ -78,4 +93,5 @@ FAMILY = Family(
     post=post,
     qp=qp,
     shared=pm.kf_shared(lambda cc: cc.mpc),
+    merged=(("rows", "soft"),),
 )
