@@ -8,13 +8,20 @@ the first form's:
   an eighth of the buffer): the CPU's form;
 * ``one_loop``: one loop of full passes per tier (``qp.batch.ONE_LOOP_ROWS``);
 * ``whole_tier``: ``one_loop`` with the active-set tier on the whole batch, no loop
-  (``qp.batch.WHOLE_TIER_ROWS``);
+  (``qp.batch.WHOLE_TIER_ROWS``), its rounds as the platform's default form runs them;
 * ``pallas``: the platform's default form with the ADMM's fixed iterations as one Pallas
   kernel a pass (``controller.qp_kernel: pallas``, :mod:`mcengine.qp.pallas_admm`); its
   outputs differ from the others by rounding, so it reports the largest relative difference;
 * ``inverse_kernel``: the platform's default form with each guess's block inverse formed by
   one Pallas kernel (:mod:`mcengine.qp.pallas_inverse`, ``qp.batch.INVERSE_KERNEL_PLATFORMS``;
-  GPUs only, where the tier uses inverses); outputs differ by rounding.
+  GPUs only, where the tier uses inverses); outputs differ by rounding;
+* ``whole_tier_unrolled``: ``whole_tier`` with every round of the tier unrolled;
+* ``looped_rounds_1``, ``looped_rounds_2``: ``whole_tier`` with the tier's rounds after the
+  first one or two in a ``while`` loop that stops when no episode needs another, whatever
+  the QP's size (``qp.batch.LOOPED_ROUNDS_AFTER``, ``LOOPED_ROUNDS_ROWS``; GPUs; the
+  platform's default form loops after one round on QPs of at most 100 rows);
+* ``no_autotune``: the platform's default form compiled with XLA's autotuning off
+  (``xla_gpu_autotune_level: 0``; GPUs): compile time against run time.
 
 It prints each form's compile and run time, ms per control step and the compiled module's
 while loops (all, and those whose trip count XLA does not know: on a GPU each of their trips
@@ -49,12 +56,20 @@ FORMS = {
     "whole_tier": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30),
     "pallas": dict(qp_kernel="pallas"),
     "inverse_kernel": dict(INVERSE_KERNEL_PLATFORMS=("gpu",)),
+    "whole_tier_unrolled": dict(ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30, LOOPED_ROUNDS_AFTER=None),
+    "looped_rounds_1": dict(
+        ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30, LOOPED_ROUNDS_AFTER=1, LOOPED_ROUNDS_ROWS=1 << 30
+    ),
+    "looped_rounds_2": dict(
+        ONE_LOOP_ROWS=1 << 30, WHOLE_TIER_ROWS=1 << 30, LOOPED_ROUNDS_AFTER=2, LOOPED_ROUNDS_ROWS=1 << 30
+    ),
+    "no_autotune": dict(compiler_options={"xla_gpu_autotune_level": 0}),
 }
 
 
 def _set(form: dict, defaults: dict) -> None:
     for name, value in {**defaults, **form}.items():
-        if name != "qp_kernel":
+        if name not in ("qp_kernel", "compiler_options"):
             setattr(batch, name, value)
     batched._compiled.cache_clear()
     jax.clear_caches()
@@ -65,6 +80,8 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
         "ONE_LOOP_ROWS": batch.ONE_LOOP_ROWS,
         "WHOLE_TIER_ROWS": batch.WHOLE_TIER_ROWS,
         "INVERSE_KERNEL_PLATFORMS": batch.INVERSE_KERNEL_PLATFORMS,
+        "LOOPED_ROUNDS_AFTER": batch.LOOPED_ROUNDS_AFTER,
+        "LOOPED_ROUNDS_ROWS": batch.LOOPED_ROUNDS_ROWS,
     }
     base = bench.workload_params(workload, duration_s, None, "float64", True)
     steps = tick.n_steps(base[0])
@@ -79,7 +96,7 @@ def run(workload: str, size: int, duration_s: float, forms: list[str]) -> list[d
             prep = batched.prepare_group(group, group[0].params)
             t0 = time.perf_counter()
             with jax.enable_x64(prep.fn.x64):
-                compiled = prep.fn.fn.lower(*prep.args).compile()
+                compiled = prep.fn.fn.lower(*prep.args).compile(FORMS[name].get("compiler_options"))
             compile_s = time.perf_counter() - t0
             jax.block_until_ready(compiled(*prep.args))
             t0 = time.perf_counter()

@@ -48,7 +48,8 @@ def _other(value):
 
 
 def test_settings_read_every_solver_field_of_params():
-    derived = {"kind", "capacity", "blocks"}  # the solver choice, and what the batch and device give
+    # the solver choice, what the batch and device give, and a merged structure's pinned rows
+    derived = {"kind", "capacity", "blocks", "pinned"}
     assert {f.name for f in dataclasses.fields(solvers.Settings)} - derived == set(solvers.PARAMS)
     solver_fields = {n for n in ControllerParams.model_fields if n.startswith(("admm_", "qp_"))}
     assert solver_fields == set(solvers.PARAMS.values())

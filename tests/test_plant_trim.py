@@ -101,8 +101,8 @@ def _synthetic(n=40):
     return bf, q, l, u, cold, cache
 
 
-@functools.partial(jax.jit, static_argnames=("small_passes", "whole_tier"))
-def _solve(bf, q, l, u, warm, cache, small_passes, whole_tier):
+@functools.partial(jax.jit, static_argnames=("small_passes", "whole_tier", "looped_rounds_after"))
+def _solve(bf, q, l, u, warm, cache, small_passes, whole_tier, looped_rounds_after=None):
     return batch.solve_batch(
         bf,
         q,
@@ -114,22 +114,24 @@ def _solve(bf, q, l, u, warm, cache, small_passes, whole_tier):
         small_passes=small_passes,
         whole_tier=whole_tier,
         inverse=False,
+        looped_rounds_after=looped_rounds_after,
     )
 
 
 @pytest.mark.slow
 def test_loop_forms_give_the_same_answers():
     """Two loops (the CPU's form), one loop of full passes, and the tier on the whole batch
-    (the GPU's forms at small batches), on QPs where the tier answers more rows than the
-    buffer (7 rows) holds: the same answers, warm starts and factor caches, bit for bit.
-    (Three compiles of the tier: minutes on a loaded 2-core CPU; the default run checks the
-    pass structure itself, below.)"""
+    (the GPU's forms at small batches), with its rounds after the first one or two in a
+    ``while`` loop, on QPs where the tier answers more rows than the buffer (7 rows) holds:
+    the same answers, warm starts and factor caches, bit for bit. (Five compiles of the
+    tier: minutes on a loaded 2-core CPU; the default run checks the pass structure itself,
+    below.)"""
     bf, q, l, u, warm, cache = _synthetic()
     ref = _solve(bf, q, l, u, warm, cache, True, False)
     accepted = int(np.asarray(ref.cache.side[:, 0] != 2).sum())
     print(f"\n{accepted}/40 answered by the tier, {int(np.asarray(ref.used_admm).sum())} by the ADMM")
     assert accepted > 7
-    for forms in ((False, False), (False, True)):
+    for forms in ((False, False), (False, True), (False, True, 1), (False, True, 2)):
         r = _solve(bf, q, l, u, warm, cache, *forms)
         for a, b in zip(jax.tree.leaves(r), jax.tree.leaves(ref)):
             np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -442,6 +442,17 @@ _SMALL_PASS = 8  # the last passes of a tier take a buffer of cap // _SMALL_PASS
 LOOP_PLATFORMS = ("gpu",)
 ONE_LOOP_ROWS = 2_500
 WHOLE_TIER_ROWS = 256
+# In the whole-tier form, on a QP of at most LOOPED_ROUNDS_ROWS rows, the rounds after the
+# first LOOPED_ROUNDS_AFTER run in one ``lax.while_loop`` that stops when no episode needs
+# another: one test a tick, read back to the host, instead of the remaining rounds' kernels
+# (None: every round unrolled). Measured (one H200, 2026-12-25, ``benchmarks/loop_forms.py``,
+# ms a control step, unrolled / after one / after two): the 1-DOF ablation at 120 episodes
+# (50 rows; round 2 needed on 15 % of the ticks, round 3 on 0.3 %) 0.82-0.89 / 0.47 / 0.55;
+# noise.yaml's merged QP at 150 (325 rows; rounds 2-5 needed on nearly every tick)
+# 2.31 / - / 2.46. So small QPs loop after the first round, large ones keep the rounds
+# unrolled; the answers are the same either way.
+LOOPED_ROUNDS_AFTER: int | None = 1
+LOOPED_ROUNDS_ROWS = 100
 
 
 def loop_forms(batch: int, cap: int, platform: str | None = None) -> tuple[bool, bool]:
@@ -542,6 +553,7 @@ def solve_batch(
     small_passes: bool | None = None,
     whole_tier: bool | None = None,
     pinned: int = 0,
+    looped_rounds_after: int | None = None,
 ) -> BatchResult:
     """Solve B QPs of one structure: exact closed form where it is feasible, ADMM elsewhere.
 
@@ -582,6 +594,11 @@ def solve_batch(
             an answer.
         pinned: rows some episodes hold as equalities besides their own active rows: a
             guess may hold this many more (:func:`active_rows`; the cache's size).
+        looped_rounds_after: in the whole-tier form, the rounds after this many run in a
+            ``while`` loop that stops once no episode needs another; None:
+            :data:`LOOPED_ROUNDS_AFTER` on :data:`LOOP_PLATFORMS` for a QP of at most
+            :data:`LOOPED_ROUNDS_ROWS` rows (every round unrolled otherwise). It changes no
+            answer.
 
     Returns:
         :class:`BatchResult` ``(sol, warm, usable, used_admm)``. Never raises on bad
@@ -654,14 +671,29 @@ def solve_batch(
         # pair, a rejected one keeps its placeholder (ADMM overwrites it) and its next guess.
         # Unrolled: a lax.while_loop over the rounds (one compiled round, none once every
         # row is answered) runs slower on the CPU and compiles no faster.
-        for _ in range(int(active_rounds)):
+        def one_round(xs, Axs, ys, side, cache, ok, need):
             out = _compacted(
                 exact, need, tier_cap, (x_u, Ax, l, u, side), (xs, Axs, ys, none, side), cache, small_passes
             )
             (xs, Axs, ys, acc, side), cache = out if cache is not None else (out, None)
             acc = acc & need
-            ok = ok | acc
-            need = need & ~acc
+            return xs, Axs, ys, side, cache, ok | acc, need & ~acc
+
+        rounds = int(active_rounds)
+        small_qp = l.shape[-1] <= LOOPED_ROUNDS_ROWS
+        if looped_rounds_after is None and jax.default_backend() in LOOP_PLATFORMS and small_qp:
+            looped_rounds_after = LOOPED_ROUNDS_AFTER
+        unrolled = rounds if looped_rounds_after is None or not whole_tier else min(rounds, looped_rounds_after)
+        carry = (xs, Axs, ys, side, cache, ok, need)
+        for _ in range(unrolled):
+            carry = one_round(*carry)
+        if unrolled < rounds:
+            carry = lax.while_loop(
+                lambda c: (c[0] < rounds) & jnp.any(c[-1]),
+                lambda c: (c[0] + 1, *one_round(*c[1:])),
+                (jnp.asarray(unrolled, jnp.int32), *carry),
+            )[1:]
+        xs, Axs, ys, side, cache, ok, need = carry
     # the residuals and warm states of every exact pair at once, on the full batch
     sol, state = _shortcut(bf, q, xs, Axs, ys)
     iterate = iterate_fn(kernel)
