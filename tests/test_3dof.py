@@ -279,6 +279,7 @@ def test_merged_structures_share_one_program_and_match_the_cpu_reference(monkeyp
     params = Params.model_validate(TABLE3_PARAMS)
     ctrls = ["no_row", "coupled_hard", "coupled_soft"]
     specs = [EpisodeSpec(i, c, 0, params) for i, c in enumerate(ctrls)]
+    monkeypatch.setattr(batched, "MERGE_PLATFORMS", ())
     assert len(batched.groups(specs)) == 3
     monkeypatch.setattr(batched, "MERGE_PLATFORMS", (jax.default_backend(),))
     assert len(batched.groups(specs)) == 1
