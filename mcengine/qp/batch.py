@@ -398,21 +398,19 @@ def _solve_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, idx, F, rows: int, inv
     return x, Ax, y, ok, jnp.where(eq, 1, new).astype(side.dtype)
 
 
-def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int, inverse: bool = False, pinned: int = 0):
+def _active_set_guess(bf: BatchFactors, x_u, Ax_u, l, u, side, rows: int, inverse: bool = False):
     """:func:`_solve_guess` with the guess's factor (or inverse) computed afresh."""
-    idx, F = _guess_factor(bf, side, rows, inverse, pinned)
+    idx, F = _guess_factor(bf, side, rows, inverse)
     return _solve_guess(bf, x_u, Ax_u, l, u, side, idx, F, rows, inverse)
 
 
-def _active_set_one(
-    bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int, inverse: bool = False, pinned: int = 0
-):
+def _active_set_one(bf: BatchFactors, x_u, Ax_u, l, u, y_warm, rounds: int, rows: int, inverse: bool = False):
     """Up to ``rounds`` guesses for one QP from :func:`_first_guess`: ``(x, Ax, y, accepted)``
     (for tests and single QPs; :func:`solve_batch` runs each round on the rejected rows only)."""
     side = _first_guess(Ax_u, l, u, y_warm)
-    x, Ax, y, ok, side = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse, pinned)
+    x, Ax, y, ok, side = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse)
     for _ in range(rounds - 1):
-        x2, Ax2, y2, ok2, side2 = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse, pinned)
+        x2, Ax2, y2, ok2, side2 = _active_set_guess(bf, x_u, Ax_u, l, u, side, rows, inverse)
         x, Ax, y = (jnp.where(ok, a, b) for a, b in ((x, x2), (Ax, Ax2), (y, y2)))
         side = jnp.where(ok, side, side2)
         ok = ok | ok2

@@ -106,16 +106,10 @@ class GroupStructure(NamedTuple):
 MERGE_PLATFORMS = ("gpu",)
 
 
-def merges(platform: str | None = None) -> bool:
-    """Whether ``platform`` (default: JAX's default backend) merges structures
-    (:data:`MERGE_PLATFORMS`)."""
-    return (jax.default_backend() if platform is None else platform) in MERGE_PLATFORMS
-
-
 def group_structure(params: Params, controller: str) -> GroupStructure:
     """The :class:`GroupStructure` of ``controller`` at ``params`` on JAX's default backend
     (merged there, :data:`MERGE_PLATFORMS`)."""
-    return _group_structure(params, controller, merges())
+    return _group_structure(params, controller, jax.default_backend() in MERGE_PLATFORMS)
 
 
 @lru_cache(maxsize=4096)
