@@ -7,12 +7,15 @@ turns on: ``$MCENGINE_COMPILE_CACHE``, else the default directory), and reports,
 - ``wall_s``: the process from start to exit, as a user waits for it;
 - ``import_s``: interpreter start, imports and the JAX backend's start;
 - ``compile_s``: the rollout programs' tracing, lowering and XLA compile (or persistent-cache
-  load), with the number of programs (``compiles``), or their loads as stored executables
-  (``programs_loaded``, ``load_s``: :mod:`mcengine.rollout.executables`);
+  load), with the number of programs (``compiles``), or the wait for their loads as stored
+  executables (``programs_loaded``; ``load_wait_s``; ``load_s``, the loads' own time, part of
+  it beside the set-up: :mod:`mcengine.rollout.executables`);
 - ``setup_s``: config, plan, checks, each group's models, initial states and solver factors
   (their small programs' compiles included), the summary;
 - ``run_s``: the rollouts on the device, from dispatch to the rows;
 - ``write_s``: the Parquet parts and the manifest;
+- ``wall_s`` less ``total_s``: the interpreter's start before the script's first line and
+  the process's end (:func:`mcengine.cli.leave`, as the command's);
 
 and JAX's own compile-pipeline events summed by name (``jax.monitoring``).
 
@@ -81,12 +84,12 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
     t = time.perf_counter()
     code = 0
     try:
-        cli.main()
+        cli.app(prog_name="mcengine")  # main() without its leave(): the report is written first
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     t_command = time.perf_counter() - t
     s = batched.stats
-    compile_s = s.lower_s + s.compile_s + s.load_s
+    compile_s = s.lower_s + s.compile_s + s.load_wait_s
     result = {
         "config": config,
         "overrides": overrides,
@@ -103,6 +106,7 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
         "programs_reused": s.reused,
         "programs_loaded": s.loaded,
         "load_s": s.load_s,
+        "load_wait_s": s.load_wait_s,
         "lower_s": s.lower_s,
         "xla_compile_s": s.compile_s,
         "prepare_s": s.prepare_s,
@@ -113,6 +117,7 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
         "jax_event_counts": dict(counts),
     }
     Path(json_out).write_text(json.dumps(result))
+    cli.leave(0)  # and the process ends as the command's does
 
 
 def main() -> int:

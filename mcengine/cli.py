@@ -817,8 +817,42 @@ def bench(
 
 
 def main() -> None:
-    """Console-script entry point (``[project.scripts] mcengine = "mcengine.cli:main"``)."""
-    app(prog_name="mcengine")
+    """Console-script entry point (``[project.scripts] mcengine = "mcengine.cli:main"``): the
+    command, then :func:`leave` with its exit code. (In-process callers run ``app``.)"""
+    try:
+        app(prog_name="mcengine")
+    except SystemExit as e:
+        leave(e.code)
+    leave(0)
+
+
+def leave(code: Any) -> None:
+    """End the process with a ``SystemExit``'s ``code`` without the interpreter's teardown.
+
+    A command has closed and renamed into place everything it writes before it returns.
+    What a normal exit does after that is Python's module teardown and the destructors of
+    JAX's runtime (its compiled programs, the device's client): 0.7-1.4 s after a sweep on
+    the 2-core CPU, about 1 s on one H100. So the exit handlers (``atexit``) run, the
+    standard streams are flushed, and the process ends at once (``os._exit``); threads
+    still running (compiles no command waits for) end with it.
+    """
+    import atexit
+    import os
+
+    if code is None:
+        status = 0
+    elif isinstance(code, int):
+        status = code
+    else:  # SystemExit("message"): printed, status 1, as Python does
+        print(code, file=sys.stderr)
+        status = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing left to flush
+            pass
+    os._exit(status)
 
 
 if __name__ == "__main__":

@@ -60,3 +60,34 @@ def test_version_help_and_missing_paths_import_nothing_heavy(tmp_path):
         got, out = _probe(*args)
         assert got == {"code": 2, "loaded": []}, (args, out)
         assert needle in out and "Traceback" not in out, (args, out)
+
+
+LEAVE = (
+    "import atexit, sys\n"
+    "from mcengine import cli\n"
+    "atexit.register(lambda: print('exit handler ran', flush=True))\n"
+    "sys.stdout.write('unflushed ')\n"
+    "cli.leave(eval(sys.argv[1]))\n"
+    "print('not reached')\n"
+)
+
+
+def test_leave_keeps_the_exit_code_the_exit_handlers_and_the_buffered_output():
+    """The console entry ends with cli.leave: the status a SystemExit would give, the atexit
+    handlers run and buffered output flushed; nothing after it runs."""
+    for code, status in (("None", 0), ("0", 0), ("2", 2), ("130", 130), ("'bad: message'", 1)):
+        r = subprocess.run([sys.executable, "-c", LEAVE, code], capture_output=True, text=True, timeout=60)
+        assert r.returncode == status, (code, r)
+        assert r.stdout == "unflushed exit handler ran\n", (code, r.stdout)
+        assert ("bad: message" in r.stderr) == (status == 1), r.stderr
+
+
+def test_the_console_entry_exits_with_the_commands_status(tmp_path):
+    """``python -m mcengine.cli`` (main, then leave): 0 with its output, 2 on a missing config."""
+    run = lambda *a: subprocess.run(  # noqa: E731
+        [sys.executable, "-m", "mcengine.cli", *a], capture_output=True, text=True, timeout=120
+    )
+    r = run("--version")
+    assert r.returncode == 0 and r.stdout.strip() == f"mcengine {mcengine.__version__}"
+    r = run("sweep", str(tmp_path / "none.yaml"))
+    assert r.returncode == 2 and "config file not found" in r.stderr

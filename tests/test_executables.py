@@ -152,3 +152,61 @@ def test_the_key_is_the_same_in_another_process(store_dir):
         [sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=os.getcwd(), check=True
     )
     assert json.loads(out.stdout.strip().splitlines()[-1]) == batched._digest(_prep(_specs()))
+
+
+def _run(specs):
+    with jax.enable_x64(True):
+        return batched.run_batch(specs)
+
+
+def test_a_stored_program_loads_while_its_group_is_set_up(store_dir, monkeypatch):
+    """run_batch names each group's program before its set-up (its hint) and loads the entry
+    the hint last named beside the set-up: the next process takes that load, not a late one,
+    and its rows are the compiled program's."""
+    specs = _specs(short={"duration_s": 0.35, "task": {"contact_window_s": (0.1, 0.35)}})
+    release_compiled()
+    first = _run(specs)
+    (hint,) = [p.name for p in (store_dir / executables.HINTS).iterdir()]
+    (entry,) = store_dir.glob("*.bin")
+    assert executables.recall(hint) == entry.stem
+    release_compiled()
+    batched.stats.reset()
+    order = []
+    late, prepare, early = batched._load, batched.prepare_group, batched._load_early
+    monkeypatch.setattr(batched, "_load", lambda p, d: order.append("late") or late(p, d))
+    monkeypatch.setattr(batched, "prepare_group", lambda *a, **k: order.append("set-up") or prepare(*a, **k))
+
+    def early_loads(hints):
+        loads, pool = early(hints)
+        order.append(f"early {len(loads)}")
+        return loads, pool
+
+    monkeypatch.setattr(batched, "_load_early", early_loads)
+    again = _run(specs)
+    assert order == ["early 1", "set-up"]  # no late load
+    assert batched.stats.loaded == 1 and batched.stats.compiles == 0 and batched.stats.lower_s == 0.0
+    np.testing.assert_equal(again, first)  # NaN equal to NaN
+    order.clear()
+    _run(specs)  # the next chunk: its program is in memory, nothing loads
+    assert order == ["early 0", "set-up"] and batched.stats.loaded == 1
+
+
+def test_a_hint_that_names_another_program_is_not_used(store_dir):
+    """The early load is used only where the program's own key names its entry: a hint left
+    pointing at another structure's entry loads that one for nothing, and the group's own
+    program is loaded as before."""
+    own = {"duration_s": 0.4, "task": {"contact_window_s": (0.1, 0.4)}}
+    specs, other = _specs(short=own), _specs("impedance", short=own)
+    release_compiled()
+    first = _run(specs)
+    _run(other)
+    hints = {executables.recall(p.name): p.name for p in (store_dir / executables.HINTS).iterdir()}
+    mine = hints[batched._digest(_prep(specs))]
+    theirs = next(d for d in hints if d != batched._digest(_prep(specs)))
+    (store_dir / executables.HINTS / mine).write_text(theirs)
+    release_compiled()
+    batched.stats.reset()
+    again = _run(specs)
+    assert batched.stats.loaded == 1 and batched.stats.compiles == 0
+    np.testing.assert_equal(again, first)  # NaN equal to NaN
+    assert executables.recall(mine) == batched._digest(_prep(specs))  # the hint is put right

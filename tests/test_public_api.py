@@ -58,13 +58,19 @@ def test_import_mcengine_imports_no_jax():
 
 
 def test_cli_help_imports_no_jax():
-    code = (
-        "import contextlib, io, runpy\n"
-        "sys.argv = ['mcengine', '--help']\n"
-        "with contextlib.redirect_stdout(io.StringIO()), contextlib.suppress(SystemExit):\n"
-        "    runpy.run_module('mcengine.cli', run_name='__main__')"
+    """``python -m mcengine.cli --help``, as run: the modules it imported (``-X importtime``
+    lists each; the process ends in cli.leave, so nothing can be asked of it afterwards)."""
+    out = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "mcengine.cli", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
-    assert _modules_after(code)["jax"] is False
+    assert out.returncode == 0 and "Usage" in out.stdout, out.stderr
+    imported = {line.rsplit("|", 1)[-1].strip() for line in out.stderr.splitlines() if line.startswith("import time:")}
+    assert {"typer", "mcengine"} <= imported  # the listing is there
+    assert "jax" not in imported
 
 
 def test_validating_a_config_of_builtin_controllers_imports_no_jax():

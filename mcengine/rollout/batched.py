@@ -621,9 +621,10 @@ class Stats:
     loaded: int = 0  # rollout programs loaded as executables (:mod:`executables`): not traced, lowered or compiled
     lower_s: float = 0.0  # tracing and lowering to StableHLO
     compile_s: float = 0.0  # XLA's compile (or the persistent cache's load)
-    load_s: float = 0.0  # loading stored executables
+    load_s: float = 0.0  # loading stored executables (each load's own time, in whichever thread)
+    load_wait_s: float = 0.0  # ... of which the batch waited for (not overlapped with its set-up)
     prepare_s: float = 0.0  # models, initial states, factors (prepare_group)
-    run_s: float = 0.0  # from the first dispatch to the rows, less the compiles in between
+    run_s: float = 0.0  # from the first dispatch to the rows, less the loads and compiles in between
 
     def reset(self) -> None:
         for k, v in Stats().__dict__.items():
@@ -668,7 +669,7 @@ def _lower(prep: Prepared):
     return lowered
 
 
-def _compile(prep: Prepared, lowered, digest: str | None = None) -> Precision:
+def _compile(prep: Prepared, lowered, digest: str | None = None, hint: str | None = None) -> Precision:
     """XLA's compile (or the persistent cache's load) of a lowered rollout, kept in
     :data:`_programs` and, under ``digest``, on disk (:mod:`executables`; not when it came
     from the persistent cache); safe to run in a worker thread."""
@@ -679,8 +680,8 @@ def _compile(prep: Prepared, lowered, digest: str | None = None) -> Precision:
         stats.compiles += 1
         stats.compile_s += time.perf_counter() - t0
         _programs[prep.program_key] = exe
-    if digest is not None and fresh:
-        executables.store(digest, compiled)
+    if digest is not None and fresh and executables.store(digest, compiled):
+        executables.remember(hint, digest)
     return exe
 
 
@@ -728,12 +729,21 @@ def _load(prep: Prepared, digest: str | None) -> Precision | None:
     return exe
 
 
-def _load_all(preps: Sequence[Prepared], digests: Mapping[tuple, str | None]) -> list[Precision | None]:
+def _load_all(
+    preps: Sequence[Prepared], digests: Mapping[tuple, str | None], early: Mapping[str, Any] | None = None
+) -> list[Precision | None]:
     """:func:`_load` of each group's program, side by side in threads when there are several
     (deserialising an executable is C++ work outside the GIL: on one H100 the three 3-DOF
-    programs of ``noise.yaml`` loaded in 1.8 s instead of 5.0 s one after another)."""
-    if len(preps) < 2 or executables.directory() is None:
-        return [_load(p, digests[p.program_key]) for p in preps]
+    programs of ``noise.yaml`` loaded in 1.8 s instead of 5.0 s one after another). A
+    program whose entry is among the ``early`` loads (:func:`_load_early`: entry name ->
+    future of the loaded executable) takes that one."""
+    early = early or {}
+    taken = [_taken(p, digests[p.program_key], early) for p in preps]
+    rest = [p for p, exe in zip(preps, taken) if exe is None]
+    if len(rest) < 2 or executables.directory() is None:
+        loaded = iter([_load(p, digests[p.program_key]) for p in rest])
+        return [exe if exe is not None else next(loaded) for exe in taken]
+    preps = rest
     x64 = jax.config.jax_enable_x64  # the caller's (a thread-local context): the workers load under it
 
     def load(p):
@@ -741,7 +751,57 @@ def _load_all(preps: Sequence[Prepared], digests: Mapping[tuple, str | None]) ->
             return _load(p, digests[p.program_key])
 
     with ThreadPoolExecutor(max_workers=min(len(preps), COMPILE_THREADS)) as pool:
-        return list(pool.map(load, preps))
+        loaded = iter(pool.map(load, preps))
+    return [exe if exe is not None else next(loaded) for exe in taken]
+
+
+def _taken(prep: Prepared, digest: str | None, early: Mapping[str, Any]) -> Precision | None:
+    """The early load of the program's entry (:func:`_load_early`), kept in :data:`_programs`,
+    or None when there is none or it failed."""
+    future = early.get(digest) if digest is not None else None
+    compiled, seconds = future.result() if future is not None else (None, 0.0)
+    if compiled is None:
+        return None
+    exe = Precision(compiled, prep.fn.x64)
+    with _stats_lock:
+        stats.loaded += 1
+        stats.load_s += seconds
+        _programs[prep.program_key] = exe
+    return exe
+
+
+def _hint(g: GroupStructure, params: Params, episodes: int, record: bool, devices: Any, shape) -> str | None:
+    """The name a group's program goes by before its set-up (:func:`executables.remember`):
+    its structure, batch rows, steps and devices. None on several devices (whose programs are
+    not stored)."""
+    devs = devices_mod.local_devices(devices)
+    if len(devs) != 1:
+        return None
+    rows = batch_rows(episodes, None if shape is None else shape.rows, 1)
+    key = ("hint", g.key, rows, tick.n_steps(params), record, devs[0].id)
+    return executables.key_digest(key, g.st.family, devs, xla_options.of_devices(devs), params.dtype == "float64")
+
+
+_hinted: dict[str, tuple] = {}  # hint -> the program key this process last gave it (_Programs)
+
+
+def _load_early(hints: Sequence[str | None]) -> tuple[dict[str, Any], ThreadPoolExecutor | None]:
+    """Start loading, in threads, the entries the ``hints`` name (:func:`executables.recall`):
+    ``(entry name -> future of (executable or None, seconds), pool)``. They load while the
+    groups are set up; :func:`_taken` uses one only where its program's key names it."""
+    hints = [h for h in hints if h is not None and _hinted.get(h) not in _programs]  # not those in memory
+    digests = list(dict.fromkeys(d for d in map(executables.recall, hints) if d is not None))
+    if not digests:
+        return {}, None
+    x64 = jax.config.jax_enable_x64
+
+    def load(digest):
+        t0 = time.perf_counter()
+        with jax.enable_x64(x64):
+            return executables.load(digest), time.perf_counter() - t0
+
+    pool = ThreadPoolExecutor(max_workers=min(len(digests), COMPILE_THREADS))
+    return {d: pool.submit(load, d) for d in digests}, pool
 
 
 def program(prep: Prepared, on_compile: Callable[[str, float | None], None] | None = None) -> Precision:
@@ -761,14 +821,22 @@ class _Programs:
     ``(description, None)`` when a compile starts and ``(description, seconds)`` when the
     caller has waited for it (the seconds its lowering and the wait took)."""
 
-    def __init__(self, preps: Sequence[Prepared], on_compile=None):
+    def __init__(self, preps: Sequence[Prepared], on_compile=None, hints=None, early=None):
         self.preps, self.on_compile = preps, on_compile
+        hint_of = {p.program_key: h for p, h in zip(preps, hints or [None] * len(preps))}
+        _hinted.update({h: k for k, h in hint_of.items() if h is not None})
         self.pending: dict[tuple, Any] = {}  # program key -> Future
         self.lowering: dict[tuple, float] = {}  # program key -> seconds its lowering took here
         new = [p for p in preps if p.program_key not in _programs]
         new = list({p.program_key: p for p in new}.values())
+        t0 = time.perf_counter()
         digests = {p.program_key: _digest(p) for p in new}
-        new = [p for p, exe in zip(new, _load_all(new, digests)) if exe is None]
+        loaded = _load_all(new, digests, early)
+        for p, exe in zip(new, loaded):
+            if exe is not None:
+                executables.remember(hint_of.get(p.program_key), digests[p.program_key])
+        new = [p for p, exe in zip(new, loaded) if exe is None]
+        self.load_wall_s = time.perf_counter() - t0  # naming and loading stored executables (wall time)
         self.pool = None
         if new:
             self.pool = ThreadPoolExecutor(max_workers=min(len(new), COMPILE_THREADS))
@@ -778,7 +846,8 @@ class _Programs:
             t0 = time.perf_counter()
             lowered = _lower(p)
             self.lowering[p.program_key] = time.perf_counter() - t0
-            self.pending[p.program_key] = self.pool.submit(_compile, p, lowered, digests[p.program_key])
+            digest = digests[p.program_key]
+            self.pending[p.program_key] = self.pool.submit(_compile, p, lowered, digest, hint_of.get(p.program_key))
 
     def get(self, i: int) -> Precision:
         prep = self.preps[i]
@@ -886,10 +955,13 @@ def run_batch(
     shapes = opts.shapes if shapes is None else shapes
     on_compile = opts.on_compile if on_compile is None else on_compile
     t0 = time.perf_counter()
+    grouped = _grouped(specs)
+    shape_of = [None if shapes is None else shapes.get(g.key) for g, _ in grouped]
+    hints = [_hint(g, specs[m[0]].params, len(m), record, devices, shape) for (g, m), shape in zip(grouped, shape_of)]
+    early, pool = _load_early(hints)  # the stored programs load while the groups are set up
     preps, members_of = [], []
-    for g, members in _grouped(specs):
+    for (g, members), shape in zip(grouped, shape_of):
         group = [specs[i] for i in members]
-        shape = None if shapes is None else shapes.get(g.key)
         preps.append(prepare_group(group, group[0].params, record, devices, shape=shape, group=g))
         members_of.append(members)
     t1 = time.perf_counter()
@@ -901,7 +973,11 @@ def run_batch(
         if on_compile is not None:
             on_compile(description, seconds)
 
-    programs = _Programs(preps, note)
+    programs = _Programs(preps, note, hints, early)
+    if pool is not None:
+        pool.shutdown(wait=False)  # an early load no program took finishes and is dropped
+    waited[0] += programs.load_wall_s  # loading stored executables is not running them
+    stats.load_wait_s += programs.load_wall_s
     outs = [_results(programs.get(i)(*prep.args), record) for i, prep in enumerate(preps)]
     outs = jax.device_get(outs)
     stats.prepare_s += t1 - t0

@@ -15,6 +15,13 @@ everything else a program depends on that the key does not name:
 - the jax, jaxlib, mujoco and Python versions, the platform and the devices' kinds;
 - the XLA flags (``$XLA_FLAGS``), the program's compiler options and its precision.
 
+A process knows a program's key only once its arguments are built (the group's set-up,
+seconds on a GPU), but the key is the same run after run. So each entry is also named by a
+*hint* that the process knows before the set-up (the group's structure and batch size:
+:func:`remember`, :func:`recall`), and the entry it names is loaded while the set-up runs
+(:func:`mcengine.rollout.batched.run_batch`); it is used only where the key, once known,
+names that same entry.
+
 A key that cannot be written down exactly (a part that does not pickle) is no key: the
 program is lowered and compiled as before. Entries live in ``mcengine-executables/``
 inside the persistent cache's directory, only where that cache is on and local (the
@@ -123,6 +130,37 @@ def key_digest(program_key: tuple, family, devices, compiler_options: dict, x64:
     except Exception:  # noqa: BLE001 - a key part that does not pickle: no entry, compile as before
         return None
     return hashlib.sha256(material).hexdigest()
+
+
+HINTS = "hints"  # the subdirectory of hint -> entry names
+
+
+def remember(hint: str | None, digest: str | None) -> None:
+    """Note that the program named by ``hint`` was last the entry ``digest`` (atomically; a
+    failure to write only loses the early load next time)."""
+    where = directory()
+    if where is None or hint is None or digest is None or recall(hint) == digest:
+        return
+    try:
+        (where / HINTS).mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=where / HINTS, prefix=".tmp-")
+        with os.fdopen(fd, "w") as f:
+            f.write(digest)
+        os.replace(tmp, where / HINTS / hint)
+    except OSError:
+        pass
+
+
+def recall(hint: str | None) -> str | None:
+    """The entry :func:`remember` noted for ``hint``, if it is still there."""
+    where = directory()
+    if where is None or hint is None:
+        return None
+    try:
+        digest = (where / HINTS / hint).read_text().strip()
+    except OSError:
+        return None
+    return digest if (where / f"{digest}.bin").exists() else None
 
 
 def load(digest: str) -> Any | None:
