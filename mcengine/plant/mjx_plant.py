@@ -127,7 +127,10 @@ def stack_models(models):
     return jax.tree.unflatten(treedef, out), jax.tree.unflatten(treedef, axes)
 
 
+@jax.jit
 def make_data(model):
+    """A fresh ``mjx.Data`` of ``model``, as one compiled program (op by op, ``mjx.make_data``
+    compiles a small program for each of its array operations in every new process)."""
     return mjx.make_data(model)
 
 

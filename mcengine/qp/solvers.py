@@ -117,9 +117,11 @@ def setup(P, A, kind: str, rho: float, blocks: tuple | None = None):
     if kind == "unconstrained":
         return jnp.asarray(np.linalg.inv(P))
     program = _setup_program(admm.ADMMSettings(rho=rho))
+    # NumPy arrays go to the program as they are (jnp.asarray would compile a small program
+    # per shape to put each on the device)
     if blocks is not None:
-        return tuple(program(jnp.asarray(Pb), jnp.asarray(Ab)) for Pb, Ab in blocks_mod.block_matrices(P, A, blocks))
-    return program(jnp.asarray(P), jnp.asarray(A))
+        return tuple(program(np.asarray(Pb), np.asarray(Ab)) for Pb, Ab in blocks_mod.block_matrices(P, A, blocks))
+    return program(np.asarray(P), np.asarray(A))
 
 
 @lru_cache(maxsize=16)
