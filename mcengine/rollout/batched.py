@@ -773,9 +773,9 @@ def _taken(prep: Prepared, digest: str | None, early: Mapping[str, Any]) -> Prec
 def _hint(g: GroupStructure, params: Params, episodes: int, record: bool, devices: Any, shape) -> str | None:
     """The name a group's program goes by before its set-up (:func:`executables.remember`):
     its structure, batch rows, steps and devices. None on several devices (whose programs are
-    not stored)."""
+    not stored) or without stored executables."""
     devs = devices_mod.local_devices(devices)
-    if len(devs) != 1:
+    if len(devs) != 1 or executables.directory() is None:
         return None
     rows = batch_rows(episodes, None if shape is None else shape.rows, 1)
     key = ("hint", g.key, rows, tick.n_steps(params), record, devs[0].id)
