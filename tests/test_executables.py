@@ -210,3 +210,83 @@ def test_a_hint_that_names_another_program_is_not_used(store_dir):
     assert batched.stats.loaded == 1 and batched.stats.compiles == 0
     np.testing.assert_equal(again, first)  # NaN equal to NaN
     assert executables.recall(mine) == batched._digest(_prep(specs))  # the hint is put right
+
+
+def test_the_set_up_s_programs_are_stored_and_loaded_bit_for_bit(store_dir):
+    """A group's set-up (initial states, the fresh mjx.Data, the solver's factors) runs its
+    small programs from entries in the next process: nothing compiled, the same arguments
+    bit for bit, and so the same name for the rollout's own entry."""
+    specs = _specs(short={"duration_s": 0.45, "task": {"contact_window_s": (0.1, 0.45)}})
+    release_compiled()
+    executables.counts.clear()
+    first = _prep(specs)
+    compiled, stored = executables.counts["compiled"], executables.counts["stored"]
+    assert compiled >= 6 and executables.counts["loaded"] == 0
+    # those XLA compiled here are stored; those JAX took from the test run's cache are not
+    assert stored >= 1 and len(list((store_dir / executables.SETUP).glob("*.bin"))) == stored
+    release_compiled()  # a new process: nothing in memory
+    executables.counts.clear()
+    again = _prep(specs)
+    assert executables.counts["loaded"] == stored and executables.counts["compiled"] == compiled - stored
+    for a, b in zip(_leaves(first.args), _leaves(again.args), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert batched._digest(again) == batched._digest(first)
+
+
+def test_a_key_is_pickled_without_the_memo():
+    """Equal keys are equal bytes whether or not their parts are one object (an mjx.Data's
+    tree shares its NumPy fields differently when a loaded program built it)."""
+    a = np.arange(3.0)
+    assert executables._canonical_pickle((a, a)) == executables._canonical_pickle((a, a.copy()))
+    assert executables._canonical_pickle((a, a)) != executables._canonical_pickle((a, a + 1))
+
+
+def test_a_stored_program_is_the_jitted_one_inside_a_trace_or_off_the_default_device(store_dir):
+    program = executables.stored(jax.jit(lambda x: 2 * x), ("double",))
+    x = np.arange(4.0)
+    executables.counts.clear()
+    np.testing.assert_array_equal(program(x), 2 * x)
+    assert executables.counts["compiled"] == 1
+    assert len(list((store_dir / executables.SETUP).glob("*.bin"))) == 1
+    executables.counts.clear()
+    np.testing.assert_array_equal(jax.jit(lambda y: program(y) + 1)(x), 2 * x + 1)  # traced through
+    with jax.default_device(jax.devices()[0]):
+        np.testing.assert_array_equal(program(x + 1), 2 * x + 2)
+    np.testing.assert_array_equal(program(jax.numpy.arange(3.0)), [0.0, 2.0, 4.0])  # another layout
+    assert executables.counts == {"compiled": 1, "stored": 1}  # only the last, outside both
+    assert len(list((store_dir / executables.SETUP).glob("*.bin"))) == 2
+
+
+_LAPACK_CHILD = textwrap.dedent(
+    """
+    import sys
+    import jax
+    import numpy as np
+    from pathlib import Path
+    from mcengine.qp import solvers
+    from mcengine.rollout import executables
+    jax.config.update("jax_enable_x64", True)
+    executables.directory = lambda: Path(sys.argv[1])
+    executables._package_files = lambda: (executables.__file__,)
+    rng = np.random.default_rng(0)
+    M = rng.standard_normal((6, 6))
+    P, A = M @ M.T + 6 * np.eye(6), rng.standard_normal((4, 6))
+    out = solvers.setup(P, A, "admm", 0.1, None, executables.stored)
+    print(executables.counts["loaded"], executables.counts["compiled"], float(np.asarray(out.admm.K_inv).sum()))
+    """
+)
+
+
+def test_a_process_runs_a_loaded_lapack_program_before_lowering_any(tmp_path):
+    """XLA:CPU's LAPACK kernels get their routines when JAX lowers a linear-algebra op; the
+    solver's set-up program (a Cholesky factorisation), loaded and run in a process that has
+    lowered none, must not call through null pointers (it ended the process before)."""
+    run = lambda: subprocess.run(  # noqa: E731
+        [sys.executable, "-c", _LAPACK_CHILD, str(tmp_path)], capture_output=True, text=True, cwd=os.getcwd()
+    )
+    first, second = run(), run()
+    assert first.returncode == 0, first.stderr
+    assert second.returncode == 0, second.stderr  # a segmentation fault is -11
+    (loaded_1, compiled_1, sum_1), (loaded_2, compiled_2, sum_2) = (r.stdout.split() for r in (first, second))
+    assert (loaded_1, compiled_1, loaded_2, compiled_2) == ("0", "1", "1", "0")
+    assert sum_1 == sum_2

@@ -28,6 +28,7 @@ written once; an unusable solve's warm start is reset. (The CPU reference's OSQP
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import lru_cache
 
@@ -112,11 +113,16 @@ def qp_blocks(P, A, kind: str, shortcut: bool, platform: str = "cpu") -> tuple |
     return found if len(found) > 1 else None
 
 
-def setup(P, A, kind: str, rho: float, blocks: tuple | None = None):
-    """The factors a solver needs (once per structure); with ``blocks``, one set per block."""
+def setup(P, A, kind: str, rho: float, blocks: tuple | None = None, store: Callable | None = None):
+    """The factors a solver needs (once per structure); with ``blocks``, one set per block.
+    ``store(jitted, key)``: the program run instead of the jitted one (the batched path's
+    stored programs, :func:`mcengine.rollout.executables.stored`)."""
     if kind == "unconstrained":
         return jnp.asarray(np.linalg.inv(P))
-    program = _setup_program(admm.ADMMSettings(rho=rho))
+    settings = admm.ADMMSettings(rho=rho)
+    program = _setup_program(settings)
+    if store is not None:
+        program = store(program, ("qp setup", settings))
     # NumPy arrays go to the program as they are (jnp.asarray would compile a small program
     # per shape to put each on the device)
     if blocks is not None:

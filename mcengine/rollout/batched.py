@@ -366,7 +366,7 @@ def _fresh_program(settings, qp_shape, n: int):
         qstate = None if qp_shape is None else solvers.initial_state(settings, *qp_shape)
         return broadcast(metrics.init()), broadcast(qstate)
 
-    return jax.jit(fresh)
+    return executables.stored(jax.jit(fresh), ("fresh", settings, qp_shape, n))
 
 
 def _plant_rows_of(where: str, *plant_of_point):
@@ -445,16 +445,20 @@ def _init_batch(st: tick.Structure, points, seeds, settings):
     return ec, (cc, sel), Carry((tip0, s0, sdot0), ts, acc, qstate, np.zeros(n, np.int32)), shared
 
 
-@jax.jit
-def _gather(tree, index):
+def _gather_rows(tree, index):
     """Rows ``index`` of every leaf of a pytree of per-point arrays, on the device."""
     return jax.tree.map(lambda x: x[index], tree)
+
+
+_gather = executables.stored(jax.jit(_gather_rows), ("gather",))
+_make_data = executables.stored(mjx_plant.make_data, ("make_data",))  # the model's layout is its argument's
 
 
 @lru_cache(maxsize=64)
 def _reset_program(idx):
     """Every episode's initial ``mjx.Data`` from one template, compiled (a pure scatter)."""
-    return jax.jit(jax.vmap(lambda d, a, b, c: mjx_plant.reset(d, idx, a, b, c), in_axes=(None, 0, 0, 0)))
+    program = jax.jit(jax.vmap(lambda d, a, b, c: mjx_plant.reset(d, idx, a, b, c), in_axes=(None, 0, 0, 0)))
+    return executables.stored(program, ("reset", idx))
 
 
 def _shared_groups(st: tick.Structure, ccs, pcs, sel) -> SharedGroups | None:
@@ -564,13 +568,13 @@ def prepare_group(
         sv = group.solver
         platform = devices_mod.local_devices(devices)[0].platform
         blocks = solvers.qp_blocks(st.qp.P, st.qp.A, sv.kind, sv.shortcut, platform)
-        factors = solvers.setup(st.qp.P, st.qp.A, sv.kind, sv.rho, blocks)
+        factors = solvers.setup(st.qp.P, st.qp.A, sv.kind, sv.rho, blocks, executables.stored)
         settings = sv.for_batch(admm_capacity(sv.buffer, n, n_devices), blocks)
     ec, (cc_points, cc_of), carry, shared = _init_batch(st, per_point, seeds, settings)
     if shared is not None and shape is not None:
         n_sets = jax.tree.leaves(shared.consts)[0].shape[0]
         shared = shared._replace(consts=_pad_rows(shared.consts, _padded_axis(n_sets, shape.shared)))
-    data0 = mjx_plant.make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
+    data0 = _make_data(mjx_plant.mjx_model(fields.layout(plants[0]))[0])
     data = _reset_program(idx)(data0, *carry.data)
     carry = carry._replace(data=data)
     if model_axes is not None:

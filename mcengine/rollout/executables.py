@@ -22,6 +22,10 @@ seconds on a GPU), but the key is the same run after run. So each entry is also 
 (:func:`mcengine.rollout.batched.run_batch`); it is used only where the key, once known,
 names that same entry.
 
+The set-up's small programs (the initial states, the fresh ``mjx.Data``, the solver's
+factors: :func:`stored`) are kept the same way, keyed by what their function closes over
+and their arguments' layout, so a warm process neither traces nor lowers them either.
+
 A key that cannot be written down exactly (a part that does not pickle) is no key: the
 program is lowered and compiled as before. Entries live in ``mcengine-executables/``
 inside the persistent cache's directory, only where that cache is on and local (the
@@ -35,19 +39,24 @@ from __future__ import annotations
 
 import hashlib
 import inspect
+import io
 import os
 import pickle
 import sys
 import tempfile
 import threading
+from collections import Counter
 from functools import cache
 from pathlib import Path
 from typing import Any
 
 import jax
+import numpy as np
+
+from mcengine.rollout.compiled import ProgramCache
 
 SUBDIR = "mcengine-executables"
-FORMAT = 1  # bump when the entry's layout changes
+FORMAT = 2  # bump when the entry's layout changes
 
 
 def directory() -> Path | None:
@@ -112,10 +121,22 @@ def _environment() -> tuple:
     )
 
 
+def _canonical_pickle(value) -> bytes:
+    """``value`` pickled without the memo, so equal values give equal bytes however their
+    parts are shared: an ``mjx.Data``'s tree holds NumPy arrays as static fields, and one
+    built by a compiled program shares them differently from one a loaded program built
+    (the same layout, other pickle bytes, another entry's name)."""
+    buffer = io.BytesIO()
+    pickler = pickle.Pickler(buffer, protocol=5)
+    pickler.fast = True  # no memo: every object written out where it occurs
+    pickler.dump(value)
+    return buffer.getvalue()
+
+
 def key_digest(program_key: tuple, family, devices, compiler_options: dict, x64: bool) -> str | None:
     """The entry's name for a program (a hex digest), None when its key does not pickle."""
     try:
-        material = pickle.dumps(
+        material = _canonical_pickle(
             (
                 _environment(),
                 _source_digest(_package_files()),
@@ -124,8 +145,7 @@ def key_digest(program_key: tuple, family, devices, compiler_options: dict, x64:
                 sorted(compiler_options.items()),
                 x64,
                 program_key,
-            ),
-            protocol=5,
+            )
         )
     except Exception:  # noqa: BLE001 - a key part that does not pickle: no entry, compile as before
         return None
@@ -133,6 +153,7 @@ def key_digest(program_key: tuple, family, devices, compiler_options: dict, x64:
 
 
 HINTS = "hints"  # the subdirectory of hint -> entry names
+SETUP = "setup"  # the subdirectory of the set-up's programs (:func:`stored`)
 
 
 def remember(hint: str | None, digest: str | None) -> None:
@@ -163,16 +184,34 @@ def recall(hint: str | None) -> str | None:
     return digest if (where / f"{digest}.bin").exists() else None
 
 
-def load(digest: str) -> Any | None:
-    """The executable stored under ``digest`` on this process's devices, or None."""
+@cache
+def _lapack_ready() -> None:
+    """Give XLA:CPU's LAPACK kernels their routines. jaxlib looks them up when JAX lowers a
+    linear-algebra operation (a Cholesky factorisation, a triangular solve), not when it
+    loads an executable that calls them: a process that runs a loaded program using them
+    before it has lowered one calls through null pointers (a segmentation fault; seen on
+    jax 0.10.2 once the solver's set-up program was loaded too)."""
+    from jax._src.lax import linalg  # JAX's own hook, where it has one
+
+    initialize = getattr(linalg, "initialize_lapack", None)
+    if initialize is not None:
+        initialize()
+    else:  # lowering one does it
+        jax.jit(jax.numpy.linalg.cholesky).lower(np.eye(2))
+
+
+def load(digest: str, sub: str = "") -> Any | None:
+    """The executable stored under ``digest`` (in the subdirectory ``sub``) on this
+    process's devices, or None."""
     where = directory()
     if where is None:
         return None
-    path = where / f"{digest}.bin"
+    path = where / sub / f"{digest}.bin"
     try:
         blob = path.read_bytes()
     except OSError:
         return None
+    _lapack_ready()
     try:
         from jax.experimental import serialize_executable
 
@@ -207,11 +246,13 @@ def compile_fresh(lowered):
     return compiled, not _compiling.hit
 
 
-def store(digest: str, compiled) -> bool:
-    """Write ``compiled`` under ``digest`` (atomically); False where it cannot be."""
+def store(digest: str, compiled, sub: str = "") -> bool:
+    """Write ``compiled`` under ``digest`` (in the subdirectory ``sub``; atomically); False
+    where it cannot be."""
     where = directory()
     if where is None:
         return False
+    where = where / sub
     try:
         from jax.experimental import serialize_executable
 
@@ -224,3 +265,74 @@ def store(digest: str, compiled) -> bool:
         return True
     except Exception:  # noqa: BLE001 - an executable that does not serialise, a full disk: no entry
         return False
+
+
+# ------------------------------------------------------------------ the set-up's programs
+
+_stored = ProgramCache()  # (key, arguments' layout, x64) -> this process's executable
+_stored_lock = threading.Lock()
+counts: Counter = Counter()  # set-up programs "loaded" from entries, "compiled" and, of those, "stored"
+
+
+def _leaf_layout(x) -> tuple | None:
+    """What a program compiled for argument leaf ``x`` depends on: shape, dtype, weak type
+    and, for a device array, its placement; None for a leaf this module does not key."""
+    if isinstance(x, jax.core.Tracer):
+        return None  # called inside a trace: the jitted function itself
+    if isinstance(x, jax.Array):
+        if x.sharding.device_set != {jax.devices()[0]}:
+            return None  # a program over other devices than the one an entry loads onto
+        return (x.shape, x.dtype.str, x.weak_type, repr(x.sharding))
+    if isinstance(x, (np.ndarray, np.generic)):
+        return (x.shape, x.dtype.str, False, "host")
+    if type(x) in (bool, int, float, complex):
+        return (type(x).__name__,)  # a weakly typed scalar: its value is an argument
+    return None
+
+
+class Stored:
+    """A jitted set-up function whose compiled programs are kept as entries: called, it
+    runs this process's executable for the arguments' layout, else loads the stored one,
+    else lowers and compiles (and stores what XLA compiled). ``key`` names everything the
+    function closes over, written down exactly (what it computes from that, given the
+    package's source, is the same run after run); ``family``: a controller family whose
+    modules' source the programs depend on as well. Without entries (:func:`directory` is
+    None), on a default device set by ``jax.default_device`` or for arguments it cannot key,
+    it is the jitted function itself."""
+
+    def __init__(self, jitted, key: tuple, family=None):
+        self.jitted, self.key, self.family = jitted, key, family
+
+    def __call__(self, *args):
+        if directory() is None or jax.config.jax_default_device is not None:
+            return self.jitted(*args)
+        leaves, treedef = jax.tree.flatten(args)
+        layout = [_leaf_layout(x) for x in leaves]
+        if any(sig is None for sig in layout):
+            return self.jitted(*args)
+        memo = (self.key, treedef, tuple(layout), jax.config.jax_enable_x64)
+        exe = _stored.get(memo)
+        if exe is None:
+            exe = self._executable(memo, args)
+        return exe(*args)
+
+    def _executable(self, memo: tuple, args):
+        device = jax.devices()[0]  # where a program of uncommitted arguments runs
+        digest = key_digest(("setup",) + memo, self.family, [device], {}, memo[-1])
+        exe = None if digest is None else load(digest, SETUP)
+        if exe is not None:
+            counts["loaded"] += 1
+        else:
+            compiled, fresh = compile_fresh(self.jitted.lower(*args))
+            if digest is not None and fresh and store(digest, compiled, SETUP):
+                counts["stored"] += 1
+            counts["compiled"] += 1
+            exe = compiled
+        with _stored_lock:
+            _stored[memo] = exe
+        return exe
+
+
+def stored(jitted, key: tuple, family=None) -> Stored:
+    """:class:`Stored` of a jitted function."""
+    return Stored(jitted, key, family)

@@ -37,6 +37,7 @@ from mcengine.control.registry import ControllerSpec
 from mcengine.episode import STATUSES
 from mcengine.memo import ByIdentity
 from mcengine.params import GRAVITY, Params
+from mcengine.rollout import executables
 from mcengine.scenario import sensor as sens
 from mcengine.scenario import surface as surf
 from mcengine.scenario.task import Task, make_task, reference
@@ -414,7 +415,8 @@ def initial_batch(st: Structure, pc: PointConsts, cc, seed, prehistory: str, row
 
 @lru_cache(maxsize=256)
 def _initial_program(st: Structure, prehistory: str):
-    return jax.jit(jax.vmap(lambda pc, cc, seed: initial_from(st, pc, cc, seed, prehistory)))
+    program = jax.jit(jax.vmap(lambda pc, cc, seed: initial_from(st, pc, cc, seed, prehistory)))
+    return executables.stored(program, ("initial", st.key, prehistory), st.family)
 
 
 def initial_from(st: Structure, pc: PointConsts, cc, seed, prehistory: str):

@@ -21,17 +21,21 @@ from functools import cache
 import jax
 import numpy as np
 
+from mcengine.rollout import executables
+
 CPU = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_INDIVIDUAL_DOT"}
 
 
 @cache
 def for_platform(platform: str) -> dict:
     """The compiler options for ``platform`` ("cpu", "gpu", ...), checked once against
-    this jaxlib by compiling a tiny program with them (an unknown option is an error)."""
+    this jaxlib by compiling a tiny program with them (an unknown option is an error; a
+    process after the first loads that program, :func:`executables.stored`)."""
     if platform != "cpu":
         return {}
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU).lower(np.float32(0)).compile()
+    probe = jax.jit(lambda x: x + 1, compiler_options=CPU)
+    try:  # a stored probe loads where this jaxlib compiled it before
+        executables.stored(probe, ("compiler options probe", tuple(sorted(CPU.items()))))(np.float32(0))
     except Exception:  # noqa: BLE001 - the option was renamed or removed: XLA's defaults
         return {}
     return dict(CPU)
