@@ -290,3 +290,25 @@ def test_a_process_runs_a_loaded_lapack_program_before_lowering_any(tmp_path):
     (loaded_1, compiled_1, sum_1), (loaded_2, compiled_2, sum_2) = (r.stdout.split() for r in (first, second))
     assert (loaded_1, compiled_1, loaded_2, compiled_2) == ("0", "1", "1", "0")
     assert sum_1 == sum_2
+
+
+def test_a_command_starts_loading_the_programs_it_ran_last_time(store_dir):
+    """A command notes the entries it ran under its name (executables.remember_command); run
+    again, it starts loading them before anything else (preload) and its groups take those
+    loads: nothing compiled, the same rows. Another command's name preloads nothing."""
+    specs = _specs(short={"duration_s": 0.5, "task": {"contact_window_s": (0.1, 0.5)}})
+    release_compiled()
+    executables._used.clear()
+    name = executables.command_name("sweep", "a config")
+    first = _run(specs)
+    executables.remember_command(name)
+    (entry,) = store_dir.glob("*.bin")
+    assert (store_dir / executables.COMMANDS / name).read_text() == f"{entry.stem} 1\n"
+    release_compiled()  # a new process
+    batched.stats.reset()
+    assert executables.preload(executables.command_name("sweep", "another config")) == 0
+    assert executables.preload(name) == 1 and entry.stem in executables._preloads
+    again = _run(specs)
+    assert not executables._preloads  # handed out to the group that ran it
+    assert batched.stats.loaded == 1 and batched.stats.compiles == 0 and batched.stats.lower_s == 0.0
+    np.testing.assert_equal(again, first)  # NaN equal to NaN

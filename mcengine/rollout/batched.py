@@ -686,6 +686,7 @@ def _compile(prep: Prepared, lowered, digest: str | None = None, hint: str | Non
         _programs[prep.program_key] = exe
     if digest is not None and fresh and executables.store(digest, compiled):
         executables.remember(hint, digest)
+        executables.used(digest, prep.fn.x64)
     return exe
 
 
@@ -722,13 +723,18 @@ def _load(prep: Prepared, digest: str | None) -> Precision | None:
     if digest is None or executables.directory() is None:
         return None
     t0 = time.perf_counter()
-    compiled = executables.load(digest)
+    preloaded = executables.preloaded(digest)  # started by the command (executables.preload)
+    if preloaded is not None:
+        compiled, seconds = preloaded.result()
+    else:
+        compiled, seconds = executables.load(digest), None
     if compiled is None:
         return None
     exe = Precision(compiled, prep.fn.x64)
+    executables.used(digest, prep.fn.x64)
     with _stats_lock:
         stats.loaded += 1
-        stats.load_s += time.perf_counter() - t0
+        stats.load_s += time.perf_counter() - t0 if seconds is None else seconds
         _programs[prep.program_key] = exe
     return exe
 
@@ -767,6 +773,7 @@ def _taken(prep: Prepared, digest: str | None, early: Mapping[str, Any]) -> Prec
     if compiled is None:
         return None
     exe = Precision(compiled, prep.fn.x64)
+    executables.used(digest, prep.fn.x64)
     with _stats_lock:
         stats.loaded += 1
         stats.load_s += seconds
@@ -791,12 +798,15 @@ _hinted: dict[str, tuple] = {}  # hint -> the program key this process last gave
 
 def _load_early(hints: Sequence[str | None]) -> tuple[dict[str, Any], ThreadPoolExecutor | None]:
     """Start loading, in threads, the entries the ``hints`` name (:func:`executables.recall`):
-    ``(entry name -> future of (executable or None, seconds), pool)``. They load while the
+    ``(entry name -> future of (executable or None, seconds), pool)``; an entry the command
+    already started loading (:func:`executables.preload`) is that load. They load while the
     groups are set up; :func:`_taken` uses one only where its program's key names it."""
     hints = [h for h in hints if h is not None and _hinted.get(h) not in _programs]  # not those in memory
     digests = list(dict.fromkeys(d for d in map(executables.recall, hints) if d is not None))
-    if not digests:
-        return {}, None
+    started = {d: f for d in digests if (f := executables.preloaded(d)) is not None}  # by the command
+    rest = [d for d in digests if d not in started]
+    if not rest:
+        return started, None
     x64 = jax.config.jax_enable_x64
 
     def load(digest):
@@ -804,8 +814,8 @@ def _load_early(hints: Sequence[str | None]) -> tuple[dict[str, Any], ThreadPool
         with jax.enable_x64(x64):
             return executables.load(digest), time.perf_counter() - t0
 
-    pool = ThreadPoolExecutor(max_workers=min(len(digests), COMPILE_THREADS))
-    return {d: pool.submit(load, d) for d in digests}, pool
+    pool = ThreadPoolExecutor(max_workers=min(len(rest), COMPILE_THREADS))
+    return {**started, **{d: pool.submit(load, d) for d in rest}}, pool
 
 
 def program(prep: Prepared, on_compile: Callable[[str, float | None], None] | None = None) -> Precision:

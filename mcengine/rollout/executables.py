@@ -26,6 +26,11 @@ The set-up's small programs (the initial states, the fresh ``mjx.Data``, the sol
 factors: :func:`stored`) are kept the same way, keyed by what their function closes over
 and their arguments' layout, so a warm process neither traces nor lowers them either.
 
+A command names the entries it used too (:func:`command_name`, :func:`remember_command`,
+files under ``mcengine-executables/commands/``): the same command run again starts loading
+them as soon as its config is read (:func:`preload`), before the imports, the plan and the
+set-up that come before its first rollout.
+
 A key that cannot be written down exactly (a part that does not pickle) is no key: the
 program is lowered and compiled as before. Entries live in ``mcengine-executables/``
 inside the persistent cache's directory, only where that cache is on and local (the
@@ -45,7 +50,9 @@ import pickle
 import sys
 import tempfile
 import threading
+import time
 from collections import Counter
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -336,3 +343,88 @@ class Stored:
 def stored(jitted, key: tuple, family=None) -> Stored:
     """:class:`Stored` of a jitted function."""
     return Stored(jitted, key, family)
+
+
+# ------------------------------------------------------------------ a command's programs, loaded first
+
+COMMANDS = "commands"  # the subdirectory of command name -> the entries its last run used
+PRELOAD_THREADS = 4
+_preloads = ProgramCache()  # entry -> the load preload() started: Future of (executable or None, seconds)
+_used: dict[str, bool] = {}  # the rollout entries this process ran (entry -> its precision, x64)
+_commands_lock = threading.Lock()
+
+
+def command_name(*parts) -> str | None:
+    """The name of a command run by what defines it (``parts``: the command and its
+    validated config), on this process's devices, sources and versions; None without
+    entries."""
+    if directory() is None:
+        return None
+    return key_digest(("command",) + parts, None, jax.local_devices()[:1], {}, False)
+
+
+def used(digest: str | None, x64: bool) -> None:
+    """Note that this process ran the rollout stored (or now stored) under ``digest``."""
+    if digest is not None:
+        with _commands_lock:
+            _used[digest] = x64
+
+
+def remember_command(name: str | None) -> None:
+    """Note the entries this process ran as the ones the command ``name`` uses (atomically;
+    only when they changed; a failure to write only loses the preload next time)."""
+    where = directory()
+    with _commands_lock:
+        text = "".join(f"{d} {int(x64)}\n" for d, x64 in _used.items())
+    if where is None or name is None or not text:
+        return
+    path = where / COMMANDS / name
+    try:
+        if path.exists() and path.read_text() == text:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+
+
+def _load_timed(digest: str, x64: bool) -> tuple[Any | None, float]:
+    t0 = time.perf_counter()
+    with jax.enable_x64(x64):
+        return load(digest), time.perf_counter() - t0
+
+
+def preload(name: str | None) -> int:
+    """Start loading, in threads, the entries the last run of the command ``name`` used
+    (those still stored): :func:`preloaded` hands each one out. Returns how many started."""
+    where = directory()
+    if where is None or name is None:
+        return 0
+    try:
+        lines = (where / COMMANDS / name).read_text().split("\n")
+    except OSError:
+        return 0
+    entries = []
+    for line in lines:
+        digest, _, x64 = line.partition(" ")
+        if digest and digest not in _preloads and (where / f"{digest}.bin").exists():
+            entries.append((digest, x64 == "1"))
+    if not entries:
+        return 0
+    pool = ThreadPoolExecutor(max_workers=min(len(entries), PRELOAD_THREADS), thread_name_prefix="preload")
+    with _commands_lock:
+        for digest, x64 in entries:
+            _preloads[digest] = pool.submit(_load_timed, digest, x64)
+    pool.shutdown(wait=False)  # the workers finish their loads; nothing waits for an unused one
+    return len(entries)
+
+
+def preloaded(digest: str | None) -> Future | None:
+    """The load :func:`preload` started for ``digest`` (handed out once), or None."""
+    if digest is None:
+        return None
+    with _commands_lock:
+        return _preloads.pop(digest, None)
