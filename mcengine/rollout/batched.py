@@ -719,22 +719,26 @@ def _digest(prep: Prepared) -> str | None:
 
 
 def _load(prep: Prepared, digest: str | None) -> Precision | None:
-    """The program's stored executable, if there is one, kept in :data:`_programs`."""
+    """The program's stored executable, if there is one, kept in :data:`_programs`: the
+    load the command started (:func:`executables.preload`), else one here."""
     if digest is None or executables.directory() is None:
         return None
-    t0 = time.perf_counter()
-    preloaded = executables.preloaded(digest)  # started by the command (executables.preload)
+    preloaded = executables.preloaded(digest)
     if preloaded is not None:
-        compiled, seconds = preloaded.result()
-    else:
-        compiled, seconds = executables.load(digest), None
+        return _kept(prep, digest, *preloaded.result())
+    return _kept(prep, digest, *executables.load_timed(digest, jax.config.jax_enable_x64))
+
+
+def _kept(prep: Prepared, digest: str, compiled, seconds: float) -> Precision | None:
+    """A loaded executable (None: none was) kept in :data:`_programs` as the group's
+    program, counted in :data:`stats` and noted as run (:func:`executables.used`)."""
     if compiled is None:
         return None
     exe = Precision(compiled, prep.fn.x64)
     executables.used(digest, prep.fn.x64)
     with _stats_lock:
         stats.loaded += 1
-        stats.load_s += time.perf_counter() - t0 if seconds is None else seconds
+        stats.load_s += seconds
         _programs[prep.program_key] = exe
     return exe
 
@@ -769,16 +773,7 @@ def _taken(prep: Prepared, digest: str | None, early: Mapping[str, Any]) -> Prec
     """The early load of the program's entry (:func:`_load_early`), kept in :data:`_programs`,
     or None when there is none or it failed."""
     future = early.get(digest) if digest is not None else None
-    compiled, seconds = future.result() if future is not None else (None, 0.0)
-    if compiled is None:
-        return None
-    exe = Precision(compiled, prep.fn.x64)
-    executables.used(digest, prep.fn.x64)
-    with _stats_lock:
-        stats.loaded += 1
-        stats.load_s += seconds
-        _programs[prep.program_key] = exe
-    return exe
+    return None if future is None else _kept(prep, digest, *future.result())
 
 
 def _hint(g: GroupStructure, params: Params, episodes: int, record: bool, devices: Any, shape) -> str | None:
@@ -807,15 +802,9 @@ def _load_early(hints: Sequence[str | None]) -> tuple[dict[str, Any], ThreadPool
     rest = [d for d in digests if d not in started]
     if not rest:
         return started, None
-    x64 = jax.config.jax_enable_x64
-
-    def load(digest):
-        t0 = time.perf_counter()
-        with jax.enable_x64(x64):
-            return executables.load(digest), time.perf_counter() - t0
-
+    x64 = jax.config.jax_enable_x64  # the caller's (a thread-local context): the workers load under it
     pool = ThreadPoolExecutor(max_workers=min(len(rest), COMPILE_THREADS))
-    return {**started, **{d: pool.submit(load, d) for d in rest}}, pool
+    return {**started, **{d: pool.submit(executables.load_timed, d, x64) for d in rest}}, pool
 
 
 def program(prep: Prepared, on_compile: Callable[[str, float | None], None] | None = None) -> Precision:

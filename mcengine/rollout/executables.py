@@ -391,7 +391,8 @@ def remember_command(name: str | None) -> None:
         pass
 
 
-def _load_timed(digest: str, x64: bool) -> tuple[Any | None, float]:
+def load_timed(digest: str, x64: bool) -> tuple[Any | None, float]:
+    """:func:`load` under the precision ``x64`` (a worker thread's own context), and its seconds."""
     t0 = time.perf_counter()
     with jax.enable_x64(x64):
         return load(digest), time.perf_counter() - t0
@@ -417,7 +418,7 @@ def preload(name: str | None) -> int:
     pool = ThreadPoolExecutor(max_workers=min(len(entries), PRELOAD_THREADS), thread_name_prefix="preload")
     with _commands_lock:
         for digest, x64 in entries:
-            _preloads[digest] = pool.submit(_load_timed, digest, x64)
+            _preloads[digest] = pool.submit(load_timed, digest, x64)
     pool.shutdown(wait=False)  # the workers finish their loads; nothing waits for an unused one
     return len(entries)
 
