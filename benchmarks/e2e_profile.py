@@ -5,13 +5,16 @@ Each config runs as its own process, exactly as ``mcengine sweep CONFIG --out DI
 turns on: ``$MCENGINE_COMPILE_CACHE``, else the default directory), and reports, in seconds:
 
 - ``wall_s``: the process from start to exit, as a user waits for it;
-- ``import_s``: interpreter start, imports and the JAX backend's start;
+- ``import_s``: interpreter start, JAX's import and its backend's start (the study's own
+  modules, MJX and pandas among them, are imported by the command, as for a user, and count
+  in ``setup_s``: a command starts loading its stored programs before them);
 - ``compile_s``: the rollout programs' tracing, lowering and XLA compile (or persistent-cache
   load), with the number of programs (``compiles``), or the wait for their loads as stored
   executables (``programs_loaded``; ``load_wait_s``; ``load_s``, the loads' own time, part of
   it beside the set-up: :mod:`mcengine.rollout.executables`);
-- ``setup_s``: config, plan, checks, each group's models, initial states and solver factors
-  (their small programs' compiles included), the summary;
+- ``setup_s``: config, the study's imports, plan, checks, each group's models, initial
+  states and solver factors (their small programs' compiles or loads included: counted in
+  ``setup_programs``), the summary;
 - ``run_s``: the rollouts on the device, from dispatch to the rows;
 - ``write_s``: the Parquet parts and the manifest;
 - ``wall_s`` less ``total_s``: the interpreter's start before the script's first line and
@@ -35,6 +38,8 @@ T0 = time.perf_counter()
 
 import argparse  # noqa: E402
 import collections  # noqa: E402
+import importlib.abc  # noqa: E402
+import importlib.util  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import shutil  # noqa: E402
@@ -45,6 +50,34 @@ from pathlib import Path  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 DEFAULT_CONFIGS = ("configs/ablation.yaml", "configs/noise.yaml")
+
+
+class _AfterImport(importlib.abc.MetaPathFinder):
+    """Calls ``then(module)`` once the module ``name`` is first imported (and not before)."""
+
+    def __init__(self, name: str, then) -> None:
+        self.name, self.then = name, then
+
+    def find_spec(self, name, path, target=None):
+        if name != self.name:
+            return None
+        sys.meta_path.remove(self)
+        spec = importlib.util.find_spec(name)
+        run = spec.loader.exec_module
+
+        def exec_module(module) -> None:
+            run(module)
+            self.then(module)
+
+        spec.loader.exec_module = exec_module
+        return spec
+
+
+def after_import(name: str, then) -> None:
+    if name in sys.modules:
+        then(sys.modules[name])
+    else:
+        sys.meta_path.insert(0, _AfterImport(name, then))
 
 
 def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
@@ -64,21 +97,25 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
     jax.monitoring.register_event_duration_secs_listener(listen)
     devices = jax.devices()  # starts the backend: counted with the imports
     from mcengine import cli
-    from mcengine.results.store import SweepStore
-    from mcengine.rollout import batched
 
     t_import = time.perf_counter() - T0
     writes = [0.0]
-    write_chunk = SweepStore.write_chunk
 
-    def timed_write(self, *a, **kw):
-        t = time.perf_counter()
-        try:
-            return write_chunk(self, *a, **kw)
-        finally:
-            writes[0] += time.perf_counter() - t
+    def time_writes(store) -> None:
+        write_chunk = store.SweepStore.write_chunk
 
-    SweepStore.write_chunk = timed_write
+        def timed_write(self, *a, **kw):
+            t = time.perf_counter()
+            try:
+                return write_chunk(self, *a, **kw)
+            finally:
+                writes[0] += time.perf_counter() - t
+
+        store.SweepStore.write_chunk = timed_write
+
+    # The study's modules (MJX, pandas, the store) are imported by the command itself, as for
+    # a user: its stored programs start loading before those imports (executables.preload).
+    after_import("mcengine.results.store", time_writes)
     shutil.rmtree(out, ignore_errors=True)
     sys.argv = ["mcengine", "sweep", config, *overrides, "--out", out, "--quiet", "--force"]
     t = time.perf_counter()
@@ -88,6 +125,8 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
     t_command = time.perf_counter() - t
+    from mcengine.rollout import batched, executables
+
     s = batched.stats
     compile_s = s.lower_s + s.compile_s + s.load_wait_s
     result = {
@@ -110,6 +149,7 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
         "lower_s": s.lower_s,
         "xla_compile_s": s.compile_s,
         "prepare_s": s.prepare_s,
+        "setup_programs": dict(executables.counts),
         "setup_s": t_command - compile_s - s.run_s - writes[0],
         "run_s": s.run_s,
         "write_s": writes[0],
