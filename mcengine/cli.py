@@ -207,18 +207,19 @@ def sweep(
             return
         from mcengine.rollout import executables
 
-        # the programs this command ran last time start loading now, beside what comes
-        # before its first rollout (imports, plan, set-up); on the batched path here only
-        # (a Ray driver does not start JAX's backend: the actors need the GPUs' memory)
-        command = executables.command_name("sweep", cfg.model_dump_json()) if cfg.backend == "jax" else None
-        executables.preload(command)
+        # the devices start and the programs this command ran last time start loading now,
+        # in a thread, beside what comes before its first rollout (imports, plan, set-up); on
+        # the batched path only (a Ray driver does not start JAX's backend: the actors need
+        # the GPUs' memory)
+        command = executables.preload_command("sweep", cfg.model_dump_json()) if cfg.backend == "jax" else None
         from mcengine.studies.sweep import run_sweep
 
         # the output policy's read-only checks here (the store locks, creates and probes)
         preflight.check_runtime(cfg)
         outdir.check(target, allow_dataset=True)
         run_sweep(cfg, target.path, force=force, quiet=quiet)
-        executables.remember_command(command)
+        if command is not None:
+            executables.remember_command(command.result())
 
     _guarded(body, compiles=not dry_run)
 

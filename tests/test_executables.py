@@ -312,3 +312,33 @@ def test_a_command_starts_loading_the_programs_it_ran_last_time(store_dir):
     assert not executables._preloads  # handed out to the group that ran it
     assert batched.stats.loaded == 1 and batched.stats.compiles == 0 and batched.stats.lower_s == 0.0
     np.testing.assert_equal(again, first)  # NaN equal to NaN
+
+
+def test_a_command_names_itself_and_starts_its_loads_in_a_thread(store_dir, monkeypatch):
+    """executables.preload_command: the same name as command_name, found in a thread, whose
+    loads the groups take (preloaded waits for that thread to have started them). A program
+    of its own shape: one from JAX's persistent cache is not stored (compile_fresh)."""
+    specs = _specs(count=3, short={"duration_s": 0.4, "task": {"contact_window_s": (0.1, 0.4)}})
+    release_compiled()
+    executables._used.clear()
+    name = executables.command_name("sweep", "a config")
+    first = _run(specs)
+    executables.remember_command(name)
+    release_compiled()  # a new process
+    batched.stats.reset()
+    started = threading.Event()
+    preload = executables.preload
+
+    def slow_preload(n):  # the thread starts its loads only after the caller has gone on
+        started.wait(5)
+        return preload(n)
+
+    monkeypatch.setattr(executables, "preload", slow_preload)
+    command = executables.preload_command("sweep", "a config")
+    assert not command.done()
+    started.set()
+    again = _run(specs)
+    assert command.result() == name
+    assert not executables._preloads  # the group waited for the thread, then took its load
+    assert batched.stats.loaded == 1 and batched.stats.compiles == 0
+    np.testing.assert_equal(again, first)

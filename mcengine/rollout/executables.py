@@ -28,8 +28,9 @@ and their arguments' layout, so a warm process neither traces nor lowers them ei
 
 A command names the entries it used too (:func:`command_name`, :func:`remember_command`,
 files under ``mcengine-executables/commands/``): the same command run again starts loading
-them as soon as its config is read (:func:`preload`), before the imports, the plan and the
-set-up that come before its first rollout.
+them as soon as its config is read (:func:`preload`, in a thread beside the devices' start:
+:func:`preload_command`), before the imports, the plan and the set-up that come before its
+first rollout.
 
 A key that cannot be written down exactly (a part that does not pickle) is no key: the
 program is lowered and compiled as before. Entries live in ``mcengine-executables/``
@@ -423,9 +424,33 @@ def preload(name: str | None) -> int:
     return len(entries)
 
 
+_starting: Future | None = None  # preload_command's thread: naming the command, starting its loads
+
+
+def preload_command(*parts) -> Future:
+    """:func:`command_name` and :func:`preload` in a thread: the devices' start (a second or
+    more on a GPU, where JAX lets the other threads run) overlaps what the caller does
+    next, the study's imports. The Future gives the name, for :func:`remember_command`."""
+    global _starting
+
+    def start() -> str | None:
+        name = command_name(*parts)
+        preload(name)
+        return name
+
+    pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="preload-command")
+    _starting = pool.submit(start)
+    pool.shutdown(wait=False)
+    return _starting
+
+
 def preloaded(digest: str | None) -> Future | None:
-    """The load :func:`preload` started for ``digest`` (handed out once), or None."""
+    """The load :func:`preload` started for ``digest`` (handed out once), or None; first
+    waits for :func:`preload_command`'s thread to have started its loads (a digest is known
+    only once the devices are up, so that wait is short)."""
     if digest is None:
         return None
+    if _starting is not None:
+        _starting.exception()  # done, or failed (then nothing was preloaded)
     with _commands_lock:
         return _preloads.pop(digest, None)
