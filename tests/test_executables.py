@@ -293,9 +293,10 @@ def test_a_process_runs_a_loaded_lapack_program_before_lowering_any(tmp_path):
 
 
 def test_a_command_starts_loading_the_programs_it_ran_last_time(store_dir):
-    """A command notes the entries it ran under its name (executables.remember_command); run
-    again, it starts loading them before anything else (preload) and its groups take those
-    loads: nothing compiled, the same rows. Another command's name preloads nothing."""
+    """A command notes the entries it ran under its name (executables.remember_command), its
+    rollout's and its set-up programs'; run again, it starts loading them before anything
+    else (preload), the rollout first, and the group and its set-up take those loads:
+    nothing compiled, the same rows. Another command's name preloads nothing."""
     specs = _specs(short={"duration_s": 0.5, "task": {"contact_window_s": (0.1, 0.5)}})
     release_compiled()
     executables._used.clear()
@@ -303,14 +304,20 @@ def test_a_command_starts_loading_the_programs_it_ran_last_time(store_dir):
     first = _run(specs)
     executables.remember_command(name)
     (entry,) = store_dir.glob("*.bin")
-    assert (store_dir / executables.COMMANDS / name).read_text() == f"{entry.stem} 1\n"
+    # the set-up programs stored here (those JAX's own cache held are neither stored nor named)
+    setup = {f"{executables.SETUP}/{f.stem}" for f in (store_dir / executables.SETUP).glob("*.bin")}
+    lines = (store_dir / executables.COMMANDS / name).read_text().splitlines()
+    assert sorted(lines) == sorted([f"{entry.stem} 1"] + [f"{d} 1" for d in setup])
     release_compiled()  # a new process
     batched.stats.reset()
+    executables.counts.clear()
     assert executables.preload(executables.command_name("sweep", "another config")) == 0
-    assert executables.preload(name) == 1 and entry.stem in executables._preloads
+    assert executables.preload(name) == 1 + len(setup)
+    assert list(executables._preloads)[0] == entry.stem and set(executables._preloads) == {entry.stem} | setup
     again = _run(specs)
-    assert not executables._preloads  # handed out to the group that ran it
+    assert not executables._preloads  # handed out to the group and its set-up
     assert batched.stats.loaded == 1 and batched.stats.compiles == 0 and batched.stats.lower_s == 0.0
+    assert executables.counts["loaded"] >= len(setup) and not executables.counts["stored"]
     np.testing.assert_equal(again, first)  # NaN equal to NaN
 
 

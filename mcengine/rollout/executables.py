@@ -26,9 +26,10 @@ The set-up's small programs (the initial states, the fresh ``mjx.Data``, the sol
 factors: :func:`stored`) are kept the same way, keyed by what their function closes over
 and their arguments' layout, so a warm process neither traces nor lowers them either.
 
-A command names the entries it used too (:func:`command_name`, :func:`remember_command`,
-files under ``mcengine-executables/commands/``): the same command run again starts loading
-them as soon as its config is read (:func:`preload`, in a thread beside the devices' start:
+A command names the entries it used too, its rollouts and its set-up's programs
+(:func:`command_name`, :func:`remember_command`, files under
+``mcengine-executables/commands/``): the same command run again starts loading them as soon
+as its config is read (:func:`preload`, in a thread beside the devices' start:
 :func:`preload_command`), before the imports, the plan and the set-up that come before its
 first rollout.
 
@@ -327,13 +328,19 @@ class Stored:
     def _executable(self, memo: tuple, args):
         device = jax.devices()[0]  # where a program of uncommitted arguments runs
         digest = key_digest(("setup",) + memo, self.family, [device], {}, memo[-1])
-        exe = None if digest is None else load(digest, SETUP)
+        entry = None if digest is None else f"{SETUP}/{digest}"  # as a command names it
+        started = preloaded(entry)
+        exe = started.result()[0] if started is not None else None
+        if exe is None and digest is not None:
+            exe = load(digest, SETUP)
         if exe is not None:
             counts["loaded"] += 1
+            used(entry, memo[-1])
         else:
             compiled, fresh = compile_fresh(self.jitted.lower(*args))
             if digest is not None and fresh and store(digest, compiled, SETUP):
                 counts["stored"] += 1
+                used(entry, memo[-1])
             counts["compiled"] += 1
             exe = compiled
         with _stored_lock:
@@ -365,7 +372,8 @@ def command_name(*parts) -> str | None:
 
 
 def used(digest: str | None, x64: bool) -> None:
-    """Note that this process ran the rollout stored (or now stored) under ``digest``."""
+    """Note that this process ran the program stored (or now stored) under ``digest`` (a
+    rollout's digest, or a set-up program's ``setup/<digest>``)."""
     if digest is not None:
         with _commands_lock:
             _used[digest] = x64
@@ -416,6 +424,7 @@ def preload(name: str | None) -> int:
             entries.append((digest, x64 == "1"))
     if not entries:
         return 0
+    entries.sort(key=lambda e: "/" in e[0])  # the rollouts first: the longest loads
     pool = ThreadPoolExecutor(max_workers=min(len(entries), PRELOAD_THREADS), thread_name_prefix="preload")
     with _commands_lock:
         for digest, x64 in entries:
