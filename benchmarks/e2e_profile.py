@@ -14,7 +14,7 @@ turns on: ``$MCENGINE_COMPILE_CACHE``, else the default directory), and reports,
   it beside the set-up: :mod:`mcengine.rollout.executables`);
 - ``setup_s``: config, the study's imports, plan, checks, each group's models, initial
   states and solver factors (their small programs' compiles or loads included: counted in
-  ``setup_programs``), the summary;
+  ``entries``, with any load that failed), the summary;
 - ``run_s``: the rollouts on the device, from dispatch to the rows;
 - ``write_s``: the Parquet parts and the manifest;
 - ``wall_s`` less ``total_s``: the interpreter's start before the script's first line and
@@ -149,7 +149,7 @@ def child(config: str, out: str, overrides: list[str], json_out: str) -> None:
         "lower_s": s.lower_s,
         "xla_compile_s": s.compile_s,
         "prepare_s": s.prepare_s,
-        "setup_programs": dict(executables.counts),
+        "entries": dict(executables.counts),  # set-up programs loaded, compiled, stored; failed loads
         "setup_s": t_command - compile_s - s.run_s - writes[0],
         "run_s": s.run_s,
         "write_s": writes[0],

@@ -257,6 +257,34 @@ def test_a_stored_program_is_the_jitted_one_inside_a_trace_or_off_the_default_de
     assert len(list((store_dir / executables.SETUP).glob("*.bin"))) == 2
 
 
+def test_a_load_that_fails_once_is_tried_again_and_an_entry_that_fails_twice_is_dropped(store_dir, monkeypatch):
+    """A load beside others can fail where the entry is sound: it is tried again, alone,
+    and the entry kept; one that fails again is deleted and the program compiled."""
+    from jax.experimental import serialize_executable
+
+    program = executables.stored(jax.jit(lambda x: 3 * x), ("triple",))
+    x = np.arange(4.0)
+    program(x)
+    (entry,) = (store_dir / executables.SETUP).glob("*.bin")
+    real, failures, limit = serialize_executable.deserialize_and_load, [], [0]
+
+    def failing(*a, **kw):
+        if len(failures) < limit[0]:
+            failures.append(1)
+            raise RuntimeError("met half-way")
+        return real(*a, **kw)
+
+    monkeypatch.setattr(serialize_executable, "deserialize_and_load", failing)
+    for fail, counts in ((1, {"failed": 1, "loaded": 1}), (2, {"failed": 2, "compiled": 1, "stored": 1})):
+        failures.clear()
+        limit[0] = fail
+        executables._stored.clear()  # a new process
+        executables.counts.clear()
+        np.testing.assert_array_equal(program(x), 3 * x)
+        assert executables.counts == counts  # twice: deleted, compiled and written anew
+        assert entry.exists()
+
+
 _LAPACK_CHILD = textwrap.dedent(
     """
     import sys

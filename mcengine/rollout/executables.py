@@ -44,6 +44,7 @@ program that JAX took from its own persistent cache is not written (:func:`compi
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import io
@@ -221,14 +222,22 @@ def load(digest: str, sub: str = "") -> Any | None:
     except OSError:
         return None
     _lapack_ready()
-    try:
-        from jax.experimental import serialize_executable
+    from jax.experimental import serialize_executable
 
-        payload, in_tree, out_tree = pickle.loads(blob)
-        return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
-    except Exception:  # noqa: BLE001 - a stale or torn entry: drop it, compile again
-        path.unlink(missing_ok=True)
-        return None
+    for again in (False, True):
+        try:
+            # a second try alone: a load beside others (the command's preloads, in threads)
+            # that failed may have met them half-way (a module one of them was importing)
+            with _load_lock if again else contextlib.nullcontext():
+                payload, in_tree, out_tree = pickle.loads(blob)
+                return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
+        except Exception:  # noqa: BLE001 - a stale or torn entry: drop it, compile again
+            counts["failed"] += 1
+    path.unlink(missing_ok=True)
+    return None
+
+
+_load_lock = threading.Lock()
 
 
 # JAX reports a hit of its persistent cache as a monitoring event, in the thread that
@@ -280,7 +289,9 @@ def store(digest: str, compiled, sub: str = "") -> bool:
 
 _stored = ProgramCache()  # (key, arguments' layout, x64) -> this process's executable
 _stored_lock = threading.Lock()
-counts: Counter = Counter()  # set-up programs "loaded" from entries, "compiled" and, of those, "stored"
+# set-up programs "loaded" from entries, "compiled" and, of those, "stored"; loads of any
+# entry that "failed" (each try: an entry that fails twice is deleted)
+counts: Counter = Counter()
 
 
 def _leaf_layout(x) -> tuple | None:
