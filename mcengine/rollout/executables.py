@@ -226,8 +226,9 @@ def load(digest: str, sub: str = "") -> Any | None:
 
     for again in (False, True):
         try:
-            # a second try alone: a load beside others (the command's preloads, in threads)
-            # that failed may have met them half-way (a module one of them was importing)
+            # a second try alone, after the other loads in flight (the command's preloads,
+            # in threads): one failure was seen beside them and not reproduced; a torn or
+            # stale entry fails again
             with _load_lock if again else contextlib.nullcontext():
                 payload, in_tree, out_tree = pickle.loads(blob)
                 return serialize_executable.deserialize_and_load(payload, in_tree, out_tree)
@@ -435,7 +436,7 @@ def preload(name: str | None) -> int:
             entries.append((digest, x64 == "1"))
     if not entries:
         return 0
-    entries.sort(key=lambda e: "/" in e[0])  # the rollouts first: the longest loads
+    entries.sort(key=lambda e: e[0].startswith(f"{SETUP}/"))  # the rollouts first: the longest loads
     pool = ThreadPoolExecutor(max_workers=min(len(entries), PRELOAD_THREADS), thread_name_prefix="preload")
     with _commands_lock:
         for digest, x64 in entries:
@@ -448,9 +449,9 @@ _starting: Future | None = None  # preload_command's thread: naming the command,
 
 
 def preload_command(*parts) -> Future:
-    """:func:`command_name` and :func:`preload` in a thread: the devices' start (a second or
-    more on a GPU, where JAX lets the other threads run) overlaps what the caller does
-    next, the study's imports. The Future gives the name, for :func:`remember_command`."""
+    """:func:`command_name` and :func:`preload` in a thread, so that the devices' start (a
+    second or more on a GPU) may overlap what the caller does next, the study's imports.
+    The Future gives the name, for :func:`remember_command`."""
     global _starting
 
     def start() -> str | None:
